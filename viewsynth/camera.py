@@ -1,0 +1,193 @@
+"""Camera models and the rig calibration file (``calibration.json``).
+
+Convention:
+    World-to-camera poses, OpenCV/COLMAP style: ``x ~ K [R | t] X`` with the
+    camera's y axis down and z forward. ``R``, ``t`` are ``cam_from_world``.
+    The camera centre in world coordinates is ``C = -R^T t``.
+
+File format (DESIGN.md)::
+
+    {"version": 1, "units": "m",
+     "cameras": {"<cam>": {"image_size_wh": [w, h], "K": 3x3,
+                           "dist": [k1, k2, p1, p2, k3], "R": 3x3, "t": [3]}}}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+CALIBRATION_VERSION = 1
+
+
+class CalibrationError(ValueError):
+    """A calibration file or camera model is unreadable or inconsistent."""
+
+
+@dataclass
+class CameraModel:
+    """One calibrated camera.
+
+    Attributes:
+        name: camera id (``[A-Za-z0-9_-]{1,64}``).
+        image_size_wh: (width, height) in pixels.
+        K: (3, 3) intrinsics, pixels.
+        dist: (5,) OpenCV distortion ``k1, k2, p1, p2, k3``.
+        R: (3, 3) rotation, cam_from_world.
+        t: (3,) translation, cam_from_world, in the calibration's units.
+    """
+
+    name: str
+    image_size_wh: tuple[int, int]
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        d = np.asarray(self.dist, dtype=np.float64).ravel()
+        if d.size > 5:
+            raise CalibrationError(f"camera {self.name}: dist has {d.size} terms, at most 5 are supported")
+        self.dist = np.pad(d, (0, 5 - d.size))
+        self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
+        self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
+        w, h = (int(v) for v in self.image_size_wh)
+        if w <= 0 or h <= 0:
+            raise CalibrationError(f"camera {self.name}: image_size_wh must be positive, got {self.image_size_wh}")
+        self.image_size_wh = (w, h)
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates, ``-R^T t``."""
+        return -self.R.T @ self.t
+
+    @property
+    def P(self) -> np.ndarray:
+        """(3, 4) projection matrix ``K [R | t]`` (ignores distortion)."""
+        return self.K @ np.hstack([self.R, self.t[:, None]])
+
+    def world_from_cam(self) -> np.ndarray:
+        """(4, 4) camera-to-world transform."""
+        T = np.eye(4)
+        T[:3, :3] = self.R.T
+        T[:3, 3] = self.center
+        return T
+
+    def project(self, points_world: np.ndarray, distort: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points into this camera.
+
+        Args:
+            points_world: (N, 3) world points.
+            distort: apply the lens distortion.
+
+        Returns:
+            (N, 2) pixel coordinates and (N,) depths along the optical axis (same units as t).
+        """
+        X = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+        Xc = X @ self.R.T + self.t
+        z = Xc[:, 2]
+        if distort and np.any(self.dist):
+            import cv2
+
+            rvec, _ = cv2.Rodrigues(self.R)
+            uv, _ = cv2.projectPoints(X, rvec, self.t, self.K, self.dist)
+            return uv.reshape(-1, 2), z
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (Xc[:, :2] / z[:, None]) @ self.K[:2, :2].T + self.K[:2, 2]
+        return uv, z
+
+    def scaled(self, sx: float, sy: float | None = None) -> "CameraModel":
+        """The same camera for an image resized by (sx, sy)."""
+        sy = sx if sy is None else sy
+        K = self.K.copy()
+        K[0] *= sx
+        K[1] *= sy
+        w, h = self.image_size_wh
+        return CameraModel(self.name, (round(w * sx), round(h * sy)), K, self.dist.copy(), self.R.copy(), self.t.copy())
+
+    def to_dict(self) -> dict:
+        return {
+            "image_size_wh": list(self.image_size_wh),
+            "K": self.K.tolist(),
+            "dist": self.dist.tolist(),
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, name: str, d: dict) -> "CameraModel":
+        try:
+            return cls(name, tuple(d["image_size_wh"]), d["K"], d.get("dist", [0] * 5), d["R"], d["t"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"camera {name!r}: bad entry ({exc}); expected image_size_wh, K, dist, R, t") from exc
+
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def calibration_to_dict(cameras: dict[str, CameraModel], units: str = "m") -> dict:
+    return {
+        "version": CALIBRATION_VERSION,
+        "units": units,
+        "cameras": {name: cam.to_dict() for name, cam in cameras.items()},
+    }
+
+
+def save_calibration(path: str | os.PathLike, cameras: dict[str, CameraModel], units: str = "m") -> None:
+    """Write ``calibration.json`` atomically."""
+    write_atomic(path, json.dumps(calibration_to_dict(cameras, units), indent=2).encode())
+
+
+def calibration_from_dict(d: dict, source: str = "calibration") -> dict[str, CameraModel]:
+    if not isinstance(d, dict) or d.get("version") != CALIBRATION_VERSION or not isinstance(d.get("cameras"), dict):
+        raise CalibrationError(
+            f"{source}: not a freezeframe calibration (need version {CALIBRATION_VERSION} and a 'cameras' map)"
+        )
+    return {name: CameraModel.from_dict(name, c) for name, c in d["cameras"].items()}
+
+
+def load_calibration(path: str | os.PathLike, **importer_options) -> dict[str, CameraModel]:
+    """Read a rig calibration: ``calibration.json``, Middlebury ``*_par.txt`` or Qualisys ``.qca.txt``.
+
+    Raises:
+        CalibrationError: the file is missing, unreadable or not one of the known formats.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(f"calibration file {path} does not exist")
+    name = path.name.lower()
+    if name.endswith("_par.txt"):
+        from viewsynth.importers import read_middlebury_par
+
+        return read_middlebury_par(path, **importer_options)
+    if name.endswith(".qca.txt") or name.endswith(".qca"):
+        from viewsynth.importers import read_qualisys_qca
+
+        return read_qualisys_qca(path, **importer_options)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CalibrationError(f"calibration file {path} is not readable JSON: {exc}") from exc
+    return calibration_from_dict(d, str(path))
