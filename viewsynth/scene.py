@@ -102,6 +102,12 @@ class ShotGeometry:
         dropped: camera ids that were expected but not registered.
         reprojection_error_px: mean reprojection error of the points (0 = unknown).
         stages_s: seconds per stage (``features``, ``matching``, ``mapping``, ``proxies``).
+        plane_kind: which candidate ``plane`` is: ``"paper"`` (through mu_B, normal rig z),
+            ``"ransac"`` (fitted on B) or ``"per_camera"`` (the per-camera ``planes`` render best;
+            ``plane`` is then the better single plane).
+        plane_candidates: every single-plane candidate by kind (``paper``, ``ransac``).
+        plane_scores: kind -> mean absolute grey error (0..255) of warping each camera's image
+            onto its neighbour through that background proxy, off the foreground (lower is better).
     """
 
     cameras: dict[str, CameraModel]
@@ -120,6 +126,9 @@ class ShotGeometry:
     dropped: list[str] = field(default_factory=list)
     reprojection_error_px: float = 0.0
     stages_s: dict[str, float] = field(default_factory=dict)
+    plane_kind: str = "paper"
+    plane_candidates: dict[str, Plane] = field(default_factory=dict)
+    plane_scores: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """JSON-friendly dict without the point arrays (those go to ``points.ply``)."""
@@ -139,6 +148,9 @@ class ShotGeometry:
             "reprojection_error_px": float(self.reprojection_error_px),
             "stages_s": {k: float(v) for k, v in self.stages_s.items()},
             "point_count": int(len(self.points)),
+            "plane_kind": self.plane_kind,
+            "plane_candidates": {k: p.to_dict() for k, p in self.plane_candidates.items()},
+            "plane_scores": {k: float(v) for k, v in self.plane_scores.items()},
         }
 
     @classmethod
@@ -163,6 +175,9 @@ class ShotGeometry:
             dropped=list(d.get("dropped", [])),
             reprojection_error_px=float(d.get("reprojection_error_px", 0.0)),
             stages_s=dict(d.get("stages_s", {})),
+            plane_kind=d.get("plane_kind", "paper"),
+            plane_candidates={k: Plane.from_dict(p) for k, p in d.get("plane_candidates", {}).items()},
+            plane_scores={k: float(v) for k, v in d.get("plane_scores", {}).items()},
         )
 
     def save(self, shot_dir: str | os.PathLike) -> None:

@@ -1,0 +1,99 @@
+"""CLI of the renderer: ``render <shot-dir>``, the ``renderer`` node, ``bench render``, ``bench quality``.
+
+Only argparse here; each handler imports ``nodes.renderer`` (OpenCV, SciPy, PyAV, ...) when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _handler(module: str, name: str):
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        return getattr(importlib.import_module(module), name)(args)
+
+    return run
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, such as 800x600, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
+    return w, h
+
+
+def add_path_args(p: argparse.ArgumentParser) -> None:
+    """Options of the virtual camera path and the blending (shared by ``render`` and ``renderer``)."""
+    g = p.add_argument_group("virtual camera path")
+    g.add_argument("--fps", type=float, default=30.0, help="video frame rate (default 30)")
+    g.add_argument("--duration", type=float, default=4.0, help="video length in seconds (default 4)")
+    g.add_argument("--frames", type=int, default=None, help="number of virtual cameras (overrides --duration)")
+    g.add_argument("--size", type=_size, default=None, help="output size WxH (default: the images' size)")
+    g.add_argument("--orientation", choices=["gaussian", "look-at"], default="gaussian",
+                   help="Gaussian-weighted real rotations (paper) or aimed at the subject's centre")
+    g.add_argument("--sigma", type=float, default=None,
+                   help="Gaussian width for the orientations, world units (default: half the camera spacing)")
+    g.add_argument("--loop", action="store_true", help="there and back")
+    g.add_argument("--easing", choices=["none", "smoothstep", "sine"], default="none", help="ease in and out")
+    g.add_argument("--cameras", default=None, help="comma-separated cameras to fly through, in order (default: all)")
+    g.add_argument("--ring-path", choices=["auto", "loop", "arc"], default="auto",
+                   help="on a ring: full loop around the subject or an arc from the first to the last camera "
+                        "(auto: loop unless --cameras is given)")
+    g.add_argument("--blend", choices=["two", "nearest"], default="two",
+                   help="blend the two nearest cameras (default) or show the nearest only (paper)")
+    g.add_argument("--no-colour-match", action="store_true", help="do not match colours across cameras")
+    g.add_argument("--crf", type=int, default=20, help="x264 quality, lower is better (default 20)")
+
+
+def register(sub, bench_sub) -> None:
+    from nodes.runtime import add_node_args, add_rerun_args
+
+    p = sub.add_parser("render", help="render a shot folder's bullet-time video offline (bullet_time.mp4)",
+                       description="Reads geometry.json and textures/ of a shot folder and writes bullet_time.mp4 "
+                                   "(H.264, yuv420p).")
+    p.add_argument("shot_dir", help="the shot folder")
+    add_path_args(p)
+    p.add_argument("--output", default=None, help="video path (default <shot-dir>/bullet_time.mp4)")
+    p.add_argument("--gif", action="store_true", help="also write bullet_time.gif")
+    p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the frames as PNG into DIR")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_rerun_args(p)
+    p.set_defaults(func=_handler("nodes.renderer", "cmd_render"))
+
+    p = sub.add_parser("renderer", help="run the renderer node: render each shot once its geometry and textures are in")
+    add_node_args(p)
+    add_path_args(p)
+    p.add_argument("--gif", action="store_true", help="also write bullet_time.gif")
+    p.add_argument("--wait-s", type=float, default=120.0,
+                   help="after the geometry, wait this long for missing textures before rendering with what is in")
+    p.set_defaults(func=_handler("nodes.renderer", "main"))
+
+    p = bench_sub.add_parser("render", help="renderer speed: frames per second at 800x600 without encoding, encode time")
+    p.add_argument("--size", type=_size, default=(800, 600), help="frame size (default 800x600)")
+    p.add_argument("--cameras", type=int, default=8, help="simulated cameras (default 8)")
+    p.add_argument("--frames", type=int, default=120, help="virtual cameras rendered (default 120)")
+    p.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1: one core)")
+    p.add_argument("--exposure-spread", type=float, default=0.15,
+                   help="for the colour-match check: per-camera exposure gains drawn in 1 +- this (default 0.15)")
+    p.add_argument("--out", default=None, help="keep the simulated shot and videos in this folder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_handler("nodes.renderer", "cmd_bench_render"))
+
+    p = bench_sub.add_parser("quality", help="render a held-out real view from the others; PSNR/SSIM vs nearest photo",
+                             description="Renders the view of one real camera from the other cameras (its image "
+                                         "unused) and compares it with its real photo.")
+    p.add_argument("--dataset", required=True,
+                   help="a shot folder (with truth/ for simulated shots), a Middlebury folder with *_par.txt, "
+                        "or the Pose2Sim folder (with --calib)")
+    p.add_argument("--holdout", required=True, help="the held-out camera id (the image's file stem, e.g. dinoSR0008)")
+    p.add_argument("--calib", default=None, help="calibration file (calibration.json, *_par.txt, .qca.txt)")
+    p.add_argument("--frame", type=int, default=0, help="video frame index (Pose2Sim videos)")
+    p.add_argument("--colour-match", action="store_true", help="match the source cameras' colours first")
+    p.add_argument("--save", default=None, metavar="DIR", help="write rendered, real and baseline images here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_handler("nodes.renderer", "cmd_bench_quality"))

@@ -1,0 +1,75 @@
+"""Commands of the capture rig: host, camera, shoot, demo, process, bench sync, bench pipeline."""
+
+from __future__ import annotations
+
+import argparse
+
+from nodes.runtime import add_node_args
+
+
+def _run_node(module: str):
+    def handler(args: argparse.Namespace) -> int:
+        import importlib
+
+        from nodes.cli import UserError
+        from nodes.runtime import NodeStartError
+        from nodes.sources import SourceError
+
+        try:
+            return importlib.import_module(module).main(args)
+        except (NodeStartError, SourceError) as exc:
+            raise UserError(str(exc), 1) from None
+
+    return handler
+
+
+def register(sub, bench_sub) -> None:
+    p = sub.add_parser("host", help="run the rig's host: Zenoh router, clock server, trigger and shot store")
+    add_node_args(p, default_mode="router", with_id=True)
+    p.add_argument("--allowance-ms", type=float, default=100.0, help="trigger allowance on top of the largest delay (paper: 100)")
+    p.add_argument("--frame-timeout-s", type=float, default=8.0, help="frames later than capture + this are missing")
+    p.add_argument("--shots", type=int, default=0, help="fire this many shots by itself")
+    p.add_argument("--interval", type=float, default=5.0, help="seconds between those shots")
+    p.add_argument("--wait-cameras", type=int, default=1, help="with --shots: wait for this many synced cameras")
+    p.add_argument("--first-shot-after-s", type=float, default=1.0, help="with --shots: earliest first shot")
+    p.add_argument("--keep", type=int, default=0, help="keep only the newest N shots (0 = keep all)")
+    p.add_argument("--min-free-mb", type=float, default=200.0, help="refuse new shots and frames below this free space")
+    p.add_argument("--sim-truth", action="store_true", help="write truth/ for frames from simulated cameras")
+    p.set_defaults(func=_run_node("nodes.host"))
+
+    p = sub.add_parser("camera", help="run a camera: sync its clock, capture at the instant, upload")
+    add_node_args(p)
+    p.add_argument("--source", default="sim", help="sim | opencv:<index-or-url> | video:<file> | folder:<dir>")
+    p.add_argument("--capture", choices=["still", "stream"], default="still", help="still at the instant, or nearest stream frame")
+    p.add_argument("--fps", type=float, default=None, help="stream frame rate (sim default 30)")
+    p.add_argument("--phase-align", action="store_true", help="shift the stream's frame phase so a frame lands on the instant")
+    p.add_argument("--jpeg-quality", type=int, default=92)
+    p.add_argument("--max-width", type=int, default=800, help="downscale wider images to this width (0 = never; paper: 800)")
+    p.add_argument("--resync-s", type=float, default=5.0, help="seconds between clock bursts")
+    p.add_argument("--preview-s", type=float, default=0.0, help="publish an aiming thumbnail this often (0 = off)")
+    g = p.add_argument_group("simulation (source sim)")
+    g.add_argument("--sim-index", type=int, default=0, help="this camera's place on the arc, 0 = leftmost")
+    g.add_argument("--sim-cameras", type=int, default=8, help="cameras on the simulated arc")
+    g.add_argument("--sim-seed", type=int, default=0)
+    g.add_argument("--sim-size", type=int, nargs=2, default=[800, 600], metavar=("W", "H"))
+    g.add_argument("--sim-offset-s", type=float, default=None, help="clock offset (default: random within 5 s)")
+    g.add_argument("--sim-drift-ppm", type=float, default=None, help="clock drift (default: random within 50 ppm)")
+    g.add_argument("--sim-profile", default="none", help="network profile on this camera's traffic: none, lan, wifi, congested")
+    p.set_defaults(func=_run_node("nodes.camera"))
+
+    p = sub.add_parser("shoot", help="ask the host for a shot and wait until it is stored")
+    add_node_args(p)
+    p.add_argument("--timeout-s", type=float, default=60.0)
+    p.add_argument("--clock-method", choices=["filtered", "single"], default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=_run_node("nodes.shoot"))
+
+    p = bench_sub.add_parser("sync", help="the paper's stopwatch experiment on the simulated rig")
+    p.add_argument("--cameras", type=int, default=8)
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--profile", default="wifi")
+    p.add_argument("--capture", choices=["still", "stream"], default="still")
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--phase-align", action="store_true")
+    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=lambda a: __import__("nodes.bench_sync", fromlist=["main"]).main(a))

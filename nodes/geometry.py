@@ -1,0 +1,285 @@
+"""Geometry worker: shot folder in, ``geometry.json`` + ``points.ply`` out (paper section 3.2).
+
+Three paths, the one taken is ``ShotGeometry.source``:
+
+- ``"reuse"``: a previous shot of the same rig is given and no camera moved since
+  (``viewsynth.reuse``): its poses are kept; the new foreground comes from low-resolution ORB
+  triangulated with those poses, joined to the previous background points.
+- ``"calibration"``: a rig calibration is known: no pose estimation, SIFT matched along the
+  epipolar lines of the known cameras and triangulated.
+- ``"sfm"``: structure from motion with pycolmap (``viewsynth.sfm``).
+
+Then the proxies (``viewsynth.proxies.build_geometry``): rig frame, order, k-means F/B,
+cylinder, background planes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from viewsynth.camera import CalibrationError, CameraModel, load_calibration, save_calibration
+from viewsynth.scene import BACKGROUND, ShotGeometry
+
+log = logging.getLogger("freezeframe.geometry")
+
+IMAGE_EXTS = (".jpg", ".jpeg", ".png")
+
+
+class GeometryError(RuntimeError):
+    """The shot's geometry could not be computed (the message says why and what to do)."""
+
+
+# --- reading a shot ------------------------------------------------------------------------
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Image file -> (H, W, 3) RGB uint8."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise GeometryError(f"cannot read image {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def frame_files(shot_dir: str | os.PathLike) -> dict[str, Path]:
+    """camera id -> image file in ``shot_dir/frames/``."""
+    frames = Path(shot_dir) / "frames"
+    if not frames.is_dir():
+        raise GeometryError(f"{shot_dir} has no frames/ folder (not a shot folder?)")
+    out = {}
+    for p in sorted(frames.iterdir()):
+        if p.suffix.lower() in IMAGE_EXTS and not p.name.startswith("."):
+            out[p.stem] = p
+    if not out:
+        raise GeometryError(f"{frames} holds no frames (*.jpg, *.png)")
+    return out
+
+
+def frame_meta(shot_dir: str | os.PathLike, cam: str) -> dict:
+    """``frames/<cam>.json`` (image_size_wh, focal_px_guess, timing), {} when absent."""
+    p = Path(shot_dir) / "frames" / f"{cam}.json"
+    if not p.is_file():
+        return {}
+    try:
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        log.warning("ignoring unreadable %s: %s", p, exc)
+        return {}
+
+
+def focal_guesses(shot_dir: str | os.PathLike, cams: list[str]) -> dict[str, float]:
+    """camera id -> focal length guess in pixels from the frame metadata (0 = unknown)."""
+    out = {}
+    for c in cams:
+        m = frame_meta(shot_dir, c)
+        f = m.get("focal_px_guess") or (m.get("intrinsics") or {}).get("focal_px_guess") or 0.0
+        try:
+            out[c] = float(f)
+        except (TypeError, ValueError):
+            out[c] = 0.0
+    return out
+
+
+def _resolve_calibration(calibration, shot_dir: Path, sizes: dict[str, tuple[int, int]]) -> dict[str, CameraModel] | None:
+    if calibration is None:
+        return None
+    if isinstance(calibration, dict):
+        return calibration
+    path = Path(calibration)
+    opts = {"image_sizes_wh": sizes} if path.name.lower().endswith((".qca.txt", ".qca")) else {}
+    return load_calibration(path, **opts)
+
+
+def _fit_cameras_to_images(cams: dict[str, CameraModel], sizes: dict[str, tuple[int, int]]) -> dict[str, CameraModel]:
+    """The calibrated cameras that have a frame, rescaled when the frame was resized proportionally."""
+    out = {}
+    for name, size in sizes.items():
+        cam = cams.get(name)
+        if cam is None:
+            continue
+        if tuple(cam.image_size_wh) != tuple(size):
+            sx, sy = size[0] / cam.image_size_wh[0], size[1] / cam.image_size_wh[1]
+            if abs(sx - sy) > 0.01:
+                raise GeometryError(f"camera {name}: frame is {size[0]}x{size[1]} but the calibration is "
+                                    f"{cam.image_size_wh[0]}x{cam.image_size_wh[1]} (not a proportional resize); "
+                                    "recalibrate or drop --calib to run structure from motion")
+            cam = cam.scaled(sx, sy)
+        out[name] = cam
+    return out
+
+
+# --- the stage function --------------------------------------------------------------------
+
+def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, save: bool = True,
+                 sfm_options=None, seed: int = 0) -> ShotGeometry:
+    """Compute a shot's geometry from its folder and write ``geometry.json``, ``points.ply`` and
+    ``calibration.json`` (the cameras used) into it.
+
+    Args:
+        shot_dir: ``DATA/shots/<shot>/`` with ``frames/<cam>.jpg`` (+ ``.json``).
+        calibration: None (structure from motion), a path (``calibration.json``, ``*_par.txt``,
+            ``.qca.txt``) or ``dict[str, CameraModel]``: known poses, no pose estimation.
+        previous: the folder of the rig's previous shot (with ``frames/`` and ``geometry.json``)
+            or None. When no camera moved since, its poses are reused.
+        save: write the files.
+        sfm_options: ``viewsynth.sfm.SfMOptions``.
+
+    Returns:
+        ShotGeometry (``source`` says which path was taken, ``stages_s`` the seconds per stage).
+
+    Raises:
+        GeometryError, viewsynth.sfm.SfMError, CalibrationError: with what to do.
+    """
+    from viewsynth.proxies import build_geometry
+    from viewsynth.triangulate import triangulate_known
+
+    shot_dir = Path(shot_dir)
+    t_start = time.perf_counter()
+    files = frame_files(shot_dir)
+    images = {c: read_rgb(p) for c, p in files.items()}
+    sizes = {c: (im.shape[1], im.shape[0]) for c, im in images.items()}
+    t_read = time.perf_counter() - t_start
+    stages: dict[str, float] = {}
+    dropped: list[str] = []
+    reproj = 0.0
+    extra_points = extra_colors = None
+
+    reused = None
+    if previous is not None:
+        reused = _try_reuse(Path(previous), images)
+    if reused is not None:
+        cams, prev_geo, checks = reused
+        t0 = time.perf_counter()
+        tri = triangulate_known(images, cams, kind="orb", max_features=1500, max_side_px=400)
+        t1 = time.perf_counter()
+        stages.update(features=0.0, matching=t1 - t0, mapping=0.0)
+        points, colors = tri.points, tri.colors
+        bg = prev_geo.labels == BACKGROUND
+        extra_points, extra_colors = prev_geo.points[bg], prev_geo.colors[bg]
+        reproj = tri.mean_error_px
+        source = "reuse"
+        dropped = [c for c in prev_geo.cameras if c not in images]
+        log.info("calibration reused (no camera moved: %s); %d new ORB points + %d previous background points",
+                 ", ".join(f"{c} {m.shift_px:.2f}px" for c, m in checks.items()), len(points), len(extra_points))
+    else:
+        known = _resolve_calibration(calibration, shot_dir, sizes)
+        if known is None and (shot_dir / "calibration.json").is_file() and calibration is not False:
+            pass  # a calibration.json in the shot is what an earlier run used; only --calib forces it
+        if known is not None:
+            cams = _fit_cameras_to_images(known, sizes)
+            dropped = sorted(c for c in images if c not in cams)
+            if dropped:
+                log.warning("no calibration for cameras %s: they are left out", ", ".join(dropped))
+            if len(cams) < 2:
+                raise GeometryError(f"the calibration covers {len(cams)} of the shot's cameras ({', '.join(sorted(images))}); "
+                                    "need at least 2: check the camera ids (file stems) against the calibration")
+            t0 = time.perf_counter()
+            tri = triangulate_known({c: images[c] for c in cams}, cams, kind="sift")
+            t1 = time.perf_counter()
+            stages.update(features=0.0, matching=t1 - t0, mapping=0.0)
+            points, colors, reproj = tri.points, tri.colors, tri.mean_error_px
+            source = "calibration"
+            log.info("known calibration: %d points triangulated, mean error %.2f px", len(points), reproj)
+        else:
+            from viewsynth.sfm import SfMOptions, run_sfm
+
+            res = run_sfm(files, focal_guesses(shot_dir, list(files)), sfm_options or SfMOptions(seed=seed))
+            cams, points, colors = res.cameras, res.points, res.colors
+            stages.update(res.stages_s)
+            dropped, reproj = res.dropped, res.reprojection_error_px
+            source = "sfm"
+            log.info("structure from motion: %d/%d cameras, %d points, mean reprojection error %.2f px",
+                     len(cams), len(files), len(points), reproj)
+    stages["features"] = stages.get("features", 0.0) + t_read
+
+    t0 = time.perf_counter()
+    if extra_points is not None and len(extra_points):
+        points = np.vstack([points, extra_points])
+        colors = np.vstack([colors, extra_colors])
+    try:
+        geo = build_geometry(cams, points, colors, images={c: images[c] for c in cams}, seed=seed, source=source,
+                             dropped=dropped, reprojection_error_px=reproj)
+    except ValueError as exc:
+        raise GeometryError(f"cannot build the proxies for {shot_dir.name}: {exc}") from exc
+    stages["proxies"] = time.perf_counter() - t0
+    geo.stages_s = {k: round(float(v), 4) for k, v in stages.items()}
+    if save:
+        geo.save(shot_dir)
+        save_calibration(shot_dir / "calibration.json", cams, units="m" if source != "sfm" else "arbitrary")
+    return geo
+
+
+def _try_reuse(prev_dir: Path, images: dict[str, np.ndarray]):
+    """(cameras, previous ShotGeometry, checks) when the previous shot's poses can be reused, else None."""
+    from viewsynth.reuse import rig_unchanged
+
+    try:
+        prev_geo = ShotGeometry.load(prev_dir)
+    except (OSError, ValueError, KeyError) as exc:
+        log.info("no reusable geometry in %s (%s): computing everything", prev_dir, exc)
+        return None
+    try:
+        prev_files = frame_files(prev_dir)
+    except GeometryError as exc:
+        log.info("previous shot %s: %s; computing everything", prev_dir, exc)
+        return None
+    current = {c: im for c, im in images.items() if c in prev_geo.cameras}
+    if len(current) < max(2, len(prev_geo.cameras) - len(prev_geo.dropped)) or set(images) - set(prev_geo.cameras):
+        log.info("camera set changed since %s: computing everything", prev_dir.name)
+        return None
+    prev_images = {c: read_rgb(prev_files[c]) for c in current if c in prev_files}
+    ok, checks = rig_unchanged(prev_images, current)
+    if not ok:
+        moved = {c: m.reason for c, m in checks.items() if m.moved}
+        log.info("rig changed since %s (%s): computing everything", prev_dir.name,
+                 "; ".join(f"{c}: {r}" for c, r in moved.items()))
+        return None
+    return {c: prev_geo.cameras[c] for c in current}, prev_geo, checks
+
+
+# --- offline command -----------------------------------------------------------------------
+
+def sfm_folder(images_dir: str | os.PathLike, out_dir: str | os.PathLike, focal_px: float = 0.0,
+               max_image_size: int = 1024, shared_camera: bool | None = None) -> ShotGeometry:
+    """``freezeframe sfm``: photos a user already has -> ``out/calibration.json`` + ``out/points.ply``
+    (+ ``out/geometry.json``). Camera ids are the file stems.
+
+    Raises:
+        GeometryError, viewsynth.sfm.SfMError.
+    """
+    from viewsynth.proxies import build_geometry
+    from viewsynth.sfm import SfMOptions, run_sfm
+
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    if not images_dir.is_dir():
+        raise GeometryError(f"{images_dir} is not a folder of images")
+    files = {p.stem: p for p in sorted(images_dir.iterdir()) if p.suffix.lower() in IMAGE_EXTS}
+    if not files:
+        raise GeometryError(f"{images_dir} holds no *.jpg or *.png images")
+    from protocol.ids import check_id  # ids become file names and key chunks
+
+    for c in files:
+        check_id(c, "camera")
+    focal = {c: focal_px for c in files} if focal_px > 0 else {}
+    res = run_sfm(files, focal, SfMOptions(max_image_size=max_image_size, shared_camera=shared_camera))
+    t0 = time.perf_counter()
+    images = {c: _read_small(files[c], res.cameras[c].image_size_wh) for c in res.cameras}
+    geo = build_geometry(res.cameras, res.points, res.colors, images=images, source="sfm", dropped=res.dropped,
+                         reprojection_error_px=res.reprojection_error_px)
+    geo.stages_s = {**{k: round(v, 4) for k, v in res.stages_s.items()}, "proxies": round(time.perf_counter() - t0, 4)}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_calibration(out_dir / "calibration.json", res.cameras, units="arbitrary")
+    geo.save(out_dir)
+    return geo
+
+
+def _read_small(path: Path, size_wh: tuple[int, int]) -> np.ndarray:
+    img = read_rgb(path)
+    if (img.shape[1], img.shape[0]) != tuple(size_wh):
+        img = cv2.resize(img, tuple(size_wh), interpolation=cv2.INTER_AREA)
+    return img

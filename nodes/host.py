@@ -1,0 +1,428 @@
+"""``freezeframe host``: Zenoh router, clock server, trigger, shot store, work distribution.
+
+Publishes ``cmd/shoot``, ``shot/<s>/ack/<cam>``, ``shot/<s>/ready``, ``work/texture/<w>``,
+``shot/<s>/status``; subscribes ``cmd/shoot-request``, ``shot/*/frame/*``, ``shot/*/texture/*``,
+``sync/*``, ``preview/*``; answers ``clock`` and ``store/**``; watches ``alive/**``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import itertools
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from nodes import viz
+from nodes.runtime import Node
+from nodes.store import StoreError, check_free_space, prune_shots, read_json, safe_relpath, shot_path, write_json
+from protocol.clock import plan_capture_at_ns
+from protocol.constants import FRAME_DEADLINE_NS, MAX_IMAGE_SIDE_PX, NS_PER_MS, NS_PER_S, TRIGGER_ALLOWANCE_NS
+from protocol.errors import ProtocolError
+from protocol.ids import check_id
+from protocol.messages import (
+    ClockReply,
+    ClockReport,
+    ClockRequest,
+    Frame,
+    FrameAck,
+    Preview,
+    Shoot,
+    ShootRequest,
+    ShotReady,
+    Status,
+    TextureJob,
+    TextureMsg,
+    decode,
+    encode,
+)
+from viewsynth.camera import write_atomic
+
+TEXTURE_FILES = ("{cam}_fg.png", "{cam}_bg.jpg", "{cam}_mask.png")
+
+
+@dataclass
+class ShotState:
+    shot: str
+    dir: Path
+    capture_at_ns: int
+    deadline_ns: int
+    expected: list[str]
+    request_id: str = ""
+    delivered: dict[str, dict] = field(default_factory=dict)   # cam -> timing evidence
+    rejected: dict[str, str] = field(default_factory=dict)     # cam -> reason
+    ready: bool = False
+    triggered_ns: int = 0
+    all_stored_ns: int = 0
+    jobs: dict[str, str] = field(default_factory=dict)         # cam -> worker
+    textures_done: set[str] = field(default_factory=set)
+
+
+def new_shot_id(counter: int) -> str:
+    return dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S") + f"-{counter:03d}"
+
+
+def texture_complete(shot_dir: Path, cam: str) -> bool:
+    return all((shot_dir / "textures" / f.format(cam=cam)).exists() for f in TEXTURE_FILES)
+
+
+class Host:
+    """The host's state machine; Zenoh callbacks call its methods."""
+
+    def __init__(self, node: Node, args: argparse.Namespace, clock=time.time_ns):
+        self.node = node
+        self.args = args
+        self.clock = clock
+        self.lock = threading.RLock()
+        self.shots: dict[str, ShotState] = {}
+        self.cameras: set[str] = set()
+        self.workers: list[str] = []
+        self.sync: dict[str, ClockReport] = {}
+        self.counter = itertools.count(1)
+        self.allowance_ns = int(args.allowance_ms * NS_PER_MS)
+        self.deadline_ns = int(args.frame_timeout_s * NS_PER_S)
+        self.rr = node.rr
+        self.worker_cycle = 0
+
+    # -- clock --------------------------------------------------------------------------
+    def on_clock_query(self, query) -> None:
+        t1_ns = self.clock()
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            req = decode(payload, ClockRequest)
+        except ProtocolError as exc:
+            self.node.counters["bad_messages"] += 1
+            self.node.log.warning("bad clock query: %s", exc)
+            return
+        reply = ClockReply(req.seq, req.t0_ns, t1_ns, 0)
+        reply.t2_ns = self.clock()
+        query.reply(query.key_expr, encode(reply))
+
+    def on_sync_report(self, msg: ClockReport, key: str) -> None:
+        with self.lock:
+            self.sync[msg.cam] = msg
+        viz.set_time_ns(self.rr, "host_time", self.clock())
+        viz.log_scalar(self.rr, f"sync/{msg.cam}/offset_ms", msg.host_from_local_ns / NS_PER_MS)
+        viz.log_scalar(self.rr, f"sync/{msg.cam}/uncertainty_ms", msg.uncertainty_ns / NS_PER_MS)
+        viz.log_scalar(self.rr, f"sync/{msg.cam}/delay_ms", msg.delay_ns / NS_PER_MS)
+
+    # -- presence -----------------------------------------------------------------------
+    def on_alive(self, key: str, alive: bool) -> None:
+        parts = key.split("/")
+        role, node_id = parts[-2], parts[-1]
+        with self.lock:
+            if role == "camera":
+                (self.cameras.add if alive else self.cameras.discard)(node_id)
+                self.node.log.info("camera %s %s", node_id, "joined" if alive else "left")
+            elif role == "texture":
+                if alive and node_id not in self.workers:
+                    self.workers.append(node_id)
+                    self.node.log.info("texture worker %s joined", node_id)
+                    self._assign_pending()
+                elif not alive and node_id in self.workers:
+                    self.workers.remove(node_id)
+                    self.node.log.warning("texture worker %s left: reassigning its jobs", node_id)
+                    self._reassign_from(node_id)
+
+    # -- shots --------------------------------------------------------------------------
+    def on_shoot_request(self, msg: ShootRequest, key: str) -> None:
+        self.node.log.info("shoot requested by %s (%s)", msg.requester, msg.request_id)
+        self.shoot(request_id=msg.request_id, settings=msg.settings)
+
+    def shoot(self, request_id: str = "", settings: dict | None = None) -> ShotState | None:
+        settings = dict(settings or {})
+        with self.lock:
+            cams = sorted(self.cameras)
+            if not cams:
+                self.node.log.error("no camera is live: nothing to shoot")
+                return None
+            if self.args.keep:
+                prune_shots(self.node.data_dir, self.args.keep - 1, protect=set(self.shots))
+            try:
+                check_free_space(self.node.data_dir, 64 * 2**20, int(self.args.min_free_mb) * 2**20)
+            except StoreError as exc:
+                self.node.log.error("shot refused: %s", exc)
+                return None
+            shot = new_shot_id(next(self.counter))
+            reports = [self.sync[c] for c in cams if c in self.sync]
+            allowance = int(settings.get("allowance_ms", self.allowance_ns / NS_PER_MS) * NS_PER_MS)
+            now = self.clock()
+            capture_at = plan_capture_at_ns(now, [r.max_delay_ns for r in reports],
+                                            [r.uncertainty_ns for r in reports], allowance)
+            deadline = capture_at + self.deadline_ns
+            state = ShotState(shot, shot_path(self.node.data_dir, shot), capture_at, deadline, cams, request_id,
+                              triggered_ns=now)
+            self.shots[shot] = state
+            state.dir.mkdir(parents=True, exist_ok=True)
+            rig_calib = self.node.data_dir / "rig" / "calibration.json"
+            if rig_calib.exists():
+                write_atomic(state.dir / "calibration.json", rig_calib.read_bytes())
+            self._write_shot_json(state, "capturing", settings)
+        msg = Shoot(shot, capture_at, deadline, cams, settings, request_id)
+        self.node.publish(self.node.keys.shoot, msg)
+        self.node.log.info("shot %s: %d cameras, capture in %.0f ms", shot, len(cams), (capture_at - now) / 1e6)
+        self.node.status(shot, "capture", 0, len(cams), f"triggered {len(cams)} cameras")
+        threading.Thread(target=self._deadline_watch, args=(shot,), daemon=True).start()
+        return state
+
+    def _write_shot_json(self, s: ShotState, status: str, settings: dict | None = None) -> None:
+        prev = read_json(s.dir / "shot.json", {}) or {}
+        sync_stats = {c: {"host_from_local_ms": r.host_from_local_ns / NS_PER_MS,
+                          "uncertainty_ms": r.uncertainty_ns / NS_PER_MS,
+                          "delay_ms": r.delay_ns / NS_PER_MS,
+                          "max_delay_ms": r.max_delay_ns / NS_PER_MS,
+                          "drift_ppm": r.drift_ppm, "samples": r.samples, "lost": r.lost, "steps": r.steps}
+                      for c, r in self.sync.items() if c in s.expected}
+        write_json(s.dir / "shot.json", {
+            **prev,
+            "shot": s.shot,
+            "rig": self.node.args.rig,
+            "status": status,
+            "trigger": {"capture_at_ns": s.capture_at_ns, "deadline_ns": s.deadline_ns,
+                        "triggered_ns": s.triggered_ns, "request_id": s.request_id,
+                        **({"settings": settings} if settings is not None else {})},
+            "expected": s.expected,
+            "delivered": sorted(s.delivered),
+            "missing": sorted(set(s.expected) - set(s.delivered)),
+            "rejected": s.rejected,
+            "timing": s.delivered,
+            "sync": sync_stats,
+            "capture_transfer_s": (s.all_stored_ns - s.triggered_ns) / NS_PER_S if s.all_stored_ns else None,
+            "textures_done": sorted(s.textures_done),
+        })
+
+    def _known_shot(self, shot: str) -> ShotState | None:
+        s = self.shots.get(shot)
+        if s is not None:
+            return s
+        # A shot of an earlier host run (frames arriving after a host restart): its folder exists.
+        d = shot_path(self.node.data_dir, shot)
+        info = read_json(d / "shot.json")
+        if not info:
+            return None
+        trig = info.get("trigger", {})
+        s = ShotState(shot, d, trig.get("capture_at_ns", 0), trig.get("deadline_ns", 0), info.get("expected", []),
+                      trig.get("request_id", ""), ready=info.get("status") in ("ready", "done"))
+        for cam in info.get("delivered", []):
+            s.delivered[cam] = info.get("timing", {}).get(cam, {})
+        s.textures_done = set(info.get("textures_done", []))
+        self.shots[shot] = s
+        return s
+
+    def on_frame(self, payload: bytes, key: str) -> None:
+        parts = self.node.keys.parse(key)  # shot/<shot>/frame/<cam>
+        try:
+            key_shot, key_cam = check_id(parts[1], "shot id"), check_id(parts[3], "camera id")
+            msg = decode(payload, Frame)
+            if (msg.shot, msg.cam) != (key_shot, key_cam):
+                raise ProtocolError(f"frame for {msg.shot}/{msg.cam} published on the key of {key_shot}/{key_cam}")
+        except ProtocolError as exc:
+            self.node.counters["bad_messages"] += 1
+            self.node.log.warning("bad frame on %s: %s", key, exc)
+            return
+        reason = self._store_frame(msg)
+        self.node.publish(self.node.keys.ack(msg.shot, msg.cam), FrameAck(msg.shot, msg.cam, reason == "", reason))
+
+    def _store_frame(self, msg: Frame) -> str:
+        """Store one frame; returns "" when stored, else the reason it was refused."""
+        with self.lock:
+            s = self._known_shot(msg.shot)
+            if s is None:
+                self.node.log.warning("frame from %s for unknown shot %s refused", msg.cam, msg.shot)
+                return f"unknown shot {msg.shot}"
+            if msg.cam in s.delivered:
+                self.node.counters["duplicate_frames"] += 1
+                return ""  # already on disk: acknowledge again so the camera drops it
+        img = cv2.imdecode(np.frombuffer(msg.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            return self._reject(s, msg.cam, "the JPEG does not decode (corrupt or not a JPEG)")
+        h, w = img.shape[:2]
+        if [w, h] != list(msg.image_size_wh):
+            return self._reject(s, msg.cam, f"image is {w}x{h} but the frame says {msg.image_size_wh}")
+        if max(w, h) > MAX_IMAGE_SIDE_PX or min(w, h) < 16:
+            return self._reject(s, msg.cam, f"image size {w}x{h} outside 16..{MAX_IMAGE_SIDE_PX} px")
+        evidence = {
+            "cam": msg.cam, "shot": msg.shot, "image_size_wh": list(msg.image_size_wh),
+            "focal_px_guess": msg.focal_px_guess, "capture_at_ns": msg.capture_at_ns,
+            "frame_host_ns": msg.frame_host_ns, "residual_ns": msg.residual_ns,
+            "host_from_local_ns": msg.host_from_local_ns, "offset_uncertainty_ns": msg.offset_uncertainty_ns,
+            "wake_late_ns": msg.wake_late_ns, "capture_mode": msg.capture_mode, "source": msg.source,
+            "attempt": msg.attempt, "received_host_ns": self.clock(), "extra": msg.extra,
+        }
+        try:
+            check_free_space(s.dir, len(msg.jpeg), int(self.args.min_free_mb) * 2**20)
+            write_atomic(s.dir / "frames" / f"{msg.cam}.jpg", msg.jpeg)
+            write_json(s.dir / "frames" / f"{msg.cam}.json", evidence)
+        except (OSError, StoreError) as exc:
+            return self._reject(s, msg.cam, f"not stored: {exc}")
+        with self.lock:
+            late = s.ready
+            s.delivered[msg.cam] = evidence
+            if msg.cam not in s.expected:
+                s.expected.append(msg.cam)
+            complete = set(s.expected) <= set(s.delivered)
+            if complete and not s.all_stored_ns:
+                s.all_stored_ns = self.clock()
+            self._write_shot_json(s, "ready" if s.ready else "capturing")
+        self.node.log.info("shot %s: frame %s stored (%d/%d)%s", s.shot, msg.cam, len(s.delivered), len(s.expected),
+                           " (late)" if late else "")
+        self.node.status(s.shot, "capture", len(s.delivered), len(s.expected), f"frame {msg.cam} stored")
+        viz.set_time_ns(self.rr, "capture_ns", msg.frame_host_ns)
+        viz.log_encoded_jpeg(self.rr, f"capture/{msg.cam}", msg.jpeg)
+        if complete and not late:
+            self._announce_ready(s)
+        return ""
+
+    def _reject(self, s: ShotState, cam: str, reason: str) -> str:
+        self.node.counters["rejected_frames"] += 1
+        self.node.log.warning("shot %s: frame %s rejected: %s", s.shot, cam, reason)
+        with self.lock:
+            s.rejected[cam] = reason
+        self.node.status(s.shot, "capture", len(s.delivered), len(s.expected), f"frame {cam} rejected: {reason}", True)
+        return reason
+
+    def _deadline_watch(self, shot: str) -> None:
+        s = self.shots[shot]
+        while not self.node.stopping.is_set():
+            with self.lock:
+                if s.ready:
+                    return
+            if self.clock() >= s.deadline_ns:
+                self._announce_ready(s)
+                return
+            time.sleep(0.05)
+
+    def _announce_ready(self, s: ShotState) -> None:
+        with self.lock:
+            if s.ready:
+                return
+            s.ready = True
+            missing = sorted(set(s.expected) - set(s.delivered))
+            self._write_shot_json(s, "ready")
+        if missing:
+            self.node.log.warning("shot %s ready with %d/%d frames; missing: %s", s.shot, len(s.delivered),
+                                  len(s.expected), ", ".join(missing))
+        else:
+            self.node.log.info("shot %s ready: all %d frames stored", s.shot, len(s.delivered))
+        self.node.publish(self.node.keys.ready(s.shot),
+                          ShotReady(s.shot, str(s.dir), sorted(s.delivered), missing, s.capture_at_ns))
+        self.node.status(s.shot, "ready", len(s.delivered), len(s.expected),
+                         "missing: " + ", ".join(missing) if missing else "all frames stored", bool(missing))
+        if len(s.delivered) and self.args.sim_truth:
+            threading.Thread(target=self._write_sim_truth, args=(s,), daemon=True).start()
+        with self.lock:
+            self._assign_shot(s)
+
+    def _write_sim_truth(self, s: ShotState) -> None:
+        from sim.rigtruth import write_truth_from_frames
+
+        try:
+            write_truth_from_frames(s.dir, s.delivered)
+        except Exception:
+            self.node.log.exception("shot %s: writing the simulator's truth failed", s.shot)
+
+    # -- texture work -------------------------------------------------------------------
+    def _assign_shot(self, s: ShotState) -> None:
+        for cam in sorted(s.delivered):
+            if cam not in s.jobs and cam not in s.textures_done and not texture_complete(s.dir, cam):
+                self._assign(s, cam, attempt=1)
+
+    def _assign(self, s: ShotState, cam: str, attempt: int) -> None:
+        if not self.workers:
+            s.jobs.pop(cam, None)
+            return  # assigned when a worker joins
+        worker = self.workers[self.worker_cycle % len(self.workers)]
+        self.worker_cycle += 1
+        s.jobs[cam] = worker
+        self.node.publish(self.node.keys.texture_work(worker), TextureJob(s.shot, cam, worker, str(s.dir), attempt))
+
+    def _assign_pending(self) -> None:
+        for s in self.shots.values():
+            if s.ready:
+                for cam in sorted(s.delivered):
+                    if cam not in s.textures_done and cam not in s.jobs and not texture_complete(s.dir, cam):
+                        self._assign(s, cam, 1)
+
+    def _reassign_from(self, worker: str) -> None:
+        for s in self.shots.values():
+            for cam, w in list(s.jobs.items()):
+                if w == worker and cam not in s.textures_done:
+                    if texture_complete(s.dir, cam):
+                        s.textures_done.add(cam)
+                        continue
+                    self.node.counters["reassigned_jobs"] += 1
+                    self._assign(s, cam, attempt=2)
+
+    def on_texture(self, msg: TextureMsg, key: str) -> None:
+        with self.lock:
+            s = self._known_shot(msg.shot)
+            if s is None:
+                self.node.log.warning("texture for unknown shot %s dropped", msg.shot)
+                return
+            if msg.cam in s.textures_done:
+                self.node.counters["duplicate_textures"] += 1
+                return
+            tex = s.dir / "textures"
+            # A worker on this machine wrote the files already; a remote one sent them here.
+            for name, data in ((f"{msg.cam}_fg.png", msg.fg_png), (f"{msg.cam}_bg.jpg", msg.bg_jpg),
+                               (f"{msg.cam}_mask.png", msg.mask_png)):
+                if not (tex / name).exists():
+                    write_atomic(tex / name, data)
+            s.textures_done.add(msg.cam)
+            s.jobs.pop(msg.cam, None)
+            self._write_shot_json(s, "ready")
+
+    # -- store --------------------------------------------------------------------------
+    def on_store_query(self, query) -> None:
+        key = str(query.key_expr)
+        try:
+            parts = self.node.keys.parse(key)  # store/<shot>/<relpath...>
+            shot = check_id(parts[1], "shot id")
+            rel = safe_relpath("/".join(parts[2:]))
+            path = shot_path(self.node.data_dir, shot) / rel
+            if "*" in key or not path.is_file():
+                return  # no reply = not stored
+            query.reply(query.key_expr, path.read_bytes())
+        except (ProtocolError, StoreError, ValueError, IndexError) as exc:
+            self.node.counters["bad_store_queries"] += 1
+            self.node.log.warning("store query %s refused: %s", key, exc)
+
+    def on_preview(self, msg: Preview, key: str) -> None:
+        viz.set_time_ns(self.rr, "host_time", self.clock())
+        viz.log_encoded_jpeg(self.rr, f"preview/{msg.cam}", msg.jpeg)
+
+    def on_status(self, msg: Status, key: str) -> None:
+        if msg.error:
+            self.node.log.warning("shot %s: %s reports %s: %s", msg.shot, msg.node, msg.stage, msg.message)
+
+
+def main(args: argparse.Namespace) -> int:
+    with Node(args, "host", args.node_id or "host") as node:
+        host = Host(node, args)
+        keys = node.keys
+        node.queryable(keys.clock, host.on_clock_query)
+        node.queryable(keys.store_all, host.on_store_query)
+        node.watch_liveliness(f"{keys.root}/alive/**", host.on_alive)
+        node.subscribe(keys.shoot_request, host.on_shoot_request, ShootRequest)
+        node.subscribe(keys.frame_all, host.on_frame, raw=True)
+        node.subscribe(keys.texture_all, host.on_texture, TextureMsg)
+        node.subscribe(keys.sync_all, host.on_sync_report, ClockReport)
+        node.subscribe(keys.preview_all, host.on_preview, Preview)
+        node.subscribe(keys.status_all, host.on_status, Status)
+        print(f"freezeframe host: rig {args.rig}, data {node.data_dir}, listening on "
+              f"{', '.join(args.listen) or 'tcp/0.0.0.0:7447'}", flush=True)
+        fired = 0
+        next_at = time.monotonic() + args.first_shot_after_s
+        while not node.stopping.is_set():
+            if fired < args.shots and time.monotonic() >= next_at:
+                if len(host.cameras) >= args.wait_cameras and all(c in host.sync for c in host.cameras):
+                    if host.shoot() is not None:
+                        fired += 1
+                    next_at = time.monotonic() + args.interval
+            node.wait(0.05)
+        return 0

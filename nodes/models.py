@@ -1,0 +1,235 @@
+"""``freezeframe models install``: fetch, verify, convert and cache the segmentation model.
+
+The only person-segmentation network found in a registry package is MediaPipe's selfie
+segmenter, shipped inside the ``mediapipe==0.10.21`` wheels (Apache-2.0). The installer
+downloads that one wheel without its dependencies (``pip download --no-deps``, pinned to one
+version, Python version and platform, so it works from any host), reads the two ``.tflite``
+files out of it as a zip (mediapipe is never installed or imported), checks their sha256,
+converts them to ONNX (``viewsynth.tflite_onnx``), checks the ONNX against the independent
+numpy interpreter of the TFLite graph (``viewsynth.tflite_reference``) on fixed inputs, and
+writes both files into the model cache with a ``manifest.json``.
+
+Cache folder: ``$FREEZEFRAME_MODELS`` if set, else ``$XDG_CACHE_HOME/freezeframe/models``,
+else ``~/.cache/freezeframe/models`` (``viewsynth.segment.models_dir``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from viewsynth.camera import write_atomic
+from viewsynth.segment import MODEL_FILES, models_dir
+
+log = logging.getLogger("freezeframe.models")
+
+MEDIAPIPE_VERSION = "0.10.21"
+# pip download tags: the wheel is read as a zip only, so any platform's wheel would do; this
+# one exists for 0.10.21 (manylinux_2_17 does not: the newest there is 0.10.18).
+WHEEL_PLATFORM = "manylinux_2_28_x86_64"
+WHEEL_PYTHON = "3.11"
+WHEEL_NAME = f"mediapipe-{MEDIAPIPE_VERSION}-cp311-cp311-{WHEEL_PLATFORM}.whl"
+
+# name -> (path inside the wheel, size in bytes, sha256)
+TFLITE_SOURCES = {
+    "selfie": ("mediapipe/modules/selfie_segmentation/selfie_segmentation.tflite", 249_505,
+               "9ee168ec7c8f2a16c56fe8e1cfbc514974cbbb7e434051b455635f1bd1462f5c"),
+    "selfie_landscape": ("mediapipe/modules/selfie_segmentation/selfie_segmentation_landscape.tflite", 250_145,
+                         "a77d03f4659b9f6b6c1f5106947bf40e99d7655094b6527f214ea7d451106edd"),
+}
+LICENSE_IN_WHEEL = f"mediapipe-{MEDIAPIPE_VERSION}.dist-info/LICENSE"
+
+# The converted model must agree with the reference within this on every check input.
+VERIFY_ATOL = 1e-4
+# ... and its logits (pre-sigmoid, up to ~800 in magnitude) within this relative error.
+VERIFY_LOGIT_RTOL = 1e-5
+
+
+class InstallError(RuntimeError):
+    """The model could not be fetched, verified or converted."""
+
+
+@dataclass
+class InstallResult:
+    models_dir: Path
+    files: dict[str, str]
+    max_abs_diff: dict[str, float]
+    max_logit_rel_diff: dict[str, float]
+    seconds: float
+
+
+def sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def download_wheel(dest: Path, pip: list[str] | None = None) -> Path:
+    """``pip download`` the pinned mediapipe wheel (no dependencies) into ``dest``."""
+    cmd = (pip or [sys.executable, "-m", "pip"]) + [
+        "download", "--no-deps", "--only-binary=:all:", "--platform", WHEEL_PLATFORM,
+        "--python-version", WHEEL_PYTHON, f"mediapipe=={MEDIAPIPE_VERSION}", "-d", str(dest),
+        "--disable-pip-version-check", "-q",
+    ]
+    log.info("downloading %s (no dependencies): %s", WHEEL_NAME, " ".join(cmd))
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    wheel = dest / WHEEL_NAME
+    if proc.returncode != 0 or not wheel.is_file():
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        raise InstallError(f"pip could not download {WHEEL_NAME}: {' | '.join(tail) or 'no output'}")
+    return wheel
+
+
+def extract_tflite(wheel: Path) -> tuple[dict[str, bytes], bytes]:
+    """Read the selfie models (sha256-checked) and the licence out of the wheel."""
+    try:
+        zf = zipfile.ZipFile(wheel)
+    except zipfile.BadZipFile as exc:
+        raise InstallError(f"{wheel} is not a wheel (zip): {exc}") from exc
+    out = {}
+    with zf:
+        names = set(zf.namelist())
+        for key, (inner, size, digest) in TFLITE_SOURCES.items():
+            if inner not in names:
+                raise InstallError(f"{wheel.name} has no {inner}")
+            data = zf.read(inner)
+            if len(data) != size or sha256(data) != digest:
+                raise InstallError(f"{inner}: size {len(data)} / sha256 {sha256(data)} do not match the pinned "
+                                   f"{size} / {digest}")
+            out[key] = data
+        licence = zf.read(LICENSE_IN_WHEEL) if LICENSE_IN_WHEEL in names else b""
+    return out, licence
+
+
+def check_inputs(shape: tuple[int, ...], seed: int = 0) -> list[np.ndarray]:
+    """Fixed check inputs: uniform noise, a photo of a person (skimage astronaut, if present)
+    and that photo with noise, resized to the model's input."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    _, h, w, _ = shape
+    xs = [rng.random(shape, dtype=np.float32)]
+    try:
+        from skimage import data
+
+        photo = cv2.resize(data.astronaut(), (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)[None] / 255
+    except ImportError:  # scikit-image is part of the server extra; fall back to smooth noise
+        photo = cv2.GaussianBlur(rng.random((h, w, 3), dtype=np.float32), (0, 0), 8)[None]
+    xs.append(photo)
+    xs.append(np.clip(photo + 0.1 * rng.standard_normal(shape).astype(np.float32), 0, 1))
+    return xs
+
+
+def logits_tensor(tflite_bytes: bytes) -> str | None:
+    """Name of the tensor fed to the graph's final LOGISTIC (the logits), if there is one."""
+    from viewsynth.tflite_reference import TFLiteReference
+
+    ref = TFLiteReference(tflite_bytes)
+    g = ref.g
+    out = int(g.OutputsAsNumpy()[0])
+    for k in range(g.OperatorsLength()):
+        op = g.Operators(k)
+        if int(op.OutputsAsNumpy()[0]) == out and ref.codes[op.OpcodeIndex()] == "LOGISTIC":
+            return g.Tensors(int(op.InputsAsNumpy()[0])).Name().decode()
+    return None
+
+
+def verify_onnx(onnx_bytes: bytes, tflite_bytes: bytes, logits_name: str | None = None) -> tuple[float, float]:
+    """Run the ONNX model (onnxruntime) and the numpy TFLite reference on the check inputs.
+
+    Returns:
+        (max absolute output difference, max relative logit difference; 0 when no logits).
+
+    Raises:
+        InstallError: a difference is above ``VERIFY_ATOL`` / ``VERIFY_LOGIT_RTOL``.
+    """
+    import onnxruntime as ort
+
+    from viewsynth.tflite_reference import TFLiteReference
+
+    ref = TFLiteReference(tflite_bytes)
+    sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    in_name = sess.get_inputs()[0].name
+    out_names = [o.name for o in sess.get_outputs()]
+    max_abs, max_rel = 0.0, 0.0
+    for x in check_inputs(ref.input_shapes[0]):
+        want = ref.run(x, tensors=(logits_name,) if logits_name else ())
+        got = sess.run(None, {in_name: x})
+        max_abs = max(max_abs, float(np.abs(want[0] - got[0]).max()))
+        if logits_name:
+            li = out_names.index(logits_name)
+            rel = float(np.abs(want[1] - got[li]).max() / max(np.abs(want[1]).max(), 1e-6))
+            max_rel = max(max_rel, rel)
+    if not (max_abs <= VERIFY_ATOL and max_rel <= VERIFY_LOGIT_RTOL):
+        raise InstallError(f"the converted model disagrees with the numpy reference: max |diff| {max_abs:.3g} "
+                           f"(limit {VERIFY_ATOL}), logits relative {max_rel:.3g} (limit {VERIFY_LOGIT_RTOL})")
+    return max_abs, max_rel
+
+
+def install(dest: str | os.PathLike | None = None, wheel: str | os.PathLike | None = None,
+            force: bool = False) -> InstallResult:
+    """Fetch, verify, convert, check and cache the selfie segmentation models.
+
+    Args:
+        dest: cache folder (default ``viewsynth.segment.models_dir()``).
+        wheel: an already downloaded mediapipe wheel (skips the download).
+        force: reinstall even if the manifest says the models are there.
+    """
+    from viewsynth.tflite_onnx import convert_tflite
+
+    t0 = time.perf_counter()
+    dest = Path(dest) if dest else models_dir()
+    dest.mkdir(parents=True, exist_ok=True)
+    manifest_path = dest / "manifest.json"
+    if not force and manifest_path.is_file():
+        try:
+            manifest = json.loads(manifest_path.read_text())
+            if all((dest / MODEL_FILES[k]).is_file() and sha256((dest / MODEL_FILES[k]).read_bytes()) == manifest["onnx_sha256"][k]
+                   for k in TFLITE_SOURCES):
+                log.info("models already installed in %s (use --force to redo)", dest)
+                return InstallResult(dest, {k: str(dest / MODEL_FILES[k]) for k in TFLITE_SOURCES},
+                                     manifest.get("max_abs_diff", {}), manifest.get("max_logit_rel_diff", {}),
+                                     time.perf_counter() - t0)
+        except (OSError, ValueError, KeyError):
+            pass  # a broken manifest means: install again
+    with tempfile.TemporaryDirectory(prefix="freezeframe-models-") as tmp:
+        wheel_path = Path(wheel) if wheel else download_wheel(Path(tmp))
+        tflites, licence = extract_tflite(wheel_path)
+    files, diffs, rels, onnx_sha = {}, {}, {}, {}
+    for key, data in tflites.items():
+        log.info("converting %s (%d bytes) to ONNX", key, len(data))
+        # Convert once with the logits exposed (for the check) and once without (the cached model).
+        logits = logits_tensor(data)
+        checked, _ = convert_tflite(data, extra_outputs=(logits,) if logits else ())
+        diffs[key], rels[key] = verify_onnx(checked.SerializeToString(), data, logits_name=logits)
+        log.info("%s: ONNX agrees with the numpy reference, max |diff| %.2e, logits relative %.2e",
+                 key, diffs[key], rels[key])
+        model, report = convert_tflite(data)
+        blob = model.SerializeToString()
+        write_atomic(dest / (key + ".tflite"), data)
+        write_atomic(dest / MODEL_FILES[key], blob)
+        files[key] = str(dest / MODEL_FILES[key])
+        onnx_sha[key] = sha256(blob)
+    if licence:
+        write_atomic(dest / "LICENSE.mediapipe", licence)
+    manifest = {
+        "source": f"pip download mediapipe=={MEDIAPIPE_VERSION} ({WHEEL_NAME}), Apache-2.0",
+        "tflite_sha256": {k: v[2] for k, v in TFLITE_SOURCES.items()},
+        "onnx_sha256": onnx_sha,
+        "max_abs_diff": diffs,
+        "max_logit_rel_diff": rels,
+        "verify_atol": VERIFY_ATOL,
+        "converter": "viewsynth.tflite_onnx",
+        "reference": "viewsynth.tflite_reference (numpy, float64)",
+    }
+    write_atomic(manifest_path, json.dumps(manifest, indent=2).encode())
+    return InstallResult(dest, files, diffs, rels, time.perf_counter() - t0)

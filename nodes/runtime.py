@@ -1,0 +1,316 @@
+"""The node runtime: one place for the Zenoh session, presence, shutdown, logging and Rerun.
+
+Every node command adds ``add_node_args`` to its parser and runs inside ``with Node(args, role)
+as node:``. The node owns its Zenoh session, declares its liveliness token
+``ff/<rig>/alive/<role>/<id>``, turns SIGINT/SIGTERM into ``node.stopping``, and on exit
+undeclares everything it declared before closing the session (zenoh-python can hang at exit
+otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+from protocol.errors import ProtocolError
+from protocol.ids import check_id, sanitize_id
+from protocol.keys import Keys
+from protocol.messages import Status, decode, encode
+
+DEFAULT_PORT = 7447
+DEFAULT_RIG = "rig"
+DEFAULT_DATA = "./freezeframe-data"
+
+
+def default_node_id() -> str:
+    return sanitize_id(socket.gethostname(), "node")
+
+
+def add_node_args(parser: argparse.ArgumentParser, default_mode: str = "client", with_id: bool = True) -> None:
+    """The options every node shares (Zenoh, identity, data folder, Rerun)."""
+    g = parser.add_argument_group("rig and network (Zenoh)")
+    g.add_argument("--rig", default=os.environ.get("FREEZEFRAME_RIG", DEFAULT_RIG),
+                   help="rig id: the key prefix ff/<rig>/ (env FREEZEFRAME_RIG)")
+    g.add_argument("--mode", choices=["peer", "client", "router"], default=default_mode,
+                   help=f"Zenoh mode (default {default_mode})")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:{DEFAULT_PORT} (repeatable; "
+                        f"default for non-routers: tcp/127.0.0.1:{DEFAULT_PORT})")
+    g.add_argument("--multicast", choices=["on", "off"], default="off",
+                   help="Zenoh multicast scouting (default off; use --connect on networks that block multicast)")
+    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file to start from (TLS, access control)")
+    if with_id:
+        g.add_argument("--id", dest="node_id", default=None, help="node id (default: the host name)")
+    parser.add_argument("--data", default=os.environ.get("FREEZEFRAME_DATA", DEFAULT_DATA),
+                        help=f"data folder (default {DEFAULT_DATA}, env FREEZEFRAME_DATA)")
+    add_rerun_args(parser)
+
+
+def add_rerun_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rerun", nargs="+", default=["off"], metavar="MODE",
+                        help="Rerun sink: off | save PATH | connect [URL] | spawn (default off)")
+    parser.add_argument("--recording-id", default=os.environ.get("FREEZEFRAME_RECORDING_ID"),
+                        help="Rerun recording id shared by all nodes of a rig session (default freezeframe-<rig>)")
+
+
+def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
+    """A Zenoh config from the node options."""
+    if getattr(args, "zenoh_config", None):
+        try:
+            conf = zenoh.Config.from_file(args.zenoh_config)
+        except Exception as exc:  # zenoh raises ZError with the parser's message
+            raise RuntimeError(f"cannot read Zenoh config {args.zenoh_config}: {exc}") from exc
+    else:
+        conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(args.mode))
+    listen = list(args.listen)
+    connect = list(args.connect)
+    if args.mode != "router" and not connect and not listen and args.multicast == "off":
+        connect = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    if args.mode == "router" and not listen:
+        listen = [f"tcp/0.0.0.0:{DEFAULT_PORT}"]
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast == "on" else "false")
+    if args.mode == "client":
+        # Keep retrying the router forever so a restarted host is found again.
+        conf.insert_json5("connect/timeout_ms", json.dumps({"client": 3000}))
+        conf.insert_json5("connect/exit_on_failure", json.dumps({"client": True}))
+    return conf
+
+
+class NodeStartError(RuntimeError):
+    """The node could not start (unreachable router, bad config)."""
+
+
+def open_session(args: argparse.Namespace) -> zenoh.Session:
+    conf = zenoh_config(args)
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # zenoh.ZError
+        exc = str(exc).split(" at /")[0]  # drop the Rust source location
+        target = ", ".join(args.connect) or f"tcp/127.0.0.1:{DEFAULT_PORT}"
+        if args.mode == "router":
+            raise NodeStartError(f"cannot start the Zenoh router on {', '.join(args.listen) or 'port 7447'}: {exc}") from exc
+        raise NodeStartError(
+            f"cannot reach the rig's router at {target}: {exc}. Start `freezeframe host` there, or pass "
+            "--connect tcp/<host-ip>:7447"
+        ) from exc
+
+
+class Node:
+    """A running node: session, liveliness, stop event, counters, status and Rerun."""
+
+    def __init__(self, args: argparse.Namespace, role: str, node_id: str | None = None):
+        self.args = args
+        self.role = role
+        self.id = check_id(node_id or getattr(args, "node_id", None) or f"{role}-{default_node_id()}", "node id")
+        self.keys = Keys(args.rig)
+        self.data_dir = Path(getattr(args, "data", DEFAULT_DATA)).resolve()
+        self.log = logging.getLogger(f"{role}.{self.id}")
+        self.stopping = threading.Event()
+        self.counters: Counter[str] = Counter()
+        self.session: zenoh.Session | None = None
+        self._declared: list = []
+        self._token = None
+        self.rr = None  # a rerun.RecordingStream when --rerun is on
+
+    # -- lifecycle ----------------------------------------------------------------------
+    def __enter__(self) -> "Node":
+        self.session = open_session(self.args)
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.id))
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._on_signal)
+        self.rr = open_rerun(self.args, self.id)
+        self.log.info("%s %s up on rig %s (mode %s)", self.role, self.id, self.args.rig, self.args.mode)
+        return self
+
+    def _on_signal(self, signum, frame) -> None:
+        self.log.info("signal %s: stopping", signal.Signals(signum).name)
+        self.stopping.set()
+
+    def __exit__(self, *exc) -> None:
+        self.stopping.set()
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception as e:  # already gone with the session
+                self.log.debug("undeclare: %s", e)
+        self._declared.clear()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception as e:
+                self.log.debug("token undeclare: %s", e)
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        if self.rr is not None:
+            try:
+                self.rr.flush()
+            except Exception as e:
+                self.log.debug("rerun flush: %s", e)
+        self.log.info("%s %s stopped", self.role, self.id)
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until the node is asked to stop (or the timeout passes). True if stopping."""
+        return self.stopping.wait(timeout_s)
+
+    # -- messaging ----------------------------------------------------------------------
+    def track(self, entity):
+        self._declared.append(entity)
+        return entity
+
+    def subscribe(self, key: str, on_message: Callable, expected=None, raw: bool = False):
+        """Subscribe to ``key``; ``on_message(msg, key)`` gets decoded, validated messages.
+
+        A bad message is logged, counted in ``counters['bad:<type>']`` and dropped; the node
+        keeps running. An exception in the handler is logged and counted too.
+        """
+
+        def callback(sample: zenoh.Sample) -> None:
+            key_str = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            if raw:
+                msg = payload
+            else:
+                try:
+                    msg = decode(payload, expected)
+                except ProtocolError as exc:
+                    self.counters["bad_messages"] += 1
+                    self.log.warning("bad message on %s (%d bytes): %s", key_str, len(payload), exc)
+                    return
+            try:
+                on_message(msg, key_str)
+            except Exception:
+                self.counters["handler_errors"] += 1
+                self.log.exception("handler for %s failed", key_str)
+
+        return self.track(self.session.declare_subscriber(key, callback))
+
+    def queryable(self, key: str, on_query: Callable):
+        return self.track(self.session.declare_queryable(key, on_query))
+
+    def watch_liveliness(self, key: str, on_change: Callable[[str, bool], None]):
+        """``on_change(key, alive)`` for every token under ``key`` (with history)."""
+
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self.log.exception("liveliness handler failed")
+
+        return self.track(self.session.liveliness().declare_subscriber(key, callback, history=True))
+
+    def alive(self, role: str = "*") -> list[str]:
+        """Ids of the live nodes of ``role``."""
+        ids = []
+        for reply in self.session.liveliness().get(self.keys.alive_all(role), timeout=1.0):
+            if reply.ok is not None:
+                ids.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return ids
+
+    def publish(self, key: str, msg) -> None:
+        self.session.put(key, encode(msg))
+
+    def status(self, shot: str, stage: str, done: int = 0, total: int = 0, message: str = "", error: bool = False) -> None:
+        """Publish ``shot/<shot>/status``; errors also go to the log naming node and shot."""
+        if error:
+            self.log.error("shot %s, %s: %s", shot, stage, message)
+        self.publish(self.keys.status(shot), Status(shot, self.id, stage, done, total, message, error))
+
+    def fetch_store(self, shot: str, relpath: str, timeout_s: float = 10.0) -> bytes | None:
+        """A file the host stored for ``shot`` (``store/<shot>/<relpath>``), or None."""
+        for reply in self.session.get(self.keys.store(shot, relpath), timeout=timeout_s):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
+
+def shot_dir_for(node: Node, shot: str, given_dir: str | None = None) -> Path:
+    """The shot folder a worker uses: the host's when it is on this machine, else our data folder."""
+    if given_dir and Path(given_dir).is_dir():
+        return Path(given_dir)
+    return node.data_dir / "shots" / check_id(shot, "shot id")
+
+
+def ensure_local_frames(node: Node, shot: str, shot_dir: Path, cams: list[str]) -> list[str]:
+    """Fetch from the host's store the frames this machine lacks; returns the cameras present."""
+    from viewsynth.camera import write_atomic
+
+    present = []
+    for cam in cams:
+        jpg = shot_dir / "frames" / f"{cam}.jpg"
+        if not jpg.exists():
+            for rel in (f"frames/{cam}.jpg", f"frames/{cam}.json"):
+                data = node.fetch_store(shot, rel)
+                if data is not None:
+                    write_atomic(shot_dir / rel, data)
+        if jpg.exists():
+            present.append(cam)
+    for rel in ("shot.json", "calibration.json"):
+        if not (shot_dir / rel).exists():
+            data = node.fetch_store(shot, rel)
+            if data is not None:
+                write_atomic(shot_dir / rel, data)
+    return present
+
+
+# -- Rerun ------------------------------------------------------------------------------
+
+def parse_rerun_option(values: list[str]) -> tuple[str, str | None]:
+    """``off`` | ``save PATH`` | ``connect [URL]`` | ``spawn`` -> (mode, argument)."""
+    if not values:
+        return "off", None
+    mode, rest = values[0], values[1:]
+    if mode == "off" and not rest:
+        return "off", None
+    if mode == "spawn" and not rest:
+        return "spawn", None
+    if mode == "save" and len(rest) == 1:
+        return "save", rest[0]
+    if mode == "connect" and len(rest) <= 1:
+        return "connect", rest[0] if rest else "rerun+http://127.0.0.1:9876/proxy"
+    raise ValueError(f"--rerun {' '.join(values)}: expected off, save PATH, connect [URL] or spawn")
+
+
+def open_rerun(args: argparse.Namespace, node_id: str):
+    """A Rerun recording stream for this node per ``--rerun``, or None when off.
+
+    All nodes of a rig session use one recording id so their data land in one view.
+    """
+    mode, arg = parse_rerun_option(getattr(args, "rerun", ["off"]))
+    if mode == "off":
+        return None
+    import rerun as rr  # only nodes that log import it
+
+    recording_id = getattr(args, "recording_id", None) or f"freezeframe-{getattr(args, 'rig', DEFAULT_RIG)}"
+    rec = rr.RecordingStream("freezeframe", recording_id=recording_id)
+    if mode == "save":
+        Path(arg).parent.mkdir(parents=True, exist_ok=True)
+        rec.save(arg)
+    elif mode == "connect":
+        rec.connect_grpc(arg)
+    elif mode == "spawn":
+        rec.spawn()
+    return rec
+
+
+def now_ns() -> int:
+    return time.time_ns()

@@ -1,0 +1,229 @@
+"""Camera sources: ``sim``, ``opencv:<index-or-url>``, ``video:<file>``, ``folder:<dir>``.
+
+Each source gives RGB frames with their exposure instant on the camera's own clock
+(``local_ns``). ``capture(target_local_ns, mode)`` returns the frame for a trigger:
+in ``still`` mode exposed at the instant where the source can do that, in ``stream`` mode the
+frame of the running stream nearest the instant.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from protocol.clock import nearest_frame_ns, phase_shift_ns
+from sim.clock import sleep_until
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+class SourceError(RuntimeError):
+    """The source cannot be opened or read; the message says which and why."""
+
+
+@dataclass
+class Captured:
+    image: np.ndarray            # (H, W, 3) uint8 RGB
+    exposure_local_ns: int       # camera clock
+    extra: dict = field(default_factory=dict)
+    focal_px_guess: float = 0.0
+
+
+class Source:
+    id_hint: str | None = None
+    can_still = False
+
+    def capture(self, target_local_ns: int, mode: str) -> Captured:
+        raise NotImplementedError
+
+    def prepare(self, target_local_ns: int, phase_align: bool) -> None:
+        """Called when a trigger arrives, before the instant (stream phase alignment)."""
+
+    def preview(self) -> np.ndarray | None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+class SimSource(Source):
+    """A simulated camera of the default arc rig; knows only its own skewed clock."""
+
+    can_still = True
+
+    def __init__(self, clock, index: int, n_cameras: int, seed: int, image_size_wh=(800, 600),
+                 fps: float = 30.0, supersample: int = 3):
+        from sim.scene import SceneRenderer, arc_rig, default_scene
+
+        self.clock = clock
+        self.index, self.n_cameras, self.seed = index, n_cameras, seed
+        scene = default_scene(seed)
+        cams = arc_rig(n_cameras, image_size_wh=tuple(image_size_wh), scene=scene)
+        self.cam = list(cams.values())[index]
+        self.id_hint = self.cam.name
+        self.renderer = SceneRenderer(scene, self.cam, supersample=supersample)
+        rng = np.random.default_rng(seed * 1000 + index)
+        self.frame_period_ns = int(1e9 / fps)
+        # The sensor's free-running frame train: a random phase on the camera's clock.
+        self.phase_local_ns = clock.now_ns() + int(rng.uniform(0, self.frame_period_ns))
+
+    def _extra(self, exposure_local_ns: int, true_ns: int) -> dict:
+        return {"sim": {"index": self.index, "n_cameras": self.n_cameras, "seed": self.seed,
+                        "image_size_wh": list(self.cam.image_size_wh), "true_exposure_ns": int(true_ns),
+                        "exposure_local_ns": int(exposure_local_ns)}}
+
+    def prepare(self, target_local_ns: int, phase_align: bool) -> None:
+        if phase_align:
+            self.phase_local_ns += phase_shift_ns(self.frame_period_ns, self.phase_local_ns, target_local_ns)
+
+    def capture(self, target_local_ns: int, mode: str) -> Captured:
+        if mode == "still":
+            exposure = target_local_ns
+        else:
+            k = round((target_local_ns - self.phase_local_ns) / self.frame_period_ns)
+            exposure = self.phase_local_ns + k * self.frame_period_ns
+            sleep_until(self.clock, exposure)  # that frame must have been exposed
+        true_ns = self.clock.to_true_ns(exposure)
+        image = self.renderer.render(true_ns)
+        return Captured(image, exposure, self._extra(exposure, true_ns), float(self.cam.K[0, 0]))
+
+    def preview(self) -> np.ndarray | None:
+        return self.renderer.render(self.clock.to_true_ns(self.clock.now_ns()))
+
+
+class OpenCVSource(Source):
+    """A webcam or stream (RTSP/MJPEG/HTTP) read by a thread into a ring buffer of timestamped frames."""
+
+    def __init__(self, clock, spec: str, fps: float | None = None, ring: int = 64):
+        self.clock = clock
+        target = int(spec) if spec.isdigit() else spec
+        self.cap = cv2.VideoCapture(target)
+        if not self.cap.isOpened():
+            raise SourceError(f"cannot open OpenCV source {spec!r}: no such device or the stream does not answer")
+        if fps:
+            self.cap.set(cv2.CAP_PROP_FPS, fps)
+        self.ring: deque[tuple[int, np.ndarray]] = deque(maxlen=ring)
+        self.lock = threading.Lock()
+        self.running = True
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        while self.running:
+            ok, frame = self.cap.read()
+            stamp = self.clock.now_ns()
+            if not ok:
+                time.sleep(0.01)
+                continue
+            with self.lock:
+                self.ring.append((stamp, frame))
+
+    def capture(self, target_local_ns: int, mode: str) -> Captured:
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            with self.lock:
+                items = list(self.ring)
+            if items and items[-1][0] >= target_local_ns:
+                break
+            time.sleep(0.002)
+        if not items:
+            raise SourceError("the OpenCV source delivered no frame")
+        if mode == "still":
+            # The first frame read after the instant is the closest a UVC device gets to a still.
+            stamp, frame = next(((s, f) for s, f in items if s >= target_local_ns), items[-1])
+        else:
+            i, _ = nearest_frame_ns(np.array([s for s, _ in items]), target_local_ns)
+            stamp, frame = items[i]
+        return Captured(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), stamp, {"ring": len(items)})
+
+    def preview(self) -> np.ndarray | None:
+        with self.lock:
+            return cv2.cvtColor(self.ring[-1][1], cv2.COLOR_BGR2RGB) if self.ring else None
+
+    def close(self) -> None:
+        self.running = False
+        self.thread.join(timeout=1.0)
+        self.cap.release()
+
+
+class VideoSource(Source):
+    """Replays a video file at its own frame rate, starting when the camera starts."""
+
+    def __init__(self, clock, path: str):
+        self.clock = clock
+        p = Path(path)
+        if not p.is_file():
+            raise SourceError(f"video file {path} does not exist")
+        self.cap = cv2.VideoCapture(str(p))
+        self.count = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        fps = self.cap.get(cv2.CAP_PROP_FPS) or 30.0
+        if not self.cap.isOpened() or self.count <= 0:
+            raise SourceError(f"video file {path} cannot be read by OpenCV")
+        self.period_ns = int(1e9 / fps)
+        self.start_ns = clock.now_ns()
+        self.id_hint = p.stem
+        self.lock = threading.Lock()
+
+    def _read(self, index: int) -> np.ndarray:
+        with self.lock:
+            self.cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+            ok, frame = self.cap.read()
+        if not ok:
+            raise SourceError(f"cannot read frame {index} of the video")
+        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+
+    def capture(self, target_local_ns: int, mode: str) -> Captured:
+        k = round((target_local_ns - self.start_ns) / self.period_ns)
+        index = k % self.count
+        return Captured(self._read(index), self.start_ns + k * self.period_ns, {"video_frame": int(index)})
+
+    def preview(self) -> np.ndarray | None:
+        k = (self.clock.now_ns() - self.start_ns) // self.period_ns
+        return self._read(int(k % self.count))
+
+
+class FolderSource(Source):
+    """One still per shot from a folder of images, in name order (EXIF orientation honoured)."""
+
+    can_still = True
+
+    def __init__(self, clock, path: str):
+        self.clock = clock
+        p = Path(path)
+        if not p.is_dir():
+            raise SourceError(f"image folder {path} does not exist")
+        self.files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.files:
+            raise SourceError(f"image folder {path} holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+        self.next = 0
+        self.id_hint = p.name
+
+    def capture(self, target_local_ns: int, mode: str) -> Captured:
+        f = self.files[self.next % len(self.files)]
+        self.next += 1
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)  # applies the EXIF orientation
+        if img is None:
+            raise SourceError(f"image {f} is not readable")
+        return Captured(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), target_local_ns, {"file": f.name})
+
+
+def open_source(spec: str, clock, args) -> Source:
+    """Parse ``--source`` and open it."""
+    kind, _, rest = spec.partition(":")
+    if kind == "sim":
+        return SimSource(clock, args.sim_index, args.sim_cameras, args.sim_seed, tuple(args.sim_size), args.fps or 30.0)
+    if kind == "opencv" and rest:
+        return OpenCVSource(clock, rest, args.fps)
+    if kind == "video" and rest:
+        return VideoSource(clock, rest)
+    if kind == "folder" and rest:
+        return FolderSource(clock, rest)
+    raise SourceError(
+        f"unknown camera source {spec!r}: use sim, opencv:<index-or-url>, video:<file> or folder:<dir>"
+    )

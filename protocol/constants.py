@@ -1,0 +1,32 @@
+"""Protocol-wide constants. Time values carry their unit; derived values are built from others."""
+
+SCHEMA_VERSION = 1
+
+NS_PER_MS = 1_000_000
+NS_PER_S = 1_000_000_000
+
+# Clock sync
+CLOCK_BURST_COUNT = 24                       # exchanges in one burst
+CLOCK_BURST_GAP_NS = 15 * NS_PER_MS          # pause between exchanges of a burst
+CLOCK_RESYNC_PERIOD_NS = 5 * NS_PER_S        # a burst this often
+CLOCK_QUERY_TIMEOUT_NS = 500 * NS_PER_MS     # an exchange not answered by then is lost
+CLOCK_WINDOW_SAMPLES = 96                    # samples the estimator keeps
+CLOCK_BEST_FRACTION = 0.3                    # share of the window (smallest round trips) it fits
+CLOCK_STEP_THRESHOLD_NS = 50 * NS_PER_MS     # an offset jump this large is a clock step: restart the estimate
+
+# Trigger
+TRIGGER_ALLOWANCE_NS = 100 * NS_PER_MS       # the paper's allowance
+TRIGGER_UNCERTAINTY_SIGMAS = 3.0             # added on top of the largest one-way delay
+FRAME_DEADLINE_NS = 8 * NS_PER_S             # frames arriving after capture_at + this are late
+CAMERA_RESEND_PERIOD_NS = 1 * NS_PER_S       # an un-acknowledged frame is sent again this often
+
+# Presence
+LIVELINESS_SETTLE_NS = 300 * NS_PER_MS       # time to let liveliness tokens propagate
+
+# Sizes
+MAX_ID_LEN = 64
+MAX_MESSAGE_BYTES = 2 * 1024 * 1024          # default cap for control messages
+MAX_FRAME_BYTES = 24 * 1024 * 1024           # a JPEG of a 12 MP phone photo fits
+MAX_GEOMETRY_BYTES = 64 * 1024 * 1024
+MAX_TEXTURE_BYTES = 48 * 1024 * 1024
+MAX_IMAGE_SIDE_PX = 8192

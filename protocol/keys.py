@@ -1,0 +1,127 @@
+"""Key expressions of the rig, all under ``ff/<rig>/`` (DESIGN.md wire contract)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from protocol.ids import check_id
+
+ROLES = ("host", "camera", "geometry", "texture", "renderer", "web", "tool")
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one rig."""
+
+    rig: str
+
+    def __post_init__(self) -> None:
+        check_id(self.rig, "rig id")
+
+    @property
+    def root(self) -> str:
+        return f"ff/{self.rig}"
+
+    # clock and commands
+    @property
+    def clock(self) -> str:
+        return f"{self.root}/clock"
+
+    @property
+    def shoot_request(self) -> str:
+        return f"{self.root}/cmd/shoot-request"
+
+    @property
+    def shoot(self) -> str:
+        return f"{self.root}/cmd/shoot"
+
+    def sync(self, cam: str) -> str:
+        return f"{self.root}/sync/{check_id(cam, 'camera id')}"
+
+    @property
+    def sync_all(self) -> str:
+        return f"{self.root}/sync/*"
+
+    # presence
+    def alive(self, role: str, node: str) -> str:
+        if role not in ROLES:
+            raise ValueError(f"unknown role {role!r}; one of {ROLES}")
+        return f"{self.root}/alive/{role}/{check_id(node, 'node id')}"
+
+    def alive_all(self, role: str = "*") -> str:
+        return f"{self.root}/alive/{role}/*"
+
+    # per shot
+    def frame(self, shot: str, cam: str) -> str:
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/frame/{check_id(cam, 'camera id')}"
+
+    @property
+    def frame_all(self) -> str:
+        return f"{self.root}/shot/*/frame/*"
+
+    def ack(self, shot: str, cam: str) -> str:
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/ack/{check_id(cam, 'camera id')}"
+
+    def ack_all_for(self, cam: str) -> str:
+        return f"{self.root}/shot/*/ack/{check_id(cam, 'camera id')}"
+
+    def ready(self, shot: str) -> str:
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/ready"
+
+    @property
+    def ready_all(self) -> str:
+        return f"{self.root}/shot/*/ready"
+
+    def geometry(self, shot: str) -> str:
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/geometry"
+
+    @property
+    def geometry_all(self) -> str:
+        return f"{self.root}/shot/*/geometry"
+
+    def texture(self, shot: str, cam: str) -> str:
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/texture/{check_id(cam, 'camera id')}"
+
+    @property
+    def texture_all(self) -> str:
+        return f"{self.root}/shot/*/texture/*"
+
+    def result(self, shot: str) -> str:
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/result"
+
+    @property
+    def result_all(self) -> str:
+        return f"{self.root}/shot/*/result"
+
+    def status(self, shot: str) -> str:
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/status"
+
+    @property
+    def status_all(self) -> str:
+        return f"{self.root}/shot/*/status"
+
+    # work distribution and store
+    def texture_work(self, worker: str) -> str:
+        return f"{self.root}/work/texture/{check_id(worker, 'worker id')}"
+
+    def store(self, shot: str, relpath: str) -> str:
+        return f"{self.root}/store/{check_id(shot, 'shot id')}/{relpath}"
+
+    @property
+    def store_all(self) -> str:
+        return f"{self.root}/store/**"
+
+    # previews for aiming (low-rate thumbnails)
+    def preview(self, cam: str) -> str:
+        return f"{self.root}/preview/{check_id(cam, 'camera id')}"
+
+    @property
+    def preview_all(self) -> str:
+        return f"{self.root}/preview/*"
+
+    def parse(self, key: str) -> list[str]:
+        """The chunks of ``key`` after ``ff/<rig>/``; raises ValueError for a key of another rig."""
+        prefix = self.root + "/"
+        if not key.startswith(prefix):
+            raise ValueError(f"key {key!r} is not under {prefix}")
+        return key[len(prefix):].split("/")

@@ -1,0 +1,340 @@
+"""Message types of the rig, one dataclass each (DESIGN.md wire contract).
+
+Every field documents its unit and special values. Times are nanoseconds; ``*_host_ns``
+and unsuffixed absolute times such as ``capture_at_ns`` are on the host's clock (the rig's
+reference), ``*_local_ns`` on the sender's own clock.
+
+``encode(msg)`` gives msgpack bytes with ``v`` (schema version) and ``type``;
+``decode(payload, expected)`` validates every field and raises ``ProtocolError`` only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.codec import pack, unpack
+from protocol.constants import (
+    MAX_FRAME_BYTES,
+    MAX_GEOMETRY_BYTES,
+    MAX_IMAGE_SIDE_PX,
+    MAX_MESSAGE_BYTES,
+    MAX_TEXTURE_BYTES,
+    SCHEMA_VERSION,
+)
+from protocol.errors import ProtocolError
+from protocol.ids import check_id
+
+_REGISTRY: dict[str, type] = {}
+_ID_FIELDS = {"shot", "cam", "node", "worker", "requester"}
+
+
+def message(type_name: str, max_bytes: int = MAX_MESSAGE_BYTES):
+    """Register a dataclass as a message type with its wire name and size limit."""
+
+    def wrap(cls):
+        cls = dataclass(cls)
+        cls.TYPE = type_name
+        cls.MAX_BYTES = max_bytes
+        _REGISTRY[type_name] = cls
+        return cls
+
+    return wrap
+
+
+# --- clock ---------------------------------------------------------------------------
+
+@message("clock_request")
+class ClockRequest:
+    seq: int            # the client's exchange counter
+    t0_ns: int          # client clock when the request left
+
+
+@message("clock_reply")
+class ClockReply:
+    seq: int            # echoed
+    t0_ns: int          # echoed, client clock
+    t1_ns: int          # host clock when the request arrived
+    t2_ns: int          # host clock when the reply left
+
+
+@message("clock_report")
+class ClockReport:
+    cam: str
+    host_from_local_ns: int         # host = local + this
+    uncertainty_ns: int             # 1-sigma of the offset
+    asymmetry_bound_ns: int         # half the smallest round trip
+    delay_ns: int                   # typical one-way delay
+    max_delay_ns: int               # high quantile of one-way delays (the trigger plans with it)
+    drift_ppm: float                # d(host_from_local)/d(local), ppm
+    samples: int
+    lost: int = 0                   # exchanges that timed out since start
+    steps: int = 0                  # clock steps detected since start
+    local_ns: int = 0               # camera clock when reported
+
+
+# --- commands ------------------------------------------------------------------------
+
+@message("shoot_request")
+class ShootRequest:
+    requester: str                          # node id of the asker
+    request_id: str                         # the asker's token, echoed in the shot's status
+    settings: dict = field(default_factory=dict)   # optional overrides (e.g. {"allowance_ms": 150})
+
+
+@message("shoot")
+class Shoot:
+    shot: str                               # shot id
+    capture_at_ns: int                      # host clock: the instant every camera captures
+    deadline_ns: int                        # host clock: frames later than this are reported missing
+    expected: list[str] = field(default_factory=list)   # camera ids the host waits for
+    settings: dict = field(default_factory=dict)        # jpeg_quality, max_width, ...
+    request_id: str = ""                    # the ShootRequest that caused it ("" = host's own schedule)
+
+
+# --- frames --------------------------------------------------------------------------
+
+@message("frame", MAX_FRAME_BYTES)
+class Frame:
+    shot: str
+    cam: str
+    jpeg: bytes                             # the photo, JPEG
+    image_size_wh: list[int]                # pixels
+    focal_px_guess: float                   # focal length guess in pixels, 0 = unknown
+    capture_at_ns: int                      # host clock: the scheduled instant
+    frame_host_ns: int                      # host clock: when this frame was exposed, by the camera's estimate
+    residual_ns: int                        # frame_host_ns - capture_at_ns
+    host_from_local_ns: int                 # the camera's offset estimate: host = local + offset
+    offset_uncertainty_ns: int              # 1-sigma of that estimate, 0 = unknown
+    wake_late_ns: int = 0                   # how late the camera process woke for the instant (machine load)
+    capture_mode: str = "still"             # "still" or "stream"
+    source: str = ""                        # the camera's source spec (for the record)
+    attempt: int = 1                        # 1 = first send, >1 = resend after no ack
+    extra: dict = field(default_factory=dict)   # source-specific evidence (sim: sensor phase, etc.)
+
+
+@message("frame_ack")
+class FrameAck:
+    shot: str
+    cam: str
+    stored: bool                            # True: on disk at the host; the camera may drop it
+    reason: str = ""                        # why not stored ("" when stored)
+
+
+@message("shot_ready")
+class ShotReady:
+    shot: str
+    shot_dir: str                           # absolute path on the host (same-machine workers read it)
+    delivered: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
+    capture_at_ns: int = 0
+
+
+# --- work ----------------------------------------------------------------------------
+
+@message("texture_job")
+class TextureJob:
+    shot: str
+    cam: str
+    worker: str                             # the worker it is assigned to
+    shot_dir: str                           # absolute path on the host
+    attempt: int = 1                        # >1: reassigned after a worker left
+
+
+@message("geometry", MAX_GEOMETRY_BYTES)
+class GeometryMsg:
+    shot: str
+    node: str
+    geometry: dict                          # viewsynth.scene.ShotGeometry.to_dict()
+    points: np.ndarray                      # (N, 3) float32 world points
+    colors: np.ndarray                      # (N, 3) uint8 RGB
+    labels: np.ndarray                      # (N,) int8, 1 = foreground
+
+
+@message("texture", MAX_TEXTURE_BYTES)
+class TextureMsg:
+    shot: str
+    cam: str
+    node: str
+    fg_png: bytes                           # RGBA PNG: foreground texture with alpha matte
+    bg_jpg: bytes                           # inpainted background, JPEG
+    mask_png: bytes                         # soft mask 0..255, PNG
+    segmenter: str = ""
+    seconds: dict = field(default_factory=dict)   # {"segmentation": s, "inpainting": s}
+
+
+@message("result")
+class Result:
+    shot: str
+    node: str
+    video_path: str                         # on the renderer's machine
+    frame_count: int
+    stages_s: dict = field(default_factory=dict)
+    ok: bool = True
+    error: str = ""
+
+
+@message("status")
+class Status:
+    shot: str
+    node: str
+    stage: str                              # capture, geometry, texture, render, ...
+    done: int = 0
+    total: int = 0
+    message: str = ""
+    error: bool = False
+
+
+@message("preview")
+class Preview:
+    cam: str
+    jpeg: bytes                             # a small thumbnail for aiming
+    local_ns: int = 0
+
+
+# --- codec ---------------------------------------------------------------------------
+
+def encode(msg) -> bytes:
+    """Serialise a message dataclass to msgpack bytes with ``v`` and ``type``."""
+    if type(msg).__name__ not in {c.__name__ for c in _REGISTRY.values()}:
+        raise TypeError(f"{type(msg).__name__} is not a registered message")
+    body = {"v": SCHEMA_VERSION, "type": msg.TYPE}
+    for f in dataclasses.fields(msg):
+        body[f.name] = getattr(msg, f.name)
+    payload = pack(body)
+    if len(payload) > msg.MAX_BYTES:
+        raise ProtocolError(f"{msg.TYPE} message of {len(payload)} bytes exceeds its limit of {msg.MAX_BYTES}")
+    return payload
+
+
+def _check_value(name: str, value, hint, type_name: str):
+    origin = typing.get_origin(hint)
+    if hint is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ProtocolError(f"{type_name}.{name} must be an integer, got {type(value).__name__}")
+        if not -(2**63) <= value < 2**63:
+            raise ProtocolError(f"{type_name}.{name} is out of range")
+    elif hint is float:
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise ProtocolError(f"{type_name}.{name} must be a number, got {type(value).__name__}")
+        value = float(value)
+        if value != value:
+            raise ProtocolError(f"{type_name}.{name} is NaN")
+    elif hint is bool:
+        if not isinstance(value, bool):
+            raise ProtocolError(f"{type_name}.{name} must be true/false, got {type(value).__name__}")
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ProtocolError(f"{type_name}.{name} must be a string, got {type(value).__name__}")
+        if len(value) > 4096:
+            raise ProtocolError(f"{type_name}.{name} is longer than 4096 characters")
+    elif hint is bytes:
+        if not isinstance(value, bytes):
+            raise ProtocolError(f"{type_name}.{name} must be bytes, got {type(value).__name__}")
+    elif hint is dict:
+        if not isinstance(value, dict):
+            raise ProtocolError(f"{type_name}.{name} must be a map, got {type(value).__name__}")
+    elif hint is np.ndarray:
+        if not isinstance(value, np.ndarray):
+            raise ProtocolError(f"{type_name}.{name} must be an array, got {type(value).__name__}")
+    elif origin is list:
+        (item,) = typing.get_args(hint)
+        if not isinstance(value, list):
+            raise ProtocolError(f"{type_name}.{name} must be a list, got {type(value).__name__}")
+        value = [_check_value(f"{name}[{i}]", v, item, type_name) for i, v in enumerate(value)]
+    elif origin in (typing.Union, types.UnionType):
+        errors = []
+        for alt in typing.get_args(hint):
+            if alt is type(None) and value is None:
+                return None
+            try:
+                return _check_value(name, value, alt, type_name)
+            except ProtocolError as exc:
+                errors.append(str(exc))
+        raise ProtocolError("; ".join(errors))
+    else:  # pragma: no cover - a message definition error
+        raise TypeError(f"unsupported field type {hint} for {type_name}.{name}")
+    return value
+
+
+def _validate_semantics(msg) -> None:
+    for name in _ID_FIELDS:
+        if hasattr(msg, name) and not (name == "requester" and getattr(msg, name) == ""):
+            check_id(getattr(msg, name), f"{msg.TYPE}.{name}")
+    if isinstance(msg, Frame):
+        if len(msg.image_size_wh) != 2 or not all(0 < v <= MAX_IMAGE_SIDE_PX for v in msg.image_size_wh):
+            raise ProtocolError(
+                f"frame.image_size_wh {msg.image_size_wh} must be two sizes in 1..{MAX_IMAGE_SIDE_PX} px"
+            )
+        if not msg.jpeg:
+            raise ProtocolError("frame.jpeg is empty")
+        if msg.capture_mode not in ("still", "stream"):
+            raise ProtocolError(f"frame.capture_mode {msg.capture_mode!r} is not still or stream")
+    if isinstance(msg, Shoot):
+        for cam in msg.expected:
+            check_id(cam, "shoot.expected camera id")
+        if msg.deadline_ns < msg.capture_at_ns:
+            raise ProtocolError("shoot.deadline_ns is before capture_at_ns")
+    if isinstance(msg, ShotReady):
+        for cam in msg.delivered + msg.missing:
+            check_id(cam, "shot_ready camera id")
+    if isinstance(msg, GeometryMsg):
+        if msg.points.ndim != 2 or msg.points.shape[1:] != (3,):
+            raise ProtocolError(f"geometry.points must have shape (N, 3), got {msg.points.shape}")
+        n = msg.points.shape[0]
+        if msg.colors.shape != (n, 3) or msg.labels.shape != (n,):
+            raise ProtocolError(
+                f"geometry.colors {msg.colors.shape} / labels {msg.labels.shape} do not match {n} points"
+            )
+
+
+def decode(payload: bytes, expected: type | tuple[type, ...] | None = None):
+    """Parse and validate a message.
+
+    Args:
+        payload: msgpack bytes as received.
+        expected: the message class (or classes) the key carries; None accepts any.
+
+    Raises:
+        ProtocolError: anything is wrong; the message says what.
+    """
+    expected_types = expected if isinstance(expected, tuple) else ((expected,) if expected else ())
+    limit = max((c.MAX_BYTES for c in expected_types), default=max(c.MAX_BYTES for c in _REGISTRY.values()))
+    body = unpack(payload, limit)
+    if not isinstance(body, dict):
+        raise ProtocolError(f"message must be a map, got {type(body).__name__}")
+    version = body.get("v")
+    if version != SCHEMA_VERSION:
+        raise ProtocolError(
+            f"message schema version {version!r} is not {SCHEMA_VERSION}: the sender runs another freezeframe "
+            "version; install the same version on every node"
+        )
+    type_name = body.get("type")
+    cls = _REGISTRY.get(type_name) if isinstance(type_name, str) else None
+    if cls is None:
+        raise ProtocolError(f"unknown message type {type_name!r}")
+    if expected_types and cls not in expected_types:
+        names = ", ".join(c.TYPE for c in expected_types)
+        raise ProtocolError(f"expected a {names} message, got {type_name}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in body:
+            kwargs[f.name] = _check_value(f.name, body[f.name], hints[f.name], type_name)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ProtocolError(f"{type_name} message lacks the field {f.name!r}")
+    unknown = set(body) - {f.name for f in dataclasses.fields(cls)} - {"v", "type"}
+    if unknown:
+        raise ProtocolError(f"{type_name} message has unknown fields {sorted(unknown)}")
+    msg = cls(**kwargs)
+    _validate_semantics(msg)
+    return msg
+
+
+def message_types() -> dict[str, type]:
+    """Registered message classes by wire name."""
+    return dict(_REGISTRY)

@@ -1,0 +1,285 @@
+"""Two-view synthesis: disparity, point cloud, projection, holes, the ``stereo`` command, the bench."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from nodes import cli
+from viewsynth import stereo
+from viewsynth.metrics import psnr
+from viewsynth.scene import read_ply
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+H, W = 96, 128
+D_BG, D_FG = 6, 14  # integer disparities, pixels
+FG_X0, FG_X1, FG_Y0, FG_Y1 = 48, 84, 24, 72  # foreground rectangle in the left view
+
+
+def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    noise = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    return cv2.GaussianBlur(noise, (0, 0), 1.0)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """A two-layer scene with exact integer disparities (background 6 px, a rectangle 14 px).
+
+    Returns left, right images, left and right ground-truth disparities, and the right
+    view's pixels that the left camera cannot see (occluded or beyond its border).
+    """
+    rng = np.random.default_rng(7)
+    bg = _texture(rng, H, W + D_BG)  # background in left coordinates, wider than the view
+    fg = _texture(rng, H, W)
+    fg_mask = np.zeros((H, W), bool)
+    fg_mask[FG_Y0:FG_Y1, FG_X0:FG_X1] = True
+    left = np.where(fg_mask[..., None], fg, bg[:, :W])
+    disp_left = np.where(fg_mask, D_FG, D_BG).astype(np.float32)
+    xs = np.arange(W)
+    right = np.empty_like(left)
+    disp_right = np.empty((H, W), np.float32)
+    unseen = np.zeros((H, W), bool)
+    for y in range(H):
+        on_fg = fg_mask[y, np.clip(xs + D_FG, 0, W - 1)] & (xs + D_FG < W)
+        right[y] = np.where(on_fg[:, None], fg[y, np.clip(xs + D_FG, 0, W - 1)], bg[y, xs + D_BG])
+        disp_right[y] = np.where(on_fg, D_FG, D_BG)
+        x_left = xs + D_BG
+        hidden = fg_mask[y, np.clip(x_left, 0, W - 1)] & (x_left < W)
+        unseen[y] = ~on_fg & (hidden | (x_left >= W))
+    return left, right, disp_left, disp_right, unseen
+
+
+def _K(f: float = 100.0) -> np.ndarray:
+    return np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]])
+
+
+# --- point cloud and projection --------------------------------------------------------------
+
+
+def test_round_trip_identity_reproduces_left(pair):
+    left, _, disp_left, _, _ = pair
+    view = stereo.render_novel_view(left, disp_left, _K(), 0.1, np.eye(3), np.zeros(3), _K(), (W, H))
+    assert not view.holes.any()
+    np.testing.assert_array_equal(view.image, left)
+
+
+def test_round_trip_to_right_through_left_cloud(pair):
+    """Forward splat of the left cloud + backward colours: the real right view where it is seen."""
+    left, right, disp_left, _, unseen = pair
+    B = 0.1
+    view = stereo.render_novel_view(left, disp_left, _K(), B, np.eye(3), np.array([-B, 0, 0]), _K(), (W, H),
+                                    inpaint_method=None)
+    holes = view.holes > 0
+    np.testing.assert_array_equal(holes, unseen)
+    np.testing.assert_array_equal(view.warped[~holes], right[~holes])
+
+
+def test_round_trip_to_right_through_right_cloud(pair):
+    """The right view's own cloud (backward warp) marks the same holes and the same colours."""
+    left, right, disp_left, disp_right, unseen = pair
+    B = 0.1
+    cloud, foot = stereo.right_cloud_in_left(disp_right, _K(), B)
+    view = stereo.render_novel_view(left, disp_left, _K(), B, np.eye(3), np.array([-B, 0, 0]), _K(), (W, H),
+                                    depth_cloud_src=cloud, depth_cloud_footprint_px=foot, inpaint_method="telea")
+    holes = view.holes > 0
+    np.testing.assert_array_equal(holes, unseen)
+    np.testing.assert_array_equal(view.image[~holes], right[~holes])
+    assert set(np.unique(view.holes)) <= {0, 255}
+
+
+def test_points_have_depth_f_b_over_d(pair):
+    left, _, disp_left, _, _ = pair
+    pts, cols = stereo.disparity_to_points(disp_left, _K(100.0), 0.1, left)
+    assert pts.shape == (H * W, 3) and cols.shape == (H * W, 3)
+    assert set(np.round(np.unique(pts[:, 2]), 9)) == {round(100 * 0.1 / D_FG, 9), round(100 * 0.1 / D_BG, 9)}
+
+
+def test_splat_leaves_no_cracks_when_moving_closer():
+    """A plane brought to half its distance doubles in size; footprint splats still cover it."""
+    f = 100.0
+    depth = np.full((H, W), 2.0)
+    pts, _ = stereo.depth_to_points(depth, _K(f))
+    moved = stereo.rigid_transform(pts, np.eye(3), np.array([0, 0, -1.0]))
+    foot = stereo.splat_footprint(pts[:, 2], moved[:, 2], f, f)
+    got, _ = stereo.splat_depth(moved, _K(f), (W, H), foot)
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, 1.0)
+    thin, _ = stereo.splat_depth(moved, _K(f), (W, H), 0.0)  # one-pixel splats crack
+    assert np.isnan(thin).any()
+
+
+def test_splat_z_buffer_keeps_nearest():
+    pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 1.0], [0.0, 0.0, 3.0]])
+    depth, vals = stereo.splat_depth(pts, _K(), (W, H), 1.0, values=np.array([[1], [2], [3]], np.uint8))
+    y, x = np.argwhere(np.isfinite(depth))[0]
+    assert depth[y, x] == 1.0 and vals[y, x, 0] == 2
+
+
+def test_rigid_transform_and_pose_vector():
+    R, t = stereo.pose_from_vector([0, 0, np.pi / 2, 1, 2, 3])
+    out = stereo.rigid_transform(np.array([[1.0, 0, 0]]), R, t)
+    np.testing.assert_allclose(out, [[1, 3, 3]], atol=1e-12)
+    with pytest.raises(ValueError, match="6 numbers"):
+        stereo.pose_from_vector([1, 2, 3])
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        stereo.rigid_transform(np.zeros((4, 2)), np.eye(3), np.zeros(3))
+
+
+# --- disparity ---------------------------------------------------------------------------------
+
+
+def test_fill_background_takes_the_farther_neighbour():
+    d = np.array([[5, np.nan, np.nan, 10, np.nan], [np.nan, 3, np.nan, np.nan, np.nan]], np.float32)
+    np.testing.assert_array_equal(stereo.fill_background(d), [[5, 5, 5, 10, 10], [3, 3, 3, 3, 3]])
+
+
+def test_left_right_check_drops_unconfirmed():
+    dl = np.full((1, 20), 4.0, np.float32)
+    dr = np.full((1, 20), 4.0, np.float32)
+    dl[0, 10] = 9.0  # points to right x = 1, where the right view says 4
+    cl, cr = stereo.left_right_check(dl, dr)
+    assert np.isnan(cl[0, 10]) and np.isfinite(cl[0, 11])
+    assert np.isnan(cl[0, :4]).all()  # they point outside the right image
+
+
+def test_compute_disparity_recovers_synthetic(pair):
+    left, right, disp_left, disp_right, _ = pair
+    drange = stereo.estimate_disparity_range(left, right)
+    assert drange.min_px <= D_BG and drange.max_px >= D_FG
+    dl, dr = stereo.compute_disparity(left, right, drange)
+    inner = np.zeros((H, W), bool)
+    inner[8:-8, 24:-8] = True
+    assert stereo.bad_pixel_rate(np.where(inner, dl, 0), np.where(inner, disp_left, 0), 1.0) < 3.0
+    assert np.isfinite(dl).all() and np.isfinite(dr).all()
+    assert np.mean(np.abs(dr - disp_right)[8:-8, 8:-24] > 1) < 0.03
+
+
+def test_bad_pixel_rate_ignores_unknown_truth():
+    truth = np.array([[0, 2, 2, 2]], np.float32)
+    est = np.array([[50, 2, 2, 5]], np.float32)
+    assert stereo.bad_pixel_rate(est, truth, 1.0) == pytest.approx(100 / 3)
+
+
+def test_inpaint_only_changes_holes(pair):
+    left = pair[0]
+    holes = np.zeros((H, W), np.uint8)
+    holes[40:44, 50:60] = 255
+    damaged = left.copy()
+    damaged[holes > 0] = 0
+    for method in ("telea", "ns"):
+        out = stereo.inpaint(damaged, holes, method)
+        np.testing.assert_array_equal(out[holes == 0], left[holes == 0])
+        assert out[holes > 0].mean() > 20  # filled, not left black
+    with pytest.raises(ValueError, match="telea"):
+        stereo.inpaint(left, holes, "magic")
+
+
+def test_distortion_maps_identity_without_distortion():
+    mx, my = stereo.distortion_maps(_K(), np.zeros(5), (W, H))
+    ys, xs = np.mgrid[0:H, 0:W]
+    np.testing.assert_allclose(mx, xs, atol=1e-3)
+    np.testing.assert_allclose(my, ys, atol=1e-3)
+
+
+# --- the command -------------------------------------------------------------------------------
+
+
+def _write_pair(tmp_path: Path, pair) -> tuple[Path, Path]:
+    left, right = pair[0], pair[1]
+    lp, rp = tmp_path / "left.png", tmp_path / "right.png"
+    cv2.imwrite(str(lp), cv2.cvtColor(left, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(rp), cv2.cvtColor(right, cv2.COLOR_RGB2BGR))
+    return lp, rp
+
+
+@pytest.mark.parametrize("how", [["--to-right"], ["--pose=0,0,0,0.1,0,0"]])
+def test_convention_pose_is_new_camera_in_left_frame(tmp_path, pair, how):
+    """``--pose 0,0,0,B,0,0`` (the new centre at +B on the left camera's x axis) is the right camera."""
+    lp, rp = _write_pair(tmp_path, pair)
+    out = tmp_path / "out"
+    rc = cli.main(["stereo", str(lp), str(rp), "--rectified", "--focal", "100", "--baseline", "0.1", *how,
+                   "--out", str(out)])
+    assert rc == 0
+    novel = cv2.cvtColor(cv2.imread(str(out / "novel.png")), cv2.COLOR_BGR2RGB)
+    mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_UNCHANGED)
+    assert novel.shape == pair[1].shape and mask.shape == (H, W) and set(np.unique(mask)) <= {0, 255}
+    assert psnr(novel, pair[1], mask == 0) > 30.0
+    disp = np.load(out / "disparity.npy")
+    assert disp.dtype == np.float32 and disp.shape == (H, W)
+    assert np.median(disp) == pytest.approx(D_BG, abs=0.5)
+    pts, cols, _ = read_ply(out / "points.ply")
+    assert len(pts) == H * W and cols is not None
+    assert cv2.imread(str(out / "disparity.png")) is not None
+    assert json.loads((out / "stereo.json").read_text())["disparity_range_px"][1] >= D_FG
+
+
+def test_missing_file_is_a_clear_error(tmp_path, pair, capsys):
+    lp, _ = _write_pair(tmp_path, pair)
+    rc = cli.main(["stereo", str(lp), str(tmp_path / "nope.png"), "--rectified", "--focal", "100", "--baseline",
+                   "0.1", "--to-right", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "nope.png does not exist" in err
+
+
+def test_images_of_different_sizes_are_a_clear_error(tmp_path, pair, capsys):
+    lp, rp = _write_pair(tmp_path, pair)
+    cv2.imwrite(str(rp), cv2.resize(cv2.imread(str(rp)), (W // 2, H // 2)))
+    rc = cli.main(["stereo", str(lp), str(rp), "--rectified", "--focal", "100", "--baseline", "0.1", "--to-right",
+                   "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "same size" in err and f"{W}x{H}" in err and f"{W // 2}x{H // 2}" in err
+
+
+@pytest.mark.parametrize("content", ["{not json", json.dumps({"version": 99, "cameras": {}})])
+def test_unreadable_calibration_is_a_clear_error(tmp_path, pair, capsys, content):
+    lp, rp = _write_pair(tmp_path, pair)
+    calib = tmp_path / "calibration.json"
+    calib.write_text(content)
+    rc = cli.main(["stereo", str(lp), str(rp), "--calib", str(calib), "--to-right", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and str(calib) in err and "freezeframe calibrate" in err
+    assert not (tmp_path / "o" / "novel.png").exists()
+
+
+def test_calibration_without_the_named_camera(tmp_path, pair, capsys):
+    from viewsynth.camera import CameraModel, save_calibration
+
+    lp, rp = _write_pair(tmp_path, pair)
+    calib = tmp_path / "calibration.json"
+    save_calibration(calib, {"a": CameraModel("a", (W, H), _K())})
+    rc = cli.main(["stereo", str(lp), str(rp), "--calib", str(calib), "--to-right", "--out", str(tmp_path / "o")])
+    assert rc == 2 and "no camera 'left'" in capsys.readouterr().err
+
+
+# --- real data ---------------------------------------------------------------------------------
+
+needs_tsukuba = pytest.mark.skipif(not (DATA / "stereo" / "tsukuba" / "im3.png").is_file(),
+                                   reason=f"shared Middlebury data not found under {DATA / 'stereo'}")
+
+
+@needs_tsukuba
+def test_tsukuba_right_view_beats_target_and_baseline():
+    from nodes.stereo import run_bench
+
+    r = run_bench(DATA, ["tsukuba"])["tsukuba"]
+    assert r["psnr_seen_db"] >= 28.8
+    assert r["ssim"] >= 0.85
+    assert r["psnr_db"] > r["baseline"]["psnr_db"] + 1.0
+    assert r["bad1_pct"] < 10.0 and r["bad2_pct"] <= r["bad1_pct"]
+
+
+@needs_tsukuba
+def test_estimated_range_covers_tsukuba_truth():
+    from nodes.stereo import read_rgb
+
+    left = read_rgb(DATA / "stereo/tsukuba/im3.png")
+    right = read_rgb(DATA / "stereo/tsukuba/im4.png")
+    truth = cv2.imread(str(DATA / "stereo/tsukuba/disp3.pgm"), cv2.IMREAD_UNCHANGED) / 16.0
+    drange = stereo.estimate_disparity_range(left, right)
+    assert drange.min_px <= truth[truth > 0].min() and drange.max_px >= truth.max()
+    assert drange.count_px <= 64

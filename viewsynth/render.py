@@ -1,0 +1,434 @@
+"""Two-pass proxy rendering of a virtual view (paper, section 3.4), blended from two real cameras.
+
+Background pass: the inpainted background texture of a real camera mapped into the virtual view
+through the plane proxy (a homography, ``cv2.warpPerspective``; a ray map and ``cv2.remap``
+when the virtual camera has lens distortion). Foreground pass: the virtual camera's rays are
+intersected with the cylinder proxy (the surface nearest the virtual camera), the hits are
+projected into the real camera, and its foreground texture and mask (the alpha matte) are
+sampled there (``cv2.remap``, bilinear). The foreground is alpha-blended over the background.
+
+Beyond the paper, each virtual view is rendered from its two nearest real cameras with
+weights that fall off with distance (``viewsynth.path``), so the video does not jump where the
+nearest camera changes. Per pixel, a real camera that cannot see a cylinder point (it faces
+away from that camera) or that does not see a background pixel (outside its image) hands its
+weight to the other one.
+
+Everything that depends only on the path (homographies, foreground ray maps in the cylinder's
+bounding box, per-pixel foreground weights) is computed once by ``Renderer.plan``; rendering a
+frame is then two ``warpPerspective``, two ``remap`` and a few blends.
+
+Convention:
+    Images are RGB ``uint8``. Real textures are undistorted once (``cv2.initUndistortRectifyMap``
+    with the same K) when the camera has distortion, so all later mappings are pinhole.
+    ``H_src_from_virtual`` maps virtual pixels to source pixels (``WARP_INVERSE_MAP``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from viewsynth.camera import CameraModel
+from viewsynth.scene import Cylinder, Plane
+
+INVALID_COORD = -16.0  # map value outside every image: BORDER_CONSTANT gives 0 there
+
+
+class RenderError(ValueError):
+    """The renderer's inputs are inconsistent."""
+
+
+# --------------------------------------------------------------------------- sources
+
+
+@dataclass
+class SourceView:
+    """One real camera's textures, prepared once for rendering.
+
+    Attributes:
+        cam: the camera, pinhole (distortion already removed from the textures).
+        bg4: (H, W, 4) uint8, background RGB and 255 where the texture is valid.
+        fg4: (H, W, 4) uint8, foreground RGB premultiplied by alpha, and alpha (the mask).
+        plane: the background plane used for this camera.
+    """
+
+    cam: CameraModel
+    bg4: np.ndarray
+    fg4: np.ndarray
+    plane: Plane
+
+
+def _check_image(name: str, img: np.ndarray, wh: tuple[int, int], channels: int | None) -> None:
+    w, h = wh
+    if img.shape[:2] != (h, w) or (channels is not None and (img.ndim != 3 or img.shape[2] != channels)) \
+            or (channels is None and img.ndim != 2) or img.dtype != np.uint8:
+        want = f"({h}, {w}{', ' + str(channels) if channels else ''}) uint8"
+        raise RenderError(f"{name}: expected {want}, got {img.shape} {img.dtype}")
+
+
+def apply_gain(rgb: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """Multiply each channel of an RGB uint8 image by ``gain`` (3,), saturating (a LUT)."""
+    g = np.asarray(gain, dtype=np.float64).reshape(3)
+    lut = np.clip(np.arange(256)[:, None] * g[None, :] + 0.5, 0, 255).astype(np.uint8)
+    return cv2.LUT(rgb, lut.reshape(256, 1, 3))
+
+
+def prepare_source(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray, bg_rgb: np.ndarray,
+                   plane: Plane, gain: np.ndarray | None = None, premultiplied: bool = False) -> SourceView:
+    """Undistort, colour-correct and premultiply one real camera's textures.
+
+    Args:
+        cam: the real camera (its image size must match the textures).
+        fg_rgb: (H, W, 3) uint8 foreground colours (the photo, or the RGB of ``<cam>_fg.png``).
+        alpha: (H, W) uint8 soft mask 0..255 (255 = subject).
+        bg_rgb: (H, W, 3) uint8 inpainted background.
+        plane: this camera's background plane.
+        gain: optional (3,) per-channel colour gain (``viewsynth.colormatch``).
+        premultiplied: ``fg_rgb`` is already multiplied by alpha (e.g. ``photo - (1 - alpha) *
+            background`` when the true background is known, which un-mixes anti-aliased edges).
+    """
+    wh = cam.image_size_wh
+    _check_image(f"camera {cam.name} foreground", fg_rgb, wh, 3)
+    _check_image(f"camera {cam.name} background", bg_rgb, wh, 3)
+    _check_image(f"camera {cam.name} mask", alpha, wh, None)
+    if gain is not None:
+        fg_rgb, bg_rgb = apply_gain(fg_rgb, gain), apply_gain(bg_rgb, gain)
+    bg4 = np.dstack([bg_rgb, np.full(alpha.shape, 255, np.uint8)])
+    if premultiplied:
+        fg4 = np.dstack([fg_rgb, alpha])
+    else:
+        a = alpha.astype(np.uint16)
+        fg4 = np.dstack([((fg_rgb.astype(np.uint16) * a[..., None] + 127) // 255).astype(np.uint8), alpha])
+    pin = cam
+    if np.any(cam.dist != 0):
+        m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, wh, cv2.CV_16SC2)
+        bg4 = cv2.remap(bg4, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        fg4 = cv2.remap(fg4, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        pin = CameraModel(cam.name, wh, cam.K, np.zeros(5), cam.R, cam.t)
+    return SourceView(pin, np.ascontiguousarray(bg4), np.ascontiguousarray(fg4), plane)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def plane_homography(virtual: CameraModel, source: CameraModel, plane: Plane) -> np.ndarray:
+    """``H_src_from_virtual`` (3, 3): virtual pixel -> source pixel through ``plane`` (pinhole both)."""
+    n_v = virtual.R @ plane.normal
+    d_v = float(plane.normal @ plane.point + n_v @ virtual.t)
+    if abs(d_v) < 1e-12:
+        raise RenderError(f"the background plane passes through virtual camera {virtual.name}")
+    R_rel = source.R @ virtual.R.T
+    t_rel = source.t - R_rel @ virtual.t
+    # Not rescaled: the third homogeneous coordinate keeps the sign of the source depth over
+    # the virtual depth, which ``_covers`` reads.
+    return source.K @ (R_rel + np.outer(t_rel, n_v) / d_v) @ np.linalg.inv(virtual.K)
+
+
+def pixel_rays(cam: CameraModel, roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """World directions (h, w, 3) of the rays through pixel centres of ``roi`` = (x0, y0, x1, y1).
+
+    Lens distortion is honoured (``cv2.undistortPoints``).
+    """
+    w, h = cam.image_size_wh
+    x0, y0, x1, y1 = roi if roi is not None else (0, 0, w, h)
+    xs, ys = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+    if np.any(cam.dist != 0):
+        pts = np.stack([xs.ravel(), ys.ravel()], axis=1).reshape(-1, 1, 2)
+        n = cv2.undistortPoints(pts, cam.K, cam.dist).reshape(y1 - y0, x1 - x0, 2)
+        nx, ny = n[..., 0], n[..., 1]
+    else:
+        Ki = np.linalg.inv(cam.K)
+        nx = Ki[0, 0] * xs + Ki[0, 1] * ys + Ki[0, 2]
+        ny = Ki[1, 1] * ys + Ki[1, 2]
+    d = np.stack([nx, ny, np.ones_like(nx)], axis=-1)
+    return d @ cam.R  # rows: R^T d
+
+
+def intersect_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First intersection of rays with a closed cylinder (side and caps).
+
+    Args:
+        origin: (3,) ray origin.
+        dirs: (..., 3) ray directions (any length).
+
+    Returns:
+        points (..., 3), outward normals (..., 3), hit (...,) bool.
+    """
+    a, c, r, hh = cyl.axis, cyl.center, cyl.radius, cyl.half_height
+    w = np.asarray(origin, float) - c
+    w_par = float(w @ a)
+    w_perp = w - w_par * a
+    d_par = dirs @ a
+    d_perp = dirs - d_par[..., None] * a
+    A = np.einsum("...i,...i->...", d_perp, d_perp)
+    B = 2.0 * (d_perp @ w_perp)
+    C = float(w_perp @ w_perp) - r * r
+    disc = B * B - 4.0 * A * C
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        best = np.full(A.shape, np.inf)
+        for lam in ((-B - sq) / (2.0 * A), (-B + sq) / (2.0 * A)):
+            ok = (disc >= 0) & (A > 1e-18) & (lam > 1e-9) & (np.abs(w_par + lam * d_par) <= hh)
+            best = np.where(ok & (lam < best), lam, best)
+        side = np.isfinite(best)
+        cap_sign = np.zeros(A.shape)
+        for s in (1.0, -1.0):
+            lam = (s * hh - w_par) / d_par
+            q = w_perp + lam[..., None] * d_perp
+            ok = (np.abs(d_par) > 1e-18) & (lam > 1e-9) & (np.einsum("...i,...i->...", q, q) <= r * r)
+            take = ok & (lam < best)
+            best = np.where(take, lam, best)
+            cap_sign = np.where(take, s, cap_sign)
+    hit = np.isfinite(best)
+    lam = np.where(hit, best, 0.0)
+    X = origin + lam[..., None] * dirs
+    rel = X - c
+    radial = rel - (rel @ a)[..., None] * a
+    normal = np.where((cap_sign != 0)[..., None], cap_sign[..., None] * a, radial / r)
+    return X, normal, hit
+
+
+def cylinder_roi(cam: CameraModel, cyl: Cylinder, margin_px: int = 2) -> tuple[int, int, int, int] | None:
+    """Bounding box (x0, y0, x1, y1) of the cylinder in ``cam``'s image; the full image if it
+    reaches behind the camera; None if it is entirely outside the image."""
+    w, h = cam.image_size_wh
+    a = cyl.axis
+    e1 = np.cross(a, np.eye(3)[np.argmin(np.abs(a))])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    t = np.linspace(0, 2 * np.pi, 96, endpoint=False)
+    ring = cyl.radius * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)
+    pts = np.vstack([cyl.center + ring + s * cyl.half_height * a for s in (-1.0, 0.0, 1.0)])
+    uv, z = cam.project(pts, distort=False)
+    if np.any(z <= 1e-9):
+        return (0, 0, w, h)
+    if np.any(cam.dist != 0):  # distortion can move the outline; be generous
+        margin_px += int(0.05 * max(w, h))
+    x0 = int(np.floor(uv[:, 0].min())) - margin_px
+    y0 = int(np.floor(uv[:, 1].min())) - margin_px
+    x1 = int(np.ceil(uv[:, 0].max())) + margin_px + 1
+    y1 = int(np.ceil(uv[:, 1].max())) + margin_px + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return (x0, y0, x1, y1)
+
+
+def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Source pixel coordinates (float32 maps) of world points X (h, w, 3); invalid -> outside."""
+    Xc = X @ src.R.T + src.t
+    z = Xc[..., 2]
+    ok = valid & (z > 1e-9)
+    zs = np.where(ok, z, 1.0)
+    K = src.K
+    u = K[0, 0] * Xc[..., 0] / zs + K[0, 1] * Xc[..., 1] / zs + K[0, 2]
+    v = K[1, 1] * Xc[..., 1] / zs + K[1, 2]
+    w, h = src.image_size_wh
+    inside = ok & (u > -1) & (u < w) & (v > -1) & (v < h)
+    mx = np.where(inside, u, INVALID_COORD).astype(np.float32)
+    my = np.where(inside, v, INVALID_COORD).astype(np.float32)
+    return mx, my, inside
+
+
+def _covers(H_src_from_virtual: np.ndarray, virtual_wh: tuple[int, int], src_wh: tuple[int, int]) -> bool:
+    """The homography maps the whole virtual frame inside the source image (corners suffice:
+    with positive depth everywhere, a homography maps the convex frame to a convex quad)."""
+    w, h = virtual_wh
+    c = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float) @ H_src_from_virtual.T
+    if np.any(c[:, 2] <= 1e-12):
+        return False
+    uv = c[:, :2] / c[:, 2:]
+    sw, sh = src_wh
+    return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= sw - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= sh - 1)))
+
+
+# --------------------------------------------------------------------------- plans
+
+
+@dataclass
+class FramePlan:
+    """What rendering one virtual view needs, computed once per path.
+
+    Attributes:
+        size_wh: output size.
+        sources: names of the (one or two) real cameras blended, nearest first.
+        weights: their frame weights (sum 1).
+        bg: per source, ``("H", H_src_from_virtual)`` or ``("map", map1, map2)`` (full frame).
+        bg_full: the background of every source covers the whole virtual frame (a plain blend).
+        roi: (x0, y0, x1, y1) of the foreground maps, or None when the cylinder is not in view.
+        fg_maps: per source, fixed-point ``(map1, map2)`` over the ROI.
+        fg_w0: (h, w) uint8 per-pixel weight of the first source in the ROI (255 = all), or None
+            when it equals ``weights[0]`` everywhere.
+        fg_seen: (h, w) bool, some source faces the cylinder point (for quality masks).
+    """
+
+    size_wh: tuple[int, int]
+    sources: list[str]
+    weights: list[float]
+    bg: list[tuple]
+    roi: tuple[int, int, int, int] | None
+    fg_maps: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    fg_w0: np.ndarray | None = None
+    fg_seen: np.ndarray | None = None
+    bg_full: bool = False
+
+    @property
+    def nbytes(self) -> int:
+        n = sum(m.nbytes for pair in self.fg_maps for m in pair)
+        n += sum(x.nbytes for b in self.bg if b[0] == "map" for x in b[1:])
+        return n + (self.fg_w0.nbytes if self.fg_w0 is not None else 0)
+
+
+class Renderer:
+    """Renders virtual views of one shot from prepared real-camera textures.
+
+    Args:
+        sources: prepared textures by camera id (``prepare_source``).
+        cylinder: the foreground proxy.
+        visibility: hand a source's foreground weight to the other source where the cylinder
+            point faces away from it.
+        blend: ``"two"`` (two nearest cameras, the default) or ``"nearest"`` (the paper: one).
+    """
+
+    def __init__(self, sources: dict[str, SourceView], cylinder: Cylinder, visibility: bool = True,
+                 blend: str = "two"):
+        if not sources:
+            raise RenderError("the renderer needs at least one real camera's textures")
+        if blend not in ("two", "nearest"):
+            raise RenderError(f"blend must be 'two' or 'nearest', got {blend!r}")
+        self.sources = sources
+        self.cylinder = cylinder
+        self.visibility = visibility
+        self.blend = blend
+
+    # ----- planning
+    def plan(self, virtual: CameraModel, source_names: list[str], weights: list[float],
+             keep_seen: bool = False) -> FramePlan:
+        """Precompute the maps of one virtual view rendered from ``source_names`` (nearest first)."""
+        names, ws = list(source_names), [float(x) for x in weights]
+        missing = [n for n in names if n not in self.sources]
+        if missing:
+            raise RenderError(f"no textures for camera(s) {', '.join(missing)}")
+        if self.blend == "nearest" or len(names) == 1:
+            names, ws = names[:1], [1.0]
+        if len(names) == 2 and (ws[1] <= 1e-6 or names[0] == names[1]):
+            names, ws = names[:1], [1.0]
+        tot = sum(ws)
+        ws = [x / tot for x in ws]
+        srcs = [self.sources[n] for n in names]
+        wh = virtual.image_size_wh
+        distorted = bool(np.any(virtual.dist != 0))
+
+        bg: list[tuple] = []
+        full_rays = pixel_rays(virtual) if distorted else None
+        for s in srcs:
+            if not distorted:
+                bg.append(("H", plane_homography(virtual, s.cam, s.plane)))
+                continue
+            n, p0 = s.plane.normal, s.plane.point
+            denom = full_rays @ n
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lam = ((p0 - virtual.center) @ n) / denom
+            ok = np.isfinite(lam) & (lam > 0)
+            X = virtual.center + np.where(ok, lam, 0.0)[..., None] * full_rays
+            mx, my, _ = _project_map(s.cam, X, ok)
+            bg.append(("map",) + cv2.convertMaps(mx, my, cv2.CV_16SC2))
+
+        roi = cylinder_roi(virtual, self.cylinder)
+        plan = FramePlan(wh, names, ws, bg, roi)
+        plan.bg_full = all(b[0] == "H" and _covers(b[1], wh, s.cam.image_size_wh) for b, s in zip(bg, srcs))
+        if roi is None:
+            return plan
+        x0, y0, x1, y1 = roi
+        if full_rays is not None:
+            rays = full_rays[y0:y1, x0:x1]
+        else:
+            rays = pixel_rays(virtual, roi)
+        X, normal, hit = intersect_cylinder(virtual.center, rays, self.cylinder)
+        wpix, seen = [], np.zeros(hit.shape, bool)
+        for s, wgt in zip(srcs, ws):
+            mx, my, inside = _project_map(s.cam, X, hit)
+            faces = np.einsum("...i,...i->...", normal, s.cam.center - X) > 0
+            seen |= inside & faces
+            plan.fg_maps.append(cv2.convertMaps(mx, my, cv2.CV_16SC2))
+            wpix.append((wgt * inside, wgt * (inside & faces)))
+        if keep_seen:
+            plan.fg_seen = seen
+        if len(srcs) == 2:
+            w0 = wpix[0][1] if self.visibility else wpix[0][0]
+            w1 = wpix[1][1] if self.visibility else wpix[1][0]
+            tot = w0 + w1
+            fb = tot <= 0  # neither faces the point: fall back to coverage, then to frame weights
+            w0 = np.where(fb, wpix[0][0], w0)
+            w1 = np.where(fb, wpix[1][0], w1)
+            tot = w0 + w1
+            r0 = np.where(tot > 0, w0 / np.where(tot > 0, tot, 1.0), ws[0])
+            q = np.clip(np.rint(r0 * 255.0), 0, 255).astype(np.uint8)
+            if np.any(np.abs(q.astype(np.int16) - int(round(ws[0] * 255))) > 1):
+                plan.fg_w0 = q
+        return plan
+
+    # ----- rendering
+    def render(self, plan: FramePlan, aux: bool = False):
+        """Render one planned view.
+
+        Returns:
+            (H, W, 3) uint8 RGB; with ``aux`` also a dict ``alpha`` (H, W) uint8 foreground
+            alpha, ``bg_coverage`` (H, W) uint8 (255 = some source sees the background there),
+            ``fg_seen`` (H, W) bool (a source faces the cylinder point; needs ``keep_seen``).
+        """
+        w, h = plan.size_wh
+        srcs = [self.sources[n] for n in plan.sources]
+        warped = []
+        for s, b in zip(srcs, plan.bg):
+            if b[0] == "H":
+                warped.append(cv2.warpPerspective(s.bg4, b[1], (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                                  borderMode=cv2.BORDER_CONSTANT))
+            else:
+                warped.append(cv2.remap(s.bg4, b[1], b[2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+        if len(warped) == 1:
+            bg4 = warped[0]
+        elif plan.bg_full:
+            bg4 = cv2.addWeighted(warped[0], plan.weights[0], warped[1], plan.weights[1], 0.0)
+        else:
+            wa = cv2.multiply(cv2.extractChannel(warped[0], 3), plan.weights[0] / 255.0, dtype=cv2.CV_32F)
+            wb = cv2.multiply(cv2.extractChannel(warped[1], 3), plan.weights[1] / 255.0, dtype=cv2.CV_32F)
+            bg4 = cv2.blendLinear(warped[0], warped[1], wa, wb)
+        out = cv2.cvtColor(bg4, cv2.COLOR_RGBA2RGB)
+        alpha_full = np.zeros((h, w), np.uint8) if aux else None
+        if plan.roi is not None and plan.fg_maps:
+            x0, y0, x1, y1 = plan.roi
+            fg = [cv2.remap(s.fg4, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                  for s, m in zip(srcs, plan.fg_maps)]
+            if len(fg) == 1:
+                P = fg[0]
+            elif plan.fg_w0 is None:
+                P = cv2.addWeighted(fg[0], plan.weights[0], fg[1], plan.weights[1], 0.0)
+            else:
+                w0 = plan.fg_w0.astype(np.float32) * np.float32(1.0 / 255.0)
+                P = cv2.blendLinear(fg[0], fg[1], w0, np.float32(1.0) - w0)
+            a = cv2.extractChannel(P, 3)
+            inv = cv2.merge([255 - a] * 3)
+            roi_bg = out[y0:y1, x0:x1]
+            comp = cv2.add(cv2.cvtColor(P, cv2.COLOR_RGBA2RGB), cv2.multiply(roi_bg, inv, scale=1.0 / 255.0))
+            out[y0:y1, x0:x1] = comp
+            if aux:
+                alpha_full[y0:y1, x0:x1] = a
+        if not aux:
+            return out
+        seen = np.zeros((h, w), bool)
+        if plan.fg_seen is not None and plan.roi is not None:
+            x0, y0, x1, y1 = plan.roi
+            seen[y0:y1, x0:x1] = plan.fg_seen
+        return out, {"alpha": alpha_full, "bg_coverage": cv2.extractChannel(bg4, 3), "fg_seen": seen}
+
+
+def plan_path(renderer: Renderer, path) -> list[FramePlan]:
+    """Plans for every virtual camera of a ``viewsynth.path.VirtualPath`` (computed once per path)."""
+    plans = []
+    for cam, src, w in zip(path.cameras, path.sources, path.weights):
+        names = [path.order[int(i)] for i in src]
+        plans.append(renderer.plan(cam, names, list(w)))
+    return plans

@@ -1,0 +1,476 @@
+"""Subject segmentation: one function from an image (and optional geometry) to a soft mask.
+
+Backends (``make_segmenter``):
+    ``selfie``    MediaPipe's selfie segmenter converted to ONNX by ``freezeframe models
+                  install`` (256x256, NHWC RGB in 0..1, sigmoid output), run with onnxruntime.
+                  It is made for a person filling the frame, so the image is cropped around
+                  the projection of the geometry's foreground (or the whole frame without
+                  geometry, optionally refined by a second pass around the first mask) and the
+                  mask is pasted back at full size.
+    ``onnx``      any ONNX model (MODNet, PP-HumanSeg, ...) described by an ``OnnxSpec``:
+                  input size, layout, normalisation, output kind.
+    ``geometry``  model-free: GrabCut seeded from the projected foreground and background
+                  points and the cylinder proxy, for subjects that are not people.
+
+Convention:
+    Images are RGB ``uint8 (H, W, 3)``. Masks are float32 ``(H, W)`` in 0..1, 1 = subject.
+    Crop boxes are ``(x0, y0, x1, y1)`` integer pixels, x1/y1 exclusive, and may reach outside
+    the image (the outside is padded by edge replication).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from viewsynth.scene import FOREGROUND, ShotGeometry
+
+MODEL_FILES = {"selfie": "selfie_segmentation.onnx", "selfie_landscape": "selfie_segmentation_landscape.onnx"}
+INSTALL_HINT = "run `freezeframe models install`"
+
+
+class ModelError(RuntimeError):
+    """A segmentation model is missing, unreadable or does not fit its description."""
+
+
+def models_dir() -> Path:
+    """The model cache: ``$FREEZEFRAME_MODELS``, else ``$XDG_CACHE_HOME/freezeframe/models``,
+    else ``~/.cache/freezeframe/models``."""
+    env = os.environ.get("FREEZEFRAME_MODELS")
+    if env:
+        return Path(env).expanduser()
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache).expanduser() / "freezeframe" / "models"
+
+
+def default_model_path(name: str = "selfie") -> Path:
+    return models_dir() / MODEL_FILES[name]
+
+
+# --- results -------------------------------------------------------------------------------
+
+@dataclass
+class Segmentation:
+    """A segmenter's answer for one image.
+
+    Attributes:
+        mask: float32 (H, W) soft mask in 0..1 (the model's probability, or a smoothed binary
+            mask for GrabCut).
+        alpha: float32 (H, W) feathered alpha in 0..1 for blending (``feather``).
+        box: (x0, y0, x1, y1) crop the model saw (the whole frame when not cropped).
+        backend: ``selfie``, ``onnx`` or ``geometry``.
+        seconds: wall time including pre- and post-processing.
+    """
+
+    mask: np.ndarray
+    alpha: np.ndarray
+    box: tuple[int, int, int, int]
+    backend: str
+    seconds: float = 0.0
+
+
+def feather(mask: np.ndarray, radius_px: float = 3.0, threshold: float = 0.5) -> np.ndarray:
+    """Feathered alpha: the thresholded mask blurred by a Gaussian of sigma ``radius_px / 2``.
+
+    Args:
+        mask: (H, W) float 0..1 or uint8 0..255.
+        radius_px: half-width of the soft edge in pixels (0 = hard edge).
+
+    Returns:
+        float32 (H, W) in 0..1; the 0.5 level lies on the thresholded mask's border.
+    """
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask must be (H, W), got {m.shape}")
+    m = m.astype(np.float32) / (255.0 if m.dtype == np.uint8 else 1.0)
+    hard = (m >= threshold).astype(np.float32)
+    if radius_px <= 0:
+        return hard
+    return np.clip(cv2.GaussianBlur(hard, (0, 0), radius_px / 2.0), 0.0, 1.0)
+
+
+# --- crop boxes ----------------------------------------------------------------------------
+
+def _camera(geometry: ShotGeometry, cam: str):
+    if cam not in geometry.cameras:
+        raise ValueError(f"camera {cam!r} is not in the geometry (has {sorted(geometry.cameras)})")
+    return geometry.cameras[cam]
+
+
+def cylinder_outline(geometry: ShotGeometry, cam: str, n: int = 48) -> np.ndarray | None:
+    """(M, 2) convex hull (pixels) of the cylinder proxy's projection into ``cam``, or None if
+    the cylinder is not in front of the camera."""
+    c = geometry.cylinder
+    axis = c.axis
+    a = np.cross(axis, [1.0, 0.0, 0.0])
+    if np.linalg.norm(a) < 1e-6:
+        a = np.cross(axis, [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(axis, a)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = c.radius * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b)
+    pts = np.concatenate([c.center + ring + s * c.half_height * axis for s in (-1.0, 1.0)])
+    uv, z = _camera(geometry, cam).project(pts, distort=False)
+    if not np.all(z > 0):
+        return None
+    return cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
+
+
+def foreground_pixels(geometry: ShotGeometry, cam: str) -> np.ndarray:
+    """(M, 2) pixel positions of the geometry's foreground points that land in ``cam``'s image."""
+    camera = _camera(geometry, cam)
+    pts = geometry.points[np.asarray(geometry.labels) == FOREGROUND] if len(geometry.points) else np.zeros((0, 3))
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    uv, z = camera.project(pts)
+    w, h = camera.image_size_wh
+    ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    return uv[ok]
+
+
+def subject_box(geometry: ShotGeometry | None, cam: str | None, image_size_wh: tuple[int, int],
+                margin: float = 0.2, aspect_wh: float | None = None) -> tuple[int, int, int, int]:
+    """Crop box around the projection of the geometry's foreground into ``cam``.
+
+    Uses the foreground points' 2nd-98th percentile box, joined with the cylinder proxy's
+    outline; grows it by ``margin`` of its size on each side and widens its short side to the
+    aspect ratio ``aspect_wh`` (width / height) of the model input. Without geometry (or when
+    nothing projects into the image) the box is the whole frame.
+    """
+    w, h = image_size_wh
+    full = (0, 0, w, h)
+    if geometry is None or cam is None or cam not in geometry.cameras:
+        return full
+    scale = np.array([w, h], float) / np.array(geometry.cameras[cam].image_size_wh, float)
+    boxes = []
+    uv = foreground_pixels(geometry, cam)
+    if len(uv) >= 8:
+        lo, hi = np.percentile(uv, 2, axis=0), np.percentile(uv, 98, axis=0)
+        boxes.append(np.concatenate([lo, hi]))
+    outline = cylinder_outline(geometry, cam)
+    if outline is not None:
+        boxes.append(np.concatenate([outline.min(0), outline.max(0)]))
+    if not boxes:
+        return full
+    bx = np.array(boxes)
+    x0, y0 = bx[:, 0].min() * scale[0], bx[:, 1].min() * scale[1]
+    x1, y1 = bx[:, 2].max() * scale[0], bx[:, 3].max() * scale[1]
+    x0, x1 = max(x0, -0.5 * w), min(x1, 1.5 * w)
+    y0, y1 = max(y0, -0.5 * h), min(y1, 1.5 * h)
+    if x1 - x0 < 4 or y1 - y0 < 4 or x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+        return full
+    return _grow_box((x0, y0, x1, y1), margin, aspect_wh)
+
+
+def _grow_box(box, margin: float, aspect_wh: float | None) -> tuple[int, int, int, int]:
+    x0, y0, x1, y1 = box
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    bw, bh = (x1 - x0) * (1 + 2 * margin), (y1 - y0) * (1 + 2 * margin)
+    if aspect_wh:
+        if bw / bh < aspect_wh:
+            bw = bh * aspect_wh
+        else:
+            bh = bw / aspect_wh
+    return (int(np.floor(cx - bw / 2)), int(np.floor(cy - bh / 2)), int(np.ceil(cx + bw / 2)), int(np.ceil(cy + bh / 2)))
+
+
+def mask_box(mask: np.ndarray, threshold: float = 0.5) -> tuple[int, int, int, int] | None:
+    """Bounding box of ``mask >= threshold``, or None when empty."""
+    ys, xs = np.nonzero(mask >= threshold)
+    if len(xs) == 0:
+        return None
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def crop(image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """The ``box`` region of ``image``; parts outside the image are edge-replicated."""
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = box
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"empty crop box {box}")
+    cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if cx1 <= cx0 or cy1 <= cy0:
+        raise ValueError(f"crop box {box} does not overlap the {w}x{h} image")
+    part = image[cy0:cy1, cx0:cx1]
+    pads = (cy0 - y0, y1 - cy1, cx0 - x0, x1 - cx1)
+    if any(pads):
+        part = cv2.copyMakeBorder(part, *pads, cv2.BORDER_REPLICATE)
+    return part
+
+
+def paste(mask_crop: np.ndarray, box: tuple[int, int, int, int], image_size_wh: tuple[int, int]) -> np.ndarray:
+    """Resize a crop's mask to the box and paste it into a zero (H, W) float32 mask."""
+    w, h = image_size_wh
+    x0, y0, x1, y1 = box
+    full = np.zeros((h, w), np.float32)
+    m = cv2.resize(mask_crop.astype(np.float32), (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+    cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if cx1 > cx0 and cy1 > cy0:
+        full[cy0:cy1, cx0:cx1] = m[cy0 - y0:cy1 - y0, cx0 - x0:cx1 - x0]
+    return full
+
+
+# --- ONNX models ---------------------------------------------------------------------------
+
+@dataclass
+class OnnxSpec:
+    """How to feed an ONNX segmentation model and read its answer.
+
+    Attributes:
+        input_size_wh: model input (width, height); None = read it from the model (fixed dims).
+        layout: ``nhwc`` or ``nchw``.
+        input_range: pixel values are scaled to 0..input_range (1 or 255) before mean/std.
+        mean, std: per-channel normalisation ``(x - mean) / std`` after scaling (RGB order).
+        bgr: feed channels as BGR.
+        output: ``prob`` (already 0..1), ``logit`` (apply a sigmoid) or ``softmax`` (C-channel
+            scores; the softmax's ``channel`` is the subject).
+        channel: output channel that is the subject (for ``softmax`` and multi-channel outputs).
+        crop: crop around the subject (geometry) before running the model.
+        refine: without geometry, run a second pass on a crop around the first pass's mask.
+    """
+
+    input_size_wh: tuple[int, int] | None = None
+    layout: str = "nhwc"
+    input_range: float = 1.0
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    std: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    bgr: bool = False
+    output: str = "prob"
+    channel: int = 0
+    crop: bool = True
+    refine: bool = True
+
+    def __post_init__(self) -> None:
+        if self.layout not in ("nhwc", "nchw"):
+            raise ValueError(f"layout must be nhwc or nchw, got {self.layout!r}")
+        if self.output not in ("prob", "logit", "softmax"):
+            raise ValueError(f"output must be prob, logit or softmax, got {self.output!r}")
+
+
+SELFIE_SPEC = OnnxSpec(input_size_wh=(256, 256), layout="nhwc", input_range=1.0, output="prob")
+
+
+def load_onnx_session(path: str | os.PathLike, threads: int = 0):
+    """An onnxruntime session for ``path`` with a clear error when it is missing or corrupt."""
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"segmentation model {path} is missing; {INSTALL_HINT} (or pass --seg-model PATH)")
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+    opts.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
+        raise ModelError(f"segmentation model {path} is unreadable ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0][:200]}); {INSTALL_HINT} to reinstall it") from exc
+
+
+class OnnxSegmenter:
+    """An ONNX segmentation model with crop-and-paste.
+
+    Args:
+        model_path: the ``.onnx`` file.
+        spec: how to feed it (``OnnxSpec``).
+        name: the backend name reported in ``Segmentation.backend``.
+        threads: onnxruntime intra-op threads (0 = its default).
+    """
+
+    def __init__(self, model_path: str | os.PathLike, spec: OnnxSpec = SELFIE_SPEC, name: str = "onnx",
+                 threads: int = 0):
+        self.path = Path(model_path)
+        self.spec = spec
+        self.name = name
+        self.session = load_onnx_session(self.path, threads)
+        inp = self.session.get_inputs()[0]
+        self.input_name = inp.name
+        shape = list(inp.shape)
+        if len(shape) != 4:
+            raise ModelError(f"{self.path}: input {inp.name} has shape {shape}; a (1, H, W, 3) or (1, 3, H, W) image is expected")
+        if spec.input_size_wh is not None:
+            self.size_wh = tuple(int(v) for v in spec.input_size_wh)
+        else:
+            hw = shape[1:3] if spec.layout == "nhwc" else shape[2:4]
+            if not all(isinstance(v, int) and v > 0 for v in hw):
+                raise ModelError(f"{self.path}: input size is dynamic ({shape}); give it with --seg-input-size WxH")
+            self.size_wh = (int(hw[1]), int(hw[0]))
+        ch = shape[3] if spec.layout == "nhwc" else shape[1]
+        if isinstance(ch, int) and ch != 3:
+            raise ModelError(f"{self.path}: input has {ch} channels in layout {spec.layout}; check --seg-layout")
+        self.input_dtype = np.float16 if "float16" in inp.type else np.float32
+
+    @property
+    def aspect_wh(self) -> float:
+        return self.size_wh[0] / self.size_wh[1]
+
+    def predict(self, image: np.ndarray) -> np.ndarray:
+        """Run the model on a whole RGB image (resized to the input); float32 mask at the model size."""
+        s = self.spec
+        x = cv2.resize(image, self.size_wh, interpolation=cv2.INTER_AREA).astype(np.float32)
+        if s.bgr:
+            x = x[:, :, ::-1]
+        x *= s.input_range / 255.0
+        if any(s.mean) or any(v != 1 for v in s.std):
+            x = (x - np.asarray(s.mean, np.float32)) / np.asarray(s.std, np.float32)
+        x = x[None] if s.layout == "nhwc" else x.transpose(2, 0, 1)[None]
+        y = self.session.run(None, {self.input_name: np.ascontiguousarray(x, dtype=self.input_dtype)})[0]
+        y = np.asarray(y, np.float32)
+        y = self._to_mask(y)
+        if y.shape != (self.size_wh[1], self.size_wh[0]):
+            y = cv2.resize(y, self.size_wh, interpolation=cv2.INTER_LINEAR)
+        return y
+
+    def _to_mask(self, y: np.ndarray) -> np.ndarray:
+        s = self.spec
+        if y.ndim == 4:
+            y = y[0]
+        if y.ndim == 3:
+            # channel axis: the small one (1..8) at either end.
+            c_last = y.shape[-1] <= 8 and not (y.shape[0] <= 8 and s.layout == "nchw")
+            y = y if c_last else np.moveaxis(y, 0, -1)
+            if s.output == "softmax":
+                e = np.exp(y - y.max(axis=-1, keepdims=True))
+                return (e[..., s.channel] / e.sum(axis=-1)).astype(np.float32)
+            y = y[..., min(s.channel, y.shape[-1] - 1)]
+        if y.ndim != 2:
+            raise ModelError(f"{self.path}: output of shape {y.shape} is not a mask")
+        if s.output == "logit":
+            y = 1.0 / (1.0 + np.exp(-y))
+        return np.clip(y, 0.0, 1.0).astype(np.float32)
+
+    def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
+        h, w = image.shape[:2]
+        box = (0, 0, w, h)
+        if self.spec.crop and geometry is not None:
+            box = subject_box(geometry, cam, (w, h), aspect_wh=self.aspect_wh)
+        mask = paste(self.predict(crop(image, box)), box, (w, h))
+        if self.spec.refine and box == (0, 0, w, h):
+            found = mask_box(mask)
+            if found is not None:
+                box2 = _grow_box(found, 0.15, self.aspect_wh)
+                bw, bh = box2[2] - box2[0], box2[3] - box2[1]
+                if bw * bh < 0.6 * w * h:  # only worth it when the subject is clearly smaller
+                    box = box2
+                    mask = paste(self.predict(crop(image, box)), box, (w, h))
+        return mask, box
+
+
+# --- GrabCut from geometry -----------------------------------------------------------------
+
+class GrabCutSegmenter:
+    """Model-free segmentation: GrabCut seeded from the geometry.
+
+    Seeds: outside the (grown) subject box is background; inside the cylinder proxy's outline
+    is probably foreground; projected foreground points inside the outline are foreground;
+    projected background points outside it are background. GrabCut runs on a copy scaled to
+    ``work_px`` on its long side; the result is scaled back and smoothed.
+    """
+
+    name = "geometry"
+
+    def __init__(self, iterations: int = 4, work_px: int = 400, seed_radius_px: int = 2):
+        self.iterations = iterations
+        self.work_px = work_px
+        self.seed_radius_px = seed_radius_px
+
+    def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
+        if geometry is None or cam is None:
+            raise ValueError("the geometry segmenter needs the shot's geometry (points and cylinder) for its seeds")
+        camera = _camera(geometry, cam)
+        h, w = image.shape[:2]
+        s = min(1.0, self.work_px / max(w, h))
+        sw, sh = max(1, round(w * s)), max(1, round(h * s))
+        small = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)
+        k = np.array([sw, sh], float) / np.array(camera.image_size_wh, float)
+        box = subject_box(geometry, cam, (w, h), margin=0.15)
+        gc = np.full((sh, sw), cv2.GC_BGD, np.uint8)
+        bx = np.round(np.array(box) * s).astype(int)
+        gc[max(bx[1], 0):max(bx[3], 0), max(bx[0], 0):max(bx[2], 0)] = cv2.GC_PR_BGD
+        inside = np.zeros((sh, sw), np.uint8)
+        outline = cylinder_outline(geometry, cam)
+        if outline is not None:
+            cv2.fillPoly(inside, [np.round(outline * k).astype(np.int32)], 1)
+            gc[inside > 0] = cv2.GC_PR_FGD
+        r = max(1, round(self.seed_radius_px))
+        fg_uv = foreground_pixels(geometry, cam) * k
+        for u, v in np.round(fg_uv).astype(int):
+            if 0 <= v < sh and 0 <= u < sw and (outline is None or inside[v, u]):
+                cv2.circle(gc, (int(u), int(v)), r, cv2.GC_FGD, -1)
+        labels = np.asarray(geometry.labels)
+        if len(geometry.points):
+            bg = geometry.points[labels != FOREGROUND]
+            if len(bg):
+                uv, z = camera.project(bg)
+                uv = uv * k
+                for (u, v), zz in zip(np.round(uv).astype(int), z):
+                    if zz > 0 and 0 <= v < sh and 0 <= u < sw and not inside[v, u]:
+                        cv2.circle(gc, (int(u), int(v)), r, cv2.GC_BGD, -1)
+        if not np.any((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)):
+            return np.zeros((h, w), np.float32), box
+        bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+        bgr = cv2.cvtColor(small, cv2.COLOR_RGB2BGR)
+        cv2.grabCut(bgr, gc, None, bgd, fgd, self.iterations, cv2.GC_INIT_WITH_MASK)
+        fg = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)).astype(np.float32)
+        fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        mask = cv2.resize(fg, (w, h), interpolation=cv2.INTER_LINEAR)
+        mask = cv2.GaussianBlur(mask, (0, 0), max(0.5, 0.5 / s))
+        return np.clip(mask, 0, 1).astype(np.float32), box
+
+
+# --- the entry points ----------------------------------------------------------------------
+
+def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = None,
+                   spec: OnnxSpec | None = None, threads: int = 0, **grabcut_options):
+    """Build a segmenter backend.
+
+    Args:
+        kind: ``selfie``, ``onnx`` or ``geometry``.
+        model_path: the ONNX file (``selfie``: default the installed model; ``onnx``: required).
+        spec: the ``OnnxSpec`` of an ``onnx`` model.
+
+    Raises:
+        ModelError: the model is missing or unreadable (the message says how to install it).
+    """
+    if kind == "selfie":
+        return OnnxSegmenter(model_path or default_model_path("selfie"), SELFIE_SPEC if spec is None else spec,
+                             name="selfie", threads=threads)
+    if kind == "onnx":
+        if model_path is None:
+            raise ModelError("the onnx segmenter needs a model file (--seg-model PATH)")
+        return OnnxSegmenter(model_path, spec or OnnxSpec(), name="onnx", threads=threads)
+    if kind == "geometry":
+        return GrabCutSegmenter(**grabcut_options)
+    raise ValueError(f"unknown segmenter {kind!r}; choose selfie, onnx or geometry")
+
+
+def segment_image(image: np.ndarray, segmenter, geometry: ShotGeometry | None = None, cam: str | None = None,
+                  feather_px: float | None = None) -> Segmentation:
+    """Segment the subject of one image.
+
+    Args:
+        image: RGB uint8 (H, W, 3).
+        segmenter: a backend from ``make_segmenter``.
+        geometry: the shot's geometry, if it has arrived (crop box, seeds); None otherwise.
+        cam: this image's camera id in ``geometry``.
+        feather_px: soft-edge half-width of the alpha (default 0.5 % of the image diagonal).
+
+    Returns:
+        ``Segmentation`` with the soft mask and the feathered alpha, both (H, W) float32.
+    """
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    t0 = time.perf_counter()
+    mask, box = segmenter.segment(image, geometry, cam)
+    h, w = image.shape[:2]
+    if feather_px is None:
+        feather_px = max(1.0, 0.005 * float(np.hypot(w, h)))
+    alpha = feather(mask, feather_px)
+    return Segmentation(mask=mask, alpha=alpha, box=tuple(int(v) for v in box), backend=segmenter.name,
+                        seconds=time.perf_counter() - t0)

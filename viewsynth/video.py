@@ -1,0 +1,181 @@
+"""Writing the bullet-time video: H.264 yuv420p MP4 (PyAV, libx264), an optional GIF, frames.
+
+opencv-python-headless cannot write H.264 (only mp4v, which browsers do not play); PyAV's
+wheels bundle libx264. yuv420p needs even dimensions: an odd width or height is padded by one
+pixel (edge replicated). Every file is written to a temporary name and renamed.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+class VideoError(RuntimeError):
+    """The video cannot be written."""
+
+
+def _tmp_in(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600; the video is for everyone who reads the shot
+    return Path(tmp)
+
+
+def _even(frame: np.ndarray) -> np.ndarray:
+    h, w = frame.shape[:2]
+    if h % 2 or w % 2:
+        frame = cv2.copyMakeBorder(frame, 0, h % 2, 0, w % 2, cv2.BORDER_REPLICATE)
+    return np.ascontiguousarray(frame)
+
+
+class H264Writer:
+    """Streaming H.264 (yuv420p) MP4 writer.
+
+    Args:
+        path: output ``.mp4``; written to a temporary name and renamed on ``close``.
+        fps: frames per second (integer or float).
+        crf: x264 constant rate factor (lower = better; 18-23 is visually good).
+        preset: x264 preset (``ultrafast`` .. ``veryslow``).
+
+    Use as a context manager; ``write(rgb)`` takes (H, W, 3) uint8 RGB frames of one size.
+    ``encode_s`` accumulates the seconds spent encoding.
+    """
+
+    def __init__(self, path: str | os.PathLike, fps: float = 30.0, crf: int = 20, preset: str = "veryfast"):
+        import av
+        from fractions import Fraction
+
+        self.path = Path(path)
+        self._tmp = _tmp_in(self.path)
+        self.fps = fps
+        self.frames = 0
+        self.encode_s = 0.0
+        self._size = None
+        try:
+            self._container = av.open(str(self._tmp), mode="w", format="mp4", options={"movflags": "+faststart"})
+            rate = Fraction(fps).limit_denominator(1001)
+            self._stream = self._container.add_stream("libx264", rate=rate)
+        except Exception as exc:  # PyAV raises its own error types per codec and format
+            self._tmp.unlink(missing_ok=True)
+            raise VideoError(f"cannot open an H.264 writer for {self.path}: {exc}") from exc
+        self._stream.pix_fmt = "yuv420p"
+        self._stream.options = {"crf": str(int(crf)), "preset": preset}
+        self._av = av
+
+    def write(self, rgb: np.ndarray) -> None:
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise VideoError(f"frames must be (H, W, 3) uint8 RGB, got {rgb.shape} {rgb.dtype}")
+        t0 = time.perf_counter()
+        frame = _even(rgb)
+        if self._size is None:
+            self._size = frame.shape[:2]
+            self._stream.height, self._stream.width = self._size
+        elif frame.shape[:2] != self._size:
+            raise VideoError(f"frame {self.frames} is {frame.shape[:2]}, earlier frames {self._size}")
+        vf = self._av.VideoFrame.from_ndarray(frame, format="rgb24")
+        for packet in self._stream.encode(vf):
+            self._container.mux(packet)
+        self.frames += 1
+        self.encode_s += time.perf_counter() - t0
+
+    def close(self) -> Path:
+        t0 = time.perf_counter()
+        try:
+            if self.frames:
+                for packet in self._stream.encode():
+                    self._container.mux(packet)
+            self._container.close()
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
+        self.encode_s += time.perf_counter() - t0
+        if not self.frames:
+            self._tmp.unlink(missing_ok=True)
+            raise VideoError(f"no frames were written to {self.path}")
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            self._container.close()
+        finally:
+            self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> "H264Writer":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def write_gif(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 15.0, width_px: int = 480) -> Path:
+    """Write an animated GIF (palette per frame, looping), downscaled to ``width_px`` wide."""
+    from PIL import Image
+
+    if not frames:
+        raise VideoError("no frames for the GIF")
+    path = Path(path)
+    imgs = []
+    for f in frames:
+        h, w = f.shape[:2]
+        if w > width_px:
+            f = cv2.resize(f, (width_px, max(1, round(h * width_px / w))), interpolation=cv2.INTER_AREA)
+        imgs.append(Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=256))
+    tmp = _tmp_in(path)
+    try:
+        imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=round(1000 / fps), loop=0)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_frames(folder: str | os.PathLike, frames, prefix: str = "frame", ext: str = "png") -> list[Path]:
+    """Write frames as ``<folder>/<prefix>_0000.<ext>`` (RGB in, converted for OpenCV)."""
+    from viewsynth.camera import write_atomic
+
+    folder = Path(folder)
+    out = []
+    for k, f in enumerate(frames):
+        ok, buf = cv2.imencode(f".{ext}", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise VideoError(f"cannot encode frame {k} as {ext}")
+        p = folder / f"{prefix}_{k:04d}.{ext}"
+        write_atomic(p, buf.tobytes())
+        out.append(p)
+    return out
+
+
+def probe(path: str | os.PathLike) -> dict:
+    """Codec, pixel format, size, frame count and rate of a video (PyAV)."""
+    import av
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        n = sum(1 for _ in c.decode(s))
+        return {"codec": s.codec_context.name, "pix_fmt": s.codec_context.pix_fmt, "width": s.codec_context.width,
+                "height": s.codec_context.height, "frames": n, "fps": float(s.average_rate or 0)}
+
+
+def read_frames(path: str | os.PathLike, indices: list[int] | None = None) -> list[np.ndarray]:
+    """Decode frames of a video as RGB (all, or those at ``indices``)."""
+    import av
+
+    want = None if indices is None else set(int(i) for i in indices)
+    out = []
+    with av.open(str(path)) as c:
+        for k, fr in enumerate(c.decode(video=0)):
+            if want is None or k in want:
+                out.append(fr.to_ndarray(format="rgb24"))
+    return out
