@@ -136,7 +136,7 @@ class Camera:
                 e = single_exchange_estimate(*self.last_exchange)
             else:
                 e = self.estimator.estimate(local_ns)
-        return e.host_from_local_ns, e.uncertainty_ns
+        return int(round(e.host_from_local_ns)), e.uncertainty_ns  # ints: a float ns loses 256 ns at 1e18
 
     # -- capture ------------------------------------------------------------------------
     def on_shoot(self, msg: Shoot, key: str) -> None:

@@ -245,7 +245,7 @@ def _try_reuse(prev_dir: Path, images: dict[str, np.ndarray]):
 # --- offline command -----------------------------------------------------------------------
 
 def sfm_folder(images_dir: str | os.PathLike, out_dir: str | os.PathLike, focal_px: float = 0.0,
-               max_image_size: int = 1024, shared_camera: bool | None = None) -> ShotGeometry:
+               max_image_size: int = 1024, shared_camera: bool | None = None, max_features: int = 4096) -> ShotGeometry:
     """``freezeframe sfm``: photos a user already has -> ``out/calibration.json`` + ``out/points.ply``
     (+ ``out/geometry.json``). Camera ids are the file stems.
 
@@ -266,7 +266,8 @@ def sfm_folder(images_dir: str | os.PathLike, out_dir: str | os.PathLike, focal_
     for c in files:
         check_id(c, "camera")
     focal = {c: focal_px for c in files} if focal_px > 0 else {}
-    res = run_sfm(files, focal, SfMOptions(max_image_size=max_image_size, shared_camera=shared_camera))
+    res = run_sfm(files, focal, SfMOptions(max_image_size=max_image_size, shared_camera=shared_camera,
+                                           max_num_features=max_features))
     t0 = time.perf_counter()
     images = {c: _read_small(files[c], res.cameras[c].image_size_wh) for c in res.cameras}
     geo = build_geometry(res.cameras, res.points, res.colors, images=images, source="sfm", dropped=res.dropped,
@@ -283,3 +284,84 @@ def _read_small(path: Path, size_wh: tuple[int, int]) -> np.ndarray:
     if (img.shape[1], img.shape[0]) != tuple(size_wh):
         img = cv2.resize(img, tuple(size_wh), interpolation=cv2.INTER_AREA)
     return img
+
+
+# --- the node ------------------------------------------------------------------------------
+
+def _shot_calibration(args, shot_dir: Path):
+    """--calib when given, else the calibration.json the host copied into the shot, else None (SfM)."""
+    if getattr(args, "calib", None):
+        return args.calib
+    p = shot_dir / "calibration.json"
+    if p.is_file() and not getattr(args, "ignore_shot_calibration", False):
+        return p
+    return None
+
+
+def handle_shot(node, args, ready, previous: Path | None) -> Path | None:
+    """One ``shot/<shot>/ready``: fetch missing frames, process, publish, log. Returns the shot folder
+    when it produced a geometry (the next shot's ``previous``), else None."""
+    from nodes import viz
+    from nodes.runtime import ensure_local_frames, shot_dir_for
+    from protocol.messages import GeometryMsg
+    from viewsynth.sfm import SfMError
+
+    shot = ready.shot
+    shot_dir = shot_dir_for(node, shot, ready.shot_dir)
+    present = ensure_local_frames(node, shot, shot_dir, list(ready.delivered))
+    node.status(shot, "geometry", 0, 1, f"{len(present)} frames")
+    calib = _shot_calibration(args, shot_dir)
+    try:
+        geo = process_shot(shot_dir, calibration=calib, previous=previous)
+    except (GeometryError, SfMError, CalibrationError) as exc:
+        node.counters["failed_shots"] += 1
+        node.status(shot, "geometry", 0, 1, str(exc), error=True)
+        return None
+    msg = GeometryMsg(shot=shot, node=node.id, geometry=geo.to_dict(), points=geo.points.astype(np.float32),
+                      colors=geo.colors.astype(np.uint8), labels=geo.labels.astype(np.int8))
+    node.publish(node.keys.geometry(shot), msg)
+    total = sum(geo.stages_s.values())
+    node.status(shot, "geometry", 1, 1, f"{geo.source}: {len(geo.cameras)} cameras, {len(geo.points)} points, "
+                                        f"{total:.2f} s" + (f", dropped {', '.join(geo.dropped)}" if geo.dropped else ""))
+    if node.rr is not None:
+        files = frame_files(shot_dir)
+        viz.log_geometry(node.rr, geo, {c: read_rgb(files[c]) for c in geo.cameras if c in files})
+    return shot_dir
+
+
+def main(args) -> int:
+    """``freezeframe geometry``: process every complete shot the host announces.
+
+    Subscribes ``shot/*/ready``; for each, reads the shot folder (the host's on this machine,
+    else fetched from the store queryable into our data folder), runs ``process_shot`` (reusing
+    the previous shot's poses when no camera moved), publishes ``shot/<shot>/geometry`` and
+    status. With ``--once SHOT_DIR`` it processes one folder and exits, without Zenoh.
+    """
+    import queue
+
+    from protocol.messages import ShotReady
+
+    if getattr(args, "once", None):
+        geo = process_shot(args.once, calibration=args.calib, previous=args.previous)
+        print(json.dumps({"source": geo.source, "cameras": len(geo.cameras), "dropped": geo.dropped,
+                          "points": int(len(geo.points)), "foreground": int((geo.labels == 1).sum()),
+                          "layout": geo.layout, "order": geo.order, "plane_kind": geo.plane_kind,
+                          "reprojection_error_px": round(geo.reprojection_error_px, 3), "stages_s": geo.stages_s}))
+        return 0
+
+    from nodes.runtime import Node
+
+    with Node(args, "geometry") as node:
+        jobs: "queue.Queue[ShotReady]" = queue.Queue()
+        node.subscribe(node.keys.ready_all(), lambda msg, key: jobs.put(msg), expected=ShotReady)
+        previous = Path(args.previous) if args.previous else None
+        node.log.info("waiting for shots on %s", node.keys.ready_all())
+        while not node.stopping.is_set():
+            try:
+                ready = jobs.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            done = handle_shot(node, args, ready, previous)
+            if done is not None:
+                previous = done
+    return 0

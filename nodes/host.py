@@ -61,6 +61,11 @@ class ShotState:
     all_stored_ns: int = 0
     jobs: dict[str, str] = field(default_factory=dict)         # cam -> worker
     textures_done: set[str] = field(default_factory=set)
+    offline: list[str] = field(default_factory=list)            # expected but offline at the trigger
+
+    def complete(self) -> bool:
+        """Every camera that could deliver has delivered."""
+        return set(self.expected) - set(self.offline) <= set(self.delivered)
 
 
 def new_shot_id(counter: int) -> str:
@@ -88,6 +93,7 @@ class Host:
         self.deadline_ns = int(args.frame_timeout_s * NS_PER_S)
         self.rr = node.rr
         self.worker_cycle = 0
+        self.known: dict[str, float] = {}  # camera id -> last seen (monotonic s)
 
     # -- clock --------------------------------------------------------------------------
     def on_clock_query(self, query) -> None:
@@ -118,6 +124,9 @@ class Host:
         with self.lock:
             if role == "camera":
                 (self.cameras.add if alive else self.cameras.discard)(node_id)
+                self.known[node_id] = time.monotonic()
+                if not alive:
+                    self.sync.pop(node_id, None)
                 self.node.log.info("camera %s %s", node_id, "joined" if alive else "left")
             elif role == "texture":
                 if alive and node_id not in self.workers:
@@ -137,9 +146,18 @@ class Host:
     def shoot(self, request_id: str = "", settings: dict | None = None) -> ShotState | None:
         settings = dict(settings or {})
         with self.lock:
-            cams = sorted(self.cameras)
+            unsynced = sorted(c for c in self.cameras if c not in self.sync)
+            cams = sorted(c for c in self.cameras if c in self.sync)
+            forget_before = time.monotonic() - self.args.forget_s
+            offline = sorted(c for c, seen in self.known.items()
+                             if c not in self.cameras and seen >= forget_before)
+            if unsynced:
+                self.node.log.warning("cameras not synchronised yet, left out of this shot: %s", ", ".join(unsynced))
+            if offline:
+                self.node.log.warning("cameras of this rig offline at the trigger (reported missing): %s",
+                                      ", ".join(offline))
             if not cams:
-                self.node.log.error("no camera is live: nothing to shoot")
+                self.node.log.error("no synchronised camera is live: nothing to shoot")
                 return None
             if self.args.keep:
                 prune_shots(self.node.data_dir, self.args.keep - 1, protect=set(self.shots))
@@ -155,15 +173,15 @@ class Host:
             capture_at = plan_capture_at_ns(now, [r.max_delay_ns for r in reports],
                                             [r.uncertainty_ns for r in reports], allowance)
             deadline = capture_at + self.deadline_ns
-            state = ShotState(shot, shot_path(self.node.data_dir, shot), capture_at, deadline, cams, request_id,
-                              triggered_ns=now)
+            state = ShotState(shot, shot_path(self.node.data_dir, shot), capture_at, deadline, cams + offline,
+                              request_id, triggered_ns=now, offline=offline)
             self.shots[shot] = state
             state.dir.mkdir(parents=True, exist_ok=True)
             rig_calib = self.node.data_dir / "rig" / "calibration.json"
             if rig_calib.exists():
                 write_atomic(state.dir / "calibration.json", rig_calib.read_bytes())
             self._write_shot_json(state, "capturing", settings)
-        msg = Shoot(shot, capture_at, deadline, cams, settings, request_id)
+        msg = Shoot(shot, capture_at, deadline, cams, settings, request_id)  # only live cameras are asked
         self.node.publish(self.node.keys.shoot, msg)
         self.node.log.info("shot %s: %d cameras, capture in %.0f ms", shot, len(cams), (capture_at - now) / 1e6)
         self.node.status(shot, "capture", 0, len(cams), f"triggered {len(cams)} cameras")
@@ -190,6 +208,7 @@ class Host:
             "delivered": sorted(s.delivered),
             "missing": sorted(set(s.expected) - set(s.delivered)),
             "rejected": s.rejected,
+            "offline_at_trigger": s.offline,
             "timing": s.delivered,
             "sync": sync_stats,
             "capture_transfer_s": (s.all_stored_ns - s.triggered_ns) / NS_PER_S if s.all_stored_ns else None,
@@ -265,7 +284,7 @@ class Host:
             s.delivered[msg.cam] = evidence
             if msg.cam not in s.expected:
                 s.expected.append(msg.cam)
-            complete = set(s.expected) <= set(s.delivered)
+            complete = s.complete()
             if complete and not s.all_stored_ns:
                 s.all_stored_ns = self.clock()
             self._write_shot_json(s, "ready" if s.ready else "capturing")

@@ -345,3 +345,460 @@ def cmd_render(args: argparse.Namespace) -> int:
               f"path {st['path']:.2f} s, rendering {st['rendering']:.2f} s ({res['fps_render']} fps), "
               f"encoding {st['encoding']:.2f} s")
     return 0
+
+
+# --------------------------------------------------------------------------- bench quality
+
+
+def _nearest_others(cams: dict[str, CameraModel], holdout: str, k: int = 2) -> tuple[list[str], list[float]]:
+    """The ``k`` cameras nearest the held-out one (centre distance) and their blending weights."""
+    C = cams[holdout].center
+    others = sorted((c for c in cams if c != holdout), key=lambda c: float(np.linalg.norm(cams[c].center - C)))
+    near = others[:k]
+    d = [float(np.linalg.norm(cams[c].center - C)) for c in near]
+    if len(near) == 1 or sum(d) == 0:
+        return near[:1], [1.0]
+    return near, [d[1] / (d[0] + d[1]), d[0] / (d[0] + d[1])]
+
+
+def _metrics(img: np.ndarray, ref: np.ndarray, fg_mask: np.ndarray | None) -> dict:
+    from viewsynth.metrics import psnr, ssim
+
+    out = {"psnr_db": round(psnr(img, ref), 3), "ssim": round(ssim(img, ref), 4), "fg_psnr_db": None}
+    if fg_mask is not None and fg_mask.any():
+        out["fg_psnr_db"] = round(psnr(img, ref, fg_mask), 3)
+        out["fg_ssim"] = round(ssim(img, ref, fg_mask), 4)
+    return out
+
+
+def _finite(v):
+    return None if v is None or not np.isfinite(v) else v
+
+
+def _quad_mask(shape_hw: tuple[int, int], quad: np.ndarray, grow_px: int = 3) -> np.ndarray:
+    m = np.zeros(shape_hw, np.uint8)
+    cv2.fillConvexPoly(m, np.round(np.asarray(quad)).astype(np.int32), 1)
+    if grow_px:
+        m = cv2.dilate(m, np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8))
+    return m > 0
+
+
+def _sim_lossless_photos(shot_dir: Path, truth: dict, photos: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+    """The simulator's lossless renders of the shot's views, if it reproduces the stored photos."""
+    from viewsynth.metrics import psnr
+
+    try:
+        from sim.scene import SceneRenderer, default_scene
+    except ImportError:
+        return None
+    seed = int(truth["scene"].get("seed", 0))
+    scene = default_scene(seed)
+    out = {}
+    for c, cam in truth["cameras"].items():
+        r = SceneRenderer(scene, cam)
+        out[c] = r.render(truth["capture_ns"][c])
+        if c in photos and psnr(out[c], photos[c]) < 24.0:  # not the scene the photos show
+            log.warning("the simulator does not reproduce %s (PSNR %.1f dB); using the JPEG photos", c,
+                        psnr(out[c], photos[c]))
+            return None
+    return out
+
+
+def quality_sim(shot_dir: Path, holdout: str, colour_match: bool = False, save: Path | None = None) -> dict:
+    """Held-out view of a simulated shot from the true proxies, masks and backgrounds (truth/)."""
+    from sim.truth import load_truth
+    from viewsynth.metrics import psnr, ssim
+    from viewsynth.scene import ShotGeometry
+
+    truth = load_truth(shot_dir)
+    cams = truth["cameras"]
+    if holdout not in cams:
+        raise RenderInputError(f"camera {holdout!r} is not in {shot_dir} (cameras: {', '.join(sorted(cams))})")
+    photos = {c: read_rgb(shot_dir / "frames" / f"{c}.jpg") for c in cams}
+    lossless = _sim_lossless_photos(shot_dir, truth, photos)
+    images = lossless or photos
+    src_names, weights = _nearest_others(cams, holdout)
+    srcs = {}
+    for c in cams:
+        if c == holdout:
+            continue
+        a = truth["masks"][c]
+        bg = truth["backgrounds"][c]
+        # un-mix the anti-aliased edges with the known background: premultiplied foreground
+        pre = np.clip(images[c] - (1.0 - a[..., None] / 255.0) * bg + 0.5, 0, 255).astype(np.uint8)
+        srcs[c] = (cams[c], pre, a, bg)
+    gains = None
+    if colour_match:
+        order = sorted(srcs, key=lambda c: cams[c].center[0])
+        gains, _ = match_colours({c: cams[c] for c in srcs}, order, {c: s[3] for c, s in srcs.items()},
+                                 {c: s[2] for c, s in srcs.items()}, lambda c: truth["plane"])
+    views = {c: prepare_source(cam, pre, a, bg, truth["plane"], None if gains is None else gains[c], premultiplied=True)
+             for c, (cam, pre, a, bg) in srcs.items()}
+    r = Renderer(views, truth["cylinder"])
+    t0 = time.perf_counter()
+    plan = r.plan(cams[holdout], src_names, weights, keep_seen=True)
+    img, aux = r.render(plan, aux=True)
+    render_s = time.perf_counter() - t0
+    ref = images[holdout]
+    m = truth["masks"][holdout]
+    sw = _quad_mask(m.shape, truth["stopwatch"][holdout]) if holdout in truth["stopwatch"] else np.zeros(m.shape, bool)
+    seen = np.where(m > 0, aux["fg_seen"], aux["bg_coverage"] == 255) & ~sw
+    nearest = src_names[0]
+    res = {
+        "dataset": str(shot_dir), "kind": "sim", "holdout": holdout, "sources": src_names,
+        "weights": [round(w, 4) for w in weights],
+        "reference": "simulator's lossless render of the held-out view" if lossless else "the stored JPEG photo",
+        **_metrics(img, ref, m > 127),
+        "seen_psnr_db": round(psnr(img, ref, seen), 3),
+        "seen_ssim": round(ssim(img, ref, seen), 4),
+        "seen_fraction": round(float(seen.mean()), 4),
+        "bg_seen_psnr_db": round(psnr(img, ref, seen & (m == 0)), 3),
+        "fg_seen_psnr_db": _finite(round(psnr(img, ref, seen & (m > 0)), 3)),
+        "vs_photo": {**_metrics(img, photos[holdout], m > 127),
+                     "seen_psnr_db": round(psnr(img, photos[holdout], seen), 3),
+                     "photo_vs_lossless_psnr_db": round(psnr(photos[holdout], ref), 3) if lossless else None},
+        "baseline": {"camera": nearest, **_metrics(photos[nearest], ref, m > 127),
+                     "seen_psnr_db": round(psnr(photos[nearest], ref, seen), 3)},
+        "colour_match": colour_match,
+        "render_s": round(render_s, 4),
+    }
+    _save_quality(save, img, ref, photos[nearest])
+    return res
+
+
+def _save_quality(save: Path | None, img: np.ndarray, ref: np.ndarray, base: np.ndarray) -> None:
+    if save is None:
+        return
+    from viewsynth.video import write_frames
+
+    save = Path(save)
+    for name, im in (("rendered", img), ("real", ref), ("baseline", base)):
+        write_frames(save, [im], prefix=name)
+    diff = np.clip(np.abs(img.astype(np.int16) - ref.astype(np.int16)).max(axis=2) * 4, 0, 255).astype(np.uint8)
+    write_frames(save, [np.dstack([diff] * 3)], prefix="absdiff_x4")
+
+
+def _staged_shot(tmp: Path, images: dict[str, np.ndarray], cams: dict[str, CameraModel]) -> None:
+    """A temporary shot folder with ``frames/<cam>.jpg`` and ``calibration.json`` for the geometry
+    and texture stages (the held-out camera is not in it)."""
+    from viewsynth.camera import save_calibration
+
+    for c, img in images.items():
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 98])
+        if not ok:
+            raise RenderInputError(f"cannot encode frame {c}")
+        write_atomic(tmp / "frames" / f"{c}.jpg", buf.tobytes())
+        w, h = img.shape[1], img.shape[0]
+        write_atomic(tmp / "frames" / f"{c}.json",
+                     json.dumps({"cam": c, "image_size_wh": [w, h], "focal_px_guess": float(cams[c].K[0, 0])}).encode())
+    save_calibration(tmp / "calibration.json", {c: cams[c] for c in images})
+
+
+def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, CameraModel], holdout: str,
+                      segmenter_kind: str, colour_match: bool = False, save: Path | None = None,
+                      dataset: str = "", fg_mask: np.ndarray | None = None) -> dict:
+    """Held-out view of a calibrated rig: geometry and textures by the project's own stages
+    (``nodes.geometry.process_shot`` with the known cameras, ``nodes.texture.texture_camera``)
+    from the other cameras only, then the renderer."""
+    import tempfile
+
+    from nodes.geometry import process_shot
+    from nodes.texture import texture_camera
+    from viewsynth.segment import make_segmenter
+
+    if holdout not in images or holdout not in cams:
+        raise RenderInputError(f"camera {holdout!r} not in the dataset (cameras: {', '.join(sorted(images))})")
+    others = {c: im for c, im in images.items() if c != holdout and c in cams}
+    timings = {}
+    with tempfile.TemporaryDirectory(prefix="ff-quality-") as td:
+        tmp = Path(td) / "shot"
+        _staged_shot(tmp, others, cams)
+        t0 = time.perf_counter()
+        geo = process_shot(tmp, calibration={c: cams[c] for c in others})
+        timings["geometry"] = round(time.perf_counter() - t0, 3)
+        seg = make_segmenter(segmenter_kind)
+        t0 = time.perf_counter()
+        for c in geo.order:
+            texture_camera(tmp, c, geo, seg)
+        timings["textures"] = round(time.perf_counter() - t0, 3)
+        tex = load_textures(tmp, geo.order)
+    geo_t = _with_texture_cameras(geo, tex)
+    gains = None
+    if colour_match:
+        gains, _ = colour_gains(geo_t, tex, geo_t.order, geo_t.layout == "ring")
+    views = build_sources(geo_t, tex, gains)
+    src_cams = {c: geo_t.cameras[c] for c in views}
+    hold_cam = cams[holdout]
+    src_names, weights = _nearest_others({**src_cams, holdout: hold_cam}, holdout)
+    r = Renderer(views, geo_t.cylinder)
+    t0 = time.perf_counter()
+    img = r.render(r.plan(hold_cam, src_names, weights))
+    timings["render"] = round(time.perf_counter() - t0, 3)
+    ref = images[holdout]
+    if img.shape != ref.shape:
+        raise RenderInputError(f"rendered {img.shape} but the photo of {holdout} is {ref.shape}")
+    nearest = src_names[0]
+    base = images[nearest]
+    if base.shape != ref.shape:
+        base = cv2.resize(base, (ref.shape[1], ref.shape[0]), interpolation=cv2.INTER_AREA)
+    res = {
+        "dataset": dataset, "kind": kind, "holdout": holdout, "sources": src_names,
+        "weights": [round(w, 4) for w in weights], "reference": "the held-out camera's photo (unused for the render)",
+        **_metrics(img, ref, fg_mask),
+        "baseline": {"camera": nearest, **_metrics(base, ref, fg_mask)},
+        "geometry": {"layout": geo.layout, "source": geo.source, "points": int(len(geo.points)),
+                     "cylinder": geo.cylinder.to_dict(), "per_camera_planes": len(geo.planes)},
+        "segmenter": segmenter_kind,
+        "colour_match": colour_match,
+        "stages_s": timings,
+    }
+    _save_quality(save, img, ref, base)
+    return res
+
+
+def _read_video_frame(path: Path, index: int) -> np.ndarray:
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise RenderInputError(f"cannot open video {path}")
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        if n and not 0 <= index < n:
+            raise RenderInputError(f"--frame {index}: {path.name} has {n} frames")
+        cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, frame = cap.read()
+        if not ok:
+            raise RenderInputError(f"cannot read frame {index} of {path}")
+        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+    finally:
+        cap.release()
+
+
+def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, frame: int = 0,
+                  colour_match: bool = False, save: str | Path | None = None) -> dict:
+    """Dispatch on the dataset: simulated shot, shot folder, Middlebury folder or Pose2Sim (videos)."""
+    from viewsynth.camera import load_calibration
+
+    d = Path(dataset)
+    save = Path(save) if save else None
+    if not d.is_dir():
+        raise RenderInputError(f"{d} is not a folder")
+    if (d / "truth").is_dir() and (d / "frames").is_dir():
+        return quality_sim(d, holdout, colour_match, save)
+    pars = sorted(d.glob("*_par.txt"))
+    if pars and calib is None:
+        cams = load_calibration(pars[0])
+        images = {c: read_rgb(p) for c in cams for p in [d / f"{c}.png"] if p.exists()}
+        return quality_known_rig("middlebury", images, cams, holdout, "geometry", colour_match, save, str(d))
+    videos = sorted((d / "videos").glob("*.mp4")) if (d / "videos").is_dir() else sorted(d.glob("*.mp4"))
+    if videos:
+        if calib is None:
+            qca = sorted(d.glob("calibration/*.qca.txt"))
+            if not qca:
+                raise RenderInputError(f"{d}: videos but no calibration; pass --calib")
+            calib = str(qca[0])
+        images = {p.stem: _read_video_frame(p, frame) for p in videos}
+        sizes = {c: (im.shape[1], im.shape[0]) for c, im in images.items()}
+        cams = load_calibration(calib, image_sizes_wh=sizes) if str(calib).lower().endswith((".qca.txt", ".qca")) \
+            else load_calibration(calib)
+        res = quality_known_rig("pose2sim", images, cams, holdout, "selfie", colour_match, save, str(d))
+        res["frame"] = frame
+        return res
+    if (d / "frames").is_dir() and (d / "geometry.json").exists():
+        return quality_shot(d, holdout, save)
+    raise RenderInputError(f"{d}: not a shot folder, a Middlebury folder (*_par.txt) or a folder of videos")
+
+
+def quality_shot(shot_dir: Path, holdout: str, save: Path | None = None) -> dict:
+    """Held-out view of a processed shot folder (its geometry and the other cameras' textures)."""
+    geo = ShotGeometry.load(shot_dir)
+    if holdout not in geo.cameras:
+        raise RenderInputError(f"camera {holdout!r} is not in the shot's geometry")
+    tex = load_textures(shot_dir, [c for c in geo.order if c != holdout])
+    geo_t = _with_texture_cameras(geo, tex)
+    views = build_sources(geo_t, tex)
+    ref = read_rgb(shot_dir / "frames" / f"{holdout}.jpg")
+    hold_cam = camera_for_image(geo.cameras[holdout], (ref.shape[1], ref.shape[0]))
+    src_names, weights = _nearest_others({**{c: geo_t.cameras[c] for c in views}, holdout: hold_cam}, holdout)
+    r = Renderer(views, geo_t.cylinder)
+    img = r.render(r.plan(hold_cam, src_names, weights))
+    base = read_rgb(shot_dir / "frames" / f"{src_names[0]}.jpg")
+    res = {"dataset": str(shot_dir), "kind": "shot", "holdout": holdout, "sources": src_names,
+           "weights": [round(w, 4) for w in weights], **_metrics(img, ref, None),
+           "baseline": {"camera": src_names[0], **_metrics(base, ref, None)}}
+    _save_quality(save, img, ref, base)
+    return res
+
+
+def cmd_bench_quality(args: argparse.Namespace) -> int:
+    from nodes.cli import UserError
+    from viewsynth.camera import CalibrationError
+
+    try:
+        res = bench_quality(args.dataset, args.holdout, args.calib, args.frame, args.colour_match, args.save)
+    except (RenderInputError, CalibrationError, FileNotFoundError) as exc:
+        raise UserError(str(exc), 1) from None
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        b = res["baseline"]
+        fg = "n/a" if res["fg_psnr_db"] is None else f"{res['fg_psnr_db']:.2f} dB"
+        print(f"{res['kind']} holdout {res['holdout']} from {', '.join(res['sources'])}: PSNR {res['psnr_db']:.2f} dB, "
+              f"SSIM {res['ssim']:.4f}, foreground PSNR {fg}; nearest photo ({b['camera']}): "
+              f"PSNR {b['psnr_db']:.2f} dB, SSIM {b['ssim']:.4f}")
+        if "seen_psnr_db" in res:
+            print(f"  over the pixels a source saw, outside the stopwatch ({res['seen_fraction']:.1%}): "
+                  f"{res['seen_psnr_db']:.2f} dB ({res['reference']})")
+    return 0
+
+
+# --------------------------------------------------------------------------- bench render
+
+
+def geometry_from_truth(truth: dict) -> ShotGeometry:
+    """A ``ShotGeometry`` of a simulated shot from its truth (exact proxies; arc, left to right)."""
+    cams = truth["cameras"]
+    order = sorted(cams, key=lambda c: cams[c].center[0])
+    up = np.array([0.0, -1.0, 0.0])  # the simulator's world has y down
+    rig = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    return ShotGeometry(cameras=dict(cams), order=order, layout="arc", points=np.zeros((0, 3)),
+                        colors=np.zeros((0, 3), np.uint8), labels=np.zeros(0, np.int8), cylinder=truth["cylinder"],
+                        plane=truth["plane"], up=up, rig_from_world=rig, rig_origin=np.zeros(3), source="truth")
+
+
+def write_truth_textures(shot_dir: Path, truth: dict, gains: dict[str, np.ndarray] | None = None) -> None:
+    """``textures/`` of a simulated shot from its photos and true masks and backgrounds
+    (optionally with per-camera exposure gains, as phones metering differently)."""
+    from viewsynth.render import apply_gain
+    from viewsynth.textures import encode_textures, make_textures, texture_paths
+
+    for c in truth["cameras"]:
+        img = read_rgb(shot_dir / "frames" / f"{c}.jpg")
+        bg = truth["backgrounds"][c]
+        if gains is not None:
+            img, bg = apply_gain(img, gains[c]), apply_gain(bg, gains[c])
+        m = truth["masks"][c]
+        enc = encode_textures(make_textures(img, m, m, bg))
+        paths = texture_paths(shot_dir / "textures", c)
+        for k in ("mask", "bg", "fg"):
+            write_atomic(paths[k], enc[k])
+
+
+def _luma_run(renderer: Renderer, path: VirtualPath) -> tuple[np.ndarray, list[np.ndarray]]:
+    lum, keep = [], []
+    for k, frame in enumerate(iter_frames(renderer, path, {})):
+        lum.append(mean_luma(frame[::2, ::2]))
+        if k in (0, len(path) // 2):
+            keep.append(frame)
+    return np.array(lum), keep
+
+
+def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, threads: int = 1,
+                 exposure_spread: float = 0.15, out: str | Path | None = None) -> dict:
+    """Renderer speed on the simulated rig and the colour-match check.
+
+    Returns:
+        ``{"fps", "encode_ms_per_frame", "plan_ms_per_frame", "size_wh", "frames", "threads",
+        "colour_match": {...brightness steps per variant...}, "video", ...}``.
+    """
+    import shutil
+    import tempfile
+
+    from sim.shot import make_sim_shot
+    from sim.truth import load_truth
+    from viewsynth.video import H264Writer
+
+    prev_threads = cv2.getNumThreads()
+    cv2.setNumThreads(int(threads))
+    td = None
+    try:
+        if out is None:
+            td = tempfile.mkdtemp(prefix="ff-bench-render-")
+            root = Path(td)
+        else:
+            root = Path(out)
+        shot = root / "sim_shot"
+        t0 = time.perf_counter()
+        make_sim_shot(shot, n_cameras=n_cameras, image_size_wh=tuple(size_wh), seed=0)
+        sim_s = time.perf_counter() - t0
+        truth = load_truth(shot)
+        geo = geometry_from_truth(truth)
+        geo.save(shot)
+        write_truth_textures(shot, truth)
+        tex = load_textures(shot, geo.order)
+
+        # --- speed: plan once, then render all frames (no encoding), then encode them
+        views = build_sources(geo, tex, colour_gains(geo, tex, geo.order, False)[0])
+        path = make_path(geo, n_frames=n_frames, image_size_wh=tuple(size_wh))
+        renderer = Renderer(views, geo.cylinder)
+        t0 = time.perf_counter()
+        plans = [renderer.plan(path.cameras[k], [path.order[i] for i in path.sources[k]], list(path.weights[k]))
+                 for k in range(len(path))]
+        plan_s = time.perf_counter() - t0
+        renderer.render(plans[0])  # warm-up
+        frames = []
+        t0 = time.perf_counter()
+        for p in plans:
+            frames.append(renderer.render(p))
+        render_s = time.perf_counter() - t0
+        plan_mb = sum(p.nbytes for p in plans) / 1e6
+        del plans
+        video = shot / VIDEO_NAME
+        with H264Writer(video, fps=30) as w:
+            for f in frames:
+                w.write(f)
+        encode_s = w.encode_s
+        del frames
+
+        # --- colour match: cameras with different exposures (phones meter each shot differently)
+        rng = np.random.default_rng(7)
+        cam_gain = {c: np.full(3, 1.0 + rng.uniform(-exposure_spread, exposure_spread)) * rng.uniform(0.97, 1.03, 3)
+                    for c in geo.order}
+        write_truth_textures(shot, truth, cam_gain)
+        tex_g = load_textures(shot, geo.order)
+        fitted, _ = colour_gains(geo, tex_g, geo.order, False)
+        variants = {}
+        for name, blend, match in (("nearest_no_match", "nearest", False), ("two_no_match", "two", False),
+                                   ("nearest_match", "nearest", True), ("two_match", "two", True)):
+            v = build_sources(geo, tex_g, fitted if match else None)
+            lum, _ = _luma_run(Renderer(v, geo.cylinder, blend=blend), path)
+            variants[name] = {k: round(x, 3) for k, x in brightness_jumps(lum, path.switch_frames()).items()}
+        # how well the fitted gains undo the applied exposures (up to a common factor)
+        ratio = np.array([fitted[c] * cam_gain[c] for c in geo.order])
+        spread = float(np.max(np.abs(ratio / np.exp(np.log(ratio).mean(axis=0)) - 1.0)))
+        res = {
+            "fps": round(len(path) / render_s, 1),
+            "encode_ms_per_frame": round(1000 * encode_s / len(path), 2),
+            "render_ms_per_frame": round(1000 * render_s / len(path), 2),
+            "plan_ms_per_frame": round(1000 * plan_s / len(path), 2),
+            "plan_mb": round(plan_mb, 1),
+            "size_wh": list(size_wh), "frames": len(path), "cameras": n_cameras, "threads": int(threads),
+            "encoder": "libx264 yuv420p crf 20 preset veryfast (PyAV)",
+            "sim_shot_s": round(sim_s, 2),
+            "colour_match": {
+                "exposure_spread": exposure_spread,
+                "applied_gains": {c: np.round(g, 4).tolist() for c, g in cam_gain.items()},
+                "residual_gain_error": round(spread, 4),
+                "switch_frames": path.switch_frames().tolist(),
+                "brightness_steps": variants,
+            },
+            "video": str(video) if out is not None else None,
+        }
+        return res
+    finally:
+        cv2.setNumThreads(prev_threads)
+        if td is not None:
+            shutil.rmtree(td, ignore_errors=True)
+
+
+def cmd_bench_render(args: argparse.Namespace) -> int:
+    res = bench_render(tuple(args.size), args.cameras, args.frames, args.threads, args.exposure_spread, args.out)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        st = res["colour_match"]["brightness_steps"]
+        print(f"render {res['size_wh'][0]}x{res['size_wh'][1]}: {res['fps']} fps on {res['threads']} thread(s) "
+              f"(planning {res['plan_ms_per_frame']} ms/frame once per path), encoding {res['encode_ms_per_frame']} ms/frame")
+        for k, v in st.items():
+            print(f"  {k:18s} brightness step at switches: mean {v['switch_mean']:.2f}, max {v['switch_max']:.2f}; "
+                  f"largest step anywhere {v['overall_max']:.2f} (luma 0..255)")
+    return 0

@@ -103,14 +103,15 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh.ZError
-        exc = str(exc).split(" at /")[0]  # drop the Rust source location
+        reason = str(exc).split(" at /")[0]  # drop the Rust source location
         target = ", ".join(args.connect) or f"tcp/127.0.0.1:{DEFAULT_PORT}"
         if args.mode == "router":
-            raise NodeStartError(f"cannot start the Zenoh router on {', '.join(args.listen) or 'port 7447'}: {exc}") from exc
+            raise NodeStartError(
+                f"cannot start the Zenoh router on {', '.join(args.listen) or 'port 7447'}: {reason}") from None
         raise NodeStartError(
-            f"cannot reach the rig's router at {target}: {exc}. Start `freezeframe host` there, or pass "
+            f"cannot reach the rig's router at {target}: {reason}. Start `freezeframe host` there, or pass "
             "--connect tcp/<host-ip>:7447"
-        ) from exc
+        ) from None
 
 
 class Node:

@@ -1,7 +1,8 @@
 """``freezeframe shoot``: ask the host for a shot and wait until it is ready.
 
-Publishes ``cmd/shoot-request``; subscribes ``cmd/shoot`` (to learn the shot id) and
-``shot/*/ready``. Exit 0: every expected frame stored; 3: some missing; 1: the shot failed.
+Publishes ``cmd/shoot-request``; subscribes ``cmd/shoot`` (to learn the shot id),
+``shot/*/ready``, ``shot/*/result`` and ``sync/*``. Exit 0: every expected frame stored;
+3: some missing; 1: the shot failed.
 """
 
 from __future__ import annotations
@@ -9,47 +10,93 @@ from __future__ import annotations
 import argparse
 import queue
 import secrets
+import threading
 import time
 
 from nodes.runtime import Node
-from protocol.messages import Shoot, ShootRequest, ShotReady
+from protocol.messages import ClockReport, Result, Shoot, ShootRequest, ShotReady
 
 EXIT_OK, EXIT_FAILED, EXIT_MISSING = 0, 1, 3
 
 
+class RigClient:
+    """Asks a running rig for shots (used by ``shoot``, ``demo`` and the benchmarks)."""
+
+    def __init__(self, node: Node):
+        self.node = node
+        self.synced: dict[str, ClockReport] = {}
+        self.shoots: dict[str, Shoot] = {}       # request_id -> Shoot
+        self.ready: dict[str, ShotReady] = {}    # shot -> ShotReady
+        self.results: dict[str, Result] = {}     # shot -> Result
+        self.cond = threading.Condition()
+        node.subscribe(node.keys.sync_all, self._on(lambda m: self.synced.__setitem__(m.cam, m)), ClockReport)
+        node.subscribe(node.keys.shoot, self._on(lambda m: self.shoots.__setitem__(m.request_id, m)), Shoot)
+        node.subscribe(node.keys.ready_all, self._on(lambda m: self.ready.__setitem__(m.shot, m)), ShotReady)
+        node.subscribe(node.keys.result_all, self._on(lambda m: self.results.__setitem__(m.shot, m)), Result)
+
+    def _on(self, store):
+        def handler(msg, key):
+            with self.cond:
+                store(msg)
+                self.cond.notify_all()
+        return handler
+
+    def _wait(self, predicate, timeout_s: float):
+        until = time.monotonic() + timeout_s
+        with self.cond:
+            while not predicate():
+                left = until - time.monotonic()
+                if left <= 0 or self.node.stopping.is_set():
+                    return None
+                self.cond.wait(min(left, 0.2))
+            return predicate()
+
+    def wait_synced(self, count: int, timeout_s: float) -> bool:
+        """Wait until ``count`` live cameras have reported a clock estimate."""
+        def enough():
+            return len(self.synced) >= count and len(set(self.synced) & set(self.node.alive("camera"))) >= count
+        return bool(self._wait(lambda: len(self.synced) >= count, timeout_s)) and enough()
+
+    def request(self, settings: dict | None = None) -> str:
+        request_id = secrets.token_hex(6)
+        self.node.publish(self.node.keys.shoot_request, ShootRequest(self.node.id, request_id, settings or {}))
+        return request_id
+
+    def wait_shot(self, request_id: str, timeout_s: float) -> Shoot | None:
+        return self._wait(lambda: self.shoots.get(request_id), timeout_s)
+
+    def wait_ready(self, shot: str, timeout_s: float) -> ShotReady | None:
+        return self._wait(lambda: self.ready.get(shot), timeout_s)
+
+    def wait_result(self, shot: str, timeout_s: float) -> Result | None:
+        return self._wait(lambda: self.results.get(shot), timeout_s)
+
+
 def main(args: argparse.Namespace) -> int:
-    request_id = secrets.token_hex(6)
-    events: queue.Queue = queue.Queue()
-    with Node(args, "tool", args.node_id or f"shoot-{request_id}") as node:
-        node.subscribe(node.keys.shoot, lambda m, k: events.put(("shoot", m)), Shoot)
-        node.subscribe(node.keys.ready_all, lambda m, k: events.put(("ready", m)), ShotReady)
+    with Node(args, "tool", args.node_id or f"shoot-{secrets.token_hex(4)}") as node:
+        rig = RigClient(node)
         time.sleep(0.3)  # let the subscriptions reach the router before asking
-        settings = {}
-        if args.clock_method:
-            settings["clock_method"] = args.clock_method
-        node.publish(node.keys.shoot_request, ShootRequest(node.id, request_id, settings))
-        shot = None
-        deadline = time.monotonic() + args.timeout_s
-        while time.monotonic() < deadline and not node.stopping.is_set():
-            try:
-                kind, msg = events.get(timeout=0.2)
-            except queue.Empty:
-                if shot is None and time.monotonic() > deadline - args.timeout_s + 5.0:
-                    print("freezeframe shoot: error: no host answered in 5 s (is `freezeframe host` running on this "
-                          "rig, with at least one camera?)", flush=True)
-                    return EXIT_FAILED
-                continue
-            if kind == "shoot" and msg.request_id == request_id:
-                shot = msg.shot
-                print(f"shot {shot}: {len(msg.expected)} cameras, capture in "
-                      f"{(msg.capture_at_ns - time.time_ns()) / 1e6:.0f} ms", flush=True)
-            elif kind == "ready" and shot is not None and msg.shot == shot:
-                print(f"shot {shot}")
-                print(f"folder {msg.shot_dir}")
-                print(f"delivered {len(msg.delivered)}: {' '.join(msg.delivered)}")
-                if msg.missing:
-                    print(f"missing {len(msg.missing)}: {' '.join(msg.missing)}", flush=True)
-                    return EXIT_MISSING if msg.delivered else EXIT_FAILED
-                return EXIT_OK
-        print(f"freezeframe shoot: error: shot {shot or '(none)'} not ready within {args.timeout_s:.0f} s", flush=True)
-        return EXIT_FAILED
+        if args.wait_cameras and not rig.wait_synced(args.wait_cameras, args.timeout_s):
+            print(f"freezeframe shoot: error: only {len(rig.synced)} of {args.wait_cameras} cameras synchronised "
+                  f"within {args.timeout_s:.0f} s", flush=True)
+            return EXIT_FAILED
+        settings = {"clock_method": args.clock_method} if args.clock_method else {}
+        request_id = rig.request(settings)
+        shoot = rig.wait_shot(request_id, 5.0)
+        if shoot is None:
+            print("freezeframe shoot: error: no host answered in 5 s (is `freezeframe host` running on this rig, "
+                  "with at least one synchronised camera?)", flush=True)
+            return EXIT_FAILED
+        print(f"shot {shoot.shot}: {len(shoot.expected)} cameras, capture in "
+              f"{max(0, shoot.capture_at_ns - time.time_ns()) / 1e6:.0f} ms", flush=True)
+        ready = rig.wait_ready(shoot.shot, (shoot.deadline_ns - time.time_ns()) / 1e9 + args.timeout_s)
+        if ready is None:
+            print(f"freezeframe shoot: error: shot {shoot.shot} not ready within {args.timeout_s:.0f} s", flush=True)
+            return EXIT_FAILED
+        print(f"shot {ready.shot}")
+        print(f"folder {ready.shot_dir}")
+        print(f"delivered {len(ready.delivered)}: {' '.join(ready.delivered)}")
+        if ready.missing:
+            print(f"missing {len(ready.missing)}: {' '.join(ready.missing)}", flush=True)
+            return EXIT_MISSING if ready.delivered else EXIT_FAILED
+        return EXIT_OK

@@ -97,3 +97,74 @@ def log_texture(rec, cam: str, image: np.ndarray, textures, static: bool = False
             static=True)
     rec.log(f"{path}/mask", rr.SegmentationImage((textures.mask >= 128).astype(np.uint8)), static=static)
     rec.log(f"{path}/background", rr.Image(textures.background).compress(jpeg_quality=80), static=static)
+
+
+# --- geometry ---
+
+CLUSTER_COLORS = {1: (255, 80, 40), 0: (60, 140, 255)}  # foreground orange-red, background blue
+
+
+def cylinder_mesh(cyl, segments: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) vertices and (F, 3) triangles of a closed cylinder proxy."""
+    a = np.asarray(cyl.axis, float)
+    e1 = np.cross(a, [1.0, 0, 0]) if abs(a[0]) < 0.9 else np.cross(a, [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    th = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ring = np.cos(th)[:, None] * e1 + np.sin(th)[:, None] * e2
+    bottom = cyl.center - cyl.half_height * a + cyl.radius * ring
+    top = cyl.center + cyl.half_height * a + cyl.radius * ring
+    verts = np.vstack([bottom, top, [cyl.center - cyl.half_height * a], [cyl.center + cyl.half_height * a]])
+    n = segments
+    tris = []
+    for i in range(n):
+        j = (i + 1) % n
+        tris += [(i, j, n + i), (j, n + j, n + i), (2 * n, j, i), (2 * n + 1, n + i, n + j)]
+    return verts, np.array(tris, np.uint32)
+
+
+def plane_mesh(plane, center: np.ndarray, half_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """A square of the plane around the projection of ``center``: (4, 3) vertices, (2, 3) triangles."""
+    n = np.asarray(plane.normal, float)
+    c = np.asarray(center, float)
+    c = c - ((c - plane.point) @ n) * n
+    u = np.cross(n, [0, 1.0, 0]) if abs(n[1]) < 0.9 else np.cross(n, [1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    s = float(half_size)
+    verts = np.array([c - s * u - s * v, c + s * u - s * v, c + s * u + s * v, c - s * u + s * v])
+    return verts, np.array([(0, 1, 2), (0, 2, 3)], np.uint32)
+
+
+def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: bool = True) -> None:
+    """A shot's geometry the way Rerun's structure_from_motion example shows it: camera frustums with
+    their images, the points coloured by cluster, the cylinder and plane proxies as meshes."""
+    if rec is None:
+        return
+    rr = _rr()
+    images = images or {}
+    for name, cam in geo.cameras.items():
+        img = images.get(name)
+        if img is not None and max(img.shape[:2]) > 640:
+            import cv2
+
+            s = 640 / max(img.shape[:2])
+            img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+            cam = cam.scaled(img.shape[1] / cam.image_size_wh[0], img.shape[0] / cam.image_size_wh[1])
+        log_camera(rec, cam, img, path=f"world/cams/{name}", static=static)
+    if len(geo.points):
+        cols = np.array([CLUSTER_COLORS.get(int(l), (200, 200, 200)) for l in geo.labels], np.uint8)
+        rec.log("world/points", rr.Points3D(geo.points, colors=cols, radii=rr.Radius.ui_points(2.0)), static=static)
+    v, f = cylinder_mesh(geo.cylinder)
+    rec.log("world/proxies/cylinder", rr.Mesh3D(vertex_positions=v, triangle_indices=f,
+                                                 vertex_colors=np.tile([255, 80, 40], (len(v), 1)).astype(np.uint8)),
+            static=static)
+    centers = np.array([c.center for c in geo.cameras.values()])
+    half = 1.5 * max(np.linalg.norm(centers - centers.mean(0), axis=1).max(), geo.cylinder.half_height)
+    v, f = plane_mesh(geo.plane, geo.cylinder.center, half)
+    rec.log("world/proxies/plane", rr.Mesh3D(vertex_positions=v, triangle_indices=f,
+                                              vertex_colors=np.tile([60, 140, 255], (4, 1)).astype(np.uint8)),
+            static=static)
+    for name, pl in geo.planes.items():
+        v, f = plane_mesh(pl, geo.cameras[name].center + geo.cameras[name].R[2] * 1.0, half / 2)
+        rec.log(f"world/proxies/planes/{name}", rr.Mesh3D(vertex_positions=v, triangle_indices=f), static=static)

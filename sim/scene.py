@@ -50,8 +50,8 @@ SUBJECT_RADIUS_M = 0.30
 SUBJECT_HEIGHT_M = 1.70
 PLANE_BEHIND_SUBJECT_M = 2.0
 PLANE_TEXEL_M = 0.006                      # 6 mm: ~0.7 px at 5.5 m with the default focal
-PLANE_TEXTURE_WH = (3328, 1792)            # 19.97 m x 10.75 m
-PLANE_V_MIN_M = -2.6                       # top edge of the plane (y down): 2.6 m above the subject centre
+PLANE_TEXTURE_WH = (3328, 2048)            # 19.97 m x 12.29 m
+PLANE_V_MIN_M = -3.5                       # top edge of the plane (y down): 3.5 m above the subject centre
 CYLINDER_TEXTURE_WH = (512, 462)           # circumference 1.885 m -> 3.68 mm texels (~0.9 px at 2.7 m)
 STOPWATCH_RECT_M = (-1.20, -1.45, 1.20, -1.00)   # (u0, v0, u1, v1): 2.4 m x 0.45 m above the subject
 STOPWATCH_TEXEL_M = 0.002                  # the display face is drawn at 2 mm per texel
@@ -59,7 +59,7 @@ STOPWATCH_TEXEL_M = 0.002                  # the display face is drawn at 2 mm p
 # --- default rig ---------------------------------------------------------------------
 ARC_RADIUS_M = 3.0
 CAMERA_HEIGHT_M = 0.8                      # camera centres this far above the subject centre (eye level)
-FOCAL_FRACTION_OF_WIDTH = 0.8              # focal_px = 0.8 * width: 64 deg horizontal field of view
+FOCAL_FRACTION_OF_WIDTH = 0.8              # focal_px = 0.8 * min(width, 4/3 height): 64 deg across a 4:3 frame
 
 
 @dataclass
@@ -231,30 +231,54 @@ def _wrapped_upsample(img: np.ndarray, factor: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _default_textures(seed: int) -> tuple[np.ndarray, np.ndarray]:
-    plane_tex = procedural_texture(PLANE_TEXTURE_WH, seed * 2 + 1)
+def _plane_texture(seed: int, size_wh: tuple[int, int]) -> np.ndarray:
+    tex = procedural_texture(size_wh, seed * 2 + 1)
+    tex.setflags(write=False)
+    return tex
+
+
+@functools.lru_cache(maxsize=4)
+def _cylinder_texture(seed: int) -> np.ndarray:
     cw, ch = CYLINDER_TEXTURE_WH
-    cyl_tex = procedural_texture((cw, -(-ch // 128) * 128), seed * 2 + 2, cell_sizes_texels=(128, 32, 8, 4),
-                                 blob_radii_texels=(40.0, 16.0, 7.0, 4.0))
-    cyl_tex = np.ascontiguousarray(cyl_tex[:CYLINDER_TEXTURE_WH[1]])
-    for t in (plane_tex, cyl_tex):
-        t.setflags(write=False)
-    return plane_tex, cyl_tex
+    tex = procedural_texture((cw, -(-ch // 128) * 128), seed * 2 + 2, cell_sizes_texels=(128, 32, 8, 4),
+                             blob_radii_texels=(40.0, 16.0, 7.0, 4.0))
+    tex = np.ascontiguousarray(tex[:ch])
+    tex.setflags(write=False)
+    return tex
 
 
-def default_scene(seed: int = 0) -> SimScene:
+def default_scene(seed: int = 0, plane_extent_m: tuple[float, float, float, float] | None = None) -> SimScene:
     """The default scene (metres, world frame in the module docstring).
 
     A 1.7 m tall, 0.3 m radius cylinder centred at the origin (axis up = world -y), a plane
-    2 m behind it (``z = 2``, normal towards the rig) textured over 20.0 m x 10.8 m (6 mm
-    texels), and a 2.4 m x 0.45 m stopwatch on the plane above the subject, where no camera of
-    the default 60-degree arc sees it occluded. Textures are generated from ``seed`` (cached
-    per process, read-only).
+    2 m behind it (``z = 2``, normal towards the rig) textured over 20.0 m x 12.3 m (6 mm
+    texels; enough for ``arc_rig`` arcs up to 60 degrees with 4:3 landscape frames), and a
+    2.4 m x 0.45 m stopwatch on the plane above the subject, where no camera of a 60-degree
+    arc sees it occluded. Textures are generated from ``seed`` (cached per process, read-only).
+
+    Args:
+        seed: texture seed.
+        plane_extent_m: (u_min, u_max, v_min, v_max) of the textured plane, metres, for rigs
+            that see more of it (wide or portrait frames look far along the plane); rounded out
+            to whole 256-texel blocks. None = the default. Beyond the textured rectangle the
+            texture repeats mirrored (``SceneRenderer.plane_covers_view`` is then False).
     """
-    plane_tex, cyl_tex = _default_textures(int(seed))
-    w, h = PLANE_TEXTURE_WH
-    u_half = w * PLANE_TEXEL_M / 2
-    extent = (-u_half, u_half, PLANE_V_MIN_M, PLANE_V_MIN_M + h * PLANE_TEXEL_M)
+    if plane_extent_m is None:
+        w, h = PLANE_TEXTURE_WH
+        u_half = w * PLANE_TEXEL_M / 2
+        extent = (-u_half, u_half, PLANE_V_MIN_M, PLANE_V_MIN_M + h * PLANE_TEXEL_M)
+    else:
+        u0, u1, v0, v1 = (float(v) for v in plane_extent_m)
+        if not (u1 > u0 and v1 > v0):
+            raise ValueError(f"default_scene: plane_extent_m must be (u_min, u_max, v_min, v_max), got {plane_extent_m}")
+        block = 256
+        w = block * math.ceil((u1 - u0) / PLANE_TEXEL_M / block)
+        h = block * math.ceil((v1 - v0) / PLANE_TEXEL_M / block)
+        uc = (u0 + u1) / 2
+        vc = (v0 + v1) / 2
+        extent = (uc - w * PLANE_TEXEL_M / 2, uc + w * PLANE_TEXEL_M / 2, vc - h * PLANE_TEXEL_M / 2, vc + h * PLANE_TEXEL_M / 2)
+    plane_tex = _plane_texture(int(seed), (w, h))
+    cyl_tex = _cylinder_texture(int(seed))
     return SimScene(
         plane=Plane([0.0, 0.0, PLANE_BEHIND_SUBJECT_M], [0.0, 0.0, -1.0]),
         plane_u_axis=np.array([1.0, 0.0, 0.0]),
@@ -307,7 +331,8 @@ def arc_rig(n_cameras: int = 8, image_size_wh=(800, 600), arc_deg: float = 60.0,
         image_size_wh: (width, height), pixels.
         arc_deg: angle between the first and the last camera, degrees.
         radius_m: horizontal distance from the subject axis, metres.
-        focal_px: focal length in pixels; None = 0.8 * width (64 degrees horizontal field).
+        focal_px: focal length in pixels; None = ``0.8 * min(w, 4 h / 3)``: 64 degrees across a
+            4:3 frame, the same vertical field for wider frames, so the stopwatch stays in view.
         scene: the scene to look at (its cylinder centre); None = the default scene's.
         height_m: camera centres above the subject centre, metres (world y = -height_m).
 
@@ -317,7 +342,7 @@ def arc_rig(n_cameras: int = 8, image_size_wh=(800, 600), arc_deg: float = 60.0,
     if n_cameras < 1:
         raise ValueError(f"arc_rig: n_cameras must be >= 1, got {n_cameras}")
     w, h = (int(v) for v in image_size_wh)
-    f = FOCAL_FRACTION_OF_WIDTH * w if focal_px is None else float(focal_px)
+    f = FOCAL_FRACTION_OF_WIDTH * min(w, 4.0 * h / 3.0) if focal_px is None else float(focal_px)
     K = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
     target = np.zeros(3) if scene is None else scene.cylinder.center
     down = np.array([0.0, 1.0, 0.0]) if scene is None else -scene.cylinder.axis

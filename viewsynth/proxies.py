@@ -2,7 +2,8 @@
 
 Convention:
     World coordinates and cam_from_world cameras as in ``viewsynth.camera``.
-    ``up`` is opposite to the cameras' mean image-y axis (``-mean(R[1])``).
+    ``up`` is the rig's vertical (``rig_up``): the normal of the camera centres' plane, or the
+    direction orthogonal to the cameras' image x axes, or ``-mean(R[1])``.
     The rig frame (``viewsynth.scene``): x along the camera baseline from left to right
     (agreeing with the cameras' image x), y up, z towards the subject;
     ``X_rig = rig_from_world @ (X_world - rig_origin)``. x right, y up, z forward is a
@@ -49,26 +50,39 @@ def world_up(cameras: dict[str, CameraModel]) -> np.ndarray:
 
 
 def rig_up(cameras: dict[str, CameraModel], center: np.ndarray | None = None) -> np.ndarray:
-    """(3,) up for the rig: ``world_up``, replaced on a ring by the normal of the plane of the
-    camera centres (a ring is levelled more precisely than the cameras' tilts and rolls: on the
-    Pose2Sim set the centres' plane is 2 degrees from the true vertical, the mean image y 9
-    degrees; on the Middlebury ring, with upside-down views, the mean image y is near zero).
-    The sign agrees with ``world_up``'s direction when that is defined.
+    """(3,) the vertical of the rig, sign agreeing with ``world_up``.
+
+    ``-mean(R[1])`` is only the vertical when the cameras look level: a rig looking down at
+    15 degrees tilts it by 15 degrees (measured on the simulated arc), which tilts the cylinder.
+    In order of preference:
+
+    1. the normal of the plane of the camera centres when they span a plane (rings, curved
+       arcs): a rig is levelled more precisely than its cameras' tilts and rolls (Pose2Sim:
+       2 degrees from the true vertical, against 9 for the mean image y; on the Middlebury
+       ring, with upside-down views, the mean image y is near zero);
+    2. the direction orthogonal to every camera's image x axis (``R[0]``, horizontal for a
+       camera without roll however much it tilts), when those span the horizontal plane;
+    3. ``-mean(R[1])``.
+
+    ``center`` is unused (kept for symmetry with the other rig functions).
     """
     minus_y = -np.mean([c.R[1] for c in cameras.values()], axis=0)
     up = _unit(minus_y) if np.linalg.norm(minus_y) > 1e-9 else np.array([0.0, 0.0, 1.0])
     if len(cameras) < 3:
         return up
+
+    def signed(n: np.ndarray) -> np.ndarray:
+        return _unit(n if n @ up >= 0 else -n)
+
     C = np.array([c.center for c in cameras.values()])
     _, S, Vt = np.linalg.svd(C - C.mean(0), full_matrices=False)
-    planar = len(S) == 3 and S[1] > 0.3 * S[0] and S[2] < 0.3 * S[1]
-    if not planar:
-        return up
-    center = look_at_point(cameras) if center is None else center
-    if rig_layout(cameras, up, center) != "ring" and np.linalg.norm(minus_y) > 0.5:
-        return up
-    n = Vt[2]
-    return _unit(n if n @ minus_y >= 0 else -n)
+    if len(S) == 3 and S[0] > 0 and S[1] > 0.3 * S[0] and S[2] < 0.3 * S[1]:
+        return signed(Vt[2])
+    X = np.array([c.R[0] for c in cameras.values()])
+    _, S, Vt = np.linalg.svd(X, full_matrices=False)
+    if len(S) == 3 and S[1] > 0.1 * S[0]:
+        return signed(Vt[2])
+    return up
 
 
 def look_at_point(cameras: dict[str, CameraModel]) -> np.ndarray:
@@ -252,15 +266,16 @@ def kmeans(features: np.ndarray, k: int = 2, seed: int = 0, iters: int = 50, res
 
 
 def split_foreground(points: np.ndarray, rig_from_world: np.ndarray, up: np.ndarray, subject: np.ndarray,
-                     layout: str = "arc", seed: int = 0, features: str = "distance") -> np.ndarray:
+                     layout: str = "arc", seed: int = 0, features: str = "depth") -> np.ndarray:
     """k-means (k = 2, the paper) into foreground F (the subject) and background B.
 
-    Features: ``"distance"`` (default), each point's distance to the subject point, the point
-    the cameras aim at; ``"xyz"``, the rig-frame coordinates (the paper's 3D clustering). 3D
-    k-means cuts a wide textured background in two halves instead of separating the subject:
-    on the simulated rig (a 0.6 m subject 2 m in front of a 16 m wall) it put half the wall in
-    F; the distance feature separates them, and it is the only sensible one for rings, where
-    the background surrounds the subject and its 3D centroid sits on the subject.
+    Features: ``"depth"`` (default for arcs), the rig-frame z (depth along the rig's viewing
+    direction); ``"distance"``, each point's distance to the subject point (always used for
+    rings, where the background surrounds the subject and its 3D centroid sits on the
+    subject); ``"xyz"``, the rig-frame coordinates (the paper's 3D clustering). Measured on the
+    simulated rig (a 0.6 m wide subject 2 m in front of a 16 m wide textured wall): ``"xyz"``
+    cuts the wall into left and right halves and ``"distance"`` puts the wall near the subject
+    in F (half the points each time, cylinder radius ~20x too big); ``"depth"`` separates them.
 
     Rule for which cluster is the subject: the one whose median lies nearer ``subject``
     (the optical axes' least-squares meeting point: a bullet-time rig aims at its subject).
@@ -278,10 +293,12 @@ def split_foreground(points: np.ndarray, rig_from_world: np.ndarray, up: np.ndar
     p = _check_points(points)
     if len(p) < 4:
         raise ValueError(f"need at least 4 points to split foreground and background, got {len(p)}")
-    if features not in ("distance", "xyz"):
-        raise ValueError(f"features must be 'distance' or 'xyz', got {features!r}")
+    if features not in ("depth", "distance", "xyz"):
+        raise ValueError(f"features must be 'depth', 'distance' or 'xyz', got {features!r}")
     if features == "distance" or layout == "ring":
         feats = np.linalg.norm(p - subject, axis=1)[:, None]
+    elif features == "depth":
+        feats = ((p - subject) @ np.asarray(rig_from_world)[2])[:, None]
     else:
         feats = (p - subject) @ np.asarray(rig_from_world).T
     lab, _ = kmeans(feats, 2, seed=seed)

@@ -5,7 +5,8 @@ It is stored as ``geometry.json`` + ``points.ply`` in the shot folder.
 
 Convention:
     World coordinates as in ``viewsynth.camera`` (cam_from_world poses). ``up`` is the
-    world direction opposite to the cameras' mean image-y axis. The rig frame has x along
+    rig's vertical (``viewsynth.proxies.rig_up``; the cameras' mean image-y axis is only a
+    fallback: a rig looking down tilts it), pointing against the cameras' image y. The rig frame has x along
     the camera baseline (left to right), y up and z towards the subject:
     ``X_rig = rig_from_world @ (X_world - rig_origin)``.
 """

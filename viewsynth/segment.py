@@ -243,7 +243,7 @@ class OnnxSpec:
     output: str = "prob"
     channel: int = 0
     crop: bool = True
-    refine: bool = True
+    refine: bool = False
 
     def __post_init__(self) -> None:
         if self.layout not in ("nhwc", "nchw"):

@@ -135,7 +135,8 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, 
         block_size: odd matching window, pixels.
 
     Returns:
-        (H, W) float32 disparity of the left view, pixels; ``NaN`` where SGBM gave none.
+        (H, W) float32 disparity of the left view, pixels; ``NaN`` where SGBM gave none. The
+        left border (where OpenCV gives none) is matched against an edge-replicated margin.
     """
     _check_image("left", left)
     _check_image("right", right)
@@ -148,7 +149,13 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, 
         speckleWindowSize=speckle_window, speckleRange=speckle_range,
         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )
-    raw = matcher.compute(left, right).astype(np.float32) / 16.0
+    # OpenCV leaves the leftmost min + count columns without disparity; pad both images on the
+    # left (edge replicated) so that those columns are matched too, then crop.
+    pad = drange.min_px + drange.count_px
+    border = cv2.BORDER_REPLICATE
+    lp = cv2.copyMakeBorder(np.ascontiguousarray(left), 0, 0, pad, 0, border)
+    rp = cv2.copyMakeBorder(np.ascontiguousarray(right), 0, 0, pad, 0, border)
+    raw = matcher.compute(lp, rp)[:, pad:].astype(np.float32) / 16.0
     raw[raw < drange.min_px] = np.nan
     return raw
 

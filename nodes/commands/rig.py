@@ -32,6 +32,8 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--interval", type=float, default=5.0, help="seconds between those shots")
     p.add_argument("--wait-cameras", type=int, default=1, help="with --shots: wait for this many synced cameras")
     p.add_argument("--first-shot-after-s", type=float, default=1.0, help="with --shots: earliest first shot")
+    p.add_argument("--forget-s", type=float, default=600.0,
+                   help="a camera offline for longer than this is no longer expected (until then: reported missing)")
     p.add_argument("--keep", type=int, default=0, help="keep only the newest N shots (0 = keep all)")
     p.add_argument("--min-free-mb", type=float, default=200.0, help="refuse new shots and frames below this free space")
     p.add_argument("--sim-truth", action="store_true", help="write truth/ for frames from simulated cameras")
@@ -60,6 +62,7 @@ def register(sub, bench_sub) -> None:
     p = sub.add_parser("shoot", help="ask the host for a shot and wait until it is stored")
     add_node_args(p)
     p.add_argument("--timeout-s", type=float, default=60.0)
+    p.add_argument("--wait-cameras", type=int, default=0, help="first wait until this many cameras are synchronised")
     p.add_argument("--clock-method", choices=["filtered", "single"], default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=_run_node("nodes.shoot"))
 

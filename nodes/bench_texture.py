@@ -1,0 +1,249 @@
+"""``freezeframe bench texture``: segmentation speed and IoU, inpainting speed and hole PSNR.
+
+On a simulated shot (``sim.shot.make_sim_shot``, 800x600, the default 8-camera arc):
+
+- segmentation time per image of the selfie model (default segmenter), pre- and
+  post-processing included (read image -> soft mask + feathered alpha at full size), with
+  the whole frame and with the crop around the geometry's subject;
+- mask IoU (mask >= 0.5 against truth mask >= 128) for every segmenter that applies: the
+  selfie model (whole frame, crop) and GrabCut from the geometry. The simulated subject is a
+  textured cylinder, not a person: the selfie model's IoU there says little, so the bench
+  also runs it on the Pose2Sim frames (a real person) and on ``skimage.data.astronaut()``;
+- inpainting time per image and PSNR inside the hole against the simulator's true background
+  for Telea, Navier-Stokes, the quarter-size pyramid and the multi-view fill. The hole is the
+  truth mask dilated by 4 px for every method (the same pixels, so the methods compare), the
+  multi-view fill reads the 4 nearest cameras with their true subject masks.
+
+The geometry is the simulator's truth (true cameras and proxies, points sampled on the true
+cylinder and plane): it measures the texture stage, not the geometry worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from viewsynth.inpaint import SourceView, hole_from_mask, inpaint_background
+from viewsynth.metrics import psnr
+from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
+from viewsynth.segment import OnnxSpec, SELFIE_SPEC, make_segmenter, segment_image
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+POSE2SIM_VIDEOS = DATA / "person" / "pose2sim_4cam" / "videos"
+# A box around the astronaut (Eileen Collins) in skimage.data.astronaut() (512x512), drawn by
+# eye: her head, suit and the helmet she holds; (x0, y0, x1, y1), x1/y1 exclusive.
+ASTRONAUT_BOX = (15, 10, 505, 512)
+
+
+def iou(mask: np.ndarray, truth: np.ndarray) -> float:
+    a = mask >= 0.5
+    b = truth >= 128 if truth.dtype == np.uint8 else truth >= 0.5
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def truth_geometry(truth: dict, n_fg: int = 3000, n_bg: int = 6000, seed: int = 0) -> ShotGeometry:
+    """A ShotGeometry from the simulator's truth: true cameras, cylinder and plane, and points
+    sampled on the cylinder's side facing the rig (foreground) and on the plane (background)."""
+    rng = np.random.default_rng(seed)
+    cams = truth["cameras"]
+    cyl, plane = truth["cylinder"], truth["plane"]
+    centers = np.array([c.center for c in cams.values()])
+    front = centers.mean(0) - cyl.center
+    front -= (front @ cyl.axis) * cyl.axis
+    front /= np.linalg.norm(front)
+    side = np.cross(cyl.axis, front)
+    phi = rng.uniform(-np.pi * 0.6, np.pi * 0.6, n_fg)
+    hgt = rng.uniform(-cyl.half_height, cyl.half_height, n_fg)
+    fg = cyl.center + cyl.radius * (np.cos(phi)[:, None] * front + np.sin(phi)[:, None] * side) + hgt[:, None] * cyl.axis
+    u = np.cross(plane.normal, cyl.axis)
+    u /= np.linalg.norm(u)
+    v = np.cross(plane.normal, u)
+    uv = rng.uniform(-4.0, 4.0, (n_bg, 2))
+    bg = plane.point + uv[:, :1] * u + uv[:, 1:] * v
+    pts = np.concatenate([fg, bg])
+    labels = np.concatenate([np.full(n_fg, FOREGROUND, np.int8), np.full(n_bg, BACKGROUND, np.int8)])
+    order = sorted(cams, key=lambda n: float(cams[n].center @ side))
+    return ShotGeometry(cameras=dict(cams), order=order, layout="arc", points=pts, colors=np.zeros((len(pts), 3), np.uint8),
+                        labels=labels, cylinder=cyl, plane=plane, up=cyl.axis, rig_from_world=np.eye(3),
+                        rig_origin=cyl.center.copy(), source="calibration")
+
+
+def _timed(fn, repeats: int):
+    out = fn()  # warm-up (and the result)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, statistics.median(times)
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def _overlay(image: np.ndarray, mask: np.ndarray, box=None) -> np.ndarray:
+    out = image.copy()
+    m = mask >= 0.5
+    out[m] = (0.5 * out[m] + np.array([0, 127, 0])).astype(np.uint8)
+    if box is not None:
+        cv2.rectangle(out, (int(box[0]), int(box[1])), (int(box[2]) - 1, int(box[3]) - 1), (255, 0, 0), 2)
+    return out
+
+
+def _save(out_dir: Path | None, name: str, image: np.ndarray) -> None:
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+
+
+def pose2sim_frames(frame_index: int = 30) -> dict[str, np.ndarray]:
+    frames = {}
+    for path in sorted(POSE2SIM_VIDEOS.glob("cam0*.mp4")):
+        cap = cv2.VideoCapture(str(path))
+        cap.set(cv2.CAP_PROP_POS_FRAMES, frame_index)
+        ok, f = cap.read()
+        cap.release()
+        if ok:
+            frames[path.stem] = cv2.cvtColor(f, cv2.COLOR_BGR2RGB)
+    return frames
+
+
+def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None = None, segmenter=None) -> dict:
+    from sim.shot import make_sim_shot
+    from sim.truth import load_truth
+
+    out = Path(out_dir) if out_dir else None
+    selfie = segmenter or make_segmenter("selfie")
+    selfie_whole = make_segmenter("selfie", selfie.path, OnnxSpec(**{**selfie.spec.__dict__, "crop": False}))
+    grabcut = make_segmenter("geometry")
+    result: dict = {"machine": {"python": platform.python_version(), "cpu_count": __import__("os").cpu_count()},
+                    "sim": {"cameras": cameras, "image_size_wh": [800, 600], "seed": seed}}
+    with tempfile.TemporaryDirectory(prefix="ff-bench-texture-") as tmp:
+        shot = Path(tmp) / "sim"
+        make_sim_shot(shot, n_cameras=cameras, image_size_wh=(800, 600), seed=seed)
+        truth = load_truth(shot)
+        images = {c: _read_rgb(shot / "frames" / f"{c}.jpg") for c in truth["cameras"]}
+    geometry = truth_geometry(truth, seed=seed)
+    names = list(truth["cameras"])
+
+    # --- segmentation: time and IoU -----------------------------------------------------
+    seg_ms = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": []}
+    ious = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": []}
+    for cam in names:
+        img, tm = images[cam], truth["masks"][cam]
+        for key, seg, geo in (("selfie_whole_frame", selfie_whole, None), ("selfie_crop", selfie, geometry),
+                              ("geometry_grabcut", grabcut, geometry)):
+            reps = repeats if key != "geometry_grabcut" else 1
+            r, dt = _timed(lambda: segment_image(img, seg, geo, cam), reps)
+            seg_ms[key].append(dt * 1000)
+            ious[key].append(iou(r.mask, tm))
+            if cam == names[len(names) // 2]:
+                _save(out, f"sim_{cam}_{key}.png", _overlay(img, r.mask, r.box))
+    result["segmentation_ms_per_image"] = round(statistics.median(seg_ms["selfie_whole_frame"]), 2)
+    result["segmentation"] = {
+        "note": "median ms per 800x600 image, RGB in -> soft mask and feathered alpha at full size out",
+        **{k: {"ms_per_image": round(statistics.median(v), 2)} for k, v in seg_ms.items()},
+    }
+    result["iou"] = {k: round(float(np.mean(v)), 4) for k, v in ious.items()}
+    result["iou_note"] = ("mean over the cameras, mask >= 0.5 vs truth >= 128; the simulated subject is a textured "
+                          "cylinder, not a person, so the selfie figures say little (see pose2sim)")
+
+    # --- inpainting ---------------------------------------------------------------------
+    inp: dict = {}
+    for method in ("telea", "ns", "pyramid", "multiview"):
+        ms, db, filled = [], [], []
+        for cam in names:
+            img, tm, bg = images[cam], truth["masks"][cam], truth["backgrounds"][cam]
+            hole = hole_from_mask(tm, 4, threshold=0.02)
+            sources = []
+            if method == "multiview":
+                c0 = truth["cameras"][cam].center
+                near = sorted((n for n in names if n != cam),
+                              key=lambda n: float(np.linalg.norm(truth["cameras"][n].center - c0)))[:4]
+                sources = [SourceView(images[n], truth["masks"][n], truth["cameras"][n]) for n in near]
+            (filled_img, info), dt = _timed(
+                lambda: inpaint_background(img, hole, method, camera=truth["cameras"][cam], sources=sources,
+                                           plane=truth["plane"]), repeats)
+            ms.append(dt * 1000)
+            db.append(psnr(filled_img, bg, hole > 0))
+            filled.append(info.get("multiview_filled_fraction", 0.0))
+            if cam == names[len(names) // 2]:
+                _save(out, f"sim_{cam}_inpaint_{method}.png", filled_img)
+        inp[method] = {"ms_per_image": round(statistics.median(ms), 2), "hole_psnr_db": round(float(np.mean(db)), 2)}
+        if method == "multiview":
+            inp[method]["filled_from_views_fraction"] = round(float(np.mean(filled)), 4)
+            inp[method]["neighbours"] = 4
+    inp["note"] = "hole = truth mask dilated 4 px; PSNR over the hole against truth/background; mean over cameras"
+    inp["multiview_minus_telea_db"] = round(inp["multiview"]["hole_psnr_db"] - inp["telea"]["hole_psnr_db"], 2)
+    result["inpaint"] = inp
+
+    # --- real people --------------------------------------------------------------------
+    try:
+        from skimage import data
+
+        astro = data.astronaut()
+        r = segment_image(astro, selfie)
+        m = r.mask >= 0.5
+        x0, y0, x1, y1 = ASTRONAUT_BOX
+        inside = m[y0:y1, x0:x1].sum()
+        result["astronaut"] = {
+            "box_xyxy": list(ASTRONAUT_BOX),
+            "mask_fraction_inside_box": round(float(inside / max(m.sum(), 1)), 4),
+            "box_fraction_covered": round(float(inside / ((x1 - x0) * (y1 - y0))), 4),
+            "mask_fraction_of_image": round(float(m.mean()), 4),
+        }
+        _save(out, "astronaut_selfie.png", _overlay(astro, r.mask, ASTRONAUT_BOX))
+    except ImportError:
+        result["astronaut"] = {"skipped": "scikit-image is not installed"}
+    frames = pose2sim_frames()
+    if frames:
+        p2s = {}
+        for name, f in frames.items():
+            r, dt = _timed(lambda: segment_image(f, selfie), 1)
+            m = r.mask >= 0.5
+            p2s[name] = {"image_size_wh": [f.shape[1], f.shape[0]], "ms": round(dt * 1000, 1),
+                         "mask_fraction": round(float(m.mean()), 4), "mask_box": _box(m)}
+            _save(out, f"pose2sim_{name}_selfie.png", cv2.resize(_overlay(f, r.mask), None, fx=0.4, fy=0.4))
+        result["pose2sim_frame30"] = p2s
+    else:
+        result["pose2sim_frame30"] = {"skipped": f"{POSE2SIM_VIDEOS} is absent"}
+    return result
+
+
+def _box(m: np.ndarray):
+    ys, xs = np.nonzero(m)
+    return [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1] if len(xs) else None
+
+
+def main(args: argparse.Namespace) -> int:
+    from nodes.texture import segmenter_from_args
+
+    seg = segmenter_from_args(args) if (args.seg_model or args.segmenter == "selfie") else None
+    res = run(cameras=args.cameras, seed=args.seed, repeats=args.repeats, out_dir=args.out, segmenter=seg)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"segmentation (selfie, 800x600, whole frame): {res['segmentation_ms_per_image']:.1f} ms/image")
+    for k, v in res["segmentation"].items():
+        if isinstance(v, dict):
+            print(f"  {k:22s} {v['ms_per_image']:8.1f} ms   IoU {res['iou'][k]:.3f}")
+    print("inpainting (hole PSNR vs true background):")
+    for k in ("telea", "ns", "pyramid", "multiview"):
+        v = res["inpaint"][k]
+        print(f"  {k:10s} {v['ms_per_image']:8.1f} ms  {v['hole_psnr_db']:6.2f} dB")
+    print(f"  multiview - telea: {res['inpaint']['multiview_minus_telea_db']:+.2f} dB")
+    a = res.get("astronaut", {})
+    if "box_xyxy" in a:
+        print(f"astronaut: box {a['box_xyxy']}: {a['mask_fraction_inside_box']:.1%} of the mask inside, "
+              f"{a['box_fraction_covered']:.1%} of the box covered")
+    return 0

@@ -1,0 +1,30 @@
+"""Truth for shots taken by the live simulated rig (the host writes it from the frames' evidence)."""
+
+from __future__ import annotations
+
+import os
+
+from sim.scene import arc_rig, default_scene
+from sim.truth import write_truth
+
+
+def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dict]) -> list[str]:
+    """Write ``truth/`` for the simulated cameras among ``evidence`` (cam -> frames/<cam>.json dict).
+
+    Simulated cameras put ``extra.sim = {index, n_cameras, seed, image_size_wh, true_exposure_ns}`` in
+    their frames; the truth uses the same scene and arc, so it matches what they rendered.
+
+    Returns:
+        the camera ids the truth covers (empty when no frame is simulated).
+    """
+    sims = {cam: ev["extra"]["sim"] for cam, ev in evidence.items() if isinstance(ev.get("extra", {}).get("sim"), dict)}
+    if not sims:
+        return []
+    first = next(iter(sims.values()))
+    scene = default_scene(int(first["seed"]))
+    rig = list(arc_rig(int(first["n_cameras"]), image_size_wh=tuple(first["image_size_wh"]), scene=scene).values())
+    cameras = {cam: rig[int(s["index"])] for cam, s in sims.items()}
+    # Renamed cameras (--id) keep their own ids in the truth.
+    cameras = {cam: type(c)(cam, c.image_size_wh, c.K, c.dist, c.R, c.t) for cam, c in cameras.items()}
+    write_truth(shot_dir, scene, cameras, {cam: int(s["true_exposure_ns"]) for cam, s in sims.items()})
+    return sorted(cameras)

@@ -1,0 +1,206 @@
+"""Segmentation backends: crop-and-paste, model errors, generic ONNX options, GrabCut, feathering."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.tflite_reference import DATA, installed_models
+from viewsynth.segment import (
+    ModelError,
+    OnnxSpec,
+    crop,
+    feather,
+    make_segmenter,
+    paste,
+    segment_image,
+    subject_box,
+)
+
+POSE2SIM = DATA / "person" / "pose2sim_4cam" / "videos"
+
+
+@pytest.fixture(scope="session")
+def models_dir():
+    d, _, reason = installed_models()
+    if d is None:
+        pytest.skip(reason)
+    return d
+
+
+@pytest.fixture(scope="module")
+def sim_small(tmp_path_factory):
+    """A 4-camera simulated shot at 400x300 with its truth and a truth geometry."""
+    from nodes.bench_texture import truth_geometry
+    from sim.shot import make_sim_shot
+    from sim.truth import load_truth
+
+    d = tmp_path_factory.mktemp("sim") / "s1"
+    make_sim_shot(d, n_cameras=4, image_size_wh=(400, 300), seed=1, supersample=1)
+    truth = load_truth(d)
+    return d, truth, truth_geometry(truth, n_fg=1500, n_bg=3000)
+
+
+def _read(p):
+    return cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+
+
+# --- crop and paste ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("box", [(0, 0, 800, 600), (100, 50, 356, 306), (-60, -40, 300, 320), (700, 500, 900, 700)])
+def test_crop_and_paste_keep_the_input_size(box):
+    img = np.random.default_rng(0).integers(0, 255, (600, 800, 3), dtype=np.uint8)
+    c = crop(img, box)
+    assert c.shape == (box[3] - box[1], box[2] - box[0], 3)
+    full = paste(np.ones((256, 256), np.float32), box, (800, 600))
+    assert full.shape == (600, 800)
+    x0, y0, x1, y1 = max(box[0], 0), max(box[1], 0), min(box[2], 800), min(box[3], 600)
+    assert full[y0:y1, x0:x1].min() == 1.0
+    assert full.sum() == pytest.approx((x1 - x0) * (y1 - y0))
+
+
+def test_crop_outside_the_image_is_refused():
+    with pytest.raises(ValueError, match="does not overlap"):
+        crop(np.zeros((10, 10, 3), np.uint8), (20, 20, 30, 30))
+
+
+def test_subject_box_covers_the_true_mask_with_the_model_aspect(sim_small):
+    _, truth, geometry = sim_small
+    for cam, m in truth["masks"].items():
+        x0, y0, x1, y1 = subject_box(geometry, cam, (400, 300), aspect_wh=1.0)
+        assert x1 - x0 == pytest.approx(y1 - y0, abs=2)
+        ys, xs = np.nonzero(m >= 128)
+        assert x0 <= xs.min() and xs.max() < x1 and y0 <= ys.min() and ys.max() < y1
+    assert subject_box(None, None, (400, 300)) == (0, 0, 400, 300)
+
+
+# --- model errors --------------------------------------------------------------------------
+
+def test_missing_model_says_to_install(tmp_path, monkeypatch):
+    monkeypatch.setenv("FREEZEFRAME_MODELS", str(tmp_path / "nothing"))
+    with pytest.raises(ModelError, match="freezeframe models install"):
+        make_segmenter("selfie")
+
+
+def test_corrupt_model_says_to_install(tmp_path):
+    bad = tmp_path / "selfie_segmentation.onnx"
+    bad.write_bytes(b"this is not an onnx model")
+    with pytest.raises(ModelError, match="freezeframe models install"):
+        make_segmenter("selfie", bad)
+
+
+def test_cli_missing_model_is_a_user_error(tmp_path, monkeypatch, capsys):
+    from nodes.cli import main
+
+    monkeypatch.setenv("FREEZEFRAME_MODELS", str(tmp_path / "nothing"))
+    code = main(["bench", "texture", "--json"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "freezeframe models install" in err and err.count("\n") == 1
+
+
+# --- the selfie model ----------------------------------------------------------------------
+
+def test_selfie_mask_has_the_input_size_with_and_without_crop(models_dir, sim_small):
+    shot, _, geometry = sim_small
+    seg = make_segmenter("selfie", models_dir / "selfie_segmentation.onnx")
+    img = _read(shot / "frames" / "cam01.jpg")
+    for geo in (None, geometry):
+        r = segment_image(img, seg, geo, "cam01")
+        assert r.mask.shape == r.alpha.shape == img.shape[:2]
+        assert r.mask.dtype == np.float32 and 0 <= r.mask.min() and r.mask.max() <= 1
+    assert r.box != (0, 0, 400, 300)  # the geometry's crop was used
+
+
+@pytest.mark.skipif(not POSE2SIM.is_dir(), reason=f"{POSE2SIM} is absent (shared data)")
+def test_selfie_finds_the_pose2sim_person(models_dir):
+    seg = make_segmenter("selfie", models_dir / "selfie_segmentation.onnx")
+    cap = cv2.VideoCapture(str(POSE2SIM / "cam03.mp4"))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, 30)
+    ok, frame = cap.read()
+    cap.release()
+    assert ok
+    img = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+    m = segment_image(img, seg).mask >= 0.5
+    assert m.shape == img.shape[:2]
+    assert 0.02 < m.mean() < 0.15  # one person, standing, in a 1088x1920 portrait frame
+    ys, xs = np.nonzero(m)
+    assert ys.max() - ys.min() > 2 * (xs.max() - xs.min()) * 0.8  # taller than wide
+
+
+# --- any ONNX model through its options ----------------------------------------------------
+
+def _tiny_model(path, layout: str):
+    """An ONNX 'segmenter' whose subject score is (red - 0.5) * 20, as 2-class softmax logits."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    shape = [1, 3, 32, 32] if layout == "nchw" else [1, 32, 32, 3]
+    axis = 1 if layout == "nchw" else 3
+    nodes = [
+        helper.make_node("Split", ["x", "split"], ["r", "g", "b"], axis=axis),
+        helper.make_node("Sub", ["r", "half"], ["rc"]),
+        helper.make_node("Mul", ["rc", "twenty"], ["fg"]),
+        helper.make_node("Mul", ["rc", "zero"], ["bg"]),
+        helper.make_node("Concat", ["bg", "fg"], ["y"], axis=axis),
+    ]
+    inits = [numpy_helper.from_array(np.array([1, 1, 1], np.int64), "split"),
+             numpy_helper.from_array(np.array(0.5, np.float32), "half"),
+             numpy_helper.from_array(np.array(20.0, np.float32), "twenty"),
+             numpy_helper.from_array(np.array(0.0, np.float32), "zero")]
+    out_shape = [1, 2, 32, 32] if layout == "nchw" else [1, 32, 32, 2]
+    g = helper.make_graph(nodes, "tiny", [helper.make_tensor_value_info("x", TensorProto.FLOAT, shape)],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, out_shape)], inits)
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    onnx.save(m, str(path))
+
+
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_generic_onnx_model_with_softmax_output(tmp_path, layout):
+    path = tmp_path / f"tiny_{layout}.onnx"
+    _tiny_model(path, layout)
+    seg = make_segmenter("onnx", path, OnnxSpec(layout=layout, output="softmax", channel=1))
+    assert seg.size_wh == (32, 32)  # read from the model
+    img = np.zeros((120, 160, 3), np.uint8)
+    img[:, 80:, 0] = 255  # right half red: the 'subject'
+    m = segment_image(img, seg).mask
+    assert m.shape == (120, 160)
+    assert m[:, :70].max() < 0.05 and m[:, 90:].min() > 0.95
+
+
+def test_generic_onnx_wrong_layout_is_reported(tmp_path):
+    path = tmp_path / "tiny.onnx"
+    _tiny_model(path, "nchw")
+    with pytest.raises(ModelError, match="channels"):
+        make_segmenter("onnx", path, OnnxSpec(layout="nhwc"))
+
+
+# --- GrabCut from geometry -----------------------------------------------------------------
+
+def test_geometry_grabcut_matches_the_true_mask(sim_small):
+    shot, truth, geometry = sim_small
+    seg = make_segmenter("geometry")
+    ious = []
+    for cam in ("cam00", "cam03"):
+        m = segment_image(_read(shot / "frames" / f"{cam}.jpg"), seg, geometry, cam).mask >= 0.5
+        t = truth["masks"][cam] >= 128
+        ious.append((m & t).sum() / (m | t).sum())
+    assert min(ious) > 0.8
+
+
+def test_geometry_segmenter_needs_geometry():
+    with pytest.raises(ValueError, match="geometry"):
+        segment_image(np.zeros((30, 40, 3), np.uint8), make_segmenter("geometry"))
+
+
+# --- feathering ----------------------------------------------------------------------------
+
+def test_feather_is_soft_on_the_border_and_hard_without_radius():
+    m = np.zeros((50, 50), np.float32)
+    m[:, 25:] = 0.9
+    a = feather(m, 4.0)
+    assert a[:, :15].max() < 0.01 and a[:, 36:].min() > 0.99
+    assert 0.3 < a[25, 24] < 0.7 or 0.3 < a[25, 25] < 0.7
+    assert set(np.unique(feather(m, 0))) == {0.0, 1.0}
