@@ -24,12 +24,7 @@ COMMAND_MODULES = [
 ]
 
 
-class UserError(Exception):
-    """An error whose message is meant for the user: printed as one line, exit code ``code``."""
-
-    def __init__(self, message: str, code: int = 2):
-        super().__init__(message)
-        self.code = code
+from nodes.errors import UserError  # noqa: F401  (re-exported: handlers raise nodes.cli.UserError)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,7 +19,7 @@ def free_port() -> int:
 
 def freezeframe_cmd(*args: str) -> list[str]:
     """The CLI as a subprocess command (the same interpreter, no reliance on PATH)."""
-    return [sys.executable, "-m", "nodes.cli", *args]
+    return [sys.executable, "-m", "nodes", *args]
 
 
 class ProcessGroup:

@@ -464,10 +464,6 @@ class SceneRenderer:
             if qx1 > qx0 and qy1 > qy0:
                 self._sw_box = (qx0, qy0, qx1, qy1)
                 sl = np.s_[qy0 * s:qy1 * s, qx0 * s:qx1 * s]
-                self._sw_base = full_ss[sl].astype(np.float32)
-                self._sw_base_bg = plane_ss[sl].astype(np.float32)
-                self._sw_plane_hit = plane_hit[sl].astype(np.float32)
-                self._sw_visible = (1.0 - hit_ss[sl]) * self._sw_plane_hit
                 fw, fh = self._face_wh
                 face_from_plane = np.array([[fw / (u1 - u0), 0, -0.5 - u0 * fw / (u1 - u0)],
                                             [0, fh / (v1 - v0), -0.5 - v0 * fh / (v1 - v0)], [0, 0, 1.0]])
@@ -477,6 +473,16 @@ class SceneRenderer:
                 q = H_face_from_px @ np.stack([X.ravel(), Y.ravel(), np.ones(X.size)])
                 self._sw_map_x = (q[0] / q[2]).reshape(X.shape).astype(np.float32)
                 self._sw_map_y = (q[1] / q[2]).reshape(X.shape).astype(np.float32)
+                # Per subsample: how much of it the face covers (bilinear edge coverage), times
+                # its visibility (plane hit, and not behind the subject for render()).
+                inside = cv2.remap(np.ones((fh, fw), np.float32), self._sw_map_x, self._sw_map_y, cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+                w_bg = inside * plane_hit[sl]
+                w_full = w_bg * (1.0 - hit_ss[sl])
+                self._sw_layers = {
+                    True: (full_ss[sl].copy(), w_full, 1.0 - w_full),
+                    False: (plane_ss[sl].copy(), w_bg, 1.0 - w_bg),
+                }
 
     # -- setup helpers --
     def _cylinder_box(self) -> tuple[int, int, int, int] | None:
@@ -566,11 +572,11 @@ class SceneRenderer:
         Returns:
             (H, W, 3) uint8 RGB.
         """
-        return self._with_stopwatch(self._static, self._sw_base if self._sw_box else None, true_time_ns, True)
+        return self._with_stopwatch(self._static, true_time_ns, with_subject=True)
 
     def background(self, true_time_ns: int | None = None) -> np.ndarray:
         """The view without the subject (plane and stopwatch), (H, W, 3) uint8 RGB."""
-        return self._with_stopwatch(self._background_static, self._sw_base_bg if self._sw_box else None, true_time_ns, False)
+        return self._with_stopwatch(self._background_static, true_time_ns, with_subject=False)
 
     def subject_mask(self) -> np.ndarray:
         """(H, W) uint8 anti-aliased coverage of the subject, 0..255 (255 = all subsamples hit it)."""
@@ -580,19 +586,17 @@ class SceneRenderer:
         """(4, 2) float pixel corners of the stopwatch: top-left, top-right, bottom-right, bottom-left."""
         return self._quad.copy()
 
-    def _with_stopwatch(self, static: np.ndarray, base_ss: np.ndarray | None, true_time_ns: int | None,
-                        with_subject: bool) -> np.ndarray:
+    def _with_stopwatch(self, static: np.ndarray, true_time_ns: int | None, with_subject: bool) -> np.ndarray:
+        """``static`` with the stopwatch's bounding box re-rendered from its subsamples."""
         out = static.copy()
-        if base_ss is None:
+        if self._sw_box is None:
             return out
-        s = self.supersample
+        base_ss, w_face, w_base = self._sw_layers[with_subject]
         face = draw_stopwatch(true_time_ns, self._face_wh)
-        rgba = np.dstack([face, np.full(face.shape[:2], 255, np.uint8)])
-        warped = cv2.remap(rgba, self._sw_map_x, self._sw_map_y, interpolation=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0)).astype(np.float32)
-        alpha = warped[..., 3] * (1.0 / 255.0)
-        alpha *= self._sw_visible if with_subject else self._sw_plane_hit   # the subject occludes only with it
-        comp = base_ss + alpha[..., None] * (warped[..., :3] - base_ss)
+        # Straight (not premultiplied) face colours; the coverage is in w_face.
+        warped = cv2.remap(face, self._sw_map_x, self._sw_map_y, interpolation=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        comp = cv2.blendLinear(warped, base_ss, w_face, w_base)
         x0, y0, x1, y1 = self._sw_box
-        out[y0:y1, x0:x1] = np.clip(np.rint(_box_down(comp, s)), 0, 255).astype(np.uint8)
+        out[y0:y1, x0:x1] = cv2.resize(comp, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
         return out

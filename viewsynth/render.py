@@ -49,13 +49,15 @@ class SourceView:
 
     Attributes:
         cam: the camera, pinhole (distortion already removed from the textures).
-        bg4: (H, W, 4) uint8, background RGB and 255 where the texture is valid.
+        bg: (H, W, 3) uint8 background RGB.
+        valid: (H, W) uint8, 255 where the textures are valid (less than the frame after undistortion).
         fg4: (H, W, 4) uint8, foreground RGB premultiplied by alpha, and alpha (the mask).
         plane: the background plane used for this camera.
     """
 
     cam: CameraModel
-    bg4: np.ndarray
+    bg: np.ndarray
+    valid: np.ndarray
     fg4: np.ndarray
     plane: Plane
 
@@ -95,7 +97,8 @@ def prepare_source(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray, bg_r
     _check_image(f"camera {cam.name} mask", alpha, wh, None)
     if gain is not None:
         fg_rgb, bg_rgb = apply_gain(fg_rgb, gain), apply_gain(bg_rgb, gain)
-    bg4 = np.dstack([bg_rgb, np.full(alpha.shape, 255, np.uint8)])
+    bg3 = bg_rgb
+    valid = np.full(alpha.shape, 255, np.uint8)
     if premultiplied:
         fg4 = np.dstack([fg_rgb, alpha])
     else:
@@ -104,10 +107,11 @@ def prepare_source(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray, bg_r
     pin = cam
     if np.any(cam.dist != 0):
         m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, wh, cv2.CV_16SC2)
-        bg4 = cv2.remap(bg4, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        bg3 = cv2.remap(bg3, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        valid = cv2.remap(valid, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         fg4 = cv2.remap(fg4, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         pin = CameraModel(cam.name, wh, cam.K, np.zeros(5), cam.R, cam.t)
-    return SourceView(pin, np.ascontiguousarray(bg4), np.ascontiguousarray(fg4), plane)
+    return SourceView(pin, np.ascontiguousarray(bg3), valid, np.ascontiguousarray(fg4), plane)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -232,18 +236,6 @@ def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np
     return mx, my, inside
 
 
-def _covers(H_src_from_virtual: np.ndarray, virtual_wh: tuple[int, int], src_wh: tuple[int, int]) -> bool:
-    """The homography maps the whole virtual frame inside the source image (corners suffice:
-    with positive depth everywhere, a homography maps the convex frame to a convex quad)."""
-    w, h = virtual_wh
-    c = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float) @ H_src_from_virtual.T
-    if np.any(c[:, 2] <= 1e-12):
-        return False
-    uv = c[:, :2] / c[:, 2:]
-    sw, sh = src_wh
-    return bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= sw - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= sh - 1)))
-
-
 # --------------------------------------------------------------------------- plans
 
 
@@ -256,7 +248,10 @@ class FramePlan:
         sources: names of the (one or two) real cameras blended, nearest first.
         weights: their frame weights (sum 1).
         bg: per source, ``("H", H_src_from_virtual)`` or ``("map", map1, map2)`` (full frame).
-        bg_full: the background of every source covers the whole virtual frame (a plain blend).
+        bg_fix: with two sources, ``(idx, w0)``: flat indices (int32) of the pixels where a
+            source's background does not cover the virtual view (frame borders) and the first
+            source's weight there (float32); elsewhere a plain weighted sum. None: nowhere.
+        bg_coverage: (H, W) uint8, 255 where some source sees the background (``keep_seen``).
         roi: (x0, y0, x1, y1) of the foreground maps, or None when the cylinder is not in view.
         fg_maps: per source, fixed-point ``(map1, map2)`` over the ROI.
         fg_w0: (h, w) uint8 per-pixel weight of the first source in the ROI (255 = all), or None
@@ -272,11 +267,13 @@ class FramePlan:
     fg_maps: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
     fg_w0: np.ndarray | None = None
     fg_seen: np.ndarray | None = None
-    bg_full: bool = False
+    bg_fix: tuple[np.ndarray, np.ndarray] | None = None
+    bg_coverage: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:
         n = sum(m.nbytes for pair in self.fg_maps for m in pair)
+        n += sum(x.nbytes for x in self.bg_fix) if self.bg_fix is not None else 0
         n += sum(x.nbytes for b in self.bg if b[0] == "map" for x in b[1:])
         return n + (self.fg_w0.nbytes if self.fg_w0 is not None else 0)
 
@@ -338,7 +335,7 @@ class Renderer:
 
         roi = cylinder_roi(virtual, self.cylinder)
         plan = FramePlan(wh, names, ws, bg, roi)
-        plan.bg_full = all(b[0] == "H" and _covers(b[1], wh, s.cam.image_size_wh) for b, s in zip(bg, srcs))
+        self._plan_bg_validity(plan, srcs, keep_seen)
         if roi is None:
             return plan
         x0, y0, x1, y1 = roi
@@ -370,6 +367,29 @@ class Renderer:
                 plan.fg_w0 = q
         return plan
 
+    @staticmethod
+    def _warp_bg(img: np.ndarray, b: tuple, wh: tuple[int, int]) -> np.ndarray:
+        if b[0] == "H":
+            return cv2.warpPerspective(img, b[1], wh, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                       borderMode=cv2.BORDER_CONSTANT)
+        return cv2.remap(img, b[1], b[2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def _plan_bg_validity(self, plan: FramePlan, srcs: list[SourceView], keep_seen: bool) -> None:
+        """Where a source's background does not reach: the sparse fix-up of the blend."""
+        vs = [self._warp_bg(s.valid, b, plan.size_wh) for s, b in zip(srcs, plan.bg)]
+        if keep_seen:
+            plan.bg_coverage = np.max(vs, axis=0) if len(vs) > 1 else vs[0]
+        if len(vs) < 2:
+            return
+        idx = np.flatnonzero((vs[0] < 255) | (vs[1] < 255)).astype(np.int32)
+        if not len(idx):
+            return
+        a = vs[0].reshape(-1)[idx].astype(np.float32) * plan.weights[0]
+        b = vs[1].reshape(-1)[idx].astype(np.float32) * plan.weights[1]
+        tot = a + b
+        w0 = np.where(tot > 0, a / np.where(tot > 0, tot, 1.0), plan.weights[0]).astype(np.float32)
+        plan.bg_fix = (idx, w0)
+
     # ----- rendering
     def render(self, plan: FramePlan, aux: bool = False):
         """Render one planned view.
@@ -381,22 +401,16 @@ class Renderer:
         """
         w, h = plan.size_wh
         srcs = [self.sources[n] for n in plan.sources]
-        warped = []
-        for s, b in zip(srcs, plan.bg):
-            if b[0] == "H":
-                warped.append(cv2.warpPerspective(s.bg4, b[1], (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                                  borderMode=cv2.BORDER_CONSTANT))
-            else:
-                warped.append(cv2.remap(s.bg4, b[1], b[2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+        warped = [self._warp_bg(s.bg, b, (w, h)) for s, b in zip(srcs, plan.bg)]
         if len(warped) == 1:
-            bg4 = warped[0]
-        elif plan.bg_full:
-            bg4 = cv2.addWeighted(warped[0], plan.weights[0], warped[1], plan.weights[1], 0.0)
+            out = warped[0]
         else:
-            wa = cv2.multiply(cv2.extractChannel(warped[0], 3), plan.weights[0] / 255.0, dtype=cv2.CV_32F)
-            wb = cv2.multiply(cv2.extractChannel(warped[1], 3), plan.weights[1] / 255.0, dtype=cv2.CV_32F)
-            bg4 = cv2.blendLinear(warped[0], warped[1], wa, wb)
-        out = cv2.cvtColor(bg4, cv2.COLOR_RGBA2RGB)
+            out = cv2.addWeighted(warped[0], plan.weights[0], warped[1], plan.weights[1], 0.0)
+            if plan.bg_fix is not None:
+                idx, w0 = plan.bg_fix
+                a = warped[0].reshape(-1, 3)[idx].astype(np.float32)
+                b = warped[1].reshape(-1, 3)[idx].astype(np.float32)
+                out.reshape(-1, 3)[idx] = (b + (a - b) * w0[:, None] + 0.5).astype(np.uint8)
         alpha_full = np.zeros((h, w), np.uint8) if aux else None
         if plan.roi is not None and plan.fg_maps:
             x0, y0, x1, y1 = plan.roi
@@ -422,7 +436,7 @@ class Renderer:
         if plan.fg_seen is not None and plan.roi is not None:
             x0, y0, x1, y1 = plan.roi
             seen[y0:y1, x0:x1] = plan.fg_seen
-        return out, {"alpha": alpha_full, "bg_coverage": cv2.extractChannel(bg4, 3), "fg_seen": seen}
+        return out, {"alpha": alpha_full, "bg_coverage": plan.bg_coverage, "fg_seen": seen}
 
 
 def plan_path(renderer: Renderer, path) -> list[FramePlan]:
