@@ -136,7 +136,7 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
         GeometryError, viewsynth.sfm.SfMError, CalibrationError: with what to do.
     """
     from viewsynth.proxies import build_geometry
-    from viewsynth.triangulate import triangulate_known
+    from viewsynth.triangulate import order_pairs, triangulate_known
 
     shot_dir = Path(shot_dir)
     t_start = time.perf_counter()
@@ -155,7 +155,9 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
     if reused is not None:
         cams, prev_geo, checks = reused
         t0 = time.perf_counter()
-        tri = triangulate_known(images, cams, kind="orb", max_features=1500, max_side_px=400)
+        order = [c for c in prev_geo.order if c in cams]
+        pairs = order_pairs(order, loop=prev_geo.layout == "ring")
+        tri = triangulate_known(images, cams, kind="orb", max_features=1000, max_side_px=400, pairs=pairs)
         t1 = time.perf_counter()
         stages.update(features=0.0, matching=t1 - t0, mapping=0.0)
         points, colors = tri.points, tri.colors

@@ -62,6 +62,7 @@ class ShotState:
     jobs: dict[str, str] = field(default_factory=dict)         # cam -> worker
     textures_done: set[str] = field(default_factory=set)
     offline: list[str] = field(default_factory=list)            # expected but offline at the trigger
+    texture_seconds: dict[str, dict] = field(default_factory=dict)  # cam -> {"segmentation": s, "inpainting": s}
 
     def complete(self) -> bool:
         """Every camera that could deliver has delivered."""
@@ -213,6 +214,7 @@ class Host:
             "sync": sync_stats,
             "capture_transfer_s": (s.all_stored_ns - s.triggered_ns) / NS_PER_S if s.all_stored_ns else None,
             "textures_done": sorted(s.textures_done),
+            "texture_seconds": s.texture_seconds,
         })
 
     def _known_shot(self, shot: str) -> ShotState | None:
@@ -393,6 +395,7 @@ class Host:
                 if not (tex / name).exists():
                     write_atomic(tex / name, data)
             s.textures_done.add(msg.cam)
+            s.texture_seconds[msg.cam] = {k: float(v) for k, v in msg.seconds.items() if isinstance(v, (int, float))}
             s.jobs.pop(msg.cam, None)
             self._write_shot_json(s, "ready")
 

@@ -352,7 +352,7 @@ def disparity_range_for(left: np.ndarray, right: np.ndarray, max_disparity_px: i
 
 
 def synthesize(left_rect: np.ndarray, right_rect: np.ndarray, geo: dict, R_left_from_new: np.ndarray,
-               t_left_from_new: np.ndarray, K_novel: np.ndarray, to_right: bool, drange: stereo.DisparityRange,
+               t_left_from_new: np.ndarray, K_novel: np.ndarray, drange: stereo.DisparityRange,
                inpaint_method: str = "telea", block_size: int = 5, dist_novel: np.ndarray | None = None) -> dict:
     """Disparity + point cloud + novel view of a rectified pair (pure, no files).
 
@@ -361,43 +361,33 @@ def synthesize(left_rect: np.ndarray, right_rect: np.ndarray, geo: dict, R_left_
     a real photo of that camera).
 
     Returns:
-        dict with ``disp_left`` (H, W) float32, ``view`` (NovelView), ``points`` (N, 3) in the
-        left camera's frame, ``colors`` (N, 3) uint8.
+        dict with ``disp_left``, ``disp_right`` (H, W) float32 dense disparities (rectified),
+        ``view`` (NovelView), ``points`` (N, 3) in the left camera's frame (from the dense
+        left disparity), ``colors`` (N, 3) uint8.
     """
     h, w = left_rect.shape[:2]
     K, B = geo["K_rect"], geo["baseline"]
-    disp_left, disp_right = stereo.compute_disparity(left_rect, right_rect, drange, block_size=block_size,
-                                                     with_right=to_right)
+    disp = stereo.compute_disparity(left_rect, right_rect, drange, block_size=block_size)
+    valid = geo.get("valid_left")
     R_rl = geo["R_rect_from_left"]
     # Novel camera relative to the rectified left (the source): x_rect = R_rl x_left
     # = R_rl (R_ln x_new + t_ln)  ->  rect_from_new = (R_rl R_ln, R_rl t_ln).
-    R_src_from_new = R_rl @ R_left_from_new
-    t_src_from_new = R_rl @ t_left_from_new
-    R_new_from_src, t_new_from_src = stereo.invert_pose(R_src_from_new, t_src_from_new)
+    R_new_from_src, t_new_from_src = stereo.invert_pose(R_rl @ R_left_from_new, R_rl @ t_left_from_new)
     distorted = dist_novel is not None and np.any(np.asarray(dist_novel) != 0)
     K_render, size_render, maps = K_novel, (w, h), None
     if distorted:
         K_render, size_render, maps = stereo.pinhole_canvas(K_novel, stereo.distortion_maps(K_novel, dist_novel, (w, h)))
-    cloud = foot = None
-    if to_right:
-        cloud, foot = stereo.right_cloud_in_left(disp_right, K, B)
-        same_camera = np.allclose(R_new_from_src, np.eye(3)) and np.allclose(K_render, K) and size_render == (w, h)
-        if not same_camera:
-            # Not the rectified right camera itself: footprints from the depths.
-            pts_new = stereo.rigid_transform(cloud, R_new_from_src, t_new_from_src)
-            foot = stereo.splat_footprint(cloud[:, 2], pts_new[:, 2], K[0, 0], K_render[0, 0])
-    view = stereo.render_novel_view(left_rect, disp_left, K, B, R_new_from_src, t_new_from_src, K_render,
-                                    size_render, depth_cloud_src=cloud, depth_cloud_footprint_px=foot,
-                                    inpaint_method=None if distorted else inpaint_method,
-                                    valid_src=geo.get("valid_left"))
+    measured = disp.left_measured if valid is None else np.where(valid, disp.left_measured, np.nan)
+    view = stereo.render_novel_view(left_rect, disp.left, K, B, R_new_from_src, t_new_from_src, K_render,
+                                    size_render, disp_points=measured,
+                                    inpaint_method=None if distorted else inpaint_method, valid_src=valid)
     if distorted:
         view = stereo.distort_view(view, maps, inpaint_method)
-    disp_points = disp_left
-    if geo.get("valid_left") is not None:
-        disp_points = np.where(geo["valid_left"], disp_left, np.nan)
+    disp_left = disp.left
+    disp_points = disp_left if valid is None else np.where(valid, disp_left, np.nan)
     pts, cols = stereo.disparity_to_points(disp_points, K, B, left_rect)
-    return {"disp_left": disp_left, "view": view, "points": stereo.rigid_transform(pts, R_rl.T, np.zeros(3)),
-            "colors": cols}
+    return {"disp_left": disp_left, "disp_right": disp.right, "view": view,
+            "points": stereo.rigid_transform(pts, R_rl.T, np.zeros(3)), "colors": cols}
 
 
 def run_stereo(cfg: StereoConfig) -> dict:
@@ -424,7 +414,7 @@ def run_stereo(cfg: StereoConfig) -> dict:
         raise UserError("give --pose rx,ry,rz,tx,ty,tz or --to-right")
     drange = disparity_range_for(geo["left"], geo["right"], cfg.max_disparity_px)
     log.info("disparity range %d..%d px", drange.min_px, drange.max_px)
-    res = synthesize(geo["left"], geo["right"], geo, R_ln, t_ln, K_novel, cfg.to_right, drange, cfg.inpaint,
+    res = synthesize(geo["left"], geo["right"], geo, R_ln, t_ln, K_novel, drange, cfg.inpaint,
                      cfg.block_size, dist_novel)
     view = res["view"]
     out = Path(cfg.out_dir)
@@ -471,10 +461,10 @@ def bench_scene(left: np.ndarray, right: np.ndarray, disp_true: np.ndarray | Non
     R_ln, t_ln = np.eye(3), np.array([1.0, 0, 0])
     t0 = time.perf_counter()
     drange = stereo.estimate_disparity_range(left, right)
-    res = synthesize(left, right, geo, R_ln, t_ln, K, True, drange, "telea", block_size)
+    res = synthesize(left, right, geo, R_ln, t_ln, K, drange, "telea", block_size)
     seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
-    raw = stereo.sgbm_disparity(left, right, drange, block_size=block_size)
+    raw = stereo.sgbm_disparity(left, right, drange, block_size=block_size, pad_left=False)
     base = stereo.forward_warp_baseline(left, raw, K, 1.0, np.eye(3), -t_ln, K, (w, h), "telea")
     base_seconds = time.perf_counter() - t0 + 0.0
     if disp_true is not None and (disp_true > 0).any():

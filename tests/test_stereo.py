@@ -79,15 +79,18 @@ def test_round_trip_to_right_through_left_cloud(pair):
     np.testing.assert_array_equal(view.warped[~holes], right[~holes])
 
 
-def test_round_trip_to_right_through_right_cloud(pair):
-    """The right view's own cloud (backward warp) marks the same holes and the same colours."""
-    left, right, disp_left, disp_right, unseen = pair
+def test_round_trip_to_right_from_measured_points_only(pair):
+    """Pixels without a measured disparity give no point: they become holes, nothing else changes."""
+    left, right, disp_left, _, unseen = pair
     B = 0.1
-    cloud, foot = stereo.right_cloud_in_left(disp_right, _K(), B)
+    measured = disp_left.copy()
+    measured[40:50, 10:20] = np.nan  # background the left camera saw but could not match
     view = stereo.render_novel_view(left, disp_left, _K(), B, np.eye(3), np.array([-B, 0, 0]), _K(), (W, H),
-                                    depth_cloud_src=cloud, depth_cloud_footprint_px=foot, inpaint_method="telea")
+                                    disp_points=measured, inpaint_method="telea")
     holes = view.holes > 0
-    np.testing.assert_array_equal(holes, unseen)
+    expected = unseen.copy()
+    expected[40:50, 10 - D_BG:20 - D_BG] = True
+    np.testing.assert_array_equal(holes, expected)
     np.testing.assert_array_equal(view.image[~holes], right[~holes])
     assert set(np.unique(view.holes)) <= {0, 255}
 
@@ -151,12 +154,18 @@ def test_compute_disparity_recovers_synthetic(pair):
     left, right, disp_left, disp_right, _ = pair
     drange = stereo.estimate_disparity_range(left, right)
     assert drange.min_px <= D_BG and drange.max_px >= D_FG
-    dl, dr = stereo.compute_disparity(left, right, drange)
+    disp = stereo.compute_disparity(left, right, drange)
+    dl, dr = disp.left, disp.right
     inner = np.zeros((H, W), bool)
     inner[8:-8, 24:-8] = True
     assert stereo.bad_pixel_rate(np.where(inner, dl, 0), np.where(inner, disp_left, 0), 1.0) < 3.0
     assert np.isfinite(dl).all() and np.isfinite(dr).all()
     assert np.mean(np.abs(dr - disp_right)[8:-8, 8:-24] > 1) < 0.03
+    measured = disp.left_measured
+    assert np.isnan(measured).any() and np.nanmax(np.abs(measured - disp_left)) > 0  # SGBM's own, unfilled
+    assert np.isfinite(measured[:, :D_BG + 2]).mean() > 0.8  # the left border is matched too (padding)
+    plain = stereo.sgbm_disparity(left, right, drange, pad_left=False)
+    assert np.isnan(plain[:, :drange.min_px + drange.count_px - 1]).all()  # OpenCV's own blind border
 
 
 def test_bad_pixel_rate_ignores_unknown_truth():

@@ -96,7 +96,6 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
 
             for cam in cams:
                 assert texture_complete(shot_dir, cam), cam
-            print("seen", seen, dict(host.node.counters))
             computed = Counter(cam for cam, _, seg in seen if seg != "stored")
             assert all(computed[c] == 1 for c in cams), computed  # each computed and stored once
             assert {n for _, n, _ in seen} == {"w1", "w2"}

@@ -309,17 +309,42 @@ def split_foreground(points: np.ndarray, rig_from_world: np.ndarray, up: np.ndar
 
 # --- proxies ---------------------------------------------------------------------------------
 
-def fit_cylinder(points_fg: np.ndarray, up: np.ndarray, radius_pct: float = 90.0, height_pct: tuple[float, float] = (2.0, 98.0),
-                 min_size: float = 1e-3) -> Cylinder:
+def _fit_circle(q: np.ndarray, iters: int = 3) -> tuple[np.ndarray, float] | None:
+    """Robust algebraic (Kasa) circle fit to (N, 2) points: (centre (2,), radius) or None."""
+    keep = np.ones(len(q), bool)
+    for _ in range(iters):
+        if keep.sum() < 5:
+            return None
+        A = np.hstack([2 * q[keep], np.ones((keep.sum(), 1))])
+        b = (q[keep] ** 2).sum(1)
+        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+        c = sol[:2]
+        r2 = sol[2] + c @ c
+        if not np.isfinite(r2) or r2 <= 0:
+            return None
+        r = float(np.sqrt(r2))
+        res = np.abs(np.linalg.norm(q - c, axis=1) - r)
+        mad = np.median(res[keep]) + 1e-12
+        keep = res <= 3.0 * 1.4826 * mad + 1e-9
+    return c, r
+
+
+def fit_cylinder(points_fg: np.ndarray, up: np.ndarray, radius_pct: float = 90.0, height_pct: tuple[float, float] = (1.0, 99.0),
+                 min_size: float = 1e-3, toward: np.ndarray | None = None) -> Cylinder:
     """Vertical cylinder around the foreground points, from robust spreads (outliers do not inflate it).
 
-    Centre: the median horizontal position; radius: the ``radius_pct`` percentile of horizontal
-    distances to the axis; height: between the ``height_pct`` percentiles along ``up``; gross
-    outliers (``robust_inliers``) are ignored first.
+    The points are the subject's visible surface, its front half for an arc: their median lies
+    about a radius in front of the axis (0.26 m on the simulated 0.3 m subject). So the axis is
+    a robust circle fit to the points' horizontal positions when that fit is plausible (radius
+    at most twice the points' own spread and the centre behind the points as seen from
+    ``toward``), else the median horizontal position. Radius: the ``radius_pct`` percentile of
+    horizontal distances to the axis; height: between the ``height_pct`` percentiles along
+    ``up``; gross outliers (``robust_inliers``) are ignored first.
 
     Args:
         points_fg: (N, 3) foreground points, N >= 3.
         up: (3,) axis direction.
+        toward: (3,) the rig's centre (the mean camera centre), or None.
     """
     p = _check_points(points_fg, "points_fg")
     if len(p) < 3:
@@ -328,8 +353,24 @@ def fit_cylinder(points_fg: np.ndarray, up: np.ndarray, radius_pct: float = 90.0
     p = p[robust_inliers(p, k=4.0)]
     hgt = p @ up
     lo, hi = np.percentile(hgt, height_pct)
-    base = np.median(p - np.outer(hgt, up), axis=0)  # median horizontal position (on the plane through 0)
-    horiz = p - np.outer(hgt, up) - base
+    flat = p - np.outer(hgt, up)
+    base = np.median(flat, axis=0)  # median horizontal position (on the plane through 0)
+    e1 = _unit(np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0]))
+    e2 = np.cross(up, e1)
+    q = np.stack([(flat - base) @ e1, (flat - base) @ e2], axis=1)
+    spread = float(np.percentile(np.linalg.norm(q, axis=1), radius_pct))
+    fit = _fit_circle(q) if len(q) >= 10 else None
+    if fit is not None:
+        c2, r_fit = fit
+        center_h = base + c2[0] * e1 + c2[1] * e2
+        ok = r_fit <= 2.0 * max(spread, 1e-12) and np.linalg.norm(c2) <= 2.0 * max(spread, 1e-12)
+        if ok and toward is not None:
+            v = np.asarray(toward, float) - base
+            v = v - (v @ up) * up
+            ok = float((center_h - base) @ v) <= 0  # the axis is behind the visible surface
+        if ok:
+            base = center_h
+    horiz = flat - base
     r = float(np.percentile(np.linalg.norm(horiz, axis=1), radius_pct))
     half = 0.5 * float(hi - lo)
     scale = max(r, half, min_size)
@@ -527,7 +568,7 @@ def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: 
     F, B = pts[labels == FOREGROUND], pts[labels == BACKGROUND]
     if len(F) < 3 or len(B) < 3:
         raise ValueError(f"k-means left {len(F)} foreground and {len(B)} background points; need 3 of each")
-    cyl = fit_cylinder(F, up)
+    cyl = fit_cylinder(F, up, toward=origin)
     candidates = {"paper": paper_plane(B, R), "ransac": ransac_plane(B, origin, seed=seed)}
     planes = per_camera_planes(B, cameras, candidates["paper"]) if layout == "ring" else {}
     scores: dict[str, float] = {}

@@ -248,9 +248,10 @@ class FramePlan:
         sources: names of the (one or two) real cameras blended, nearest first.
         weights: their frame weights (sum 1).
         bg: per source, ``("H", H_src_from_virtual)`` or ``("map", map1, map2)`` (full frame).
-        bg_fix: with two sources, ``(idx, w0)``: flat indices (int32) of the pixels where a
-            source's background does not cover the virtual view (frame borders) and the first
-            source's weight there (float32); elsewhere a plain weighted sum. None: nowhere.
+        bg_fix: with two sources, where one source's background does not cover the virtual
+            view (frame borders), the other one is copied: a list of ``(k, (x0, y0, x1, y1),
+            mask)`` taking source ``k`` inside the box where the (h, w) uint8 mask is set;
+            elsewhere the plain weighted sum.
         bg_coverage: (H, W) uint8, 255 where some source sees the background (``keep_seen``).
         roi: (x0, y0, x1, y1) of the foreground maps, or None when the cylinder is not in view.
         fg_maps: per source, fixed-point ``(map1, map2)`` over the ROI.
@@ -267,13 +268,13 @@ class FramePlan:
     fg_maps: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
     fg_w0: np.ndarray | None = None
     fg_seen: np.ndarray | None = None
-    bg_fix: tuple[np.ndarray, np.ndarray] | None = None
+    bg_fix: list = field(default_factory=list)
     bg_coverage: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:
         n = sum(m.nbytes for pair in self.fg_maps for m in pair)
-        n += sum(x.nbytes for x in self.bg_fix) if self.bg_fix is not None else 0
+        n += sum(m.nbytes for _, _, m in self.bg_fix)
         n += sum(x.nbytes for b in self.bg if b[0] == "map" for x in b[1:])
         return n + (self.fg_w0.nbytes if self.fg_w0 is not None else 0)
 
@@ -381,14 +382,12 @@ class Renderer:
             plan.bg_coverage = np.max(vs, axis=0) if len(vs) > 1 else vs[0]
         if len(vs) < 2:
             return
-        idx = np.flatnonzero((vs[0] < 255) | (vs[1] < 255)).astype(np.int32)
-        if not len(idx):
-            return
-        a = vs[0].reshape(-1)[idx].astype(np.float32) * plan.weights[0]
-        b = vs[1].reshape(-1)[idx].astype(np.float32) * plan.weights[1]
-        tot = a + b
-        w0 = np.where(tot > 0, a / np.where(tot > 0, tot, 1.0), plan.weights[0]).astype(np.float32)
-        plan.bg_fix = (idx, w0)
+        for k in (0, 1):
+            take = (vs[1 - k] < 255) & (vs[k] == 255)  # the other source misses these pixels
+            ys, xs = np.nonzero(take)
+            if len(ys):
+                x0, y0, x1, y1 = int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+                plan.bg_fix.append((k, (x0, y0, x1, y1), take[y0:y1, x0:x1].astype(np.uint8)))
 
     # ----- rendering
     def render(self, plan: FramePlan, aux: bool = False):
@@ -406,11 +405,8 @@ class Renderer:
             out = warped[0]
         else:
             out = cv2.addWeighted(warped[0], plan.weights[0], warped[1], plan.weights[1], 0.0)
-            if plan.bg_fix is not None:
-                idx, w0 = plan.bg_fix
-                a = warped[0].reshape(-1, 3)[idx].astype(np.float32)
-                b = warped[1].reshape(-1, 3)[idx].astype(np.float32)
-                out.reshape(-1, 3)[idx] = (b + (a - b) * w0[:, None] + 0.5).astype(np.uint8)
+            for k, (x0, y0, x1, y1), take in plan.bg_fix:
+                cv2.copyTo(warped[k][y0:y1, x0:x1], take, out[y0:y1, x0:x1])  # in place into the view
         alpha_full = np.zeros((h, w), np.uint8) if aux else None
         if plan.roi is not None and plan.fg_maps:
             x0, y0, x1, y1 = plan.roi

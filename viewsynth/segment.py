@@ -179,6 +179,26 @@ def _grow_box(box, margin: float, aspect_wh: float | None) -> tuple[int, int, in
     return (int(np.floor(cx - bw / 2)), int(np.floor(cy - bh / 2)), int(np.ceil(cx + bw / 2)), int(np.ceil(cy + bh / 2)))
 
 
+def drop_small_components(mask: np.ndarray, min_fraction: float, threshold: float = 0.5) -> np.ndarray:
+    """Zero the connected parts of ``mask >= threshold`` smaller than ``min_fraction`` of the
+    largest part (and the soft values around them)."""
+    if min_fraction <= 0:
+        return mask
+    hard = (mask >= threshold).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(hard, connectivity=8)
+    if n <= 2:
+        return mask
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    small = np.nonzero(areas < min_fraction * areas.max())[0] + 1
+    if len(small) == 0:
+        return mask
+    drop = np.isin(lab, small).astype(np.uint8)
+    drop = cv2.dilate(drop, np.ones((5, 5), np.uint8))  # and their soft rim
+    out = mask.copy()
+    out[(drop > 0) & ~np.isin(lab, np.setdiff1d(np.arange(1, n), small))] = 0
+    return out
+
+
 def mask_box(mask: np.ndarray, threshold: float = 0.5) -> tuple[int, int, int, int] | None:
     """Bounding box of ``mask >= threshold``, or None when empty."""
     ys, xs = np.nonzero(mask >= threshold)
@@ -232,6 +252,8 @@ class OnnxSpec:
         channel: output channel that is the subject (for ``softmax`` and multi-channel outputs).
         crop: crop around the subject (geometry) before running the model.
         refine: without geometry, run a second pass on a crop around the first pass's mask.
+        min_component_fraction: drop connected parts of the mask (>= 0.5) smaller than this
+            fraction of the largest part (stray blobs on the background); 0 keeps everything.
     """
 
     input_size_wh: tuple[int, int] | None = None
@@ -244,6 +266,7 @@ class OnnxSpec:
     channel: int = 0
     crop: bool = True
     refine: bool = False
+    min_component_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if self.layout not in ("nhwc", "nchw"):
@@ -359,7 +382,7 @@ class OnnxSegmenter:
                 if bw * bh < 0.6 * w * h:  # only worth it when the subject is clearly smaller
                     box = box2
                     mask = paste(self.predict(crop(image, box)), box, (w, h))
-        return mask, box
+        return drop_small_components(mask, self.spec.min_component_fraction), box
 
 
 # --- GrabCut from geometry -----------------------------------------------------------------

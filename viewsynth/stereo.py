@@ -126,17 +126,19 @@ def range_from_max(max_disparity_px: int) -> DisparityRange:
 
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, block_size: int = 5,
                    uniqueness_ratio: int = 10, speckle_window: int = 100, speckle_range: int = 2,
-                   disp12_max_diff: int = -1) -> np.ndarray:
+                   disp12_max_diff: int = -1, pad_left: bool = True) -> np.ndarray:
     """Left view disparity by OpenCV's semi-global block matching.
 
     Args:
         left, right: (H, W) or (H, W, 3) uint8 rectified images.
         drange: the disparity search range.
         block_size: odd matching window, pixels.
+        pad_left: match the left border too (OpenCV leaves its ``min + count`` leftmost
+            columns without disparity) against an edge-replicated margin; ``False`` = OpenCV's
+            plain output (the naive baseline).
 
     Returns:
-        (H, W) float32 disparity of the left view, pixels; ``NaN`` where SGBM gave none. The
-        left border (where OpenCV gives none) is matched against an edge-replicated margin.
+        (H, W) float32 disparity of the left view, pixels; ``NaN`` where SGBM gave none.
     """
     _check_image("left", left)
     _check_image("right", right)
@@ -151,7 +153,7 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, 
     )
     # OpenCV leaves the leftmost min + count columns without disparity; pad both images on the
     # left (edge replicated) so that those columns are matched too, then crop.
-    pad = drange.min_px + drange.count_px
+    pad = drange.min_px + drange.count_px if pad_left else 0
     border = cv2.BORDER_REPLICATE
     lp = cv2.copyMakeBorder(np.ascontiguousarray(left), 0, 0, pad, 0, border)
     rp = cv2.copyMakeBorder(np.ascontiguousarray(right), 0, 0, pad, 0, border)
@@ -231,33 +233,50 @@ def fill_background(disp: np.ndarray) -> np.ndarray:
     return np.where(known, d, fill).astype(np.float32)
 
 
-def compute_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, block_size: int = 5,
-                      with_right: bool = True, median_px: int = 5) -> tuple[np.ndarray, np.ndarray | None]:
-    """Dense, consistency-checked disparities of a rectified pair.
+@dataclass
+class StereoDisparity:
+    """Disparities of a rectified pair, each (H, W) float32, pixels.
 
-    Steps: SGBM both ways, left-right check, row-wise fill from the background side,
-    median filter (edges kept, streaks of the fill removed).
+    Attributes:
+        left: dense left disparity (left-right checked, unknowns filled from the background,
+            median filtered): the command's ``disparity.npy``.
+        right: the same for the right view (positive; right x + d = left x).
+        left_measured: SGBM's own left disparity, ``NaN`` where it found no match (its
+            uniqueness and speckle filters): the points the novel view is built from.
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    left_measured: np.ndarray
+
+
+def compute_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, block_size: int = 5,
+                      median_px: int = 5) -> StereoDisparity:
+    """Disparities of a rectified pair: measured, and dense + consistency-checked.
+
+    Steps: SGBM both ways (the right view's by matching the mirrored pair), left-right check,
+    row-wise fill from the background side, median filter (edges kept, streaks of the fill
+    removed).
 
     Args:
         left, right: (H, W, 3) uint8 RGB rectified images of the same size.
         drange: disparity search range.
         block_size: SGBM window, pixels.
-        with_right: also return the right view's dense disparity.
         median_px: median filter size (3 or 5; 0 = none).
 
     Returns:
-        ``(disp_left, disp_right_or_None)``, each (H, W) float32 pixels, no ``NaN``.
+        The disparities.
     """
-    dl = sgbm_disparity(left, right, drange, block_size=block_size)
-    dr = right_disparity(left, right, drange, block_size=block_size)
-    dl, dr = left_right_check(dl, dr)
-    outs = []
-    for d in (dl, dr) if with_right else (dl,):
+    dl_raw = sgbm_disparity(left, right, drange, block_size=block_size)
+    dr_raw = right_disparity(left, right, drange, block_size=block_size)
+    dl, dr = left_right_check(dl_raw, dr_raw)
+    dense = []
+    for d in (dl, dr):
         filled = fill_background(d)
         if median_px:
             filled = cv2.medianBlur(filled, median_px)
-        outs.append(filled)
-    return outs[0], (outs[1] if with_right else None)
+        dense.append(filled)
+    return StereoDisparity(dense[0], dense[1], dl_raw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -598,30 +617,27 @@ def invert_pose(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def render_novel_view(image_src: np.ndarray, disp_src: np.ndarray, K_src: np.ndarray, baseline: float,
                       R_novel_from_src: np.ndarray, t_novel_from_src: np.ndarray, K_novel: np.ndarray,
-                      size_wh: tuple[int, int], depth_cloud_src: np.ndarray | None = None,
-                      depth_cloud_footprint_px: np.ndarray | float | None = None,
-                      inpaint_method: str = "telea", valid_src: np.ndarray | None = None) -> NovelView:
-    """Synthesize a new view of a rectified left image from its (dense) disparity.
+                      size_wh: tuple[int, int], disp_points: np.ndarray | None = None,
+                      inpaint_method: str | None = "telea", valid_src: np.ndarray | None = None) -> NovelView:
+    """Synthesize a new view of a rectified left image from its disparity.
 
-    1. Point cloud: the source disparity back-projected (or ``depth_cloud_src``, any points
-       in the source frame whose depth describes the scene better for this view, e.g. the
-       right view's own cloud when rendering the right camera).
-    2. Rigid transform into the novel camera, z-buffered splats (footprint-sized) -> the
-       novel view's depth.
-    3. Backward warp: every novel pixel with a depth takes the source colour where it
-       reprojects, unless it falls outside the source or the source sees a nearer surface
-       there (occlusion); those are holes.
-    4. Holes (255) inpainted (Telea or Navier-Stokes).
+    1. Point cloud: ``disp_points`` (default ``disp_src``) back-projected; pixels without
+       a disparity give no point.
+    2. Rigid transform into the novel camera; z-buffered splats sized by each point's
+       footprint (no cracks when the surface comes nearer) -> the novel view's depth.
+    3. Backward warp: every novel pixel with a depth takes the source colour (bilinear) where
+       it reprojects, unless it falls outside the source or the source sees a nearer surface
+       there (``disp_src`` larger than the point's disparity by more than 1 px: occlusion).
+    4. Everything else is a hole (255), inpainted (Telea or Navier-Stokes).
 
     Args:
         image_src: (H, W, 3) uint8 rectified left image (the only source of colours).
-        disp_src: (H, W) float32 dense left disparity, pixels.
+        disp_src: (H, W) float32 dense left disparity, pixels (the occlusion test).
         K_src: (3, 3) rectified intrinsics; baseline: the pair's baseline (output units).
         R_novel_from_src, t_novel_from_src: ``x_novel = R x_src + t``.
-        K_novel: (3, 3) novel intrinsics; size_wh: novel (width, height).
-        depth_cloud_src: optional (N, 3) points in the source frame that define the novel depth.
-        depth_cloud_footprint_px: () or (N,) their pixel footprint seen from the novel view
-            (default: computed from the source disparity's own pixels).
+        K_novel: (3, 3) novel intrinsics; size_wh: novel (width, height), pixels.
+        disp_points: optional (H, W) float32 disparity of the pixels that become points
+            (``NaN`` = none), e.g. only the measured ones.
         inpaint_method: ``"telea"``, ``"ns"``, or ``None`` (holes left black).
         valid_src: optional (H, W) bool, source pixels with image content (see ``Rectification``).
 
@@ -632,13 +648,9 @@ def render_novel_view(image_src: np.ndarray, disp_src: np.ndarray, K_src: np.nda
     _check_same_size(image_src, disp_src, "image and disparity")
     K_src = np.asarray(K_src, dtype=np.float64).reshape(3, 3)
     K_novel = np.asarray(K_novel, dtype=np.float64).reshape(3, 3)
-    if depth_cloud_src is None:
-        pts_src, _ = disparity_to_points(disp_src, K_src, baseline)
-        pts_novel = rigid_transform(pts_src, R_novel_from_src, t_novel_from_src)
-        foot = splat_footprint(pts_src[:, 2], pts_novel[:, 2], K_src[0, 0], K_novel[0, 0])
-    else:
-        pts_novel = rigid_transform(depth_cloud_src, R_novel_from_src, t_novel_from_src)
-        foot = 1.0 if depth_cloud_footprint_px is None else depth_cloud_footprint_px
+    pts_src, _ = disparity_to_points(disp_src if disp_points is None else disp_points, K_src, baseline)
+    pts_novel = rigid_transform(pts_src, R_novel_from_src, t_novel_from_src)
+    foot = splat_footprint(pts_src[:, 2], pts_novel[:, 2], K_src[0, 0], K_novel[0, 0])
     depth_novel, _ = splat_depth(pts_novel, K_novel, size_wh, foot)
     R_sn, t_sn = invert_pose(R_novel_from_src, t_novel_from_src)
     warped, holes = sample_source(depth_novel, K_novel, R_sn, t_sn, image_src, K_src, disp_src,
@@ -708,23 +720,13 @@ def distort_view(view: NovelView, maps: tuple[np.ndarray, np.ndarray], inpaint_m
     return NovelView(inpaint(warped, holes, inpaint_method), warped, holes, depth)
 
 
-def right_cloud_in_left(disp_right: np.ndarray, K_rect: np.ndarray, baseline: float) -> tuple[np.ndarray, np.ndarray]:
-    """The right view's points in the rectified left frame (``x_left = x_right + (B, 0, 0)``).
-
-    Returns:
-        (N, 3) points and (N,) their footprint in the right view (1 pixel each).
-    """
-    pts, _ = disparity_to_points(disp_right, K_rect, baseline)
-    pts[:, 0] += baseline
-    return pts, np.ones(len(pts))
-
-
 def forward_warp_baseline(image_src: np.ndarray, disp_raw: np.ndarray, K_src: np.ndarray, baseline: float,
                           R_novel_from_src: np.ndarray, t_novel_from_src: np.ndarray, K_novel: np.ndarray,
                           size_wh: tuple[int, int], inpaint_method: str = "telea") -> NovelView:
-    """The naive method: raw SGBM points, forward splat of their colours, inpaint every hole.
+    """The naive method: SGBM points, forward splat of their colours, inpaint every hole.
 
-    Args: as ``render_novel_view``; ``disp_raw`` may hold ``NaN`` (no point there).
+    Args: as ``render_novel_view``; ``disp_raw`` may hold ``NaN`` (no point there). Each point
+    paints the one or two pixels nearest to where it lands (``splat_depth`` with footprint 1).
     """
     K_src = np.asarray(K_src, dtype=np.float64).reshape(3, 3)
     pts, cols = disparity_to_points(disp_raw, K_src, baseline, image_src)

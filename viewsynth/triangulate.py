@@ -148,13 +148,25 @@ def match_guided(fa: Features, fb: Features, F: np.ndarray, max_epipolar_px: flo
     if len(fa.uv) < 2 or len(fb.uv) < 2:
         return np.zeros((0, 2), int)
     epi = epipolar_distance(F, fa.uv_undist, fb.uv_undist)
-    if fa.kind == "sift":
-        d = np.maximum(2.0 - 2.0 * (fa.desc @ fb.desc.T), 0.0)  # squared L2 on unit RootSIFT
-        d = np.sqrt(d)
-    else:
-        a = np.unpackbits(fa.desc, axis=1).astype(np.float32)
-        b = np.unpackbits(fb.desc, axis=1).astype(np.float32)
-        d = a.sum(1)[:, None] + b.sum(1)[None, :] - 2 * (a @ b.T)  # Hamming distance
+    if fa.kind == "orb":  # OpenCV's brute-force Hamming matcher with the band as its mask: fast
+        band = (epi <= max_epipolar_px).astype(np.uint8)
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        fwd = bf.knnMatch(fa.desc, fb.desc, k=2, mask=band)
+        back = bf.knnMatch(fb.desc, fa.desc, k=1, mask=np.ascontiguousarray(band.T))
+        best_back = {m[0].queryIdx: m[0].trainIdx for m in back if m}
+        out = []
+        for ms in fwd:
+            if not ms:
+                continue
+            m = ms[0]
+            if len(ms) > 1 and not m.distance < ratio * ms[1].distance:
+                continue
+            if max_distance is not None and m.distance > max_distance:
+                continue
+            if best_back.get(m.trainIdx) == m.queryIdx:
+                out.append((m.queryIdx, m.trainIdx))
+        return np.array(out, int).reshape(-1, 2)
+    d = np.sqrt(np.maximum(2.0 - 2.0 * (fa.desc @ fb.desc.T), 0.0))  # L2 on unit RootSIFT
     d = np.where(epi <= max_epipolar_px, d, np.inf)
     ia = np.arange(len(fa.uv))
     part = np.argpartition(d, 1, axis=1)[:, :2]
@@ -196,6 +208,14 @@ def triangulate_pair(cam_a: CameraModel, cam_b: CameraModel, uv_a: np.ndarray, u
     angle = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
     keep = np.isfinite(X).all(1) & (za > 0) & (zb > 0) & (err <= max_error_px) & (angle >= min_angle_deg)
     return X[keep], err[keep], keep
+
+
+def order_pairs(order: list[str], loop: bool = False) -> list[tuple[str, str]]:
+    """Consecutive cameras of a rig order (and last-first when ``loop``, for a closed ring)."""
+    pairs = list(zip(order[:-1], order[1:]))
+    if loop and len(order) > 2:
+        pairs.append((order[-1], order[0]))
+    return pairs
 
 
 def camera_pairs(cameras: dict[str, CameraModel], max_axis_angle_deg: float = 120.0,

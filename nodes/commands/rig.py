@@ -66,6 +66,19 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--clock-method", choices=["filtered", "single"], default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=_run_node("nodes.shoot"))
 
+    p = sub.add_parser("demo", help="a whole simulated rig on this machine, ending in a bullet-time video")
+    p.add_argument("--cameras", type=int, default=8)
+    p.add_argument("--shots", type=int, default=1)
+    p.add_argument("--profile", default="lan", help="simulated network: none, lan, wifi, congested")
+    p.add_argument("--rerun", nargs="+", default=None, metavar="MODE",
+                   help="off | save PATH | connect [URL] | spawn (default: save under DATA/runs/<session>/)")
+    p.add_argument("--data", default="./freezeframe-data")
+    p.add_argument("--rig", default="demo")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--start-timeout-s", type=float, default=120.0)
+    p.add_argument("--shot-timeout-s", type=float, default=300.0)
+    p.set_defaults(func=lambda a: __import__("nodes.demo", fromlist=["main"]).main(a))
+
     p = bench_sub.add_parser("sync", help="the paper's stopwatch experiment on the simulated rig")
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--trials", type=int, default=10)

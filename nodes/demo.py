@@ -1,0 +1,167 @@
+"""``freezeframe demo``: a whole simulated rig on this machine, ending in a bullet-time video.
+
+Starts the host (with its in-process Zenoh router), N simulated cameras, the geometry worker,
+a texture worker and the renderer as separate processes; waits for the clocks to settle;
+fires the shots; shows each stage's progress; prints the video and the Rerun recording; stops
+every process it started, also on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from nodes.errors import UserError
+from nodes.procs import ProcessGroup, free_port, freezeframe_cmd
+from nodes.report import format_stages, write_report
+from nodes.runtime import DEFAULT_PORT, Node, parse_rerun_option
+from nodes.shoot import RigClient
+from nodes.store import read_json
+from protocol.messages import Status
+
+SEGMENTER_NOTE = ("segmenter: geometry (GrabCut seeded by the projected point cloud), because the simulated subject "
+                  "is a textured cylinder, not a person; the selfie model is for real people")
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+class Progress:
+    """Prints one line per stage change, from the rig's status messages."""
+
+    def __init__(self, out=sys.stdout):
+        self.out = out
+        self.last: dict[tuple[str, str], tuple[int, int]] = {}
+        self.lock = threading.Lock()
+
+    def on_status(self, msg: Status, key: str) -> None:
+        with self.lock:
+            k = (msg.node, msg.stage)
+            if not msg.error and self.last.get(k) == (msg.done, msg.total):
+                return
+            self.last[k] = (msg.done, msg.total)
+            count = f" {msg.done}/{msg.total}" if msg.total else ""
+            flag = " ERROR" if msg.error else ""
+            print(f"  [{msg.stage:9s}]{count} {msg.node}: {msg.message}{flag}", file=self.out, flush=True)
+
+
+def node_rerun_args(mode: str, arg: str | None, rerun_dir: Path, name: str) -> list[str]:
+    if mode == "off":
+        return ["--rerun", "off"]
+    if mode == "save":
+        return ["--rerun", "save", str(rerun_dir / f"{name}.rrd")]
+    return ["--rerun", "connect", arg or "rerun+http://127.0.0.1:9876/proxy"]
+
+
+def merge_recordings(parts: list[Path], out: Path) -> Path | None:
+    """Merge per-process .rrd files into one with the Rerun CLI (same recording id: one view)."""
+    rerun = shutil.which("rerun")
+    parts = [p for p in parts if p.exists() and p.stat().st_size > 0]
+    if not rerun or not parts:
+        return None
+    with open(out, "wb") as f:
+        r = subprocess.run([rerun, "rrd", "merge", *map(str, parts)], stdout=f, stderr=subprocess.PIPE, timeout=300)
+    if r.returncode != 0 or out.stat().st_size == 0:
+        return None
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    data = Path(args.data).resolve()
+    session = "demo-" + dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    run_dir = data / "runs" / session
+    rerun_dir = run_dir / "rerun"
+    rerun_mode, rerun_arg = parse_rerun_option(args.rerun or ["save", str(rerun_dir / "demo.rrd")])
+    if rerun_mode == "spawn":
+        import rerun as rr
+
+        rr.spawn(connect=False)  # one viewer; every node connects to it
+        rerun_mode, rerun_arg = "connect", "rerun+http://127.0.0.1:9876/proxy"
+    port = DEFAULT_PORT if port_free(DEFAULT_PORT) else free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--rig", args.rig, "--data", str(data), "--recording-id", session]
+    print(f"freezeframe demo: {args.cameras} simulated cameras, network profile {args.profile}, "
+          f"{args.shots} shot(s); data {data}", flush=True)
+    print(f"  {SEGMENTER_NOTE}", flush=True)
+    print(f"  logs: {run_dir / 'logs'}", flush=True)
+    procs = ProcessGroup(run_dir / "logs")
+    results = []
+    try:
+        procs.start("host", freezeframe_cmd("host", "--listen", endpoint, *common, "--sim-truth",
+                                            *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "host")))
+        time.sleep(0.5)
+        client_common = ["--connect", endpoint, *common]
+        for i in range(args.cameras):
+            procs.start(f"cam{i:02d}", freezeframe_cmd(
+                "camera", *client_common, "--source", "sim", "--sim-index", str(i), "--sim-cameras", str(args.cameras),
+                "--sim-profile", args.profile, "--sim-seed", str(args.seed), "--rerun", "off"))
+        procs.start("geometry", freezeframe_cmd("geometry", *client_common, "--id", "geometry",
+                                                *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "geometry")))
+        procs.start("texture", freezeframe_cmd("texture", *client_common, "--id", "texture-1", "--segmenter", "geometry",
+                                               *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "texture")))
+        procs.start("renderer", freezeframe_cmd("renderer", *client_common, "--id", "renderer",
+                                                *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "renderer")))
+        ns = argparse.Namespace(rig=args.rig, mode="client", listen=[], connect=[endpoint], multicast="off",
+                                zenoh_config=None, node_id="demo", data=str(data), rerun=["off"], recording_id=session)
+        with Node(ns, "tool") as node:
+            progress = Progress()
+            node.subscribe(node.keys.status_all, progress.on_status, Status)
+            rig = RigClient(node)
+            print(f"  waiting for {args.cameras} cameras to start and synchronise their clocks ...", flush=True)
+            if not rig.wait_synced(args.cameras, args.start_timeout_s):
+                dead = [n for n in procs.procs if not procs.alive(n)]
+                raise UserError(f"only {len(rig.synced)} of {args.cameras} cameras synchronised within "
+                                f"{args.start_timeout_s:.0f} s; stopped processes: {dead or 'none'}; see {run_dir / 'logs'}", 1)
+            for role in ("geometry", "texture", "renderer"):
+                if not procs.alive(role):
+                    raise UserError(f"the {role} worker exited at start:\n{procs.log_tail(role)}", 1)
+            time.sleep(1.0)
+            for k in range(args.shots):
+                rid = rig.request()
+                shoot = rig.wait_shot(rid, 10)
+                if shoot is None:
+                    raise UserError("the host did not schedule the shot; see " + str(run_dir / "logs" / "host.log"), 1)
+                print(f"shot {shoot.shot} ({k + 1}/{args.shots}): triggered {len(shoot.expected)} cameras", flush=True)
+                ready = rig.wait_ready(shoot.shot, 60)
+                if ready is None:
+                    raise UserError(f"shot {shoot.shot}: frames never became ready", 1)
+                result = rig.wait_result(shoot.shot, args.shot_timeout_s)
+                if result is None or not result.ok:
+                    why = result.error if result is not None else f"no video within {args.shot_timeout_s:.0f} s"
+                    for role in ("geometry", "texture", "renderer"):
+                        if not procs.alive(role):
+                            why += f"; the {role} worker died:\n{procs.log_tail(role)}"
+                    raise UserError(f"shot {shoot.shot}: {why}", 1)
+                shot_dir = Path(ready.shot_dir)
+                info = read_json(shot_dir / "shot.json", {})
+                total_s = (time.time_ns() - info["trigger"]["triggered_ns"]) / 1e9
+                report = write_report(shot_dir, total_s=total_s)
+                results.append((shot_dir, result, report))
+                print(f"shot {shoot.shot}: video {result.video_path} ({result.frame_count} frames)", flush=True)
+                print("\n".join("    " + line for line in format_stages(report).splitlines()), flush=True)
+    except KeyboardInterrupt:
+        print("\ninterrupted: stopping the rig", flush=True)
+        return 130
+    finally:
+        procs.stop_all()
+    recording = None
+    if rerun_mode == "save":
+        recording = merge_recordings(sorted(rerun_dir.glob("*.rrd")), run_dir / f"{session}.rrd")
+    for shot_dir, result, _ in results:
+        print(f"video: {result.video_path}")
+    if rerun_mode == "save":
+        print(f"rerun recording: {recording or rerun_dir} (open with `rerun {recording or rerun_dir}`)")
+    return 0
