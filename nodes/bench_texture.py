@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import tempfile
@@ -34,7 +35,7 @@ import numpy as np
 from viewsynth.inpaint import SourceView, hole_from_mask, inpaint_background
 from viewsynth.metrics import psnr
 from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
-from viewsynth.segment import OnnxSpec, SELFIE_SPEC, make_segmenter, segment_image
+from viewsynth.segment import OnnxSpec, make_segmenter, segment_image
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 POSE2SIM_VIDEOS = DATA / "person" / "pose2sim_4cam" / "videos"
@@ -78,12 +79,15 @@ def truth_geometry(truth: dict, n_fg: int = 3000, n_bg: int = 6000, seed: int = 
 
 
 def _timed(fn, repeats: int):
+    """(result, median seconds of ``repeats`` runs after a warm-up); the fastest run is kept in
+    ``_timed.last_min`` too (the machine is shared: the fastest run is the least disturbed)."""
     out = fn()  # warm-up (and the result)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)
+    _timed.last_min = min(times)
     return out, statistics.median(times)
 
 
@@ -126,7 +130,8 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     selfie = segmenter or make_segmenter("selfie")
     selfie_whole = make_segmenter("selfie", selfie.path, OnnxSpec(**{**selfie.spec.__dict__, "crop": False}))
     grabcut = make_segmenter("geometry")
-    result: dict = {"machine": {"python": platform.python_version(), "cpu_count": __import__("os").cpu_count()},
+    result: dict = {"machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
+                                "load_average_1min": round(os.getloadavg()[0], 2)},
                     "sim": {"cameras": cameras, "image_size_wh": [800, 600], "seed": seed}}
     with tempfile.TemporaryDirectory(prefix="ff-bench-texture-") as tmp:
         shot = Path(tmp) / "sim"
@@ -138,6 +143,7 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
 
     # --- segmentation: time and IoU -----------------------------------------------------
     seg_ms = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": []}
+    seg_min_ms = {k: [] for k in seg_ms}
     ious = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": []}
     for cam in names:
         img, tm = images[cam], truth["masks"][cam]
@@ -146,13 +152,15 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
             reps = repeats if key != "geometry_grabcut" else 1
             r, dt = _timed(lambda: segment_image(img, seg, geo, cam), reps)
             seg_ms[key].append(dt * 1000)
+            seg_min_ms[key].append(_timed.last_min * 1000)
             ious[key].append(iou(r.mask, tm))
             if cam == names[len(names) // 2]:
                 _save(out, f"sim_{cam}_{key}.png", _overlay(img, r.mask, r.box))
     result["segmentation_ms_per_image"] = round(statistics.median(seg_ms["selfie_whole_frame"]), 2)
     result["segmentation"] = {
         "note": "median ms per 800x600 image, RGB in -> soft mask and feathered alpha at full size out",
-        **{k: {"ms_per_image": round(statistics.median(v), 2)} for k, v in seg_ms.items()},
+        **{k: {"ms_per_image": round(statistics.median(v), 2), "fastest_run_ms": round(min(seg_min_ms[k]), 2)}
+           for k, v in seg_ms.items()},
     }
     result["iou"] = {k: round(float(np.mean(v)), 4) for k, v in ious.items()}
     result["iou_note"] = ("mean over the cameras, mask >= 0.5 vs truth >= 128; the simulated subject is a textured "
@@ -207,14 +215,20 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
         result["astronaut"] = {"skipped": "scikit-image is not installed"}
     frames = pose2sim_frames()
     if frames:
+        refined = make_segmenter("selfie", selfie.path, OnnxSpec(**{**selfie.spec.__dict__, "refine": True}))
         p2s = {}
         for name, f in frames.items():
-            r, dt = _timed(lambda: segment_image(f, selfie), 1)
-            m = r.mask >= 0.5
-            p2s[name] = {"image_size_wh": [f.shape[1], f.shape[0]], "ms": round(dt * 1000, 1),
-                         "mask_fraction": round(float(m.mean()), 4), "mask_box": _box(m)}
-            _save(out, f"pose2sim_{name}_selfie.png", cv2.resize(_overlay(f, r.mask), None, fx=0.4, fy=0.4))
+            entry = {"image_size_wh": [f.shape[1], f.shape[0]]}
+            for tag, seg in (("whole_frame", selfie), ("refined", refined)):
+                r, dt = _timed(lambda: segment_image(f, seg), 1)
+                m = r.mask >= 0.5
+                entry[tag] = {"ms": round(dt * 1000, 1), "mask_fraction": round(float(m.mean()), 4),
+                              "mask_box": _box(m), "crop_box": list(r.box)}
+                _save(out, f"pose2sim_{name}_selfie_{tag}.png", cv2.resize(_overlay(f, r.mask, r.box), None, fx=0.4, fy=0.4))
+            p2s[name] = entry
         result["pose2sim_frame30"] = p2s
+        result["pose2sim_note"] = ("no ground truth: look at the overlays (--out). whole_frame = the default; "
+                                   "refined = --seg-refine (second pass on a crop around the first mask)")
     else:
         result["pose2sim_frame30"] = {"skipped": f"{POSE2SIM_VIDEOS} is absent"}
     return result
@@ -233,10 +247,11 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"segmentation (selfie, 800x600, whole frame): {res['segmentation_ms_per_image']:.1f} ms/image")
+    print(f"segmentation (selfie, 800x600, whole frame): {res['segmentation_ms_per_image']:.1f} ms/image "
+          f"(load average {res['machine']['load_average_1min']})")
     for k, v in res["segmentation"].items():
         if isinstance(v, dict):
-            print(f"  {k:22s} {v['ms_per_image']:8.1f} ms   IoU {res['iou'][k]:.3f}")
+            print(f"  {k:22s} {v['ms_per_image']:8.1f} ms (fastest {v['fastest_run_ms']:.1f})   IoU {res['iou'][k]:.3f}")
     print("inpainting (hole PSNR vs true background):")
     for k in ("telea", "ns", "pyramid", "multiview"):
         v = res["inpaint"][k]

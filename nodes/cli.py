@@ -1,4 +1,4 @@
-"""The ``freezeframe`` command line.
+"""freezeframe: a casual bullet-time rig over Zenoh, and two-view novel view synthesis.
 
 Each area of the product registers its commands from a light module in
 ``nodes/commands/``; a command's handler imports its node or algorithm module only

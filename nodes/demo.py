@@ -79,12 +79,20 @@ def merge_recordings(parts: list[Path], out: Path) -> Path | None:
     return out
 
 
-def main(args: argparse.Namespace) -> int:
+def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | None]:
+    """Start the simulated rig, take ``args.shots`` shots through the whole pipeline, stop it.
+
+    Returns:
+        the shots' reports (with ``video`` and ``shot_dir``), and the merged Rerun recording (or None).
+    """
     data = Path(args.data).resolve()
     session = "demo-" + dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
     run_dir = data / "runs" / session
     rerun_dir = run_dir / "rerun"
-    rerun_mode, rerun_arg = parse_rerun_option(args.rerun or ["save", str(rerun_dir / "demo.rrd")])
+    final_rrd = run_dir / f"{session}.rrd"
+    rerun_mode, rerun_arg = parse_rerun_option(args.rerun or ["save", str(final_rrd)])
+    if rerun_mode == "save":
+        final_rrd = Path(rerun_arg).resolve()
     if rerun_mode == "spawn":
         import rerun as rr
 
@@ -93,12 +101,12 @@ def main(args: argparse.Namespace) -> int:
     port = DEFAULT_PORT if port_free(DEFAULT_PORT) else free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     common = ["--rig", args.rig, "--data", str(data), "--recording-id", session]
-    print(f"freezeframe demo: {args.cameras} simulated cameras, network profile {args.profile}, "
-          f"{args.shots} shot(s); data {data}", flush=True)
-    print(f"  {SEGMENTER_NOTE}", flush=True)
-    print(f"  logs: {run_dir / 'logs'}", flush=True)
+    log(f"freezeframe demo: {args.cameras} simulated cameras, network profile {args.profile}, "
+        f"{args.shots} shot(s); data {data}")
+    log(f"  {SEGMENTER_NOTE}")
+    log(f"  logs: {run_dir / 'logs'}")
     procs = ProcessGroup(run_dir / "logs")
-    results = []
+    reports: list[dict] = []
     try:
         procs.start("host", freezeframe_cmd("host", "--listen", endpoint, *common, "--sim-truth",
                                             *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "host")))
@@ -117,10 +125,10 @@ def main(args: argparse.Namespace) -> int:
         ns = argparse.Namespace(rig=args.rig, mode="client", listen=[], connect=[endpoint], multicast="off",
                                 zenoh_config=None, node_id="demo", data=str(data), rerun=["off"], recording_id=session)
         with Node(ns, "tool") as node:
-            progress = Progress()
-            node.subscribe(node.keys.status_all, progress.on_status, Status)
+            if args.progress:
+                node.subscribe(node.keys.status_all, Progress().on_status, Status)
             rig = RigClient(node)
-            print(f"  waiting for {args.cameras} cameras to start and synchronise their clocks ...", flush=True)
+            log(f"  waiting for {args.cameras} cameras to start and synchronise their clocks ...")
             if not rig.wait_synced(args.cameras, args.start_timeout_s):
                 dead = [n for n in procs.procs if not procs.alive(n)]
                 raise UserError(f"only {len(rig.synced)} of {args.cameras} cameras synchronised within "
@@ -134,7 +142,7 @@ def main(args: argparse.Namespace) -> int:
                 shoot = rig.wait_shot(rid, 10)
                 if shoot is None:
                     raise UserError("the host did not schedule the shot; see " + str(run_dir / "logs" / "host.log"), 1)
-                print(f"shot {shoot.shot} ({k + 1}/{args.shots}): triggered {len(shoot.expected)} cameras", flush=True)
+                log(f"shot {shoot.shot} ({k + 1}/{args.shots}): triggered {len(shoot.expected)} cameras")
                 ready = rig.wait_ready(shoot.shot, 60)
                 if ready is None:
                     raise UserError(f"shot {shoot.shot}: frames never became ready", 1)
@@ -149,19 +157,27 @@ def main(args: argparse.Namespace) -> int:
                 info = read_json(shot_dir / "shot.json", {})
                 total_s = (time.time_ns() - info["trigger"]["triggered_ns"]) / 1e9
                 report = write_report(shot_dir, total_s=total_s)
-                results.append((shot_dir, result, report))
-                print(f"shot {shoot.shot}: video {result.video_path} ({result.frame_count} frames)", flush=True)
-                print("\n".join("    " + line for line in format_stages(report).splitlines()), flush=True)
-    except KeyboardInterrupt:
-        print("\ninterrupted: stopping the rig", flush=True)
-        return 130
+                reports.append({**report, "video": result.video_path, "frame_count": result.frame_count,
+                                "shot_dir": str(shot_dir)})
+                log(f"shot {shoot.shot}: video {result.video_path} ({result.frame_count} frames)")
+                log("\n".join("    " + line for line in format_stages(report).splitlines()))
     finally:
         procs.stop_all()
     recording = None
     if rerun_mode == "save":
-        recording = merge_recordings(sorted(rerun_dir.glob("*.rrd")), run_dir / f"{session}.rrd")
-    for shot_dir, result, _ in results:
-        print(f"video: {result.video_path}")
-    if rerun_mode == "save":
-        print(f"rerun recording: {recording or rerun_dir} (open with `rerun {recording or rerun_dir}`)")
+        recording = merge_recordings(sorted(rerun_dir.glob("*.rrd")), final_rrd)
+    return reports, recording
+
+
+def main(args: argparse.Namespace) -> int:
+    args.progress = True
+    try:
+        reports, recording = run_rig(args, log=lambda s: print(s, flush=True))
+    except KeyboardInterrupt:
+        print("\ninterrupted: the rig is stopped", flush=True)
+        return 130
+    for r in reports:
+        print(f"video: {r['video']}")
+    if recording:
+        print(f"rerun recording: {recording} (open with `rerun {recording}`)")
     return 0

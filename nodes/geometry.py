@@ -30,6 +30,10 @@ from viewsynth.scene import BACKGROUND, ShotGeometry
 log = logging.getLogger("freezeframe.geometry")
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
+# Cheap foreground evidence of a reused calibration: ORB, longer side at most this (measured on
+# the simulated rig: 400 px gives a cylinder 23 % too narrow, 800 px 7 %).
+REUSE_ORB_FEATURES = 1500
+REUSE_ORB_SIDE_PX = 800
 
 
 class GeometryError(RuntimeError):
@@ -151,15 +155,22 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
 
     reused = None
     if previous is not None:
+        t0 = time.perf_counter()
         reused = _try_reuse(Path(previous), images)
+        t_read += time.perf_counter() - t0  # the rig-moved check counts as feature work
     if reused is not None:
+        from viewsynth.triangulate import detect
+
         cams, prev_geo, checks = reused
         t0 = time.perf_counter()
+        feats = {c: detect(images[c], cams[c], "orb", REUSE_ORB_FEATURES, REUSE_ORB_SIDE_PX) for c in cams}
+        t1 = time.perf_counter()
         order = [c for c in prev_geo.order if c in cams]
         pairs = order_pairs(order, loop=prev_geo.layout == "ring")
-        tri = triangulate_known(images, cams, kind="orb", max_features=1000, max_side_px=400, pairs=pairs)
-        t1 = time.perf_counter()
-        stages.update(features=0.0, matching=t1 - t0, mapping=0.0)
+        tri = triangulate_known(images, cams, kind="orb", max_features=REUSE_ORB_FEATURES,
+                                max_side_px=REUSE_ORB_SIDE_PX, pairs=pairs, features=feats)
+        t2 = time.perf_counter()
+        stages.update(features=t1 - t0, matching=t2 - t1, mapping=0.0)
         points, colors = tri.points, tri.colors
         bg = prev_geo.labels == BACKGROUND
         extra_points, extra_colors = prev_geo.points[bg], prev_geo.colors[bg]

@@ -7,9 +7,12 @@ Rerun is imported only when ``--rerun`` asks for it.
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
+import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,8 +65,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
 
 
 def write_npy(path: Path, array: np.ndarray) -> None:
-    import io
-
+    """Write a ``.npy`` file atomically."""
     bio = io.BytesIO()
     np.save(bio, array)
     write_atomic(path, bio.getvalue())
@@ -121,7 +123,8 @@ def _list_images(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def _detect(folder: Path, names: list[str], board: tuple[int, int]) -> tuple[dict[str, np.ndarray], tuple[int, int], list[str]]:
+def _detect(folder: Path, names: list[str], board: tuple[int, int]
+            ) -> tuple[dict[str, np.ndarray], tuple[int, int], list[str]]:
     """Corners per image name; the common size; the names where the board was not found."""
     corners, missing, size = {}, [], None
     for name in names:
@@ -166,7 +169,8 @@ def calibrate(folder: str | Path, board: tuple[int, int], square_m: float, out_d
     pairs, lonely_l, lonely_r = chessboard.pair_by_number(names)
     report: dict = {"board_cols_rows": list(board), "square_m": square_m}
     if pairs:
-        corners, size, missing = _detect(folder, [n for n in names if n in {*sum(pairs, ()), *lonely_l, *lonely_r}], board)
+        stereo_names = {n for pair in pairs for n in pair} | set(lonely_l) | set(lonely_r)
+        corners, size, missing = _detect(folder, [n for n in names if n in stereo_names], board)
         left_names = [n for n in [p[0] for p in pairs] + lonely_l if n in corners]
         right_names = [n for n in [p[1] for p in pairs] + lonely_r if n in corners]
         both = [(a, b) for a, b in pairs if a in corners and b in corners]
@@ -199,6 +203,8 @@ def calibrate(folder: str | Path, board: tuple[int, int], square_m: float, out_d
             raise UserError(f"the board ({board[0]}x{board[1]} inner corners) was found in only {len(used)} images in "
                             f"{folder}; need 3 or more (check --board)")
         cam_name = name or _common_prefix(used)
+        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", cam_name):
+            raise UserError(f"camera name {cam_name!r} must match [A-Za-z0-9_-]{{1,64}}")
         try:
             mono = chessboard.calibrate_mono([corners[n] for n in used], size, board, square_m)
         except (cv2.error, ValueError) as exc:
@@ -220,9 +226,6 @@ def _mono_report(m: chessboard.MonoCalibration, names: list[str]) -> dict:
 
 
 def _common_prefix(names: list[str]) -> str:
-    import os
-    import re
-
     prefix = re.sub(r"[^A-Za-z0-9_-]", "", re.sub(r"\d+$", "", os.path.commonprefix([Path(n).stem for n in names])))
     return prefix[:64] or "cam"
 
@@ -302,7 +305,7 @@ def prepare_pair(cfg: StereoConfig, left: np.ndarray, right: np.ndarray) -> dict
 
     Returns:
         dict with ``left``, ``right`` (rectified RGB), ``K_rect``, ``baseline``,
-        ``R_rect_from_left`` (3, 3), ``R_rect_from_right``, ``K_novel_left``, ``K_novel_right``,
+        ``R_rect_from_left`` (3, 3), ``K_novel_left``, ``K_novel_right``, ``dist_novel_*``,
         ``left_from_right`` (R, t of the right camera in the left frame), ``units``.
     """
     h, w = left.shape[:2]
@@ -323,7 +326,7 @@ def prepare_pair(cfg: StereoConfig, left: np.ndarray, right: np.ndarray) -> dict
         return {
             "left": stereo.remap(left, rect.maps_left), "right": stereo.remap(right, rect.maps_right),
             "K_rect": rect.K_rect, "baseline": rect.baseline,
-            "R_rect_from_left": rect.R_rect_from_left, "R_rect_from_right": rect.R_rect_from_right,
+            "R_rect_from_left": rect.R_rect_from_left,
             "K_novel_left": cl.K, "K_novel_right": cr.K, "left_from_right": stereo.invert_pose(R_rl, t_rl),
             "dist_novel_left": cl.dist, "dist_novel_right": cr.dist, "valid_left": rect.valid_left,
         }
@@ -334,7 +337,7 @@ def prepare_pair(cfg: StereoConfig, left: np.ndarray, right: np.ndarray) -> dict
     K = np.array([[cfg.focal_px, 0, (w - 1) / 2.0], [0, cfg.focal_px, (h - 1) / 2.0], [0, 0, 1]])
     return {
         "left": left, "right": right, "K_rect": K, "baseline": float(cfg.baseline),
-        "R_rect_from_left": np.eye(3), "R_rect_from_right": np.eye(3), "K_novel_left": K, "K_novel_right": K,
+        "R_rect_from_left": np.eye(3), "K_novel_left": K, "K_novel_right": K,
         "left_from_right": (np.eye(3), np.array([cfg.baseline, 0.0, 0.0])),
     }
 
@@ -376,7 +379,8 @@ def synthesize(left_rect: np.ndarray, right_rect: np.ndarray, geo: dict, R_left_
     distorted = dist_novel is not None and np.any(np.asarray(dist_novel) != 0)
     K_render, size_render, maps = K_novel, (w, h), None
     if distorted:
-        K_render, size_render, maps = stereo.pinhole_canvas(K_novel, stereo.distortion_maps(K_novel, dist_novel, (w, h)))
+        lens_maps = stereo.distortion_maps(K_novel, dist_novel, (w, h))
+        K_render, size_render, maps = stereo.pinhole_canvas(K_novel, lens_maps)
     measured = disp.left_measured if valid is None else np.where(valid, disp.left_measured, np.nan)
     view = stereo.render_novel_view(left_rect, disp.left, K, B, R_new_from_src, t_new_from_src, K_render,
                                     size_render, disp_points=measured,
@@ -426,7 +430,8 @@ def run_stereo(cfg: StereoConfig) -> dict:
     summary = {
         "left": str(cfg.left), "right": str(cfg.right), "rectified_by": "calibration" if cfg.calib else "input",
         "disparity_range_px": [drange.min_px, drange.max_px], "baseline": geo["baseline"],
-        "focal_px": float(geo["K_rect"][0, 0]), "pose_left_from_new": {"R": R_ln.tolist(), "t": np.asarray(t_ln).tolist()},
+        "focal_px": float(geo["K_rect"][0, 0]),
+        "pose_left_from_new": {"R": R_ln.tolist(), "t": np.asarray(t_ln).tolist()},
         "holes_pct": float(100.0 * np.mean(view.holes > 0)), "points": int(len(res["points"])),
         "inpaint": cfg.inpaint, "seconds": time.perf_counter() - t_start,
     }
@@ -457,7 +462,7 @@ def bench_scene(left: np.ndarray, right: np.ndarray, disp_true: np.ndarray | Non
     """
     h, w = left.shape[:2]
     K = np.array([[1.0, 0, (w - 1) / 2.0], [0, 1.0, (h - 1) / 2.0], [0, 0, 1]])
-    geo = {"K_rect": K, "baseline": 1.0, "R_rect_from_left": np.eye(3), "R_rect_from_right": np.eye(3)}
+    geo = {"K_rect": K, "baseline": 1.0, "R_rect_from_left": np.eye(3)}
     R_ln, t_ln = np.eye(3), np.array([1.0, 0, 0])
     t0 = time.perf_counter()
     drange = stereo.estimate_disparity_range(left, right)
@@ -504,10 +509,21 @@ def run_bench(data_dir: str | Path | None = None, scenes: list[str] | None = Non
             raw = cv2.imread(str(data / gt_rel), cv2.IMREAD_UNCHANGED)
             if raw is not None:
                 gt = raw.astype(np.float32) / scale
-        results[name] = bench_scene(left, right, gt)
+        results[name] = _finite_or_none(bench_scene(left, right, gt))
     if not results:
         raise UserError(f"no stereo scene found under {data}/stereo; give --data-dir")
     return results
+
+
+def _finite_or_none(obj):
+    """The same structure with NaN / inf floats as ``None`` (valid JSON)."""
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    if isinstance(obj, float):
+        return _nan_to_none(obj)
+    return obj
 
 
 def print_bench(results: dict) -> None:

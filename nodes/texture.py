@@ -164,6 +164,24 @@ def texture_camera(shot_dir: str | Path, cam: str, geometry_or_None: ShotGeometr
     }
 
 
+def texture_shot(shot_dir: str | Path, segmenter, geometry: ShotGeometry | None = None, cams: list[str] | None = None,
+                 **options) -> dict[str, dict]:
+    """``texture_camera`` for every camera of a shot folder (``frames/*.jpg``), in place.
+
+    Args:
+        geometry: the shot's geometry; None = ``geometry.json`` of the folder if there is one.
+        cams: cameras to do (default: every frame).
+
+    Returns:
+        {cam: texture_camera result}.
+    """
+    shot_dir = Path(shot_dir)
+    if geometry is None:
+        geometry = load_geometry(shot_dir)
+    cams = cams or sorted(p.stem for p in (shot_dir / "frames").glob("*.jpg"))
+    return {cam: texture_camera(shot_dir, cam, geometry, segmenter, **options) for cam in cams}
+
+
 # --- segmenter from the command line ---------------------------------------------------
 
 def segmenter_from_args(args: argparse.Namespace):

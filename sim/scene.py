@@ -324,7 +324,8 @@ def arc_rig(n_cameras: int = 8, image_size_wh=(800, 600), arc_deg: float = 60.0,
     The cameras sit at azimuths evenly spread over ``arc_deg`` (centred on the -z axis, the
     front of the subject) at ``radius_m`` from the subject's axis, ``height_m`` above its
     centre, all looking at the subject centre with no roll; pinhole, no lens distortion,
-    principal point at the image centre ``(w / 2, h / 2)``.
+    principal point at the image centre ``((w - 1) / 2, (h - 1) / 2)`` in OpenCV's pixel-centre
+    convention (= ``(w / 2, h / 2)`` in COLMAP's, whose default it then matches).
 
     Args:
         n_cameras: number of cameras (>= 1).
@@ -343,7 +344,7 @@ def arc_rig(n_cameras: int = 8, image_size_wh=(800, 600), arc_deg: float = 60.0,
         raise ValueError(f"arc_rig: n_cameras must be >= 1, got {n_cameras}")
     w, h = (int(v) for v in image_size_wh)
     f = FOCAL_FRACTION_OF_WIDTH * min(w, 4.0 * h / 3.0) if focal_px is None else float(focal_px)
-    K = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
+    K = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
     target = np.zeros(3) if scene is None else scene.cylinder.center
     down = np.array([0.0, 1.0, 0.0]) if scene is None else -scene.cylinder.axis
     # Horizontal frame around the target: `front` from the subject towards the rig.
@@ -392,43 +393,62 @@ class SceneRenderer:
 
     Args:
         scene: the scene.
-        camera: a pinhole camera (no lens distortion).
+        camera: the camera; with lens distortion (``dist``) every subsample's ray is undistorted
+            (``cv2.undistortPoints`` iterated to convergence), slower (about 3x) than the pinhole path.
         supersample: subsamples per pixel side (3 = 3 x 3), on a regular grid, box-averaged.
     """
 
     def __init__(self, scene: SimScene, camera: CameraModel, supersample: int = 3):
         if supersample < 1:
             raise ValueError(f"SceneRenderer: supersample must be >= 1, got {supersample}")
-        if np.any(camera.dist != 0):
-            raise NotImplementedError(f"SceneRenderer: camera {camera.name} has lens distortion; only pinhole cameras are rendered")
         self.scene, self.camera, self.supersample = scene, camera, int(supersample)
         s = self.supersample
         w, h = camera.image_size_wh
         self.image_size_wh = (w, h)
+        self._distorted = bool(np.any(camera.dist != 0))
         C = camera.center
-        self._K_inv = np.linalg.inv(camera.K)
-        self._world_dir_from_px = camera.R.T @ self._K_inv          # d = M [x, y, 1]
+        n, p0 = scene.plane.normal, scene.plane.point
 
-        # Plane: texture (col, row) -> subsample grid, one homography.
+        # Plane: a homography from plane coordinates to normalised (and, for a pinhole, pixel)
+        # camera coordinates; texture (col, row) -> plane (u, v).
         u_min, u_max, v_min, v_max = scene.plane_extent_m
         texel = scene.plane_texel_m
         plane_from_tex = np.array([[texel, 0, u_min + 0.5 * texel], [0, texel, v_min + 0.5 * texel], [0, 0, 1.0]])
-        self.H_px_from_plane = camera.P @ scene.world_from_plane_h()     # (3, 3) plane (u, v, 1) -> pixel
-        H_ss_from_tex = _ss_from_px(s) @ self.H_px_from_plane @ plane_from_tex
-        plane_ss = cv2.warpPerspective(scene.plane_texture, H_ss_from_tex, (w * s, h * s),
-                                       flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-        # Rays that do not meet the plane in front of the camera see black.
-        n, p0 = scene.plane.normal, scene.plane.point
-        a_lin = n @ self._world_dir_from_px                           # n . d is linear in (x, y, 1)
-        xs, ys = _ss_pixel_grid(0, 0, w, h, s)
+        H_norm_from_plane = np.hstack([camera.R, camera.t[:, None]]) @ scene.world_from_plane_h()
+        self._H_plane_from_norm = np.linalg.inv(H_norm_from_plane)
+        #: (3, 3) plane (u, v, 1) -> pixel homography (the pinhole part; ignores lens distortion).
+        self.H_px_from_plane = camera.K @ H_norm_from_plane
+        n_dot_d = n @ camera.R.T                                      # n . d is linear in (xn, yn, 1)
         num = n @ (p0 - C)
-        lam_sign = np.add.outer(a_lin[1] * ys, a_lin[0] * xs + a_lin[2]) * num
-        plane_hit = lam_sign > 0
+        if not self._distorted:
+            plane_ss = cv2.warpPerspective(scene.plane_texture, _ss_from_px(s) @ self.H_px_from_plane @ plane_from_tex,
+                                           (w * s, h * s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+            a_px = n_dot_d @ np.linalg.inv(camera.K)
+            xs, ys = _ss_pixel_grid(0, 0, w, h, s)
+            plane_hit = np.add.outer(a_px[1] * ys, a_px[0] * xs + a_px[2]) * num > 0
+        else:
+            Xn, Yn = self._norm_grid(0, 0, w, h)
+            H_tex_from_norm = np.linalg.inv(plane_from_tex) @ self._H_plane_from_norm
+            Xn, Yn = Xn.astype(np.float32), Yn.astype(np.float32)
+            hm = H_tex_from_norm.astype(np.float32)
+            q = [hm[i, 0] * Xn + hm[i, 1] * Yn + hm[i, 2] for i in range(3)]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                map_x, map_y = q[0] / q[2], q[1] / q[2]
+            plane_ss = cv2.remap(scene.plane_texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+            plane_hit = (n_dot_d[0] * Xn + n_dot_d[1] * Yn + n_dot_d[2]) * num > 0
+            del Xn, Yn, q, map_x, map_y
+        # Rays that do not meet the plane in front of the camera see black.
         if not plane_hit.all():
             plane_ss[~plane_hit] = 0
         # Whether every pixel's rays meet the textured rectangle (True for the default rigs).
-        corners = np.array([[x, y, 1.0] for x in (-0.5, w - 0.5) for y in (-0.5, h - 0.5)])
-        uvw = corners @ np.linalg.inv(self.H_px_from_plane).T
+        edge = np.linspace(-0.5, 1.0, 65)[:-1]
+        border_px = np.concatenate([np.stack([edge * w + 0 * edge, np.full_like(edge, -0.5)], 1),
+                                    np.stack([edge * w, np.full_like(edge, h - 0.5)], 1),
+                                    np.stack([np.full_like(edge, -0.5), edge * h], 1),
+                                    np.stack([np.full_like(edge, w - 0.5), edge * h], 1)])
+        border_px = np.clip(border_px, -0.5, [w - 0.5, h - 0.5])
+        border_norm = self._norm_points(border_px)
+        uvw = np.hstack([border_norm, np.ones((len(border_norm), 1))]) @ self._H_plane_from_norm.T
         uv = uvw[:, :2] / uvw[:, 2:3]
         self.plane_covers_view = bool(plane_hit.all() and uv[:, 0].min() >= u_min and uv[:, 0].max() <= u_max
                                       and uv[:, 1].min() >= v_min and uv[:, 1].max() <= v_max)
@@ -444,35 +464,37 @@ class SceneRenderer:
             region = full_ss[sl]
             region[hit] = col_ss[hit]
             hit_ss[sl] = hit
-        self._hit_ss = hit_ss
 
         self._static = np.clip(np.rint(_box_down(full_ss.astype(np.float32), s)), 0, 255).astype(np.uint8)
         self._background_static = np.clip(np.rint(_box_down(plane_ss.astype(np.float32), s)), 0, 255).astype(np.uint8)
         self._mask = np.clip(np.rint(_box_down(hit_ss, s) * 255), 0, 255).astype(np.uint8)
 
         # Stopwatch: the display's quad and the subsamples of its bounding box.
-        quad_h = np.hstack([scene.stopwatch_corners_world(), np.ones((4, 1))]) @ camera.P.T
-        self._quad = quad_h[:, :2] / quad_h[:, 2:3]
+        corners = scene.stopwatch_corners_world()
+        self._quad, quad_z = camera.project(corners)
         u0, v0, u1, v1 = scene.stopwatch_rect_m
         self._face_wh = (max(8, round((u1 - u0) / STOPWATCH_TEXEL_M)), max(8, round((v1 - v0) / STOPWATCH_TEXEL_M)))
         self._sw_box = None
-        if np.all(quad_h[:, 2] > 0):
-            qx0 = max(0, int(math.floor(self._quad[:, 0].min())) - 1)
-            qy0 = max(0, int(math.floor(self._quad[:, 1].min())) - 1)
-            qx1 = min(w, int(math.ceil(self._quad[:, 0].max())) + 2)
-            qy1 = min(h, int(math.ceil(self._quad[:, 1].max())) + 2)
+        if np.all(quad_z > 0):
+            # With lens distortion the display's edges bow: bound points along them too.
+            tt = np.linspace(0, 1, 17)[:, None]
+            outline = np.concatenate([corners[i] + tt * (corners[(i + 1) % 4] - corners[i]) for i in range(4)])
+            ol = camera.project(outline)[0] if self._distorted else self._quad
+            qx0 = max(0, int(math.floor(ol[:, 0].min())) - 1)
+            qy0 = max(0, int(math.floor(ol[:, 1].min())) - 1)
+            qx1 = min(w, int(math.ceil(ol[:, 0].max())) + 2)
+            qy1 = min(h, int(math.ceil(ol[:, 1].max())) + 2)
             if qx1 > qx0 and qy1 > qy0:
                 self._sw_box = (qx0, qy0, qx1, qy1)
                 sl = np.s_[qy0 * s:qy1 * s, qx0 * s:qx1 * s]
                 fw, fh = self._face_wh
                 face_from_plane = np.array([[fw / (u1 - u0), 0, -0.5 - u0 * fw / (u1 - u0)],
                                             [0, fh / (v1 - v0), -0.5 - v0 * fh / (v1 - v0)], [0, 0, 1.0]])
-                H_face_from_px = face_from_plane @ np.linalg.inv(self.H_px_from_plane)
-                bxs, bys = _ss_pixel_grid(qx0, qy0, qx1, qy1, s)
-                X, Y = np.meshgrid(bxs, bys)
-                q = H_face_from_px @ np.stack([X.ravel(), Y.ravel(), np.ones(X.size)])
-                self._sw_map_x = (q[0] / q[2]).reshape(X.shape).astype(np.float32)
-                self._sw_map_y = (q[1] / q[2]).reshape(X.shape).astype(np.float32)
+                H_face_from_norm = face_from_plane @ self._H_plane_from_norm
+                Xn, Yn = self._norm_grid(qx0, qy0, qx1, qy1)
+                q = H_face_from_norm @ np.stack([Xn.ravel(), Yn.ravel(), np.ones(Xn.size)])
+                self._sw_map_x = (q[0] / q[2]).reshape(Xn.shape).astype(np.float32)
+                self._sw_map_y = (q[1] / q[2]).reshape(Xn.shape).astype(np.float32)
                 # Per subsample: how much of it the face covers (bilinear edge coverage), times
                 # its visibility (plane hit, and not behind the subject for render()).
                 inside = cv2.remap(np.ones((fh, fw), np.float32), self._sw_map_x, self._sw_map_y, cv2.INTER_LINEAR,
@@ -485,6 +507,48 @@ class SceneRenderer:
                 }
 
     # -- setup helpers --
+    def _norm_points(self, px: np.ndarray) -> np.ndarray:
+        """(N, 2) pixel positions -> (N, 2) undistorted normalised camera coordinates."""
+        px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+        if not self._distorted:
+            K_inv = np.linalg.inv(self.camera.K)
+            return px @ K_inv[:2, :2].T + K_inv[:2, 2]
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        return cv2.undistortPoints(px.reshape(-1, 1, 2), self.camera.K, self.camera.dist, None, None, None,
+                                   criteria).reshape(-1, 2)
+
+    def _norm_grid(self, x0: int, y0: int, x1: int, y1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised coordinates (xn, yn) of the subsamples of pixels [x0, x1) x [y0, y1).
+
+        Returns:
+            two (h * s, w * s) float arrays (float64 pinhole, float32 distorted). With lens distortion the undistortion is solved
+            exactly on a grid of every 4th subsample and bilinearly interpolated in between
+            (the map is smooth: the interpolation error is far below 1e-3 px for moderate
+            distortion).
+        """
+        s = self.supersample
+        xs, ys = _ss_pixel_grid(x0, y0, x1, y1, s)
+        if not self._distorted:
+            K_inv = np.linalg.inv(self.camera.K)
+            X, Y = np.meshgrid(xs, ys)
+            return K_inv[0, 0] * X + K_inv[0, 1] * Y + K_inv[0, 2], K_inv[1, 1] * Y + K_inv[1, 2]
+        step = 4
+        gx = np.append(xs[::step], xs[-1] + step / s)
+        gy = np.append(ys[::step], ys[-1] + step / s)
+        GX, GY = np.meshgrid(gx, gy)
+        g = self._norm_points(np.stack([GX.ravel(), GY.ravel()], 1)).reshape(len(gy), len(gx), 2).astype(np.float32)
+        # Subsample i lies between grid nodes i // step and i // step + 1 (exact bilinear
+        # weights), separably: along x on the grid rows, then along y.
+        ix, iy = np.arange(len(xs)) // step, np.arange(len(ys)) // step
+        fx = ((np.arange(len(xs)) % step) / step).astype(np.float32)
+        fy = ((np.arange(len(ys)) % step) / step).astype(np.float32)
+        out = []
+        for c in range(2):
+            gc = g[..., c]
+            rows = gc[:, ix] * (1 - fx) + gc[:, ix + 1] * fx                  # (grid rows, w * s)
+            out.append(rows[iy] * (1 - fy)[:, None] + rows[iy + 1] * fy[:, None])
+        return out[0], out[1]
+
     def _cylinder_box(self) -> tuple[int, int, int, int] | None:
         """Pixel bounding box [x0, x1) x [y0, y1) of the cylinder, None when it is not in view."""
         cyl = self.scene.cylinder
@@ -511,10 +575,8 @@ class SceneRenderer:
         """Colours (h*s, w*s, 3) uint8 and hits (h*s, w*s) bool of the cylinder in a pixel box."""
         s = self.supersample
         scene, cyl = self.scene, self.scene.cylinder
-        xs, ys = _ss_pixel_grid(x0, y0, x1, y1, s)
-        X, Y = np.meshgrid(xs, ys)
-        M = self._world_dir_from_px
-        d = np.stack([X, Y, np.ones_like(X)], axis=-1) @ M.T       # (h, w, 3) world ray directions
+        Xn, Yn = self._norm_grid(x0, y0, x1, y1)
+        d = np.stack([Xn, Yn, np.ones_like(Xn)], axis=-1) @ self.camera.R   # (h, w, 3) world ray directions
         C = self.camera.center
         a = cyl.axis
         m = C - cyl.center

@@ -120,7 +120,7 @@ def test_stopwatch_visible_and_unoccluded_on_60_degree_arcs(scene, n_cameras):
         cv2.fillConvexPoly(poly, np.round(quad).astype(np.int32), 1)
         assert not (r.subject_mask()[cv2.dilate(poly, np.ones((7, 7), np.uint8)) > 0]).any(), cam.name
         assert r.plane_covers_view, cam.name
-        assert read_stopwatch(r.render(T0_NS), quad) is not None or True   # 400x300 point-sampled: not required
+        assert read_stopwatch(r.render(T0_NS), quad) == shown_ms(T0_NS), cam.name   # even 400 x 300 point-sampled
 
 
 # --- exactness -----------------------------------------------------------------------------
@@ -154,8 +154,7 @@ def test_subject_mask_and_colour_match_points_on_the_cylinder(scene, renderers):
         corr = np.corrcoef(expected.ravel(), got.ravel())[0, 1]
         assert corr > 0.9, (name, corr)
         # Points on the plane far from the subject are not covered.
-        far = scene.plane_to_world(np.array([[-2.5, 0.5], [2.5, 0.5], [0.0, -0.6 + 0 * 1]]) * [1, 1])
-        uvf, _ = cam.project(far[:2])
+        uvf, _ = cam.project(scene.plane_to_world(np.array([[-2.5, 0.5], [2.5, 0.5]])))
         pf = np.round(uvf).astype(int)
         assert (mask[pf[:, 1], pf[:, 0]] == 0).all()
     # Anti-aliased edges: some partial coverage exists.

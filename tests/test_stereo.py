@@ -26,6 +26,37 @@ def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return cv2.GaussianBlur(noise, (0, 0), 1.0)
 
 
+def _layers():
+    rng = np.random.default_rng(7)
+    bg = _texture(rng, H, W + D_BG)  # background in left coordinates, wider than the view
+    fg = _texture(rng, H, W)
+    fg_mask = np.zeros((H, W), bool)
+    fg_mask[FG_Y0:FG_Y1, FG_X0:FG_X1] = True
+    return bg, fg, fg_mask
+
+
+def _view(share: float):
+    """The scene seen from ``share`` of the baseline to the right of the left camera.
+
+    Returns the image, its own disparity (x + share * d = left x) and the pixels the left
+    camera cannot see (occluded or beyond its border).
+    """
+    bg, fg, fg_mask = _layers()
+    d_fg, d_bg = round(share * D_FG), round(share * D_BG)
+    xs = np.arange(W)
+    img = np.empty((H, W, 3), np.uint8)
+    disp = np.empty((H, W), np.float32)
+    unseen = np.zeros((H, W), bool)
+    for y in range(H):
+        on_fg = fg_mask[y, np.clip(xs + d_fg, 0, W - 1)] & (xs + d_fg < W)
+        img[y] = np.where(on_fg[:, None], fg[y, np.clip(xs + d_fg, 0, W - 1)], bg[y, xs + d_bg])
+        disp[y] = np.where(on_fg, D_FG, D_BG)
+        x_left = xs + d_bg
+        hidden = fg_mask[y, np.clip(x_left, 0, W - 1)] & (x_left < W)
+        unseen[y] = ~on_fg & (hidden | (x_left >= W))
+    return img, disp, unseen
+
+
 @pytest.fixture(scope="module")
 def pair():
     """A two-layer scene with exact integer disparities (background 6 px, a rectangle 14 px).
@@ -33,24 +64,8 @@ def pair():
     Returns left, right images, left and right ground-truth disparities, and the right
     view's pixels that the left camera cannot see (occluded or beyond its border).
     """
-    rng = np.random.default_rng(7)
-    bg = _texture(rng, H, W + D_BG)  # background in left coordinates, wider than the view
-    fg = _texture(rng, H, W)
-    fg_mask = np.zeros((H, W), bool)
-    fg_mask[FG_Y0:FG_Y1, FG_X0:FG_X1] = True
-    left = np.where(fg_mask[..., None], fg, bg[:, :W])
-    disp_left = np.where(fg_mask, D_FG, D_BG).astype(np.float32)
-    xs = np.arange(W)
-    right = np.empty_like(left)
-    disp_right = np.empty((H, W), np.float32)
-    unseen = np.zeros((H, W), bool)
-    for y in range(H):
-        on_fg = fg_mask[y, np.clip(xs + D_FG, 0, W - 1)] & (xs + D_FG < W)
-        right[y] = np.where(on_fg[:, None], fg[y, np.clip(xs + D_FG, 0, W - 1)], bg[y, xs + D_BG])
-        disp_right[y] = np.where(on_fg, D_FG, D_BG)
-        x_left = xs + D_BG
-        hidden = fg_mask[y, np.clip(x_left, 0, W - 1)] & (x_left < W)
-        unseen[y] = ~on_fg & (hidden | (x_left >= W))
+    left, disp_left, _ = _view(0.0)
+    right, disp_right, unseen = _view(1.0)
     return left, right, disp_left, disp_right, unseen
 
 
@@ -93,6 +108,28 @@ def test_round_trip_to_right_from_measured_points_only(pair):
     np.testing.assert_array_equal(holes, expected)
     np.testing.assert_array_equal(view.image[~holes], right[~holes])
     assert set(np.unique(view.holes)) <= {0, 255}
+
+
+def test_round_trip_half_way_view(pair):
+    """A camera half way along the baseline (``x_new = x_left - B/2``) sees the half-disparity scene."""
+    left, _, disp_left, _, _ = pair
+    B = 0.1
+    middle, _, unseen = _view(0.5)
+    view = stereo.render_novel_view(left, disp_left, _K(), B, np.eye(3), np.array([-B / 2, 0, 0]), _K(), (W, H))
+    holes = view.holes > 0
+    np.testing.assert_array_equal(holes, unseen)
+    np.testing.assert_array_equal(view.image[~holes], middle[~holes])
+
+
+def test_pure_rotation_is_a_homography(pair):
+    """Turning the camera about its centre maps pixels by ``K R K^-1`` whatever the depth."""
+    left, _, disp_left, _, _ = pair
+    R, _ = stereo.pose_from_vector([0.0, 0.05, 0.02, 0, 0, 0])
+    view = stereo.render_novel_view(left, disp_left, _K(), 0.1, R, np.zeros(3), _K(), (W, H))
+    expected = cv2.warpPerspective(left, _K() @ R @ np.linalg.inv(_K()), (W, H), flags=cv2.INTER_LINEAR)
+    inner = (cv2.erode(255 - view.holes, np.ones((5, 5), np.uint8)) > 0)
+    assert inner.mean() > 0.6
+    assert psnr(view.image, expected, inner) > 35.0
 
 
 def test_points_have_depth_f_b_over_d(pair):
@@ -292,3 +329,35 @@ def test_estimated_range_covers_tsukuba_truth():
     drange = stereo.estimate_disparity_range(left, right)
     assert drange.min_px <= truth[truth > 0].min() and drange.max_px >= truth.max()
     assert drange.count_px <= 64
+
+
+def test_rerun_save_writes_a_recording(tmp_path, pair):
+    pytest.importorskip("rerun")
+    lp, rp = _write_pair(tmp_path, pair)
+    rrd = tmp_path / "rec" / "stereo.rrd"
+    rc = cli.main(["stereo", str(lp), str(rp), "--rectified", "--focal", "100", "--baseline", "0.1", "--to-right",
+                   "--out", str(tmp_path / "o"), "--rerun", "save", str(rrd)])
+    assert rc == 0 and rrd.is_file() and rrd.stat().st_size > 10_000
+
+
+def test_bad_rerun_option_is_a_clear_error(tmp_path, pair, capsys):
+    lp, rp = _write_pair(tmp_path, pair)
+    rc = cli.main(["stereo", str(lp), str(rp), "--rectified", "--focal", "100", "--baseline", "0.1", "--to-right",
+                   "--out", str(tmp_path / "o"), "--rerun", "save"])
+    assert rc == 2 and "--rerun takes" in capsys.readouterr().err
+
+
+@needs_tsukuba
+def test_bench_without_ground_truth_reports_null(tmp_path, capsys):
+    scene = tmp_path / "stereo" / "tsukuba"
+    scene.mkdir(parents=True)
+    for name in ("im3.png", "im4.png"):
+        (scene / name).symlink_to(DATA / "stereo" / "tsukuba" / name)
+    assert cli.main(["bench", "stereo", "--json", "--data-dir", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["tsukuba"]  # venus and aloe are absent: skipped
+    r = out["tsukuba"]
+    assert r["bad1_pct"] is None and r["bad2_pct"] is None
+    assert {"psnr_db", "psnr_seen_db", "ssim", "seconds"} <= set(r)
+    assert set(r["baseline"]) >= {"psnr_db", "psnr_seen_db", "ssim"}
+    assert r["psnr_seen_db"] > r["baseline"]["psnr_seen_db"]

@@ -112,3 +112,21 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
                     p.kill()
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
+
+
+def test_rerun_logging_of_a_texture(tmp_path):
+    import numpy as np
+    import rerun as rr
+
+    from nodes import viz
+    from viewsynth.textures import make_textures
+
+    rec = rr.RecordingStream("freezeframe", recording_id="test-texture")
+    rec.save(str(tmp_path / "t.rrd"))
+    img = np.full((30, 40, 3), 90, np.uint8)
+    m = np.zeros((30, 40), np.float32)
+    m[5:25, 10:30] = 1
+    viz.log_texture(rec, "cam00", img, make_textures(img, m, m, img))
+    viz.log_texture(None, "cam00", img, make_textures(img, m, m, img))  # off: a no-op
+    rec.flush()
+    assert (tmp_path / "t.rrd").stat().st_size > 1000

@@ -236,6 +236,55 @@ def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np
     return mx, my, inside
 
 
+def enclose_masks(cyl: Cylinder, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], pct: float = 98.0,
+                  max_growth: float = 1.6, step_px: int = 4) -> Cylinder:
+    """Grow the cylinder proxy so that the rays of (almost) every subject pixel meet it.
+
+    A proxy smaller than the subject cuts the subject off at its outline (the alpha matte is
+    sampled only where virtual rays hit the cylinder). For each camera, the rays through the
+    mask's pixels are intersected with the axis's closest approach; the radius becomes the
+    ``pct`` percentile of their distance to the axis and the height range the ``pct`` range of
+    the heights there, never smaller than the given cylinder nor larger than ``max_growth``
+    times it.
+
+    Args:
+        cyl: the geometry's cylinder (axis kept).
+        cameras: cameras by id; masks: (H, W) uint8 subject masks by id at those cameras' sizes.
+
+    Returns:
+        The grown cylinder (the same one when nothing sticks out).
+    """
+    a, c = cyl.axis, cyl.center
+    r_need, lo, hi = cyl.radius, -cyl.half_height, cyl.half_height
+    for name, m in masks.items():
+        cam = cameras.get(name)
+        if cam is None:
+            continue
+        ys, xs = np.nonzero(m[::step_px, ::step_px] > 127)
+        if len(xs) < 20:
+            continue
+        pts = np.stack([xs * step_px, ys * step_px], axis=1).astype(np.float64)
+        if np.any(cam.dist != 0):
+            nrm = cv2.undistortPoints(pts.reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
+        else:
+            nrm = (pts - cam.K[:2, 2]) / np.diag(cam.K)[:2]
+        d = np.hstack([nrm, np.ones((len(nrm), 1))]) @ cam.R
+        w = cam.center - c
+        d_par = d @ a
+        d_perp = d - d_par[:, None] * a
+        w_perp = w - (w @ a) * a
+        lam = -(d_perp @ w_perp) / np.maximum(np.einsum("ij,ij->i", d_perp, d_perp), 1e-18)
+        dist = np.linalg.norm(w_perp + lam[:, None] * d_perp, axis=1)
+        hgt = (w @ a) + lam * d_par
+        r_need = max(r_need, float(np.percentile(dist, pct)))
+        lo = min(lo, float(np.percentile(hgt, 100.0 - pct)))
+        hi = max(hi, float(np.percentile(hgt, pct)))
+    r = min(r_need, max_growth * cyl.radius)
+    lo = max(lo, -cyl.half_height - (max_growth - 1.0) * 2.0 * cyl.half_height)
+    hi = min(hi, cyl.half_height + (max_growth - 1.0) * 2.0 * cyl.half_height)
+    return Cylinder(c + 0.5 * (lo + hi) * a, a, r, 0.5 * (hi - lo))
+
+
 # --------------------------------------------------------------------------- plans
 
 

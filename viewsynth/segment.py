@@ -189,13 +189,13 @@ def drop_small_components(mask: np.ndarray, min_fraction: float, threshold: floa
     if n <= 2:
         return mask
     areas = stats[1:, cv2.CC_STAT_AREA]
-    small = np.nonzero(areas < min_fraction * areas.max())[0] + 1
-    if len(small) == 0:
+    is_small = np.concatenate([[False], areas < min_fraction * areas.max()])
+    if not is_small.any():
         return mask
-    drop = np.isin(lab, small).astype(np.uint8)
-    drop = cv2.dilate(drop, np.ones((5, 5), np.uint8))  # and their soft rim
+    keep = np.concatenate([[False], ~is_small[1:]])
+    drop = cv2.dilate(is_small[lab].astype(np.uint8), np.ones((5, 5), np.uint8))  # and their soft rim
     out = mask.copy()
-    out[(drop > 0) & ~np.isin(lab, np.setdiff1d(np.arange(1, n), small))] = 0
+    out[(drop > 0) & ~keep[lab]] = 0
     return out
 
 
@@ -373,7 +373,7 @@ class OnnxSegmenter:
         box = (0, 0, w, h)
         if self.spec.crop and geometry is not None:
             box = subject_box(geometry, cam, (w, h), aspect_wh=self.aspect_wh)
-        mask = paste(self.predict(crop(image, box)), box, (w, h))
+        mask = drop_small_components(paste(self.predict(crop(image, box)), box, (w, h)), self.spec.min_component_fraction)
         if self.spec.refine and box == (0, 0, w, h):
             found = mask_box(mask)
             if found is not None:
@@ -381,8 +381,9 @@ class OnnxSegmenter:
                 bw, bh = box2[2] - box2[0], box2[3] - box2[1]
                 if bw * bh < 0.6 * w * h:  # only worth it when the subject is clearly smaller
                     box = box2
-                    mask = paste(self.predict(crop(image, box)), box, (w, h))
-        return drop_small_components(mask, self.spec.min_component_fraction), box
+                    mask = drop_small_components(paste(self.predict(crop(image, box)), box, (w, h)),
+                                                 self.spec.min_component_fraction)
+        return mask, box
 
 
 # --- GrabCut from geometry -----------------------------------------------------------------

@@ -66,9 +66,10 @@ def estimate_disparity_range(left: np.ndarray, right: np.ndarray, max_features: 
     """Estimate a rectified pair's disparity range from sparse SIFT matches.
 
     Matches that pass Lowe's ratio test and lie on the same row (within 1.5 px) give
-    horizontal offsets ``x_left - x_right``; the 0.5th and 99.5th percentiles, widened by
-    ``margin`` of the span plus 4 px, give the range, so that a few gross mismatches do not
-    inflate it.
+    horizontal offsets ``x_left - x_right``. The low end is their 0.5th percentile; the high
+    end the largest offset below 1.5 x the 99.5th percentile + 8 px (gross mismatches are
+    dropped, thin near objects kept); both are widened by ``margin`` of the span plus 4 px.
+    The pair's own content decides, no per-scene constant.
 
     Args:
         left, right: (H, W) or (H, W, 3) uint8 rectified images of the same size.

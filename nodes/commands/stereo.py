@@ -50,7 +50,8 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_calibrate)
 
-    p = sub.add_parser("stereo", help="two-view novel view synthesis (disparity, point cloud, reprojection, inpainting)",
+    p = sub.add_parser("stereo",
+                       help="two-view novel view synthesis (disparity, point cloud, reprojection, inpainting)",
                        description="Synthesize a new view from a stereo pair. Writes novel.png, mask.png (255 = hole), "
                                    "disparity.npy (float32 px, rectified left view), disparity.png, points.ply (left "
                                    "camera frame) and stereo.json. Give negative pose values as --pose=-0.1,...")
@@ -58,7 +59,8 @@ def register(sub, bench_sub) -> None:
     p.add_argument("right", type=Path, help="right image")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--calib", type=Path, help="calibration.json (or Middlebury *_par.txt / Qualisys .qca.txt)")
-    src.add_argument("--rectified", action="store_true", help="the pair is already rectified (give --focal, --baseline)")
+    src.add_argument("--rectified", action="store_true",
+                     help="the pair is already rectified (give --focal, --baseline)")
     p.add_argument("--left", dest="left_cam", default=None, help="left camera name in --calib (default left)")
     p.add_argument("--right", dest="right_cam", default=None, help="right camera name in --calib (default right)")
     p.add_argument("--focal", type=float, help="focal length in pixels (--rectified)")

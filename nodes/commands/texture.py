@@ -115,7 +115,7 @@ def register(sub, bench_sub) -> None:
     add_segmenter_args(p)
     p.add_argument("--cameras", type=int, default=8, help="simulated cameras")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--repeats", type=int, default=3, help="timed runs per image")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs per image (after one warm-up)")
     p.add_argument("--out", help="write mask overlays and inpainted backgrounds here (PNG)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_bench_texture)

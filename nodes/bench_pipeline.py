@@ -1,0 +1,49 @@
+"""``freezeframe bench pipeline``: trigger to encoded video on the simulated rig, stage by stage.
+
+Runs the demo's rig (separate processes) for two shots: a cold one (structure from motion) and a
+warm one that reuses the calibration because the rig did not move. Stages use the DESIGN.md
+``stages_s`` names (the paper's Figure 8 table). Repeats ``--runs`` times and reports medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+
+from nodes.demo import run_rig
+from nodes.report import STAGES
+
+
+def _median_report(reports: list[dict]) -> dict:
+    return {
+        "total_s": round(statistics.median(r["total_s"] for r in reports), 3),
+        "stages_s": {k: round(statistics.median(r["stages_s"].get(k, 0.0) for r in reports), 3) for k in STAGES},
+        "geometry_source": [r.get("geometry_source") for r in reports],
+        "frame_count": [r.get("frame_count") for r in reports],
+        "runs": len(reports),
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
+    cold, warm = [], []
+    for run in range(args.runs):
+        with tempfile.TemporaryDirectory(prefix="ff-bench-pipeline-") as tmp:
+            ns = argparse.Namespace(cameras=args.cameras, shots=2, profile=args.profile, rerun=["off"], data=tmp,
+                                    rig="bench", seed=0, start_timeout_s=180.0, shot_timeout_s=300.0, progress=False)
+            reports, _ = run_rig(ns, log=log)
+            cold.append(reports[0])
+            warm.append(reports[1])
+    out = {"cameras": args.cameras, "profile": args.profile, "cold": _median_report(cold), "warm": _median_report(warm)}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"\nbench pipeline: {args.cameras} cameras, profile {args.profile}, median of {args.runs} run(s)")
+        print(f"{'stage':18s} {'cold s':>8s} {'warm s':>8s}")
+        for k in STAGES:
+            print(f"{k:18s} {out['cold']['stages_s'][k]:8.3f} {out['warm']['stages_s'][k]:8.3f}")
+        print(f"{'total (wall)':18s} {out['cold']['total_s']:8.3f} {out['warm']['total_s']:8.3f}")
+    return 0

@@ -1,0 +1,153 @@
+"""``freezeframe process``: the pipeline without a network, for material a user already has.
+
+Input: a folder of photos taken at one instant (one camera per photo, its id the file stem), or
+a folder of synchronised videos (one per camera; ``--frame N`` or ``--time S`` picks the instant),
+optionally with a calibration (``--calib``). Writes a shot folder like the live rig's, with the
+geometry, the textures, ``bullet_time.mp4`` and ``report.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from nodes.camera import encode_jpeg
+from nodes.errors import UserError
+from nodes.report import format_stages, write_report
+from nodes.runtime import open_rerun
+from nodes.sources import IMAGE_SUFFIXES
+from nodes.store import write_json
+from protocol.ids import sanitize_id
+from viewsynth.camera import write_atomic
+
+VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
+MIN_CAMERAS = 3
+
+
+def read_video_frame(path: Path, frame: int | None, time_s: float | None) -> tuple[np.ndarray, int]:
+    """One RGB frame of a video, by index or by time; returns (image, index)."""
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise UserError(f"video {path} cannot be read by OpenCV")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    index = int(round(time_s * fps)) if time_s is not None else int(frame or 0)
+    if not 0 <= index < max(count, 1):
+        raise UserError(f"video {path.name} has {count} frames; frame {index} does not exist")
+    cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+    ok, img = cap.read()
+    cap.release()
+    if not ok:
+        raise UserError(f"cannot read frame {index} of {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), index
+
+
+def collect_inputs(folder: Path, frame: int | None, time_s: float | None) -> dict[str, tuple[np.ndarray, dict]]:
+    """Camera id -> (RGB image, evidence) from a folder of photos or videos."""
+    if not folder.is_dir():
+        raise UserError(f"input {folder} is not a folder (give a folder of photos or of videos)")
+    files = sorted(f for f in folder.iterdir() if f.is_file())
+    photos = [f for f in files if f.suffix.lower() in IMAGE_SUFFIXES]
+    videos = [f for f in files if f.suffix.lower() in VIDEO_SUFFIXES]
+    out: dict[str, tuple[np.ndarray, dict]] = {}
+    bad = []
+    if videos and not photos:
+        for v in tqdm(videos, desc="reading videos", unit="video", leave=False):
+            img, index = read_video_frame(v, frame, time_s)
+            out[sanitize_id(v.stem, "cam")] = (img, {"source": f"video:{v.name}", "video_frame": index})
+    else:
+        for p in photos:
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # honours the EXIF orientation
+            if img is None:
+                bad.append(p.name)
+                continue
+            out[sanitize_id(p.stem, "cam")] = (cv2.cvtColor(img, cv2.COLOR_BGR2RGB), {"source": f"file:{p.name}"})
+    if bad:
+        print(f"freezeframe process: skipped unreadable images: {', '.join(bad)}", flush=True)
+    if len(out) < MIN_CAMERAS:
+        raise UserError(f"{folder} holds {len(out)} usable photos or videos; bullet time needs at least "
+                        f"{MIN_CAMERAS} views of the subject from different places")
+    return out
+
+
+def stage_shot(shot_dir: Path, inputs: dict[str, tuple[np.ndarray, dict]], max_width: int) -> None:
+    """Write ``frames/`` and ``shot.json`` as the host would."""
+    now = time.time_ns()
+    for cam, (img, ev) in inputs.items():
+        jpeg, size_wh, scale = encode_jpeg(img, 95, max_width)
+        write_atomic(shot_dir / "frames" / f"{cam}.jpg", jpeg)
+        write_json(shot_dir / "frames" / f"{cam}.json", {"cam": cam, "shot": shot_dir.name, "image_size_wh": list(size_wh),
+                                                         "focal_px_guess": 0.0, "capture_at_ns": now,
+                                                         "original_size_wh": [img.shape[1], img.shape[0]],
+                                                         "scale": scale, **ev})
+    write_json(shot_dir / "shot.json", {"shot": shot_dir.name, "status": "ready", "expected": sorted(inputs),
+                                        "delivered": sorted(inputs), "missing": [], "offline": True,
+                                        "trigger": {"triggered_ns": now, "capture_at_ns": now}})
+
+
+def pick_segmenter(kind: str | None, model: str | None):
+    from viewsynth.segment import ModelError, default_model_path, make_segmenter
+
+    if kind is None:
+        kind = "onnx" if model else ("selfie" if default_model_path("selfie").exists() else "geometry")
+        why = {"selfie": "the person model (installed)", "onnx": "your ONNX model",
+               "geometry": "GrabCut seeded by the point cloud (no person model installed: run `freezeframe models install`)"}
+        print(f"segmenter: {kind}: {why[kind]}", flush=True)
+    try:
+        return make_segmenter(kind, model)
+    except ModelError as exc:
+        raise UserError(str(exc)) from None
+
+
+def main(args: argparse.Namespace) -> int:
+    from nodes.geometry import process_shot
+    from nodes.renderer import render_shot
+    from nodes.texture import texture_camera
+    from viewsynth.camera import CalibrationError, load_calibration
+    from viewsynth.sfm import SfMError
+
+    t_start = time.perf_counter()
+    folder = Path(args.input)
+    inputs = collect_inputs(folder, args.frame, args.time_s)
+    shot = sanitize_id(args.name or f"{folder.name}-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}", "shot")
+    shot_dir = Path(args.data).resolve() / "shots" / shot
+    print(f"shot {shot}: {len(inputs)} cameras ({', '.join(sorted(inputs))}) -> {shot_dir}", flush=True)
+    stage_shot(shot_dir, inputs, args.max_width)
+    calibration = None
+    if args.calib:
+        try:
+            calibration = load_calibration(args.calib)
+        except CalibrationError as exc:
+            raise UserError(str(exc)) from None
+        unknown = sorted(set(inputs) - set(calibration))
+        if unknown:
+            raise UserError(f"the calibration {args.calib} has no camera named {', '.join(unknown)} "
+                            f"(it has {', '.join(sorted(calibration))}); name the files after its cameras")
+    segmenter = pick_segmenter(args.segmenter, args.seg_model)
+    rec = open_rerun(argparse.Namespace(rerun=args.rerun, recording_id=f"process-{shot}", rig="process"), "process")
+    print("geometry: " + ("known calibration, triangulating" if calibration else "structure from motion"), flush=True)
+    try:
+        geometry = process_shot(shot_dir, calibration=calibration)
+    except (SfMError, CalibrationError, ValueError) as exc:
+        raise UserError(f"shot {shot}: geometry failed: {exc}", 1) from None
+    if geometry.dropped:
+        print(f"geometry: cameras not registered, left out: {', '.join(geometry.dropped)}", flush=True)
+    texture_seconds = {}
+    for cam in tqdm(geometry.order, desc="textures", unit="camera"):
+        out = texture_camera(shot_dir, cam, geometry, segmenter)
+        texture_seconds[cam] = out["stages_s"]
+    bar = tqdm(desc="rendering", unit="frame")
+    result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, rec=rec,
+                         progress=lambda done, total: (setattr(bar, "total", total), bar.update(done - bar.n)))
+    bar.close()
+    report = write_report(shot_dir, texture_seconds=texture_seconds, render_stages=result["stages_s"],
+                          total_s=time.perf_counter() - t_start)
+    print(format_stages(report), flush=True)
+    print(f"video: {result['video']}", flush=True)
+    return 0

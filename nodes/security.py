@@ -1,0 +1,314 @@
+"""Access control for a rig on a shared LAN: certificates, passwords and Zenoh configs.
+
+``freezeframe security init --dir DIR`` writes everything a rig needs to run with Zenoh's TLS
+transport (encrypted links, the host's router proves who it is with a certificate signed by the
+rig's own CA), user/password authentication on the router (``transport/auth/usrpwd``) and an
+access-control block (``access_control``) on the router that lets each node do only what its role
+needs. Every node then starts with ``--zenoh-config DIR/<node>.json5``.
+
+Written files (keys and passwords 0600):
+
+    ca.pem, ca-key.pem          the rig's certificate authority (keep ca-key.pem off the rig)
+    router.pem, router-key.pem  the host's router certificate (SAN: localhost, 127.0.0.1, --host ...)
+    users.txt                   the router's password dictionary, ``user:password`` per line
+    host.json5                  the host (router): TLS listener, dictionary, access control
+    camera-<id>.json5           one per camera: username <id>, may publish only its own keys
+    web.json5                   the web gateway: its browser cameras ``web-*`` only
+    worker.json5                geometry / texture / renderer workers
+    operator.json5              ``freezeframe shoot`` and other tools
+
+Client configs embed the CA certificate (``root_ca_certificate_base64``) so one file is all a
+camera needs. What each role may do (router side; anything not listed is denied):
+
+    camera <id>  put   shot/*/frame/<id>, sync/<id>, preview/<id>, shot/*/status
+                 sub   cmd/shoot, shot/*/ack/<id>, alive/host/*   query clock   token alive/camera/<id>
+    web          the same for every camera id web-* (Zenoh spells it ``web-$*``), tokens alive/web/* and
+                 alive/camera/web-*
+    worker       put   shot/*/geometry, shot/*/texture/*, shot/*/result, shot/*/status
+                 sub   shot/*/ready, shot/*/geometry, shot/*/texture/*, shot/*/status, work/texture/*
+                 query store/**   tokens alive/{geometry,texture,renderer}/*
+    operator     put   cmd/shoot-request   sub sync/*, cmd/shoot, shot/*/ready|result|status
+                 query store/**, alive/** (liveliness)   token alive/tool/*
+
+No role may subscribe to ``shot/*/frame/*``: frames go to the host alone, and workers read them
+from the host's store. A node without a password (or with a wrong one) cannot open a session at
+all, and without the CA it cannot complete the TLS handshake.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import ipaddress
+import json
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from protocol.ids import check_id
+from protocol.keys import Keys
+
+DEFAULT_PORT = 7447
+CERT_DAYS = 825
+ROLE_USERS = ("web", "worker", "operator")
+
+
+class SecurityError(ValueError):
+    """The security files cannot be written as asked."""
+
+
+# --- certificates ------------------------------------------------------------------------
+
+def _key_pem(key) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _cert_pem(cert) -> bytes:
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def make_ca(common_name: str, days: int = CERT_DAYS):
+    """A self-signed CA: ``(key, cert)``."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    now = dt.datetime.now(dt.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+            .sign(key, hashes.SHA256()))
+    return key, cert
+
+
+def make_server_cert(ca_key, ca_cert, names: list[str], days: int = CERT_DAYS):
+    """A TLS server certificate for the router, valid for every DNS name or IP in ``names``."""
+    if not names:
+        raise SecurityError("the router certificate needs at least one host name or IP")
+    key = ec.generate_private_key(ec.SECP256R1())
+    alt = []
+    for n in names:
+        try:
+            alt.append(x509.IPAddress(ipaddress.ip_address(n)))
+        except ValueError:
+            alt.append(x509.DNSName(n))
+    now = dt.datetime.now(dt.timezone.utc)
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, names[0])]))
+            .issuer_name(ca_cert.subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    return key, cert
+
+
+# --- access control ------------------------------------------------------------------------
+
+def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: list[str]) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": flows, "permission": "allow", "key_exprs": key_exprs}
+
+
+def _role_rules(prefix: str, keys: Keys, cam_pattern: str, tokens: list[str]) -> list[dict]:
+    """Allow rules of a camera-like node publishing as ``cam_pattern`` (an id or ``web-*``)."""
+    r = keys.root
+    return [
+        _rule(f"{prefix}-put", ["put"], ["ingress"],
+              [f"{r}/shot/*/frame/{cam_pattern}", f"{r}/sync/{cam_pattern}", f"{r}/preview/{cam_pattern}",
+               f"{r}/shot/*/status"]),
+        _rule(f"{prefix}-sub", ["declare_subscriber"], ["ingress"], [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}"]),
+        _rule(f"{prefix}-recv", ["put"], ["egress"], [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}"]),
+        _rule(f"{prefix}-clock", ["query"], ["ingress"], [f"{r}/clock"]),
+        _rule(f"{prefix}-clock-reply", ["reply"], ["egress"], [f"{r}/clock"]),
+        _rule(f"{prefix}-token", ["liveliness_token"], ["ingress"], tokens),
+        _rule(f"{prefix}-host-watch", ["declare_liveliness_subscriber"], ["ingress"], [f"{r}/alive/host/*"]),
+        _rule(f"{prefix}-host-token", ["liveliness_token"], ["egress"], [f"{r}/alive/host/*"]),
+    ]
+
+
+def access_control(rig: str, cameras: list[str]) -> dict:
+    """The router's ``access_control`` block: default deny, one policy per user (see the module doc)."""
+    keys = Keys(rig)
+    r = keys.root
+    rules: list[dict] = []
+    subjects: list[dict] = []
+    policies: list[dict] = []
+
+    def add(user: str, user_rules: list[dict]) -> None:
+        rules.extend(user_rules)
+        subjects.append({"id": f"user-{user}", "usernames": [user]})
+        policies.append({"id": f"policy-{user}", "rules": [x["id"] for x in user_rules], "subjects": [f"user-{user}"]})
+
+    # Every client learns where subscribers and queryables are (declarations carry no data).
+    common = [_rule("{u}-decl", ["declare_subscriber", "declare_queryable"], ["egress"], [f"{r}/**"])]
+
+    def with_common(user: str, user_rules: list[dict]) -> list[dict]:
+        return user_rules + [{**c, "id": c["id"].format(u=user)} for c in common]
+
+    for cam in cameras:
+        check_id(cam, "camera id")
+        add(cam, with_common(cam, _role_rules(f"cam-{cam}", keys, cam, [f"{r}/alive/camera/{cam}"])))
+    add("web", with_common("web", _role_rules("web", keys, "web-$*", [f"{r}/alive/web/*", f"{r}/alive/camera/web-$*"])))
+    add("worker", with_common("worker", [
+        _rule("worker-put", ["put"], ["ingress"],
+              [f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result", f"{r}/shot/*/status"]),
+        _rule("worker-sub", ["declare_subscriber"], ["ingress"],
+              [f"{r}/shot/*/ready", f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result",
+               f"{r}/shot/*/status", f"{r}/work/texture/*"]),
+        _rule("worker-recv", ["put"], ["egress"],
+              [f"{r}/shot/*/ready", f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result",
+               f"{r}/shot/*/status", f"{r}/work/texture/*"]),
+        _rule("worker-store", ["query"], ["ingress"], [f"{r}/store/**"]),
+        _rule("worker-store-reply", ["reply"], ["egress"], [f"{r}/store/**"]),
+        _rule("worker-token", ["liveliness_token"], ["ingress"],
+              [f"{r}/alive/geometry/*", f"{r}/alive/texture/*", f"{r}/alive/renderer/*"]),
+    ]))
+    add("operator", with_common("operator", [
+        _rule("operator-put", ["put"], ["ingress"], [f"{r}/cmd/shoot-request"]),
+        _rule("operator-sub", ["declare_subscriber"], ["ingress"],
+              [f"{r}/sync/*", f"{r}/cmd/shoot", f"{r}/shot/*/ready", f"{r}/shot/*/result", f"{r}/shot/*/status"]),
+        _rule("operator-recv", ["put"], ["egress"],
+              [f"{r}/sync/*", f"{r}/cmd/shoot", f"{r}/shot/*/ready", f"{r}/shot/*/result", f"{r}/shot/*/status"]),
+        _rule("operator-store", ["query"], ["ingress"], [f"{r}/store/**"]),
+        _rule("operator-store-reply", ["reply"], ["egress"], [f"{r}/store/**"]),
+        _rule("operator-alive", ["liveliness_query", "declare_liveliness_subscriber"], ["ingress"], [f"{r}/alive/**"]),
+        _rule("operator-alive-reply", ["liveliness_token", "reply"], ["egress"], [f"{r}/alive/**"]),
+        _rule("operator-token", ["liveliness_token"], ["ingress"], [f"{r}/alive/tool/*"]),
+    ]))
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+# --- configs -------------------------------------------------------------------------------
+
+@dataclass
+class RigSecurity:
+    """Where ``write_rig_security`` put things."""
+
+    dir: Path
+    host_config: Path
+    camera_configs: dict[str, Path]
+    role_configs: dict[str, Path]   # web, worker, operator
+    users: dict[str, str]           # user -> password
+    endpoint: str                   # what clients connect to
+
+
+def _write(path: Path, data: bytes, private: bool = False) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _dump(obj: dict) -> bytes:
+    return (json.dumps(obj, indent=2) + "\n").encode()
+
+
+def client_config(endpoint: str, user: str, password: str, ca_pem: bytes) -> dict:
+    """A client node's Zenoh config: TLS to the router (CA embedded), username and password."""
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "link": {"protocols": ["tls"],
+                     "tls": {"root_ca_certificate_base64": base64.b64encode(ca_pem).decode()}},
+            "auth": {"usrpwd": {"user": user, "password": password}},
+        },
+    }
+
+
+def host_config(listen: str, d: Path, rig: str, cameras: list[str]) -> dict:
+    """The host's (router's) Zenoh config: TLS listener only, password dictionary, access control."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "link": {"protocols": ["tls"],
+                     "tls": {"listen_certificate": str(d / "router.pem"), "listen_private_key": str(d / "router-key.pem")}},
+            "auth": {"usrpwd": {"dictionary_file": str(d / "users.txt")}},
+        },
+        "access_control": access_control(rig, cameras),
+    }
+
+
+def write_rig_security(d: Path, rig: str, cameras: list[str], hosts: list[str] | None = None,
+                       port: int = DEFAULT_PORT, connect_host: str | None = None, force: bool = False) -> RigSecurity:
+    """Generate the CA, router certificate, passwords and every node's Zenoh config into ``d``.
+
+    Args:
+        d: output folder (created).
+        rig: rig id (the ACL's key prefix ``ff/<rig>/``).
+        cameras: camera ids; each gets a username and a config that may publish only its own keys.
+        hosts: the host's LAN names / IPs for the certificate (``localhost`` and ``127.0.0.1`` are added).
+        port: the router's TLS port.
+        connect_host: the name or IP clients connect to (default: the first of ``hosts``, else localhost);
+            it must be one of the certificate's names.
+        force: overwrite an existing CA.
+    """
+    check_id(rig, "rig id")
+    for cam in cameras:
+        check_id(cam, "camera id")
+        if cam in ROLE_USERS:
+            raise SecurityError(f"camera id {cam!r} is reserved for a role user")
+    if len(set(cameras)) != len(cameras):
+        raise SecurityError("camera ids repeat")
+    d = Path(d).resolve()
+    d.mkdir(parents=True, exist_ok=True)
+    if (d / "ca-key.pem").exists() and not force:
+        raise SecurityError(f"{d} already holds a rig CA; pass --force to replace it (every node then needs its new config)")
+    names = list(dict.fromkeys([*(hosts or []), "localhost", "127.0.0.1"]))
+    connect_host = connect_host or names[0]
+    if connect_host not in names:
+        raise SecurityError(f"--connect-host {connect_host} is not among the certificate's names {names}")
+
+    ca_key, ca_cert = make_ca(f"freezeframe rig {rig} CA")
+    srv_key, srv_cert = make_server_cert(ca_key, ca_cert, names)
+    ca_pem = _cert_pem(ca_cert)
+    _write(d / "ca.pem", ca_pem)
+    _write(d / "ca-key.pem", _key_pem(ca_key), private=True)
+    _write(d / "router.pem", _cert_pem(srv_cert))
+    _write(d / "router-key.pem", _key_pem(srv_key), private=True)
+
+    users = {u: secrets.token_urlsafe(18) for u in [*cameras, *ROLE_USERS]}
+    _write(d / "users.txt", "".join(f"{u}:{p}\n" for u, p in users.items()).encode(), private=True)
+
+    host_addr = f"[{connect_host}]" if ":" in connect_host else connect_host
+    endpoint = f"tls/{host_addr}:{port}"
+    host_path = d / "host.json5"
+    _write(host_path, _dump(host_config(f"tls/0.0.0.0:{port}", d, rig, cameras)), private=True)
+    cam_paths = {}
+    for cam in cameras:
+        cam_paths[cam] = d / f"camera-{cam}.json5"
+        _write(cam_paths[cam], _dump(client_config(endpoint, cam, users[cam], ca_pem)), private=True)
+    role_paths = {}
+    for role in ROLE_USERS:
+        role_paths[role] = d / f"{role}.json5"
+        _write(role_paths[role], _dump(client_config(endpoint, role, users[role], ca_pem)), private=True)
+    return RigSecurity(d, host_path, cam_paths, role_paths, users, endpoint)
+
+
+def parse_cameras(spec: str) -> list[str]:
+    """``6`` -> cam00..cam05; ``a,b,c`` -> those ids."""
+    spec = spec.strip()
+    if spec.isdigit():
+        n = int(spec)
+        if not 1 <= n <= 256:
+            raise SecurityError("--cameras N: N must be 1..256")
+        return [f"cam{i:02d}" for i in range(n)]
+    cams = [c.strip() for c in spec.split(",") if c.strip()]
+    if not cams:
+        raise SecurityError("--cameras: give a count or comma-separated ids")
+    return cams

@@ -1,0 +1,325 @@
+"""Two-pass proxy renderer, colour matching, video output and the render stage.
+
+The scene is a small ray-traced one made here: a smoothly textured cylinder in front of a
+smoothly textured plane, so the proxies are exact and a held-out view can be predicted.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from viewsynth.camera import CameraModel
+from viewsynth.colormatch import brightness_jumps, match_colours, solve_gains
+from viewsynth.metrics import psnr, ssim
+from viewsynth.path import look_at_rotation, make_path
+from viewsynth.render import (Renderer, intersect_cylinder, pixel_rays, plan_path, plane_homography,
+                              prepare_source)
+from viewsynth.scene import Cylinder, Plane, ShotGeometry
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+UP = np.array([0.0, -1.0, 0.0])  # world y down, as in the simulator
+CYL = Cylinder([0.0, 0.0, 0.0], UP, 0.3, 0.85)
+PLANE = Plane([0.0, 0.0, 2.0], [0.0, 0.0, -1.0])
+
+
+def _cameras(n=5, size=(320, 240), span_deg=40.0, radius=3.0, dist=None):
+    w, h = size
+    K = np.array([[0.8 * w, 0, w / 2 - 0.5], [0, 0.8 * w, h / 2 - 0.5], [0, 0, 1]])
+    cams = {}
+    for i, a in enumerate(np.radians(np.linspace(-span_deg / 2, span_deg / 2, n))):
+        C = np.array([radius * np.sin(a), -0.5 + 0.05 * np.cos(3 * a), -radius * np.cos(a)])
+        R = look_at_rotation(C, np.array([0.04 * (i - n // 2), 0.0, 0.0]), UP)
+        d = np.zeros(5) if dist is None else dist
+        cams[f"c{i:02d}"] = CameraModel(f"c{i:02d}", size, K, d, R, -R @ C)
+    return cams
+
+
+def _plane_colour(X):
+    x, y = X[..., 0], X[..., 1]
+    return np.stack([128 + 70 * np.sin(2.1 * x) * np.cos(1.7 * y), 120 + 60 * np.cos(1.3 * x + 0.8 * y),
+                     110 + 50 * np.sin(2.9 * y - x)], -1)
+
+
+def _cyl_colour(X):
+    phi = np.arctan2(X[..., 0], -X[..., 2])
+    return np.stack([150 + 80 * np.sin(3 * phi), 100 + 70 * np.cos(2.5 * X[..., 1] + phi),
+                     90 + 60 * np.sin(4 * X[..., 1])], -1)
+
+
+def _raytrace(cam, gain=1.0):
+    """(photo, mask, background) seen by ``cam``: one ray per pixel centre, lens distortion honoured."""
+    d = pixel_rays(cam)
+    o = cam.center
+    lam = ((PLANE.point - o) @ PLANE.normal) / (d @ PLANE.normal)
+    bg = _plane_colour(o + lam[..., None] * d)
+    X, _, hit = intersect_cylinder(o, d, CYL)
+    img = np.where(hit[..., None], _cyl_colour(X), bg)
+    q = lambda a: np.clip(np.rint(a * gain), 0, 255).astype(np.uint8)  # noqa: E731
+    return q(img), (hit * 255).astype(np.uint8), q(bg)
+
+
+def _geometry(cams):
+    order = sorted(cams, key=lambda c: cams[c].center[0])
+    rig = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]])
+    return ShotGeometry(cameras=cams, order=order, layout="arc", points=np.zeros((0, 3)),
+                        colors=np.zeros((0, 3), np.uint8), labels=np.zeros(0, np.int8), cylinder=CYL, plane=PLANE,
+                        up=UP, rig_from_world=rig, rig_origin=np.zeros(3), source="calibration")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cams = _cameras()
+    return cams, {n: _raytrace(c) for n, c in cams.items()}
+
+
+def _renderer(cams, data, skip=(), **kw):
+    views = {n: prepare_source(cams[n], *data[n], PLANE) for n in cams if n not in skip}
+    return Renderer(views, CYL, **kw)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def test_convention_homography_maps_virtual_pixels_to_source_pixels_through_the_plane():
+    cams = _cameras(3)
+    v, s = cams["c00"], cams["c02"]
+    H = plane_homography(v, s, PLANE)
+    X = np.array([[0.3, -0.2, 2.0], [-0.7, 0.4, 2.0]])  # on the plane
+    uv_v, _ = v.project(X)
+    uv_s, _ = s.project(X)
+    p = np.hstack([uv_v, np.ones((2, 1))]) @ H.T
+    assert np.allclose(p[:, :2] / p[:, 2:], uv_s, atol=1e-6)
+    assert np.all(p[:, 2] > 0)  # positive: the source depth over the virtual depth
+
+
+def test_cylinder_intersection_is_the_near_surface():
+    o = np.array([0.0, 0.0, -3.0])
+    X, n, hit = intersect_cylinder(o, np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0, 0.1]]), CYL)
+    assert hit.tolist() == [True, False, False]
+    assert np.allclose(X[0], [0, 0, -0.3]) and np.allclose(n[0], [0, 0, -1])
+    # from above the cylinder, a ray straight down hits the top cap (up is -y)
+    X, n, hit = intersect_cylinder(np.array([0.1, -2.0, 0.0]), np.array([[0.0, 1.0, 0.0]]), CYL)
+    assert hit[0] and np.allclose(X[0], [0.1, -0.85, 0.0]) and np.allclose(n[0], UP)
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def test_real_camera_view_is_reproduced_from_its_own_textures(scene):
+    cams, data = scene
+    r = _renderer(cams, data)
+    img = r.render(r.plan(cams["c02"], ["c02"], [1.0]))
+    assert psnr(img, data["c02"][0]) > 45
+
+
+def test_held_out_view_matches_the_ray_traced_truth_and_beats_the_nearest_photo(scene):
+    cams, data = scene
+    r = _renderer(cams, data, skip=("c02",))
+    plan = r.plan(cams["c02"], ["c01", "c03"], [0.5, 0.5], keep_seen=True)
+    img, aux = r.render(plan, aux=True)
+    truth, mask = data["c02"][0], data["c02"][1]
+    assert psnr(img, truth) > 35
+    assert psnr(img, truth, mask > 0) > 30
+    assert ssim(img, truth) > 0.97
+    assert psnr(img, truth) > psnr(data["c01"][0], truth) + 10
+    # the rendered matte is the subject's silhouette
+    assert np.mean((aux["alpha"] > 127) == (mask > 127)) > 0.995
+    assert aux["fg_seen"][mask > 0].mean() > 0.95
+
+
+def test_blending_two_cameras_beats_the_nearest_one_alone(scene):
+    cams, data = scene
+    r = _renderer(cams, data, skip=("c02",))
+    two = r.render(r.plan(cams["c02"], ["c01", "c03"], [0.5, 0.5]))
+    one = r.render(r.plan(cams["c02"], ["c01"], [1.0]))
+    truth = data["c02"][0]
+    assert psnr(two, truth) > psnr(one, truth)
+
+
+def test_lens_distortion_is_honoured():
+    dist = np.array([-0.12, 0.03, 0.0, 0.0, 0.0])
+    cams = _cameras(3, dist=dist)
+    data = {n: _raytrace(c) for n, c in cams.items()}
+    views = {n: prepare_source(cams[n], *data[n], PLANE) for n in ("c00", "c02")}
+    r = Renderer(views, CYL)
+    truth = data["c01"][0]
+    img, aux = r.render(r.plan(cams["c01"], ["c00", "c02"], [0.5, 0.5], keep_seen=True), aux=True)
+    seen = aux["bg_coverage"] == 255  # a few rows at the top and bottom no source saw
+    assert seen.mean() > 0.98
+    assert psnr(img, truth, seen) > 40
+    # ignoring the distortion misplaces everything away from the centre
+    flat = {n: CameraModel(n, c.image_size_wh, c.K, np.zeros(5), c.R, c.t) for n, c in cams.items()}
+    r0 = Renderer({n: prepare_source(flat[n], *data[n], PLANE) for n in ("c00", "c02")}, CYL)
+    wrong = r0.render(r0.plan(flat["c01"], ["c00", "c02"], [0.5, 0.5]))
+    assert psnr(img, truth, seen) > psnr(wrong, truth, seen) + 3
+
+
+def test_visibility_hands_back_facing_points_to_the_other_camera():
+    cams = _cameras(3, span_deg=90)
+    data = {n: _raytrace(c) for n, c in cams.items()}
+    truth = data["c01"][0]
+    results = {}
+    for vis in (True, False):
+        r = Renderer({n: prepare_source(cams[n], *data[n], PLANE) for n in ("c00", "c02")}, CYL, visibility=vis)
+        results[vis] = psnr(r.render(r.plan(cams["c01"], ["c00", "c02"], [0.5, 0.5])), truth, data["c01"][1] > 0)
+    assert results[True] > results[False] + 1
+
+
+def test_path_video_has_no_jump_where_the_nearest_camera_changes(scene):
+    cams, data = scene
+    geo = _geometry(cams)
+    path = make_path(geo, n_frames=41)
+    r = _renderer(cams, data)
+    frames = [r.render(p) for p in plan_path(r, path)]
+    steps = [np.abs(a.astype(float) - b).mean() for a, b in zip(frames[:-1], frames[1:])]
+    sw = path.switch_frames()
+    assert len(sw) == 4
+    assert max(steps[k - 1] for k in sw) < 2.0 * np.median(steps)
+    # the paper's single nearest camera does jump there
+    rn = _renderer(cams, data, blend="nearest")
+    near = [rn.render(p) for p in plan_path(rn, path)]
+    nsteps = [np.abs(a.astype(float) - b).mean() for a, b in zip(near[:-1], near[1:])]
+    assert max(nsteps[k - 1] for k in sw) > max(steps[k - 1] for k in sw)
+
+
+def test_bad_inputs_are_refused_with_the_shape_named(scene):
+    cams, data = scene
+    img, mask, bg = data["c00"]
+    with pytest.raises(ValueError, match=r"mask: expected \(240, 320\) uint8"):
+        prepare_source(cams["c00"], img, mask[:10], bg, PLANE)
+    r = _renderer(cams, data)
+    with pytest.raises(ValueError, match="no textures for camera"):
+        r.plan(cams["c00"], ["nope"], [1.0])
+
+
+# --------------------------------------------------------------------------- colour matching
+
+
+def test_colour_gains_undo_per_camera_exposure_and_remove_the_switch_jump():
+    cams = _cameras(5)
+    exposure = {"c00": 1.0, "c01": 0.85, "c02": 1.15, "c03": 0.9, "c04": 1.1}
+    data = {n: _raytrace(c, exposure[n]) for n, c in cams.items()}
+    geo = _geometry(cams)
+    gains, report = match_colours(cams, geo.order, {n: d[2] for n, d in data.items()},
+                                  {n: d[1] for n, d in data.items()}, lambda c: PLANE)
+    assert all(p["pixels"] > 1000 for p in report["pairs"])
+    prod = np.array([gains[n] * exposure[n] for n in geo.order])  # equal across cameras if undone
+    assert np.all(np.abs(prod / prod.mean(axis=0) - 1) < 0.02)
+    path = make_path(geo, n_frames=41)
+
+    def jumps(g):
+        r = Renderer({n: prepare_source(cams[n], *data[n], PLANE, None if g is None else g[n]) for n in cams}, CYL,
+                     blend="nearest")
+        lum = [f.mean() for f in (r.render(p) for p in plan_path(r, path))]
+        return brightness_jumps(np.array(lum), path.switch_frames())
+
+    raw, matched = jumps(None), jumps(gains)
+    assert raw["switch_max"] > 5.0
+    assert matched["switch_max"] < 0.3 * raw["switch_max"]
+
+
+def test_solve_gains_closes_a_loop_in_least_squares():
+    # three cameras whose pairwise ratios agree around the loop
+    e = np.array([1.0, 1.2, 0.8])
+    pairs = [(0, 1, np.full(3, e[1] / e[0]), 1.0), (1, 2, np.full(3, e[2] / e[1]), 1.0), (2, 0, np.full(3, e[0] / e[2]), 1.0)]
+    G = solve_gains(3, pairs)
+    assert np.allclose(G[:, 0] * e, (G[:, 0] * e).mean(), rtol=1e-9)
+    assert np.prod(G[:, 0]) == pytest.approx(1.0)
+
+
+# --------------------------------------------------------------------------- video and stage
+
+
+def test_h264_writer_writes_yuv420p_that_decodes(tmp_path):
+    from viewsynth.video import H264Writer, probe, read_frames, write_gif
+
+    frames = [np.full((61, 81, 3), 10 * k, np.uint8) for k in range(12)]  # odd size: padded to even
+    with H264Writer(tmp_path / "v.mp4", fps=24) as w:
+        for f in frames:
+            w.write(f)
+    info = probe(tmp_path / "v.mp4")
+    assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p" and info["frames"] == 12
+    assert (info["width"], info["height"]) == (82, 62)
+    back = read_frames(tmp_path / "v.mp4", [6])[0]
+    assert abs(float(back[:61, :81].mean()) - 60) < 3
+    assert not list(tmp_path.glob(".*"))  # no temporary left behind
+    g = write_gif(tmp_path / "v.gif", frames[:4], fps=10)
+    assert g.read_bytes()[:6] == b"GIF89a"
+
+
+def _shot_folder(tmp_path, cams, data):
+    from viewsynth.textures import encode_textures, make_textures, texture_paths
+    from viewsynth.camera import write_atomic
+
+    geo = _geometry(cams)
+    geo.save(tmp_path)
+    for n, (img, mask, bg) in data.items():
+        enc = encode_textures(make_textures(img, mask, mask, bg))
+        for k, p in texture_paths(tmp_path / "textures", n).items():
+            write_atomic(p, enc[k])
+    return geo
+
+
+def test_render_shot_writes_the_video_and_reports_timings(tmp_path, scene):
+    from nodes.renderer import render_shot
+    from viewsynth.video import probe, read_frames
+
+    cams, data = scene
+    _shot_folder(tmp_path, cams, data)
+    res = render_shot(tmp_path, n_frames=30, fps=15, gif=True)
+    video = Path(res["video"])
+    assert video == tmp_path / "bullet_time.mp4" and video.exists()
+    info = probe(video)
+    assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p" and info["frames"] == 30
+    assert set(res["stages_s"]) == {"path", "rendering", "encoding"}
+    assert res["gif"] and Path(res["gif"]).exists()
+    first, last = read_frames(video, [0, 29])
+    assert psnr(first, data["c00"][0]) > 28 and psnr(last, data["c04"][0]) > 28  # starts and ends on the real views
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert set(rep["stages_s"]) >= {"path", "rendering", "encoding"}
+
+
+def test_render_command_refuses_a_folder_without_geometry(tmp_path):
+    from nodes.cli import main
+
+    assert main(["render", str(tmp_path)]) == 1
+
+
+# --------------------------------------------------------------------------- real data
+
+
+@pytest.mark.skipif(not (DATA / "multiview" / "dinoSparseRing" / "dinoSR_par.txt").exists(),
+                    reason="shared data multiview/dinoSparseRing is absent")
+def test_middlebury_ring_path_is_a_loop_of_valid_rotations():
+    from viewsynth.camera import load_calibration
+    from viewsynth.path import _ring_frame  # noqa: F401  (the ring frame is part of the path)
+
+    cams = load_calibration(DATA / "multiview" / "dinoSparseRing" / "dinoSR_par.txt")
+    C = np.array([c.center for c in cams.values()])
+    centre = C.mean(axis=0)  # the ring's centre: the cameras are 22.5 degrees apart around it
+    up = np.linalg.svd(C - C.mean(axis=0))[2][2]  # the ring's axis: normal of the centres' plane
+    e1 = C[0] - centre
+    e1 -= (e1 @ up) * up
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    az = np.arctan2((C - centre) @ e2, (C - centre) @ e1)
+    order = [list(cams)[i] for i in np.argsort(az)]
+    geo = ShotGeometry(cameras=cams, order=order, layout="ring", points=np.zeros((0, 3)),
+                       colors=np.zeros((0, 3), np.uint8), labels=np.zeros(0, np.int8),
+                       cylinder=Cylinder(centre, up, 0.04, 0.04), plane=Plane(centre, up), up=up,
+                       rig_from_world=np.stack([e1, up, np.cross(e1, up)]), rig_origin=centre)
+    path = make_path(geo, n_frames=16 * 8 + 1)
+    assert path.closed
+    for cam in path.cameras:
+        assert np.allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-9) and np.linalg.det(cam.R) == pytest.approx(1.0)
+    first = cams[order[0]]
+    # the file's rotations are orthonormal to about 1e-6 only; ours are exactly
+    assert np.allclose(path.cameras[0].center, first.center, atol=1e-9) and np.abs(path.cameras[0].R - first.R).max() < 1e-5
+    step = np.linalg.norm(np.diff(path.centers, axis=0), axis=1).max()
+    for name in order:  # the loop passes by every camera (the ring is not evenly spaced)
+        assert np.linalg.norm(path.centers - cams[name].center, axis=1).min() < step
