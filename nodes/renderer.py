@@ -21,7 +21,7 @@ import numpy as np
 from viewsynth.camera import CameraModel, write_atomic
 from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
 from viewsynth.path import VirtualPath, make_path
-from viewsynth.render import FramePlan, Renderer, SourceView, prepare_source
+from viewsynth.render import FramePlan, Renderer, SourceView, enclose_masks, prepare_source
 from viewsynth.scene import ShotGeometry
 
 log = logging.getLogger("renderer")
@@ -144,6 +144,7 @@ def render_shot(
     full_loop: bool | None = None,
     colour_match: bool = True,
     blend: str = "two",
+    fit_cylinder: bool = True,
     gif: bool = False,
     frames_dir: str | Path | None = None,
     output: str | Path | None = None,
@@ -160,6 +161,7 @@ def render_shot(
         orientation, sigma, loop, easing, cameras, full_loop: the path (``viewsynth.path.make_path``).
         colour_match: per-channel gains across cameras before blending.
         blend: ``"two"`` nearest cameras (default) or ``"nearest"`` (the paper's one camera).
+        fit_cylinder: grow the cylinder until it holds the subject masks (``enclose_masks``).
         gif: also write ``bullet_time.gif``; frames_dir: also write the frames as PNG there.
         output: the video path (default ``<shot_dir>/bullet_time.mp4``).
         rec: a rerun RecordingStream or None; progress: callable ``(done, total)`` or None.
@@ -189,6 +191,9 @@ def render_shot(
         sizes = [t["bg"].shape[1::-1] for t in tex.values()]
         size_wh = max(set(sizes), key=sizes.count)
     geo = _with_texture_cameras(geometry, tex)
+    cylinder_in = geo.cylinder
+    if fit_cylinder:
+        geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, {c: t["mask"] for c, t in tex.items()})
 
     t0 = time.perf_counter()
     closed = (full_loop if full_loop is not None else (geo.layout == "ring" and not cameras and len(order) >= 3))
@@ -238,6 +243,7 @@ def render_shot(
         "sigma": path.sigma,
         "blend": blend,
         "colour_match": colour_match,
+        "cylinder": {"geometry": cylinder_in.to_dict(), "rendered": geo.cylinder.to_dict()},
         "gains": {c: np.round(g, 4).tolist() for c, g in gains.items()},
         "gain_pairs": gain_report.get("pairs", []),
         "switch_frames": path.switch_frames().tolist(),
@@ -496,10 +502,15 @@ def _staged_shot(tmp: Path, images: dict[str, np.ndarray], cams: dict[str, Camer
 
 def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, CameraModel], holdout: str,
                       segmenter_kind: str, colour_match: bool = False, save: Path | None = None,
-                      dataset: str = "", fg_mask: np.ndarray | None = None) -> dict:
+                      dataset: str = "", fg_mask: np.ndarray | None = None, mask_fn=None,
+                      fit_cylinder: bool = True) -> dict:
     """Held-out view of a calibrated rig: geometry and textures by the project's own stages
     (``nodes.geometry.process_shot`` with the known cameras, ``nodes.texture.texture_camera``)
-    from the other cameras only, then the renderer."""
+    from the other cameras only, then the renderer.
+
+    ``mask_fn(image) -> (H, W) uint8`` replaces the segmenter when the dataset documents its own
+    silhouette recipe (the Middlebury objects on black); the texture stage's own functions then
+    build the textures from it."""
     import tempfile
 
     from nodes.geometry import process_shot
@@ -516,13 +527,18 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
         t0 = time.perf_counter()
         geo = process_shot(tmp, calibration={c: cams[c] for c in others})
         timings["geometry"] = round(time.perf_counter() - t0, 3)
-        seg = make_segmenter(segmenter_kind)
         t0 = time.perf_counter()
-        for c in geo.order:
-            texture_camera(tmp, c, geo, seg)
+        if mask_fn is None:
+            seg = make_segmenter(segmenter_kind)
+            for c in geo.order:
+                texture_camera(tmp, c, geo, seg)
+        else:
+            _recipe_textures(tmp, {c: others[c] for c in geo.order}, mask_fn)
         timings["textures"] = round(time.perf_counter() - t0, 3)
         tex = load_textures(tmp, geo.order)
     geo_t = _with_texture_cameras(geo, tex)
+    if fit_cylinder:
+        geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
     gains = None
     if colour_match:
         gains, _ = colour_gains(geo_t, tex, geo_t.order, geo_t.layout == "ring")
@@ -547,13 +563,38 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
         **_metrics(img, ref, fg_mask),
         "baseline": {"camera": nearest, **_metrics(base, ref, fg_mask)},
         "geometry": {"layout": geo.layout, "source": geo.source, "points": int(len(geo.points)),
-                     "cylinder": geo.cylinder.to_dict(), "per_camera_planes": len(geo.planes)},
+                     "cylinder": geo.cylinder.to_dict(), "cylinder_rendered": geo_t.cylinder.to_dict(),
+                     "per_camera_planes": len(geo.planes)},
         "segmenter": segmenter_kind,
         "colour_match": colour_match,
         "stages_s": timings,
     }
     _save_quality(save, img, ref, base)
     return res
+
+
+def middlebury_mask(image: np.ndarray) -> np.ndarray:
+    """The Middlebury objects' silhouette recipe (dataset README): threshold the intensity at
+    0.19, dilate by 10 px, erode by 7 px. (H, W) uint8, 255 = object."""
+    grey = image.max(axis=2)
+    m = (grey > 0.19 * 255).astype(np.uint8) * 255
+    m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (21, 21)))
+    return cv2.erode(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (15, 15)))
+
+
+def _recipe_textures(shot_dir: Path, images: dict[str, np.ndarray], mask_fn) -> None:
+    """Textures from a given mask recipe, built with the texture stage's functions."""
+    from viewsynth.inpaint import hole_from_mask, inpaint_background
+    from viewsynth.segment import feather
+    from viewsynth.textures import encode_textures, make_textures, texture_paths
+
+    for c, img in images.items():
+        m = mask_fn(img)
+        bg, _ = inpaint_background(img, hole_from_mask(m), "telea")
+        enc = encode_textures(make_textures(img, m, feather(m, 2.0), bg))
+        paths = texture_paths(shot_dir / "textures", c)
+        for k in ("mask", "bg", "fg"):
+            write_atomic(paths[k], enc[k])
 
 
 def _read_video_frame(path: Path, index: int) -> np.ndarray:
@@ -588,7 +629,11 @@ def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, f
     if pars and calib is None:
         cams = load_calibration(pars[0])
         images = {c: read_rgb(p) for c in cams for p in [d / f"{c}.png"] if p.exists()}
-        return quality_known_rig("middlebury", images, cams, holdout, "geometry", colour_match, save, str(d))
+        fg = middlebury_mask(images[holdout]) > 127 if holdout in images else None
+        res = quality_known_rig("middlebury", images, cams, holdout, "README threshold recipe", colour_match, save,
+                                str(d), fg, mask_fn=middlebury_mask)
+        res["fg_mask"] = "the held-out photo's silhouette by the dataset README's recipe (no true mask ships)"
+        return res
     videos = sorted((d / "videos").glob("*.mp4")) if (d / "videos").is_dir() else sorted(d.glob("*.mp4"))
     if videos:
         if calib is None:

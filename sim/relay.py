@@ -146,6 +146,8 @@ class Relay:
                 self._pipe(client_reader, up_writer, self._model(conn, 0), self.stats["up"]),
                 self._pipe(up_reader, client_writer, self._model(conn, 1), self.stats["down"]),
             )
+        except asyncio.CancelledError:
+            pass  # the relay is stopping: this connection's handler ends here, not as an error
         finally:
             for w in (up_writer, client_writer):
                 w.close()

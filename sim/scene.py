@@ -533,8 +533,8 @@ class SceneRenderer:
             X, Y = np.meshgrid(xs, ys)
             return K_inv[0, 0] * X + K_inv[0, 1] * Y + K_inv[0, 2], K_inv[1, 1] * Y + K_inv[1, 2]
         step = 4
-        gx = np.append(xs[::step], xs[-1] + step / s)
-        gy = np.append(ys[::step], ys[-1] + step / s)
+        gx = xs[0] + np.arange(len(xs) // step + 2) * (step / s)       # nodes at subsamples 0, step, 2 step, ...
+        gy = ys[0] + np.arange(len(ys) // step + 2) * (step / s)
         GX, GY = np.meshgrid(gx, gy)
         g = self._norm_points(np.stack([GX.ravel(), GY.ravel()], 1)).reshape(len(gy), len(gx), 2).astype(np.float32)
         # Subsample i lies between grid nodes i // step and i // step + 1 (exact bilinear
