@@ -271,15 +271,41 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
     sizes = pose2sim_shot(root, shot)
     truth = read_qualisys_qca(qca, image_sizes_wh=sizes)
     out: dict = {"cameras": len(sizes), "frame": POSE2SIM_FRAME}
-    t0 = time.perf_counter()
-    geo = process_shot(shot, calibration=qca)
-    out["calibration_path"] = {"points": int(len(geo.points)), "foreground_points": int((geo.labels == 1).sum()),
-                               "reprojection_error_px": geo.reprojection_error_px, "layout": geo.layout,
-                               "order": geo.order, "cylinder": geo.cylinder.to_dict(), "up": geo.up.tolist(),
-                               "stages_s": _stages(geo.stages_s), "total_s": time.perf_counter() - t0}
-    if keep:
-        overlay(geo, shot, work / "pose2sim_overlay.jpg")
-        out["calibration_path"]["overlay"] = str(work / "pose2sim_overlay.jpg")
+    masks = None
+    try:
+        from viewsynth.segment import ModelError, make_segmenter
+
+        seg = make_segmenter("selfie")
+    except ModelError as exc:
+        seg = None
+        out["silhouettes_skipped"] = str(exc)
+    for key, segmenter in (("calibration_path", None), ("calibration_silhouettes_path", seg)):
+        if key != "calibration_path" and segmenter is None:
+            continue
+        t0 = time.perf_counter()
+        geo = process_shot(shot, calibration=qca, segmenter=segmenter)
+        total = time.perf_counter() - t0
+        entry = {"points": int(len(geo.points)), "foreground_points": int((geo.labels == 1).sum()),
+                 "reprojection_error_px": geo.reprojection_error_px, "layout": geo.layout,
+                 "order": geo.order, "cylinder": geo.cylinder.to_dict(), "up": geo.up.tolist(),
+                 "stages_s": {**_stages(geo.stages_s), "segmentation": float(geo.stages_s.get("segmentation", 0.0))},
+                 "total_s": total}
+        if seg is not None:
+            from nodes.geometry import read_rgb, subject_masks
+            from viewsynth.reuse import silhouette_evidence
+
+            if masks is None:
+                masks = subject_masks({c: read_rgb(shot / "frames" / f"{c}.jpg") for c in sizes}, seg)
+            ev = silhouette_evidence(geo.points, masks, geo.cameras)
+            fg = geo.labels == 1
+            # how much of F falls on the person's (selfie) silhouettes in most views that see it
+            entry["foreground_on_person"] = float((ev[fg] >= 0.5).mean()) if fg.any() else 0.0
+            entry["background_on_person"] = float((ev[~fg] >= 0.5).mean()) if (~fg).any() else 0.0
+        if keep:
+            path = work / f"pose2sim_{key}.jpg"
+            overlay(geo, shot, path)
+            entry["overlay"] = str(path)
+        out[key] = entry
     files = {c: shot / "frames" / f"{c}.jpg" for c in sizes}
     t0 = time.perf_counter()
     try:

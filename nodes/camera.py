@@ -11,18 +11,21 @@ import argparse
 import itertools
 import threading
 import time
+from collections import deque
 
 import cv2
 import numpy as np
 
 from nodes.runtime import Node
 from nodes.sources import Captured, SourceError, open_source
-from protocol.clock import ClockEstimator, single_exchange_estimate
+from protocol.clock import ClockEstimator, ClockSample, single_exchange_estimate
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
     CLOCK_BURST_COUNT,
     CLOCK_BURST_GAP_NS,
     CLOCK_QUERY_TIMEOUT_NS,
+    CLOCK_STEP_THRESHOLD_NS,
+    NS_PER_MS,
     NS_PER_S,
 )
 from protocol.errors import ProtocolError
@@ -30,6 +33,9 @@ from protocol.ids import sanitize_id
 from protocol.messages import ClockReply, ClockReport, ClockRequest, Frame, FrameAck, Preview, Shoot, decode, encode
 from sim.clock import SkewedClock, SystemClock, random_camera_clock, sleep_until
 from sim.network import NetworkModel
+from viewsynth.camera import write_atomic
+
+CLOCK_WATCH_PERIOD_S = 0.2       # how often the wall clock is compared with the monotonic clock
 
 
 def encode_jpeg(image_rgb: np.ndarray, quality: int, max_width: int) -> tuple[bytes, tuple[int, int], float]:
@@ -45,32 +51,26 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int, max_width: int) -> tuple[by
     return buf.tobytes(), (image_rgb.shape[1], image_rgb.shape[0]), scale
 
 
-class Camera:
-    def __init__(self, node: Node, args: argparse.Namespace, clock, source, net: NetworkModel | None):
-        self.node, self.args, self.clock, self.source, self.net = node, args, clock, source, net
+class HostClockSync:
+    """This machine's ``host_from_local`` estimate, kept up to date by bursts of ``clock`` queries.
+
+    Shared by the camera and the web gateway. ``net_sleep(reliable=False) -> bool`` applies a
+    simulated one-way delay (False = the message is lost); by default there is none.
+    """
+
+    def __init__(self, node: Node, clock, net_sleep=None):
+        self.node, self.clock = node, clock
+        self.net_sleep = net_sleep or (lambda reliable=False: True)
         self.estimator = ClockEstimator()
         self.last_exchange: tuple[int, int, int, int] | None = None
         self.seq = itertools.count(1)
         self.lost = 0
         self.lock = threading.Lock()
-        self.pending: dict[str, Frame] = {}      # shot -> frame not yet acknowledged
-        self.last_sent_ns: dict[str, int] = {}
-
-    # -- clock sync ---------------------------------------------------------------------
-    def _net_sleep(self, reliable: bool = False) -> bool:
-        """Apply the simulated one-way delay; False when the message is lost."""
-        if self.net is None:
-            return True
-        d = self.net.reliable_delay_ns() if reliable else self.net.delay_ns()
-        if d is None:
-            return False
-        time.sleep(d / 1e9)
-        return True
 
     def exchange(self) -> bool:
         seq = next(self.seq)
         t0 = self.clock.now_ns()
-        if not self._net_sleep():
+        if not self.net_sleep():
             self.lost += 1
             return False
         replies = self.node.session.get(self.node.keys.clock, payload=encode(ClockRequest(seq, t0)),
@@ -85,7 +85,7 @@ class Camera:
         if reply is None or reply.seq != seq:
             self.lost += 1
             return False
-        if not self._net_sleep():
+        if not self.net_sleep():
             self.lost += 1
             return False
         t3 = self.clock.now_ns()
@@ -101,32 +101,34 @@ class Camera:
                 return
             self.exchange()
             time.sleep(CLOCK_BURST_GAP_NS / 1e9)
-        self.report()
 
-    def report(self) -> None:
-        with self.lock:
-            if not self.estimator.ready():
-                return
-            est = self.estimator.estimate(self.clock.now_ns())
-            steps = self.estimator.steps
-        self.node.publish(self.node.keys.sync(self.node.id), ClockReport(
-            self.node.id, int(est.host_from_local_ns), int(est.uncertainty_ns), int(est.asymmetry_bound_ns),
-            int(est.delay_ns), int(est.max_delay_ns), est.host_from_local_drift_ppm, est.samples, self.lost, steps,
-            self.clock.now_ns()))
-
-    def sync_loop(self) -> None:
+    def run(self, resync_s: float, after_burst) -> None:
+        """Sync now, then a shorter burst every ``resync_s``; ``after_burst()`` follows each burst."""
         self.burst(CLOCK_BURST_COUNT)
-        self.node.log.info("clock synchronised: %s", self.describe_sync())
-        while not self.node.wait(self.args.resync_s):
+        after_burst()
+        self.node.log.info("clock synchronised: %s", self.describe())
+        while not self.node.wait(resync_s):
             self.burst(max(4, CLOCK_BURST_COUNT // 3))
+            after_burst()
             if len(self.estimator.samples) < 4:  # after a clock step the window restarted
                 self.burst(CLOCK_BURST_COUNT)
+                after_burst()
 
-    def describe_sync(self) -> str:
+    def ready(self) -> bool:
+        with self.lock:
+            return self.estimator.ready()
+
+    def estimate(self, local_ns: int | None = None):
+        """The estimator's ClockEstimate at ``local_ns`` (default now), or None before any sample."""
         with self.lock:
             if not self.estimator.ready():
-                return "no samples"
-            e = self.estimator.estimate(self.clock.now_ns())
+                return None
+            return self.estimator.estimate(self.clock.now_ns() if local_ns is None else local_ns)
+
+    def describe(self) -> str:
+        e = self.estimate()
+        if e is None:
+            return "no samples"
         return (f"offset {e.host_from_local_ns / 1e6:+.3f} ms +/- {e.uncertainty_ns / 1e6:.3f} ms, "
                 f"delay {e.delay_ns / 1e6:.2f} ms, drift {e.host_from_local_drift_ppm:+.1f} ppm, {e.samples} samples")
 
@@ -138,6 +140,101 @@ class Camera:
                 e = self.estimator.estimate(local_ns)
         return int(round(e.host_from_local_ns)), e.uncertainty_ns  # ints: a float ns loses 256 ns at 1e18
 
+
+class Camera:
+    def __init__(self, node: Node, args: argparse.Namespace, clock, source, net: NetworkModel | None):
+        self.node, self.args, self.clock, self.source, self.net = node, args, clock, source, net
+        self.sync = HostClockSync(node, clock, self._net_sleep)
+        self.lock = threading.Lock()
+        self.pending: dict[str, Frame] = {}      # shot -> frame not yet acknowledged
+        self.last_sent_ns: dict[str, int] = {}
+        # Frames not yet acknowledged are also on disk, so a camera killed mid-upload resends them
+        # when it starts again (no frame taken is lost).
+        self.outbox = node.data_dir / "outbox" / node.id
+        self.resync = threading.Event()          # set: run a full clock burst now
+        self.host_seen = False
+
+    # -- clock sync ---------------------------------------------------------------------
+    def _net_sleep(self, reliable: bool = False) -> bool:
+        """Apply the simulated one-way delay; False when the message is lost."""
+        if self.net is None:
+            return True
+        d = self.net.reliable_delay_ns() if reliable else self.net.delay_ns()
+        if d is None:
+            return False
+        time.sleep(d / 1e9)
+        return True
+
+    def report(self) -> None:
+        with self.sync.lock:
+            if not self.sync.estimator.ready():
+                return
+            est = self.sync.estimator.estimate(self.clock.now_ns())
+            steps = self.sync.estimator.steps
+        self.node.publish(self.node.keys.sync(self.node.id), ClockReport(
+            self.node.id, int(est.host_from_local_ns), int(est.uncertainty_ns), int(est.asymmetry_bound_ns),
+            int(est.delay_ns), int(est.max_delay_ns), est.host_from_local_drift_ppm, est.samples, self.sync.lost,
+            steps, self.clock.now_ns()))
+
+    def sync_loop(self) -> None:
+        self.sync.run(self.args.resync_s, self.report)
+
+    def resync_loop(self) -> None:
+        """A full burst and a report whenever ``self.resync`` is set (host back, clock step)."""
+        while not self.node.stopping.is_set():
+            if self.resync.wait(0.25):
+                self.resync.clear()
+                self.sync.burst(CLOCK_BURST_COUNT)
+                self.report()
+                self.node.log.info("clock re-synchronised: %s", self.describe_sync())
+
+    def clock_watch_loop(self) -> None:
+        """Notice a wall-clock step (NTP step, the user setting the time) at once, without the network.
+
+        The wall clock minus the monotonic clock only moves by drift (microseconds per second);
+        a jump beyond CLOCK_STEP_THRESHOLD_NS is a step: the estimator's samples are moved by it,
+        so the next shot is placed right already, and a full burst confirms the new offset.
+        """
+        last = self.clock.now_ns() - time.monotonic_ns()
+        while not self.node.wait(CLOCK_WATCH_PERIOD_S):
+            now = self.clock.now_ns() - time.monotonic_ns()
+            step_ns = now - last
+            last = now
+            if abs(step_ns) <= CLOCK_STEP_THRESHOLD_NS:
+                continue
+            est = self.sync.estimator
+            with self.sync.lock:
+                est.samples = deque((ClockSample(s.local_ns + step_ns, s.host_from_local_ns - step_ns, s.rtt_ns)
+                                     for s in est.samples), maxlen=est.samples.maxlen)
+                est.steps += 1
+                if self.sync.last_exchange is not None:
+                    t0, t1, t2, t3 = self.sync.last_exchange
+                    self.sync.last_exchange = (t0 + step_ns, t1, t2, t3 + step_ns)
+            self.node.counters["clock_steps"] += 1
+            self.node.log.warning("wall clock stepped by %+.1f ms: estimate moved, re-synchronising", step_ns / 1e6)
+            self.resync.set()
+
+    def on_host_alive(self, key: str, alive: bool) -> None:
+        """The host's liveliness: when it comes back (host restart, reconnection) re-sync and resend."""
+        if not alive:
+            self.node.log.warning("host %s gone: keeping %d unacknowledged frame(s)", key.rsplit("/", 1)[-1],
+                                  len(self.pending))
+            return
+        if self.host_seen:
+            self.node.log.info("host %s is back: re-synchronising and resending", key.rsplit("/", 1)[-1])
+            self.resync.set()
+            with self.lock:
+                shots = list(self.pending)
+            for shot in shots:
+                threading.Thread(target=self.send, args=(shot,), daemon=True).start()
+        self.host_seen = True
+
+    def describe_sync(self) -> str:
+        return self.sync.describe()
+
+    def offset_at(self, local_ns: int, method: str) -> tuple[float, float]:
+        return self.sync.offset_at(local_ns, method)
+
     # -- capture ------------------------------------------------------------------------
     def on_shoot(self, msg: Shoot, key: str) -> None:
         if msg.expected and self.node.id not in msg.expected:
@@ -146,9 +243,7 @@ class Camera:
 
     def capture_for(self, msg: Shoot) -> None:
         self._net_sleep(reliable=True)  # the trigger's own trip
-        with self.lock:
-            ready = self.estimator.ready()
-        if not ready:
+        if not self.sync.ready():
             self.node.log.error("shot %s: no clock sync yet, cannot place the instant", msg.shot)
             return
         method = msg.settings.get("clock_method", "filtered")
@@ -180,9 +275,47 @@ class Camera:
         )
         with self.lock:
             self.pending[msg.shot] = frame
+        self.spool(frame)
         self.node.log.info("shot %s: captured (residual %.3f ms, woke %.3f ms late)", msg.shot,
                            frame.residual_ns / 1e6, wake_late_ns / 1e6)
+        upload_delay_s = float(getattr(self.args, "sim_upload_delay_s", 0.0) or 0.0)
+        if upload_delay_s > 0:
+            time.sleep(upload_delay_s)  # a slow uplink (simulation): the frame waits in the outbox
         self.send(msg.shot)
+
+    # -- outbox -------------------------------------------------------------------------
+    def spool(self, frame: Frame) -> None:
+        try:
+            write_atomic(self.outbox / f"{frame.shot}.frame", encode(frame))
+        except (OSError, ProtocolError) as exc:
+            self.node.log.warning("shot %s: frame kept in memory only (outbox: %s)", frame.shot, exc)
+
+    def unspool(self, shot: str) -> None:
+        try:
+            (self.outbox / f"{shot}.frame").unlink()
+        except FileNotFoundError:
+            pass
+        except OSError as exc:
+            self.node.log.warning("shot %s: outbox entry not removed: %s", shot, exc)
+
+    def load_outbox(self) -> list[str]:
+        """Frames an earlier run of this camera took and the host never acknowledged."""
+        shots = []
+        for path in sorted(self.outbox.glob("*.frame")) if self.outbox.is_dir() else []:
+            try:
+                frame = decode(path.read_bytes(), Frame)
+            except (OSError, ProtocolError) as exc:
+                self.node.log.warning("outbox entry %s dropped: %s", path.name, exc)
+                path.unlink(missing_ok=True)
+                continue
+            if frame.cam != self.node.id:
+                continue
+            with self.lock:
+                self.pending[frame.shot] = frame
+            shots.append(frame.shot)
+        if shots:
+            self.node.log.info("outbox: %d frame(s) of an earlier run to deliver: %s", len(shots), ", ".join(shots))
+        return shots
 
     def send(self, shot: str) -> None:
         with self.lock:
@@ -203,10 +336,17 @@ class Camera:
             if msg.stored:
                 self.pending.pop(msg.shot, None)
                 self.last_sent_ns.pop(msg.shot, None)
+                drop = True
             elif msg.shot in self.pending:
                 self.node.log.error("shot %s: host refused the frame: %s", msg.shot, msg.reason)
-                if msg.reason.startswith("unknown shot"):
+                drop = msg.reason.startswith("unknown shot")
+                if drop:
                     self.pending.pop(msg.shot, None)
+                    self.last_sent_ns.pop(msg.shot, None)
+            else:
+                drop = False
+        if drop:
+            self.unspool(msg.shot)
 
     def resend_loop(self) -> None:
         while not self.node.wait(0.25):
@@ -244,8 +384,20 @@ def main(args: argparse.Namespace) -> int:
             cam = Camera(node, args, clock, source, net)
             node.subscribe(node.keys.shoot, cam.on_shoot, Shoot)
             node.subscribe(node.keys.ack_all_for(node.id), cam.on_ack, FrameAck)
+            node.watch_liveliness(node.keys.alive_all("host"), cam.on_host_alive)
+            for shot in cam.load_outbox():
+                with cam.lock:
+                    cam.last_sent_ns[shot] = 0  # due at once: the resend loop delivers it
             threads = [threading.Thread(target=cam.sync_loop, daemon=True),
-                       threading.Thread(target=cam.resend_loop, daemon=True)]
+                       threading.Thread(target=cam.resend_loop, daemon=True),
+                       threading.Thread(target=cam.resync_loop, daemon=True),
+                       threading.Thread(target=cam.clock_watch_loop, daemon=True)]
+            step_ms = float(getattr(args, "sim_step_ms", 0.0) or 0.0)
+            if step_ms and isinstance(clock, SkewedClock):
+                timer = threading.Timer(float(getattr(args, "sim_step_at_s", 0.0) or 0.0), clock.step,
+                                        (int(step_ms * NS_PER_MS),))
+                timer.daemon = True
+                timer.start()
             if args.preview_s > 0:
                 threads.append(threading.Thread(target=cam.preview_loop, daemon=True))
             for t in threads:

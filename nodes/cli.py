@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "nodes.commands.render",
     "nodes.commands.stereo",
     "nodes.commands.web",
+    "nodes.commands.security",
 ]
 
 

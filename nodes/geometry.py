@@ -36,7 +36,7 @@ REUSE_ORB_FEATURES = 1500
 REUSE_ORB_SIDE_PX = 800
 
 
-class GeometryError(RuntimeError):
+class GeometryError(ValueError):
     """The shot's geometry could not be computed (the message says why and what to do)."""
 
 
@@ -100,27 +100,47 @@ def _resolve_calibration(calibration, shot_dir: Path, sizes: dict[str, tuple[int
 
 
 def _fit_cameras_to_images(cams: dict[str, CameraModel], sizes: dict[str, tuple[int, int]]) -> dict[str, CameraModel]:
-    """The calibrated cameras that have a frame, rescaled when the frame was resized proportionally."""
+    """The calibrated cameras that have a frame, adapted to the frame's size.
+
+    A proportional resize (``sx == sy`` within 1 %) rescales K. A frame that differs in one
+    dimension only by at most 16 px (the Qualisys 1088 declared vs 1080 decoded width) is taken
+    as the same sensor cropped on the right/bottom: K is kept (see docs/geometry.md), with a
+    warning. Anything else is an error.
+    """
     out = {}
     for name, size in sizes.items():
         cam = cams.get(name)
         if cam is None:
             continue
-        if tuple(cam.image_size_wh) != tuple(size):
-            sx, sy = size[0] / cam.image_size_wh[0], size[1] / cam.image_size_wh[1]
-            if abs(sx - sy) > 0.01:
+        cw, ch = cam.image_size_wh
+        if (cw, ch) != tuple(size):
+            sx, sy = size[0] / cw, size[1] / ch
+            cropped = (size[0] == cw and abs(size[1] - ch) <= 16) or (size[1] == ch and abs(size[0] - cw) <= 16)
+            if cropped:
+                log.warning("camera %s: frame is %dx%d, calibration %dx%d: taken as a crop, K unchanged",
+                            name, size[0], size[1], cw, ch)
+                cam = CameraModel(name, tuple(size), cam.K, cam.dist, cam.R, cam.t)
+            elif abs(sx - sy) <= 0.01:
+                cam = cam.scaled(sx, sy)
+            else:
                 raise GeometryError(f"camera {name}: frame is {size[0]}x{size[1]} but the calibration is "
-                                    f"{cam.image_size_wh[0]}x{cam.image_size_wh[1]} (not a proportional resize); "
-                                    "recalibrate or drop --calib to run structure from motion")
-            cam = cam.scaled(sx, sy)
+                                    f"{cw}x{ch} (not a proportional resize); recalibrate or drop --calib to "
+                                    "run structure from motion")
         out[name] = cam
     return out
 
 
 # --- the stage function --------------------------------------------------------------------
 
+def subject_masks(images: dict[str, np.ndarray], segmenter) -> dict[str, np.ndarray]:
+    """camera id -> (H, W) float32 subject mask from a ``viewsynth.segment`` backend."""
+    from viewsynth.segment import segment_image
+
+    return {c: segment_image(im, segmenter).mask for c, im in images.items()}
+
+
 def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, save: bool = True,
-                 sfm_options=None, seed: int = 0) -> ShotGeometry:
+                 sfm_options=None, seed: int = 0, segmenter=None) -> ShotGeometry:
     """Compute a shot's geometry from its folder and write ``geometry.json``, ``points.ply`` and
     ``calibration.json`` (the cameras used) into it.
 
@@ -132,6 +152,10 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
             or None. When no camera moved since, its poses are reused.
         save: write the files.
         sfm_options: ``viewsynth.sfm.SfMOptions``.
+        segmenter: a ``viewsynth.segment`` backend or None. With known poses (calibration or
+            reuse) the subject's silhouettes then add the visual hull to the points and steer
+            the foreground split (needed when the cameras are too far apart for features to
+            match on the subject, as on the Pose2Sim set).
 
     Returns:
         ShotGeometry (``source`` says which path was taken, ``stages_s`` the seconds per stage).
@@ -191,10 +215,14 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
             if len(cams) < 2:
                 raise GeometryError(f"the calibration covers {len(cams)} of the shot's cameras ({', '.join(sorted(images))}); "
                                     "need at least 2: check the camera ids (file stems) against the calibration")
+            from viewsynth.triangulate import detect
+
             t0 = time.perf_counter()
-            tri = triangulate_known({c: images[c] for c in cams}, cams, kind="sift")
+            feats = {c: detect(images[c], cams[c], "sift") for c in cams}
             t1 = time.perf_counter()
-            stages.update(features=0.0, matching=t1 - t0, mapping=0.0)
+            tri = triangulate_known({c: images[c] for c in cams}, cams, kind="sift", features=feats)
+            t2 = time.perf_counter()
+            stages.update(features=t1 - t0, matching=t2 - t1, mapping=0.0)
             points, colors, reproj = tri.points, tri.colors, tri.mean_error_px
             source = "calibration"
             log.info("known calibration: %d points triangulated, mean error %.2f px", len(points), reproj)
@@ -210,13 +238,18 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
                      len(cams), len(files), len(points), reproj)
     stages["features"] = stages.get("features", 0.0) + t_read
 
+    masks = None
+    if segmenter is not None and source != "sfm":
+        t0 = time.perf_counter()
+        masks = subject_masks({c: images[c] for c in cams}, segmenter)
+        stages["segmentation"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if extra_points is not None and len(extra_points):
         points = np.vstack([points, extra_points])
         colors = np.vstack([colors, extra_colors])
     try:
         geo = build_geometry(cams, points, colors, images={c: images[c] for c in cams}, seed=seed, source=source,
-                             dropped=dropped, reprojection_error_px=reproj)
+                             dropped=dropped, reprojection_error_px=reproj, masks=masks)
     except ValueError as exc:
         raise GeometryError(f"cannot build the proxies for {shot_dir.name}: {exc}") from exc
     stages["proxies"] = time.perf_counter() - t0
@@ -311,6 +344,24 @@ def _shot_calibration(args, shot_dir: Path):
     return None
 
 
+_SEGMENTER = {}
+
+
+def _segmenter(args):
+    """The ``--silhouettes`` segmenter (built once), or None."""
+    kind = getattr(args, "silhouettes", "off") or "off"
+    if kind == "off":
+        return None
+    if kind not in _SEGMENTER:
+        from viewsynth.segment import ModelError, make_segmenter
+
+        try:
+            _SEGMENTER[kind] = make_segmenter(kind)
+        except ModelError as exc:
+            raise GeometryError(f"--silhouettes {kind}: {exc}") from exc
+    return _SEGMENTER[kind]
+
+
 def handle_shot(node, args, ready, previous: Path | None) -> Path | None:
     """One ``shot/<shot>/ready``: fetch missing frames, process, publish, log. Returns the shot folder
     when it produced a geometry (the next shot's ``previous``), else None."""
@@ -325,7 +376,7 @@ def handle_shot(node, args, ready, previous: Path | None) -> Path | None:
     node.status(shot, "geometry", 0, 1, f"{len(present)} frames")
     calib = _shot_calibration(args, shot_dir)
     try:
-        geo = process_shot(shot_dir, calibration=calib, previous=previous)
+        geo = process_shot(shot_dir, calibration=calib, previous=previous, segmenter=_segmenter(args))
     except (GeometryError, SfMError, CalibrationError) as exc:
         node.counters["failed_shots"] += 1
         node.status(shot, "geometry", 0, 1, str(exc), error=True)
@@ -355,7 +406,7 @@ def main(args) -> int:
     from protocol.messages import ShotReady
 
     if getattr(args, "once", None):
-        geo = process_shot(args.once, calibration=args.calib, previous=args.previous)
+        geo = process_shot(args.once, calibration=args.calib, previous=args.previous, segmenter=_segmenter(args))
         print(json.dumps({"source": geo.source, "cameras": len(geo.cameras), "dropped": geo.dropped,
                           "points": int(len(geo.points)), "foreground": int((geo.labels == 1).sum()),
                           "layout": geo.layout, "order": geo.order, "plane_kind": geo.plane_kind,
@@ -366,9 +417,9 @@ def main(args) -> int:
 
     with Node(args, "geometry") as node:
         jobs: "queue.Queue[ShotReady]" = queue.Queue()
-        node.subscribe(node.keys.ready_all(), lambda msg, key: jobs.put(msg), expected=ShotReady)
+        node.subscribe(node.keys.ready_all, lambda msg, key: jobs.put(msg), expected=ShotReady)
         previous = Path(args.previous) if args.previous else None
-        node.log.info("waiting for shots on %s", node.keys.ready_all())
+        node.log.info("waiting for shots on %s", node.keys.ready_all)
         while not node.stopping.is_set():
             try:
                 ready = jobs.get(timeout=0.2)

@@ -12,6 +12,7 @@ import datetime as dt
 import itertools
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,6 +64,7 @@ class ShotState:
     textures_done: set[str] = field(default_factory=set)
     offline: list[str] = field(default_factory=list)            # expected but offline at the trigger
     texture_seconds: dict[str, dict] = field(default_factory=dict)  # cam -> {"segmentation": s, "inpainting": s}
+    storing: set[str] = field(default_factory=set)                  # frames being written now
 
     def complete(self) -> bool:
         """Every camera that could deliver has delivered."""
@@ -71,6 +73,24 @@ class ShotState:
 
 def new_shot_id(counter: int) -> str:
     return dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S") + f"-{counter:03d}"
+
+
+def label_thumbnail(jpeg: bytes, label: str) -> np.ndarray | None:
+    """An aiming thumbnail as RGB ``(H, W, 3)`` uint8 with ``label`` (the camera id) in its top-left corner.
+
+    White text on a black box, sized to the thumbnail's width; None when ``jpeg`` does not decode.
+    """
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        return None
+    scale = max(0.4, bgr.shape[1] / 480)
+    thickness = max(1, round(1.5 * scale))
+    pad = max(2, round(4 * scale))
+    (text_w, text_h), baseline = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    cv2.rectangle(bgr, (0, 0), (text_w + 2 * pad, text_h + baseline + 2 * pad), (0, 0, 0), -1)
+    cv2.putText(bgr, label, (pad, pad + text_h), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness,
+                cv2.LINE_AA)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def texture_complete(shot_dir: Path, cam: str) -> bool:
@@ -95,6 +115,8 @@ class Host:
         self.rr = node.rr
         self.worker_cycle = 0
         self.known: dict[str, float] = {}  # camera id -> last seen (monotonic s)
+        # Frames are checked and written in parallel (decode and fsync release the GIL).
+        self.frame_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="store")
 
     # -- clock --------------------------------------------------------------------------
     def on_clock_query(self, query) -> None:
@@ -246,11 +268,20 @@ class Host:
             self.node.counters["bad_messages"] += 1
             self.node.log.warning("bad frame on %s: %s", key, exc)
             return
-        reason = self._store_frame(msg)
+        self.frame_pool.submit(self._store_and_ack, msg)
+
+    def _store_and_ack(self, msg: Frame) -> None:
+        try:
+            reason = self._store_frame(msg)
+        except Exception as exc:  # never leave a camera without an answer
+            self.node.log.exception("shot %s: storing frame %s failed", msg.shot, msg.cam)
+            reason = f"host error: {exc}"
+        if reason is None:
+            return
         self.node.publish(self.node.keys.ack(msg.shot, msg.cam), FrameAck(msg.shot, msg.cam, reason == "", reason))
 
-    def _store_frame(self, msg: Frame) -> str:
-        """Store one frame; returns "" when stored, else the reason it was refused."""
+    def _store_frame(self, msg: Frame) -> str | None:
+        """Store one frame; returns "" when stored, the reason it was refused, or None (no answer due)."""
         with self.lock:
             s = self._known_shot(msg.shot)
             if s is None:
@@ -259,12 +290,25 @@ class Host:
             if msg.cam in s.delivered:
                 self.node.counters["duplicate_frames"] += 1
                 return ""  # already on disk: acknowledge again so the camera drops it
-        img = cv2.imdecode(np.frombuffer(msg.jpeg, np.uint8), cv2.IMREAD_COLOR)
+            if msg.cam in s.storing:
+                return None  # a resend racing the first copy: that one will answer
+            s.storing.add(msg.cam)
+        try:
+            return self._check_and_write(s, msg)
+        finally:
+            with self.lock:
+                s.storing.discard(msg.cam)
+
+    def _check_and_write(self, s: ShotState, msg: Frame) -> str:
+        # Decoding at 1/8 scale reads every entropy-coded block (a truncated or corrupt file fails)
+        # but skips most of the IDCT: a third of the cost of a full decode.
+        img = cv2.imdecode(np.frombuffer(msg.jpeg, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
         if img is None:
             return self._reject(s, msg.cam, "the JPEG does not decode (corrupt or not a JPEG)")
-        h, w = img.shape[:2]
-        if [w, h] != list(msg.image_size_wh):
-            return self._reject(s, msg.cam, f"image is {w}x{h} but the frame says {msg.image_size_wh}")
+        h8, w8 = img.shape[:2]
+        w, h = msg.image_size_wh
+        if (w8, h8) != (-(-w // 8), -(-h // 8)):
+            return self._reject(s, msg.cam, f"image is about {w8 * 8}x{h8 * 8} but the frame says {msg.image_size_wh}")
         if max(w, h) > MAX_IMAGE_SIDE_PX or min(w, h) < 16:
             return self._reject(s, msg.cam, f"image size {w}x{h} outside 16..{MAX_IMAGE_SIDE_PX} px")
         evidence = {
@@ -415,8 +459,15 @@ class Host:
             self.node.log.warning("store query %s refused: %s", key, exc)
 
     def on_preview(self, msg: Preview, key: str) -> None:
+        if self.rr is None:
+            return  # previews are only for the Rerun viewer
+        image = label_thumbnail(msg.jpeg, msg.cam)
+        if image is None:
+            self.node.counters["bad_previews"] += 1
+            self.node.log.warning("preview from %s does not decode as a JPEG", msg.cam)
+            return
         viz.set_time_ns(self.rr, "host_time", self.clock())
-        viz.log_encoded_jpeg(self.rr, f"preview/{msg.cam}", msg.jpeg)
+        viz.log_image(self.rr, f"preview/{msg.cam}", image)
 
     def on_status(self, msg: Status, key: str) -> None:
         if msg.error:

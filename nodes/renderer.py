@@ -206,7 +206,7 @@ def render_shot(
                      loop=loop, easing=easing, image_size_wh=size_wh, cameras=order, full_loop=full_loop)
     timings = {"path": time.perf_counter() - t0}
     renderer = Renderer(sources, geo.cylinder, blend=blend)
-    _log_path(rec, geo, path)
+    _log_path(rec, geo, path, tex)
 
     out_path = Path(output) if output else shot_dir / VIDEO_NAME
     keep = gif or frames_dir is not None
@@ -219,7 +219,7 @@ def render_shot(
             lumas.append(mean_luma(frame[::4, ::4]))
             if keep:
                 kept.append(frame)
-            _log_frame(rec, k, frame)
+            _log_frame(rec, k, frame, path.cameras[k])
             if progress is not None:
                 progress(k + 1, len(path))
         writer.close()
@@ -288,24 +288,23 @@ def _merge_report(shot_dir: Path, result: dict) -> None:
 # --------------------------------------------------------------------------- rerun
 
 
-def _log_path(rec, geometry: ShotGeometry, path: VirtualPath) -> None:
+def _log_path(rec, geometry: ShotGeometry, path: VirtualPath, tex: dict | None = None) -> None:
+    """Rerun: the real cameras with their photos' foregrounds, the proxies, the virtual frustums."""
     if rec is None:
         return
     from nodes import viz
 
-    fn = getattr(viz, "log_virtual_path", None)
-    if fn is not None:
-        fn(rec, path)
+    images = {c: t["fg"] for c, t in (tex or {}).items()}
+    viz.log_geometry(rec, geometry, images)
+    viz.log_virtual_path(rec, path, every=max(1, len(path) // 40))
 
 
-def _log_frame(rec, k: int, frame: np.ndarray) -> None:
+def _log_frame(rec, k: int, frame: np.ndarray, cam: CameraModel | None = None) -> None:
     if rec is None:
         return
     from nodes import viz
 
-    fn = getattr(viz, "log_render_frame", None)
-    if fn is not None:
-        fn(rec, k, frame)
+    viz.log_render_frame(rec, k, frame, cam)
 
 
 # --------------------------------------------------------------------------- CLI handlers
@@ -503,7 +502,7 @@ def _staged_shot(tmp: Path, images: dict[str, np.ndarray], cams: dict[str, Camer
 def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, CameraModel], holdout: str,
                       segmenter_kind: str, colour_match: bool = False, save: Path | None = None,
                       dataset: str = "", fg_mask: np.ndarray | None = None, mask_fn=None,
-                      fit_cylinder: bool = True) -> dict:
+                      fit_cylinder: bool = True, proxies: str = "geometry") -> dict:
     """Held-out view of a calibrated rig: geometry and textures by the project's own stages
     (``nodes.geometry.process_shot`` with the known cameras, ``nodes.texture.texture_camera``)
     from the other cameras only, then the renderer.
@@ -537,7 +536,11 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
         timings["textures"] = round(time.perf_counter() - t0, 3)
         tex = load_textures(tmp, geo.order)
     geo_t = _with_texture_cameras(geo, tex)
-    if fit_cylinder:
+    room = None
+    if proxies == "masks":  # silhouettes: cylinder from the masks, floor-and-wall background
+        geo_t.cylinder = cylinder_from_masks(geo_t.cameras, {c: t["mask"] for c, t in tex.items()}, geo_t.up)
+        room = room_for(geo_t.cameras, geo_t.cylinder)
+    elif fit_cylinder:
         geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
     gains = None
     if colour_match:
@@ -546,7 +549,7 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
     src_cams = {c: geo_t.cameras[c] for c in views}
     hold_cam = cams[holdout]
     src_names, weights = _nearest_others({**src_cams, holdout: hold_cam}, holdout)
-    r = Renderer(views, geo_t.cylinder)
+    r = Renderer(views, geo_t.cylinder, room=room)
     t0 = time.perf_counter()
     img = r.render(r.plan(hold_cam, src_names, weights))
     timings["render"] = round(time.perf_counter() - t0, 3)
@@ -564,7 +567,8 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
         "baseline": {"camera": nearest, **_metrics(base, ref, fg_mask)},
         "geometry": {"layout": geo.layout, "source": geo.source, "points": int(len(geo.points)),
                      "cylinder": geo.cylinder.to_dict(), "cylinder_rendered": geo_t.cylinder.to_dict(),
-                     "per_camera_planes": len(geo.planes)},
+                     "per_camera_planes": len(geo.planes), "proxies": proxies,
+                     "room": room.to_dict() if room is not None else None},
         "segmenter": segmenter_kind,
         "colour_match": colour_match,
         "stages_s": timings,
@@ -597,6 +601,48 @@ def _recipe_textures(shot_dir: Path, images: dict[str, np.ndarray], mask_fn) -> 
             write_atomic(paths[k], enc[k])
 
 
+def cylinder_from_masks(cams: dict[str, CameraModel], masks: dict[str, np.ndarray], up: np.ndarray,
+                        pct: float = 95.0):
+    """A subject cylinder from the silhouettes alone (for few cameras far apart, where too few
+    points triangulate): the axis (along ``up``) through the least-squares meeting point of the
+    rays through the masks' centroids, radius and height from the rays of the mask pixels.
+
+    Bench helper (the geometry stage's proxies come from triangulated points)."""
+    from viewsynth.scene import Cylinder
+
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for c, m in masks.items():
+        ys, xs = np.nonzero(m > 127)
+        if len(xs) < 50:
+            continue
+        cam = cams[c]
+        n = cv2.undistortPoints(np.array([[[xs.mean(), ys.mean()]]]), cam.K, cam.dist).reshape(2)
+        d = cam.R.T @ np.array([n[0], n[1], 1.0])
+        d /= np.linalg.norm(d)
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ cam.center
+    if np.linalg.matrix_rank(A) < 3:
+        raise RenderInputError("the subject's masks do not fix its position (need 2+ cameras that see it)")
+    centre = np.linalg.solve(A, b)
+    seed = Cylinder(centre, up, 0.05, 0.05)
+    return enclose_masks(seed, cams, masks, pct=pct, max_growth=200.0)
+
+
+def room_for(cams: dict[str, CameraModel], cyl, margin: float = 1.3):
+    """A floor-and-wall background for a ring: the floor under the subject's cylinder, the wall
+    ``margin`` times the farthest camera's distance from the subject's axis."""
+    from viewsynth.render import Room
+    from viewsynth.scene import Plane
+
+    a = cyl.axis
+    floor = Plane(cyl.center - cyl.half_height * a, a)
+    rel = np.array([c.center for c in cams.values()]) - cyl.center
+    dist = np.linalg.norm(rel - (rel @ a)[:, None] * a, axis=1)
+    return Room(floor, cyl.center.copy(), margin * float(dist.max()))
+
+
 def _read_video_frame(path: Path, index: int) -> np.ndarray:
     cap = cv2.VideoCapture(str(path))
     try:
@@ -615,12 +661,14 @@ def _read_video_frame(path: Path, index: int) -> np.ndarray:
 
 
 def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, frame: int = 0,
-                  colour_match: bool = False, save: str | Path | None = None) -> dict:
+                  colour_match: bool = False, save: str | Path | None = None, proxies: str = "auto") -> dict:
     """Dispatch on the dataset: simulated shot, shot folder, Middlebury folder or Pose2Sim (videos)."""
     from viewsynth.camera import load_calibration
 
     d = Path(dataset)
     save = Path(save) if save else None
+    if proxies == "auto":  # four cameras 90 degrees apart triangulate too few points for the proxies
+        proxies = "masks" if (d / "videos").is_dir() else "geometry"
     if not d.is_dir():
         raise RenderInputError(f"{d} is not a folder")
     if (d / "truth").is_dir() and (d / "frames").is_dir():
@@ -645,7 +693,8 @@ def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, f
         sizes = {c: (im.shape[1], im.shape[0]) for c, im in images.items()}
         cams = load_calibration(calib, image_sizes_wh=sizes) if str(calib).lower().endswith((".qca.txt", ".qca")) \
             else load_calibration(calib)
-        res = quality_known_rig("pose2sim", images, cams, holdout, "selfie", colour_match, save, str(d))
+        res = quality_known_rig("pose2sim", images, cams, holdout, "selfie", colour_match, save, str(d),
+                                proxies=proxies)
         res["frame"] = frame
         return res
     if (d / "frames").is_dir() and (d / "geometry.json").exists():
@@ -679,7 +728,8 @@ def cmd_bench_quality(args: argparse.Namespace) -> int:
     from viewsynth.camera import CalibrationError
 
     try:
-        res = bench_quality(args.dataset, args.holdout, args.calib, args.frame, args.colour_match, args.save)
+        res = bench_quality(args.dataset, args.holdout, args.calib, args.frame, args.colour_match, args.save,
+                            args.proxies)
     except (RenderInputError, CalibrationError, FileNotFoundError) as exc:
         raise UserError(str(exc), 1) from None
     if args.json:
@@ -846,4 +896,157 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
         for k, v in st.items():
             print(f"  {k:18s} brightness step at switches: mean {v['switch_mean']:.2f}, max {v['switch_max']:.2f}; "
                   f"largest step anywhere {v['overall_max']:.2f} (luma 0..255)")
+    return 0
+
+
+# --------------------------------------------------------------------------- the node
+
+
+class RendererWorker:
+    """Collects each shot's geometry and textures (messages or files) and renders it once.
+
+    A shot is rendered when its geometry and the textures of every camera of the geometry are
+    in, or ``--wait-s`` after the geometry with whatever is in (at least 2 cameras).
+    Callbacks run on Zenoh's threads; rendering runs on the worker thread.
+    """
+
+    def __init__(self, node, args: argparse.Namespace):
+        import queue
+
+        self.node = node
+        self.args = args
+        self.lock = threading.Lock()
+        self.shot_dirs: dict[str, Path] = {}
+        self.geometry: dict[str, ShotGeometry] = {}
+        self.geometry_at: dict[str, float] = {}
+        self.done: set[str] = set()
+        self.queued: set[str] = set()
+        self.jobs: "queue.Queue[str]" = queue.Queue()
+
+    def _dir(self, shot: str) -> Path:
+        from nodes.runtime import shot_dir_for
+
+        with self.lock:
+            given = self.shot_dirs.get(shot)
+        return shot_dir_for(self.node, shot, str(given) if given else None)
+
+    def on_ready(self, msg, key: str) -> None:
+        with self.lock:
+            self.shot_dirs[msg.shot] = Path(msg.shot_dir)
+        self._check(msg.shot)
+
+    def on_geometry(self, msg, key: str) -> None:
+        try:
+            g = ShotGeometry.from_dict(msg.geometry, msg.points, msg.colors, msg.labels)
+        except (ValueError, KeyError, TypeError) as exc:
+            self.node.counters["bad_geometry"] += 1
+            self.node.log.warning("geometry of shot %s unusable: %s", msg.shot, exc)
+            return
+        shot_dir = self._dir(msg.shot)
+        if not (shot_dir / "geometry.json").exists():
+            g.save(shot_dir)  # a renderer on another machine keeps its own copy
+        with self.lock:
+            self.geometry[msg.shot] = g
+            self.geometry_at.setdefault(msg.shot, time.monotonic())
+        self.node.log.info("geometry of shot %s: %d cameras", msg.shot, len(g.cameras))
+        self._check(msg.shot)
+
+    def on_texture(self, msg, key: str) -> None:
+        from viewsynth.textures import texture_paths
+
+        paths = texture_paths(self._dir(msg.shot) / "textures", msg.cam)
+        if not paths["fg"].exists():
+            for k, data in (("mask", msg.mask_png), ("bg", msg.bg_jpg), ("fg", msg.fg_png)):  # fg last
+                write_atomic(paths[k], data)
+        self._check(msg.shot)
+
+    def _check(self, shot: str, timed_out: bool = False) -> None:
+        with self.lock:
+            g = self.geometry.get(shot)
+            if g is None or shot in self.done or shot in self.queued:
+                return
+        shot_dir = self._dir(shot)
+        have = [c for c in g.order if (shot_dir / "textures" / f"{c}_fg.png").exists()]
+        self.node.status(shot, "render", len(have), len(g.order), f"textures {len(have)}/{len(g.order)}")
+        if len(have) == len(g.order) or (timed_out and len(have) >= 2):
+            with self.lock:
+                self.queued.add(shot)
+            self.jobs.put(shot)
+
+    def tick(self) -> None:
+        """Render shots whose textures are overdue with what is in."""
+        now = time.monotonic()
+        with self.lock:
+            late = [s for s, t in self.geometry_at.items()
+                    if now - t > self.args.wait_s and s not in self.done and s not in self.queued]
+        for s in late:
+            self._check(s, timed_out=True)
+
+    def run(self, shot: str) -> None:
+        from protocol.messages import Result
+
+        node = self.node
+        shot_dir = self._dir(shot)
+        with self.lock:
+            g = self.geometry[shot]
+        total = 0
+
+        def progress(done: int, n: int) -> None:
+            nonlocal total
+            total = n
+            if done == n or done % 30 == 0:
+                node.status(shot, "render", done, n, f"frame {done}/{n}")
+
+        try:
+            res = render_shot(shot_dir, geometry=g, gif=self.args.gif, crf=self.args.crf, rec=node.rr,
+                              progress=progress, **_path_kwargs(self.args))
+        except (RenderInputError, ValueError, OSError) as exc:
+            node.counters["failed_renders"] += 1
+            node.status(shot, "render", 0, total, f"{type(exc).__name__}: {exc}", error=True)
+            node.publish(node.keys.result(shot), Result(shot, node.id, "", 0, {}, ok=False, error=str(exc)))
+            return
+        finally:
+            with self.lock:
+                self.done.add(shot)
+                self.queued.discard(shot)
+        node.publish(node.keys.result(shot), Result(shot, node.id, res["video"], res["frame_count"], res["stages_s"]))
+        st = res["stages_s"]
+        node.status(shot, "render", res["frame_count"], res["frame_count"],
+                    f"{res['video']}: path {st['path']:.2f} s, rendering {st['rendering']:.2f} s, "
+                    f"encoding {st['encoding']:.2f} s")
+        node.counters["renders"] += 1
+        node.log.info("shot %s rendered: %s", shot, res["video"])
+
+    def loop(self) -> None:
+        import queue
+
+        while not self.node.stopping.is_set():
+            try:
+                shot = self.jobs.get(timeout=0.2)
+            except queue.Empty:
+                self.tick()
+                continue
+            try:
+                self.run(shot)
+            except Exception:  # one bad shot must not stop the node
+                self.node.counters["failed_renders"] += 1
+                self.node.log.exception("rendering shot %s failed", shot)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the renderer node until SIGINT/SIGTERM."""
+    from nodes.runtime import Node
+    from protocol.messages import GeometryMsg, ShotReady, TextureMsg
+
+    with Node(args, "renderer") as node:
+        worker = RendererWorker(node, args)
+        node.subscribe(node.keys.ready_all, worker.on_ready, ShotReady)
+        node.subscribe(node.keys.geometry_all, worker.on_geometry, GeometryMsg)
+        node.subscribe(node.keys.texture_all, worker.on_texture, TextureMsg)
+        print(f"freezeframe renderer: {node.id} on rig {args.rig}", flush=True)
+        thread = threading.Thread(target=worker.loop, name="render-jobs", daemon=True)
+        thread.start()
+        while not node.wait(0.2):
+            pass
+        thread.join(timeout=30)
     return 0

@@ -67,20 +67,31 @@ def add_rerun_args(parser: argparse.ArgumentParser) -> None:
 
 
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
-    """A Zenoh config from the node options."""
+    """A Zenoh config from the node options.
+
+    With ``--zenoh-config FILE`` the file is the starting point: its endpoints (e.g. ``tls/...``
+    from ``freezeframe security init``) stay unless ``--listen`` / ``--connect`` are given, which
+    replace them; the role's default endpoints apply only when neither the file nor the options
+    name any.
+    """
     if getattr(args, "zenoh_config", None):
         try:
             conf = zenoh.Config.from_file(args.zenoh_config)
         except Exception as exc:  # zenoh raises ZError with the parser's message
-            raise RuntimeError(f"cannot read Zenoh config {args.zenoh_config}: {exc}") from exc
+            reason = str(exc).split(" at /")[0]
+            raise NodeStartError(f"cannot read Zenoh config {args.zenoh_config}: {reason}") from None
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(args.mode))
     listen = list(args.listen)
     connect = list(args.connect)
-    if args.mode != "router" and not connect and not listen and args.multicast == "off":
+    defaults = zenoh.Config()  # Zenoh's own default endpoints do not count as the file's
+    file_listen = _config_list(conf, "listen/endpoints") if conf.get_json("listen") != defaults.get_json("listen") else []
+    file_connect = _config_list(conf, "connect/endpoints") if conf.get_json("connect") != defaults.get_json("connect") else []
+    if (args.mode != "router" and not connect and not listen and not file_connect and not file_listen
+            and args.multicast == "off"):
         connect = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
-    if args.mode == "router" and not listen:
+    if args.mode == "router" and not listen and not file_listen:
         listen = [f"tcp/0.0.0.0:{DEFAULT_PORT}"]
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
@@ -88,10 +99,22 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast == "on" else "false")
     if args.mode == "client":
-        # Keep retrying the router forever so a restarted host is found again.
+        # At start, fail after 3 s with a clear message; once connected, a client whose router goes
+        # away keeps trying to reach it again (a restarted host is found by itself).
         conf.insert_json5("connect/timeout_ms", json.dumps({"client": 3000}))
         conf.insert_json5("connect/exit_on_failure", json.dumps({"client": True}))
     return conf
+
+
+def _config_list(conf: zenoh.Config, key: str) -> list:
+    """A list-valued config entry (a mode-keyed map counts when it holds any endpoint)."""
+    try:
+        value = json.loads(conf.get_json(key))
+    except Exception:  # an absent key
+        return []
+    if isinstance(value, dict):
+        return [e for v in value.values() if isinstance(v, list) for e in v]
+    return value if isinstance(value, list) else []
 
 
 class NodeStartError(RuntimeError):
@@ -104,13 +127,16 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh.ZError
         reason = str(exc).split(" at /")[0]  # drop the Rust source location
-        target = ", ".join(args.connect) or f"tcp/127.0.0.1:{DEFAULT_PORT}"
         if args.mode == "router":
-            raise NodeStartError(
-                f"cannot start the Zenoh router on {', '.join(args.listen) or 'port 7447'}: {reason}") from None
+            where = ", ".join(_config_list(conf, "listen/endpoints")) or "port 7447"
+            raise NodeStartError(f"cannot start the Zenoh router on {where}: {reason}") from None
+        target = ", ".join(_config_list(conf, "connect/endpoints")) or f"tcp/127.0.0.1:{DEFAULT_PORT}"
+        hint = (f" With --zenoh-config {args.zenoh_config}: check that the host runs with its TLS config, "
+                "that this file's CA and user/password match it (freezeframe security init)"
+                if getattr(args, "zenoh_config", None) else "")
         raise NodeStartError(
             f"cannot reach the rig's router at {target}: {reason}. Start `freezeframe host` there, or pass "
-            "--connect tcp/<host-ip>:7447"
+            f"--connect tcp/<host-ip>:7447.{hint}"
         ) from None
 
 

@@ -269,6 +269,8 @@ class TextureWorker:
                          TextureMsg(job.shot, job.cam, node.id, enc["fg"], enc["bg"], enc["mask"], "stored", {}))
             return
         geometry = self.geometry_for(job.shot, shot_dir)
+        if geometry is not None and self.args.inpaint == "multiview":
+            ensure_local_frames(node, job.shot, shot_dir, sorted(geometry.cameras))  # the neighbours' frames
         if self.args.throttle_s > 0:
             time.sleep(self.args.throttle_s)
         try:

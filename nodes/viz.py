@@ -168,3 +168,26 @@ def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: 
     for name, pl in geo.planes.items():
         v, f = plane_mesh(pl, geo.cameras[name].center + geo.cameras[name].R[2] * 1.0, half / 2)
         rec.log(f"world/proxies/planes/{name}", rr.Mesh3D(vertex_positions=v, triangle_indices=f), static=static)
+
+
+# --- render ---
+
+def log_virtual_path(rec, path, every: int = 1, real_images: dict[str, np.ndarray] | None = None) -> None:
+    """The virtual cameras as frustums ``world/virtual/<k>`` (static), optionally the real images."""
+    if rec is None:
+        return
+    for k in range(0, len(path.cameras), max(1, int(every))):
+        log_camera(rec, path.cameras[k], path=f"world/virtual/{k}", static=True)
+    if real_images:
+        for cam, img in real_images.items():
+            log_image(rec, f"world/cams/{cam}/image", img, static=True)
+
+
+def log_render_frame(rec, k: int, frame: np.ndarray, cam=None) -> None:
+    """Rendered frame ``k`` as ``render/frame`` on the ``frame`` timeline (and the moving camera)."""
+    if rec is None:
+        return
+    set_frame(rec, k)
+    log_image(rec, "render/frame", frame)
+    if cam is not None:
+        log_camera(rec, cam, path="world/virtual/current", static=False)

@@ -11,6 +11,7 @@ reference), ``*_local_ns`` on the sender's own clock.
 from __future__ import annotations
 
 import dataclasses
+import json
 import types
 import typing
 from dataclasses import dataclass, field
@@ -194,6 +195,226 @@ class Preview:
     cam: str
     jpeg: bytes                             # a small thumbnail for aiming
     local_ns: int = 0
+
+
+# --- web camera (browser <-> gateway) ------------------------------------------------
+#
+# A phone's browser is a camera through the web gateway (``freezeframe web``, docs/web.md).
+# These messages travel as JSON text over the gateway's WebSocket (``encode_json`` /
+# ``decode_json``: the same ``v``/``type`` and validation as every message); the photo itself
+# travels as binary WebSocket messages after a ``web_upload_begin``. Times are integer
+# MICROseconds (``*_us``): a JavaScript number holds integers exactly only up to 2**53, which
+# nanoseconds since 1970 exceed and microseconds do not. ``*_local_us`` are on the browser's clock
+# (``performance.timeOrigin + performance.now()``), unsuffixed absolute times such as
+# ``capture_at_us`` on the host's. ``host_from_local_us``: host = browser local + this.
+
+WEB_PROTOCOL_VERSION = 1                     # the page's protocol; a page of another version is refused
+WEB_UPLOAD_CHUNK_BYTES = 256 * 1024          # the page sends the photo in binary messages of at most this
+WEB_MAX_UPLOAD_BYTES = MAX_FRAME_BYTES - 256 * 1024   # room left for the Frame's other fields
+WEB_CAPTURE_MODES = ("auto", "still", "stream")
+WEB_UPLOAD_STATES = ("go", "received", "stored", "refused", "interrupted")
+
+
+@message("web_hello")
+class WebHello:
+    page_version: int                       # WEB_PROTOCOL_VERSION of the page's app.js
+    resume_cam: str = ""                    # the camera id this page had before a reconnect ("" = new)
+    token: str = ""                         # the secret the gateway gave with that id ("" = new)
+    pending: list[str] = field(default_factory=list)   # shots whose photo the page holds, not yet stored
+    user_agent: str = ""
+    caps: dict = field(default_factory=dict)           # {"image_capture": bool, "video_frame_callback": bool}
+
+
+@message("web_welcome")
+class WebWelcome:
+    cam: str                                # this page's camera id, web-<n>
+    token: str                              # present it with resume_cam after a reconnect
+    gateway: str                            # the gateway's node id
+    rig: str
+    ideal_size_wh: list[int]                # pixels: the resolution the rig asks the camera for
+    capture: str = "auto"                   # auto (still where ImageCapture exists), still, stream
+    jpeg_quality: int = 92                  # 1..100
+    max_width: int = 0                      # downscale wider photos to this (0 = never)
+    chunk_bytes: int = WEB_UPLOAD_CHUNK_BYTES
+    max_upload_bytes: int = WEB_MAX_UPLOAD_BYTES
+
+
+@message("web_rig")
+class WebRig:
+    up: bool                                # the host is reachable and the gateway's clock is synced to it
+    message: str = ""                       # what the page shows ("waiting for the rig's host", ...)
+
+
+@message("web_camera")
+class WebCamera:
+    ok: bool                                # the page has a camera stream
+    size_wh: list[int] = field(default_factory=list)   # pixels of that stream (empty when not ok)
+    label: str = ""                         # the camera's label
+    error: str = ""                         # why not (NotAllowedError: ..., no camera, ...)
+
+
+@message("web_burst")
+class WebBurst:
+    count: int                              # clock exchanges to run now
+    gap_ms: float                           # ms between them
+
+
+@message("web_clock_request")
+class WebClockRequest:
+    seq: int                                # the page's exchange counter
+    t0_local_us: int                        # browser clock when the request left
+
+
+@message("web_clock_reply")
+class WebClockReply:
+    seq: int                                # echoed
+    t0_local_us: int                        # echoed, browser clock
+    t1_us: int                              # host clock (the gateway's estimate) when the request arrived
+    t2_us: int                              # host clock (the gateway's estimate) when the reply left
+
+
+@message("web_clock_done")
+class WebClockDone:
+    seq: int
+    t3_local_us: int                        # browser clock when the reply arrived
+    burst_end: bool = False                 # the last exchange of a burst
+
+
+@message("web_sync")
+class WebSync:
+    host_from_local_us: int                 # host = browser local + this
+    uncertainty_us: float                   # 1-sigma, browser-to-gateway and gateway-to-host combined
+    delay_us: float                         # typical one-way delay host -> browser
+    samples: int                            # exchanges in the browser's window
+    lost: int = 0                           # exchanges the page reported lost
+
+
+@message("web_shoot")
+class WebShoot:
+    shot: str
+    capture_at_us: int                      # host clock: the instant
+    deadline_us: int                        # host clock: later frames are missing
+    host_from_local_us: int                 # the offset to apply at the instant (drift included)
+    capture: str = "auto"                   # auto, still or stream for this shot
+    jpeg_quality: int = 92
+    max_width: int = 0                      # 0 = keep the size
+
+
+@message("web_upload_begin")
+class WebUploadBegin:
+    shot: str
+    size_bytes: int                         # the JPEG's length; the binary messages that follow add up to it
+    image_size_wh: list[int]                # pixels of the JPEG
+    capture_mode: str                       # "still" (ImageCapture.takePhoto) or "stream" (a video frame)
+    capture_at_us: int                      # host clock: the instant it was asked for
+    frame_local_us: int                     # browser clock: the exposure (still: when takePhoto was called;
+                                            #   stream: the chosen frame's captureTime)
+    target_local_us: int                    # browser clock: when the page aimed to capture
+    wake_late_us: int = 0                   # how late the page woke for the instant
+    host_from_local_us: int = 0             # the offset the page applied
+    attempt: int = 1                        # >1: sent again after a reconnect or a refusal
+    evidence: dict = field(default_factory=dict)   # the page's raw timing (frame times, takePhoto window, ...)
+
+
+@message("web_upload_state")
+class WebUploadState:
+    shot: str
+    state: str                              # go | received (at the gateway) | stored (at the host) | refused | interrupted
+    message: str = ""
+    received_bytes: int = 0
+
+
+@message("web_result")
+class WebResult:
+    shot: str
+    video_url: str                          # path on the gateway, e.g. /results/<shot>.mp4
+    frame_count: int = 0
+
+
+@message("web_page_event")
+class WebPageEvent:
+    level: str                              # info | warning | error
+    code: str                               # short tag: camera-denied, no-camera, capture-failed, ...
+    message: str                            # what the page showed its user
+
+
+@message("web_error")
+class WebError:
+    code: str                               # version, bad-message, upload, ...
+    message: str                            # shown to the user as is
+    fatal: bool = False                     # the gateway closes the connection after it
+
+
+WEB_PAGE_MESSAGES = (WebHello, WebCamera, WebClockRequest, WebClockDone, WebUploadBegin, WebPageEvent)
+WEB_GATEWAY_MESSAGES = (WebWelcome, WebRig, WebBurst, WebClockReply, WebSync, WebShoot, WebUploadState, WebResult,
+                        WebError)
+
+
+def _check_web(msg) -> None:
+    """Semantic checks of the web messages (decode() has checked the field types and ids)."""
+    if isinstance(msg, (WebUploadBegin,)):
+        if len(msg.image_size_wh) != 2 or not all(0 < v <= MAX_IMAGE_SIDE_PX for v in msg.image_size_wh):
+            raise ProtocolError(f"web_upload_begin.image_size_wh {msg.image_size_wh} must be two sizes in "
+                                f"1..{MAX_IMAGE_SIDE_PX} px")
+        if msg.capture_mode not in ("still", "stream"):
+            raise ProtocolError(f"web_upload_begin.capture_mode {msg.capture_mode!r} is not still or stream")
+        if msg.size_bytes <= 0:
+            raise ProtocolError("web_upload_begin.size_bytes must be positive")
+    if isinstance(msg, (WebWelcome, WebShoot)) and msg.capture not in WEB_CAPTURE_MODES:
+        raise ProtocolError(f"{msg.TYPE}.capture {msg.capture!r} is not one of {WEB_CAPTURE_MODES}")
+    if isinstance(msg, WebUploadState) and msg.state not in WEB_UPLOAD_STATES:
+        raise ProtocolError(f"web_upload_state.state {msg.state!r} is not one of {WEB_UPLOAD_STATES}")
+    if isinstance(msg, WebHello):
+        if msg.resume_cam:
+            check_id(msg.resume_cam, "web_hello.resume_cam")
+        for shot in msg.pending:
+            check_id(shot, "web_hello pending shot id")
+    if isinstance(msg, WebPageEvent) and msg.level not in ("info", "warning", "error"):
+        raise ProtocolError(f"web_page_event.level {msg.level!r} is not info, warning or error")
+
+
+def encode_json(msg) -> str:
+    """A web message as JSON text with ``v`` and ``type`` (bytes fields are not allowed)."""
+    if not isinstance(msg, WEB_PAGE_MESSAGES + WEB_GATEWAY_MESSAGES):
+        raise TypeError(f"{type(msg).__name__} is not a web message")
+    _check_web(msg)
+    body = {"v": SCHEMA_VERSION, "type": msg.TYPE, **{f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}}
+    text = json.dumps(body, separators=(",", ":"), allow_nan=False)
+    if len(text) > msg.MAX_BYTES:
+        raise ProtocolError(f"{msg.TYPE} message of {len(text)} bytes exceeds its limit of {msg.MAX_BYTES}")
+    return text
+
+
+def decode_json(text: str | bytes, expected: type | tuple[type, ...]):
+    """Parse and validate a web message sent as JSON; raises ``ProtocolError`` only.
+
+    The JSON map goes through ``decode`` (repacked as msgpack), so a web message is checked by
+    exactly the machinery of every other message, then by the web messages' own rules.
+    """
+    if isinstance(text, (bytes, bytearray)):
+        try:
+            text = bytes(text).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ProtocolError(f"web message is not UTF-8: {exc}") from None
+    if not isinstance(text, str):
+        raise ProtocolError(f"web message must be text, got {type(text).__name__}")
+    if len(text) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"web message of {len(text)} characters exceeds the limit of {MAX_MESSAGE_BYTES}")
+
+    def no_constants(name: str):
+        raise ProtocolError(f"web message contains {name}, which JSON does not allow")
+
+    try:
+        body = json.loads(text, parse_constant=no_constants)
+    except json.JSONDecodeError as exc:
+        raise ProtocolError(f"web message is not JSON: {exc}") from None
+    except RecursionError:
+        raise ProtocolError("web message nests too deeply") from None
+    if not isinstance(body, dict):
+        raise ProtocolError(f"web message must be a JSON object, got {type(body).__name__}")
+    msg = decode(pack(body), expected)
+    _check_web(msg)
+    return msg
 
 
 # --- codec ---------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -216,7 +216,9 @@ def procedural_texture(size_wh: tuple[int, int], seed: int, cell_sizes_texels=(2
                     center = (int((cx[k] + dx) * (1 << shift)), int((cy[k] + dy) * (1 << shift)))
                     cv2.ellipse(tex, center, axes, float(ang[k]), 0, 360, col, -1, cv2.LINE_AA, shift)
     if blur_sigma_texels > 0:
-        tex = cv2.GaussianBlur(tex, (0, 0), blur_sigma_texels)
+        pad = int(math.ceil(4 * blur_sigma_texels))
+        padded = np.pad(tex, ((pad, pad), (pad, pad), (0, 0)), mode="wrap")       # keep it periodic
+        tex = np.ascontiguousarray(cv2.GaussianBlur(padded, (0, 0), blur_sigma_texels)[pad:pad + h, pad:pad + w])
     return tex
 
 
@@ -441,12 +443,10 @@ class SceneRenderer:
         if not plane_hit.all():
             plane_ss[~plane_hit] = 0
         # Whether every pixel's rays meet the textured rectangle (True for the default rigs).
-        edge = np.linspace(-0.5, 1.0, 65)[:-1]
-        border_px = np.concatenate([np.stack([edge * w + 0 * edge, np.full_like(edge, -0.5)], 1),
-                                    np.stack([edge * w, np.full_like(edge, h - 0.5)], 1),
-                                    np.stack([np.full_like(edge, -0.5), edge * h], 1),
-                                    np.stack([np.full_like(edge, w - 0.5), edge * h], 1)])
-        border_px = np.clip(border_px, -0.5, [w - 0.5, h - 0.5])
+        edge = np.linspace(0.0, 1.0, 65)
+        ex, ey = -0.5 + edge * w, -0.5 + edge * h
+        border_px = np.concatenate([np.stack([ex, np.full_like(ex, -0.5)], 1), np.stack([ex, np.full_like(ex, h - 0.5)], 1),
+                                    np.stack([np.full_like(ey, -0.5), ey], 1), np.stack([np.full_like(ey, w - 0.5), ey], 1)])
         border_norm = self._norm_points(border_px)
         uvw = np.hstack([border_norm, np.ones((len(border_norm), 1))]) @ self._H_plane_from_norm.T
         uv = uvw[:, :2] / uvw[:, 2:3]
@@ -560,20 +560,20 @@ class SceneRenderer:
         # The rims' polygons circumscribe the circles (radius / cos(half step)).
         r_out = cyl.radius / math.cos(math.pi / len(ang)) * 1.001
         pts = np.concatenate([cyl.center + sgn * cyl.half_height * cyl.axis + r_out * ring for sgn in (-1, 1)])
-        uv, z = self.camera.project(pts, distort=False)
+        uv, z = self.camera.project(pts)
         if np.any(z <= 1e-6):
             return 0, 0, w, h
-        x0 = max(0, int(math.floor(uv[:, 0].min())) - 1)
-        y0 = max(0, int(math.floor(uv[:, 1].min())) - 1)
-        x1 = min(w, int(math.ceil(uv[:, 0].max())) + 2)
-        y1 = min(h, int(math.ceil(uv[:, 1].max())) + 2)
+        margin = 3 if self._distorted else 1       # distortion bends the outline slightly off the rims' hull
+        x0 = max(0, int(math.floor(uv[:, 0].min())) - margin)
+        y0 = max(0, int(math.floor(uv[:, 1].min())) - margin)
+        x1 = min(w, int(math.ceil(uv[:, 0].max())) + margin + 1)
+        y1 = min(h, int(math.ceil(uv[:, 1].max())) + margin + 1)
         if x1 <= x0 or y1 <= y0:
             return None
         return x0, y0, x1, y1
 
     def _cast_cylinder(self, x0: int, y0: int, x1: int, y1: int) -> tuple[np.ndarray, np.ndarray]:
         """Colours (h*s, w*s, 3) uint8 and hits (h*s, w*s) bool of the cylinder in a pixel box."""
-        s = self.supersample
         scene, cyl = self.scene, self.scene.cylinder
         Xn, Yn = self._norm_grid(x0, y0, x1, y1)
         d = np.stack([Xn, Yn, np.ones_like(Xn)], axis=-1) @ self.camera.R   # (h, w, 3) world ray directions

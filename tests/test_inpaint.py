@@ -97,6 +97,19 @@ def test_multiview_never_copies_the_subject_of_a_source(sim):
     assert rep.filled_px == 0 and np.array_equal(remaining, hole)
 
 
+def test_multiview_skips_sources_that_disagree_around_the_hole(sim):
+    _, truth, images, _ = sim
+    cams = truth["cameras"]
+    hole = hole_from_mask(truth["masks"]["cam02"], 4)
+    sources = [SourceView(images[n], truth["masks"][n], cams[n]) for n in ("cam01", "cam03")]
+    _, _, good = fill_from_views(images["cam02"], hole, cams["cam02"], sources, truth["plane"])
+    assert good.rejected == [] and max(good.ring_errors.values()) < 15
+    wrong = Plane(truth["plane"].point + 1.2 * truth["plane"].normal, truth["plane"].normal)  # 1.2 m nearer
+    out, remaining, bad = fill_from_views(images["cam02"], hole, cams["cam02"], sources, wrong)
+    assert sorted(bad.rejected) == ["cam01", "cam03"] and bad.filled_px == 0
+    assert np.array_equal(out, images["cam02"])
+
+
 def test_multiview_without_geometry_falls_back(sim):
     _, truth, images, _ = sim
     hole = hole_from_mask(truth["masks"]["cam02"], 4)

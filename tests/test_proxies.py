@@ -142,3 +142,29 @@ def test_build_geometry_roundtrip(tmp_path):
     assert back.plane_candidates.keys() == geo.plane_candidates.keys() and back.source == "calibration"
     with pytest.raises(ValueError, match="at least 8 points"):
         build_geometry(cams, pts[:5])
+
+
+def test_visual_hull_and_silhouette_split():
+    """Masks of a known cylinder seen by a ring: the hull hugs it, and the evidence puts near-subject
+    clutter (a floor disc, as the Pose2Sim treadmill) in the background."""
+    from viewsynth.proxies import cylinder_mask
+    from viewsynth.reuse import silhouette_evidence, visual_hull_points
+    from viewsynth.scene import Cylinder
+
+    cams = ring_rig(8, radius=3.0, height=0.3)
+    cyl = Cylinder([0, 0, 0], UP, 0.3, 0.85)
+    masks = {c: cylinder_mask(cyl, cam, dilate_px=0) for c, cam in cams.items()}
+    hull = visual_hull_points(masks, cams, np.zeros(3), 1.2, grid=48, tolerance_px=1)
+    assert len(hull) > 200
+    radial = np.linalg.norm(hull[:, [0, 2]], axis=1)
+    assert np.percentile(radial, 95) < 0.3 * 1.25 and np.median(radial) > 0.2
+    assert np.abs(hull[:, 1]).max() < 0.85 + 0.1
+    rng = np.random.default_rng(0)
+    a, r = rng.uniform(0, 2 * np.pi, 300), np.sqrt(rng.uniform(0.45 ** 2, 1.2 ** 2, 300))
+    floor = np.stack([r * np.cos(a), np.full(300, 0.9), r * np.sin(a)], axis=1)  # just below the subject
+    pts = np.vstack([hull, floor])
+    ev = silhouette_evidence(pts, masks, cams)
+    R, _, layout, _ = rig_frame(cams)
+    lab = split_foreground(pts, R, rig_up(cams), np.zeros(3), layout, evidence=ev)
+    assert (lab[: len(hull)] == FOREGROUND).mean() > 0.95
+    assert (lab[len(hull):] == BACKGROUND).mean() > 0.9

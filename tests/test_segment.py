@@ -75,6 +75,29 @@ def test_subject_box_covers_the_true_mask_with_the_model_aspect(sim_small):
     assert subject_box(None, None, (400, 300)) == (0, 0, 400, 300)
 
 
+def test_subject_box_stays_inside_and_distrusts_a_huge_subject(sim_small):
+    import copy
+
+    from viewsynth.scene import Cylinder
+
+    _, truth, geometry = sim_small
+    edge = copy.deepcopy(geometry)
+    cam = edge.cameras["cam00"]
+    # foreground points only near the left edge of cam00: the square box is shifted, not padded
+    uv = np.c_[np.random.default_rng(0).uniform(2, 60, 50), np.random.default_rng(1).uniform(100, 200, 50)]
+    rays = np.c_[uv, np.ones(50)] @ np.linalg.inv(cam.K).T
+    edge.points = cam.R.T @ (rays * 3.0 - cam.t).T
+    edge.points = edge.points.T
+    edge.labels = np.ones(50, np.int8)
+    x0, y0, x1, y1 = subject_box(edge, "cam00", (400, 300), aspect_wh=1.0)
+    assert x0 == 0 and 0 <= y0 and x1 <= 400 and y1 <= 300 and abs((x1 - x0) - (y1 - y0)) <= 2
+    # a proxy far larger than the frame (a failed clustering) gives the whole frame
+    big = copy.deepcopy(geometry)
+    big.points, big.labels = np.zeros((0, 3)), np.zeros(0, np.int8)
+    big.cylinder = Cylinder(geometry.cylinder.center, geometry.cylinder.axis, 3.0, 3.0)
+    assert subject_box(big, "cam01", (400, 300), aspect_wh=1.0) == (0, 0, 400, 300)
+
+
 # --- model errors --------------------------------------------------------------------------
 
 def test_missing_model_says_to_install(tmp_path, monkeypatch):

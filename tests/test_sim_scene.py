@@ -255,12 +255,48 @@ def test_make_sim_shot_writes_all_files(tmp_path):
     assert DEFAULT_SHOT_TIME_NS % 1_000_000_000 == 0
 
 
+def test_lens_distortion(scene, cams):
+    """A distorted camera: rays are undistorted per subsample; projections land where they should."""
+    from viewsynth.camera import CameraModel
+
+    for name in ("cam00", "cam05"):
+        c = cams[name]
+        cam = CameraModel(name, c.image_size_wh, c.K, [-0.12, 0.03, 0.0005, -0.0003, 0.0], c.R, c.t)
+        r = SceneRenderer(scene, cam)
+        # The undistorted subsample rays reproject onto their subsamples.
+        xn, yn = r._norm_grid(0, 0, 800, 600)
+        idx = np.random.default_rng(0).integers(0, [1800, 2400], (3000, 2))
+        rays = np.stack([xn[idx[:, 0], idx[:, 1]], yn[idx[:, 0], idx[:, 1]], np.ones(len(idx))], 1)
+        uv, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.K, cam.dist)
+        px = (idx[:, ::-1] + 0.5) / 3 - 0.5
+        assert np.abs(uv.reshape(-1, 2) - px).max() < 1e-3
+        # Points on the cylinder project (with distortion) into the mask.
+        cyl = scene.cylinder
+        e1, e2 = scene.cylinder_ref_dir, np.cross(cyl.axis, scene.cylinder_ref_dir)
+        to_cam = cam.center - cyl.center
+        rng = np.random.default_rng(2)
+        phi = np.arctan2(to_cam @ e2, to_cam @ e1) + rng.uniform(-0.8, 0.8, 300)
+        h = rng.uniform(-0.9, 0.9, 300) * cyl.half_height
+        pts = cyl.center + h[:, None] * cyl.axis + cyl.radius * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+        p = np.round(cam.project(pts)[0]).astype(int)
+        mask = r.subject_mask()
+        assert (mask[p[:, 1], p[:, 0]] == 255).all()
+        ys, xs = np.nonzero(mask)                     # the silhouette is not clipped by the cast box
+        bx0, by0, bx1, by1 = r._subject_box
+        assert bx0 < xs.min() and xs.max() < bx1 - 1 and by0 < ys.min() and ys.max() < by1 - 1
+        img = r.render(T0_NS)
+        assert read_stopwatch(_jpeg_round_trip(img, 90), r.stopwatch_quad()) == shown_ms(T0_NS)
+        # It differs from the pinhole view (the distortion is really applied).
+        assert np.abs(img.astype(int) - SceneRenderer(scene, c, 1).render(T0_NS).astype(int)).mean() > 20
+
+
 def test_bad_inputs(scene, cams):
-    cam = cams["cam00"]
-    with pytest.raises(NotImplementedError):
-        SceneRenderer(scene, type(cam)(cam.name, cam.image_size_wh, cam.K, [0.1, 0, 0, 0, 0], cam.R, cam.t))
+    with pytest.raises(ValueError):
+        SceneRenderer(scene, cams["cam00"], supersample=0)
     with pytest.raises(ValueError):
         read_stopwatch(np.zeros((10, 10, 3), np.uint8), np.zeros((3, 2)))
     assert read_stopwatch(np.zeros((10, 10, 3), np.uint8), np.array([[0, 0], [50, 0], [50, 5], [0, 5]])) is None
     with pytest.raises(ValueError):
         arc_rig(0)
+    with pytest.raises(ValueError):
+        make_sim_shot("/nonexistent-never-written", n_cameras=2, shot_id="bad/id")

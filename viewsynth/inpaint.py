@@ -26,6 +26,9 @@ from viewsynth.camera import CameraModel
 from viewsynth.scene import Plane
 
 METHODS = ("telea", "ns", "pyramid", "multiview")
+# A neighbour whose plane warp disagrees with this view by more than this around the hole
+# (mean absolute error, 0..255) is not used; see fill_from_views.
+MAX_RING_ERROR = 30.0
 
 
 def _hole_u8(hole: np.ndarray, shape_hw: tuple[int, int]) -> np.ndarray:
@@ -141,6 +144,8 @@ class FillReport:
     filled_px: int = 0
     per_source: dict[str, float] = field(default_factory=dict)
     gains: dict[str, list[float]] = field(default_factory=dict)
+    ring_errors: dict[str, float] = field(default_factory=dict)
+    rejected: list[str] = field(default_factory=list)
 
     @property
     def filled_fraction(self) -> float:
@@ -166,7 +171,8 @@ def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, sources: list[SourceView],
-                    plane: Plane, subject_dilate_px: int = 6, gain: bool = True) -> tuple[np.ndarray, np.ndarray, FillReport]:
+                    plane: Plane, subject_dilate_px: int = 6, gain: bool = True, ring_px: int = 16,
+                    max_ring_error: float | None = MAX_RING_ERROR) -> tuple[np.ndarray, np.ndarray, FillReport]:
     """Copy background pixels seen by other cameras into ``image``'s hole.
 
     Each hole pixel is back-projected onto ``plane`` and looked up in the sources in the
@@ -184,6 +190,11 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
         subject_dilate_px: grow each source's subject mask by this much before trusting it.
         gain: match each source's per-channel brightness to this image on the overlap
             (sampled outside the hole), for rigs whose cameras expose differently.
+        ring_px, max_ring_error: a source is used only if, warped through the plane, it agrees
+            with this image on the ``ring_px`` wide ring around the hole: mean absolute error
+            (0..255, after the gain) at most ``max_ring_error`` (None = no check). Where the
+            background is not the plane (a room seen from 90 degrees apart) the warp is wrong
+            and the source is skipped rather than pasted.
 
     Returns:
         (filled image, remaining hole uint8 (H, W) 255 = nobody saw it, FillReport).
@@ -205,6 +216,10 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
     gy, gx = np.mgrid[4:h:8, 4:w:8]
     keep = ~remaining[gy, gx]
     gy, gx = gy[keep], gx[keep]
+    ring = cv2.dilate(hole, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px + 1,) * 2)) > 0
+    ring &= ~remaining
+    ry, rx = np.nonzero(ring[::2, ::2])
+    ry, rx = ry * 2, rx * 2
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * subject_dilate_px + 1,) * 2) if subject_dilate_px > 0 else None
 
     def plane_points(xs, ys):
@@ -216,6 +231,7 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
 
     Xh, front_h = plane_points(hx, hy)
     Xg, front_g = plane_points(gx, gy)
+    Xr, front_r = plane_points(rx, ry)
     todo = np.ones(len(hx), bool)
     for src in sources:
         if not todo.any():
@@ -253,6 +269,14 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
                 b = col_g[ok_g].astype(np.float64).mean(0)
                 g = np.clip(a / np.maximum(b, 1.0), 0.5, 2.0)
             report.gains[cam_s.name] = [float(v) for v in g]
+        if max_ring_error is not None:
+            ok_r, col_r = lookup(Xr, front_r)
+            if ok_r.sum() >= 50:
+                err = float(np.abs(image[ry[ok_r], rx[ok_r]].astype(np.float64) - col_r[ok_r] * g).mean())
+                report.ring_errors[cam_s.name] = err
+                if err > max_ring_error:
+                    report.rejected.append(cam_s.name)
+                    continue
         vals = col_h[ok_h].astype(np.float32)
         if not np.allclose(g, 1.0, atol=2e-3):
             vals = vals * g.astype(np.float32)
@@ -291,6 +315,8 @@ def inpaint_background(image: np.ndarray, hole: np.ndarray, method: str = "telea
         filled, remaining, rep = fill_from_views(image, hole, camera, sources, plane)
         info["multiview_filled_fraction"] = rep.filled_fraction
         info["per_source"] = rep.per_source
+        info["ring_errors"] = rep.ring_errors
+        info["rejected_sources"] = rep.rejected
         if remaining.any():
             filled = simple[fallback](filled, remaining)
         return filled, info

@@ -266,7 +266,8 @@ def kmeans(features: np.ndarray, k: int = 2, seed: int = 0, iters: int = 50, res
 
 
 def split_foreground(points: np.ndarray, rig_from_world: np.ndarray, up: np.ndarray, subject: np.ndarray,
-                     layout: str = "arc", seed: int = 0, features: str = "depth") -> np.ndarray:
+                     layout: str = "arc", seed: int = 0, features: str = "depth",
+                     evidence: np.ndarray | None = None) -> np.ndarray:
     """k-means (k = 2, the paper) into foreground F (the subject) and background B.
 
     Features: ``"depth"`` (default for arcs), the rig-frame z (depth along the rig's viewing
@@ -279,6 +280,11 @@ def split_foreground(points: np.ndarray, rig_from_world: np.ndarray, up: np.ndar
 
     Rule for which cluster is the subject: the one whose median lies nearer ``subject``
     (the optical axes' least-squares meeting point: a bullet-time rig aims at its subject).
+
+    With ``evidence`` ((N,) in [0, 1], e.g. ``viewsynth.reuse.silhouette_evidence``: how often
+    a point falls on the subject's silhouettes), k-means runs on (geometric feature scaled to
+    about 0..1, evidence) and the subject is the cluster with the higher mean evidence: things
+    near the subject that are not the subject (the Pose2Sim treadmill) go to B.
 
     Args:
         points: (N, 3) world points, N >= 4.
@@ -301,6 +307,15 @@ def split_foreground(points: np.ndarray, rig_from_world: np.ndarray, up: np.ndar
         feats = ((p - subject) @ np.asarray(rig_from_world)[2])[:, None]
     else:
         feats = (p - subject) @ np.asarray(rig_from_world).T
+    if evidence is not None:
+        ev = np.asarray(evidence, float).reshape(-1)
+        if ev.shape[0] != len(p):
+            raise ValueError(f"evidence must have shape ({len(p)},), got {np.shape(evidence)}")
+        f = feats - np.median(feats, axis=0)
+        scale = np.percentile(np.abs(f), 90, axis=0) + 1e-12
+        lab, _ = kmeans(np.hstack([f / scale * 0.5, ev[:, None]]), 2, seed=seed)
+        means = [ev[lab == j].mean() if np.any(lab == j) else -1.0 for j in (0, 1)]
+        return np.where(lab == int(np.argmax(means)), FOREGROUND, BACKGROUND).astype(np.int8)
     lab, _ = kmeans(feats, 2, seed=seed)
     dist = [np.linalg.norm(np.median(p[lab == j], axis=0) - subject) if np.any(lab == j) else np.inf for j in (0, 1)]
     fg = int(np.argmin(dist))
@@ -530,7 +545,8 @@ def score_plane(planes: Plane | dict[str, Plane], cameras: dict[str, CameraModel
 # --- the whole geometry ----------------------------------------------------------------------
 
 def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: np.ndarray | None = None,
-                   images: dict[str, np.ndarray] | None = None, layout: str | None = None, seed: int = 0, **meta):
+                   images: dict[str, np.ndarray] | None = None, layout: str | None = None, seed: int = 0,
+                   masks: dict[str, np.ndarray] | None = None, **meta):
     """Rig frame, order, k-means split, cylinder and background planes -> ``ShotGeometry``.
 
     Args:
@@ -542,6 +558,9 @@ def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: 
             RANSAC plane, per-camera planes for rings) is scored with ``score_plane`` and the best
             single plane becomes ``plane``.
         layout: force ``"arc"``/``"ring"``.
+        masks: camera id -> subject silhouette (H, W) at the camera's resolution, or None: with
+            masks, the visual hull's surface joins the points and the split uses the
+            silhouette evidence (``split_foreground``).
         meta: passed to ShotGeometry (``source``, ``dropped``, ``reprojection_error_px``, ``stages_s``).
 
     Raises:
@@ -564,7 +583,17 @@ def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: 
     subject = look_at_point(cameras)
     up = rig_up(cameras, subject)
     R, origin, layout, order = rig_frame(cameras, up, subject, layout)
-    labels = split_foreground(pts, R, up, subject, layout, seed=seed)
+    evidence = None
+    if masks:
+        from viewsynth.reuse import silhouette_evidence, visual_hull_points
+
+        reach = float(np.median([np.linalg.norm(c.center - subject) for c in cameras.values()]))
+        hull = visual_hull_points(masks, cameras, subject, 0.45 * reach)
+        if len(hull):
+            pts = np.vstack([pts, hull])
+            cols = np.vstack([cols, np.full((len(hull), 3), 255, np.uint8)])
+        evidence = silhouette_evidence(pts, masks, cameras)
+    labels = split_foreground(pts, R, up, subject, layout, seed=seed, evidence=evidence)
     F, B = pts[labels == FOREGROUND], pts[labels == BACKGROUND]
     if len(F) < 3 or len(B) < 3:
         raise ValueError(f"k-means left {len(F)} foreground and {len(B)} background points; need 3 of each")

@@ -285,6 +285,51 @@ def enclose_masks(cyl: Cylinder, cameras: dict[str, CameraModel], masks: dict[st
     return Cylinder(c + 0.5 * (lo + hi) * a, a, r, 0.5 * (hi - lo))
 
 
+@dataclass
+class Room:
+    """Background proxy for a rig that surrounds the subject: a floor and a vertical wall.
+
+    The wall is a cylinder of ``radius`` around the vertical axis through ``center``, outside
+    every camera; a ray sees the floor where it meets the floor inside the wall, else the wall
+    (above the floor). Where no single plane faces all cameras of a ring, this one surface does.
+
+    Attributes:
+        floor: the floor plane (normal = ``up``).
+        center: (3,) a point on the wall's axis.
+        radius: the wall's radius, world units.
+    """
+
+    floor: Plane
+    center: np.ndarray
+    radius: float
+
+    def to_dict(self) -> dict:
+        return {"floor": self.floor.to_dict(), "center": np.asarray(self.center).tolist(), "radius": float(self.radius)}
+
+
+def intersect_room(origin: np.ndarray, dirs: np.ndarray, room: Room) -> tuple[np.ndarray, np.ndarray]:
+    """Points (..., 3) where rays from ``origin`` (inside the room) meet it, and a validity mask."""
+    up = room.floor.normal
+    o = np.asarray(origin, float)
+    h0 = float((o - room.floor.point) @ up)  # height of the origin above the floor
+    d_up = dirs @ up
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_floor = np.where(d_up < -1e-12, -h0 / d_up, np.inf)
+    w = o - room.center
+    w_perp = w - (w @ up) * up
+    d_perp = dirs - d_up[..., None] * up
+    A = np.einsum("...i,...i->...", d_perp, d_perp)
+    B = 2.0 * (d_perp @ w_perp)
+    C = float(w_perp @ w_perp) - room.radius**2  # < 0 inside the wall
+    disc = np.maximum(B * B - 4.0 * A * C, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_wall = np.where(A > 1e-18, (-B + np.sqrt(disc)) / (2.0 * A), np.inf)  # the far root: we are inside
+    lam = np.minimum(lam_floor, lam_wall)
+    ok = np.isfinite(lam) & (lam > 0)
+    X = o + np.where(ok, lam, 0.0)[..., None] * dirs
+    return X, ok
+
+
 # --------------------------------------------------------------------------- plans
 
 
@@ -337,10 +382,12 @@ class Renderer:
         visibility: hand a source's foreground weight to the other source where the cylinder
             point faces away from it.
         blend: ``"two"`` (two nearest cameras, the default) or ``"nearest"`` (the paper: one).
+        room: map the background through this floor-and-wall proxy instead of the planes
+            (ray maps and ``remap`` rather than homographies).
     """
 
     def __init__(self, sources: dict[str, SourceView], cylinder: Cylinder, visibility: bool = True,
-                 blend: str = "two"):
+                 blend: str = "two", room: Room | None = None):
         if not sources:
             raise RenderError("the renderer needs at least one real camera's textures")
         if blend not in ("two", "nearest"):
@@ -349,6 +396,7 @@ class Renderer:
         self.cylinder = cylinder
         self.visibility = visibility
         self.blend = blend
+        self.room = room
 
     # ----- planning
     def plan(self, virtual: CameraModel, source_names: list[str], weights: list[float],
@@ -369,10 +417,16 @@ class Renderer:
         distorted = bool(np.any(virtual.dist != 0))
 
         bg: list[tuple] = []
-        full_rays = pixel_rays(virtual) if distorted else None
+        by_rays = distorted or self.room is not None
+        full_rays = pixel_rays(virtual) if by_rays else None
+        room_hit = intersect_room(virtual.center, full_rays, self.room) if self.room is not None else None
         for s in srcs:
-            if not distorted:
+            if not by_rays:
                 bg.append(("H", plane_homography(virtual, s.cam, s.plane)))
+                continue
+            if room_hit is not None:
+                mx, my, _ = _project_map(s.cam, room_hit[0], room_hit[1])
+                bg.append(("map",) + cv2.convertMaps(mx, my, cv2.CV_16SC2))
                 continue
             n, p0 = s.plane.normal, s.plane.point
             denom = full_rays @ n

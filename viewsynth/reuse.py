@@ -102,3 +102,79 @@ def rig_unchanged(previous: dict[str, np.ndarray], current: dict[str, np.ndarray
         else:
             checks[cam] = camera_moved(previous[cam], img, **kwargs)
     return (bool(checks) and not any(c.moved for c in checks.values())), checks
+
+
+# --- silhouettes ------------------------------------------------------------------------------
+
+def silhouette_evidence(points: np.ndarray, masks: dict[str, np.ndarray], cameras: dict, min_views: int = 2) -> np.ndarray:
+    """(N,) float in [0, 1]: the fraction of the cameras seeing each point in which it falls on the
+    subject's silhouette (0 for points seen by fewer than ``min_views`` cameras).
+
+    Args:
+        points: (N, 3) world points.
+        masks: camera id -> (H, W) mask, float 0..1 or uint8 0..255 (subject high), at the camera's resolution.
+        cameras: camera id -> CameraModel.
+    """
+    p = np.asarray(points, float).reshape(-1, 3)
+    inside = np.zeros(len(p))
+    seen = np.zeros(len(p))
+    for name, m in masks.items():
+        cam = cameras.get(name)
+        if cam is None:
+            continue
+        m = np.asarray(m)
+        thr = 127 if m.dtype == np.uint8 else 0.5
+        uv, z = cam.project(p)
+        h, w = m.shape[:2]
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+        ui = np.round(uv[ok]).astype(int)
+        seen[ok] += 1
+        inside[np.flatnonzero(ok)] += m[ui[:, 1], ui[:, 0]] > thr
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ev = np.where(seen >= min_views, inside / np.maximum(seen, 1), 0.0)
+    return ev
+
+
+def visual_hull_points(masks: dict[str, np.ndarray], cameras: dict, center: np.ndarray, half_extent: float,
+                       grid: int = 64, tolerance_px: int = 3) -> np.ndarray:
+    """Surface voxels of the visual hull of the subject's silhouettes with known poses.
+
+    A voxel of a ``grid``^3 cube of half side ``half_extent`` around ``center`` is inside the hull
+    when every camera that sees it (in front, inside the image) sees it on the silhouette
+    (dilated by ``tolerance_px`` for calibration error), and at least 2 cameras see it. Cheap
+    foreground evidence when features cannot match (cameras 90 degrees apart).
+
+    Returns:
+        (N, 3) world centres of the hull voxels that have an outside neighbour.
+    """
+    ax = np.linspace(-half_extent, half_extent, grid)
+    X, Y, Z = np.meshgrid(ax, ax, ax, indexing="ij")
+    vox = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1) + np.asarray(center, float)
+    inside = np.ones(len(vox), bool)
+    seen = np.zeros(len(vox), int)
+    k = np.ones((2 * tolerance_px + 1,) * 2, np.uint8)
+    for name, m in masks.items():
+        cam = cameras.get(name)
+        if cam is None:
+            continue
+        m = np.asarray(m)
+        mb = ((m > (127 if m.dtype == np.uint8 else 0.5)).astype(np.uint8))
+        if tolerance_px > 0:
+            mb = cv2.dilate(mb, k)
+        uv, z = cam.project(vox)
+        h, w = mb.shape
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+        ui = np.round(uv[ok]).astype(int)
+        seen[ok] += 1
+        on = np.zeros(len(vox), bool)
+        on[np.flatnonzero(ok)] = mb[ui[:, 1], ui[:, 0]] > 0
+        inside &= on | ~ok
+    inside &= seen >= 2
+    occ = inside.reshape(grid, grid, grid)
+    pad = np.pad(occ, 1, constant_values=False)
+    interior = occ.copy()
+    for axis in range(3):
+        for shift in (-1, 1):
+            interior &= np.roll(pad, shift, axis=axis)[1:-1, 1:-1, 1:-1]
+    surface = occ & ~interior
+    return vox[surface.ravel()]

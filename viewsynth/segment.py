@@ -134,37 +134,54 @@ def foreground_pixels(geometry: ShotGeometry, cam: str) -> np.ndarray:
 
 
 def subject_box(geometry: ShotGeometry | None, cam: str | None, image_size_wh: tuple[int, int],
-                margin: float = 0.2, aspect_wh: float | None = None) -> tuple[int, int, int, int]:
+                margin: float = 0.2, aspect_wh: float | None = None,
+                max_area_fraction: float = 0.8) -> tuple[int, int, int, int]:
     """Crop box around the projection of the geometry's foreground into ``cam``.
 
-    Uses the foreground points' 2nd-98th percentile box, joined with the cylinder proxy's
-    outline; grows it by ``margin`` of its size on each side and widens its short side to the
-    aspect ratio ``aspect_wh`` (width / height) of the model input. Without geometry (or when
-    nothing projects into the image) the box is the whole frame.
+    Uses the foreground points' 2nd-98th percentile box when at least 8 points land in the
+    image, else the cylinder proxy's outline; grows it by ``margin`` of its size on each side,
+    widens its short side towards the aspect ratio ``aspect_wh`` (width / height) of the model
+    input, and keeps it inside the image (shifted, or clipped where it is larger than the
+    image: the model then sees a stretched crop, as it does the whole frame). Without geometry,
+    when nothing projects into the image, or when the box would cover more than
+    ``max_area_fraction`` of the image, the box is the whole frame.
     """
     w, h = image_size_wh
     full = (0, 0, w, h)
     if geometry is None or cam is None or cam not in geometry.cameras:
         return full
     scale = np.array([w, h], float) / np.array(geometry.cameras[cam].image_size_wh, float)
-    boxes = []
     uv = foreground_pixels(geometry, cam)
     if len(uv) >= 8:
         lo, hi = np.percentile(uv, 2, axis=0), np.percentile(uv, 98, axis=0)
-        boxes.append(np.concatenate([lo, hi]))
-    outline = cylinder_outline(geometry, cam)
-    if outline is not None:
-        boxes.append(np.concatenate([outline.min(0), outline.max(0)]))
-    if not boxes:
+    else:
+        outline = cylinder_outline(geometry, cam)
+        if outline is None:
+            return full
+        lo, hi = outline.min(0), outline.max(0)
+    x0, y0 = lo * scale
+    x1, y1 = hi * scale
+    x0, x1 = max(x0, 0.0), min(x1, float(w))
+    y0, y1 = max(y0, 0.0), min(y1, float(h))
+    if x1 - x0 < 4 or y1 - y0 < 4:
         return full
-    bx = np.array(boxes)
-    x0, y0 = bx[:, 0].min() * scale[0], bx[:, 1].min() * scale[1]
-    x1, y1 = bx[:, 2].max() * scale[0], bx[:, 3].max() * scale[1]
-    x0, x1 = max(x0, -0.5 * w), min(x1, 1.5 * w)
-    y0, y1 = max(y0, -0.5 * h), min(y1, 1.5 * h)
-    if x1 - x0 < 4 or y1 - y0 < 4 or x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+    bx0, by0, bx1, by1 = _grow_box((x0, y0, x1, y1), margin, aspect_wh)
+    bx0, bx1 = _fit_span(bx0, bx1, w)
+    by0, by1 = _fit_span(by0, by1, h)
+    if (bx1 - bx0) * (by1 - by0) > max_area_fraction * w * h:
         return full
-    return _grow_box((x0, y0, x1, y1), margin, aspect_wh)
+    return bx0, by0, bx1, by1
+
+
+def _fit_span(a: int, b: int, size: int) -> tuple[int, int]:
+    """Shift [a, b) inside [0, size), or clip it to [0, size) when it is longer."""
+    if b - a >= size:
+        return 0, size
+    if a < 0:
+        return 0, b - a
+    if b > size:
+        return size - (b - a), size
+    return a, b
 
 
 def _grow_box(box, margin: float, aspect_wh: float | None) -> tuple[int, int, int, int]:
@@ -378,6 +395,8 @@ class OnnxSegmenter:
             found = mask_box(mask)
             if found is not None:
                 box2 = _grow_box(found, 0.15, self.aspect_wh)
+                (bx0, bx1), (by0, by1) = _fit_span(box2[0], box2[2], w), _fit_span(box2[1], box2[3], h)
+                box2 = (bx0, by0, bx1, by1)
                 bw, bh = box2[2] - box2[0], box2[3] - box2[1]
                 if bw * bh < 0.6 * w * h:  # only worth it when the subject is clearly smaller
                     box = box2

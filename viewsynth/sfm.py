@@ -279,13 +279,28 @@ def _extract_opencv(db_path: Path, image_dir: Path, names: dict[str, str], opts:
     sift = cv2.SIFT_create(nfeatures=opts.max_num_features)
     db = pycolmap.Database.open(db_path)
     try:
+        from viewsynth.importers import image_size_of
+
+        reduced = {2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
         for img in db.read_all_images():
-            gray = cv2.imread(str(image_dir / img.name), cv2.IMREAD_GRAYSCALE)
+            path = image_dir / img.name
+            w, h = image_size_of(path) or (0, 0)
+            # decode big photos at 1/2, 1/4 or 1/8 size directly (JPEG DCT scaling): much faster
+            r = 1
+            if opts.max_image_size > 0:
+                for f in (8, 4, 2):
+                    if max(w, h) / f >= opts.max_image_size:
+                        r = f
+                        break
+            gray = cv2.imread(str(path), reduced[r] if r > 1 else cv2.IMREAD_GRAYSCALE)
             if gray is None:
                 raise SfMError(f"cannot read image {img.name} of camera {names[img.name]}")
-            h, w = gray.shape
-            sc = min(1.0, opts.max_image_size / max(w, h)) if opts.max_image_size > 0 else 1.0
-            small = cv2.resize(gray, (round(w * sc), round(h * sc)), interpolation=cv2.INTER_AREA) if sc < 1 else gray
+            if r == 1:
+                h, w = gray.shape
+            s_small = min(1.0, opts.max_image_size / max(gray.shape)) if opts.max_image_size > 0 else 1.0
+            small = gray if s_small >= 1 else cv2.resize(
+                gray, (round(gray.shape[1] * s_small), round(gray.shape[0] * s_small)), interpolation=cv2.INTER_AREA)
+            sc = small.shape[1] / w  # full resolution -> SIFT image
             kps, desc = sift.detectAndCompute(small, None)
             if desc is None or not kps:
                 kp = np.zeros((0, 4), np.float32)

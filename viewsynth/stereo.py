@@ -25,6 +25,9 @@ import numpy as np
 LR_TOLERANCE_PX = 1.0
 #: Occlusion test tolerance when sampling the source view, pixels of disparity.
 OCCLUSION_TOLERANCE_PX = 1.0
+#: Largest cost volume (padded width x height x disparities) for SGBM's full 8-path mode
+#: (about 3 bytes a cell: 64 M cells is about 200 MB); larger pairs use the 3-way mode.
+SGBM_FULL_MAX_CELLS = 64_000_000
 
 
 def _check_image(name: str, img: np.ndarray, ndim: tuple[int, ...] = (2, 3)) -> None:
@@ -127,7 +130,7 @@ def range_from_max(max_disparity_px: int) -> DisparityRange:
 
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, block_size: int = 5,
                    uniqueness_ratio: int = 10, speckle_window: int = 100, speckle_range: int = 2,
-                   disp12_max_diff: int = -1, pad_left: bool = True) -> np.ndarray:
+                   disp12_max_diff: int = -1, pad_left: bool = True, mode: str = "auto") -> np.ndarray:
     """Left view disparity by OpenCV's semi-global block matching.
 
     Args:
@@ -137,6 +140,8 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, 
         pad_left: match the left border too (OpenCV leaves its ``min + count`` leftmost
             columns without disparity) against an edge-replicated margin; ``False`` = OpenCV's
             plain output (the naive baseline).
+        mode: ``"full"`` (8 paths, ``MODE_HH``), ``"3way"`` (``MODE_SGBM_3WAY``), or
+            ``"auto"``: full when the cost volume has at most ``SGBM_FULL_MAX_CELLS`` cells.
 
     Returns:
         (H, W) float32 disparity of the left view, pixels; ``NaN`` where SGBM gave none.
@@ -145,16 +150,22 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, drange: DisparityRange, 
     _check_image("right", right)
     _check_same_size(left, right)
     channels = 1 if left.ndim == 2 else 3
+    pad = drange.min_px + drange.count_px if pad_left else 0
+    if mode == "auto":
+        cells = (left.shape[1] + pad) * left.shape[0] * drange.count_px
+        mode = "full" if cells <= SGBM_FULL_MAX_CELLS else "3way"
+    modes = {"full": cv2.STEREO_SGBM_MODE_HH, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY}
+    if mode not in modes:
+        raise ValueError(f"SGBM mode must be auto, full or 3way, got {mode!r}")
     matcher = cv2.StereoSGBM_create(
         minDisparity=drange.min_px, numDisparities=drange.count_px, blockSize=block_size,
         P1=8 * channels * block_size**2, P2=32 * channels * block_size**2,
         disp12MaxDiff=disp12_max_diff, uniquenessRatio=uniqueness_ratio,
         speckleWindowSize=speckle_window, speckleRange=speckle_range,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        mode=modes[mode],
     )
     # OpenCV leaves the leftmost min + count columns without disparity; pad both images on the
     # left (edge replicated) so that those columns are matched too, then crop.
-    pad = drange.min_px + drange.count_px if pad_left else 0
     border = cv2.BORDER_REPLICATE
     lp = cv2.copyMakeBorder(np.ascontiguousarray(left), 0, 0, pad, 0, border)
     rp = cv2.copyMakeBorder(np.ascontiguousarray(right), 0, 0, pad, 0, border)

@@ -55,6 +55,9 @@ def register(sub, bench_sub) -> None:
                    help="run structure from motion even when the host put a calibration.json in the shot")
     p.add_argument("--previous", metavar="SHOT_DIR", default=None,
                    help="the rig's previous shot folder: reuse its poses when no camera moved")
+    p.add_argument("--silhouettes", choices=["off", "selfie"], default="off",
+                   help="with known poses, add the subject's visual hull from these masks (selfie: "
+                        "`freezeframe models install`); for rigs whose cameras are too far apart to match")
     p.add_argument("--once", metavar="SHOT_DIR", default=None,
                    help="process this one shot folder and exit (no Zenoh); prints a JSON summary")
     p.set_defaults(func=_geometry)

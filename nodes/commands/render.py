@@ -94,6 +94,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--calib", default=None, help="calibration file (calibration.json, *_par.txt, .qca.txt)")
     p.add_argument("--frame", type=int, default=0, help="video frame index (Pose2Sim videos)")
     p.add_argument("--colour-match", action="store_true", help="match the source cameras' colours first")
+    p.add_argument("--proxies", choices=["auto", "geometry", "masks"], default="auto",
+                   help="geometry: the geometry stage's cylinder and planes; masks: a cylinder from the silhouettes "
+                        "and a floor-and-wall background (auto: masks for the Pose2Sim videos)")
     p.add_argument("--save", default=None, metavar="DIR", help="write rendered, real and baseline images here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_handler("nodes.renderer", "cmd_bench_quality"))

@@ -57,6 +57,10 @@ def register(sub, bench_sub) -> None:
     g.add_argument("--sim-offset-s", type=float, default=None, help="clock offset (default: random within 5 s)")
     g.add_argument("--sim-drift-ppm", type=float, default=None, help="clock drift (default: random within 50 ppm)")
     g.add_argument("--sim-profile", default="none", help="network profile on this camera's traffic: none, lan, wifi, congested")
+    g.add_argument("--sim-step-at-s", type=float, default=0.0, help="with --sim-step-ms: when (s after start) the clock steps")
+    g.add_argument("--sim-step-ms", type=float, default=0.0, help="make this camera's wall clock jump by this much once")
+    g.add_argument("--sim-upload-delay-s", type=float, default=0.0,
+                   help="hold each frame this long before its first upload (a slow uplink; the frame waits in the outbox)")
     p.set_defaults(func=_run_node("nodes.camera"))
 
     p = sub.add_parser("shoot", help="ask the host for a shot and wait until it is stored")

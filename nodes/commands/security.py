@@ -1,0 +1,53 @@
+"""Commands of the rig's reliability and security: security init, bench soak."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _security_init(args: argparse.Namespace) -> int:
+    from nodes.cli import UserError
+    from nodes.security import SecurityError, parse_cameras, write_rig_security
+
+    try:
+        sec = write_rig_security(args.dir, args.rig, parse_cameras(args.cameras), hosts=args.host,
+                                 port=args.port, connect_host=args.connect_host, force=args.force)
+    except (SecurityError, ValueError) as exc:
+        raise UserError(str(exc), 2) from None
+    print(f"rig {args.rig}: CA, router certificate and Zenoh configs written to {sec.dir}")
+    print(f"clients connect to {sec.endpoint}")
+    print(f"host:     freezeframe host --zenoh-config {sec.host_config}")
+    for cam, path in sec.camera_configs.items():
+        print(f"camera:   freezeframe camera --id {cam} --zenoh-config {path}")
+    for role, path in sec.role_configs.items():
+        print(f"{role + ':':9s} --zenoh-config {path}")
+    print(f"keep {sec.dir / 'ca-key.pem'} off the rig; each camera needs only its own camera-<id>.json5")
+    return 0
+
+
+def register(sub, bench_sub) -> None:
+    p = sub.add_parser("security", help="TLS, passwords and access control for a rig on a shared LAN")
+    ssub = p.add_subparsers(dest="security", metavar="ACTION", required=True)
+    q = ssub.add_parser("init", help="generate a CA, the router certificate, passwords and every node's Zenoh config")
+    q.add_argument("--dir", required=True, help="output folder")
+    q.add_argument("--rig", default="rig", help="rig id (the access rules cover ff/<rig>/)")
+    q.add_argument("--cameras", default="8", help="camera count (cam00..) or comma-separated camera ids (default 8)")
+    q.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
+                   help="the host's LAN name or IP for its certificate (repeatable; localhost and 127.0.0.1 are added)")
+    q.add_argument("--connect-host", default=None, help="the name or IP the nodes connect to (default: the first --host)")
+    q.add_argument("--port", type=int, default=7447, help="the router's TLS port (default 7447)")
+    q.add_argument("--force", action="store_true", help="replace an existing CA in --dir")
+    q.set_defaults(func=_security_init)
+
+    p = bench_sub.add_parser("soak", help="many shots in a row on the simulated rig: completion, memory, sync over time")
+    p.add_argument("--shots", type=int, default=100)
+    p.add_argument("--cameras", type=int, default=6)
+    p.add_argument("--profile", default="congested", help="simulated network: none, lan, wifi, congested")
+    p.add_argument("--interval-s", type=float, default=0.5, help="pause between a shot's end and the next request")
+    p.add_argument("--sim-size", type=int, nargs=2, default=[640, 480], metavar=("W", "H"))
+    p.add_argument("--keep", type=int, default=0, help="host --keep (0 = keep all)")
+    p.add_argument("--data", default=None, help="data folder (default: a temporary one)")
+    p.add_argument("--memory-at", type=int, nargs="+", default=[10, 100], help="shot numbers to sample RSS at")
+    p.add_argument("--json", action="store_true", help="print the full result as JSON")
+    p.add_argument("--out", default=None, help="also write the JSON result to this file")
+    p.set_defaults(func=lambda a: __import__("nodes.bench_soak", fromlist=["main"]).main(a))

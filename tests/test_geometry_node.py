@@ -1,0 +1,89 @@
+"""The geometry worker as a real process on loopback Zenoh: a shot-ready message in, the geometry
+message, status, files and a Rerun recording out; the next shot of the same rig reuses the poses."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("pycolmap")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(cond, timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.mark.timeout(180)
+def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
+    from nodes.cli import build_parser
+    from nodes.runtime import Node
+    from protocol.messages import GeometryMsg, ShotReady, Status
+    from sim.shot import make_sim_shot
+
+    data = tmp_path / "data"
+    shots = {}
+    for i, name in enumerate(("shot-1", "shot-2")):
+        d = data / "shots" / name
+        make_sim_shot(d, n_cameras=6, image_size_wh=(640, 480), seed=1, supersample=1,
+                      time_ns=1_767_268_800_000_000_000 + i * 1_000_000_000)
+        shots[name] = d
+    cams = sorted(p.stem for p in (shots["shot-1"] / "frames").glob("*.jpg"))
+    port = _free_port()
+    rig = f"g{os.getpid()}"
+    rrd = tmp_path / "geo.rrd"
+    args = build_parser().parse_args(["host", "--listen", f"tcp/127.0.0.1:{port}", "--data", str(data),
+                                      "--id", "router", "--rig", rig])
+    old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    proc = None
+    try:
+        with Node(args, "tool", "router") as node:
+            got: list[GeometryMsg] = []
+            status: list[Status] = []
+            node.subscribe(node.keys.geometry_all, lambda m, k: got.append(m), GeometryMsg)
+            node.subscribe(node.keys.status_all, lambda m, k: status.append(m), Status)
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "nodes.cli", "geometry", "--mode", "client", "--connect",
+                 f"tcp/127.0.0.1:{port}", "--rig", rig, "--id", "geo1", "--data", str(data), "--rerun", "save", str(rrd)],
+                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+            _wait(lambda: "geo1" in node.alive("geometry"), 30, "the geometry worker's liveliness")
+            node.publish(node.keys.ready("shot-1"), ShotReady("shot-1", str(shots["shot-1"]), delivered=cams))
+            _wait(lambda: len(got) >= 1, 90, "the first geometry message")
+            g1 = got[0]
+            assert g1.shot == "shot-1" and g1.node == "geo1"
+            assert sorted(g1.geometry["cameras"]) == cams and g1.geometry["source"] == "sfm"
+            assert g1.points.shape[0] == len(g1.labels) > 100
+            assert (shots["shot-1"] / "geometry.json").is_file() and (shots["shot-1"] / "points.ply").is_file()
+            node.publish(node.keys.ready("shot-2"), ShotReady("shot-2", str(shots["shot-2"]), delivered=cams))
+            _wait(lambda: len(got) >= 2, 60, "the second geometry message")
+            assert got[1].shot == "shot-2" and got[1].geometry["source"] == "reuse"
+            done = [s for s in status if s.node == "geo1" and s.done == 1 and s.total == 1]
+            assert [s.shot for s in done] == ["shot-1", "shot-2"] and not any(s.error for s in status)
+            assert "sfm" in done[0].message and "reuse" in done[1].message
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(20) == 0
+        assert rrd.is_file() and rrd.stat().st_size > 10_000
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)

@@ -1,0 +1,197 @@
+"""A camera-only device needs only the light dependencies (zenoh, msgpack, numpy, OpenCV).
+
+The camera runs in a subprocess whose import system refuses the heavy packages (pycolmap,
+onnxruntime, rerun, scipy, skimage, ...) as if they were not installed, and reports any attempt;
+at exit it writes the top-level modules it loaded, which must all come from the standard
+library, the project or the light distributions of pyproject.toml. One real host (the server,
+with the heavy extras) runs beside it: the light camera synchronises, delivers a shot and sends
+aiming previews, which the host logs to Rerun as ``preview/<cam>``.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata as md
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from nodes.procs import ProcessGroup, free_port, wait_for
+from nodes.shoot import RigClient
+from protocol.messages import Preview
+from tests.conftest import tool_node
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("pycolmap", "onnxruntime", "onnx", "rerun", "rerun_bindings", "scipy", "skimage", "av", "tflite",
+         "torch", "sklearn", "matplotlib", "PIL")
+LIGHT_DISTRIBUTIONS = {"eclipse-zenoh", "msgpack", "numpy", "opencv-python-headless"}
+PROJECT_PACKAGES = {"protocol", "nodes", "sim", "viewsynth", "web"}
+
+# Runs `freezeframe ARGS...` with the heavy packages made unimportable; at exit writes the top-level
+# modules loaded after interpreter start-up (what the camera itself pulled in).
+BOOT = f"""
+import sys
+STARTUP = {{m.partition(".")[0] for m in sys.modules}}  # the interpreter's and site's own (.pth hooks)
+import atexit, json, os, runpy
+HEAVY = {set(HEAVY)!r}
+
+class RefuseHeavy:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in HEAVY:
+            print(f"LIGHT-INSTALL VIOLATION: import {{name}}", file=sys.stderr, flush=True)
+            raise ImportError(f"No module named {{name!r}} (not installed on a light camera)")
+        return None
+
+sys.meta_path.insert(0, RefuseHeavy())
+
+def dump_modules():
+    with open(os.environ["FF_MODULES_OUT"], "w") as f:
+        json.dump(sorted({{m.partition(".")[0] for m in sys.modules}} - STARTUP), f)
+
+atexit.register(dump_modules)
+sys.argv = ["freezeframe", *sys.argv[1:]]
+runpy.run_module("nodes", run_name="__main__", alter_sys=True)
+"""
+
+
+def light_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-c", BOOT, *args]
+
+
+def _dist_name(requirement: str) -> str:
+    return re.match(r"[A-Za-z0-9._-]+", requirement).group(0).lower().replace("_", "-")
+
+
+def light_closure() -> set[str]:
+    """The light distributions and everything they require (installed ones, markers that apply)."""
+    from packaging.requirements import Requirement
+
+    todo, seen = list(LIGHT_DISTRIBUTIONS), set()
+    while todo:
+        dist = todo.pop()
+        if dist in seen:
+            continue
+        seen.add(dist)
+        for req in md.requires(dist) or []:
+            r = Requirement(req)
+            if r.marker is None or r.marker.evaluate({"extra": ""}):
+                todo.append(_dist_name(r.name))
+    return seen
+
+
+def allowed_modules() -> set[str]:
+    light = light_closure()
+    from_light = {mod for mod, dists in md.packages_distributions().items()
+                  if any(_dist_name(d) in light for d in dists)}
+    return set(sys.stdlib_module_names) | PROJECT_PACKAGES | from_light | {"__main__"}
+
+
+def unexplained(modules: list[str]) -> list[str]:
+    """Top-level modules that neither the standard library, the project nor a light distribution explain."""
+    allowed = allowed_modules()
+    # Module objects that Cython-compiled extensions (numpy, msgpack) register for themselves.
+    return sorted(m for m in modules if m not in allowed and not re.fullmatch(r"_cython_\w+|cython_runtime", m))
+
+
+def test_pyproject_keeps_the_heavy_packages_in_extras():
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert {_dist_name(d) for d in meta["dependencies"]} == LIGHT_DISTRIBUTIONS
+    server = {_dist_name(d) for d in meta["optional-dependencies"]["server"]}
+    assert {"pycolmap", "onnxruntime", "rerun-sdk", "scipy", "scikit-image"} <= server
+
+
+def test_camera_help_and_import_chain_stay_light(tmp_path):
+    out_file = tmp_path / "modules.json"
+    env = {**os.environ, "FF_MODULES_OUT": str(out_file)}
+    out = subprocess.run(light_cmd("camera", "--help"), capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 0, out.stderr
+    assert "--source" in out.stdout and "--preview-s" in out.stdout
+    assert "VIOLATION" not in out.stderr, out.stderr
+    modules = json.loads(out_file.read_text())
+    assert not set(HEAVY) & set(modules)
+    assert unexplained(modules) == []
+    # The chain a running simulated camera goes through: parser, camera node, source, one frame, JPEG.
+    chain = ("import sys, json, types\n"
+             "from nodes.cli import build_parser\n"
+             "args = build_parser().parse_args(['camera', '--source', 'sim', '--sim-cameras', '2'])\n"
+             "import nodes.camera as camera\n"
+             "from nodes.sources import open_source\n"
+             "clock = camera.make_clock(args)\n"
+             "src = open_source(args.source, clock, args)\n"
+             "cap = src.capture(clock.now_ns(), 'still')\n"
+             "jpeg, size, _ = camera.encode_jpeg(cap.image, 90, 800)\n"
+             "print(json.dumps({'size': size, 'modules': sorted({m.partition('.')[0] for m in sys.modules} - STARTUP)}))\n")
+    boot_then_chain = BOOT.replace('runpy.run_module("nodes", run_name="__main__", alter_sys=True)', chain)
+    out = subprocess.run([sys.executable, "-c", boot_then_chain], capture_output=True, text=True, timeout=120,
+                         env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "VIOLATION" not in out.stderr, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["size"] == [800, 600]
+    assert not set(HEAVY) & set(result["modules"])
+    assert unexplained(result["modules"]) == []
+
+
+def test_label_thumbnail_draws_the_camera_id():
+    from nodes.host import label_thumbnail
+
+    grey = np.full((180, 240, 3), 128, np.uint8)
+    ok, buf = cv2.imencode(".jpg", grey)
+    assert ok
+    labelled = label_thumbnail(buf.tobytes(), "cam03")
+    assert labelled.shape == (180, 240, 3) and labelled.dtype == np.uint8
+    corner = labelled[:20, :60].astype(int)
+    assert (corner < 40).mean() > 0.3 and (corner > 215).mean() > 0.05   # black box, white text
+    assert abs(labelled[100:, 100:].astype(int) - 128).max() < 8          # the rest untouched
+    assert label_thumbnail(b"not a jpeg", "cam03") is None
+
+
+def rerun_cli() -> str | None:
+    beside = Path(sys.executable).with_name("rerun")
+    return str(beside) if beside.exists() else shutil.which("rerun")
+
+
+def test_light_camera_shoots_and_previews_reach_rerun(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    data, rrd, modules_file = tmp_path / "data", tmp_path / "host.rrd", tmp_path / "camera-modules.json"
+    with ProcessGroup(tmp_path / "logs") as procs:
+        procs.start("host", [sys.executable, "-m", "nodes", "host", "--listen", endpoint, "--data", str(data),
+                             "--rerun", "save", str(rrd), "--recording-id", "light-test"])
+        procs.start("camera", light_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-cameras", "2",
+                                        "--preview-s", "0.5", "--resync-s", "2", "--data", str(tmp_path / "cam")),
+                    env={"FF_MODULES_OUT": str(modules_file)})
+        previews: list[Preview] = []
+        with tool_node(endpoint, data, "light-test-tool") as node:
+            node.subscribe(node.keys.preview_all, lambda m, k: previews.append(m), Preview)
+            client = RigClient(node)
+            assert client.wait_synced(1, 45), procs.log_tail("host") + procs.log_tail("camera")
+            shoot = client.wait_shot(client.request(), 10)
+            assert shoot is not None, procs.log_tail("host")
+            ready = client.wait_ready(shoot.shot, 20)
+            assert ready is not None and ready.delivered == ["cam00"], procs.log_tail("host")
+            assert (Path(ready.shot_dir) / "frames" / "cam00.jpg").stat().st_size > 10_000
+            assert wait_for(lambda: len(previews) >= 3, 10), f"{len(previews)} previews"
+        assert previews[0].cam == "cam00"
+        assert procs.stop("camera") == 0
+        assert procs.stop("host") == 0
+        camera_log = (procs.log_dir / "camera.log").read_text()
+    assert "VIOLATION" not in camera_log and "Traceback" not in camera_log, camera_log
+    modules = json.loads(modules_file.read_text())
+    assert not set(HEAVY) & set(modules) and unexplained(modules) == []
+    cli = rerun_cli()
+    if cli is None:
+        pytest.skip("no `rerun` command (rerun-sdk, the server extra) to read the host's recording")
+    stats = subprocess.run([cli, "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert stats.returncode == 0, stats.stderr
+    counts = dict(re.findall(r"^(/\S+): (\d+)$", stats.stdout, re.M))
+    assert int(counts.get("/preview/cam00", 0)) >= 2, stats.stdout
+    assert "/capture/cam00" in counts and "/sync/cam00/delay_ms" in counts, stats.stdout
