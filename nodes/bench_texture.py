@@ -130,6 +130,9 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     selfie = segmenter or make_segmenter("selfie")
     selfie_whole = make_segmenter("selfie", selfie.path, OnnxSpec(**{**selfie.spec.__dict__, "crop": False}))
     grabcut = make_segmenter("geometry")
+    from viewsynth.segment import AutoSegmenter
+
+    auto = AutoSegmenter(selfie, grabcut)
     result: dict = {"machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
                                 "load_average_1min": round(os.getloadavg()[0], 2)},
                     "sim": {"cameras": cameras, "image_size_wh": [800, 600], "seed": seed}}
@@ -142,14 +145,14 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     names = list(truth["cameras"])
 
     # --- segmentation: time and IoU -----------------------------------------------------
-    seg_ms = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": []}
+    seg_ms = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": [], "auto": []}
     seg_min_ms = {k: [] for k in seg_ms}
-    ious = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": []}
+    ious = {k: [] for k in seg_ms}
     for cam in names:
         img, tm = images[cam], truth["masks"][cam]
         for key, seg, geo in (("selfie_whole_frame", selfie_whole, None), ("selfie_crop", selfie, geometry),
-                              ("geometry_grabcut", grabcut, geometry)):
-            reps = repeats if key != "geometry_grabcut" else 1
+                              ("geometry_grabcut", grabcut, geometry), ("auto", auto, geometry)):
+            reps = repeats if key in ("selfie_whole_frame", "selfie_crop") else 1
             r, dt = _timed(lambda: segment_image(img, seg, geo, cam), reps)
             seg_ms[key].append(dt * 1000)
             seg_min_ms[key].append(_timed.last_min * 1000)
@@ -164,7 +167,8 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     }
     result["iou"] = {k: round(float(np.mean(v)), 4) for k, v in ious.items()}
     result["iou_note"] = ("mean over the cameras, mask >= 0.5 vs truth >= 128; the simulated subject is a textured "
-                          "cylinder, not a person, so the selfie figures say little (see pose2sim)")
+                          "cylinder, not a person: the selfie model returns an empty mask there (see pose2sim for a "
+                          "person); auto = the texture worker's default (selfie, GrabCut where it finds no person)")
 
     # --- inpainting ---------------------------------------------------------------------
     inp: dict = {}
@@ -242,7 +246,9 @@ def _box(m: np.ndarray):
 def main(args: argparse.Namespace) -> int:
     from nodes.texture import segmenter_from_args
 
-    seg = segmenter_from_args(args) if (args.seg_model or args.segmenter == "selfie") else None
+    # The person model measured: --seg-model (an ONNX file) or the installed selfie model.
+    kind = args.segmenter if args.segmenter in ("selfie", "onnx") else ("onnx" if args.seg_model else None)
+    seg = segmenter_from_args(argparse.Namespace(**{**vars(args), "segmenter": kind})) if kind else None
     res = run(cameras=args.cameras, seed=args.seed, repeats=args.repeats, out_dir=args.out, segmenter=seg)
     if args.json:
         print(json.dumps(res))

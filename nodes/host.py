@@ -21,7 +21,17 @@ import numpy as np
 
 from nodes import viz
 from nodes.runtime import Node
-from nodes.store import StoreError, check_free_space, prune_shots, read_json, safe_relpath, shot_path, write_json
+from nodes.store import (
+    StoreError,
+    check_free_space,
+    prune_shots,
+    read_json,
+    remove_partial_files,
+    safe_relpath,
+    shot_path,
+    shots_root,
+    write_json,
+)
 from protocol.clock import plan_capture_at_ns
 from protocol.constants import FRAME_DEADLINE_NS, MAX_IMAGE_SIDE_PX, NS_PER_MS, NS_PER_S, TRIGGER_ALLOWANCE_NS
 from protocol.errors import ProtocolError
@@ -45,6 +55,7 @@ from protocol.messages import (
 from viewsynth.camera import write_atomic
 
 TEXTURE_FILES = ("{cam}_fg.png", "{cam}_bg.jpg", "{cam}_mask.png")
+RESUME_GRACE_NS = 6 * NS_PER_S   # a shot left capturing by a host restart waits at least this for its frames
 
 
 @dataclass
@@ -65,6 +76,7 @@ class ShotState:
     offline: list[str] = field(default_factory=list)            # expected but offline at the trigger
     texture_seconds: dict[str, dict] = field(default_factory=dict)  # cam -> {"segmentation": s, "inpainting": s}
     storing: set[str] = field(default_factory=set)                  # frames being written now
+    late: list[str] = field(default_factory=list)                   # stored after the shot was announced ready
 
     def complete(self) -> bool:
         """Every camera that could deliver has delivered."""
@@ -183,11 +195,17 @@ class Host:
                 self.node.log.error("no synchronised camera is live: nothing to shoot")
                 return None
             if self.args.keep:
-                prune_shots(self.node.data_dir, self.args.keep - 1, protect=set(self.shots))
+                # Keep the newest keep-1 shots plus the new one; a shot still capturing or with
+                # texture jobs out is never removed.
+                busy = {x.shot for x in self.shots.values() if not x.ready or x.jobs}
+                for gone in prune_shots(self.node.data_dir, self.args.keep - 1, protect=busy):
+                    self.shots.pop(gone, None)
+                    self.node.log.info("shot %s removed (--keep %d)", gone, self.args.keep)
             try:
                 check_free_space(self.node.data_dir, 64 * 2**20, int(self.args.min_free_mb) * 2**20)
             except StoreError as exc:
                 self.node.log.error("shot refused: %s", exc)
+                self._refuse(request_id, f"shot refused: {exc}")
                 return None
             shot = new_shot_id(next(self.counter))
             reports = [self.sync[c] for c in cams if c in self.sync]
@@ -195,7 +213,10 @@ class Host:
             now = self.clock()
             capture_at = plan_capture_at_ns(now, [r.max_delay_ns for r in reports],
                                             [r.uncertainty_ns for r in reports], allowance)
-            deadline = capture_at + self.deadline_ns
+            timeout_s = settings.get("frame_timeout_s")
+            deadline_ns = int(float(timeout_s) * NS_PER_S) if isinstance(timeout_s, (int, float)) and timeout_s > 0 \
+                else self.deadline_ns
+            deadline = capture_at + deadline_ns
             state = ShotState(shot, shot_path(self.node.data_dir, shot), capture_at, deadline, cams + offline,
                               request_id, triggered_ns=now, offline=offline)
             self.shots[shot] = state
@@ -210,6 +231,42 @@ class Host:
         self.node.status(shot, "capture", 0, len(cams), f"triggered {len(cams)} cameras")
         threading.Thread(target=self._deadline_watch, args=(shot,), daemon=True).start()
         return state
+
+    def _refuse(self, request_id: str, reason: str) -> None:
+        """Tell the asker why no shot was taken: ``shot/refused-<request>/status`` with error set."""
+        try:
+            pseudo = check_id(f"refused-{request_id}" if request_id else "refused", "shot id")
+        except ProtocolError:
+            pseudo = "refused"
+        self.node.status(pseudo, "refused", 0, 0, reason, True)
+
+    def resume(self, newest: int = 20) -> list[str]:
+        """After a restart: drop half-written files, and finish the shots an earlier run left capturing.
+
+        Such a shot gets its deadline again, at least RESUME_GRACE_NS from now, so that cameras
+        reconnecting to this host can deliver the frames they still hold.
+        """
+        removed = remove_partial_files(self.node.data_dir)
+        if removed:
+            self.node.log.warning("removed %d half-written file(s) of an earlier run", len(removed))
+        root = shots_root(self.node.data_dir)
+        resumed = []
+        dirs = sorted((p for p in root.iterdir() if p.is_dir()), reverse=True)[:newest] if root.is_dir() else []
+        for d in dirs:
+            info = read_json(d / "shot.json") or {}
+            if info.get("status") != "capturing":
+                continue
+            with self.lock:
+                s = self._known_shot(d.name)
+                if s is None or s.ready:
+                    continue
+                s.deadline_ns = max(s.deadline_ns, self.clock() + RESUME_GRACE_NS)
+                s.triggered_ns = (info.get("trigger") or {}).get("triggered_ns", 0)
+            resumed.append(s.shot)
+            self.node.log.warning("shot %s of an earlier run resumed: %d/%d frames stored, waiting %.0f s more",
+                                  s.shot, len(s.delivered), len(s.expected), (s.deadline_ns - self.clock()) / 1e9)
+            threading.Thread(target=self._deadline_watch, args=(s.shot,), daemon=True).start()
+        return resumed
 
     def _write_shot_json(self, s: ShotState, status: str, settings: dict | None = None) -> None:
         prev = read_json(s.dir / "shot.json", {}) or {}
@@ -237,6 +294,7 @@ class Host:
             "capture_transfer_s": (s.all_stored_ns - s.triggered_ns) / NS_PER_S if s.all_stored_ns else None,
             "textures_done": sorted(s.textures_done),
             "texture_seconds": s.texture_seconds,
+            "late": sorted(s.late),
         })
 
     def _known_shot(self, shot: str) -> ShotState | None:
@@ -254,6 +312,9 @@ class Host:
         for cam in info.get("delivered", []):
             s.delivered[cam] = info.get("timing", {}).get(cam, {})
         s.textures_done = set(info.get("textures_done", []))
+        s.late = list(info.get("late", []))
+        s.rejected = dict(info.get("rejected", {}))
+        s.offline = list(info.get("offline_at_trigger", []))
         self.shots[shot] = s
         return s
 
@@ -327,6 +388,8 @@ class Host:
             return self._reject(s, msg.cam, f"not stored: {exc}")
         with self.lock:
             late = s.ready
+            if late:
+                s.late.append(msg.cam)
             s.delivered[msg.cam] = evidence
             if msg.cam not in s.expected:
                 s.expected.append(msg.cam)
@@ -487,6 +550,7 @@ def main(args: argparse.Namespace) -> int:
         node.subscribe(keys.sync_all, host.on_sync_report, ClockReport)
         node.subscribe(keys.preview_all, host.on_preview, Preview)
         node.subscribe(keys.status_all, host.on_status, Status)
+        host.resume()
         print(f"freezeframe host: rig {args.rig}, data {node.data_dir}, listening on "
               f"{', '.join(args.listen) or 'tcp/0.0.0.0:7447'}", flush=True)
         fired = 0

@@ -366,6 +366,10 @@ def _nearest_others(cams: dict[str, CameraModel], holdout: str, k: int = 2) -> t
     return near, [d[1] / (d[0] + d[1]), d[0] / (d[0] + d[1])]
 
 
+def _ranked(cams: dict[str, CameraModel], target: CameraModel) -> list[str]:
+    return sorted(cams, key=lambda c: float(np.linalg.norm(cams[c].center - target.center)))
+
+
 def _metrics(img: np.ndarray, ref: np.ndarray, fg_mask: np.ndarray | None) -> dict:
     from viewsynth.metrics import psnr, ssim
 
@@ -536,9 +540,11 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
         timings["textures"] = round(time.perf_counter() - t0, 3)
         tex = load_textures(tmp, geo.order)
     geo_t = _with_texture_cameras(geo, tex)
-    room = None
+    room, depth_radius = None, None
     if proxies == "masks":  # silhouettes: cylinder from the masks, floor-and-wall background
-        geo_t.cylinder = cylinder_from_masks(geo_t.cameras, {c: t["mask"] for c, t in tex.items()}, geo_t.up)
+        masks = {c: t["mask"] for c, t in tex.items()}
+        geo_t.cylinder = cylinder_from_masks(geo_t.cameras, masks, geo_t.up)
+        depth_radius = cylinder_from_masks(geo_t.cameras, masks, geo_t.up, pct=50.0).radius  # the body
         room = room_for(geo_t.cameras, geo_t.cylinder)
     elif fit_cylinder:
         geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
@@ -548,10 +554,13 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
     views = build_sources(geo_t, tex, gains)
     src_cams = {c: geo_t.cameras[c] for c in views}
     hold_cam = cams[holdout]
+    from viewsynth.render import render_filled
+
     src_names, weights = _nearest_others({**src_cams, holdout: hold_cam}, holdout)
-    r = Renderer(views, geo_t.cylinder, room=room)
+    ranked = src_names + [c for c in _ranked(src_cams, hold_cam) if c not in src_names]
+    r = Renderer(views, geo_t.cylinder, room=room, depth_radius=depth_radius)
     t0 = time.perf_counter()
-    img = r.render(r.plan(hold_cam, src_names, weights))
+    img, seen = render_filled(r, hold_cam, ranked, weights)
     timings["render"] = round(time.perf_counter() - t0, 3)
     ref = images[holdout]
     if img.shape != ref.shape:
@@ -564,11 +573,13 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
         "dataset": dataset, "kind": kind, "holdout": holdout, "sources": src_names,
         "weights": [round(w, 4) for w in weights], "reference": "the held-out camera's photo (unused for the render)",
         **_metrics(img, ref, fg_mask),
+        "seen_fraction": round(float(seen.mean()), 4),
+        "filled_from": ranked[2:],
         "baseline": {"camera": nearest, **_metrics(base, ref, fg_mask)},
         "geometry": {"layout": geo.layout, "source": geo.source, "points": int(len(geo.points)),
                      "cylinder": geo.cylinder.to_dict(), "cylinder_rendered": geo_t.cylinder.to_dict(),
                      "per_camera_planes": len(geo.planes), "proxies": proxies,
-                     "room": room.to_dict() if room is not None else None},
+                     "room": room.to_dict() if room is not None else None, "depth_radius": depth_radius},
         "segmenter": segmenter_kind,
         "colour_match": colour_match,
         "stages_s": timings,

@@ -264,6 +264,9 @@ class StereoConfig:
         to_right: render the right camera (the pose is the baseline itself).
         inpaint: ``"telea"`` or ``"ns"``.
         max_disparity_px: ``None`` = estimated from the pair.
+        block_size: SGBM window, pixels.
+        points: ``"measured"`` or ``"all"`` (see ``synthesize``).
+        rerun: ``(mode, path)`` from ``parse_rerun``.
     """
 
     left: Path
@@ -279,6 +282,7 @@ class StereoConfig:
     inpaint: str = "telea"
     max_disparity_px: int | None = None
     block_size: int = 5
+    points: str = "measured"
     rerun: tuple[str, str | None] = ("off", None)
 
 
@@ -356,12 +360,15 @@ def disparity_range_for(left: np.ndarray, right: np.ndarray, max_disparity_px: i
 
 def synthesize(left_rect: np.ndarray, right_rect: np.ndarray, geo: dict, R_left_from_new: np.ndarray,
                t_left_from_new: np.ndarray, K_novel: np.ndarray, drange: stereo.DisparityRange,
-               inpaint_method: str = "telea", block_size: int = 5, dist_novel: np.ndarray | None = None) -> dict:
+               inpaint_method: str = "telea", block_size: int = 5, dist_novel: np.ndarray | None = None,
+               points: str = "measured") -> dict:
     """Disparity + point cloud + novel view of a rectified pair (pure, no files).
 
     With ``dist_novel`` (non-zero), the view is rendered on a pinhole canvas that covers the
     distorted camera's field of view, then resampled through that lens (so it lines up with
-    a real photo of that camera).
+    a real photo of that camera). ``points``: ``"measured"`` builds the view from the pixels
+    SGBM matched (the rest are holes, inpainted), ``"all"`` from the dense, filled disparity
+    (fewer holes on textureless or repetitive surfaces, more wrong colours at thin objects).
 
     Returns:
         dict with ``disp_left``, ``disp_right`` (H, W) float32 dense disparities (rectified),
@@ -381,9 +388,12 @@ def synthesize(left_rect: np.ndarray, right_rect: np.ndarray, geo: dict, R_left_
     if distorted:
         lens_maps = stereo.distortion_maps(K_novel, dist_novel, (w, h))
         K_render, size_render, maps = stereo.pinhole_canvas(K_novel, lens_maps)
-    measured = disp.left_measured if valid is None else np.where(valid, disp.left_measured, np.nan)
+    if points not in ("measured", "all"):
+        raise ValueError(f"points must be 'measured' or 'all', got {points!r}")
+    chosen = disp.left_measured if points == "measured" else disp.left
+    point_disp = chosen if valid is None else np.where(valid, chosen, np.nan)
     view = stereo.render_novel_view(left_rect, disp.left, K, B, R_new_from_src, t_new_from_src, K_render,
-                                    size_render, disp_points=measured,
+                                    size_render, disp_points=point_disp,
                                     inpaint_method=None if distorted else inpaint_method, valid_src=valid)
     if distorted:
         view = stereo.distort_view(view, maps, inpaint_method)
@@ -404,6 +414,8 @@ def run_stereo(cfg: StereoConfig) -> dict:
                         f"{right.shape[1]}x{right.shape[0]}; a stereo pair needs images of the same size")
     if cfg.inpaint not in ("telea", "ns"):
         raise UserError(f"--inpaint must be telea or ns, got {cfg.inpaint!r}")
+    if cfg.points not in ("measured", "all"):
+        raise UserError(f"--points must be measured or all, got {cfg.points!r}")
     geo = prepare_pair(cfg, left, right)
     if cfg.to_right:
         R_ln, t_ln = geo["left_from_right"]
@@ -419,7 +431,7 @@ def run_stereo(cfg: StereoConfig) -> dict:
     drange = disparity_range_for(geo["left"], geo["right"], cfg.max_disparity_px)
     log.info("disparity range %d..%d px", drange.min_px, drange.max_px)
     res = synthesize(geo["left"], geo["right"], geo, R_ln, t_ln, K_novel, drange, cfg.inpaint,
-                     cfg.block_size, dist_novel)
+                     cfg.block_size, dist_novel, cfg.points)
     view = res["view"]
     out = Path(cfg.out_dir)
     write_png(out / "novel.png", view.image)
@@ -433,7 +445,7 @@ def run_stereo(cfg: StereoConfig) -> dict:
         "focal_px": float(geo["K_rect"][0, 0]),
         "pose_left_from_new": {"R": R_ln.tolist(), "t": np.asarray(t_ln).tolist()},
         "holes_pct": float(100.0 * np.mean(view.holes > 0)), "points": int(len(res["points"])),
-        "inpaint": cfg.inpaint, "seconds": time.perf_counter() - t_start,
+        "inpaint": cfg.inpaint, "points_used": cfg.points, "seconds": time.perf_counter() - t_start,
     }
     write_atomic(out / "stereo.json", json.dumps(summary, indent=2).encode())
     rec = open_rerun(*cfg.rerun)
@@ -465,13 +477,13 @@ def bench_scene(left: np.ndarray, right: np.ndarray, disp_true: np.ndarray | Non
     geo = {"K_rect": K, "baseline": 1.0, "R_rect_from_left": np.eye(3)}
     R_ln, t_ln = np.eye(3), np.array([1.0, 0, 0])
     t0 = time.perf_counter()
-    drange = stereo.estimate_disparity_range(left, right)
+    drange = disparity_range_for(left, right, None)
     res = synthesize(left, right, geo, R_ln, t_ln, K, drange, "telea", block_size)
     seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
     raw = stereo.sgbm_disparity(left, right, drange, block_size=block_size, pad_left=False)
     base = stereo.forward_warp_baseline(left, raw, K, 1.0, np.eye(3), -t_ln, K, (w, h), "telea")
-    base_seconds = time.perf_counter() - t0 + 0.0
+    base_seconds = time.perf_counter() - t0  # the range estimate is shared, counted above
     if disp_true is not None and (disp_true > 0).any():
         strip = int(math.ceil(float(disp_true.max())))
         bad1 = stereo.bad_pixel_rate(res["disp_left"], disp_true, 1.0)

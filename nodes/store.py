@@ -60,15 +60,31 @@ def check_free_space(path: Path, need_bytes: int, reserve_bytes: int) -> None:
 
 
 def prune_shots(data_dir: Path, keep: int, protect: set[str] = frozenset()) -> list[str]:
-    """Delete all but the newest ``keep`` shot folders (by name order = time order); returns removed ids."""
+    """Delete all but the newest ``keep`` shot folders (name order = time order); returns removed ids.
+
+    ``keep`` 0 removes every shot not in ``protect`` (the host calls it with ``--keep`` - 1 before
+    a new shot); protected shots are neither removed nor counted.
+    """
     root = shots_root(data_dir)
-    if keep <= 0 or not root.is_dir():
+    if keep < 0 or not root.is_dir():
         return []
-    shots = sorted(p for p in root.iterdir() if p.is_dir())
+    shots = sorted(p for p in root.iterdir() if p.is_dir() and p.name not in protect)
     removed = []
-    for p in shots[:-keep]:
-        if p.name in protect:
-            continue
+    for p in shots[:len(shots) - keep]:
         shutil.rmtree(p, ignore_errors=True)
         removed.append(p.name)
+    return removed
+
+
+def remove_partial_files(data_dir: Path) -> list[Path]:
+    """Remove the temporary files a killed writer left (``write_atomic``'s ``.<name>.*.tmp``)."""
+    root = shots_root(data_dir)
+    removed = []
+    if root.is_dir():
+        for p in root.rglob(".*.tmp"):
+            try:
+                p.unlink()
+                removed.append(p)
+            except OSError:
+                pass
     return removed

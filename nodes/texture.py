@@ -23,17 +23,16 @@ import cv2
 import numpy as np
 
 from nodes import viz
+from nodes.commands.texture import DEFAULT_HOLE_DILATE_PX, DEFAULT_NEIGHBOURS
 from nodes.runtime import Node, ensure_local_frames, shot_dir_for
 from protocol.messages import GeometryMsg, TextureJob, TextureMsg
 from viewsynth.camera import write_atomic
 from viewsynth.inpaint import METHODS, SourceView, hole_from_mask, inpaint_background
 from viewsynth.scene import ShotGeometry
-from viewsynth.segment import ModelError, OnnxSpec, SELFIE_SPEC, make_segmenter, segment_image
+from viewsynth.segment import SELFIE_SPEC, AutoSegmenter, ModelError, OnnxSpec, make_segmenter, segment_image
 from viewsynth.textures import Textures, decode_textures, encode_textures, make_textures, texture_paths
 
 log = logging.getLogger("freezeframe.texture")
-
-from nodes.commands.texture import DEFAULT_HOLE_DILATE_PX, DEFAULT_NEIGHBOURS  # noqa: E402
 
 
 # --- the stage function ----------------------------------------------------------------
@@ -186,7 +185,7 @@ def texture_shot(shot_dir: str | Path, segmenter, geometry: ShotGeometry | None 
 
 def segmenter_from_args(args: argparse.Namespace):
     """Build the segmenter the options describe (raises ModelError / ValueError)."""
-    kind = args.segmenter or ("onnx" if args.seg_model else "selfie")
+    kind = args.segmenter or "auto"  # auto: the person model (--seg-model or selfie), GrabCut where it finds none
     size = None
     if args.seg_input_size:
         try:
@@ -202,6 +201,10 @@ def segmenter_from_args(args: argparse.Namespace):
                         mean=tuple(args.seg_mean), std=tuple(args.seg_std), bgr=args.seg_bgr, output=args.seg_output,
                         channel=args.seg_channel, crop=not args.seg_no_crop, refine=args.seg_refine)
         return make_segmenter("onnx", args.seg_model, spec, threads=args.seg_threads)
+    if kind == "auto":
+        person_kind = "onnx" if args.seg_model else "selfie"
+        person = segmenter_from_args(argparse.Namespace(**{**vars(args), "segmenter": person_kind}))
+        return AutoSegmenter(person, make_segmenter("geometry"))
     return make_segmenter("geometry")
 
 
@@ -287,6 +290,8 @@ class TextureWorker:
         self.done += 1
         node.counters["jobs_done"] += 1
         st = res["stages_s"]
+        node.log.info("%s/%s done: %s %.0f ms, %s %.0f ms", job.shot, job.cam, res["segmenter"],
+                      st["segmentation"] * 1000, res["inpaint"]["method"], st["inpainting"] * 1000)
         node.status(job.shot, "texture", self.done, 0,
                     f"{job.cam}: {res['segmenter']} {st['segmentation'] * 1000:.0f} ms, "
                     f"{res['inpaint']['method']} {st['inpainting'] * 1000:.0f} ms")

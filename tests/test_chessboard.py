@@ -133,10 +133,13 @@ def test_calibrated_to_right_lines_up_with_the_real_right_photo(tmp_path):
     """Rectify, synthesize the right camera through its own lens: its board corners land on the photo's."""
     out = tmp_path / "cal"
     assert cli.main(["calibrate", str(BOARDS), "--out", str(out)]) == 0
-    novel_dir = tmp_path / "novel"
-    assert cli.main(["stereo", str(BOARDS / "left03.jpg"), str(BOARDS / "right03.jpg"), "--calib",
-                     str(out / "calibration.json"), "--to-right", "--out", str(novel_dir)]) == 0
-    novel = cv2.imread(str(novel_dir / "novel.png"), cv2.IMREAD_GRAYSCALE)
+    holes_pct = {}
+    for points in ("all", "measured"):
+        novel_dir = tmp_path / points
+        assert cli.main(["stereo", str(BOARDS / "left03.jpg"), str(BOARDS / "right03.jpg"), "--calib",
+                         str(out / "calibration.json"), "--to-right", "--points", points, "--out", str(novel_dir)]) == 0
+        holes_pct[points] = json.loads((novel_dir / "stereo.json").read_text())["holes_pct"]
+    novel = cv2.imread(str(tmp_path / "all" / "novel.png"), cv2.IMREAD_GRAYSCALE)
     real = cv2.imread(str(BOARDS / "right03.jpg"), cv2.IMREAD_GRAYSCALE)
     assert novel.shape == real.shape
     c_novel = chessboard.find_corners(novel, (9, 6))
@@ -144,3 +147,6 @@ def test_calibrated_to_right_lines_up_with_the_real_right_photo(tmp_path):
     assert c_novel is not None
     err = np.linalg.norm(c_novel - c_real, axis=1)
     assert err.mean() < 1.0 and err.max() < 2.0
+    # The chessboard's flat squares and repeated pattern defeat SGBM's uniqueness test: built
+    # from the measured pixels only, much more of the view is a hole.
+    assert holes_pct["measured"] > holes_pct["all"] + 5

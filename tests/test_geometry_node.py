@@ -66,6 +66,7 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
                  f"tcp/127.0.0.1:{port}", "--rig", rig, "--id", "geo1", "--data", str(data), "--rerun", "save", str(rrd)],
                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
             _wait(lambda: "geo1" in node.alive("geometry"), 30, "the geometry worker's liveliness")
+            time.sleep(1.0)  # its liveliness token is declared just before its subscriber
             node.publish(node.keys.ready("shot-1"), ShotReady("shot-1", str(shots["shot-1"]), delivered=cams))
             _wait(lambda: len(got) >= 1, 90, "the first geometry message")
             g1 = got[0]
@@ -82,6 +83,12 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(20) == 0
         assert rrd.is_file() and rrd.stat().st_size > 10_000
+    except AssertionError:
+        if proc is not None:
+            if proc.poll() is None:
+                proc.kill()
+            print(proc.communicate(timeout=10)[0].decode(errors="replace")[-5000:])
+        raise
     finally:
         if proc is not None and proc.poll() is None:
             proc.kill()

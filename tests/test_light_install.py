@@ -190,8 +190,11 @@ def test_light_camera_shoots_and_previews_reach_rerun(tmp_path):
     cli = rerun_cli()
     if cli is None:
         pytest.skip("no `rerun` command (rerun-sdk, the server extra) to read the host's recording")
-    stats = subprocess.run([cli, "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=60)
-    assert stats.returncode == 0, stats.stderr
-    counts = dict(re.findall(r"^(/\S+): (\d+)$", stats.stdout, re.M))
-    assert int(counts.get("/preview/cam00", 0)) >= 2, stats.stdout
-    assert "/capture/cam00" in counts and "/sync/cam00/delay_ms" in counts, stats.stdout
+    printed = subprocess.run([cli, "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60)
+    assert printed.returncode == 0, printed.stderr
+    rows: dict[str, int] = {}
+    for n, entity in re.findall(r"^Chunk\(\S+\) with (\d+) rows .* - (/\S+) - ", printed.stdout, re.M):
+        rows[entity] = rows.get(entity, 0) + int(n)
+    assert rows.get("/preview/cam00", 0) >= 2, rows
+    assert "/capture/cam00" in rows and "/sync/cam00/delay_ms" in rows, rows
+    assert '"light-test"' in printed.stdout  # the --recording-id

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 import subprocess
@@ -53,12 +54,27 @@ def _ip(*args: str) -> None:
         raise RuntimeError(f"ip {' '.join(args)}: {out.stderr.strip()}")
 
 
+NAME_RE = re.compile(r"^ff(?:h|r|c\d+)-(\d+)-[0-9a-f]{4}$")
+
+
+def delete_stale_namespaces() -> None:
+    """Namespaces this test left behind in an earlier run that was killed (its pid is gone)."""
+    out = _run(["ip", "netns", "list"])
+    for line in out.stdout.splitlines():
+        name = line.split()[0] if line.split() else ""
+        m = NAME_RE.match(name)
+        if m and not Path(f"/proc/{m.group(1)}").exists():
+            _run(["ip", "netns", "del", name])
+
+
 class Namespaces:
-    """Network namespaces of one test run (unique names), deleted by ``delete``."""
+    """Network namespaces of one test run (names unique per run: pid and a random tag), deleted by ``delete``.
+
+    Interface names need only be unique inside their namespace, so they are fixed.
+    """
 
     def __init__(self):
-        tag = f"{os.getpid() % 10_000}{secrets.token_hex(1)}"
-        self.tag = tag
+        tag = f"{os.getpid()}-{secrets.token_hex(2)}"
         self.host, self.relay = f"ffh-{tag}", f"ffr-{tag}"
         self.cams = [f"ffc{i}-{tag}" for i in range(CAMERAS)]
         self.created: list[str] = []
@@ -83,9 +99,9 @@ class Namespaces:
         for name in self.all():
             if name not in self.created:
                 self.add(name)
-        self.link(self.host, f"fh{self.tag}", HOST_IP, self.relay, f"rh{self.tag}", RELAY_UPLINK_IP)
+        self.link(self.host, "ff-relay", HOST_IP, self.relay, "ff-host", RELAY_UPLINK_IP)
         for i, ns in enumerate(self.cams):
-            self.link(ns, f"fc{i}{self.tag}", camera_ip(i), self.relay, f"rc{i}{self.tag}", relay_ip(i))
+            self.link(ns, "ff-relay", camera_ip(i), self.relay, f"ff-cam{i}", relay_ip(i))
 
     def delete(self) -> None:
         for name in reversed(self.created):
@@ -114,6 +130,7 @@ def netns_rig(tmp_path_factory):
     reason = _skip_reason()
     if reason:
         pytest.skip(reason)
+    delete_stale_namespaces()
     nets = Namespaces()
     try:
         nets.add(nets.host)

@@ -227,3 +227,15 @@ def test_feather_is_soft_on_the_border_and_hard_without_radius():
     assert a[:, :15].max() < 0.01 and a[:, 36:].min() > 0.99
     assert 0.3 < a[25, 24] < 0.7 or 0.3 < a[25, 25] < 0.7
     assert set(np.unique(feather(m, 0))) == {0.0, 1.0}
+
+
+def test_auto_falls_back_to_grabcut_where_the_person_model_sees_no_one(models_dir, sim_small):
+    shot, truth, geometry = sim_small
+    seg = make_segmenter("auto", models_dir / "selfie_segmentation.onnx")
+    img = _read(shot / "frames" / "cam02.jpg")
+    r = segment_image(img, seg, geometry, "cam02")
+    assert r.backend == "geometry"  # a textured cylinder is not a person
+    t = truth["masks"]["cam02"] >= 128
+    m = r.mask >= 0.5
+    assert (m & t).sum() / (m | t).sum() > 0.8
+    assert segment_image(img, seg).backend == "selfie"  # without geometry there is nothing to fall back to

@@ -110,7 +110,7 @@ def test_stopwatch_face_shows_digits():
     assert (draw_stopwatch(None, (1200, 225)) == draw_stopwatch(None, (1200, 225))[0, 0]).all()
 
 
-@pytest.mark.parametrize("n_cameras", [3, 16])
+@pytest.mark.parametrize("n_cameras", [2, 3, 8, 16])
 def test_stopwatch_visible_and_unoccluded_on_60_degree_arcs(scene, n_cameras):
     for cam in arc_rig(n_cameras, image_size_wh=(400, 300), scene=scene).values():
         r = SceneRenderer(scene, cam, supersample=1)

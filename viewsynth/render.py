@@ -194,6 +194,39 @@ def intersect_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> t
     return X, normal, hit
 
 
+def intersect_proxy(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder,
+                    depth_radius: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The foreground proxy: the cylinder, or a slimmer depth surface inside its outline.
+
+    With ``depth_radius`` < ``cyl.radius`` the cylinder only says which rays see the subject
+    (its outline must hold the whole silhouette, arms out); the depth comes from a coaxial
+    cylinder of ``depth_radius`` (the body), and rays that pass it inside the outer one take the
+    point of their closest approach to the axis (a billboard through the axis, facing the ray),
+    which joins the slim cylinder's outline continuously. A fat cylinder in front of a slim
+    subject displaces it by (radius - true depth) x sin(angle between the cameras).
+
+    Returns:
+        points (..., 3), normals (..., 3), hit (...,) bool (as ``intersect_cylinder``).
+    """
+    if depth_radius is None or depth_radius >= cyl.radius:
+        return intersect_cylinder(origin, dirs, cyl)
+    X_out, _, hit_out = intersect_cylinder(origin, dirs, cyl)
+    slim = Cylinder(cyl.center, cyl.axis, max(float(depth_radius), 1e-9), cyl.half_height)
+    X, normal, hit = intersect_cylinder(origin, dirs, slim)
+    a = cyl.axis
+    w = np.asarray(origin, float) - cyl.center
+    w_perp = w - (w @ a) * a
+    d_perp = dirs - (dirs @ a)[..., None] * a
+    dd = np.maximum(np.einsum("...i,...i->...", d_perp, d_perp), 1e-18)
+    lam = -(d_perp @ w_perp) / dd
+    skirt = hit_out & ~hit & (lam > 0)
+    Xs = origin + lam[..., None] * dirs
+    ns = -d_perp / np.sqrt(dd)[..., None]
+    X = np.where(skirt[..., None], Xs, X)
+    normal = np.where(skirt[..., None], ns, normal)
+    return X, normal, hit | skirt
+
+
 def cylinder_roi(cam: CameraModel, cyl: Cylinder, margin_px: int = 2) -> tuple[int, int, int, int] | None:
     """Bounding box (x0, y0, x1, y1) of the cylinder in ``cam``'s image; the full image if it
     reaches behind the camera; None if it is entirely outside the image."""
@@ -384,10 +417,11 @@ class Renderer:
         blend: ``"two"`` (two nearest cameras, the default) or ``"nearest"`` (the paper: one).
         room: map the background through this floor-and-wall proxy instead of the planes
             (ray maps and ``remap`` rather than homographies).
+        depth_radius: a slimmer depth surface inside the cylinder (``intersect_proxy``).
     """
 
     def __init__(self, sources: dict[str, SourceView], cylinder: Cylinder, visibility: bool = True,
-                 blend: str = "two", room: Room | None = None):
+                 blend: str = "two", room: Room | None = None, depth_radius: float | None = None):
         if not sources:
             raise RenderError("the renderer needs at least one real camera's textures")
         if blend not in ("two", "nearest"):
@@ -397,6 +431,7 @@ class Renderer:
         self.visibility = visibility
         self.blend = blend
         self.room = room
+        self.depth_radius = depth_radius
 
     # ----- planning
     def plan(self, virtual: CameraModel, source_names: list[str], weights: list[float],
@@ -447,7 +482,7 @@ class Renderer:
             rays = full_rays[y0:y1, x0:x1]
         else:
             rays = pixel_rays(virtual, roi)
-        X, normal, hit = intersect_cylinder(virtual.center, rays, self.cylinder)
+        X, normal, hit = intersect_proxy(virtual.center, rays, self.cylinder, self.depth_radius)
         wpix, seen = [], np.zeros(hit.shape, bool)
         for s, wgt in zip(srcs, ws):
             mx, my, inside = _project_map(s.cam, X, hit)
@@ -536,6 +571,37 @@ class Renderer:
             x0, y0, x1, y1 = plan.roi
             seen[y0:y1, x0:x1] = plan.fg_seen
         return out, {"alpha": alpha_full, "bg_coverage": plan.bg_coverage, "fg_seen": seen}
+
+
+def render_filled(renderer: Renderer, virtual: CameraModel, ranked: list[str], weights: list[float],
+                  inpaint_holes: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Render from the two nearest sources, then fill what neither saw from the next sources in
+    ``ranked`` (nearest first), and what no source saw by inpainting (Telea at 1/4 size).
+
+    For single views (a held-out camera), where the video's two-source frame would leave the
+    background black wherever two cameras far apart do not overlap.
+
+    Returns:
+        (H, W, 3) uint8 RGB and (H, W) bool: pixels some source saw.
+    """
+    plan = renderer.plan(virtual, ranked[:2], weights[:2], keep_seen=True)
+    img, aux = renderer.render(plan, aux=True)
+    seen = (aux["bg_coverage"] == 255) | (aux["alpha"] > 0)
+    for name in ranked[2:]:
+        if seen.all():
+            break
+        extra, ax = renderer.render(renderer.plan(virtual, [name], [1.0], keep_seen=True), aux=True)
+        take = ~seen & (ax["bg_coverage"] == 255)
+        img[take] = extra[take]
+        seen |= take
+    if inpaint_holes and not seen.all():
+        h, w = seen.shape
+        small = cv2.resize(img, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
+        hole = cv2.resize((~seen).astype(np.uint8) * 255, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+        hole = cv2.dilate(hole, np.ones((3, 3), np.uint8))
+        filled = cv2.resize(cv2.inpaint(small, hole, 5, cv2.INPAINT_TELEA), (w, h), interpolation=cv2.INTER_LINEAR)
+        img[~seen] = filled[~seen]
+    return img, seen
 
 
 def plan_path(renderer: Renderer, path) -> list[FramePlan]:

@@ -11,6 +11,7 @@ Backends (``make_segmenter``):
                   input size, layout, normalisation, output kind.
     ``geometry``  model-free: GrabCut seeded from the projected foreground and background
                   points and the cylinder proxy, for subjects that are not people.
+    ``auto``      the person model, and GrabCut from the geometry where it finds no person.
 
 Convention:
     Images are RGB ``uint8 (H, W, 3)``. Masks are float32 ``(H, W)`` in 0..1, 1 = subject.
@@ -467,6 +468,39 @@ class GrabCutSegmenter:
         return np.clip(mask, 0, 1).astype(np.float32), box
 
 
+class AutoSegmenter:
+    """The person model first; GrabCut from the geometry where it finds no person.
+
+    For rigs whose subject may not be a person (the simulated cylinder, objects): when the
+    geometry localises the subject (``subject_box`` is not the whole frame) and the person
+    model's mask covers less than ``min_box_coverage`` of that box, the GrabCut answer is used
+    instead. Where the geometry does not localise the subject, the person model's answer stands
+    (GrabCut would have no usable seeds). ``Segmentation.backend`` says which one ran.
+    """
+
+    name = "auto"
+
+    def __init__(self, person: OnnxSegmenter, fallback: GrabCutSegmenter | None = None, min_box_coverage: float = 0.15):
+        self.person = person
+        self.fallback = fallback or GrabCutSegmenter()
+        self.min_box_coverage = min_box_coverage
+        self.last_backend = person.name
+
+    def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
+        mask, box = self.person.segment(image, geometry, cam)
+        self.last_backend = self.person.name
+        if geometry is None or cam not in geometry.cameras:
+            return mask, box
+        h, w = image.shape[:2]
+        x0, y0, x1, y1 = subject_box(geometry, cam, (w, h), margin=0.0)
+        if (x0, y0, x1, y1) == (0, 0, w, h):
+            return mask, box
+        if float((mask[y0:y1, x0:x1] >= 0.5).mean()) < self.min_box_coverage:
+            mask, box = self.fallback.segment(image, geometry, cam)
+            self.last_backend = self.fallback.name
+        return mask, box
+
+
 # --- the entry points ----------------------------------------------------------------------
 
 def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = None,
@@ -474,7 +508,8 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
     """Build a segmenter backend.
 
     Args:
-        kind: ``selfie``, ``onnx`` or ``geometry``.
+        kind: ``selfie``, ``onnx``, ``geometry`` or ``auto`` (the person model, GrabCut from the
+            geometry where it finds no person).
         model_path: the ONNX file (``selfie``: default the installed model; ``onnx``: required).
         spec: the ``OnnxSpec`` of an ``onnx`` model.
 
@@ -490,7 +525,10 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
         return OnnxSegmenter(model_path, spec or OnnxSpec(), name="onnx", threads=threads)
     if kind == "geometry":
         return GrabCutSegmenter(**grabcut_options)
-    raise ValueError(f"unknown segmenter {kind!r}; choose selfie, onnx or geometry")
+    if kind == "auto":
+        person = make_segmenter("onnx" if (model_path and spec) else "selfie", model_path, spec, threads)
+        return AutoSegmenter(person, GrabCutSegmenter(**grabcut_options))
+    raise ValueError(f"unknown segmenter {kind!r}; choose selfie, onnx, geometry or auto")
 
 
 def segment_image(image: np.ndarray, segmenter, geometry: ShotGeometry | None = None, cam: str | None = None,
@@ -515,5 +553,6 @@ def segment_image(image: np.ndarray, segmenter, geometry: ShotGeometry | None = 
     if feather_px is None:
         feather_px = max(1.0, 0.005 * float(np.hypot(w, h)))
     alpha = feather(mask, feather_px)
-    return Segmentation(mask=mask, alpha=alpha, box=tuple(int(v) for v in box), backend=segmenter.name,
+    return Segmentation(mask=mask, alpha=alpha, box=tuple(int(v) for v in box),
+                        backend=getattr(segmenter, "last_backend", segmenter.name),
                         seconds=time.perf_counter() - t0)

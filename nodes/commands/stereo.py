@@ -73,6 +73,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--inpaint", choices=["telea", "ns"], default="telea", help="hole filling (default telea)")
     p.add_argument("--max-disparity", type=int, default=None, help="largest disparity in pixels (default: estimated)")
     p.add_argument("--block-size", type=int, default=5, help="SGBM window, odd pixels (default 5)")
+    p.add_argument("--points", choices=["measured", "all"], default="measured",
+                   help="build the view from the pixels SGBM matched (default; the rest is inpainted) or from "
+                        "all pixels of the filled disparity (fewer holes on textureless or repetitive surfaces)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_rerun(p)
     p.set_defaults(func=_stereo)
@@ -111,7 +114,7 @@ def _stereo(args) -> int:
         left=args.left, right=args.right, out_dir=args.out, calib=args.calib, left_cam=args.left_cam,
         right_cam=args.right_cam, focal_px=args.focal, baseline=args.baseline, pose=args.pose,
         to_right=args.to_right, inpaint=args.inpaint, max_disparity_px=args.max_disparity,
-        block_size=args.block_size, rerun=stereo.parse_rerun(args.rerun),
+        block_size=args.block_size, points=args.points, rerun=stereo.parse_rerun(args.rerun),
     )
     summary = stereo.run_stereo(cfg)
     print(f"wrote {args.out}/novel.png, mask.png, disparity.npy, disparity.png, points.ply "

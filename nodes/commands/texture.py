@@ -15,9 +15,10 @@ INPAINT_METHODS = ("telea", "ns", "pyramid", "multiview")
 
 def add_segmenter_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("segmentation")
-    g.add_argument("--segmenter", choices=["selfie", "onnx", "geometry"], default=None,
-                   help="selfie (default; `freezeframe models install`), onnx (--seg-model), or geometry "
-                        "(GrabCut seeded from the geometry, for subjects that are not people)")
+    g.add_argument("--segmenter", choices=["selfie", "onnx", "geometry", "auto"], default=None,
+                   help="auto (default: the person model -- --seg-model or the selfie model of `freezeframe models "
+                        "install` -- and GrabCut from the geometry where it finds no person), selfie, onnx "
+                        "(--seg-model), or geometry (GrabCut seeded from the geometry, for subjects that are not people)")
     g.add_argument("--seg-model", metavar="PATH", help="an ONNX segmentation model (implies --segmenter onnx)")
     g.add_argument("--seg-input-size", metavar="WxH", help="model input size (default: from the model)")
     g.add_argument("--seg-layout", choices=["nhwc", "nchw"], default="nchw", help="input layout of --seg-model")

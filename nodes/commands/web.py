@@ -1,0 +1,45 @@
+"""The web gateway command: ``freezeframe web`` (phones join the rig from a web page)."""
+
+from __future__ import annotations
+
+import argparse
+
+from nodes.runtime import add_node_args
+
+DEFAULT_WEB_PORT = 8443
+
+
+def _run(args: argparse.Namespace) -> int:
+    from nodes.cli import UserError
+    from nodes.runtime import NodeStartError
+    from nodes.web import main
+
+    try:
+        return main(args)
+    except NodeStartError as exc:
+        raise UserError(str(exc), 1) from None
+
+
+def register(sub, bench_sub) -> None:
+    p = sub.add_parser("web", help="serve the camera page: any phone's browser becomes a camera of the rig")
+    add_node_args(p, default_mode="client", with_id=True)
+    g = p.add_argument_group("web page")
+    g.add_argument("--port", type=int, default=DEFAULT_WEB_PORT, help=f"HTTPS port (default {DEFAULT_WEB_PORT})")
+    g.add_argument("--host", default="0.0.0.0", help="address to serve on (default all interfaces)")
+    g.add_argument("--url-host", default=None,
+                   help="the address phones use in the printed URL and QR code (default: this machine's LAN address)")
+    g.add_argument("--cert", default=None, help="a PEM certificate to serve with (default: DATA/web/cert.pem, "
+                                                "made on first run, self-signed)")
+    g.add_argument("--key", default=None, help="the PEM private key of --cert")
+    g.add_argument("--no-qr", action="store_true", help="do not print the QR code")
+    g = p.add_argument_group("browser cameras")
+    g.add_argument("--width", type=int, default=1920, help="ideal capture width asked of the phone (px)")
+    g.add_argument("--height", type=int, default=1080, help="ideal capture height asked of the phone (px)")
+    g.add_argument("--capture", choices=["auto", "still", "stream"], default="auto",
+                   help="auto: ImageCapture.takePhoto where the browser has it, else the video frame nearest the "
+                        "instant; still; stream (a page may override with ?capture=...)")
+    g.add_argument("--jpeg-quality", type=int, default=92)
+    g.add_argument("--max-width", type=int, default=0, help="downscale wider photos to this width (0 = never)")
+    g.add_argument("--max-upload-mb", type=float, default=16.0, help="refuse larger photo uploads (MiB)")
+    g.add_argument("--resync-s", type=float, default=5.0, help="seconds between clock bursts (gateway and pages)")
+    p.set_defaults(func=_run)
