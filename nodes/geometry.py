@@ -415,6 +415,10 @@ def main(args) -> int:
 
     from nodes.runtime import Node
 
+    # pycolmap's logging (glog) installs failure-signal handlers that abort on SIGTERM: import
+    # it before the node installs its own graceful SIGINT/SIGTERM handlers, so those win.
+    import pycolmap  # noqa: F401
+
     with Node(args, "geometry") as node:
         jobs: "queue.Queue[ShotReady]" = queue.Queue()
         node.subscribe(node.keys.ready_all, lambda msg, key: jobs.put(msg), expected=ShotReady)
