@@ -18,14 +18,14 @@ RUN pip install "/src[all]"
 # The person-segmentation model, fetched and converted once at build time (not at run time).
 RUN freezeframe models install
 
-# Run as an ordinary user; /data is the volume of shots (owned by that user).
+# Run as an ordinary user. /data is where compose mounts the shots volume (`--data /data`); it is
+# no VOLUME here, so the cameras, which store nothing, do not each get an anonymous volume.
 RUN useradd --create-home --uid 1000 freezeframe \
     && mkdir -p /data \
     && chown freezeframe /data \
     && chmod -R a+rX /opt/freezeframe
 USER freezeframe
 WORKDIR /data
-VOLUME /data
 EXPOSE 7447
 
 ENTRYPOINT ["freezeframe"]

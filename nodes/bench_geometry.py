@@ -175,6 +175,7 @@ def bench_sceaux(work: Path, root: Path) -> dict:
         "image_size_wh": list(next(iter(res.cameras.values())).image_size_wh), "sift_max_image_size": 1024,
         "shared_camera": res.shared_camera, "reprojection_error_px": res.reprojection_error_px,
         "points": int(len(res.points)), "focal_error_pct_vs_K_txt": float(100 * (np.median(focal) - f_true) / f_true),
+        "rotation_error_deg_median": None, "center_error_pct_median": None,  # K.txt only: no true poses
         "layout": geo.layout, "order": geo.order,
         "stages_s": {**_stages(res.stages_s), "proxies": t3 - t2}, "total_s": (t1 - t0) + (t3 - t2),
     }
@@ -201,7 +202,8 @@ def bench_dino(work: Path, root: Path) -> dict:
                    center_error_pct_median=err["center_error_pct_median"],
                    reprojection_error_px=res.reprojection_error_px, stages_s=_stages(res.stages_s))
     except SfMError as exc:
-        out.update(registered=0, sfm_error=str(exc), stages_s={})
+        out.update(registered=0, sfm_error=str(exc), rotation_error_deg_median=None, center_error_pct_median=None,
+                   stages_s={**_stages(exc.stages_s), "proxies": 0.0})
     out["total_s"] = time.perf_counter() - t0
     # the known-calibration path on the same views
     shot = work / "dino-shot"
@@ -315,7 +317,8 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
                    rotation_error_deg_median=err["rotation_error_deg_median"],
                    center_error_pct_median=err["center_error_pct_median"], stages_s=_stages(res.stages_s))
     except SfMError as exc:
-        out.update(registered=0, sfm_error=str(exc), stages_s={})
+        out.update(registered=0, sfm_error=str(exc), rotation_error_deg_median=None, center_error_pct_median=None,
+                   stages_s={**_stages(exc.stages_s), "proxies": 0.0})
     out["total_s"] = time.perf_counter() - t0
     return out
 

@@ -16,6 +16,8 @@ On a simulated shot (``sim.shot.make_sim_shot``, 800x600, the default 8-camera a
 
 The geometry is the simulator's truth (true cameras and proxies, points sampled on the true
 cylinder and plane): it measures the texture stage, not the geometry worker.
+``--geometry-worker`` also runs ``nodes.geometry.process_shot`` with the known cameras and
+reports the GrabCut / auto IoU with its output.
 """
 
 from __future__ import annotations
@@ -122,7 +124,8 @@ def pose2sim_frames(frame_index: int = 30) -> dict[str, np.ndarray]:
     return frames
 
 
-def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None = None, segmenter=None) -> dict:
+def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None = None, segmenter=None,
+        geometry_worker: bool = False) -> dict:
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
 
@@ -141,6 +144,13 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
         make_sim_shot(shot, n_cameras=cameras, image_size_wh=(800, 600), seed=seed)
         truth = load_truth(shot)
         images = {c: _read_rgb(shot / "frames" / f"{c}.jpg") for c in truth["cameras"]}
+        worker_geometry = None
+        if geometry_worker:
+            from nodes.geometry import process_shot
+
+            t0 = time.perf_counter()
+            worker_geometry = process_shot(shot, calibration=truth["cameras"], save=False)
+            result["geometry_worker_s"] = round(time.perf_counter() - t0, 2)
     geometry = truth_geometry(truth, seed=seed)
     names = list(truth["cameras"])
 
@@ -159,6 +169,10 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
             ious[key].append(iou(r.mask, tm))
             if cam == names[len(names) // 2]:
                 _save(out, f"sim_{cam}_{key}.png", _overlay(img, r.mask, r.box))
+    if worker_geometry is not None:
+        # The same GrabCut and auto segmenters with the geometry worker's output (known cameras).
+        for key, seg in (("geometry_grabcut_worker_geometry", grabcut), ("auto_worker_geometry", auto)):
+            ious[key] = [iou(segment_image(images[c], seg, worker_geometry, c).mask, truth["masks"][c]) for c in names]
     result["segmentation_ms_per_image"] = round(statistics.median(seg_ms["selfie_whole_frame"]), 2)
     result["segmentation"] = {
         "note": "median ms per 800x600 image, RGB in -> soft mask and feathered alpha at full size out",
@@ -249,7 +263,8 @@ def main(args: argparse.Namespace) -> int:
     # The person model measured: --seg-model (an ONNX file) or the installed selfie model.
     kind = args.segmenter if args.segmenter in ("selfie", "onnx") else ("onnx" if args.seg_model else None)
     seg = segmenter_from_args(argparse.Namespace(**{**vars(args), "segmenter": kind})) if kind else None
-    res = run(cameras=args.cameras, seed=args.seed, repeats=args.repeats, out_dir=args.out, segmenter=seg)
+    res = run(cameras=args.cameras, seed=args.seed, repeats=args.repeats, out_dir=args.out, segmenter=seg,
+              geometry_worker=args.geometry_worker)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -258,6 +273,9 @@ def main(args: argparse.Namespace) -> int:
     for k, v in res["segmentation"].items():
         if isinstance(v, dict):
             print(f"  {k:22s} {v['ms_per_image']:8.1f} ms (fastest {v['fastest_run_ms']:.1f})   IoU {res['iou'][k]:.3f}")
+    for k in ("geometry_grabcut_worker_geometry", "auto_worker_geometry"):
+        if k in res["iou"]:
+            print(f"  {k:34s} IoU {res['iou'][k]:.3f}")
     print("inpainting (hole PSNR vs true background):")
     for k in ("telea", "ns", "pyramid", "multiview"):
         v = res["inpaint"][k]

@@ -119,12 +119,19 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
         procs.start("geometry", freezeframe_cmd("geometry", *client_common, "--id", "geometry",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "geometry")))
         procs.start("texture", freezeframe_cmd("texture", *client_common, "--id", "texture-1", "--segmenter", "geometry",
+                                               "--geometry-wait-s", "120",
                                                *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "texture")))
         procs.start("renderer", freezeframe_cmd("renderer", *client_common, "--id", "renderer",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "renderer")))
         ns = argparse.Namespace(rig=args.rig, mode="client", listen=[], connect=[endpoint], multicast="off",
                                 zenoh_config=None, node_id="demo", data=str(data), rerun=["off"], recording_id=session)
+        if rerun_mode != "off":
+            ns.rerun = node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "demo")[1:]
         with Node(ns, "tool") as node:
+            if node.rr is not None:
+                from nodes.blueprint import rig_blueprint
+
+                node.rr.send_blueprint(rig_blueprint([f"cam{i:02d}" for i in range(args.cameras)]))
             if args.progress:
                 node.subscribe(node.keys.status_all, Progress().on_status, Status)
             rig = RigClient(node)

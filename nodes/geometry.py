@@ -205,8 +205,6 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
                  ", ".join(f"{c} {m.shift_px:.2f}px" for c, m in checks.items()), len(points), len(extra_points))
     else:
         known = _resolve_calibration(calibration, shot_dir, sizes)
-        if known is None and (shot_dir / "calibration.json").is_file() and calibration is not False:
-            pass  # a calibration.json in the shot is what an earlier run used; only --calib forces it
         if known is not None:
             cams = _fit_cameras_to_images(known, sizes)
             dropped = sorted(c for c in images if c not in cams)
@@ -362,6 +360,21 @@ def _segmenter(args):
     return _SEGMENTER[kind]
 
 
+def latest_geometry_shot(shots_root: Path, exclude: Path | None = None) -> Path | None:
+    """The shot folder under ``shots_root`` whose ``geometry.json`` is newest (a restarted worker's
+    candidate for calibration reuse), or None."""
+    best, best_t = None, -1.0
+    if not shots_root.is_dir():
+        return None
+    for g in shots_root.glob("*/geometry.json"):
+        if exclude is not None and g.parent.resolve() == exclude.resolve():
+            continue
+        t = g.stat().st_mtime
+        if t > best_t:
+            best, best_t = g.parent, t
+    return best
+
+
 def handle_shot(node, args, ready, previous: Path | None) -> Path | None:
     """One ``shot/<shot>/ready``: fetch missing frames, process, publish, log. Returns the shot folder
     when it produced a geometry (the next shot's ``previous``), else None."""
@@ -375,6 +388,8 @@ def handle_shot(node, args, ready, previous: Path | None) -> Path | None:
     present = ensure_local_frames(node, shot, shot_dir, list(ready.delivered))
     node.status(shot, "geometry", 0, 1, f"{len(present)} frames")
     calib = _shot_calibration(args, shot_dir)
+    if previous is None and calib is None:
+        previous = latest_geometry_shot(shot_dir.parent, exclude=shot_dir)
     try:
         geo = process_shot(shot_dir, calibration=calib, previous=previous, segmenter=_segmenter(args))
     except (GeometryError, SfMError, CalibrationError) as exc:
@@ -423,13 +438,24 @@ def main(args) -> int:
         jobs: "queue.Queue[ShotReady]" = queue.Queue()
         node.subscribe(node.keys.ready_all, lambda msg, key: jobs.put(msg), expected=ShotReady)
         previous = Path(args.previous) if args.previous else None
+        handled: set[str] = set()
         node.log.info("waiting for shots on %s", node.keys.ready_all)
         while not node.stopping.is_set():
             try:
                 ready = jobs.get(timeout=0.2)
             except queue.Empty:
                 continue
-            done = handle_shot(node, args, ready, previous)
+            if ready.shot in handled:  # announced again (a host restart, a retry): already done
+                node.log.debug("shot %s: already handled", ready.shot)
+                continue
+            handled.add(ready.shot)
+            try:
+                done = handle_shot(node, args, ready, previous)
+            except Exception as exc:  # a bug or an unexpected input must not stop the worker
+                node.counters["failed_shots"] += 1
+                node.log.exception("shot %s: geometry failed unexpectedly", ready.shot)
+                node.status(ready.shot, "geometry", 0, 1, f"unexpected error: {exc}", error=True)
+                continue
             if done is not None:
                 previous = done
     return 0

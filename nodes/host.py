@@ -33,11 +33,19 @@ from nodes.store import (
     write_json,
 )
 from protocol.clock import plan_capture_at_ns
-from protocol.constants import FRAME_DEADLINE_NS, MAX_IMAGE_SIDE_PX, NS_PER_MS, NS_PER_S, TRIGGER_ALLOWANCE_NS
+from protocol.constants import (
+    FRAME_DEADLINE_NS,
+    LIVELINESS_SETTLE_NS,
+    MAX_IMAGE_SIDE_PX,
+    NS_PER_MS,
+    NS_PER_S,
+    TRIGGER_ALLOWANCE_NS,
+)
 from protocol.errors import ProtocolError
 from protocol.ids import check_id
 from protocol.messages import (
     ClockReply,
+    GeometryMsg,
     ClockReport,
     ClockRequest,
     Frame,
@@ -55,6 +63,7 @@ from protocol.messages import (
 from viewsynth.camera import write_atomic
 
 TEXTURE_FILES = ("{cam}_fg.png", "{cam}_bg.jpg", "{cam}_mask.png")
+REANNOUNCE_FOR = {"geometry": "geometry.json", "renderer": "bullet_time.mp4"}  # role -> the file it makes
 RESUME_GRACE_NS = 6 * NS_PER_S   # a shot left capturing by a host restart waits at least this for its frames
 
 
@@ -77,6 +86,7 @@ class ShotState:
     texture_seconds: dict[str, dict] = field(default_factory=dict)  # cam -> {"segmentation": s, "inpainting": s}
     storing: set[str] = field(default_factory=set)                  # frames being written now
     late: list[str] = field(default_factory=list)                   # stored after the shot was announced ready
+    ready_mono_s: float = 0.0                                       # time.monotonic() when announced ready
 
     def complete(self) -> bool:
         """Every camera that could deliver has delivered."""
@@ -172,6 +182,42 @@ class Host:
                     self.workers.remove(node_id)
                     self.node.log.warning("texture worker %s left: reassigning its jobs", node_id)
                     self._reassign_from(node_id)
+            elif role in REANNOUNCE_FOR and alive:
+                self._reannounce_for(role, node_id)
+
+    def _reannounce_for(self, role: str, node_id: str) -> None:
+        """A geometry worker or renderer (re)joined: announce again this run's recent ready shots
+        that still lack its output, so a worker killed mid-shot and restarted finishes them.
+
+        A renderer also gets the stored geometry again (it keeps geometry in memory only); the
+        textures it reads from the shot folder.
+        """
+        output = REANNOUNCE_FOR[role]
+        recent = time.monotonic() - self.args.forget_s
+        todo = [s for s in self.shots.values()
+                if s.ready and s.ready_mono_s >= recent and s.delivered and not (s.dir / output).exists()]
+        if todo:
+            threading.Thread(target=self._reannounce, args=(role, node_id, output, todo), daemon=True).start()
+
+    def _reannounce(self, role: str, node_id: str, output: str, shots: list[ShotState]) -> None:
+        from viewsynth.scene import ShotGeometry
+
+        time.sleep(LIVELINESS_SETTLE_NS / NS_PER_S)  # let the newcomer's subscriptions reach the router
+        for s in shots:
+            self.node.log.info("%s %s joined: shot %s announced again (no %s yet)", role, node_id, s.shot, output)
+            with self.lock:
+                missing = sorted(set(s.expected) - set(s.delivered))
+                delivered = sorted(s.delivered)
+            self.node.publish(self.node.keys.ready(s.shot), ShotReady(s.shot, str(s.dir), delivered, missing,
+                                                                       s.capture_at_ns))
+            if role == "renderer" and (s.dir / "geometry.json").exists():
+                try:
+                    g = ShotGeometry.load(s.dir)
+                    self.node.publish(self.node.keys.geometry(s.shot), GeometryMsg(
+                        s.shot, self.node.id, g.to_dict(), g.points.astype(np.float32), g.colors.astype(np.uint8),
+                        g.labels.astype(np.int8)))
+                except (OSError, ValueError, KeyError, ProtocolError) as exc:
+                    self.node.log.warning("shot %s: stored geometry not sent again: %s", s.shot, exc)
 
     # -- shots --------------------------------------------------------------------------
     def on_shoot_request(self, msg: ShootRequest, key: str) -> None:
@@ -193,6 +239,8 @@ class Host:
                                       ", ".join(offline))
             if not cams:
                 self.node.log.error("no synchronised camera is live: nothing to shoot")
+                self._refuse(request_id, "no synchronised camera is live"
+                             + (f" (synchronising: {', '.join(unsynced)})" if unsynced else ""))
                 return None
             if self.args.keep:
                 # Keep the newest keep-1 shots plus the new one; a shot still capturing or with
@@ -411,6 +459,10 @@ class Host:
         self.node.log.warning("shot %s: frame %s rejected: %s", s.shot, cam, reason)
         with self.lock:
             s.rejected[cam] = reason
+            try:  # the shot's record names the refusal too (best effort: the disk may be full)
+                self._write_shot_json(s, "ready" if s.ready else "capturing")
+            except OSError as exc:
+                self.node.log.warning("shot %s: shot.json not updated: %s", s.shot, exc)
         self.node.status(s.shot, "capture", len(s.delivered), len(s.expected), f"frame {cam} rejected: {reason}", True)
         return reason
 
@@ -430,6 +482,7 @@ class Host:
             if s.ready:
                 return
             s.ready = True
+            s.ready_mono_s = time.monotonic()
             missing = sorted(set(s.expected) - set(s.delivered))
             self._write_shot_json(s, "ready")
         if missing:

@@ -545,7 +545,7 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
         masks = {c: t["mask"] for c, t in tex.items()}
         geo_t.cylinder = cylinder_from_masks(geo_t.cameras, masks, geo_t.up)
         depth_radius = cylinder_from_masks(geo_t.cameras, masks, geo_t.up, pct=50.0).radius  # the body
-        room = room_for(geo_t.cameras, geo_t.cylinder)
+        room = room_for(geo_t.cameras, geo_t.cylinder, masks)
     elif fit_cylinder:
         geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
     gains = None
@@ -554,27 +554,38 @@ def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, 
     views = build_sources(geo_t, tex, gains)
     src_cams = {c: geo_t.cameras[c] for c in views}
     hold_cam = cams[holdout]
+    from viewsynth.metrics import psnr, ssim
     from viewsynth.render import render_filled
 
     src_names, weights = _nearest_others({**src_cams, holdout: hold_cam}, holdout)
     ranked = src_names + [c for c in _ranked(src_cams, hold_cam) if c not in src_names]
-    r = Renderer(views, geo_t.cylinder, room=room, depth_radius=depth_radius)
-    t0 = time.perf_counter()
-    img, seen = render_filled(r, hold_cam, ranked, weights)
-    timings["render"] = round(time.perf_counter() - t0, 3)
+    from viewsynth.scene import FOREGROUND
+
+    pts_fg = geo.points[geo.labels == FOREGROUND] if len(geo.points) else None
+    r = Renderer(views, geo_t.cylinder, room=room, depth_radius=depth_radius, points_fg=pts_fg)
     ref = images[holdout]
-    if img.shape != ref.shape:
-        raise RenderInputError(f"rendered {img.shape} but the photo of {holdout} is {ref.shape}")
     nearest = src_names[0]
     base = images[nearest]
     if base.shape != ref.shape:
         base = cv2.resize(base, (ref.shape[1], ref.shape[0]), interpolation=cv2.INTER_AREA)
+    t0 = time.perf_counter()
+    # what no source camera saw shows the nearest photo as it is (the baseline's guess)
+    img, seen = render_filled(r, hold_cam, ranked, weights, hole_image=base)
+    timings["render"] = round(time.perf_counter() - t0, 3)
+    if img.shape != ref.shape:
+        raise RenderInputError(f"rendered {img.shape} but the photo of {holdout} is {ref.shape}")
+    inpainted, _ = render_filled(r, hold_cam, ranked, weights)
     res = {
         "dataset": dataset, "kind": kind, "holdout": holdout, "sources": src_names,
         "weights": [round(w, 4) for w in weights], "reference": "the held-out camera's photo (unused for the render)",
         **_metrics(img, ref, fg_mask),
         "seen_fraction": round(float(seen.mean()), 4),
         "filled_from": ranked[2:],
+        "holes": "the nearest photo as it is where no source saw the view",
+        "holes_inpainted": _metrics(inpainted, ref, fg_mask),
+        "over_seen_pixels": {"psnr_db": round(psnr(img, ref, seen), 3), "ssim": round(ssim(img, ref, seen), 4),
+                             "baseline_psnr_db": round(psnr(base, ref, seen), 3),
+                             "baseline_ssim": round(ssim(base, ref, seen), 4)},
         "baseline": {"camera": nearest, **_metrics(base, ref, fg_mask)},
         "geometry": {"layout": geo.layout, "source": geo.source, "points": int(len(geo.points)),
                      "cylinder": geo.cylinder.to_dict(), "cylinder_rendered": geo_t.cylinder.to_dict(),
@@ -641,14 +652,33 @@ def cylinder_from_masks(cams: dict[str, CameraModel], masks: dict[str, np.ndarra
     return enclose_masks(seed, cams, masks, pct=pct, max_growth=200.0)
 
 
-def room_for(cams: dict[str, CameraModel], cyl, margin: float = 1.3):
-    """A floor-and-wall background for a ring: the floor under the subject's cylinder, the wall
-    ``margin`` times the farthest camera's distance from the subject's axis."""
+def room_for(cams: dict[str, CameraModel], cyl, masks: dict[str, np.ndarray] | None = None, margin: float = 1.05):
+    """A floor-and-wall background for a ring: the floor under the subject's feet, the wall
+    ``margin`` times the farthest camera's distance from the subject's axis.
+
+    The floor's height is the median, over cameras, of the height at which the ray through the
+    lowest mask pixel passes closest to the subject's axis (the feet stand on the floor); the
+    cylinder's bottom without masks."""
     from viewsynth.render import Room
     from viewsynth.scene import Plane
 
     a = cyl.axis
-    floor = Plane(cyl.center - cyl.half_height * a, a)
+    heights = []
+    for c, m in (masks or {}).items():
+        ys, xs = np.nonzero(m > 127)
+        if len(ys) < 50 or c not in cams:
+            continue
+        cam = cams[c]
+        yb = ys.max()
+        xb = xs[ys >= yb - 3].mean()
+        n = cv2.undistortPoints(np.array([[[xb, yb]]], float), cam.K, cam.dist).reshape(2)
+        d = cam.R.T @ np.array([n[0], n[1], 1.0])
+        w = cam.center - cyl.center
+        w_perp, d_perp = w - (w @ a) * a, d - (d @ a) * a
+        lam = -(d_perp @ w_perp) / max(float(d_perp @ d_perp), 1e-18)
+        heights.append(float((w + lam * d) @ a))
+    h_floor = float(np.median(heights)) if heights else -cyl.half_height
+    floor = Plane(cyl.center + h_floor * a, a)
     rel = np.array([c.center for c in cams.values()]) - cyl.center
     dist = np.linalg.norm(rel - (rel @ a)[:, None] * a, axis=1)
     return Room(floor, cyl.center.copy(), margin * float(dist.max()))
@@ -841,11 +871,14 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
                  for k in range(len(path))]
         plan_s = time.perf_counter() - t0
         renderer.render(plans[0])  # warm-up
-        frames = []
-        t0 = time.perf_counter()
-        for p in plans:
-            frames.append(renderer.render(p))
-        render_s = time.perf_counter() - t0
+        passes = []
+        for _ in range(3):  # the machine is shared: the best of three passes, all three reported
+            frames = []
+            t0 = time.perf_counter()
+            for p in plans:
+                frames.append(renderer.render(p))
+            passes.append(time.perf_counter() - t0)
+        render_s = min(passes)
         plan_mb = sum(p.nbytes for p in plans) / 1e6
         del plans
         video = shot / VIDEO_NAME
@@ -875,6 +908,7 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             "fps": round(len(path) / render_s, 1),
             "encode_ms_per_frame": round(1000 * encode_s / len(path), 2),
             "render_ms_per_frame": round(1000 * render_s / len(path), 2),
+            "fps_passes": [round(len(path) / t, 1) for t in passes],
             "plan_ms_per_frame": round(1000 * plan_s / len(path), 2),
             "plan_mb": round(plan_mb, 1),
             "size_wh": list(size_wh), "frames": len(path), "cameras": n_cameras, "threads": int(threads),

@@ -23,7 +23,8 @@ camera needs. What each role may do (router side; anything not listed is denied)
     camera <id>  put   shot/*/frame/<id>, sync/<id>, preview/<id>, shot/*/status
                  sub   cmd/shoot, shot/*/ack/<id>, alive/host/*   query clock   token alive/camera/<id>
     web          the same for every camera id web-* (Zenoh spells it ``web-$*``), tokens alive/web/* and
-                 alive/camera/web-*
+                 alive/camera/web-*; also sub shot/*/ack/* (delivered: web-* only), shot/*/result and
+                 query store/*/bullet_time.mp4 (the video it shows on the phones)
     worker       put   shot/*/geometry, shot/*/texture/*, shot/*/result, shot/*/status
                  sub   shot/*/ready, shot/*/geometry, shot/*/texture/*, shot/*/status, work/texture/*
                  query store/**   tokens alive/{geometry,texture,renderer}/*
@@ -159,7 +160,15 @@ def access_control(rig: str, cameras: list[str]) -> dict:
     for cam in cameras:
         check_id(cam, "camera id")
         add(cam, with_common(cam, _role_rules(f"cam-{cam}", keys, cam, [f"{r}/alive/camera/{cam}"])))
-    add("web", with_common("web", _role_rules("web", keys, "web-$*", [f"{r}/alive/web/*", f"{r}/alive/camera/web-$*"])))
+    add("web", with_common("web", _role_rules("web", keys, "web-$*", [f"{r}/alive/web/*", f"{r}/alive/camera/web-$*"]) + [
+        # acks carry no photo: it may listen to all of them, but only its own cameras' are delivered
+        _rule("web-ack-sub", ["declare_subscriber"], ["ingress"], [f"{r}/shot/*/ack/*"]),
+        # the finished video, to show it on the phones it serves
+        _rule("web-result-sub", ["declare_subscriber"], ["ingress"], [f"{r}/shot/*/result"]),
+        _rule("web-result-recv", ["put"], ["egress"], [f"{r}/shot/*/result"]),
+        _rule("web-video", ["query"], ["ingress"], [f"{r}/store/*/bullet_time.mp4"]),
+        _rule("web-video-reply", ["reply"], ["egress"], [f"{r}/store/*/bullet_time.mp4"]),
+    ]))
     add("worker", with_common("worker", [
         _rule("worker-put", ["put"], ["ingress"],
               [f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result", f"{r}/shot/*/status"]),

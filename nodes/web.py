@@ -46,6 +46,7 @@ from protocol.constants import (
     CLOCK_BURST_GAP_NS,
     MAX_IMAGE_SIDE_PX,
     NS_PER_MS,
+    NS_PER_S,
 )
 from protocol.errors import ProtocolError
 from protocol.ids import check_id
@@ -84,6 +85,11 @@ from viewsynth.camera import write_atomic
 
 HELLO_TIMEOUT_S = 10.0                      # a connection that says nothing by then is closed
 RIG_RETRY_S = 2.0                           # pause between attempts to reach the rig's router
+# A browser's exchanges jitter by milliseconds (event loop, timer coarsening): fit a drift only
+# over a window this long, where it is pinned; shorter windows take the weighted mean.
+BROWSER_DRIFT_SPAN_NS = 20 * NS_PER_S
+MISSED_TRIGGER_MARGIN_NS = 50 * NS_PER_MS   # a trigger missed while reconnecting is sent if still this far ahead
+CLOSE_REPLACED = 4003                       # the page connected again: its older connection is closed
 CLOSE_VERSION = 4001                        # WebSocket close codes (4000-4999: the application's own)
 CLOSE_PROTOCOL = 4002
 STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
@@ -195,7 +201,7 @@ class WebCam:
     user_agent: str = ""
     camera_ok: bool = False
     size_wh: list[int] = field(default_factory=list)
-    estimator: ClockEstimator = field(default_factory=ClockEstimator)
+    estimator: ClockEstimator = field(default_factory=lambda: ClockEstimator(min_drift_span_ns=BROWSER_DRIFT_SPAN_NS))
     exchanges: dict[int, tuple[int, int, int]] = field(default_factory=dict)   # seq -> (t0, t1, t2) in us
     lost: int = 0
     alive_token: object = None                       # the Zenoh liveliness token while the page is a camera
@@ -206,6 +212,7 @@ class WebCam:
     last_sent_ns: dict[str, int] = field(default_factory=dict)
     stored: set[str] = field(default_factory=set)               # acknowledged by the host
     refused: dict[str, str] = field(default_factory=dict)       # shot -> the host's reason
+    missed: dict[str, Shoot] = field(default_factory=dict)      # triggers that came while it reconnected
     sync_logged: bool = False                                   # the first sync of this connection was logged
 
 
@@ -356,25 +363,53 @@ class Gateway:
             except Exception as exc:  # zenoh.ZError when the session is already closed
                 log.debug("undeclare %s: %s", c.cam, exc)
 
+    def _ready_for_shots(self, c: WebCam) -> bool:
+        return c.ws is not None and c.alive_token is not None and c.estimator.ready()
+
+    def _forward_shoot(self, c: WebCam, msg: Shoot) -> None:
+        """Send ``msg`` to the page as a web_shoot, with the offset to apply at the instant (lock held)."""
+        c.shoots[msg.shot] = msg
+        c.missed.pop(msg.shot, None)
+        # the offset at the instant (drift included), found on the browser's clock
+        target_local = int(msg.capture_at_ns - c.estimator.estimate().host_from_local_ns)
+        offset_ns = c.estimator.estimate(target_local).host_from_local_ns
+        capture = msg.settings.get("capture_mode", self.args.capture)
+        if capture not in ("auto", "still", "stream"):
+            capture = self.args.capture
+        self._post(c.ws, WebShoot(msg.shot, msg.capture_at_ns // 1000, msg.deadline_ns // 1000,
+                                  int(round(offset_ns / 1000)), capture,
+                                  int(msg.settings.get("jpeg_quality", self.args.jpeg_quality)),
+                                  int(msg.settings.get("max_width", self.args.max_width))))
+
     def on_shoot(self, msg: Shoot, key: str) -> None:
         with self.lock:
-            targets = [c for c in self.cams.values()
-                       if c.ws is not None and c.alive_token is not None and c.estimator.ready()
-                       and (not msg.expected or c.cam in msg.expected)]
-            for c in targets:
-                c.shoots[msg.shot] = msg
-                # the offset at the instant (drift included), found on the browser's clock
-                target_local = int(msg.capture_at_ns - c.estimator.estimate().host_from_local_ns)
-                offset_ns = c.estimator.estimate(target_local).host_from_local_ns
-                capture = msg.settings.get("capture_mode", self.args.capture)
-                if capture not in ("auto", "still", "stream"):
-                    capture = self.args.capture
-                self._post(c.ws, WebShoot(msg.shot, msg.capture_at_ns // 1000, msg.deadline_ns // 1000,
-                                          int(round(offset_ns / 1000)), capture,
-                                          int(msg.settings.get("jpeg_quality", self.args.jpeg_quality)),
-                                          int(msg.settings.get("max_width", self.args.max_width))))
+            concerned = [c for c in self.cams.values() if (c.cam in msg.expected if msg.expected else c.ws is not None)]
+            targets = [c for c in concerned if self._ready_for_shots(c)]
+            for c in concerned:
+                if c in targets:
+                    self._forward_shoot(c, msg)
+                else:  # expected but reconnecting: forwarded if it is back in time (see _forward_missed)
+                    c.missed[msg.shot] = msg
         if targets:
             log.info("shot %s: trigger forwarded to %s", msg.shot, ", ".join(c.cam for c in targets))
+        late = [c.cam for c in concerned if c not in targets]
+        if late:
+            log.warning("shot %s: %s expected but not connected and synchronised: the trigger waits for them",
+                        msg.shot, ", ".join(late))
+
+    def _forward_missed(self, c: WebCam) -> None:
+        """After a reconnect and a sync: the triggers this page missed whose instant is still ahead."""
+        now = self.host_now_ns()
+        with self.lock:
+            if now is None or not self._ready_for_shots(c):
+                return
+            for shot, msg in list(c.missed.items()):
+                if msg.capture_at_ns > now + MISSED_TRIGGER_MARGIN_NS:
+                    self._forward_shoot(c, msg)
+                    log.info("shot %s: trigger forwarded to %s after its reconnect", shot, c.cam)
+                else:
+                    c.missed.pop(shot)
+                    log.warning("shot %s: %s came back after the instant: no photo", shot, c.cam)
 
     def on_ack(self, msg: FrameAck, key: str) -> None:
         with self.lock:
@@ -472,7 +507,8 @@ class Gateway:
         resp.body = data
         for k, v in {"Content-Type": ctype, "Content-Length": str(len(data)), **SECURITY_HEADERS,
                      **(extra or {})}.items():
-            del resp.headers[k]
+            if k in resp.headers:
+                del resp.headers[k]
             resp.headers[k] = v
         return resp
 
@@ -503,7 +539,9 @@ class Gateway:
         with self.lock:
             if hello.resume_cam and hello.token:
                 c = self.cams.get(hello.resume_cam)
-                if c is not None and c.token == hello.token and c.ws is None:
+                if c is not None and secrets.compare_digest(c.token, hello.token):
+                    # The same page again. Its old connection may not look dead yet (a dropped Wi-Fi
+                    # is noticed only by the ping timeout): this one replaces it.
                     return c, True
                 if c is None and re.fullmatch(r"web-\d{1,6}", hello.resume_cam):
                     # The gateway restarted: keep the page's id (calibrations are keyed by it).
@@ -531,13 +569,17 @@ class Gateway:
             return
         c, resumed = self._claim(hello)
         with self.lock:
+            old, old_peer = c.ws, c.peer
             c.ws, c.peer, c.user_agent = ws, peer, hello.user_agent
             c.camera_ok = False
-            c.estimator = ClockEstimator()  # a new connection: a new path and perhaps a clock that slept
+            c.estimator = ClockEstimator(min_drift_span_ns=BROWSER_DRIFT_SPAN_NS)  # a new connection: a new path and perhaps a clock that slept
             c.exchanges.clear()
             c.upload = None
             c.next_burst_mono = 0.0
             c.sync_logged = False
+        if old is not None:
+            log.warning("%s connected again from %s: its older connection from %s is closed", c.cam, peer, old_peer)
+            self.loop.create_task(old.close(CLOSE_REPLACED, "replaced by a newer connection of this page"))
         log.info("%s %s from %s (%s)", c.cam, "reconnected" if resumed else "connected", peer,
                  hello.user_agent[:120] or "no user agent")
         await ws.send(encode_json(WebWelcome(
@@ -647,6 +689,7 @@ class Gateway:
                 sync = self._report(c)
                 if sync is not None:
                     await ws.send(encode_json(sync))
+                    self._forward_missed(c)
                     if not c.sync_logged:
                         c.sync_logged = True
                         log.info("%s synchronised: offset %+.3f ms +/- %.3f ms, delay %.3f ms, %d samples", c.cam,

@@ -9,7 +9,7 @@ Convention:
     A chunk read at relay time ``t`` is written at ``max(t + delay, due time of the previous
     chunk of that direction)``: TCP keeps order, so a late chunk holds back the ones behind it
     (head-of-line blocking). Loss on TCP is a retransmission: a lost chunk costs
-    ``sim.network.RETRANSMIT_NS`` more and is drawn again (``NetworkModel.reliable_delay_ns``).
+    ``sim.network.RETRANSMIT_NS`` more and is drawn again (as ``NetworkModel.reliable_delay_ns``).
     The timer resolution of the event loop (about 1 ms on Linux) comes on top of the profile's
     delay, so profiles much below a millisecond (``lan``) are upper bounds here.
 
@@ -26,13 +26,15 @@ import json
 import os
 import signal
 import sys
+from collections import deque
 from dataclasses import dataclass, field
 
 from sim.network import RETRANSMIT_NS, NetworkModel, get_profile
 
-NS_PER_S = 1_000_000_000
 NS_PER_MS = 1_000_000
+NS_PER_S = 1_000 * NS_PER_MS
 READ_CHUNK_BYTES = 64 * 1024
+KEPT_DELAYS = 100_000                  # per direction, for the summary (the newest ones)
 
 
 @dataclass
@@ -42,7 +44,7 @@ class DirectionStats:
     chunks: int = 0
     bytes: int = 0
     retransmits: int = 0
-    delays_ms: list[float] = field(default_factory=list)
+    delays_ms: deque[float] = field(default_factory=lambda: deque(maxlen=KEPT_DELAYS))
 
     def summary(self) -> dict:
         d = sorted(self.delays_ms)
@@ -103,7 +105,7 @@ class Relay:
         sender = asyncio.create_task(deliver())
         last_due_s = 0.0
         try:
-            while True:
+            while not sender.done():  # a sender that failed (the peer is gone) ends this direction
                 data = await reader.read(READ_CHUNK_BYTES)
                 if not data:
                     break

@@ -232,9 +232,23 @@ def _wrapped_upsample(img: np.ndarray, factor: int) -> np.ndarray:
     return np.ascontiguousarray(big[2 * factor:2 * factor + h * factor, 2 * factor:2 * factor + w * factor])
 
 
+# Palettes that keep each texture's luminance contrast (what SIFT and the renderer need) but tell
+# the subject from the background at a glance: a muted blue-grey wall, a warm orange subject.
+PLANE_TINT_RGB = (0.72, 0.82, 1.0)
+CYLINDER_TINT_RGB = (1.0, 0.62, 0.28)
+
+
+def tint(texture: np.ndarray, tint_rgb: tuple[float, float, float], colour_share: float) -> np.ndarray:
+    """Blend a texture's luminance, tinted, with ``colour_share`` of its own colours. (H, W, 3) uint8."""
+    t = texture.astype(np.float32)
+    luma = t @ np.array([0.299, 0.587, 0.114], np.float32)
+    tinted = luma[..., None] * np.asarray(tint_rgb, np.float32)
+    return np.clip((1 - colour_share) * tinted + colour_share * t, 0, 255).astype(np.uint8)
+
+
 @functools.lru_cache(maxsize=4)
 def _plane_texture(seed: int, size_wh: tuple[int, int]) -> np.ndarray:
-    tex = procedural_texture(size_wh, seed * 2 + 1)
+    tex = tint(procedural_texture(size_wh, seed * 2 + 1), PLANE_TINT_RGB, 0.2)
     tex.setflags(write=False)
     return tex
 
@@ -244,7 +258,7 @@ def _cylinder_texture(seed: int) -> np.ndarray:
     cw, ch = CYLINDER_TEXTURE_WH
     tex = procedural_texture((cw, -(-ch // 128) * 128), seed * 2 + 2, cell_sizes_texels=(128, 32, 8, 4),
                              blob_radii_texels=(40.0, 16.0, 7.0, 4.0))
-    tex = np.ascontiguousarray(tex[:ch])
+    tex = tint(np.ascontiguousarray(tex[:ch]), CYLINDER_TINT_RGB, 0.3)
     tex.setflags(write=False)
     return tex
 

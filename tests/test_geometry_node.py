@@ -66,8 +66,13 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
                  f"tcp/127.0.0.1:{port}", "--rig", rig, "--id", "geo1", "--data", str(data), "--rerun", "save", str(rrd)],
                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
             _wait(lambda: "geo1" in node.alive("geometry"), 30, "the geometry worker's liveliness")
-            time.sleep(1.0)  # its liveliness token is declared just before its subscriber
-            node.publish(node.keys.ready("shot-1"), ShotReady("shot-1", str(shots["shot-1"]), delivered=cams))
+            # its liveliness token is declared before its subscriber reaches the router: announce
+            # until the worker says it started (a repeated announcement must not be processed twice)
+            ready1 = ShotReady("shot-1", str(shots["shot-1"]), delivered=cams)
+            end = time.monotonic() + 30
+            while not any(s.node == "geo1" for s in status) and time.monotonic() < end:
+                node.publish(node.keys.ready("shot-1"), ready1)
+                time.sleep(0.5)
             _wait(lambda: len(got) >= 1, 90, "the first geometry message")
             g1 = got[0]
             assert g1.shot == "shot-1" and g1.node == "geo1"
@@ -77,6 +82,7 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
             node.publish(node.keys.ready("shot-2"), ShotReady("shot-2", str(shots["shot-2"]), delivered=cams))
             _wait(lambda: len(got) >= 2, 60, "the second geometry message")
             assert got[1].shot == "shot-2" and got[1].geometry["source"] == "reuse"
+            assert [m.shot for m in got] == ["shot-1", "shot-2"]  # shot-1 once despite the repeats
             done = [s for s in status if s.node == "geo1" and s.done == 1 and s.total == 1]
             assert [s.shot for s in done] == ["shot-1", "shot-2"] and not any(s.error for s in status)
             assert "sfm" in done[0].message and "reuse" in done[1].message

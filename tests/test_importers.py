@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from viewsynth.camera import CalibrationError, load_calibration
-from viewsynth.importers import read_middlebury_par, read_qualisys_qca
+from viewsynth.importers import read_qualisys_qca
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DINO = DATA / "multiview" / "dinoSparseRing"
@@ -120,3 +120,43 @@ def test_bad_files_raise_calibration_error(tmp_path):
     q.write_text("not xml")
     with pytest.raises(CalibrationError, match="not a readable Qualisys"):
         load_calibration(q)
+
+
+@needs_p2s
+def test_pose2sim_known_calibration_foreground_is_the_person(tmp_path):
+    """Known-calibration path with the subject's silhouettes: the foreground cylinder stands on the
+    person, whose cap (found by colour, triangulated) is at its top."""
+    from nodes.geometry import process_shot
+    from viewsynth.segment import ModelError, make_segmenter
+
+    try:
+        seg = make_segmenter("selfie")
+    except ModelError as exc:
+        pytest.skip(f"no person segmentation model: {exc}")
+    frames = tmp_path / "shot" / "frames"
+    frames.mkdir(parents=True)
+    imgs = {}
+    for c in ("cam01", "cam02", "cam03", "cam04"):
+        imgs[c] = video_frame(c)
+        cv2.imwrite(str(frames / f"{c}.jpg"), imgs[c][..., ::-1])
+    geo = process_shot(tmp_path / "shot", calibration=QCA, segmenter=seg)
+    assert geo.layout == "ring" and geo.source == "calibration"
+    assert geo.cameras["cam01"].image_size_wh == (1080, 1920)  # the real width, not the declared 1088
+    cams = geo.cameras
+    cents = {}
+    for c, im in imgs.items():
+        m = cv2.inRange(cv2.cvtColor(im, cv2.COLOR_RGB2HSV), (80, 120, 80), (100, 255, 255))
+        n, _, stats, cen = cv2.connectedComponentsWithStats(m)
+        cents[c] = cen[1 + np.argmax(stats[1:, cv2.CC_STAT_AREA])]
+    A = []
+    for c, uv in cents.items():
+        A += [uv[0] * cams[c].P[2] - cams[c].P[0], uv[1] * cams[c].P[2] - cams[c].P[1]]
+    X = np.linalg.svd(np.array(A))[2][-1]
+    cap = X[:3] / X[3]
+    cyl = geo.cylinder
+    rel = cap - cyl.center
+    horiz = np.linalg.norm(rel - (rel @ cyl.axis) * cyl.axis)
+    assert horiz < cyl.radius + 0.15  # the cap is over the cylinder
+    assert cyl.radius < 0.8 and cyl.half_height < 1.2  # a person, not the room
+    fg = geo.points[geo.labels == 1]
+    assert np.median(np.linalg.norm((fg - cap)[:, :2], axis=1)) < 0.6  # F gathers around the person

@@ -4,19 +4,25 @@ The camera runs in a subprocess whose import system refuses the heavy packages (
 onnxruntime, rerun, scipy, skimage, ...) as if they were not installed, and reports any attempt;
 at exit it writes the top-level modules it loaded, which must all come from the standard
 library, the project or the light distributions of pyproject.toml. One real host (the server,
-with the heavy extras) runs beside it: the light camera synchronises, delivers a shot and sends
-aiming previews, which the host logs to Rerun as ``preview/<cam>``.
+with the heavy extras) runs beside two light cameras, a simulated one and one reading an MJPEG
+stream the way a phone's IP-camera app serves it: both synchronise, deliver a shot and send
+aiming previews, which the host logs to Rerun as ``preview/<cam>``. Last, the live-debugging
+path: a host and a camera streaming with ``--rerun connect`` to one sink land in one recording.
 """
 
 from __future__ import annotations
 
+import contextlib
+import http.server
 import importlib.metadata as md
 import json
 import os
 import re
 import shutil
+import socket
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -65,6 +71,17 @@ runpy.run_module("nodes", run_name="__main__", alter_sys=True)
 
 def light_cmd(*args: str) -> list[str]:
     return [sys.executable, "-c", BOOT, *args]
+
+
+def wait_listening(procs: ProcessGroup, name: str, port: int, timeout_s: float = 60.0) -> None:
+    """Wait until process ``name`` accepts TCP on loopback ``port`` (clients give up on a router within seconds)."""
+    def up() -> bool:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return True
+        except OSError:
+            return not procs.alive(name)
+    assert wait_for(up, timeout_s) and procs.alive(name), procs.log_tail(name)
 
 
 def _dist_name(requirement: str) -> str:
@@ -160,41 +177,132 @@ def rerun_cli() -> str | None:
     return str(beside) if beside.exists() else shutil.which("rerun")
 
 
-def test_light_camera_shoots_and_previews_reach_rerun(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    data, rrd, modules_file = tmp_path / "data", tmp_path / "host.rrd", tmp_path / "camera-modules.json"
-    with ProcessGroup(tmp_path / "logs") as procs:
+@contextlib.contextmanager
+def mjpeg_stream(fps: float = 15.0):
+    """An MJPEG-over-HTTP stream on loopback, the way an IP-camera phone app serves one; yields its URL."""
+    stop = threading.Event()
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+            self.end_headers()
+            i = 0
+            try:
+                while not stop.is_set():
+                    img = np.full((480, 640, 3), 40, np.uint8)
+                    cv2.putText(img, f"{i:05d}", (60, 260), cv2.FONT_HERSHEY_SIMPLEX, 4, (0, 0, 255), 8)
+                    jpeg = cv2.imencode(".jpg", img)[1].tobytes()
+                    self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg)
+                                     + jpeg + b"\r\n")
+                    i += 1
+                    time.sleep(1 / fps)
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    server.daemon_threads = True
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}/video"
+    finally:
+        stop.set()
+        server.shutdown()
+        server.server_close()
+
+
+def test_light_cameras_shoot_and_previews_reach_rerun(tmp_path):
+    """Two light cameras, a simulated one and a phone-app style MJPEG stream, beside a real host."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    data, rrd = tmp_path / "data", tmp_path / "host.rrd"
+    light = {"cam00": tmp_path / "cam00-modules.json", "phone1": tmp_path / "phone1-modules.json"}
+    with mjpeg_stream() as url, ProcessGroup(tmp_path / "logs") as procs:
         procs.start("host", [sys.executable, "-m", "nodes", "host", "--listen", endpoint, "--data", str(data),
                              "--rerun", "save", str(rrd), "--recording-id", "light-test"])
-        procs.start("camera", light_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-cameras", "2",
-                                        "--preview-s", "0.5", "--resync-s", "2", "--data", str(tmp_path / "cam")),
-                    env={"FF_MODULES_OUT": str(modules_file)})
+        wait_listening(procs, "host", port)
+        common = ["--connect", endpoint, "--preview-s", "0.5", "--resync-s", "2"]
+        procs.start("cam00", light_cmd("camera", *common, "--source", "sim", "--sim-cameras", "2",
+                                       "--data", str(tmp_path / "cam")),
+                    env={"FF_MODULES_OUT": str(light["cam00"])})
+        procs.start("phone1", light_cmd("camera", *common, "--source", f"opencv:{url}", "--capture", "stream",
+                                        "--id", "phone1", "--data", str(tmp_path / "cam")),
+                    env={"FF_MODULES_OUT": str(light["phone1"])})
         previews: list[Preview] = []
         with tool_node(endpoint, data, "light-test-tool") as node:
             node.subscribe(node.keys.preview_all, lambda m, k: previews.append(m), Preview)
             client = RigClient(node)
-            assert client.wait_synced(1, 45), procs.log_tail("host") + procs.log_tail("camera")
+            assert client.wait_synced(2, 45), procs.log_tail("host") + procs.log_tail("cam00") + procs.log_tail("phone1")
             shoot = client.wait_shot(client.request(), 10)
             assert shoot is not None, procs.log_tail("host")
             ready = client.wait_ready(shoot.shot, 20)
-            assert ready is not None and ready.delivered == ["cam00"], procs.log_tail("host")
-            assert (Path(ready.shot_dir) / "frames" / "cam00.jpg").stat().st_size > 10_000
-            assert wait_for(lambda: len(previews) >= 3, 10), f"{len(previews)} previews"
-        assert previews[0].cam == "cam00"
-        assert procs.stop("camera") == 0
+            assert ready is not None and ready.delivered == ["cam00", "phone1"], procs.log_tail("host")
+            assert wait_for(lambda: {p.cam for p in previews} == {"cam00", "phone1"}
+                            and len(previews) >= 4, 10), f"{len(previews)} previews"
+        shot_dir = Path(ready.shot_dir)
+        assert (shot_dir / "frames" / "cam00.jpg").stat().st_size > 10_000
+        phone = json.loads((shot_dir / "frames" / "phone1.json").read_text())
+        assert phone["image_size_wh"] == [640, 480] and phone["capture_mode"] == "stream"
+        assert abs(phone["residual_ns"]) < 100_000_000  # the stream frame nearest the instant (15 fps)
+        for cam in light:
+            assert procs.stop(cam) == 0, procs.log_tail(cam)
         assert procs.stop("host") == 0
-        camera_log = (procs.log_dir / "camera.log").read_text()
-    assert "VIOLATION" not in camera_log and "Traceback" not in camera_log, camera_log
-    modules = json.loads(modules_file.read_text())
-    assert not set(HEAVY) & set(modules) and unexplained(modules) == []
+        logs = {cam: (procs.log_dir / f"{cam}.log").read_text() for cam in light}
+    for cam, modules_file in light.items():
+        assert "VIOLATION" not in logs[cam] and "Traceback" not in logs[cam], logs[cam]
+        modules = json.loads(modules_file.read_text())
+        assert not set(HEAVY) & set(modules) and unexplained(modules) == [], (cam, unexplained(modules))
     cli = rerun_cli()
     if cli is None:
         pytest.skip("no `rerun` command (rerun-sdk, the server extra) to read the host's recording")
+    rows, ids = rerun_rows(cli, rrd)
+    assert ids == {"light-test"}, ids  # the --recording-id
+    for cam in light:
+        assert rows.get(f"/preview/{cam}", 0) >= 2, rows
+        assert f"/capture/{cam}" in rows and f"/sync/{cam}/delay_ms" in rows, rows
+
+
+def rerun_rows(cli: str, rrd: Path) -> tuple[dict[str, int], set[str]]:
+    """Rows per entity path and the recording ids of an .rrd file (``rerun rrd print``)."""
     printed = subprocess.run([cli, "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60)
     assert printed.returncode == 0, printed.stderr
     rows: dict[str, int] = {}
     for n, entity in re.findall(r"^Chunk\(\S+\) with (\d+) rows .* - (/\S+) - ", printed.stdout, re.M):
         rows[entity] = rows.get(entity, 0) + int(n)
-    assert rows.get("/preview/cam00", 0) >= 2, rows
-    assert "/capture/cam00" in rows and "/sync/cam00/delay_ms" in rows, rows
-    assert '"light-test"' in printed.stdout  # the --recording-id
+    ids = set(re.findall(r'StoreId\(\s*Recording,\s*"freezeframe",\s*"([^"]+)"', printed.stdout))
+    return rows, ids
+
+
+def test_nodes_streaming_to_one_viewer_share_one_recording(tmp_path):
+    cli = rerun_cli()
+    if cli is None:
+        pytest.skip("no `rerun` command (rerun-sdk, the server extra) to stand in for the viewer")
+    port, viewer_port = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    url, rrd = f"rerun+http://127.0.0.1:{viewer_port}/proxy", tmp_path / "viewer.rrd"
+    sink = ["--rerun", "connect", url, "--recording-id", "one-view"]
+    with ProcessGroup(tmp_path / "logs") as procs:
+        # `rerun --save` listens where a viewer would and writes what it receives.
+        procs.start("viewer", [cli, "--save", str(rrd), "--port", str(viewer_port)])
+        wait_listening(procs, "viewer", viewer_port)
+        procs.start("host", [sys.executable, "-m", "nodes", "host", "--listen", endpoint,
+                             "--data", str(tmp_path / "data"), *sink])
+        wait_listening(procs, "host", port)
+        procs.start("camera", [sys.executable, "-m", "nodes", "camera", "--connect", endpoint, "--source", "sim",
+                               "--sim-cameras", "2", "--preview-s", "0.5", "--data", str(tmp_path / "cam"), *sink])
+        with tool_node(endpoint, tmp_path / "data", "one-view-tool") as node:
+            previews: list[Preview] = []
+            node.subscribe(node.keys.preview_all, lambda m, k: previews.append(m), Preview)
+            assert RigClient(node).wait_synced(1, 45), procs.log_tail("host") + procs.log_tail("camera")
+            assert wait_for(lambda: len(previews) >= 2, 10)
+        time.sleep(0.5)
+        assert procs.stop("camera") == 0 and procs.stop("host") == 0
+        procs.stop("viewer")
+    rows, ids = rerun_rows(cli, rrd)
+    assert ids == {"one-view"}, ids
+    assert rows.get("/__properties", 0) >= 2, rows       # one per node: host and camera
+    assert "/sync/cam00/delay_ms" in rows and rows.get("/preview/cam00", 0) >= 1, rows

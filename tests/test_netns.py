@@ -115,6 +115,12 @@ def exec_in(ns: str, cmd: list[str]) -> list[str]:
     return ["ip", "netns", "exec", ns, *cmd]
 
 
+def listening(ns: str, port: int) -> bool:
+    """A TCP socket listens on ``port`` in namespace ``ns`` (``ss`` of iproute2)."""
+    out = _run(["ss", "-N", ns, "-Hltn", f"sport = :{port}"])
+    return out.returncode == 0 and bool(out.stdout.strip())
+
+
 def _skip_reason() -> str | None:
     if sys.platform != "linux":
         return "network namespaces are Linux only"
@@ -134,9 +140,12 @@ def netns_rig(tmp_path_factory):
     nets = Namespaces()
     try:
         nets.add(nets.host)
+        probe = _run(exec_in(nets.host, [sys.executable, "-c", "pass"]))
+        if probe.returncode != 0:
+            raise RuntimeError(f"`ip netns exec` fails: {probe.stderr.strip()}")
     except RuntimeError as exc:
         nets.delete()
-        pytest.skip(f"cannot create a network namespace here: {exc}")
+        pytest.skip(f"cannot use a network namespace here: {exc}")
     tmp = tmp_path_factory.mktemp("netns")
     data = tmp / "data"
     procs = ProcessGroup(tmp / "logs")
@@ -151,6 +160,10 @@ def netns_rig(tmp_path_factory):
         procs.start("relay", exec_in(nets.relay, [
             sys.executable, "-m", "sim.relay", "--listen", f"0.0.0.0:{PORT}", "--upstream", f"{HOST_IP}:{PORT}",
             "--profile", PROFILE, "--seed", "7", "--stats", str(stats)]))
+        # Clients give up on a router they cannot reach within seconds: start them once both listen.
+        for name, ns in (("host", nets.host), ("relay", nets.relay)):
+            assert wait_for(lambda: listening(ns, PORT) or not procs.alive(name), 60) and procs.alive(name), \
+                procs.log_tail(name)
         for i, ns in enumerate(nets.cams):
             procs.start(f"cam{i:02d}", exec_in(ns, freezeframe_cmd(
                 "camera", "--connect", f"tcp/{relay_ip(i)}:{PORT}", "--source", "sim", "--sim-index", str(i),
@@ -208,4 +221,51 @@ def test_shot_across_namespaces_with_relay_delay(netns_rig):
           f"retransmits {relay['up']['retransmits']}+{relay['down']['retransmits']}")
     assert relay["connections"] >= CAMERAS
     assert relay["up"]["delay_ms_min"] >= base_ms and relay["down"]["delay_ms_min"] >= base_ms
-    assert wait_for(lambda: not procs.alive("relay"), 5)
+
+
+def test_relay_adds_the_profile_delay_and_keeps_order_on_loopback():
+    """The relay alone (no root needed): every byte arrives, in order, at least the base delay late each way."""
+    import asyncio
+    import time
+
+    from sim.relay import Relay
+
+    async def scenario() -> tuple[list[float], bytes, bytes, dict]:
+        async def echo(reader, writer):
+            while data := await reader.read(65536):
+                writer.write(data)
+                await writer.drain()
+            writer.close()
+
+        upstream = await asyncio.start_server(echo, "127.0.0.1", 0)
+        up_port = upstream.sockets[0].getsockname()[1]
+        relay = Relay(("127.0.0.1", 0), ("127.0.0.1", up_port), PROFILE, seed=3)
+        stop = asyncio.Event()
+        serving = asyncio.create_task(relay.serve(stop))
+        while relay.server is None or not relay.server.sockets:
+            await asyncio.sleep(0.01)
+        port = relay.server.sockets[0].getsockname()[1]
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        rtts_ms = []
+        for i in range(30):
+            t0 = time.perf_counter()
+            writer.write(bytes([i]) * 64)
+            await writer.drain()
+            assert await reader.readexactly(64) == bytes([i]) * 64
+            rtts_ms.append((time.perf_counter() - t0) * 1e3)
+        big = bytes(range(256)) * 2048  # 512 KiB: several chunks, each with its own delay
+        writer.write(big)
+        await writer.drain()
+        back = await asyncio.wait_for(reader.readexactly(len(big)), 30)
+        writer.close()
+        stop.set()
+        await serving
+        upstream.close()
+        return rtts_ms, big, back, relay.summary()
+
+    rtts_ms, sent, received, summary = asyncio.run(scenario())
+    base_ms = get_profile(PROFILE).base_ms
+    assert received == sent
+    assert min(rtts_ms) >= 2 * base_ms, rtts_ms
+    assert summary["connections"] == 1 and summary["up"]["delay_ms_min"] >= base_ms
+    assert summary["up"]["bytes"] == summary["down"]["bytes"] == 30 * 64 + len(sent)

@@ -173,3 +173,26 @@ def test_camera_may_publish_only_under_its_own_key(rig):
         assert [k for k in seen_frames if not k.endswith(("/cam02", "/cam03"))] == []
     log = (rig["procs"].log_dir / "host.log").read_text()
     assert "cam03" not in log
+
+
+def test_web_gateway_publishes_only_for_its_browser_cameras(rig):
+    sec, endpoint = rig["sec"], rig["endpoint"]
+    keys = Keys("rig")
+    ready = shoot(rig)
+    shot_dir = Path(ready.shot_dir)
+    with Node(secure_args(sec.role_configs["web"], endpoint, rig["data"], "gw"), "web") as gw:
+        acks = []
+        gw.subscribe(f"{keys.root}/shot/*/ack/*", lambda m, k: acks.append(m), FrameAck)  # as nodes/web.py does
+        token = gw.session.liveliness().declare_token(keys.alive("camera", "web-3"))
+        time.sleep(0.5)
+        assert wait_for(lambda: "web-3" in rig["op"].alive("camera"), 5)
+        gw.session.put(keys.frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")))
+        gw.session.put(keys.frame(ready.shot, "web-3"), encode(a_frame(ready.shot, "web-3")))
+        assert wait_for(lambda: any(a.cam == "web-3" and a.stored for a in acks), 10), rig["procs"].log_tail("host")
+        assert (shot_dir / "frames" / "web-3.jpg").exists()
+        time.sleep(0.5)
+        assert not (shot_dir / "frames" / "cam03.jpg").exists()
+        shoot(rig)  # the real cameras' acks of this shot are not delivered to the gateway
+        time.sleep(0.5)
+        assert {a.cam for a in acks} == {"web-3"}
+        token.undeclare()

@@ -194,8 +194,8 @@ def intersect_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> t
     return X, normal, hit
 
 
-def intersect_proxy(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder,
-                    depth_radius: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def intersect_proxy(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder, depth_radius: float | None = None,
+                    depth_plane: Plane | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The foreground proxy: the cylinder, or a slimmer depth surface inside its outline.
 
     With ``depth_radius`` < ``cyl.radius`` the cylinder only says which rays see the subject
@@ -205,9 +205,23 @@ def intersect_proxy(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder,
     which joins the slim cylinder's outline continuously. A fat cylinder in front of a slim
     subject displaces it by (radius - true depth) x sin(angle between the cameras).
 
+    With ``depth_plane`` the depth of every ray inside the cylinder's outline comes from that
+    plane instead (``subject_plane``: a flat subject).
+
     Returns:
         points (..., 3), normals (..., 3), hit (...,) bool (as ``intersect_cylinder``).
     """
+    if depth_plane is not None:
+        _, _, hit_out = intersect_cylinder(origin, dirs, cyl)
+        n, p0 = depth_plane.normal, depth_plane.point
+        denom = dirs @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = ((p0 - origin) @ n) / denom
+        ok = hit_out & np.isfinite(lam) & (lam > 0)
+        X = origin + np.where(ok, lam, 0.0)[..., None] * dirs
+        side = np.where((n @ (np.asarray(origin, float) - p0)) >= 0, 1.0, -1.0)
+        normal = np.broadcast_to(side * n, X.shape)
+        return X, normal, ok
     if depth_radius is None or depth_radius >= cyl.radius:
         return intersect_cylinder(origin, dirs, cyl)
     X_out, _, hit_out = intersect_cylinder(origin, dirs, cyl)
@@ -225,6 +239,67 @@ def intersect_proxy(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder,
     X = np.where(skirt[..., None], Xs, X)
     normal = np.where(skirt[..., None], ns, normal)
     return X, normal, hit | skirt
+
+
+def visible_points(points: np.ndarray, cam: CameraModel, cell_px: int | None = None, tol: float = 0.02) -> np.ndarray:
+    """(N,) bool: points not hidden behind nearer points in ``cam`` (a coarse z-buffer).
+
+    A point is kept when its depth is within ``tol`` (relative) of the nearest point that falls
+    into the same image cell; by default the cells hold about six points each on average.
+    """
+    uv, z = cam.project(points, distort=False)
+    w, h = cam.image_size_wh
+    ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    if cell_px is None:
+        if ok.sum() < 2:
+            return ok
+        span = np.ptp(uv[ok], axis=0) + 1.0
+        cell_px = int(max(4, np.sqrt(span[0] * span[1] * 6.0 / ok.sum())))
+    cells = np.full(len(points), -1, np.int64)
+    gw = w // cell_px + 1
+    cells[ok] = (uv[ok, 1] // cell_px).astype(np.int64) * gw + (uv[ok, 0] // cell_px).astype(np.int64)
+    nearest = np.full((h // cell_px + 1) * gw, np.inf)
+    np.minimum.at(nearest, cells[ok], z[ok])
+    vis = np.zeros(len(points), bool)
+    vis[ok] = z[ok] <= nearest[cells[ok]] * (1.0 + tol)
+    return vis
+
+
+def subject_plane(points_fg: np.ndarray, cams: list[CameraModel], cyl: Cylinder, max_thickness: float = 0.25,
+                  min_points: int = 30) -> Plane | None:
+    """A plane through the foreground points that ``cams`` all see, if they are flat enough.
+
+    Some subjects (a figurine's flat side, a relief) are far better described, as the cameras
+    near a view see them, by a plane than by the cylinder's front surface. The plane is fitted
+    (SVD) to the points inside the cylinder visible in every camera of ``cams``; it is returned
+    only when their thickness (third singular value over the second) is below ``max_thickness``.
+
+    Returns:
+        The plane (normal towards the first camera) or None.
+    """
+    P = np.asarray(points_fg, float).reshape(-1, 3)
+    if len(P) < min_points:
+        return None
+    rel = P - cyl.center
+    along = rel @ cyl.axis
+    radial = np.linalg.norm(rel - along[:, None] * cyl.axis, axis=1)
+    P = P[(radial <= cyl.radius) & (np.abs(along) <= cyl.half_height)]
+    if len(P) < min_points:
+        return None
+    vis = np.ones(len(P), bool)
+    for cam in cams:
+        vis &= visible_points(P, cam)
+    P = P[vis]
+    if len(P) < min_points:
+        return None
+    c = P.mean(axis=0)
+    _, sv, vt = np.linalg.svd(P - c, full_matrices=False)
+    if sv[2] > max_thickness * sv[1]:
+        return None
+    n = vt[2]
+    if n @ (cams[0].center - c) < 0:
+        n = -n
+    return Plane(c, n)
 
 
 def cylinder_roi(cam: CameraModel, cyl: Cylinder, margin_px: int = 2) -> tuple[int, int, int, int] | None:
@@ -289,6 +364,7 @@ def enclose_masks(cyl: Cylinder, cameras: dict[str, CameraModel], masks: dict[st
     """
     a, c = cyl.axis, cyl.center
     r_need, lo, hi = cyl.radius, -cyl.half_height, cyl.half_height
+    rays = []
     for name, m in masks.items():
         cam = cameras.get(name)
         if cam is None:
@@ -308,11 +384,23 @@ def enclose_masks(cyl: Cylinder, cameras: dict[str, CameraModel], masks: dict[st
         w_perp = w - (w @ a) * a
         lam = -(d_perp @ w_perp) / np.maximum(np.einsum("ij,ij->i", d_perp, d_perp), 1e-18)
         dist = np.linalg.norm(w_perp + lam[:, None] * d_perp, axis=1)
-        hgt = (w @ a) + lam * d_par
         r_need = max(r_need, float(np.percentile(dist, pct)))
+        rays.append((cam.center, d))
+    r = min(r_need, max_growth * cyl.radius)
+    for o, d in rays:  # heights where the rays enter the (infinite) cylinder of the new radius
+        w = o - c
+        d_par = d @ a
+        d_perp = d - d_par[:, None] * a
+        w_perp = w - (w @ a) * a
+        A = np.einsum("ij,ij->i", d_perp, d_perp)
+        B = 2.0 * (d_perp @ w_perp)
+        C = float(w_perp @ w_perp) - r * r
+        disc = B * B - 4 * A * C
+        lam = np.where(disc >= 0, (-B - np.sqrt(np.maximum(disc, 0))) / (2 * np.maximum(A, 1e-18)),
+                       -B / (2 * np.maximum(A, 1e-18)))  # a miss: its closest approach
+        hgt = (w @ a) + lam * d_par
         lo = min(lo, float(np.percentile(hgt, 100.0 - pct)))
         hi = max(hi, float(np.percentile(hgt, pct)))
-    r = min(r_need, max_growth * cyl.radius)
     lo = max(lo, -cyl.half_height - (max_growth - 1.0) * 2.0 * cyl.half_height)
     hi = min(hi, cyl.half_height + (max_growth - 1.0) * 2.0 * cyl.half_height)
     return Cylinder(c + 0.5 * (lo + hi) * a, a, r, 0.5 * (hi - lo))
@@ -397,6 +485,7 @@ class FramePlan:
     fg_seen: np.ndarray | None = None
     bg_fix: list = field(default_factory=list)
     bg_coverage: np.ndarray | None = None
+    fg_plane: Plane | None = None
 
     @property
     def nbytes(self) -> int:
@@ -418,10 +507,13 @@ class Renderer:
         room: map the background through this floor-and-wall proxy instead of the planes
             (ray maps and ``remap`` rather than homographies).
         depth_radius: a slimmer depth surface inside the cylinder (``intersect_proxy``).
+        points_fg: (N, 3) foreground points; per view, where the points both source cameras
+            see are flat, their plane gives the foreground depth (``subject_plane``).
     """
 
     def __init__(self, sources: dict[str, SourceView], cylinder: Cylinder, visibility: bool = True,
-                 blend: str = "two", room: Room | None = None, depth_radius: float | None = None):
+                 blend: str = "two", room: Room | None = None, depth_radius: float | None = None,
+                 points_fg: np.ndarray | None = None):
         if not sources:
             raise RenderError("the renderer needs at least one real camera's textures")
         if blend not in ("two", "nearest"):
@@ -432,6 +524,7 @@ class Renderer:
         self.blend = blend
         self.room = room
         self.depth_radius = depth_radius
+        self.points_fg = None if points_fg is None or len(points_fg) == 0 else np.asarray(points_fg, float)
 
     # ----- planning
     def plan(self, virtual: CameraModel, source_names: list[str], weights: list[float],
@@ -482,7 +575,11 @@ class Renderer:
             rays = full_rays[y0:y1, x0:x1]
         else:
             rays = pixel_rays(virtual, roi)
-        X, normal, hit = intersect_proxy(virtual.center, rays, self.cylinder, self.depth_radius)
+        plane = None
+        if self.points_fg is not None:
+            plane = subject_plane(self.points_fg, [s.cam for s in srcs], self.cylinder)
+        plan.fg_plane = plane
+        X, normal, hit = intersect_proxy(virtual.center, rays, self.cylinder, self.depth_radius, plane)
         wpix, seen = [], np.zeros(hit.shape, bool)
         for s, wgt in zip(srcs, ws):
             mx, my, inside = _project_map(s.cam, X, hit)
@@ -574,9 +671,10 @@ class Renderer:
 
 
 def render_filled(renderer: Renderer, virtual: CameraModel, ranked: list[str], weights: list[float],
-                  inpaint_holes: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                  inpaint_holes: bool = True, hole_image: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Render from the two nearest sources, then fill what neither saw from the next sources in
-    ``ranked`` (nearest first), and what no source saw by inpainting (Telea at 1/4 size).
+    ``ranked`` (nearest first), and what no source saw from ``hole_image`` (e.g. the nearest
+    photo as it is) or else by inpainting (Telea at 1/4 size).
 
     For single views (a held-out camera), where the video's two-source frame would leave the
     background black wherever two cameras far apart do not overlap.
@@ -594,7 +692,11 @@ def render_filled(renderer: Renderer, virtual: CameraModel, ranked: list[str], w
         take = ~seen & (ax["bg_coverage"] == 255)
         img[take] = extra[take]
         seen |= take
-    if inpaint_holes and not seen.all():
+    if hole_image is not None and not seen.all():
+        if hole_image.shape != img.shape:
+            raise RenderError(f"hole_image is {hole_image.shape}, the view {img.shape}")
+        img[~seen] = hole_image[~seen]
+    elif inpaint_holes and not seen.all():
         h, w = seen.shape
         small = cv2.resize(img, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
         hole = cv2.resize((~seen).astype(np.uint8) * 255, small.shape[1::-1], interpolation=cv2.INTER_NEAREST)

@@ -98,7 +98,9 @@ class ShotGeometry:
         plane: the background plane (paper: through mu_B, facing the rig).
         planes: optional per-camera background planes (rings where no single plane faces all).
         up: (3,) world up.
-        rig_from_world: (3, 3) rotation into the rig frame; rig_origin (3,) its origin.
+        rig_from_world: (3, 3) orthonormal, rows = the rig's x, y, z axes in world coordinates
+            (determinant -1: x right, y up, z forward is left-handed); rig_origin (3,) its origin
+            (the mean camera centre).
         source: ``"sfm"``, ``"calibration"`` or ``"reuse"``.
         dropped: camera ids that were expected but not registered.
         reprojection_error_px: mean reprojection error of the points (0 = unknown).

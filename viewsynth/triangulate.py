@@ -11,7 +11,6 @@ Convention:
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import cv2

@@ -118,5 +118,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=5, help="timed runs per image (after one warm-up)")
     p.add_argument("--out", help="write mask overlays and inpainted backgrounds here (PNG)")
+    p.add_argument("--geometry-worker", action="store_true",
+                   help="also segment with the geometry worker's output (known cameras; ~15 s more)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_bench_texture)

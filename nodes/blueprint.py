@@ -1,0 +1,30 @@
+"""The one Rerun blueprint of a rig session: the 3D scene, the cameras' images, the video, sync."""
+
+from __future__ import annotations
+
+
+def rig_blueprint(cameras: list[str] | None = None):
+    """3D world (frustums with images, points, proxies, virtual path) beside the rendered frame,
+    the real images in a grid, and the clock statistics over time."""
+    import rerun.blueprint as rrb
+
+    cams = cameras or []
+    image_views = [rrb.Spatial2DView(origin=f"world/cams/{c}", contents="$origin/**", name=c) for c in cams]
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="world", name="rig"),
+                rrb.Spatial2DView(origin="render/frame", name="bullet time"),
+                column_shares=[3, 2],
+            ),
+            rrb.Horizontal(
+                rrb.Grid(*image_views, name="cameras") if image_views
+                else rrb.Spatial2DView(origin="capture", name="captures"),
+                rrb.Tabs(rrb.TimeSeriesView(origin="sync", name="clock sync"),
+                         rrb.Spatial2DView(origin="preview", name="aiming preview")),
+                column_shares=[3, 2],
+            ),
+            row_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )

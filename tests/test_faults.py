@@ -1,0 +1,410 @@
+"""Faults survived and bad input rejected (issue 8), on a rig of real processes over loopback Zenoh.
+
+One rig for the module: a host and three simulated cameras whose uplink is slow (each frame waits
+``--sim-upload-delay-s`` in the camera's outbox), so a shot can be interrupted mid-upload. In order:
+bad frames and ids are refused with a reason and nothing is written outside the shot folder; frames
+of an earlier shot arriving late are stored with their own shot; a camera killed (-9) mid-upload
+delivers its frame after a restart; a host killed (-9) mid-shot is restarted, the cameras
+reconnect, re-sync and resend by themselves and the shot completes; a camera whose wall clock
+jumps notices it and still captures on time. Disk: retention (``--keep``) and a full disk, on a
+host object in-process (a small tmpfs when this machine lets us mount one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
+from nodes.shoot import RigClient
+from nodes.store import StoreError, safe_relpath, shot_path
+from protocol.errors import ProtocolError
+from protocol.messages import ClockReport, Frame, FrameAck, Status, decode, encode, message_types
+from tests.conftest import node_args, tool_node
+
+CAMERAS = 3
+UPLOAD_DELAY_S = 1.5
+FRAME_TIMEOUT_S = 10
+
+
+def camera_cmd(endpoint: str, i: int, cam_data: Path, *extra: str) -> list[str]:
+    return freezeframe_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-index", str(i),
+                           "--sim-cameras", str(CAMERAS), "--sim-size", "320", "240", "--sim-profile", "lan",
+                           "--resync-s", "30", "--sim-upload-delay-s", str(UPLOAD_DELAY_S),
+                           "--data", str(cam_data), *extra)
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("faults")
+    data = tmp / "data"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = ProcessGroup(tmp / "logs")
+    host_cmd = freezeframe_cmd("host", "--listen", endpoint, "--data", str(data), "--frame-timeout-s",
+                               str(FRAME_TIMEOUT_S))
+    procs.start("host", host_cmd)
+    cam_data = {f"cam{i:02d}": tmp / f"camdata{i}" for i in range(CAMERAS)}
+    for i, (cam, d) in enumerate(cam_data.items()):
+        procs.start(cam, camera_cmd(endpoint, i, d))
+    with tool_node(endpoint, data) as node:
+        client = RigClient(node)
+        assert client.wait_synced(CAMERAS, 60), procs.log_tail("host") + procs.log_tail("cam00")
+        yield {"tmp": tmp, "endpoint": endpoint, "data": data, "procs": procs, "node": node, "client": client,
+               "host_cmd": host_cmd, "cam_data": cam_data}
+    procs.stop_all()
+
+
+def request(rig, settings_: dict | None = None):
+    client = rig["client"]
+    rid = client.request(settings_)
+    shoot = client.wait_shot(rid, 10)
+    assert shoot is not None, rig["procs"].log_tail("host")
+    return shoot
+
+
+def shoot_ready(rig, settings_: dict | None = None, timeout_s: float = 40):
+    shoot = request(rig, settings_)
+    ready = rig["client"].wait_ready(shoot.shot, timeout_s)
+    assert ready is not None, rig["procs"].log_tail("host")
+    return shoot, ready
+
+
+def outbox(rig, cam: str, shot: str) -> Path:
+    return rig["cam_data"][cam] / "outbox" / cam / f"{shot}.frame"
+
+
+def log_from(rig, name: str, offset: int) -> str:
+    return (rig["procs"].log_dir / f"{name}.log").read_text(errors="replace")[offset:]
+
+
+def log_size(rig, name: str) -> int:
+    p = rig["procs"].log_dir / f"{name}.log"
+    return p.stat().st_size if p.exists() else 0
+
+
+def jpeg_of(w: int, h: int, seed: int = 0) -> bytes:
+    img = np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
+    return cv2.imencode(".jpg", img)[1].tobytes()
+
+
+def files_under(root: Path) -> set[Path]:
+    return {p for p in root.rglob("*") if p.is_file()}
+
+
+# --- bad input --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cls", sorted(message_types().values(), key=lambda c: c.TYPE), ids=lambda c: c.TYPE)
+def test_every_message_type_has_a_size_limit(cls):
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        decode(b"\x00" * (cls.MAX_BYTES + 1), cls)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.sampled_from(list("ab./\\\x00%*$") + ["..", "/", "frames", "textures", "shot.json"]),
+                max_size=12).map("".join))
+def test_fuzz_store_paths_stay_inside_the_shot_folder(relpath):
+    root = Path("/data/shots/s1")
+    try:
+        rel = safe_relpath(relpath)
+    except StoreError:
+        return
+    resolved = (root / rel).resolve()
+    assert resolved.is_relative_to(root) and resolved != root
+
+
+def test_bad_frames_and_ids_rejected_nothing_written_outside_the_shot(rig):
+    node, keys = rig["node"], rig["node"].keys
+    _, ready = shoot_ready(rig)
+    shot = ready.shot
+    shot_dir = Path(ready.shot_dir)
+    before = files_under(rig["tmp"] / "data")
+    acks: dict[str, FrameAck] = {}
+    node.subscribe(f"{keys.root}/shot/*/ack/*", lambda m, k: acks.__setitem__(m.cam, m), FrameAck)
+    time.sleep(0.3)
+
+    def put_frame(cam: str, jpeg: bytes, size_wh, shot_id: str = shot, key: str | None = None):
+        body = encode(Frame(shot_id, cam, jpeg or b"x", list(size_wh) if min(size_wh) > 0 else [1, 1],
+                            0.0, 1, 1, 0, 0, 0))
+        if not jpeg or min(size_wh) <= 0:  # encode() validates nothing, so patch the fields by hand
+            from protocol.codec import pack, unpack
+            raw = unpack(body, 2**30)
+            raw["jpeg"] = jpeg
+            raw["image_size_wh"] = list(size_wh)
+            body = pack(raw)
+        node.session.put(key or keys.frame(shot_id if "/" not in shot_id else shot, cam if "/" not in cam else "x"),
+                         body)
+
+    good = jpeg_of(320, 240)
+    put_frame("cam10", b"", (320, 240))                                       # zero bytes
+    put_frame("cam11", good, (0, 0))                                          # zero-sized image
+    put_frame("cam12", b"\xff\xd8\xff\xe0 not really a jpeg" * 10, (320, 240))  # corrupt
+    put_frame("cam13", good[: len(good) // 2], (320, 240))                    # truncated
+    put_frame("cam14", jpeg_of(8200, 16), (8200, 16))                         # over the side limit
+    put_frame("cam15", jpeg_of(8200, 16), (320, 240))                         # lies about its size
+    put_frame("cam16", jpeg_of(8, 8), (8, 8))                                 # too small
+    node.session.put(keys.frame(shot, "cam17"), b"\x00" * (Frame.MAX_BYTES + 1))   # oversized message
+    # ids with a path separator or '..', in the key and in the message
+    for shot_id, cam, key in [("..", "cam18", f"{keys.root}/shot/../frame/cam18"),
+                              (shot, "..", f"{keys.root}/shot/{shot}/frame/.."),
+                              (shot, "../../../escape", f"{keys.root}/shot/{shot}/frame/escape"),
+                              ("../../escape", "cam19", f"{keys.root}/shot/escape/frame/cam19"),
+                              (shot, "a%2Fb", f"{keys.root}/shot/{shot}/frame/a%2Fb")]:
+        try:
+            put_frame(cam, good, (320, 240), shot_id=shot_id, key=key)
+        except zenoh.ZError:
+            pass  # Zenoh itself refused the key
+    # store queries outside the shot folder
+    for rel in ["../../../etc/passwd", "frames/../../shot.json", "..", "frames/..", "shot.json/../x", "a%2F..%2Fb"]:
+        try:
+            assert list(r for r in node.session.get(f"{keys.root}/store/{shot}/{rel}", timeout=1.0)
+                        if r.ok is not None) == []
+        except zenoh.ZError:
+            pass
+    assert wait_for(lambda: {"cam12", "cam13", "cam15", "cam16"} <= set(acks), 10), (acks, rig["procs"].log_tail("host"))
+    reasons = {cam: a.reason for cam, a in acks.items() if not a.stored}
+    assert "does not decode" in reasons["cam12"] and "does not decode" in reasons["cam13"]
+    assert "but the frame says" in reasons["cam15"]
+    assert "outside 16..8192" in reasons["cam16"]
+    assert not any(a.stored for a in acks.values() if a.cam.startswith("cam1"))
+    expected_log = ["frame.jpeg is empty", "image_size_wh [0, 0]", "image_size_wh [8200, 16]", "exceeds the limit",
+                    "invalid frame.cam '../../../escape'", "invalid frame.shot '../../escape'"]
+    assert wait_for(lambda: all(x in log_from(rig, "host", 0) for x in expected_log), 20), \
+        [x for x in expected_log if x not in log_from(rig, "host", 0)]
+    after = files_under(rig["tmp"] / "data")
+    new = after - before
+    assert all(p.is_relative_to(shot_dir) for p in new), new
+    assert {p.name for p in new} <= {"shot.json"}, new  # only the shot's record of the refusals
+    info = json.loads((shot_dir / "shot.json").read_text())
+    assert {"cam12", "cam13", "cam15", "cam16"} <= set(info["rejected"])
+    assert not list(rig["tmp"].glob("escape*")) and not (rig["tmp"] / "data" / "escape").exists()
+    assert rig["procs"].alive("host")
+    _, ready2 = shoot_ready(rig)
+    assert ready2.missing == []
+
+
+# --- faults -----------------------------------------------------------------------------
+
+def test_late_frames_are_stored_with_their_own_shot(rig):
+    # Shot A with a deadline shorter than the cameras' uplink: all its frames arrive after it was
+    # announced ready, while shot B is being taken.
+    a = request(rig, {"frame_timeout_s": 0.3})
+    ready_a = rig["client"].wait_ready(a.shot, 10)
+    assert ready_a is not None and sorted(ready_a.missing) == ["cam00", "cam01", "cam02"]
+    b, ready_b = shoot_ready(rig)
+    assert ready_b.missing == []
+    dir_a, dir_b = Path(ready_a.shot_dir), Path(ready_b.shot_dir)
+    assert wait_for(lambda: len(list((dir_a / "frames").glob("*.jpg"))) == CAMERAS, 15)
+    for cam in ("cam00", "cam01", "cam02"):
+        ev_a = json.loads((dir_a / "frames" / f"{cam}.json").read_text())
+        ev_b = json.loads((dir_b / "frames" / f"{cam}.json").read_text())
+        assert ev_a["capture_at_ns"] == a.capture_at_ns and ev_a["shot"] == a.shot
+        assert ev_b["capture_at_ns"] == b.capture_at_ns and ev_b["shot"] == b.shot
+    info_a = json.loads((dir_a / "shot.json").read_text())
+    info_b = json.loads((dir_b / "shot.json").read_text())
+    assert sorted(info_a["late"]) == ["cam00", "cam01", "cam02"] and info_a["missing"] == []
+    assert info_b["late"] == [] and sorted(info_b["delivered"]) == ["cam00", "cam01", "cam02"]
+
+
+def test_camera_killed_mid_upload_delivers_after_restart(rig):
+    procs = rig["procs"]
+    shoot = request(rig)
+    spooled = outbox(rig, "cam02", shoot.shot)
+    assert wait_for(spooled.exists, 10), procs.log_tail("cam02")
+    procs.kill("cam02")  # SIGKILL while the frame waits for its upload
+    assert spooled.exists()
+    shot_dir = shot_path(rig["data"], shoot.shot)
+    assert not (shot_dir / "frames" / "cam02.jpg").exists()
+    procs.start("cam02", camera_cmd(rig["endpoint"], 2, rig["cam_data"]["cam02"]))
+    ready = rig["client"].wait_ready(shoot.shot, FRAME_TIMEOUT_S + 10)
+    assert ready is not None
+    # stored once, from the restarted camera's outbox; the outbox is emptied by the ack
+    assert wait_for(lambda: (shot_dir / "frames" / "cam02.jpg").exists(), 15), procs.log_tail("host")
+    assert wait_for(lambda: not spooled.exists(), 10)
+    ev = json.loads((shot_dir / "frames" / "cam02.json").read_text())
+    assert ev["capture_at_ns"] == shoot.capture_at_ns
+    assert "outbox: 1 frame(s) of an earlier run" in log_from(rig, "cam02", 0)
+    rig["tested"] = {"camera_kill_in_time": "cam02" in ready.delivered}
+    assert wait_for(lambda: "cam02" in rig["node"].alive("camera"), 15)
+    _, ready2 = shoot_ready(rig)
+    assert ready2.missing == []
+
+
+def test_host_killed_mid_shot_resumes_and_cameras_resync(rig):
+    procs, node = rig["procs"], rig["node"]
+    shoot = request(rig)
+    shot_dir = shot_path(rig["data"], shoot.shot)
+    assert wait_for(lambda: all(outbox(rig, c, shoot.shot).exists() for c in ("cam00", "cam01", "cam02")), 10)
+    procs.kill("host")  # SIGKILL: frames are captured and waiting in the cameras' outboxes
+    info = json.loads((shot_dir / "shot.json").read_text())
+    assert info["status"] == "capturing" and info["delivered"] == []
+    offset = log_size(rig, "host")
+    cam_offsets = {c: log_size(rig, c) for c in ("cam00", "cam01", "cam02")}
+    time.sleep(1.0)
+    with rig["client"].cond:
+        rig["client"].synced.clear()  # from here on, only reports sent to the new host count
+    procs.start("host", rig["host_cmd"])
+
+    def done():
+        i = json.loads((shot_dir / "shot.json").read_text())
+        return i["status"] == "ready" and sorted(i["delivered"]) == ["cam00", "cam01", "cam02"]
+    assert wait_for(done, 30), log_from(rig, "host", offset)
+    info = json.loads((shot_dir / "shot.json").read_text())
+    assert info["missing"] == [] and info["late"] == []
+    assert "resumed" in log_from(rig, "host", offset)
+    for cam, off in cam_offsets.items():
+        assert "is back: re-synchronising and resending" in log_from(rig, cam, off), log_from(rig, cam, off)
+        assert not outbox(rig, cam, shoot.shot).exists()
+    # the cameras re-synchronised by themselves (their periodic resync is 30 s away): a new shot
+    # right now has all of them
+    assert wait_for(lambda: "host" in node.alive("host"), 15)
+    assert rig["client"].wait_synced(CAMERAS, 10)
+    _, ready = shoot_ready(rig)
+    assert sorted(ready.delivered) == ["cam00", "cam01", "cam02"] and ready.missing == []
+
+
+def test_clock_step_is_noticed_and_resynced(rig):
+    procs = rig["procs"]
+    procs.stop("cam00")
+    offset = log_size(rig, "cam00")
+    procs.start("cam00", camera_cmd(rig["endpoint"], 0, rig["cam_data"]["cam00"], "--sim-step-at-s", "6",
+                                    "--sim-step-ms", "1500"))
+    assert wait_for(lambda: "clock re-synchronised" in log_from(rig, "cam00", offset), 40), log_from(rig, "cam00", offset)
+    log = log_from(rig, "cam00", offset)
+    assert "wall clock stepped by +1500" in log
+    time.sleep(0.5)
+    shoot, ready = shoot_ready(rig)
+    assert ready.missing == []
+    shot_dir = Path(ready.shot_dir)
+    ev = json.loads((shot_dir / "frames" / "cam00.json").read_text())
+    # the simulator's truth: the camera exposed on time although its clock jumped by 1.5 s
+    assert abs(ev["extra"]["sim"]["true_exposure_ns"] - shoot.capture_at_ns) < 5_000_000
+    info = json.loads((shot_dir / "shot.json").read_text())
+    assert info["sync"]["cam00"]["steps"] >= 1
+
+
+# --- disk -------------------------------------------------------------------------------
+
+def host_args(data: Path, **kw) -> argparse.Namespace:
+    base = dict(rig="disk", mode="router", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[], multicast="off",
+                zenoh_config=None, node_id="host", data=str(data), rerun=["off"], recording_id=None,
+                allowance_ms=20.0, frame_timeout_s=2.0, forget_s=600.0, keep=0, min_free_mb=0.0, sim_truth=False)
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+class InProcessHost:
+    """A Host object on its own router session, with one fake synchronised camera."""
+
+    def __init__(self, args):
+        from nodes.host import Host
+        from nodes.runtime import Node
+
+        self.node = Node(args, "host", "host").__enter__()
+        self.host = Host(self.node, args)
+        self.host.on_alive("ff/disk/alive/camera/cam00", True)
+        self.host.sync["cam00"] = ClockReport("cam00", 0, 1000, 1000, 1000, 2000, 0.0, 10)
+        self.statuses: list[Status] = []
+        self.node.subscribe(self.node.keys.status_all, lambda m, k: self.statuses.append(m), Status)
+
+    def shoot_and_store(self, jpeg: bytes):
+        s = self.host.shoot(request_id="r1")
+        if s is None:
+            return None, None
+        return s, self.host._store_frame(Frame(s.shot, "cam00", jpeg, [320, 240], 0.0, s.capture_at_ns,
+                                               s.capture_at_ns, 0, 0, 0))
+
+    def close(self):
+        self.node.__exit__(None, None, None)
+
+
+def test_keep_n_retention_removes_the_oldest_shots(tmp_path):
+    h = InProcessHost(host_args(tmp_path / "data", keep=3))
+    try:
+        made = []
+        for _ in range(5):
+            s, reason = h.shoot_and_store(jpeg_of(320, 240))
+            assert reason == ""
+            assert wait_for(lambda: s.ready, 5)
+            made.append(s.shot)
+        left = sorted(p.name for p in (tmp_path / "data" / "shots").iterdir())
+        assert left == made[-3:]
+    finally:
+        h.close()
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    out = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=72m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if out.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def fill(mnt: Path, leave_bytes: int) -> Path:
+    filler = mnt / "filler"
+    free = os.statvfs(mnt).f_bavail * os.statvfs(mnt).f_frsize
+    with open(filler, "wb") as f:
+        f.truncate(0)
+        chunk = b"\0" * 2**20
+        left = free - leave_bytes
+        while left > 0:
+            try:
+                left -= f.write(chunk[: min(len(chunk), left)])
+            except OSError:
+                break
+    return filler
+
+
+def no_partial_files(root: Path) -> bool:
+    return not [p for p in root.rglob("*") if p.name.endswith(".tmp")]
+
+
+def test_full_disk_refuses_frames_and_shots_and_leaves_no_partial_file(small_disk):
+    data = small_disk / "data"
+    h = InProcessHost(host_args(data, min_free_mb=1.0))
+    try:
+        jpeg = jpeg_of(320, 240)
+        s, reason = h.shoot_and_store(jpeg)
+        assert reason == ""  # room: a shot and its frame
+        s2 = h.host.shoot(request_id="r2")
+        assert s2 is not None
+        filler = fill(small_disk, 200_000)
+        frame = Frame(s2.shot, "cam00", jpeg_of(320, 240, 1), [320, 240], 0.0, 1, 1, 0, 0, 0)
+        # 1. the reserve check refuses the frame before writing anything
+        reason = h.host._store_frame(frame)
+        assert "disk nearly full" in reason
+        # 2. without the reserve the write itself fails (ENOSPC) and cleans up after itself
+        h.host.args.min_free_mb = -1000.0
+        big = Frame(s2.shot, "cam00", jpeg_of(1200, 900, 2), [1200, 900], 0.0, 1, 1, 0, 0, 0)
+        assert len(big.jpeg) > 300_000
+        reason = h.host._store_frame(big)
+        assert "not stored" in reason and "No space left" in reason
+        assert not (s2.dir / "frames" / "cam00.jpg").exists() and no_partial_files(data)
+        h.host.args.min_free_mb = 1.0
+        # 3. a new shot is refused with a clear error, published for the asker
+        assert h.host.shoot(request_id="r3") is None
+        assert wait_for(lambda: any(m.shot == "refused-r3" for m in h.statuses), 5)
+        refusal = next(m for m in h.statuses if m.shot == "refused-r3")
+        assert refusal.error and "disk nearly full" in refusal.message
+        # 4. space freed: the camera's resend is stored
+        filler.unlink()
+        assert h.host._store_frame(frame) == ""
+        assert (s2.dir / "frames" / "cam00.jpg").read_bytes() == frame.jpeg and no_partial_files(data)
+    finally:
+        h.close()
