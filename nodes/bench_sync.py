@@ -21,10 +21,10 @@ import cv2
 import numpy as np
 
 from nodes.procs import ProcessGroup, free_port, freezeframe_cmd
-from nodes.runtime import Node, add_node_args
+from nodes.runtime import Node
 from nodes.shoot import RigClient
 from nodes.store import read_json
-from protocol.constants import NS_PER_MS, NS_PER_S
+from protocol.constants import NS_PER_MS
 
 
 def stopwatch_quads(n_cameras: int, size_wh=(800, 600), seed: int = 0) -> dict[str, np.ndarray]:

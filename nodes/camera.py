@@ -36,6 +36,7 @@ from sim.network import NetworkModel
 from viewsynth.camera import write_atomic
 
 CLOCK_WATCH_PERIOD_S = 0.2       # how often the wall clock is compared with the monotonic clock
+CLOCK_WATCH_BRACKET_NS = 500_000  # a comparison whose monotonic readings are further apart is retried
 
 
 def encode_jpeg(image_rgb: np.ndarray, quality: int, max_width: int) -> tuple[bytes, tuple[int, int], float]:
@@ -195,9 +196,12 @@ class Camera:
         a jump beyond CLOCK_STEP_THRESHOLD_NS is a step: the estimator's samples are moved by it,
         so the next shot is placed right already, and a full burst confirms the new offset.
         """
-        last = self.clock.now_ns() - time.monotonic_ns()
+        last = self._wall_minus_monotonic_ns()
         while not self.node.wait(CLOCK_WATCH_PERIOD_S):
-            now = self.clock.now_ns() - time.monotonic_ns()
+            now = self._wall_minus_monotonic_ns()
+            if now is None or last is None:
+                last = now if now is not None else last
+                continue
             step_ns = now - last
             last = now
             if abs(step_ns) <= CLOCK_STEP_THRESHOLD_NS:
@@ -213,6 +217,17 @@ class Camera:
             self.node.counters["clock_steps"] += 1
             self.node.log.warning("wall clock stepped by %+.1f ms: estimate moved, re-synchronising", step_ns / 1e6)
             self.resync.set()
+
+    def _wall_minus_monotonic_ns(self, tries: int = 5) -> int | None:
+        """The wall clock minus the monotonic clock, read between two monotonic readings less than
+        0.5 ms apart (a thread descheduled mid-reading must not look like a step); None if none was."""
+        for _ in range(tries):
+            m0 = time.monotonic_ns()
+            wall = self.clock.now_ns()
+            m1 = time.monotonic_ns()
+            if m1 - m0 < CLOCK_WATCH_BRACKET_NS:
+                return wall - (m0 + m1) // 2
+        return None
 
     def on_host_alive(self, key: str, alive: bool) -> None:
         """The host's liveliness: when it comes back (host restart, reconnection) re-sync and resend."""

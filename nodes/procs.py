@@ -80,6 +80,14 @@ class ProcessGroup:
         self.stop_all()
 
 
+def port_listening(endpoint: str) -> bool:
+    """True when something accepts TCP connections at ``tcp/<host>:<port>``."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, int(port))) == 0
+
+
 def wait_for(predicate, timeout_s: float, interval_s: float = 0.1) -> bool:
     until = time.monotonic() + timeout_s
     while time.monotonic() < until:

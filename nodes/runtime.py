@@ -29,6 +29,10 @@ from protocol.keys import Keys
 from protocol.messages import Status, decode, encode
 
 DEFAULT_PORT = 7447
+
+
+class NodeStartError(RuntimeError):
+    """The node could not start (unreachable router, bad config)."""
 DEFAULT_RIG = "rig"
 DEFAULT_DATA = "./freezeframe-data"
 
@@ -115,10 +119,6 @@ def _config_list(conf: zenoh.Config, key: str) -> list:
     if isinstance(value, dict):
         return [e for v in value.values() if isinstance(v, list) for e in v]
     return value if isinstance(value, list) else []
-
-
-class NodeStartError(RuntimeError):
-    """The node could not start (unreachable router, bad config)."""
 
 
 def open_session(args: argparse.Namespace) -> zenoh.Session:
@@ -323,11 +323,19 @@ def open_rerun(args: argparse.Namespace, node_id: str):
     All nodes of a rig session use one recording id so their data land in one view.
     """
     mode, arg = parse_rerun_option(getattr(args, "rerun", ["off"]))
+    recording_id = getattr(args, "recording_id", None) or f"freezeframe-{getattr(args, 'rig', DEFAULT_RIG)}"
+    return open_rerun_stream(mode, arg, recording_id)
+
+
+def open_rerun_stream(mode: str, arg: str | None, recording_id: str):
+    """A ``rerun.RecordingStream`` sending to ``mode`` (save PATH, connect URL, spawn), None for off."""
     if mode == "off":
         return None
-    import rerun as rr  # only nodes that log import it
-
-    recording_id = getattr(args, "recording_id", None) or f"freezeframe-{getattr(args, 'rig', DEFAULT_RIG)}"
+    try:
+        import rerun as rr  # only nodes that log import it
+    except ImportError:
+        raise NodeStartError("--rerun needs rerun-sdk, which the light install leaves out: "
+                             "pip install 'freezeframe[server]' or run this node with --rerun off") from None
     rec = rr.RecordingStream("freezeframe", recording_id=recording_id)
     if mode == "save":
         Path(arg).parent.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,6 @@ Publishes ``cmd/shoot-request``; subscribes ``cmd/shoot`` (to learn the shot id)
 from __future__ import annotations
 
 import argparse
-import queue
 import secrets
 import threading
 import time

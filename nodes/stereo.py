@@ -7,7 +7,6 @@ Rerun is imported only when ``--rerun`` asks for it.
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 import math
@@ -20,8 +19,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nodes.cli import UserError
-from viewsynth import chessboard, stereo
+from nodes.errors import UserError
+from nodes.runtime import open_rerun_stream, parse_rerun_option
+from viewsynth import chessboard, imageio, stereo
 from viewsynth.camera import CalibrationError, CameraModel, load_calibration, save_calibration, write_atomic
 from viewsynth.metrics import psnr, ssim
 from viewsynth.scene import write_ply
@@ -45,61 +45,24 @@ BENCH_SCENES = {
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
-    """Read an image file as RGB uint8 (H, W, 3); a clear ``UserError`` when it cannot be read."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"image {path} does not exist; check the path")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise UserError(f"image {path} cannot be read as an image (not PNG/JPEG/...?)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def write_png(path: Path, image: np.ndarray) -> None:
-    """Write an RGB (H, W, 3) or grey (H, W) uint8 PNG atomically."""
-    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image
-    ok, buf = cv2.imencode(".png", bgr)
-    if not ok:
-        raise UserError(f"could not encode {path}")
-    write_atomic(path, buf.tobytes())
-
-
-def write_npy(path: Path, array: np.ndarray) -> None:
-    """Write a ``.npy`` file atomically."""
-    bio = io.BytesIO()
-    np.save(bio, array)
-    write_atomic(path, bio.getvalue())
-
-
-# ---------------------------------------------------------------------------------------------
-# Rerun (optional)
-# ---------------------------------------------------------------------------------------------
+    """Read an image as RGB; a missing or unreadable file is a ``UserError`` naming it."""
+    try:
+        return imageio.read_rgb(path)
+    except imageio.ImageReadError as exc:
+        raise UserError(str(exc)) from None
 
 
 def parse_rerun(values: list[str] | None) -> tuple[str, str | None]:
-    """``--rerun off | save PATH | spawn`` -> (mode, path)."""
-    if not values or values == ["off"]:
-        return "off", None
-    if values == ["spawn"]:
-        return "spawn", None
-    if len(values) == 2 and values[0] == "save":
-        return "save", values[1]
-    raise UserError(f"--rerun takes 'off', 'spawn' or 'save PATH', got {' '.join(values)!r}")
+    """``--rerun off | save PATH | connect [URL] | spawn`` -> (mode, argument)."""
+    try:
+        return parse_rerun_option(values or ["off"])
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
 
 
 def open_rerun(mode: str, path: str | None, recording_id: str = "freezeframe-stereo"):
-    """A Rerun recording stream (``None`` when ``mode`` is ``off``); ``rerun`` is imported only here."""
-    if mode == "off":
-        return None
-    import rerun as rr
-
-    rec = rr.RecordingStream("freezeframe", recording_id=recording_id)
-    if mode == "spawn":
-        rec.spawn()
-    else:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        rec.save(path)
-    return rec
+    """A Rerun recording stream (``None`` when ``mode`` is ``off``)."""
+    return open_rerun_stream(mode, path, recording_id)
 
 
 def log_to_rerun(rec, left: np.ndarray, right: np.ndarray, disparity_rgb: np.ndarray, novel: np.ndarray,
@@ -434,10 +397,10 @@ def run_stereo(cfg: StereoConfig) -> dict:
                      cfg.block_size, dist_novel, cfg.points)
     view = res["view"]
     out = Path(cfg.out_dir)
-    write_png(out / "novel.png", view.image)
-    write_png(out / "mask.png", view.holes)
-    write_npy(out / "disparity.npy", res["disp_left"].astype(np.float32))
-    write_png(out / "disparity.png", stereo.disparity_preview(res["disp_left"], drange))
+    imageio.write_image(out / "novel.png", view.image)
+    imageio.write_image(out / "mask.png", view.holes)
+    imageio.write_npy(out / "disparity.npy", res["disp_left"].astype(np.float32))
+    imageio.write_image(out / "disparity.png", stereo.disparity_preview(res["disp_left"], drange))
     write_ply(out / "points.ply", res["points"], res["colors"])
     summary = {
         "left": str(cfg.left), "right": str(cfg.right), "rectified_by": "calibration" if cfg.calib else "input",

@@ -131,9 +131,19 @@ def lan_address() -> str:
 def ensure_certificate(folder: Path, hosts: list[str]) -> tuple[Path, Path]:
     """A self-signed certificate and key in ``folder`` (made on first run), valid for ``hosts``."""
     cert_path, key_path = folder / "cert.pem", folder / "key.pem"
-    if cert_path.exists() and key_path.exists():
-        return cert_path, key_path
     from cryptography import x509
+
+    if cert_path.exists() and key_path.exists():
+        try:
+            san = x509.load_pem_x509_certificate(cert_path.read_bytes()).extensions.get_extension_for_class(
+                x509.SubjectAlternativeName).value
+            covered = {str(v) for v in san.get_values_for_type(x509.IPAddress)} | set(san.get_values_for_type(x509.DNSName))
+        except (ValueError, x509.ExtensionNotFound) as exc:
+            raise NodeStartError(f"cannot read the gateway's certificate {cert_path}: {exc}; delete it to make a new one") from None
+        if all(h in covered for h in hosts):
+            return cert_path, key_path
+        log.warning("the certificate in %s does not name %s (the address changed?): making a new one", folder,
+                    ", ".join(h for h in hosts if h not in covered))
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID

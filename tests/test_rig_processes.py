@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
+from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
 from nodes.shoot import RigClient
 from protocol.codec import pack
 from protocol.messages import ClockRequest, Frame, FrameAck, encode
@@ -33,6 +33,7 @@ def rig(tmp_path_factory):
     procs = ProcessGroup(tmp / "logs")
     procs.start("host", freezeframe_cmd("host", "--listen", endpoint, "--data", str(data), "--frame-timeout-s", "3",
                                         "--sim-truth"))
+    assert wait_for(lambda: port_listening(endpoint), 30), procs.log_tail("host")
     for i in range(CAMERAS):
         procs.start(f"cam{i:02d}", freezeframe_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-index",
                                                    str(i), "--sim-cameras", str(CAMERAS), "--sim-profile", "lan",

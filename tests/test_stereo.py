@@ -344,7 +344,7 @@ def test_bad_rerun_option_is_a_clear_error(tmp_path, pair, capsys):
     lp, rp = _write_pair(tmp_path, pair)
     rc = cli.main(["stereo", str(lp), str(rp), "--rectified", "--focal", "100", "--baseline", "0.1", "--to-right",
                    "--out", str(tmp_path / "o"), "--rerun", "save"])
-    assert rc == 2 and "--rerun takes" in capsys.readouterr().err
+    assert rc == 2 and "--rerun save: expected off, save PATH, connect [URL] or spawn" in capsys.readouterr().err
 
 
 @needs_tsukuba

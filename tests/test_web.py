@@ -367,6 +367,26 @@ def test_page_shows_the_bullet_time_video(rig):
     assert (rig["data"] / "web" / "results" / f"{shot_dir.name}.mp4").stat().st_size == video.stat().st_size
 
 
+def test_page_recovers_after_a_screen_lock(rig):
+    """A screen lock as a phone does it: the camera track ends, the connection drops, the page is frozen
+    (no timers, no events) for a while, then it is visible again. The next shot (the oversized test)
+    expects this camera again."""
+    pages, cams = rig["pages"], rig["cams"]
+    pages.js("A", "const t = freezeframe.stream.getVideoTracks()[0]; t.stop(); t.dispatchEvent(new Event('ended'));"
+                  "freezeframe.reconnect();")
+    pages.d.execute_cdp_cmd("Page.setWebLifecycleState", {"state": "frozen"})
+    assert wait_for(lambda: cams["A"] not in rig["node"].alive("camera"), 5)
+    time.sleep(3)
+    pages.d.execute_cdp_cmd("Page.setWebLifecycleState", {"state": "active"})
+    pages.js("A", "document.dispatchEvent(new Event('visibilitychange'))")
+    assert pages.wait_state("A", "synchronised", 15), pages.ff("A")
+    info = pages.ff("A")
+    assert info["reconnects"] >= 1 and any("the camera stopped" in h for h in info["history"]), info
+    assert wait_for(lambda: cams["A"] in rig["node"].alive("camera"), 5)
+    assert wait_for(lambda: rig["client"].synced.get(cams["A"]) is not None, 5)
+    pages.shot("A", "after-screen-lock")
+
+
 def test_old_page_is_refused_with_a_clear_message(rig):
     pages = rig["pages"]
     assert pages.wait_state("old", "refused", 10), pages.ff("old")
@@ -403,7 +423,7 @@ def test_oversized_upload_is_refused_and_nothing_half_written(rig):
     shoot = request_shot(rig, 500)
     ready = rig["client"].wait_ready(shoot.shot, 30)
     assert ready is not None
-    assert ready.missing == [cams["B"]], ready
+    assert ready.missing == [cams["B"]], ready          # A is back after its screen lock
     assert pages.wait_state("B", "refused", 10), pages.ff("B")
     info = pages.ff("B")
     assert "over the gateway's limit" in info["message"], info
