@@ -10,14 +10,17 @@ Entries (each a JSON object; a set whose data is absent is reported as skipped):
 - ``sceaux_castle``: the 11 photos (downscaled to 1024 px for SIFT), focal compared with K.txt.
 - ``dino_sparse_ring``: 16 Middlebury views, SfM compared with the ``par`` cameras, and the
   known-calibration path.
-- ``pose2sim``: frame 30 of the 4 videos; the known-calibration path (Qualisys file) and an
-  SfM attempt compared with the Qualisys cameras.
+- ``pose2sim``: frame 30 of the 4 videos; the known-calibration path (Qualisys file), with and
+  without the subject's silhouettes, and an SfM attempt compared with the Qualisys cameras.
+- ``machine``: core count and the 1-minute load average before and after (seconds measured on a
+  shared machine mean little without it).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import tempfile
 import time
@@ -98,7 +101,7 @@ def _proxy_errors(geo, truth: dict) -> dict:
     return out
 
 
-def bench_sim(work: Path, n_cameras: int) -> dict:
+def bench_sim(work: Path, n_cameras: int, warm_repeat: int = 3) -> dict:
     from nodes.geometry import process_shot
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
@@ -126,9 +129,13 @@ def bench_sim(work: Path, n_cameras: int) -> dict:
     out.update(_proxy_errors(geo, truth))
     # warm: a second shot of the same rig, one second later
     make_sim_shot(shot2, n_cameras=n_cameras, image_size_wh=(800, 600), seed=0, time_ns=SIM_T0_NS + 1_000_000_000)
-    t0 = time.perf_counter()
-    warm = process_shot(shot2, previous=shot1)
-    out["warm_total_s"] = time.perf_counter() - t0
+    runs = []
+    for _ in range(max(1, warm_repeat)):  # cheap: repeat, report the median (the machine is shared)
+        t0 = time.perf_counter()
+        warm = process_shot(shot2, previous=shot1)
+        runs.append(time.perf_counter() - t0)
+    out["warm_total_s"] = float(np.median(runs))
+    out["warm_total_s_runs"] = runs
     out["warm_source"] = warm.source
     out["warm_stages_s"] = _stages(warm.stages_s)
     werr = pose_errors(warm.cameras, load_truth(shot2)["cameras"])
@@ -332,6 +339,7 @@ def main(args) -> int:
     base = Path(args.out) if keep else Path(tempfile.mkdtemp(prefix="ff-bench-geometry-"))
     base.mkdir(parents=True, exist_ok=True)
     results: dict = {}
+    load_before = os.getloadavg()[0]
     try:
         for name in sets:
             work = base / name
@@ -340,7 +348,7 @@ def main(args) -> int:
             work.mkdir(parents=True)
             log.info("bench geometry: %s", name)
             if name == "sim":
-                results[name] = bench_sim(work, args.cameras)
+                results[name] = bench_sim(work, args.cameras, args.warm_repeat)
             elif name == "sceaux_castle":
                 results[name] = bench_sceaux(work, root)
             elif name == "dino_sparse_ring":
@@ -354,6 +362,8 @@ def main(args) -> int:
     finally:
         if not keep:
             shutil.rmtree(base, ignore_errors=True)
+    results["machine"] = {"cpu_count": os.cpu_count(), "load_avg_1m_before": load_before,
+                          "load_avg_1m_after": os.getloadavg()[0]}
     results = _round(results)
     if args.json:
         print(json.dumps(results))

@@ -440,7 +440,7 @@ def main(args) -> int:
         previous = Path(args.previous) if args.previous else None
         handled: set[str] = set()
         node.log.info("waiting for shots on %s", node.keys.ready_all)
-        while not node.stopping.is_set():
+        while not node.wait(0):
             try:
                 ready = jobs.get(timeout=0.2)
             except queue.Empty:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -871,14 +872,16 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
                  for k in range(len(path))]
         plan_s = time.perf_counter() - t0
         renderer.render(plans[0])  # warm-up
-        passes = []
+        passes, cpu_passes = [], []
         for _ in range(3):  # the machine is shared: the best of three passes, all three reported
             frames = []
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             for p in plans:
                 frames.append(renderer.render(p))
             passes.append(time.perf_counter() - t0)
+            cpu_passes.append(time.thread_time() - c0)
         render_s = min(passes)
+        render_cpu_s = min(cpu_passes)
         plan_mb = sum(p.nbytes for p in plans) / 1e6
         del plans
         video = shot / VIDEO_NAME
@@ -909,6 +912,9 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             "encode_ms_per_frame": round(1000 * encode_s / len(path), 2),
             "render_ms_per_frame": round(1000 * render_s / len(path), 2),
             "fps_passes": [round(len(path) / t, 1) for t in passes],
+            # CPU seconds of this thread: what one core does when the machine is busy with others
+            "fps_cpu": round(len(path) / render_cpu_s, 1) if render_cpu_s > 0 else None,
+            "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
             "plan_ms_per_frame": round(1000 * plan_s / len(path), 2),
             "plan_mb": round(plan_mb, 1),
             "size_wh": list(size_wh), "frames": len(path), "cameras": n_cameras, "threads": int(threads),
@@ -936,7 +942,7 @@ def cmd_bench_render(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
     else:
         st = res["colour_match"]["brightness_steps"]
-        print(f"render {res['size_wh'][0]}x{res['size_wh'][1]}: {res['fps']} fps on {res['threads']} thread(s) "
+        print(f"render {res['size_wh'][0]}x{res['size_wh'][1]}: {res['fps']} fps on {res['threads']} thread(s) ({res['fps_cpu']} per CPU second) "
               f"(planning {res['plan_ms_per_frame']} ms/frame once per path), encoding {res['encode_ms_per_frame']} ms/frame")
         for k, v in st.items():
             print(f"  {k:18s} brightness step at switches: mean {v['switch_mean']:.2f}, max {v['switch_max']:.2f}; "

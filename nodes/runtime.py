@@ -160,7 +160,6 @@ class Node:
     # -- lifecycle ----------------------------------------------------------------------
     def __enter__(self) -> "Node":
         self.session = open_session(self.args)
-        self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.id))
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, self._on_signal)
@@ -195,8 +194,20 @@ class Node:
                 self.log.debug("rerun flush: %s", e)
         self.log.info("%s %s stopped", self.role, self.id)
 
+    def announce(self) -> None:
+        """Declare this node's liveliness token (once).
+
+        Called after the node's subscriptions are declared (``wait`` does it), so that whoever
+        reacts to the token's appearance (the host handing out work) reaches a node that listens.
+        """
+        if self._token is None and self.session is not None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.id))
+
     def wait(self, timeout_s: float | None = None) -> bool:
-        """Block until the node is asked to stop (or the timeout passes). True if stopping."""
+        """Block until the node is asked to stop (or the timeout passes). True if stopping.
+
+        The first call announces the node (liveliness token)."""
+        self.announce()
         return self.stopping.wait(timeout_s)
 
     # -- messaging ----------------------------------------------------------------------

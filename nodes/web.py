@@ -137,9 +137,11 @@ def ensure_certificate(folder: Path, hosts: list[str]) -> tuple[Path, Path]:
         try:
             san = x509.load_pem_x509_certificate(cert_path.read_bytes()).extensions.get_extension_for_class(
                 x509.SubjectAlternativeName).value
-            covered = {str(v) for v in san.get_values_for_type(x509.IPAddress)} | set(san.get_values_for_type(x509.DNSName))
+            covered = ({str(v) for v in san.get_values_for_type(x509.IPAddress)}
+                       | set(san.get_values_for_type(x509.DNSName)))
         except (ValueError, x509.ExtensionNotFound) as exc:
-            raise NodeStartError(f"cannot read the gateway's certificate {cert_path}: {exc}; delete it to make a new one") from None
+            raise NodeStartError(f"cannot read the gateway's certificate {cert_path}: {exc}; "
+                                 "delete it to make a new one") from None
         if all(h in covered for h in hosts):
             return cert_path, key_path
         log.warning("the certificate in %s does not name %s (the address changed?): making a new one", folder,
@@ -296,7 +298,8 @@ class Gateway:
         if self.rig_up:
             return WebRig(True, f"rig {self.args.rig}: host reachable, gateway synchronised")
         if self.node is None:
-            return WebRig(False, f"waiting for the rig: no router at {', '.join(self.args.connect) or 'the default address'}")
+            where = ", ".join(self.args.connect) or "the default address"
+            return WebRig(False, f"waiting for the rig: no router at {where}")
         if not self.hosts:
             return WebRig(False, f"waiting for the rig: the host of rig {self.args.rig} is not running")
         return WebRig(False, "waiting for the rig: synchronising the gateway's clock with the host")
@@ -545,7 +548,7 @@ class Gateway:
         return self._static(connection, "", "text/plain; charset=utf-8", b"not found\n", 404)
 
     def _claim(self, hello: WebHello) -> tuple[WebCam, bool]:
-        """The camera of this connection: the one it had (same token, not connected elsewhere) or a new one."""
+        """The camera of this connection: the one it had (same id and token) or a new one."""
         with self.lock:
             if hello.resume_cam and hello.token:
                 c = self.cams.get(hello.resume_cam)
@@ -582,7 +585,8 @@ class Gateway:
             old, old_peer = c.ws, c.peer
             c.ws, c.peer, c.user_agent = ws, peer, hello.user_agent
             c.camera_ok = False
-            c.estimator = ClockEstimator(min_drift_span_ns=BROWSER_DRIFT_SPAN_NS)  # a new connection: a new path and perhaps a clock that slept
+            # a new connection: perhaps a new path, and a clock that slept
+            c.estimator = ClockEstimator(min_drift_span_ns=BROWSER_DRIFT_SPAN_NS)
             c.exchanges.clear()
             c.upload = None
             c.next_burst_mono = 0.0
@@ -661,7 +665,8 @@ class Gateway:
             return decode_json(first, WebHello)
         except ProtocolError as exc:
             log.warning("bad hello from %s: %s", peer, exc)
-            await ws.send(encode_json(WebError("protocol", f"the gateway could not read the page's hello: {exc}", True)))
+            await ws.send(encode_json(WebError("protocol", f"the gateway could not read the page's hello: {exc}",
+                                               True)))
             await ws.close(CLOSE_PROTOCOL, "bad hello")
             return None
 
@@ -837,7 +842,8 @@ class Gateway:
 
             async def main():
                 try:
-                    self._server = await serve(self.handler, host, port, ssl=ssl_ctx, process_request=self.process_request,
+                    self._server = await serve(self.handler, host, port, ssl=ssl_ctx,
+                                               process_request=self.process_request,
                                                compression=None, max_size=WEB_UPLOAD_CHUNK_BYTES + 64 * 1024,
                                                ping_interval=10, ping_timeout=20, server_header="freezeframe")
                 except OSError as exc:

@@ -212,7 +212,7 @@ WEB_PROTOCOL_VERSION = 1                     # the page's protocol; a page of an
 WEB_UPLOAD_CHUNK_BYTES = 256 * 1024          # the page sends the photo in binary messages of at most this
 WEB_MAX_UPLOAD_BYTES = MAX_FRAME_BYTES - 256 * 1024   # room left for the Frame's other fields
 WEB_CAPTURE_MODES = ("auto", "still", "stream")
-WEB_UPLOAD_STATES = ("go", "received", "stored", "refused", "interrupted")
+WEB_UPLOAD_STATES = ("go", "received", "stored", "refused")
 
 
 @message("web_hello")
@@ -319,7 +319,7 @@ class WebUploadBegin:
 @message("web_upload_state")
 class WebUploadState:
     shot: str
-    state: str                              # go | received (at the gateway) | stored (at the host) | refused | interrupted
+    state: str                              # go | received (at the gateway) | stored (at the host) | refused
     message: str = ""
     received_bytes: int = 0
 

@@ -6,7 +6,9 @@ bad frames and ids are refused with a reason and nothing is written outside the 
 of an earlier shot arriving late are stored with their own shot; a camera killed (-9) mid-upload
 delivers its frame after a restart; a host killed (-9) mid-shot is restarted, the cameras
 reconnect, re-sync and resend by themselves and the shot completes; a camera whose wall clock
-jumps notices it and still captures on time. Disk: retention (``--keep``) and a full disk, on a
+jumps notices it and still captures on time; then, with the geometry worker, a texture worker and
+the renderer added, each of them killed (-9) mid-shot and restarted: the shot still ends in its
+video, with every camera's textures stored once. Disk: retention (``--keep``) and a full disk, on a
 host object in-process (a small tmpfs when this machine lets us mount one).
 """
 
@@ -40,7 +42,7 @@ FRAME_TIMEOUT_S = 10
 
 def camera_cmd(endpoint: str, i: int, cam_data: Path, *extra: str) -> list[str]:
     return freezeframe_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-index", str(i),
-                           "--sim-cameras", str(CAMERAS), "--sim-size", "320", "240", "--sim-profile", "lan",
+                           "--sim-cameras", str(CAMERAS), "--sim-size", "480", "360", "--sim-profile", "lan",
                            "--resync-s", "30", "--sim-upload-delay-s", str(UPLOAD_DELAY_S),
                            "--data", str(cam_data), *extra)
 
@@ -54,6 +56,7 @@ def rig(tmp_path_factory):
     host_cmd = freezeframe_cmd("host", "--listen", endpoint, "--data", str(data), "--frame-timeout-s",
                                str(FRAME_TIMEOUT_S))
     procs.start("host", host_cmd)
+    assert wait_for(lambda: "listening" in procs.log_tail("host", 50), 30), procs.log_tail("host")
     cam_data = {f"cam{i:02d}": tmp / f"camdata{i}" for i in range(CAMERAS)}
     for i, (cam, d) in enumerate(cam_data.items()):
         procs.start(cam, camera_cmd(endpoint, i, d))
@@ -100,6 +103,88 @@ def jpeg_of(w: int, h: int, seed: int = 0) -> bytes:
 
 def files_under(root: Path) -> set[Path]:
     return {p for p in root.rglob("*") if p.is_file()}
+
+
+# --- pipeline workers -------------------------------------------------------------------
+
+WORKERS = {
+    "geometry": ["geometry", "--id", "geometry"],
+    "texture": ["texture", "--id", "texture-1", "--segmenter", "geometry", "--geometry-wait-s", "120"],
+    "renderer": ["renderer", "--id", "renderer", "--frames", "40"],
+}
+
+
+def start_pipeline(rig):
+    procs = rig["procs"]
+    statuses: list[tuple[float, Status]] = []
+    rig["node"].subscribe(rig["node"].keys.status_all, lambda m, k: statuses.append((time.monotonic(), m)), Status)
+
+    def start(role: str) -> None:
+        procs.start(role, freezeframe_cmd(*WORKERS[role], "--connect", rig["endpoint"], "--data", str(rig["data"])))
+
+    for role in WORKERS:
+        start(role)
+    ids = {"geometry": "geometry", "texture": "texture-1", "renderer": "renderer"}
+    assert wait_for(lambda: all(ids[r] in rig["node"].alive(r) for r in WORKERS), 60), procs.log_tail("texture")
+    time.sleep(1.0)
+    return {"start": start, "statuses": statuses, "ids": ids}
+
+
+def wait_status(pipeline, since: float, pred, timeout_s: float) -> Status | None:
+    found = []
+    wait_for(lambda: found.extend(m for t, m in list(pipeline["statuses"]) if t >= since and pred(m)) or found,
+             timeout_s, 0.02)
+    return found[0] if found else None
+
+
+def kill_restart_and_finish(rig, pipeline, role: str, when) -> tuple[object, Path, dict]:
+    """Take a shot, kill ``role`` -9 when ``when(status)`` is first seen, restart it, wait for the video."""
+    procs, client = rig["procs"], rig["client"]
+    t0 = time.monotonic()
+    shoot = request(rig)
+    hit = wait_status(pipeline, t0, lambda m: m.shot == shoot.shot and when(m), 90)
+    assert hit is not None, procs.log_tail(role)
+    shot_dir = shot_path(rig["data"], shoot.shot)
+    before = {"geometry": (shot_dir / "geometry.json").exists(), "video": (shot_dir / "bullet_time.mp4").exists(),
+              "textures": len(list((shot_dir / "textures").glob("*_fg.png"))) if (shot_dir / "textures").is_dir() else 0}
+    procs.kill(role)
+    assert wait_for(lambda: pipeline["ids"][role] not in rig["node"].alive(role), 15)
+    pipeline["start"](role)
+    result = client.wait_result(shoot.shot, 150)
+    assert result is not None and result.ok, (result, procs.log_tail(role), procs.log_tail("renderer"))
+    assert (shot_dir / "bullet_time.mp4").stat().st_size > 1000
+    info = json.loads((shot_dir / "shot.json").read_text())
+    assert sorted(info["textures_done"]) == ["cam00", "cam01", "cam02"]
+    for cam in ("cam00", "cam01", "cam02"):
+        for name in (f"{cam}_fg.png", f"{cam}_bg.jpg", f"{cam}_mask.png"):
+            assert (shot_dir / "textures" / name).exists()
+    assert no_partial_files(shot_dir)
+    return shoot, shot_dir, before
+
+
+def test_pipeline_workers_killed_mid_shot_finish_after_restart(rig):
+    """Runs first, while no shot is pending: a worker that joins gets the shots still lacking its work."""
+    pipeline = start_pipeline(rig)
+    try:
+        # texture worker, once the first camera's textures are in: the rest are reassigned when it rejoins
+        _, _, before = kill_restart_and_finish(rig, pipeline, "texture",
+                                               lambda m: m.node == "texture-1" and m.stage == "texture" and not m.error)
+        assert before["textures"] < CAMERAS and not before["video"]
+        assert "texture worker texture-1 left: reassigning its jobs" in log_from(rig, "host", 0)
+        # geometry worker, as soon as the shot is announced ready (its geometry is under way)
+        shoot, _, before = kill_restart_and_finish(rig, pipeline, "geometry",
+                                                   lambda m: m.node == "host" and m.stage == "ready")
+        assert not before["geometry"]
+        assert f"geometry geometry joined: shot {shoot.shot} announced again" in log_from(rig, "host", 0)
+        # renderer, mid-render
+        shoot, _, before = kill_restart_and_finish(rig, pipeline, "renderer",
+                                                   lambda m: m.node == "renderer" and m.stage == "render"
+                                                   and 0 < m.done < m.total and m.message.startswith("frame"))
+        assert before["geometry"] and not before["video"]
+        assert f"renderer renderer joined: shot {shoot.shot} announced again" in log_from(rig, "host", 0)
+    finally:
+        for role in WORKERS:  # the capture tests below run without the pipeline
+            rig["procs"].stop(role)
 
 
 # --- bad input --------------------------------------------------------------------------

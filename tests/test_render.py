@@ -323,3 +323,94 @@ def test_middlebury_ring_path_is_a_loop_of_valid_rotations():
     step = np.linalg.norm(np.diff(path.centers, axis=0), axis=1).max()
     for name in order:  # the loop passes by every camera (the ring is not evenly spaced)
         assert np.linalg.norm(path.centers - cams[name].center, axis=1).min() < step
+
+
+# --------------------------------------------------------------------------- the node
+
+
+@pytest.mark.timeout(120)
+def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp_path):
+    """The renderer as a process on loopback Zenoh: geometry and textures arrive as messages,
+    the video and a ``Result`` come out."""
+    import argparse
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from nodes.runtime import Node
+    from protocol.messages import GeometryMsg, Result, Status, TextureMsg
+    from viewsynth.textures import encode_textures, make_textures
+    from viewsynth.video import probe
+
+    cams = _cameras(3, size=(160, 120))
+    data = {n: _raytrace(c) for n, c in cams.items()}
+    geo = _geometry(cams)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rig = f"r{os.getpid()}"
+    args = argparse.Namespace(rig=rig, mode="router", listen=[f"tcp/127.0.0.1:{port}"], connect=[], multicast="off",
+                              zenoh_config=None, node_id="tool", data=str(tmp_path / "tool"), rerun=["off"],
+                              recording_id=None)
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-m", "nodes.cli", "renderer", "--connect", f"tcp/127.0.0.1:{port}", "--rig", rig,
+           "--id", "rend", "--data", str(tmp_path / "rdata"), "--frames", "12", "--fps", "12"]
+    old = {sg: signal.getsignal(sg) for sg in (signal.SIGINT, signal.SIGTERM)}
+    proc = None
+    try:
+        with Node(args, "tool", "tool") as node:
+            results, statuses = [], []
+            node.subscribe(node.keys.result("s1"), lambda m, k: results.append(m), Result)
+            node.subscribe(node.keys.status("s1"), lambda m, k: statuses.append(m), Status)
+            proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+            end = time.monotonic() + 30
+            while not node.alive("renderer") and time.monotonic() < end:
+                time.sleep(0.1)
+            assert node.alive("renderer") == ["rend"]
+            pts = np.zeros((4, 3), np.float32)
+            node.publish(node.keys.geometry("s1"), GeometryMsg("s1", "tool", geo.to_dict(), pts,
+                                                               np.zeros((4, 3), np.uint8), np.zeros(4, np.int8)))
+            for n, (img, mask, bg) in data.items():
+                enc = encode_textures(make_textures(img, mask, mask, bg))
+                node.publish(node.keys.texture("s1", n), TextureMsg("s1", n, "tool", enc["fg"], enc["bg"], enc["mask"]))
+            end = time.monotonic() + 60
+            while not results and time.monotonic() < end:
+                time.sleep(0.1)
+            assert results, "no result from the renderer"
+            res = results[0]
+            assert res.ok and res.frame_count == 12 and res.node == "rend"
+            assert set(res.stages_s) == {"path", "rendering", "encoding"}
+            assert Path(res.video_path) == tmp_path / "rdata" / "shots" / "s1" / "bullet_time.mp4"
+            assert probe(res.video_path)["frames"] == 12
+            assert any(s.stage == "render" and s.done == s.total == 12 for s in statuses)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        for sg, h in old.items():
+            signal.signal(sg, h)
+    assert proc.returncode == 0, proc.stdout.read().decode()[-2000:]
+
+
+def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):
+    import rerun as rr
+
+    from nodes import viz
+
+    cams, data = scene
+    path = make_path(_geometry(cams), n_frames=5)
+    rec = rr.RecordingStream("freezeframe", recording_id="test-render")
+    rec.save(str(tmp_path / "r.rrd"))
+    viz.log_virtual_path(rec, path)
+    for k, cam in enumerate(path.cameras):
+        viz.log_render_frame(rec, k, data["c00"][0], cam)
+    viz.log_virtual_path(None, path)  # off: a no-op
+    rec.flush()
+    assert (tmp_path / "r.rrd").stat().st_size > 5000

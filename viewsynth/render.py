@@ -265,7 +265,7 @@ def visible_points(points: np.ndarray, cam: CameraModel, cell_px: int | None = N
     return vis
 
 
-def subject_plane(points_fg: np.ndarray, cams: list[CameraModel], cyl: Cylinder, max_thickness: float = 0.25,
+def subject_plane(points_fg: np.ndarray, cams: list[CameraModel], cyl: Cylinder, max_thickness: float = 0.6,
                   min_points: int = 30) -> Plane | None:
     """A plane through the foreground points that ``cams`` all see, if they are flat enough.
 
@@ -513,7 +513,7 @@ class Renderer:
 
     def __init__(self, sources: dict[str, SourceView], cylinder: Cylinder, visibility: bool = True,
                  blend: str = "two", room: Room | None = None, depth_radius: float | None = None,
-                 points_fg: np.ndarray | None = None):
+                 points_fg: np.ndarray | None = None, plane_max_thickness: float = 0.6):
         if not sources:
             raise RenderError("the renderer needs at least one real camera's textures")
         if blend not in ("two", "nearest"):
@@ -525,6 +525,7 @@ class Renderer:
         self.room = room
         self.depth_radius = depth_radius
         self.points_fg = None if points_fg is None or len(points_fg) == 0 else np.asarray(points_fg, float)
+        self.plane_max_thickness = float(plane_max_thickness)
 
     # ----- planning
     def plan(self, virtual: CameraModel, source_names: list[str], weights: list[float],
@@ -577,7 +578,7 @@ class Renderer:
             rays = pixel_rays(virtual, roi)
         plane = None
         if self.points_fg is not None:
-            plane = subject_plane(self.points_fg, [s.cam for s in srcs], self.cylinder)
+            plane = subject_plane(self.points_fg, [s.cam for s in srcs], self.cylinder, self.plane_max_thickness)
         plan.fg_plane = plane
         X, normal, hit = intersect_proxy(virtual.center, rays, self.cylinder, self.depth_radius, plane)
         wpix, seen = [], np.zeros(hit.shape, bool)

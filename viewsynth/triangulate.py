@@ -236,7 +236,7 @@ def triangulate_known(images: dict[str, np.ndarray], cameras: dict[str, CameraMo
                       max_features: int = 4000, max_side_px: int = 1200, max_epipolar_px: float | None = None,
                       max_error_px: float | None = None, pairs: list[tuple[str, str]] | None = None,
                       features: dict[str, Features] | None = None, ratio: float = 0.85,
-                      max_distance: float | None = -1.0) -> TriangulatedPoints:
+                      max_distance: float | None = -1.0, confirm_views: bool = False) -> TriangulatedPoints:
     """Sparse points of a shot whose cameras are known: detect, match along epipolar lines, triangulate.
 
     Args:
@@ -251,6 +251,8 @@ def triangulate_known(images: dict[str, np.ndarray], cameras: dict[str, CameraMo
         max_distance: absolute descriptor limit; -1 = the default for ``kind`` (0.42 for RootSIFT,
             64 bits for ORB: on the Pose2Sim cameras, 90 degrees apart, the median guided match
             is at 0.57 and mostly wrong, the few true unguided matches at 0.28-0.38); None = none.
+        confirm_views: keep only points seen through one feature in two pairs (three views) whose
+            two-view triangulations agree within 1 % of the range: far fewer, much cleaner points.
 
     Returns:
         TriangulatedPoints (one point per kept two-view match).
@@ -267,6 +269,9 @@ def triangulate_known(images: dict[str, np.ndarray], cameras: dict[str, CameraMo
     if max_distance is not None and max_distance < 0:
         max_distance = 0.42 if kind == "sift" else 64.0
     pts, cols, errs, stats = [], [], [], {}
+    # per camera: feature index -> [(point index in the concatenated output)], for confirm_views
+    owners: dict[str, dict[int, list[int]]] = {n: {} for n in names}
+    count = 0
     for a, b in pairs if pairs is not None else camera_pairs({n: cameras[n] for n in names}):
         F = fundamental_from_cameras(cameras[a], cameras[b])
         m = match_guided(feats[a], feats[b], F, epi_px, ratio, max_distance)
@@ -281,6 +286,33 @@ def triangulate_known(images: dict[str, np.ndarray], cameras: dict[str, CameraMo
             pts.append(X)
             cols.append(c.astype(np.uint8))
             errs.append(e)
+            for k, (ia, ib) in enumerate(m[keep]):
+                owners[a].setdefault(int(ia), []).append(count + k)
+                owners[b].setdefault(int(ib), []).append(count + k)
+            count += len(X)
     if not pts:
         return TriangulatedPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0), stats)
-    return TriangulatedPoints(np.vstack(pts), np.vstack(cols), np.concatenate(errs), stats)
+    P, Cc, E = np.vstack(pts), np.vstack(cols), np.concatenate(errs)
+    if not confirm_views:
+        return TriangulatedPoints(P, Cc, E, stats)
+    # Keep only points confirmed by a second pair through a shared feature (a three-view track):
+    # the two two-view points must agree within 1 % of their distance to the shared camera.
+    out_p, out_c, out_e = [], [], []
+    used = np.zeros(len(P), bool)
+    for n in names:
+        C = cameras[n].center
+        for idxs in owners[n].values():
+            if len(idxs) < 2:
+                continue
+            Q = P[idxs]
+            mid = np.median(Q, axis=0)
+            tol = 0.01 * np.linalg.norm(mid - C)
+            if np.all(np.linalg.norm(Q - mid, axis=1) <= tol) and not used[idxs].all():
+                used[idxs] = True
+                out_p.append(Q.mean(0))
+                out_c.append(Cc[idxs[0]])
+                out_e.append(E[idxs].mean())
+    stats["confirmed"] = len(out_p)
+    if not out_p:
+        return TriangulatedPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0), stats)
+    return TriangulatedPoints(np.array(out_p), np.array(out_c, np.uint8), np.array(out_e), stats)

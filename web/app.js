@@ -136,6 +136,7 @@
     ff.sync = null;
     for (const s of Object.keys(ff.pending)) ff.pending[s].inFlight = false;
     const reason = ev.reason ? ` (${ev.reason})` : "";
+    if (ff.activity && ff.activity.name !== "interrupted") ff.activity = null;   // stale after a reconnect
     if (ff.uploading) {
       const text = `Connection lost during the upload of shot ${ff.uploading.shot}: the photo is kept and sent again after reconnecting.`;
       showMessage(text);
@@ -267,7 +268,8 @@
   // -- camera ----------------------------------------------------------------------------
   const frames = [];   // the latest video frames: {local_us, source, n}
   let grab = null;     // set while a stream capture waits for the frame at the instant
-  let frameClockOn = false;
+  let frameGen = 0;
+  ff.frames = frames;
 
   function cameraErrorText(e) {
     const name = e && e.name;
@@ -329,7 +331,9 @@
     ff.stream = stream;
     const track = stream.getVideoTracks()[0];
     track.addEventListener("ended", () => {
+      if (ff.stream !== stream) return;
       ff.camera = null;
+      ff.activity = null;
       event("the camera stopped (screen locked, or taken by another app)", "warn");
       send({ type: "web_camera", ok: false, size_wh: [], label: "", error: "the camera stopped" });
       refresh();
@@ -349,9 +353,11 @@
   }
 
   function startFrameClock(v) {
-    if (frameClockOn || !("requestVideoFrameCallback" in HTMLVideoElement.prototype)) return;
-    frameClockOn = true;
+    // once per stream: a new srcObject may drop the callbacks registered for the old one
+    if (!("requestVideoFrameCallback" in HTMLVideoElement.prototype)) return;
+    const gen = (frameGen += 1);
     const cb = (now, md) => {
+      if (gen !== frameGen) return;
       const hasCapture = typeof md.captureTime === "number";
       const f = { local_us: Math.round((performance.timeOrigin + (hasCapture ? md.captureTime : now)) * 1000),
         source: hasCapture ? "captureTime" : "presentation", n: md.presentedFrames };
@@ -385,13 +391,13 @@
     // Date.now() ticks once a millisecond: right after a tick the wall clock is the new value.
     const vals = [];
     let prev = Date.now();
-    const end = performance.now() + 6;
-    while (performance.now() < end && vals.length < 4) {
+    const end = performance.now() + 30;
+    while (performance.now() < end && vals.length < 3) {
       const p = localUs();
       const d = Date.now();
       if (d !== prev) { vals.push(d * 1000 - p); prev = d; }
     }
-    return vals.length ? Math.round(vals.reduce((a, b) => a + b, 0) / vals.length) : 0;
+    return vals.length ? Math.round(vals.reduce((a, b) => a + b, 0) / vals.length) : null;
   }
 
   async function captureStill(targetUs) {
@@ -591,6 +597,8 @@
   document.addEventListener("visibilitychange", () => {
     if (document.visibilityState !== "visible") return;
     event("visible again: checking the camera and the connection");
+    const v = $("preview");
+    if (v.srcObject && v.paused) v.play().catch(() => {});
     if (!ws) { backoffMs = 500; connect(); } else if (ff.welcome) startCamera();
   });
   window.addEventListener("online", () => { if (!ws) { backoffMs = 500; connect(); } });

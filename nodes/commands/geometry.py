@@ -78,6 +78,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--sets", default="sim,sceaux_castle,dino_sparse_ring,pose2sim",
                    help="comma-separated subset of sim, sceaux_castle, dino_sparse_ring, pose2sim")
     p.add_argument("--cameras", type=int, default=8, help="simulated cameras")
+    p.add_argument("--warm-repeat", type=int, default=3, help="runs of the warm (reused calibration) shot; the median is reported")
     p.add_argument("--data-root", default=None, help="the shared real data (default ../shared/data next to the project)")
     p.add_argument("--out", default=None, help="keep the work folders and overlay images here (default: a temporary folder)")
     p.set_defaults(func=_bench)
