@@ -146,6 +146,8 @@ def render_shot(
     colour_match: bool = True,
     blend: str = "two",
     fit_cylinder: bool = True,
+    proxies: str = "geometry",
+    fg_depth: str = "cylinder",
     gif: bool = False,
     frames_dir: str | Path | None = None,
     output: str | Path | None = None,
@@ -163,6 +165,11 @@ def render_shot(
         colour_match: per-channel gains across cameras before blending.
         blend: ``"two"`` nearest cameras (default) or ``"nearest"`` (the paper's one camera).
         fit_cylinder: grow the cylinder until it holds the subject masks (``enclose_masks``).
+        proxies: ``"geometry"`` (the shot's cylinder and planes) or ``"masks"`` (a cylinder from
+            the silhouettes, with a slim depth core, and a floor-and-wall background: rings of
+            few cameras far apart).
+        fg_depth: ``"cylinder"`` (paper) or ``"points"``: per frame, the plane of the foreground
+            points both source cameras see, where they are flat enough (``subject_plane``).
         gif: also write ``bullet_time.gif``; frames_dir: also write the frames as PNG there.
         output: the video path (default ``<shot_dir>/bullet_time.mp4``).
         rec: a rerun RecordingStream or None; progress: callable ``(done, total)`` or None.
@@ -193,8 +200,21 @@ def render_shot(
         size_wh = max(set(sizes), key=sizes.count)
     geo = _with_texture_cameras(geometry, tex)
     cylinder_in = geo.cylinder
-    if fit_cylinder:
-        geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, {c: t["mask"] for c, t in tex.items()})
+    masks = {c: t["mask"] for c, t in tex.items()}
+    room, depth_radius = None, None
+    if proxies == "masks":
+        geo.cylinder = cylinder_from_masks(geo.cameras, masks, geo.up)
+        depth_radius = cylinder_from_masks(geo.cameras, masks, geo.up, pct=50.0).radius
+        room = room_for(geo.cameras, geo.cylinder, masks)
+    elif proxies != "geometry":
+        raise RenderInputError(f"proxies must be 'geometry' or 'masks', got {proxies!r}")
+    elif fit_cylinder:
+        geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, masks)
+    if fg_depth not in ("cylinder", "points"):
+        raise RenderInputError(f"fg_depth must be 'cylinder' or 'points', got {fg_depth!r}")
+    from viewsynth.scene import FOREGROUND
+
+    pts_fg = geometry.points[geometry.labels == FOREGROUND] if fg_depth == "points" and len(geometry.points) else None
 
     t0 = time.perf_counter()
     closed = (full_loop if full_loop is not None else (geo.layout == "ring" and not cameras and len(order) >= 3))
@@ -204,9 +224,10 @@ def render_shot(
 
     t0 = time.perf_counter()
     path = make_path(geo, n_frames=n_frames, duration_s=duration_s, fps=fps, sigma=sigma, orientation=orientation,
-                     loop=loop, easing=easing, image_size_wh=size_wh, cameras=order, full_loop=full_loop)
+                     loop=loop, easing=easing, image_size_wh=size_wh, cameras=order,
+                     full_loop=bool(closed) and geo.layout == "ring")
     timings = {"path": time.perf_counter() - t0}
-    renderer = Renderer(sources, geo.cylinder, blend=blend)
+    renderer = Renderer(sources, geo.cylinder, blend=blend, room=room, depth_radius=depth_radius, points_fg=pts_fg)
     _log_path(rec, geo, path, tex)
 
     out_path = Path(output) if output else shot_dir / VIDEO_NAME
@@ -245,6 +266,7 @@ def render_shot(
         "blend": blend,
         "colour_match": colour_match,
         "cylinder": {"geometry": cylinder_in.to_dict(), "rendered": geo.cylinder.to_dict()},
+        "proxies": proxies, "fg_depth": fg_depth, "room": room.to_dict() if room is not None else None,
         "gains": {c: np.round(g, 4).tolist() for c, g in gains.items()},
         "gain_pairs": gain_report.get("pairs", []),
         "switch_frames": path.switch_frames().tolist(),
@@ -317,7 +339,7 @@ def _path_kwargs(args: argparse.Namespace) -> dict:
     return dict(fps=args.fps, duration_s=args.duration, n_frames=args.frames, size_wh=size,
                 orientation=args.orientation, sigma=args.sigma, loop=args.loop, easing=args.easing,
                 cameras=cams, full_loop=(None if args.ring_path == "auto" else args.ring_path == "loop"),
-                colour_match=not args.no_colour_match, blend=args.blend)
+                colour_match=not args.no_colour_match, blend=args.blend, proxies=args.proxies, fg_depth=args.fg_depth)
 
 
 def cmd_render(args: argparse.Namespace) -> int:

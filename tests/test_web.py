@@ -147,8 +147,10 @@ class Pages:
         states = (states,) if isinstance(states, str) else tuple(states)
         return wait_for(lambda: self.ff(name).get("state") in states, timeout_s, 0.05)
 
-    def shot(self, name: str, label: str) -> Path:
+    def shot(self, name: str, label: str, top: bool = True) -> Path:
         self.d.switch_to.window(self.handles[name])
+        if top:
+            self.d.execute_script("window.scrollTo(0, 0)")
         path = self.shots_dir / f"{len(self.screens) + 1:02d}-{label}.png"
         self.d.save_screenshot(str(path))
         self.screens.append(path)
@@ -363,7 +365,7 @@ def test_page_shows_the_bullet_time_video(rig):
                     15), web_log(rig)[-2000:]
     pages.js("A", "document.getElementById('result').scrollIntoView()")
     time.sleep(0.5)
-    pages.shot("A", "result-video")
+    pages.shot("A", "result-video", top=False)
     assert (rig["data"] / "web" / "results" / f"{shot_dir.name}.mp4").stat().st_size == video.stat().st_size
 
 

@@ -463,7 +463,18 @@ class GrabCutSegmenter:
             return np.zeros((h, w), np.float32), box
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
         bgr = cv2.cvtColor(small, cv2.COLOR_RGB2BGR)
-        cv2.grabCut(bgr, gc, None, bgd, fgd, self.iterations, cv2.GC_INIT_WITH_MASK)
+        # Outside the grown subject box every pixel is certain background: run GrabCut on the box
+        # and a ring of background around it (its colour model still sees the background).
+        ring = max(8, round(0.1 * max(sw, sh)))
+        cx0, cy0 = max(0, bx[0] - ring), max(0, bx[1] - ring)
+        cx1, cy1 = min(sw, bx[2] + ring), min(sh, bx[3] + ring)
+        sub = np.ascontiguousarray(gc[cy0:cy1, cx0:cx1])
+        if sub.size and (sub == cv2.GC_BGD).any():
+            cv2.grabCut(np.ascontiguousarray(bgr[cy0:cy1, cx0:cx1]), sub, None, bgd, fgd, self.iterations,
+                        cv2.GC_INIT_WITH_MASK)
+            gc[cy0:cy1, cx0:cx1] = sub
+        else:
+            cv2.grabCut(bgr, gc, None, bgd, fgd, self.iterations, cv2.GC_INIT_WITH_MASK)
         fg = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)).astype(np.float32)
         fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         mask = cv2.resize(fg, (w, h), interpolation=cv2.INTER_LINEAR)

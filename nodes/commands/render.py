@@ -47,6 +47,12 @@ def add_path_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--blend", choices=["two", "nearest"], default="two",
                    help="blend the two nearest cameras (default) or show the nearest only (paper)")
     g.add_argument("--no-colour-match", action="store_true", help="do not match colours across cameras")
+    g.add_argument("--proxies", choices=["geometry", "masks"], default="geometry",
+                   help="geometry: the shot's cylinder and planes (paper); masks: a cylinder from the silhouettes and "
+                        "a floor-and-wall background (rings of few cameras far apart)")
+    g.add_argument("--fg-depth", choices=["cylinder", "points"], default="cylinder",
+                   help="foreground depth: the cylinder (paper) or, per frame, the plane of the foreground points "
+                        "the two source cameras see where it is flat enough")
     g.add_argument("--crf", type=int, default=20, help="x264 quality, lower is better (default 20)")
 
 
