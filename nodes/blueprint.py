@@ -9,7 +9,9 @@ def rig_blueprint(cameras: list[str] | None = None):
     import rerun.blueprint as rrb
 
     cams = cameras or []
-    image_views = [rrb.Spatial2DView(origin=f"world/cams/{c}", contents="$origin/**", name=c) for c in cams]
+    # The photo with the subject mask over it (the inpainted background has its own entity).
+    image_views = [rrb.Spatial2DView(origin=f"world/cams/{c}", contents=["$origin/image", "$origin/mask"], name=c)
+                   for c in cams]
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from nodes import viz
-from nodes.runtime import Node
+from nodes.runtime import Node, listen_endpoints
 from nodes.store import (
     StoreError,
     check_free_space,
@@ -605,7 +605,7 @@ def main(args: argparse.Namespace) -> int:
         node.subscribe(keys.status_all, host.on_status, Status)
         host.resume()
         print(f"freezeframe host: rig {args.rig}, data {node.data_dir}, listening on "
-              f"{', '.join(args.listen) or 'tcp/0.0.0.0:7447'}", flush=True)
+              f"{', '.join(listen_endpoints(args)) or 'tcp/0.0.0.0:7447'}", flush=True)
         fired = 0
         next_at = time.monotonic() + args.first_shot_after_s
         while not node.stopping.is_set():

@@ -116,6 +116,8 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, chunk: int
 
     ``timings["path"]`` accumulates planning seconds, ``timings["rendering"]`` rendering seconds.
     """
+    if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
+        chunk = min(chunk, 8)
     for start in range(0, len(path), chunk):
         t0 = time.perf_counter()
         plans: list[FramePlan] = []
@@ -440,7 +442,6 @@ def quality_sim(shot_dir: Path, holdout: str, colour_match: bool = False, save: 
     """Held-out view of a simulated shot from the true proxies, masks and backgrounds (truth/)."""
     from sim.truth import load_truth
     from viewsynth.metrics import psnr, ssim
-    from viewsynth.scene import ShotGeometry
 
     truth = load_truth(shot_dir)
     cams = truth["cameras"]

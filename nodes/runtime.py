@@ -110,6 +110,11 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     return conf
 
 
+def listen_endpoints(args: argparse.Namespace) -> list[str]:
+    """The endpoints this node listens on, as its Zenoh config says (for messages to the user)."""
+    return [str(e) for e in _config_list(zenoh_config(args), "listen/endpoints")]
+
+
 def _config_list(conf: zenoh.Config, key: str) -> list:
     """A list-valued config entry (a mode-keyed map counts when it holds any endpoint)."""
     try:

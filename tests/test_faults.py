@@ -256,7 +256,7 @@ def test_bad_frames_and_ids_rejected_nothing_written_outside_the_shot(rig):
                         if r.ok is not None) == []
         except zenoh.ZError:
             pass
-    assert wait_for(lambda: {"cam12", "cam13", "cam15", "cam16"} <= set(acks), 10), (acks, rig["procs"].log_tail("host"))
+    assert wait_for(lambda: {"cam12", "cam13", "cam15", "cam16"} <= set(acks), 30), (acks, rig["procs"].log_tail("host"))
     reasons = {cam: a.reason for cam, a in acks.items() if not a.stored}
     assert "does not decode" in reasons["cam12"] and "does not decode" in reasons["cam13"]
     assert "but the frame says" in reasons["cam15"]

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -297,7 +296,6 @@ def test_render_command_refuses_a_folder_without_geometry(tmp_path):
                     reason="shared data multiview/dinoSparseRing is absent")
 def test_middlebury_ring_path_is_a_loop_of_valid_rotations():
     from viewsynth.camera import load_calibration
-    from viewsynth.path import _ring_frame  # noqa: F401  (the ring frame is part of the path)
 
     cams = load_calibration(DATA / "multiview" / "dinoSparseRing" / "dinoSR_par.txt")
     C = np.array([c.center for c in cams.values()])

@@ -21,6 +21,8 @@ from viewsynth.camera import CameraModel
 from viewsynth.scene import Plane
 
 MIN_OVERLAP_PX = 200
+DARK_LEVEL = 24  # background pixels at or below this (0..255) in any channel are not compared
+MAX_GAIN = 1.5  # a pair ratio beyond this (or below its inverse) is a mismatch, not an exposure
 WORK_WIDTH_PX = 256  # the pairwise means are measured on images about this wide
 
 
@@ -62,7 +64,8 @@ def pair_ratio(cam_i: CameraModel, bg_i: np.ndarray, mask_i: np.ndarray, cam_j: 
     k = np.ones((5, 5), np.uint8)
     subject = cv2.dilate(np.maximum(mi, mj_in_i), k, iterations=2) > 0
     a, b = bi.astype(np.float64), bj_in_i.astype(np.float64)
-    ok = valid & ~subject & np.all((a > 4) & (a < 251) & (b > 4) & (b < 251), axis=2)
+    # dark pixels carry noise, not exposure (a black backdrop would give random casts); clipped ones lie
+    ok = valid & ~subject & np.all((a > DARK_LEVEL) & (a < 251) & (b > DARK_LEVEL) & (b < 251), axis=2)
     n = int(ok.sum())
     if n < MIN_OVERLAP_PX:
         return np.ones(3), n
@@ -119,8 +122,9 @@ def match_colours(cameras: dict[str, CameraModel], order: list[str], backgrounds
     pairs, report = [], []
     for a, b in links:
         ratio, n = pair_ratio(cameras[a], backgrounds[a], masks[a], cameras[b], backgrounds[b], masks[b], plane_for(a))
-        report.append({"i": a, "j": b, "ratio": np.round(ratio, 4).tolist(), "pixels": n})
-        if n >= MIN_OVERLAP_PX:
+        plausible = bool(np.all((ratio < MAX_GAIN) & (ratio > 1.0 / MAX_GAIN)))
+        report.append({"i": a, "j": b, "ratio": np.round(ratio, 4).tolist(), "pixels": n, "used": plausible and n >= MIN_OVERLAP_PX})
+        if n >= MIN_OVERLAP_PX and plausible:
             pairs.append((idx[a], idx[b], ratio, float(n)))
     G = solve_gains(len(names), pairs)
     return {c: G[idx[c]] for c in names}, {"pairs": report}

@@ -176,7 +176,6 @@ def intersect_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> t
         for lam in ((-B - sq) / (2.0 * A), (-B + sq) / (2.0 * A)):
             ok = (disc >= 0) & (A > 1e-18) & (lam > 1e-9) & (np.abs(w_par + lam * d_par) <= hh)
             best = np.where(ok & (lam < best), lam, best)
-        side = np.isfinite(best)
         cap_sign = np.zeros(A.shape)
         for s in (1.0, -1.0):
             lam = (s * hh - w_par) / d_par
