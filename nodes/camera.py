@@ -196,9 +196,14 @@ class Camera:
         a jump beyond CLOCK_STEP_THRESHOLD_NS is a step: the estimator's samples are moved by it,
         so the next shot is placed right already, and a full burst confirms the new offset.
         """
+        est = self.sync.estimator
         last = self._wall_minus_monotonic_ns()
+        steps_seen = est.steps
         while not self.node.wait(CLOCK_WATCH_PERIOD_S):
             now = self._wall_minus_monotonic_ns()
+            with self.sync.lock:
+                restarted = est.steps != steps_seen
+                steps_seen = est.steps
             if now is None or last is None:
                 last = now if now is not None else last
                 continue
@@ -206,14 +211,17 @@ class Camera:
             last = now
             if abs(step_ns) <= CLOCK_STEP_THRESHOLD_NS:
                 continue
-            est = self.sync.estimator
             with self.sync.lock:
-                est.samples = deque((ClockSample(s.local_ns + step_ns, s.host_from_local_ns - step_ns, s.rtt_ns)
-                                     for s in est.samples), maxlen=est.samples.maxlen)
-                est.steps += 1
-                if self.sync.last_exchange is not None:
-                    t0, t1, t2, t3 = self.sync.last_exchange
-                    self.sync.last_exchange = (t0 + step_ns, t1, t2, t3 + step_ns)
+                # An exchange since the last check may have revealed the step already: the window
+                # then restarted from samples taken after it, which must not be moved.
+                if not restarted and est.steps == steps_seen:
+                    est.samples = deque((ClockSample(s.local_ns + step_ns, s.host_from_local_ns - step_ns, s.rtt_ns)
+                                         for s in est.samples), maxlen=est.samples.maxlen)
+                    est.steps += 1
+                    if self.sync.last_exchange is not None:
+                        t0, t1, t2, t3 = self.sync.last_exchange
+                        self.sync.last_exchange = (t0 + step_ns, t1, t2, t3 + step_ns)
+                steps_seen = est.steps
             self.node.counters["clock_steps"] += 1
             self.node.log.warning("wall clock stepped by %+.1f ms: estimate moved, re-synchronising", step_ns / 1e6)
             self.resync.set()

@@ -197,20 +197,21 @@ class Host:
         todo = [s for s in self.shots.values()
                 if s.ready and s.ready_mono_s >= recent and s.delivered and not (s.dir / output).exists()]
         if todo:
-            threading.Thread(target=self._reannounce, args=(role, node_id, output, todo), daemon=True).start()
+            threading.Thread(target=self._reannounce, args=(todo, f"{role} {node_id} joined", role == "renderer"),
+                             daemon=True).start()
 
-    def _reannounce(self, role: str, node_id: str, output: str, shots: list[ShotState]) -> None:
+    def _reannounce(self, shots: list[ShotState], why: str, with_geometry: bool) -> None:
         from viewsynth.scene import ShotGeometry
 
         time.sleep(LIVELINESS_SETTLE_NS / NS_PER_S)  # let the newcomer's subscriptions reach the router
         for s in shots:
-            self.node.log.info("%s %s joined: shot %s announced again (no %s yet)", role, node_id, s.shot, output)
+            self.node.log.info("%s: shot %s announced again", why, s.shot)
             with self.lock:
                 missing = sorted(set(s.expected) - set(s.delivered))
                 delivered = sorted(s.delivered)
             self.node.publish(self.node.keys.ready(s.shot), ShotReady(s.shot, str(s.dir), delivered, missing,
                                                                        s.capture_at_ns))
-            if role == "renderer" and (s.dir / "geometry.json").exists():
+            if with_geometry and (s.dir / "geometry.json").exists():
                 try:
                     g = ShotGeometry.load(s.dir)
                     self.node.publish(self.node.keys.geometry(s.shot), GeometryMsg(
@@ -289,10 +290,13 @@ class Host:
         self.node.status(pseudo, "refused", 0, 0, reason, True)
 
     def resume(self, newest: int = 20) -> list[str]:
-        """After a restart: drop half-written files, and finish the shots an earlier run left capturing.
+        """After a restart: drop half-written files, and finish what an earlier run left unfinished.
 
-        Such a shot gets its deadline again, at least RESUME_GRACE_NS from now, so that cameras
-        reconnecting to this host can deliver the frames they still hold.
+        A shot left capturing gets its deadline again, at least RESUME_GRACE_NS from now, so that
+        cameras reconnecting to this host can deliver the frames they still hold. A ready shot of
+        the last ``--forget-s`` seconds whose textures, geometry or video are not all stored has
+        its texture jobs handed out again and is announced ready again (a worker that has done its
+        part ignores that). Only the ``newest`` shot folders are looked at.
         """
         removed = remove_partial_files(self.node.data_dir)
         if removed:
@@ -300,8 +304,30 @@ class Host:
         root = shots_root(self.node.data_dir)
         resumed = []
         dirs = sorted((p for p in root.iterdir() if p.is_dir()), reverse=True)[:newest] if root.is_dir() else []
+        again = []
         for d in dirs:
-            info = read_json(d / "shot.json") or {}
+            try:
+                info = read_json(d / "shot.json") or {}
+            except ValueError as exc:
+                self.node.log.warning("shot %s: shot.json unreadable, not resumed: %s", d.name, exc)
+                continue
+            triggered_ns = (info.get("trigger") or {}).get("triggered_ns", 0)
+            if info.get("status") in ("ready", "done") and info.get("delivered") \
+                    and self.clock() - triggered_ns <= self.args.forget_s * NS_PER_S:
+                with self.lock:
+                    s = self._known_shot(d.name)
+                    if s is None:
+                        continue
+                    s.ready_mono_s = time.monotonic()
+                    on_disk = {c for c in s.delivered if c not in s.textures_done and texture_complete(s.dir, c)}
+                    if on_disk:  # written by a worker while this host was down: its message was lost
+                        s.textures_done |= on_disk
+                        self._write_shot_json(s, info.get("status", "ready"))
+                    textures_left = [c for c in s.delivered if c not in s.textures_done]
+                    self._assign_shot(s)
+                if textures_left or not all((s.dir / f).exists() for f in REANNOUNCE_FOR.values()):
+                    again.append(s)
+                continue
             if info.get("status") != "capturing":
                 continue
             with self.lock:
@@ -314,6 +340,10 @@ class Host:
             self.node.log.warning("shot %s of an earlier run resumed: %d/%d frames stored, waiting %.0f s more",
                                   s.shot, len(s.delivered), len(s.expected), (s.deadline_ns - self.clock()) / 1e9)
             threading.Thread(target=self._deadline_watch, args=(s.shot,), daemon=True).start()
+        if again:
+            self.node.log.warning("shots of an earlier run not processed to the end, announced again: %s",
+                                  ", ".join(x.shot for x in again))
+            threading.Thread(target=self._reannounce, args=(again, "host restarted", False), daemon=True).start()
         return resumed
 
     def _write_shot_json(self, s: ShotState, status: str, settings: dict | None = None) -> None:

@@ -745,7 +745,15 @@ def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, f
         fg = middlebury_mask(images[holdout]) > 127 if holdout in images else None
         res = quality_known_rig("middlebury", images, cams, holdout, "README threshold recipe", colour_match, save,
                                 str(d), fg, mask_fn=middlebury_mask)
-        res["fg_mask"] = "the held-out photo's silhouette by the dataset README's recipe (no true mask ships)"
+        # no true mask ships with the set: fg_psnr_db stays null; the recipe's silhouette is an estimate
+        res["fg_recipe"] = {"psnr_db": res.pop("fg_psnr_db"), "ssim": res.pop("fg_ssim", None),
+                            "baseline_psnr_db": res["baseline"].pop("fg_psnr_db"),
+                            "baseline_ssim": res["baseline"].pop("fg_ssim", None),
+                            "mask": "the held-out photo's silhouette by the dataset README's recipe"}
+        res["fg_psnr_db"] = None
+        res["baseline"]["fg_psnr_db"] = None
+        res["holes_inpainted"].pop("fg_ssim", None)
+        res["holes_inpainted"]["fg_psnr_db"] = None
         return res
     videos = sorted((d / "videos").glob("*.mp4")) if (d / "videos").is_dir() else sorted(d.glob("*.mp4"))
     if videos:
@@ -773,7 +781,10 @@ def quality_shot(shot_dir: Path, holdout: str, save: Path | None = None) -> dict
     if holdout not in geo.cameras:
         raise RenderInputError(f"camera {holdout!r} is not in the shot's geometry")
     tex = load_textures(shot_dir, [c for c in geo.order if c != holdout])
+    if len(tex) < 1:
+        raise RenderInputError(f"{shot_dir}: no textures of the cameras other than {holdout}")
     geo_t = _with_texture_cameras(geo, tex)
+    geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
     views = build_sources(geo_t, tex)
     ref = read_rgb(shot_dir / "frames" / f"{holdout}.jpg")
     hold_cam = camera_for_image(geo.cameras[holdout], (ref.shape[1], ref.shape[0]))
@@ -1007,6 +1018,17 @@ class RendererWorker:
     def on_ready(self, msg, key: str) -> None:
         with self.lock:
             self.shot_dirs[msg.shot] = Path(msg.shot_dir)
+            known = msg.shot in self.geometry
+        shot_dir = self._dir(msg.shot)
+        if not known and (shot_dir / "geometry.json").exists():  # stored before we joined
+            try:
+                g = ShotGeometry.load(shot_dir)
+            except (OSError, ValueError, KeyError) as exc:
+                self.node.log.warning("geometry.json of shot %s unreadable: %s", msg.shot, exc)
+            else:
+                with self.lock:
+                    self.geometry.setdefault(msg.shot, g)
+                    self.geometry_at.setdefault(msg.shot, time.monotonic())
         self._check(msg.shot)
 
     def on_geometry(self, msg, key: str) -> None:

@@ -70,7 +70,7 @@ def prune_shots(data_dir: Path, keep: int, protect: set[str] = frozenset()) -> l
         return []
     shots = sorted(p for p in root.iterdir() if p.is_dir() and p.name not in protect)
     removed = []
-    for p in shots[:len(shots) - keep]:
+    for p in shots[:max(0, len(shots) - keep)]:
         shutil.rmtree(p, ignore_errors=True)
         removed.append(p.name)
     return removed

@@ -182,6 +182,29 @@ def test_pipeline_workers_killed_mid_shot_finish_after_restart(rig):
                                                    and 0 < m.done < m.total and m.message.startswith("frame"))
         assert before["geometry"] and not before["video"]
         assert f"renderer renderer joined: shot {shoot.shot} announced again" in log_from(rig, "host", 0)
+        # the host, mid-texture: the resumed host hands out the texture jobs left and announces the
+        # shot again; the video comes (the result message may pass while this tool reconnects:
+        # read the shot folder)
+        t0 = time.monotonic()
+        shoot = request(rig)
+        assert wait_status(pipeline, t0, lambda m: m.shot == shoot.shot and m.node == "texture-1"
+                           and m.stage == "texture" and not m.error, 90) is not None
+        shot_dir = shot_path(rig["data"], shoot.shot)
+        rig["procs"].kill("host")
+        assert not (shot_dir / "bullet_time.mp4").exists()
+        offset = log_size(rig, "host")
+        with rig["client"].cond:
+            rig["client"].synced.clear()
+        rig["procs"].start("host", rig["host_cmd"])
+
+        def finished():
+            info = json.loads((shot_dir / "shot.json").read_text())
+            return (shot_dir / "bullet_time.mp4").exists() and sorted(info["textures_done"]) == ["cam00", "cam01", "cam02"]
+        assert wait_for(finished, 120), (log_from(rig, "host", offset), rig["procs"].log_tail("renderer"))
+        assert "announced again" in log_from(rig, "host", offset)
+        assert no_partial_files(shot_dir)
+        assert wait_for(lambda: "host" in rig["node"].alive("host"), 15)
+        assert rig["client"].wait_synced(CAMERAS, 20)
     finally:
         for role in WORKERS:  # the capture tests below run without the pipeline
             rig["procs"].stop(role)
@@ -426,6 +449,18 @@ def test_keep_n_retention_removes_the_oldest_shots(tmp_path):
         assert left == made[-3:]
     finally:
         h.close()
+
+
+def test_prune_keeps_the_newest_and_never_the_protected(tmp_path):
+    from nodes.store import prune_shots
+
+    names = [f"20261213-0600{i:02d}-{i:03d}" for i in range(6)]
+    for n in names:
+        (tmp_path / "shots" / n).mkdir(parents=True)
+    assert prune_shots(tmp_path, 10) == []                       # fewer shots than kept: none removed
+    assert prune_shots(tmp_path, 3, protect={names[0]}) == names[1:3]
+    assert sorted(p.name for p in (tmp_path / "shots").iterdir()) == [names[0]] + names[3:]
+    assert prune_shots(tmp_path, 0, protect={names[5]}) == [names[0], names[3], names[4]]
 
 
 @pytest.fixture

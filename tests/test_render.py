@@ -412,3 +412,28 @@ def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):
     viz.log_virtual_path(None, path)  # off: a no-op
     rec.flush()
     assert (tmp_path / "r.rrd").stat().st_size > 5000
+
+
+# --------------------------------------------------------------------------- benches on the simulator
+
+
+def test_bench_quality_on_a_simulated_shot_reaches_35_db_where_a_source_saw(tmp_path):
+    from nodes.renderer import bench_quality
+    from sim.shot import make_sim_shot
+
+    make_sim_shot(tmp_path / "shot", n_cameras=8, image_size_wh=(400, 300), seed=1)
+    res = bench_quality(tmp_path / "shot", "cam03")
+    assert res["kind"] == "sim" and sorted(res["sources"]) == ["cam02", "cam04"]
+    assert res["seen_psnr_db"] >= 35 and res["seen_fraction"] > 0.85
+    assert res["fg_psnr_db"] is not None and res["fg_psnr_db"] > 28
+    assert res["psnr_db"] > res["baseline"]["psnr_db"] + 10 and res["ssim"] > res["baseline"]["ssim"]
+
+
+def test_bench_render_reports_speed_and_the_colour_match_removes_the_switch_jump():
+    from nodes.renderer import bench_render
+
+    res = bench_render((320, 240), n_cameras=6, n_frames=40)
+    assert res["fps"] > 0 and res["encode_ms_per_frame"] > 0 and res["frames"] == 40
+    steps = res["colour_match"]["brightness_steps"]
+    assert steps["nearest_no_match"]["switch_max"] > 2 * steps["nearest_match"]["switch_max"]
+    assert steps["two_match"]["switch_max"] < steps["two_no_match"]["switch_max"]

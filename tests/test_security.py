@@ -1,8 +1,8 @@
 """Access control: the rig over Zenoh TLS with user/password authentication and ACL on the host's router.
 
-One rig for the module (``freezeframe security init``, then a host and two simulated cameras as
+One rig for the module (``freezeframe security init``, then a host and three simulated cameras as
 processes, each with its generated ``--zenoh-config``). Shown with real sessions over loopback:
-a shot completes; a node without credentials (no password, a wrong one, plain TCP, another CA)
+a shot completes, through the whole pipeline too (geometry, texture and renderer as ``worker``); a node without credentials (no password, a wrong one, plain TCP, another CA)
 cannot open a session, so it can neither publish frames nor subscribe to them; a camera with
 valid credentials cannot publish under another camera's key, subscribe to frames or read the store.
 """
@@ -27,8 +27,8 @@ from nodes.shoot import RigClient
 from protocol.keys import Keys
 from protocol.messages import Frame, FrameAck, Shoot, decode, encode
 
-RUN_CAMS = ["cam00", "cam01"]
-ALL_CAMS = ["cam00", "cam01", "cam02", "cam03"]   # cam02, cam03: credentials only, used by the tests
+RUN_CAMS = ["cam00", "cam01", "cam02"]
+ALL_CAMS = RUN_CAMS + ["cam03", "cam04"]   # cam03, cam04: credentials only, used by the tests
 
 
 def secure_args(config: Path, endpoint: str, data: Path, node_id: str) -> argparse.Namespace:
@@ -65,8 +65,8 @@ def rig(tmp_path_factory):
                                         f"tls/127.0.0.1:{port}", "--data", str(data), "--frame-timeout-s", "4"))
     for i, cam in enumerate(RUN_CAMS):
         procs.start(cam, freezeframe_cmd("camera", "--zenoh-config", str(sec.camera_configs[cam]), "--connect", endpoint,
-                                         "--id", cam, "--source", "sim", "--sim-index", str(i), "--sim-cameras", "2",
-                                         "--sim-size", "320", "240", "--resync-s", "2", "--data", str(tmp / cam)))
+                                         "--id", cam, "--source", "sim", "--sim-index", str(i), "--sim-cameras", str(len(RUN_CAMS)),
+                                         "--sim-size", "480", "360", "--resync-s", "2", "--data", str(tmp / cam)))
     assert wait_for(lambda: "listening" in procs.log_tail("host", 50), 30), procs.log_tail("host")
     with Node(secure_args(sec.role_configs["operator"], endpoint, data, "op-test"), "tool") as op:
         client = RigClient(op)
@@ -100,6 +100,30 @@ def test_acl_block_is_default_deny_and_per_camera():
     assert users == {"cam00", "cam01", "web", "worker", "operator"}
 
 
+def test_pipeline_runs_under_access_control(rig):
+    """First in the module (no shot pending): the workers' rules suffice for a whole shot to its video."""
+    procs, sec, endpoint = rig["procs"], rig["sec"], rig["endpoint"]
+    workers = {"geometry": ["geometry", "--id", "geometry"],
+               "texture": ["texture", "--id", "texture-1", "--segmenter", "geometry", "--geometry-wait-s", "120"],
+               "renderer": ["renderer", "--id", "renderer", "--frames", "30"]}
+    for role, cmd in workers.items():
+        procs.start(role, freezeframe_cmd(*cmd, "--zenoh-config", str(sec.role_configs["worker"]), "--connect",
+                                          endpoint, "--data", str(rig["data"])))
+    try:
+        ids = {"geometry": "geometry", "texture": "texture-1", "renderer": "renderer"}
+        assert wait_for(lambda: all(ids[r] in rig["op"].alive(r) for r in workers), 60), procs.log_tail("texture")
+        time.sleep(1.0)
+        ready = shoot(rig)
+        result = rig["client"].wait_result(ready.shot, 120)
+        assert result is not None and result.ok, (result, procs.log_tail("geometry"), procs.log_tail("renderer"))
+        assert (Path(ready.shot_dir) / "bullet_time.mp4").stat().st_size > 1000
+        info = json.loads((Path(ready.shot_dir) / "shot.json").read_text())
+        assert sorted(info["textures_done"]) == RUN_CAMS
+    finally:
+        for role in workers:
+            procs.stop(role)
+
+
 def test_shot_completes_over_tls_with_authentication(rig):
     ready = shoot(rig)
     assert sorted(ready.delivered) == RUN_CAMS and ready.missing == []
@@ -114,7 +138,7 @@ def test_node_without_credentials_can_neither_publish_nor_subscribe(rig, tmp_pat
     sec, endpoint = rig["sec"], rig["endpoint"]
     ready = shoot(rig)
     shot_dir = Path(ready.shot_dir)
-    good = json.loads(sec.camera_configs["cam02"].read_text())
+    good = json.loads(sec.camera_configs["cam03"].read_text())
     no_password = json.loads(json.dumps(good))
     del no_password["transport"]["auth"]
     wrong_password = json.loads(json.dumps(good))
@@ -135,7 +159,7 @@ def test_node_without_credentials_can_neither_publish_nor_subscribe(rig, tmp_pat
             continue  # refused: no session, so no publication and no subscription
         try:  # should it open, try both and let the assertions below show what got through
             session.declare_subscriber("ff/rig/shot/*/frame/*", lambda s: received.append(what))
-            session.put(Keys("rig").frame(ready.shot, "cam02"), encode(a_frame(ready.shot, "cam02")))
+            session.put(Keys("rig").frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")))
             time.sleep(1.0)
         finally:
             session.close()
@@ -143,7 +167,7 @@ def test_node_without_credentials_can_neither_publish_nor_subscribe(rig, tmp_pat
     # a camera shot meanwhile: the intruder would have seen its frames
     shoot(rig)
     assert received == []
-    assert not (shot_dir / "frames" / "cam02.jpg").exists()
+    assert not (shot_dir / "frames" / "cam03.jpg").exists()
 
 
 def test_camera_may_publish_only_under_its_own_key(rig):
@@ -151,28 +175,28 @@ def test_camera_may_publish_only_under_its_own_key(rig):
     keys = Keys("rig")
     ready = shoot(rig)
     shot_dir = Path(ready.shot_dir)
-    with Node(secure_args(sec.camera_configs["cam02"], endpoint, rig["data"], "cam02"), "camera") as cam:
+    with Node(secure_args(sec.camera_configs["cam03"], endpoint, rig["data"], "cam03"), "camera") as cam:
         seen_frames, seen_shoots, acks = [], [], []
         cam.session.declare_subscriber(keys.frame_all, lambda s: seen_frames.append(str(s.key_expr)))
         cam.subscribe(keys.shoot, lambda m, k: seen_shoots.append(m.shot), Shoot)
-        cam.subscribe(keys.ack_all_for("cam02"), lambda m, k: acks.append(m), FrameAck)
+        cam.subscribe(keys.ack_all_for("cam03"), lambda m, k: acks.append(m), FrameAck)
         time.sleep(0.5)
         # under another camera's key: dropped by the router, the host never sees it
-        cam.session.put(keys.frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")))
+        cam.session.put(keys.frame(ready.shot, "cam04"), encode(a_frame(ready.shot, "cam04")))
         # under its own key: stored (so the refusal above is the ACL, not a broken path)
-        cam.session.put(keys.frame(ready.shot, "cam02"), encode(a_frame(ready.shot, "cam02")))
+        cam.session.put(keys.frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")))
         assert wait_for(lambda: any(a.stored for a in acks), 10), rig["procs"].log_tail("host")
-        assert (shot_dir / "frames" / "cam02.jpg").exists()
+        assert (shot_dir / "frames" / "cam03.jpg").exists()
         time.sleep(0.5)
-        assert not (shot_dir / "frames" / "cam03.jpg").exists()
+        assert not (shot_dir / "frames" / "cam04.jpg").exists()
         # it may not read the store either, nor see the other cameras' frames of the next shot
         assert cam.fetch_store(ready.shot, "frames/cam00.jpg", 2) is None
         shoot(rig)
         assert wait_for(lambda: len(seen_shoots) >= 1, 5)  # it does receive triggers (control)
         # (its own two puts come back to it locally; the real cameras' frames never do)
-        assert [k for k in seen_frames if not k.endswith(("/cam02", "/cam03"))] == []
+        assert [k for k in seen_frames if not k.endswith(("/cam03", "/cam04"))] == []
     log = (rig["procs"].log_dir / "host.log").read_text()
-    assert "cam03" not in log
+    assert "cam04" not in log
 
 
 def test_web_gateway_publishes_only_for_its_browser_cameras(rig):
@@ -186,12 +210,12 @@ def test_web_gateway_publishes_only_for_its_browser_cameras(rig):
         token = gw.session.liveliness().declare_token(keys.alive("camera", "web-3"))
         time.sleep(0.5)
         assert wait_for(lambda: "web-3" in rig["op"].alive("camera"), 5)
-        gw.session.put(keys.frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")))
+        gw.session.put(keys.frame(ready.shot, "cam04"), encode(a_frame(ready.shot, "cam04")))
         gw.session.put(keys.frame(ready.shot, "web-3"), encode(a_frame(ready.shot, "web-3")))
         assert wait_for(lambda: any(a.cam == "web-3" and a.stored for a in acks), 10), rig["procs"].log_tail("host")
         assert (shot_dir / "frames" / "web-3.jpg").exists()
         time.sleep(0.5)
-        assert not (shot_dir / "frames" / "cam03.jpg").exists()
+        assert not (shot_dir / "frames" / "cam04.jpg").exists()
         shoot(rig)  # the real cameras' acks of this shot are not delivered to the gateway
         time.sleep(0.5)
         assert {a.cam for a in acks} == {"web-3"}
