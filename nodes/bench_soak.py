@@ -43,7 +43,8 @@ def _rss_mb(procs: ProcessGroup) -> dict[str, float]:
     return out
 
 
-def _shot_record(index: int, shot: str | None, outcome: str, reason: str, seconds: float, shot_dir: Path | None) -> dict:
+def _shot_record(index: int, shot: str | None, outcome: str, reason: str, seconds: float,
+                 shot_dir: Path | None) -> dict:
     rec = {"index": index, "shot": shot, "outcome": outcome, "reason": reason, "seconds": round(seconds, 3)}
     if shot_dir is None or not (shot_dir / "shot.json").exists():
         return rec
@@ -139,7 +140,8 @@ def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: flo
                         records.append(_shot_record(index, shoot.shot, "not ready", f"no ready within {wait_s:.0f} s",
                                                     time.monotonic() - t0, shot_dir))
                     elif ready.missing:
-                        records.append(_shot_record(index, shoot.shot, "missing", "missing: " + ", ".join(ready.missing),
+                        records.append(_shot_record(index, shoot.shot, "missing",
+                                                    "missing: " + ", ".join(ready.missing),
                                                     time.monotonic() - t0, shot_dir))
                     else:
                         records.append(_shot_record(index, shoot.shot, "complete", "", time.monotonic() - t0, shot_dir))

@@ -34,6 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from viewsynth import imageio
 from viewsynth.inpaint import SourceView, hole_from_mask, inpaint_background
 from viewsynth.metrics import psnr
 from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
@@ -93,8 +94,6 @@ def _timed(fn, repeats: int):
     return out, statistics.median(times)
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def _overlay(image: np.ndarray, mask: np.ndarray, box=None) -> np.ndarray:
@@ -143,7 +142,7 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
         shot = Path(tmp) / "sim"
         make_sim_shot(shot, n_cameras=cameras, image_size_wh=(800, 600), seed=seed)
         truth = load_truth(shot)
-        images = {c: _read_rgb(shot / "frames" / f"{c}.jpg") for c in truth["cameras"]}
+        images = {c: imageio.read_rgb(shot / "frames" / f"{c}.jpg") for c in truth["cameras"]}
         worker_geometry = None
         if geometry_worker:
             from nodes.geometry import process_shot

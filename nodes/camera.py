@@ -32,6 +32,7 @@ from protocol.errors import ProtocolError
 from protocol.ids import sanitize_id
 from protocol.messages import ClockReply, ClockReport, ClockRequest, Frame, FrameAck, Preview, Shoot, decode, encode
 from sim.clock import SkewedClock, SystemClock, random_camera_clock, sleep_until
+from viewsynth.imageio import encode_image
 from sim.network import NetworkModel
 from viewsynth.camera import write_atomic
 
@@ -46,10 +47,7 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int, max_width: int) -> tuple[by
     if max_width and w > max_width:
         scale = max_width / w
         image_rgb = cv2.resize(image_rgb, (max_width, round(h * scale)), interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise SourceError("JPEG encoding failed")
-    return buf.tobytes(), (image_rgb.shape[1], image_rgb.shape[0]), scale
+    return encode_image(image_rgb, ".jpg", quality), (image_rgb.shape[1], image_rgb.shape[0]), scale
 
 
 class HostClockSync:

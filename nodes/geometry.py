@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from viewsynth import imageio
 from viewsynth.camera import CalibrationError, CameraModel, load_calibration, save_calibration
 from viewsynth.scene import BACKGROUND, ShotGeometry
 
@@ -43,11 +44,11 @@ class GeometryError(ValueError):
 # --- reading a shot ------------------------------------------------------------------------
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Image file -> (H, W, 3) RGB uint8."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise GeometryError(f"cannot read image {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    """Image file -> (H, W, 3) RGB uint8; an unreadable file is a GeometryError naming it."""
+    try:
+        return imageio.read_rgb(path)
+    except imageio.ImageReadError as exc:
+        raise GeometryError(str(exc)) from None
 
 
 def frame_files(shot_dir: str | os.PathLike) -> dict[str, Path]:

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from viewsynth import imageio
 from viewsynth.camera import CameraModel, write_atomic
 from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
 from viewsynth.path import VirtualPath, make_path
@@ -40,17 +41,17 @@ class RenderInputError(ValueError):
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise RenderInputError(f"cannot read image {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    try:
+        return imageio.read_rgb(path)
+    except imageio.ImageReadError as exc:
+        raise RenderInputError(str(exc)) from None
 
 
 def read_gray(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise RenderInputError(f"cannot read mask {path}")
-    return img
+    try:
+        return imageio.read_gray(path)
+    except imageio.ImageReadError as exc:
+        raise RenderInputError(str(exc)) from None
 
 
 def load_textures(shot_dir: Path, cams: list[str]) -> dict[str, dict[str, np.ndarray]]:

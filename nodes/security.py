@@ -128,7 +128,8 @@ def _role_rules(prefix: str, keys: Keys, cam_pattern: str, tokens: list[str]) ->
         _rule(f"{prefix}-put", ["put"], ["ingress"],
               [f"{r}/shot/*/frame/{cam_pattern}", f"{r}/sync/{cam_pattern}", f"{r}/preview/{cam_pattern}",
                f"{r}/shot/*/status"]),
-        _rule(f"{prefix}-sub", ["declare_subscriber"], ["ingress"], [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}"]),
+        _rule(f"{prefix}-sub", ["declare_subscriber"], ["ingress"],
+              [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}"]),
         _rule(f"{prefix}-recv", ["put"], ["egress"], [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}"]),
         _rule(f"{prefix}-clock", ["query"], ["ingress"], [f"{r}/clock"]),
         _rule(f"{prefix}-clock-reply", ["reply"], ["egress"], [f"{r}/clock"]),
@@ -160,7 +161,8 @@ def access_control(rig: str, cameras: list[str]) -> dict:
     for cam in cameras:
         check_id(cam, "camera id")
         add(cam, with_common(cam, _role_rules(f"cam-{cam}", keys, cam, [f"{r}/alive/camera/{cam}"])))
-    add("web", with_common("web", _role_rules("web", keys, "web-$*", [f"{r}/alive/web/*", f"{r}/alive/camera/web-$*"]) + [
+    web_tokens = [f"{r}/alive/web/*", f"{r}/alive/camera/web-$*"]
+    add("web", with_common("web", _role_rules("web", keys, "web-$*", web_tokens) + [
         # acks carry no photo: it may listen to all of them, but only its own cameras' are delivered
         _rule("web-ack-sub", ["declare_subscriber"], ["ingress"], [f"{r}/shot/*/ack/*"]),
         # the finished video, to show it on the phones it serves
@@ -246,7 +248,8 @@ def host_config(listen: str, d: Path, rig: str, cameras: list[str]) -> dict:
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
             "link": {"protocols": ["tls"],
-                     "tls": {"listen_certificate": str(d / "router.pem"), "listen_private_key": str(d / "router-key.pem")}},
+                     "tls": {"listen_certificate": str(d / "router.pem"),
+                             "listen_private_key": str(d / "router-key.pem")}},
             "auth": {"usrpwd": {"dictionary_file": str(d / "users.txt")}},
         },
         "access_control": access_control(rig, cameras),
@@ -277,7 +280,8 @@ def write_rig_security(d: Path, rig: str, cameras: list[str], hosts: list[str] |
     d = Path(d).resolve()
     d.mkdir(parents=True, exist_ok=True)
     if (d / "ca-key.pem").exists() and not force:
-        raise SecurityError(f"{d} already holds a rig CA; pass --force to replace it (every node then needs its new config)")
+        raise SecurityError(f"{d} already holds a rig CA; pass --force to replace it "
+                            "(every node then needs its new config)")
     names = list(dict.fromkeys([*(hosts or []), "localhost", "127.0.0.1"]))
     connect_host = connect_host or names[0]
     if connect_host not in names:

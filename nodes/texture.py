@@ -26,6 +26,7 @@ from nodes import viz
 from nodes.commands.texture import DEFAULT_HOLE_DILATE_PX, DEFAULT_NEIGHBOURS
 from nodes.runtime import Node, ensure_local_frames, shot_dir_for
 from protocol.messages import GeometryMsg, TextureJob, TextureMsg
+from viewsynth import imageio
 from viewsynth.camera import write_atomic
 from viewsynth.inpaint import METHODS, SourceView, hole_from_mask, inpaint_background
 from viewsynth.scene import ShotGeometry
@@ -37,15 +38,7 @@ log = logging.getLogger("freezeframe.texture")
 
 # --- the stage function ----------------------------------------------------------------
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """An image file as RGB uint8; raises FileNotFoundError / ValueError with the path."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"image {path} does not exist")
-    img = cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError(f"image {path} does not decode")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+read_rgb = imageio.read_rgb  # raises ImageReadError (a ValueError) naming the file
 
 
 def load_geometry(shot_dir: str | Path) -> ShotGeometry | None:

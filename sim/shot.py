@@ -22,11 +22,11 @@ import os
 import re
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from sim.scene import SceneRenderer, arc_rig, default_scene
 from sim.truth import write_truth
+from viewsynth.imageio import encode_image
 from viewsynth.camera import CameraModel, save_calibration, write_atomic
 
 NS_PER_S = 1_000_000_000
@@ -40,10 +40,7 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int = 95) -> bytes:
     """(H, W, 3) uint8 RGB -> JPEG bytes (converted to BGR for OpenCV here, at the boundary)."""
     if image_rgb.ndim != 3 or image_rgb.shape[2] != 3 or image_rgb.dtype != np.uint8:
         raise ValueError(f"encode_jpeg: need (H, W, 3) uint8 RGB, got {image_rgb.shape} {image_rgb.dtype}")
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(image_rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise OSError("JPEG encoding failed")
-    return buf.tobytes()
+    return encode_image(image_rgb, ".jpg", quality)
 
 
 def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh=(800, 600), seed: int = 0,

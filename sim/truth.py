@@ -24,18 +24,14 @@ import numpy as np
 
 from sim.scene import SceneRenderer, SimScene
 from sim.stopwatch import shown_ms
+from viewsynth.imageio import write_image
 from viewsynth.camera import CameraModel, load_calibration, save_calibration, write_atomic
 from viewsynth.scene import Cylinder, Plane
 
 TRUTH_VERSION = 1
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    img = image[..., ::-1] if image.ndim == 3 else image
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    write_atomic(path, buf.tobytes())
+_write_png = write_image
 
 
 def _write_json(path: Path, obj: dict) -> None:

@@ -105,12 +105,93 @@ def files_under(root: Path) -> set[Path]:
     return {p for p in root.rglob("*") if p.is_file()}
 
 
+# --- clock watch (in-process, no network) -----------------------------------------------
+
+class _StubNode:
+    """What ``Camera.clock_watch_loop`` uses of a node."""
+
+    def __init__(self, tmp: Path):
+        import logging
+        import threading
+        from collections import Counter
+
+        self.id, self.data_dir, self.stopping = "cam00", tmp, threading.Event()
+        self.log, self.counters = logging.getLogger("test.camera"), Counter()
+
+    def wait(self, timeout_s=None) -> bool:
+        return self.stopping.wait(timeout_s)
+
+
+@pytest.mark.parametrize("step_ms", [-800.0, 2500.0])
+def test_clock_watch_moves_the_estimate_by_a_step_at_once(tmp_path, step_ms):
+    import threading
+
+    from nodes.camera import Camera
+    from sim.clock import SkewedClock
+
+    clock = SkewedClock(offset_ns=1_234_000_000, drift_ppm=0.0)
+    cam = Camera(_StubNode(tmp_path), argparse.Namespace(), clock, source=None, net=None)
+    now = time.time_ns()
+    for k in range(30):  # exchanges of the past seconds, 1 ms each way, host = true time
+        t_true = now - (30 - k) * 100_000_000
+        cam.sync.estimator.add_exchange(clock.from_true_ns(t_true), t_true + 1_000_000, t_true + 1_050_000,
+                                        clock.from_true_ns(t_true + 2_050_000))
+
+    def host_error_ms() -> float:
+        e = cam.sync.estimator.estimate(clock.now_ns())
+        return (e.to_host_ns(clock.now_ns()) - time.time_ns()) / 1e6
+
+    assert abs(host_error_ms()) < 1.0
+    watcher = threading.Thread(target=cam.clock_watch_loop, daemon=True)
+    watcher.start()
+    try:
+        time.sleep(0.3)
+        clock.step(int(step_ms * 1e6))
+        assert abs(host_error_ms()) > abs(step_ms) / 2  # the wall clock jumped: the estimate is off
+        assert cam.resync.wait(2.0)                     # noticed within a watch period, burst asked for
+        assert abs(host_error_ms()) < 1.0               # and the estimate already follows the step
+        assert cam.sync.estimator.steps == 1 and cam.node.counters["clock_steps"] == 1
+    finally:
+        cam.node.stopping.set()
+        watcher.join(2)
+
+
+def test_clock_watch_leaves_a_window_the_estimator_restarted_alone(tmp_path):
+    import threading
+
+    from nodes.camera import Camera
+    from sim.clock import SkewedClock
+
+    clock = SkewedClock(offset_ns=0, drift_ppm=0.0)
+    cam = Camera(_StubNode(tmp_path), argparse.Namespace(), clock, source=None, net=None)
+
+    def exchange_now():
+        t_true = time.time_ns()
+        return cam.sync.estimator.add_exchange(clock.from_true_ns(t_true), t_true + 1_000_000, t_true + 1_050_000,
+                                               clock.from_true_ns(t_true + 2_050_000))
+    for _ in range(10):
+        exchange_now()
+    watcher = threading.Thread(target=cam.clock_watch_loop, daemon=True)
+    watcher.start()
+    try:
+        time.sleep(0.3)
+        clock.step(3_000_000_000)
+        assert exchange_now()  # an exchange right after the step reveals it first: the window restarts
+        assert cam.resync.wait(2.0)
+        e = cam.sync.estimator.estimate(clock.now_ns())
+        assert abs(e.to_host_ns(clock.now_ns()) - time.time_ns()) < 1_000_000  # not moved a second time
+        assert cam.sync.estimator.steps == 1
+    finally:
+        cam.node.stopping.set()
+        watcher.join(2)
+
+
 # --- pipeline workers -------------------------------------------------------------------
 
 WORKERS = {
     "geometry": ["geometry", "--id", "geometry"],
     "texture": ["texture", "--id", "texture-1", "--segmenter", "geometry", "--geometry-wait-s", "120"],
-    "renderer": ["renderer", "--id", "renderer", "--frames", "40"],
+    "renderer": ["renderer", "--id", "renderer", "--frames", "60"],
 }
 
 
@@ -146,7 +227,8 @@ def kill_restart_and_finish(rig, pipeline, role: str, when) -> tuple[object, Pat
     assert hit is not None, procs.log_tail(role)
     shot_dir = shot_path(rig["data"], shoot.shot)
     before = {"geometry": (shot_dir / "geometry.json").exists(), "video": (shot_dir / "bullet_time.mp4").exists(),
-              "textures": len(list((shot_dir / "textures").glob("*_fg.png"))) if (shot_dir / "textures").is_dir() else 0}
+              "textures": len(list((shot_dir / "textures").glob("*_fg.png")))
+              if (shot_dir / "textures").is_dir() else 0}
     procs.kill(role)
     assert wait_for(lambda: pipeline["ids"][role] not in rig["node"].alive(role), 15)
     pipeline["start"](role)
@@ -199,7 +281,8 @@ def test_pipeline_workers_killed_mid_shot_finish_after_restart(rig):
 
         def finished():
             info = json.loads((shot_dir / "shot.json").read_text())
-            return (shot_dir / "bullet_time.mp4").exists() and sorted(info["textures_done"]) == ["cam00", "cam01", "cam02"]
+            return ((shot_dir / "bullet_time.mp4").exists()
+                    and sorted(info["textures_done"]) == ["cam00", "cam01", "cam02"])
         assert wait_for(finished, 120), (log_from(rig, "host", offset), rig["procs"].log_tail("renderer"))
         assert "announced again" in log_from(rig, "host", offset)
         assert no_partial_files(shot_dir)
@@ -279,7 +362,8 @@ def test_bad_frames_and_ids_rejected_nothing_written_outside_the_shot(rig):
                         if r.ok is not None) == []
         except zenoh.ZError:
             pass
-    assert wait_for(lambda: {"cam12", "cam13", "cam15", "cam16"} <= set(acks), 30), (acks, rig["procs"].log_tail("host"))
+    assert wait_for(lambda: {"cam12", "cam13", "cam15", "cam16"} <= set(acks), 30), \
+        (acks, rig["procs"].log_tail("host"))
     reasons = {cam: a.reason for cam, a in acks.items() if not a.stored}
     assert "does not decode" in reasons["cam12"] and "does not decode" in reasons["cam13"]
     assert "but the frame says" in reasons["cam15"]
@@ -387,7 +471,8 @@ def test_clock_step_is_noticed_and_resynced(rig):
     offset = log_size(rig, "cam00")
     procs.start("cam00", camera_cmd(rig["endpoint"], 0, rig["cam_data"]["cam00"], "--sim-step-at-s", "6",
                                     "--sim-step-ms", "1500"))
-    assert wait_for(lambda: "clock re-synchronised" in log_from(rig, "cam00", offset), 40), log_from(rig, "cam00", offset)
+    assert wait_for(lambda: "clock re-synchronised" in log_from(rig, "cam00", offset), 40), \
+        log_from(rig, "cam00", offset)
     log = log_from(rig, "cam00", offset)
     assert "wall clock stepped by +1500" in log
     time.sleep(0.5)

@@ -2,7 +2,8 @@
 
 One rig for the module (``freezeframe security init``, then a host and three simulated cameras as
 processes, each with its generated ``--zenoh-config``). Shown with real sessions over loopback:
-a shot completes, through the whole pipeline too (geometry, texture and renderer as ``worker``); a node without credentials (no password, a wrong one, plain TCP, another CA)
+a shot completes, through the whole pipeline too (geometry, texture and renderer as ``worker``);
+a node without credentials (no password, a wrong one, plain TCP, another CA)
 cannot open a session, so it can neither publish frames nor subscribe to them; a camera with
 valid credentials cannot publish under another camera's key, subscribe to frames or read the store.
 """
@@ -64,8 +65,9 @@ def rig(tmp_path_factory):
     procs.start("host", freezeframe_cmd("host", "--zenoh-config", str(sec.host_config), "--listen",
                                         f"tls/127.0.0.1:{port}", "--data", str(data), "--frame-timeout-s", "4"))
     for i, cam in enumerate(RUN_CAMS):
-        procs.start(cam, freezeframe_cmd("camera", "--zenoh-config", str(sec.camera_configs[cam]), "--connect", endpoint,
-                                         "--id", cam, "--source", "sim", "--sim-index", str(i), "--sim-cameras", str(len(RUN_CAMS)),
+        procs.start(cam, freezeframe_cmd("camera", "--zenoh-config", str(sec.camera_configs[cam]),
+                                         "--connect", endpoint, "--id", cam, "--source", "sim",
+                                         "--sim-index", str(i), "--sim-cameras", str(len(RUN_CAMS)),
                                          "--sim-size", "480", "360", "--resync-s", "2", "--data", str(tmp / cam)))
     assert wait_for(lambda: "listening" in procs.log_tail("host", 50), 30), procs.log_tail("host")
     with Node(secure_args(sec.role_configs["operator"], endpoint, data, "op-test"), "tool") as op:
@@ -150,7 +152,8 @@ def test_node_without_credentials_can_neither_publish_nor_subscribe(rig, tmp_pat
     wrong_ca["transport"]["link"]["tls"]["root_ca_certificate_base64"] = base64.b64encode(other_ca_pem).decode()
     plain_tcp = {"mode": "client", "scouting": {"multicast": {"enabled": False}}}
     attempts = {"no password": (no_password, endpoint), "wrong password": (wrong_password, endpoint),
-                "another CA": (wrong_ca, endpoint), "plain TCP": (plain_tcp, endpoint.replace("tls/localhost", "tcp/127.0.0.1"))}
+                "another CA": (wrong_ca, endpoint),
+                "plain TCP": (plain_tcp, endpoint.replace("tls/localhost", "tcp/127.0.0.1"))}
     received = []
     for what, (config, ep) in attempts.items():
         try:

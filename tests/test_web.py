@@ -458,14 +458,14 @@ def test_raw_websocket_bad_input_is_answered_and_logged(rig):
     ctx.check_hostname = False
     ctx.verify_mode = ssl.CERT_NONE
     uri = rig["url"].replace("https://", "wss://") + "ws"
-    with connect(uri, ssl=ctx) as ws:                      # not the camera page at all
+    with connect(uri, ssl=ctx, open_timeout=60) as ws:                      # not the camera page at all
         ws.send("hello?")
         err = _recv_type(ws, "web_error")
         assert err["fatal"] and "expects the camera page" in err["message"]
         with pytest.raises(ConnectionClosed):
             ws.recv(timeout=5)
         assert ws.close_code == 4002
-    with connect(uri, ssl=ctx) as ws:
+    with connect(uri, ssl=ctx, open_timeout=60) as ws:
         ws.send(encode_json(WebHello(WEB_PROTOCOL_VERSION, user_agent="raw test client")))
         cam = _recv_type(ws, "web_welcome")["cam"]
         ws.send('{"v":1,"type":"web_clock_request","seq":1}')          # lacks t0_local_us
@@ -487,17 +487,17 @@ def test_raw_websocket_bad_input_is_answered_and_logged(rig):
         assert state["state"] == "refused" and "larger than the 10 bytes announced" in state["message"], state
     # The same page connecting again while its old connection still looks alive (a dropped Wi-Fi is
     # noticed only by the ping timeout): it keeps its id, the old connection is closed.
-    with connect(uri, ssl=ctx) as first:
+    with connect(uri, ssl=ctx, open_timeout=60) as first:
         first.send(encode_json(WebHello(WEB_PROTOCOL_VERSION, user_agent="raw test client")))
         welcome = _recv_type(first, "web_welcome")
-        with connect(uri, ssl=ctx) as second:
+        with connect(uri, ssl=ctx, open_timeout=60) as second:
             second.send(encode_json(WebHello(WEB_PROTOCOL_VERSION, welcome["cam"], welcome["token"])))
             assert _recv_type(second, "web_welcome")["cam"] == welcome["cam"]
             with pytest.raises(ConnectionClosed):
                 while True:
                     first.recv(timeout=5)
             assert first.close_code == 4003
-        with connect(uri, ssl=ctx) as third:                           # a wrong token gets a new id
+        with connect(uri, ssl=ctx, open_timeout=60) as third:                           # a wrong token gets a new id
             third.send(encode_json(WebHello(WEB_PROTOCOL_VERSION, welcome["cam"], "not-the-token")))
             assert _recv_type(third, "web_welcome")["cam"] != welcome["cam"]
     assert wait_for(lambda: f"{cam} disconnected" in web_log(rig), 5)

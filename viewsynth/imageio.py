@@ -16,11 +16,15 @@ class ImageReadError(ValueError):
     """An image file is missing or unreadable; the message names it."""
 
 
+class ImageMissingError(ImageReadError, FileNotFoundError):
+    """The image file does not exist."""
+
+
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """Read an image file as (H, W, 3) uint8 RGB (EXIF orientation applied)."""
     path = Path(path)
     if not path.is_file():
-        raise ImageReadError(f"image {path} does not exist; check the path")
+        raise ImageMissingError(f"image {path} does not exist; check the path")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise ImageReadError(f"image {path} cannot be decoded (corrupt, or not PNG/JPEG/...)")
@@ -31,7 +35,7 @@ def read_gray(path: str | os.PathLike) -> np.ndarray:
     """Read an image file as (H, W) uint8."""
     path = Path(path)
     if not path.is_file():
-        raise ImageReadError(f"image {path} does not exist; check the path")
+        raise ImageMissingError(f"image {path} does not exist; check the path")
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise ImageReadError(f"image {path} cannot be decoded (corrupt, or not PNG/JPEG/...)")

@@ -34,12 +34,14 @@ def register(sub, bench_sub) -> None:
     q.add_argument("--cameras", default="8", help="camera count (cam00..) or comma-separated camera ids (default 8)")
     q.add_argument("--host", action="append", default=[], metavar="NAME_OR_IP",
                    help="the host's LAN name or IP for its certificate (repeatable; localhost and 127.0.0.1 are added)")
-    q.add_argument("--connect-host", default=None, help="the name or IP the nodes connect to (default: the first --host)")
+    q.add_argument("--connect-host", default=None,
+                   help="the name or IP the nodes connect to (default: the first --host)")
     q.add_argument("--port", type=int, default=7447, help="the router's TLS port (default 7447)")
     q.add_argument("--force", action="store_true", help="replace an existing CA in --dir")
     q.set_defaults(func=_security_init)
 
-    p = bench_sub.add_parser("soak", help="many shots in a row on the simulated rig: completion, memory, sync over time")
+    p = bench_sub.add_parser("soak",
+                             help="many shots in a row on the simulated rig: completion, memory, sync over time")
     p.add_argument("--shots", type=int, default=100)
     p.add_argument("--cameras", type=int, default=6)
     p.add_argument("--profile", default="congested", help="simulated network: none, lan, wifi, congested")
