@@ -1141,9 +1141,5 @@ def main(args: argparse.Namespace) -> int:
         node.subscribe(node.keys.geometry_all, worker.on_geometry, GeometryMsg)
         node.subscribe(node.keys.texture_all, worker.on_texture, TextureMsg)
         print(f"freezeframe renderer: {node.id} on rig {args.rig}", flush=True)
-        thread = threading.Thread(target=worker.loop, name="render-jobs", daemon=True)
-        thread.start()
-        while not node.wait(0.2):
-            pass
-        thread.join(timeout=30)
+        node.serve(worker.loop, "render-jobs", join_timeout_s=30)
     return 0

@@ -216,6 +216,14 @@ class Node:
         return self.stopping.wait(timeout_s)
 
     # -- messaging ----------------------------------------------------------------------
+    def serve(self, work: Callable[[], None], name: str, join_timeout_s: float = 30.0) -> None:
+        """Run ``work`` on a thread until the node is asked to stop (announcing the node first)."""
+        thread = threading.Thread(target=work, name=name, daemon=True)
+        thread.start()
+        while not self.wait(0.2):
+            pass
+        thread.join(timeout=join_timeout_s)
+
     def track(self, entity):
         self._declared.append(entity)
         return entity

@@ -315,11 +315,7 @@ def main(args: argparse.Namespace) -> int:
         node.subscribe(node.keys.texture_work(node.id), worker.on_job, TextureJob)
         node.subscribe(node.keys.geometry_all, worker.on_geometry, GeometryMsg)
         print(f"freezeframe texture: worker {node.id} on rig {args.rig}, segmenter {segmenter.name}", flush=True)
-        thread = threading.Thread(target=worker.loop, name="texture-jobs", daemon=True)
-        thread.start()
-        while not node.wait(0.2):
-            pass
-        thread.join(timeout=10)
+        node.serve(worker.loop, "texture-jobs", join_timeout_s=10)
     return 0
 
 

@@ -30,3 +30,11 @@ def tool_node(endpoint: str, data: Path, node_id: str = "test-tool"):
 
     with Node(node_args(endpoint, data, node_id), "tool") as node:
         yield node
+
+
+def wait_until(cond, timeout_s: float, what: str) -> None:
+    """Wait for ``cond()``; fail the test naming ``what`` when it does not come true in time."""
+    from nodes.procs import wait_for
+
+    if not wait_for(cond, timeout_s, interval_s=0.05):
+        raise AssertionError(f"timed out waiting for {what}")

@@ -5,32 +5,20 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from nodes.procs import free_port
+from tests.conftest import wait_until
 
 pytest.importorskip("pycolmap")
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(cond, timeout_s: float, what: str) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.mark.timeout(180)
@@ -48,7 +36,7 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
                       time_ns=1_767_268_800_000_000_000 + i * 1_000_000_000)
         shots[name] = d
     cams = sorted(p.stem for p in (shots["shot-1"] / "frames").glob("*.jpg"))
-    port = _free_port()
+    port = free_port()
     rig = f"g{os.getpid()}"
     rrd = tmp_path / "geo.rrd"
     args = build_parser().parse_args(["host", "--listen", f"tcp/127.0.0.1:{port}", "--data", str(data),
@@ -65,7 +53,7 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
                 [sys.executable, "-m", "nodes.cli", "geometry", "--mode", "client", "--connect",
                  f"tcp/127.0.0.1:{port}", "--rig", rig, "--id", "geo1", "--data", str(data), "--rerun", "save", str(rrd)],
                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-            _wait(lambda: "geo1" in node.alive("geometry"), 30, "the geometry worker's liveliness")
+            wait_until(lambda: "geo1" in node.alive("geometry"), 30, "the geometry worker's liveliness")
             # its liveliness token is declared before its subscriber reaches the router: announce
             # until the worker says it started (a repeated announcement must not be processed twice)
             ready1 = ShotReady("shot-1", str(shots["shot-1"]), delivered=cams)
@@ -73,14 +61,14 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
             while not any(s.node == "geo1" for s in status) and time.monotonic() < end:
                 node.publish(node.keys.ready("shot-1"), ready1)
                 time.sleep(0.5)
-            _wait(lambda: len(got) >= 1, 90, "the first geometry message")
+            wait_until(lambda: len(got) >= 1, 90, "the first geometry message")
             g1 = got[0]
             assert g1.shot == "shot-1" and g1.node == "geo1"
             assert sorted(g1.geometry["cameras"]) == cams and g1.geometry["source"] == "sfm"
             assert g1.points.shape[0] == len(g1.labels) > 100
             assert (shots["shot-1"] / "geometry.json").is_file() and (shots["shot-1"] / "points.ply").is_file()
             node.publish(node.keys.ready("shot-2"), ShotReady("shot-2", str(shots["shot-2"]), delivered=cams))
-            _wait(lambda: len(got) >= 2, 60, "the second geometry message")
+            wait_until(lambda: len(got) >= 2, 60, "the second geometry message")
             assert got[1].shot == "shot-2" and got[1].geometry["source"] == "reuse"
             assert [m.shot for m in got] == ["shot-1", "shot-2"]  # shot-1 once despite the repeats
             done = [s for s in status if s.node == "geo1" and s.done == 1 and s.total == 1]

@@ -5,22 +5,17 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 from collections import Counter
 from pathlib import Path
 
 import pytest
+from nodes.procs import free_port
+from tests.conftest import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _worker(port: int, rig: str, name: str, data: Path, throttle_s: float) -> subprocess.Popen:
@@ -29,14 +24,6 @@ def _worker(port: int, rig: str, name: str, data: Path, throttle_s: float) -> su
            "--throttle-s", str(throttle_s)]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
 
-
-def _wait(cond, timeout_s: float, what: str) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_missing_model_stops_the_worker_with_a_clear_error(tmp_path, monkeypatch, capsys):
@@ -65,7 +52,7 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
     truth_geometry(truth, n_fg=800, n_bg=1500).save(shot_dir)
     cams = sorted(truth["cameras"])
 
-    port = _free_port()
+    port = free_port()
     rig = f"t{os.getpid()}"
     args = build_parser().parse_args(["host", "--listen", f"tcp/127.0.0.1:{port}", "--data", str(data),
                                       "--id", "host", "--rig", rig])
@@ -80,7 +67,7 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
             node.watch_liveliness(f"{node.keys.root}/alive/**", host.on_alive)
             workers["w1"] = _worker(port, rig, "w1", data, throttle_s=0.2)
             workers["w2"] = _worker(port, rig, "w2", data, throttle_s=0.6)
-            _wait(lambda: set(host.workers) >= {"w1", "w2"}, 30, "both workers to join")
+            wait_until(lambda: set(host.workers) >= {"w1", "w2"}, 30, "both workers to join")
 
             s = ShotState(shot, shot_dir, 0, 0, list(cams))
             s.delivered = {c: {} for c in cams}
@@ -89,10 +76,10 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
             host._announce_ready(s)
             assert set(s.jobs.values()) == {"w1", "w2"}  # the shot is shared
 
-            _wait(lambda: any(n == "w2" for _, n, _ in seen), 40, "a texture from w2")
+            wait_until(lambda: any(n == "w2" for _, n, _ in seen), 40, "a texture from w2")
             workers["w2"].kill()  # SIGKILL: no goodbye, only the liveliness token vanishes
             workers["w2"].wait(10)
-            _wait(lambda: set(s.textures_done) == set(cams), 60, "every camera's textures")
+            wait_until(lambda: set(s.textures_done) == set(cams), 60, "every camera's textures")
 
             for cam in cams:
                 assert texture_complete(shot_dir, cam), cam
