@@ -14,6 +14,7 @@ import logging
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -30,6 +31,7 @@ log = logging.getLogger("renderer")
 
 VIDEO_NAME = "bullet_time.mp4"
 GIF_NAME = "bullet_time.gif"
+PLAN_THREADS = 2
 PLAN_CHUNK_FRAMES = 48  # frames planned (maps precomputed) at a time, to bound memory
 
 
@@ -119,18 +121,21 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, chunk: int
     """
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
         chunk = min(chunk, 8)
-    for start in range(0, len(path), chunk):
-        t0 = time.perf_counter()
-        plans: list[FramePlan] = []
-        for k in range(start, min(start + chunk, len(path))):
-            names = [path.order[int(i)] for i in path.sources[k]]
-            plans.append(renderer.plan(path.cameras[k], names, list(path.weights[k])))
-        timings["path"] = timings.get("path", 0.0) + time.perf_counter() - t0
-        for p in plans:
-            t1 = time.perf_counter()
-            frame = renderer.render(p)
-            timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
-            yield frame
+    def plan(k: int) -> FramePlan:
+        names = [path.order[int(i)] for i in path.sources[k]]
+        return renderer.plan(path.cameras[k], names, list(path.weights[k]))
+
+    # Planning is numpy and OpenCV on whole arrays, which release the GIL: two threads use both cores.
+    with ThreadPoolExecutor(max_workers=PLAN_THREADS) as pool:
+        for start in range(0, len(path), chunk):
+            t0 = time.perf_counter()
+            plans: list[FramePlan] = list(pool.map(plan, range(start, min(start + chunk, len(path)))))
+            timings["path"] = timings.get("path", 0.0) + time.perf_counter() - t0
+            for p in plans:
+                t1 = time.perf_counter()
+                frame = renderer.render(p)
+                timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
+                yield frame
 
 
 def render_shot(
