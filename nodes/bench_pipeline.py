@@ -33,7 +33,7 @@ def main(args: argparse.Namespace) -> int:
     for run in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="ff-bench-pipeline-") as tmp:
             ns = argparse.Namespace(cameras=args.cameras, shots=2, profile=args.profile, rerun=["off"], data=tmp,
-                                    rig="bench", seed=0, start_timeout_s=180.0, shot_timeout_s=300.0, progress=False)
+                                    rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0, progress=False)
             reports, _ = run_rig(ns, log=log)
             cold.append(reports[0])
             warm.append(reports[1])

@@ -25,6 +25,8 @@ from protocol.constants import (
     CLOCK_BURST_GAP_NS,
     CLOCK_QUERY_TIMEOUT_NS,
     CLOCK_STEP_THRESHOLD_NS,
+    CLOCK_WATCH_BRACKET_NS,
+    CLOCK_WATCH_PERIOD_NS,
     NS_PER_MS,
     NS_PER_S,
 )
@@ -36,8 +38,6 @@ from viewsynth.imageio import encode_image
 from sim.network import NetworkModel
 from viewsynth.camera import write_atomic
 
-CLOCK_WATCH_PERIOD_S = 0.2       # how often the wall clock is compared with the monotonic clock
-CLOCK_WATCH_BRACKET_NS = 500_000  # a comparison whose monotonic readings are further apart is retried
 
 
 def encode_jpeg(image_rgb: np.ndarray, quality: int, max_width: int) -> tuple[bytes, tuple[int, int], float]:
@@ -140,6 +140,9 @@ class HostClockSync:
         return int(round(e.host_from_local_ns)), e.uncertainty_ns  # ints: a float ns loses 256 ns at 1e18
 
 
+TRANSIENT_REFUSALS = ("not stored:", "host error:")  # the host's reasons that a resend may overcome
+
+
 class Camera:
     def __init__(self, node: Node, args: argparse.Namespace, clock, source, net: NetworkModel | None):
         self.node, self.args, self.clock, self.source, self.net = node, args, clock, source, net
@@ -197,7 +200,7 @@ class Camera:
         est = self.sync.estimator
         last = self._wall_minus_monotonic_ns()
         steps_seen = est.steps
-        while not self.node.wait(CLOCK_WATCH_PERIOD_S):
+        while not self.node.wait(CLOCK_WATCH_PERIOD_NS / NS_PER_S):
             now = self._wall_minus_monotonic_ns()
             with self.sync.lock:
                 restarted = est.steps != steps_seen
@@ -360,7 +363,9 @@ class Camera:
                 drop = True
             elif msg.shot in self.pending:
                 self.node.log.error("shot %s: host refused the frame: %s", msg.shot, msg.reason)
-                drop = msg.reason.startswith("unknown shot")
+                # A full disk or a host fault may pass: keep resending. Anything else (an unknown
+                # shot, a frame the host judged malformed) will be refused again: drop it.
+                drop = not msg.reason.startswith(TRANSIENT_REFUSALS)
                 if drop:
                     self.pending.pop(msg.shot, None)
                     self.last_sent_ns.pop(msg.shot, None)

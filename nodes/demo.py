@@ -118,9 +118,11 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
                 "--sim-profile", args.profile, "--sim-seed", str(args.seed), "--rerun", "off"))
         procs.start("geometry", freezeframe_cmd("geometry", *client_common, "--id", "geometry",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "geometry")))
-        procs.start("texture", freezeframe_cmd("texture", *client_common, "--id", "texture-1", "--segmenter", "geometry",
-                                               "--geometry-wait-s", "120",
-                                               *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "texture")))
+        # Two texture workers: the texture stage runs while nothing else does, one per core.
+        for w in range(1, args.texture_workers + 1):
+            procs.start(f"texture-{w}", freezeframe_cmd(
+                "texture", *client_common, "--id", f"texture-{w}", "--segmenter", "geometry", "--geometry-wait-s", "120",
+                *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, f"texture-{w}")))
         procs.start("renderer", freezeframe_cmd("renderer", *client_common, "--id", "renderer",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "renderer")))
         ns = argparse.Namespace(rig=args.rig, mode="client", listen=[], connect=[endpoint], multicast="off",
@@ -140,7 +142,7 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
                 dead = [n for n in procs.procs if not procs.alive(n)]
                 raise UserError(f"only {len(rig.synced)} of {args.cameras} cameras synchronised within "
                                 f"{args.start_timeout_s:.0f} s; stopped processes: {dead or 'none'}; see {run_dir / 'logs'}", 1)
-            for role in ("geometry", "texture", "renderer"):
+            for role in ("geometry", "texture-1", "renderer"):
                 if not procs.alive(role):
                     raise UserError(f"the {role} worker exited at start:\n{procs.log_tail(role)}", 1)
             time.sleep(1.0)
@@ -156,7 +158,7 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
                 result = rig.wait_result(shoot.shot, args.shot_timeout_s)
                 if result is None or not result.ok:
                     why = result.error if result is not None else f"no video within {args.shot_timeout_s:.0f} s"
-                    for role in ("geometry", "texture", "renderer"):
+                    for role in ("geometry", "renderer", *(f"texture-{w}" for w in range(1, args.texture_workers + 1))):
                         if not procs.alive(role):
                             why += f"; the {role} worker died:\n{procs.log_tail(role)}"
                     raise UserError(f"shot {shoot.shot}: {why}", 1)

@@ -34,12 +34,11 @@ from nodes.store import (
 )
 from protocol.clock import plan_capture_at_ns
 from protocol.constants import (
-    FRAME_DEADLINE_NS,
     LIVELINESS_SETTLE_NS,
     MAX_IMAGE_SIDE_PX,
     NS_PER_MS,
     NS_PER_S,
-    TRIGGER_ALLOWANCE_NS,
+    RESUME_GRACE_NS,
 )
 from protocol.errors import ProtocolError
 from protocol.ids import check_id
@@ -64,7 +63,6 @@ from viewsynth.camera import write_atomic
 
 TEXTURE_FILES = ("{cam}_fg.png", "{cam}_bg.jpg", "{cam}_mask.png")
 REANNOUNCE_FOR = {"geometry": "geometry.json", "renderer": "bullet_time.mp4"}  # role -> the file it makes
-RESUME_GRACE_NS = 6 * NS_PER_S   # a shot left capturing by a host restart waits at least this for its frames
 
 
 @dataclass

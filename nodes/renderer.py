@@ -958,7 +958,7 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             "plan_ms_per_frame": round(1000 * plan_s / len(path), 2),
             "plan_mb": round(plan_mb, 1),
             "size_wh": list(size_wh), "frames": len(path), "cameras": n_cameras, "threads": int(threads),
-            "encoder": "libx264 yuv420p crf 20 preset veryfast (PyAV)",
+            "encoder": "libx264 yuv420p crf 20 preset superfast (PyAV)",
             "sim_shot_s": round(sim_s, 2),
             "colour_match": {
                 "exposure_spread": exposure_spread,

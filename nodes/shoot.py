@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import argparse
 import secrets
+import sys
 import threading
 import time
 
 from nodes.runtime import Node
-from protocol.messages import ClockReport, Result, Shoot, ShootRequest, ShotReady
+from protocol.messages import ClockReport, Result, Shoot, ShootRequest, ShotReady, Status
 
 EXIT_OK, EXIT_FAILED, EXIT_MISSING = 0, 1, 3
+REFUSED_PREFIX = "refused-"
 
 
 class RigClient:
@@ -27,11 +29,13 @@ class RigClient:
         self.shoots: dict[str, Shoot] = {}       # request_id -> Shoot
         self.ready: dict[str, ShotReady] = {}    # shot -> ShotReady
         self.results: dict[str, Result] = {}     # shot -> Result
+        self.refusals: dict[str, str] = {}       # request_id -> why the host refused the shot
         self.cond = threading.Condition()
         node.subscribe(node.keys.sync_all, self._on(lambda m: self.synced.__setitem__(m.cam, m)), ClockReport)
         node.subscribe(node.keys.shoot, self._on(lambda m: self.shoots.__setitem__(m.request_id, m)), Shoot)
         node.subscribe(node.keys.ready_all, self._on(lambda m: self.ready.__setitem__(m.shot, m)), ShotReady)
         node.subscribe(node.keys.result_all, self._on(lambda m: self.results.__setitem__(m.shot, m)), Result)
+        node.subscribe(node.keys.status_all, self._on(self._on_status), Status)
 
     def _on(self, store):
         def handler(msg, key):
@@ -39,6 +43,11 @@ class RigClient:
                 store(msg)
                 self.cond.notify_all()
         return handler
+
+    def _on_status(self, msg: Status) -> None:
+        # The host answers a shot it cannot take on shot/refused-<request_id>/status.
+        if msg.error and msg.shot.startswith(REFUSED_PREFIX):
+            self.refusals[msg.shot[len(REFUSED_PREFIX):]] = msg.message
 
     def _wait(self, predicate, timeout_s: float):
         until = time.monotonic() + timeout_s
@@ -62,7 +71,9 @@ class RigClient:
         return request_id
 
     def wait_shot(self, request_id: str, timeout_s: float) -> Shoot | None:
-        return self._wait(lambda: self.shoots.get(request_id), timeout_s)
+        """The host's Shoot for our request; None when it refused (see ``refusals``) or never answered."""
+        got = self._wait(lambda: self.shoots.get(request_id) or self.refusals.get(request_id), timeout_s)
+        return got if isinstance(got, Shoot) else None
 
     def wait_ready(self, shot: str, timeout_s: float) -> ShotReady | None:
         return self._wait(lambda: self.ready.get(shot), timeout_s)
@@ -77,20 +88,23 @@ def main(args: argparse.Namespace) -> int:
         time.sleep(0.3)  # let the subscriptions reach the router before asking
         if args.wait_cameras and not rig.wait_synced(args.wait_cameras, args.timeout_s):
             print(f"freezeframe shoot: error: only {len(rig.synced)} of {args.wait_cameras} cameras synchronised "
-                  f"within {args.timeout_s:.0f} s", flush=True)
+                  f"within {args.timeout_s:.0f} s", file=sys.stderr, flush=True)
             return EXIT_FAILED
         settings = {"clock_method": args.clock_method} if args.clock_method else {}
         request_id = rig.request(settings)
         shoot = rig.wait_shot(request_id, 5.0)
+        if shoot is None and request_id in rig.refusals:
+            print(f"freezeframe shoot: error: the host refused the shot: {rig.refusals[request_id]}", file=sys.stderr, flush=True)
+            return EXIT_FAILED
         if shoot is None:
             print("freezeframe shoot: error: no host answered in 5 s (is `freezeframe host` running on this rig, "
-                  "with at least one synchronised camera?)", flush=True)
+                  "with at least one synchronised camera?)", file=sys.stderr, flush=True)
             return EXIT_FAILED
         print(f"shot {shoot.shot}: {len(shoot.expected)} cameras, capture in "
               f"{max(0, shoot.capture_at_ns - time.time_ns()) / 1e6:.0f} ms", flush=True)
         ready = rig.wait_ready(shoot.shot, (shoot.deadline_ns - time.time_ns()) / 1e9 + args.timeout_s)
         if ready is None:
-            print(f"freezeframe shoot: error: shot {shoot.shot} not ready within {args.timeout_s:.0f} s", flush=True)
+            print(f"freezeframe shoot: error: shot {shoot.shot} not ready within {args.timeout_s:.0f} s", file=sys.stderr, flush=True)
             return EXIT_FAILED
         print(f"shot {ready.shot}")
         print(f"folder {ready.shot_dir}")

@@ -30,7 +30,7 @@ from viewsynth import imageio
 from viewsynth.camera import write_atomic
 from viewsynth.inpaint import METHODS, SourceView, hole_from_mask, inpaint_background
 from viewsynth.scene import ShotGeometry
-from viewsynth.segment import SELFIE_SPEC, AutoSegmenter, ModelError, OnnxSpec, make_segmenter, segment_image
+from viewsynth.segment import SELFIE_SPEC, AutoSegmenter, ModelError, OnnxSpec, cylinder_outline, make_segmenter, segment_image
 from viewsynth.textures import Textures, decode_textures, encode_textures, make_textures, texture_paths
 
 log = logging.getLogger("freezeframe.texture")
@@ -66,6 +66,20 @@ def neighbour_cameras(geometry: ShotGeometry, cam: str, frames_dir: Path, k: int
     return sorted(others, key=lambda n: float(np.linalg.norm(geometry.cameras[n].center - c0)))[:k]
 
 
+def proxy_mask(geometry, cam: str, size_wh: tuple[int, int], grow: float = 0.25) -> np.ndarray | None:
+    """(H, W) uint8 0/255: the cylinder proxy's outline in ``cam``, grown by ``grow`` of its width; None without one."""
+    outline = cylinder_outline(geometry, cam)
+    if outline is None:
+        return None
+    w, h = size_wh
+    k = np.array([w, h], float) / np.array(geometry.cameras[cam].image_size_wh, float)
+    m = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(m, [np.round(outline * k).astype(np.int32)], 255)
+    width = float(np.ptp(outline[:, 0]) * k[0])
+    r = max(3, int(round(grow * width)))
+    return cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+
+
 class _MaskCache:
     """Subject masks of neighbouring views: the stored ``textures/<cam>_mask.png`` when there is
     one, else segmented here (and kept for the next job of the same shot)."""
@@ -83,7 +97,11 @@ class _MaskCache:
         path = texture_paths(shot_dir / "textures", cam)["mask"]
         m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
         if m is None or m.shape != image.shape[:2]:
-            m = segment_image(image, segmenter, geometry, cam).mask
+            # Not segmented yet (another worker has it, or it comes later): the foreground proxy's
+            # outline, grown, is a cheap conservative stand-in (those pixels are never copied).
+            m = proxy_mask(geometry, cam, image.shape[1::-1])
+            if m is None:
+                m = segment_image(image, segmenter, geometry, cam).mask
         with self.lock:
             if len(self.items) >= self.max_items:
                 self.items.pop(next(iter(self.items)))

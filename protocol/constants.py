@@ -14,11 +14,15 @@ CLOCK_WINDOW_SAMPLES = 96                    # samples the estimator keeps
 CLOCK_BEST_FRACTION = 0.3                    # share of the window (smallest round trips) it fits
 CLOCK_STEP_THRESHOLD_NS = 50 * NS_PER_MS     # an offset jump this large is a clock step: restart the estimate
 
+CLOCK_WATCH_PERIOD_NS = 200 * NS_PER_MS      # a camera compares its wall clock with its monotonic clock this often
+CLOCK_WATCH_BRACKET_NS = 500_000             # a comparison whose monotonic readings are further apart is retried
+
 # Trigger
 TRIGGER_ALLOWANCE_NS = 100 * NS_PER_MS       # the paper's allowance
 TRIGGER_UNCERTAINTY_SIGMAS = 3.0             # added on top of the largest one-way delay
 FRAME_DEADLINE_NS = 8 * NS_PER_S             # frames arriving after capture_at + this are late
 CAMERA_RESEND_PERIOD_NS = 1 * NS_PER_S       # an un-acknowledged frame is sent again this often
+RESUME_GRACE_NS = 6 * NS_PER_S               # a shot left capturing by a host restart waits at least this for its frames
 
 # Presence
 LIVELINESS_SETTLE_NS = 300 * NS_PER_MS       # time to let liveliness tokens propagate

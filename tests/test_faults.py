@@ -33,7 +33,7 @@ from nodes.shoot import RigClient
 from nodes.store import StoreError, safe_relpath, shot_path
 from protocol.errors import ProtocolError
 from protocol.messages import ClockReport, Frame, FrameAck, Status, decode, encode, message_types
-from tests.conftest import node_args, tool_node
+from tests.conftest import tool_node
 
 CAMERAS = 3
 UPLOAD_DELAY_S = 1.5

@@ -8,7 +8,6 @@ killed before a shot is named missing while the others complete.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ import pytest
 from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
 from nodes.shoot import RigClient
 from protocol.codec import pack
-from protocol.messages import ClockRequest, Frame, FrameAck, encode
+from protocol.messages import Frame, FrameAck, encode
 from tests.conftest import tool_node
 
 CAMERAS = 3

@@ -26,7 +26,7 @@ from nodes.runtime import Node
 from nodes.security import access_control, make_ca, write_rig_security
 from nodes.shoot import RigClient
 from protocol.keys import Keys
-from protocol.messages import Frame, FrameAck, Shoot, decode, encode
+from protocol.messages import Frame, FrameAck, Shoot, encode
 
 RUN_CAMS = ["cam00", "cam01", "cam02"]
 ALL_CAMS = RUN_CAMS + ["cam03", "cam04"]   # cam03, cam04: credentials only, used by the tests

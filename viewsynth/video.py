@@ -48,7 +48,7 @@ class H264Writer:
     ``encode_s`` accumulates the seconds spent encoding.
     """
 
-    def __init__(self, path: str | os.PathLike, fps: float = 30.0, crf: int = 20, preset: str = "veryfast"):
+    def __init__(self, path: str | os.PathLike, fps: float = 30.0, crf: int = 20, preset: str = "superfast"):
         import av
         from fractions import Fraction
 

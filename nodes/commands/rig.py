@@ -79,6 +79,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--data", default="./freezeframe-data")
     p.add_argument("--rig", default="demo")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--texture-workers", type=int, default=2, help="texture worker processes (each image goes to one)")
     p.add_argument("--start-timeout-s", type=float, default=120.0)
     p.add_argument("--shot-timeout-s", type=float, default=300.0)
     p.set_defaults(func=lambda a: __import__("nodes.demo", fromlist=["main"]).main(a))
