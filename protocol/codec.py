@@ -33,7 +33,7 @@ def pack(obj) -> bytes:
 
 def _decode_array(d: dict) -> np.ndarray:
     dtype, shape, buf = d.get("dtype"), d.get("shape"), d.get("bytes")
-    if dtype not in _ALLOWED_DTYPES:
+    if not isinstance(dtype, str) or dtype not in _ALLOWED_DTYPES:
         raise ProtocolError(f"array has unsupported dtype {dtype!r}")
     if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape) or len(shape) > 8:
         raise ProtocolError(f"array has a bad shape {shape!r}")
@@ -77,4 +77,9 @@ def unpack(payload: bytes, max_bytes: int) -> object:
         raise
     except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ValueError, ...)
         raise ProtocolError(f"not a msgpack message: {type(exc).__name__}: {exc}") from None
-    return _walk(raw)
+    try:
+        return _walk(raw)
+    except (TypeError, ValueError, OverflowError, MemoryError) as exc:  # a structure no check foresaw
+        if isinstance(exc, ProtocolError):
+            raise
+        raise ProtocolError(f"malformed message structure: {type(exc).__name__}: {exc}") from None

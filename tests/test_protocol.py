@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from protocol.clock import (
@@ -126,6 +126,8 @@ json_like = st.recursive(
                                         "__nd__", "dtype", "shape", "bytes", "geometry", "expected"]),
                        json_like, max_size=12),
        st.sampled_from(sorted(message_types())))
+@example(body={"__nd__": True, "dtype": []}, type_name="clock_reply")  # found by this fuzzer: unhashable dtype
+@example(body={"__nd__": True, "dtype": "uint8", "shape": [{}], "bytes": b""}, type_name="frame")
 def test_fuzz_structures_only_protocol_error(body, type_name):
     body = dict(body)
     if body.get("v") is None:
