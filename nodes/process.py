@@ -133,7 +133,10 @@ def main(args: argparse.Namespace) -> int:
     rec = open_rerun(argparse.Namespace(rerun=args.rerun, recording_id=f"process-{shot}", rig="process"), "process")
     print("geometry: " + ("known calibration, triangulating" if calibration else "structure from motion"), flush=True)
     try:
-        geometry = process_shot(shot_dir, calibration=calibration)
+        # A person model also gives silhouettes: the geometry uses them (visual hull) to place the
+        # subject's cylinder, which sparse feature points alone do badly on wide-baseline rigs.
+        geometry = process_shot(shot_dir, calibration=calibration,
+                                segmenter=None if segmenter.name == "geometry" else segmenter)
     except (SfMError, CalibrationError, ValueError) as exc:
         raise UserError(f"shot {shot}: geometry failed: {exc}", 1) from None
     if geometry.dropped:
@@ -142,8 +145,14 @@ def main(args: argparse.Namespace) -> int:
     for cam in tqdm(geometry.order, desc="textures", unit="camera"):
         out = texture_camera(shot_dir, cam, geometry, segmenter)
         texture_seconds[cam] = out["stages_s"]
+    proxies = args.proxies
+    if proxies == "auto":
+        # Around the subject (90 degrees apart, as Pose2Sim) one background plane per camera leaves
+        # most of an in-between view empty; the room built from the masks fills it.
+        proxies = "masks" if geometry.layout == "ring" else "geometry"
+    print(f"rendering with {proxies} proxies ({geometry.layout} rig)", flush=True)
     bar = tqdm(desc="rendering", unit="frame")
-    result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, rec=rec,
+    result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, rec=rec, proxies=proxies,
                          progress=lambda done, total: (setattr(bar, "total", total), bar.update(done - bar.n)))
     bar.close()
     report = write_report(shot_dir, texture_seconds=texture_seconds, render_stages=result["stages_s"],

@@ -94,6 +94,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--seg-model", default=None, help="an ONNX segmentation model (with --segmenter onnx)")
     p.add_argument("--max-width", type=int, default=800, help="downscale wider images to this width (0 = never)")
     p.add_argument("--duration-s", type=float, default=4.0)
+    p.add_argument("--proxies", choices=["auto", "geometry", "masks"], default="auto",
+                   help="render with the geometry's cylinder and planes, or a cylinder and room built from the masks "
+                        "(auto: masks for rigs around the subject, geometry for arcs)")
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--name", default=None, help="the shot id (default: the input folder's name + time)")
     p.add_argument("--data", default="./freezeframe-data")
