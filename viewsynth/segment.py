@@ -411,6 +411,10 @@ class OnnxSegmenter:
 
 # --- GrabCut from geometry -----------------------------------------------------------------
 
+COLUMN_BAND = 0.3  # of the outline's height: no sure-background seeds there (measured on the sim rig)
+GRABCUT_BOX_MARGIN = 0.3  # of the proxy box: room for a proxy that came out short (measured: reuse IoU 0.93 -> 0.97)
+
+
 class GrabCutSegmenter:
     """Model-free segmentation: GrabCut seeded from the geometry.
 
@@ -422,7 +426,7 @@ class GrabCutSegmenter:
 
     name = "geometry"
 
-    def __init__(self, iterations: int = 4, work_px: int = 400, seed_radius_px: int = 2):
+    def __init__(self, iterations: int = 2, work_px: int = 400, seed_radius_px: int = 2):
         self.iterations = iterations
         self.work_px = work_px
         self.seed_radius_px = seed_radius_px
@@ -436,7 +440,7 @@ class GrabCutSegmenter:
         sw, sh = max(1, round(w * s)), max(1, round(h * s))
         small = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)
         k = np.array([sw, sh], float) / np.array(camera.image_size_wh, float)
-        box = subject_box(geometry, cam, (w, h), margin=0.15)
+        box = subject_box(geometry, cam, (w, h), margin=GRABCUT_BOX_MARGIN)
         gc = np.full((sh, sw), cv2.GC_BGD, np.uint8)
         bx = np.round(np.array(box) * s).astype(int)
         gc[max(bx[1], 0):max(bx[3], 0), max(bx[0], 0):max(bx[2], 0)] = cv2.GC_PR_BGD
@@ -456,8 +460,17 @@ class GrabCutSegmenter:
             if len(bg):
                 uv, z = camera.project(bg)
                 uv = uv * k
+                # A background point seen through the subject's column (above or below a proxy that
+                # came out short) may be hidden by the subject: it cannot be a sure-background seed.
+                band = None  # (u0, u1, v0, v1): the column's stretch just above and below the outline
+                if outline is not None:
+                    ox, oy = outline[:, 0] * k[0], outline[:, 1] * k[1]
+                    grow = COLUMN_BAND * float(oy.max() - oy.min())
+                    band = (float(ox.min()) - r, float(ox.max()) + r, float(oy.min()) - grow, float(oy.max()) + grow)
                 for (u, v), zz in zip(np.round(uv).astype(int), z):
                     if zz > 0 and 0 <= v < sh and 0 <= u < sw and not inside[v, u]:
+                        if band is not None and band[0] <= u <= band[1] and band[2] <= v <= band[3]:
+                            continue
                         cv2.circle(gc, (int(u), int(v)), r, cv2.GC_BGD, -1)
         if not np.any((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)):
             return np.zeros((h, w), np.float32), box
