@@ -1038,11 +1038,10 @@ class RendererWorker:
         self._check(msg.shot)
 
     def on_geometry(self, msg, key: str) -> None:
-        try:
-            g = ShotGeometry.from_dict(msg.geometry, msg.points, msg.colors, msg.labels)
-        except (ValueError, KeyError, TypeError) as exc:
-            self.node.counters["bad_geometry"] += 1
-            self.node.log.warning("geometry of shot %s unusable: %s", msg.shot, exc)
+        from nodes.runtime import geometry_from_msg
+
+        g = geometry_from_msg(self.node, msg)
+        if g is None:
             return
         shot_dir = self._dir(msg.shot)
         if not (shot_dir / "geometry.json").exists():

@@ -294,6 +294,18 @@ class Node:
         return None
 
 
+def geometry_from_msg(node: Node, msg):
+    """The ShotGeometry a ``GeometryMsg`` carries, or None (logged and counted) when it is unusable."""
+    from viewsynth.scene import ShotGeometry
+
+    try:
+        return ShotGeometry.from_dict(msg.geometry, msg.points, msg.colors, msg.labels)
+    except (ValueError, KeyError, TypeError) as exc:
+        node.counters["bad_geometry"] += 1
+        node.log.warning("geometry of shot %s unusable: %s", msg.shot, exc)
+        return None
+
+
 def shot_dir_for(node: Node, shot: str, given_dir: str | None = None) -> Path:
     """The shot folder a worker uses: the host's when it is on this machine, else our data folder."""
     if given_dir and Path(given_dir).is_dir():

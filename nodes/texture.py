@@ -24,7 +24,7 @@ import numpy as np
 
 from nodes import viz
 from nodes.commands.texture import DEFAULT_HOLE_DILATE_PX, DEFAULT_NEIGHBOURS
-from nodes.runtime import Node, ensure_local_frames, shot_dir_for
+from nodes.runtime import Node, ensure_local_frames, geometry_from_msg, shot_dir_for
 from protocol.messages import GeometryMsg, TextureJob, TextureMsg
 from viewsynth import imageio
 from viewsynth.camera import write_atomic
@@ -242,11 +242,8 @@ class TextureWorker:
         self.jobs.put(job)
 
     def on_geometry(self, msg: GeometryMsg, key: str) -> None:
-        try:
-            g = ShotGeometry.from_dict(msg.geometry, msg.points, msg.colors, msg.labels)
-        except (ValueError, KeyError, TypeError) as exc:
-            self.node.counters["bad_geometry"] += 1
-            self.node.log.warning("geometry of shot %s unusable: %s", msg.shot, exc)
+        g = geometry_from_msg(self.node, msg)
+        if g is None:
             return
         with self.lock:
             self.geometries[msg.shot] = g
