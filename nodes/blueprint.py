@@ -15,7 +15,7 @@ def rig_blueprint(cameras: list[str] | None = None):
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(
-                rrb.Spatial3DView(origin="world", name="rig"),
+                rrb.Spatial3DView(origin="/", contents="world/**", name="rig"),
                 rrb.Spatial2DView(origin="render/frame", name="bullet time"),
                 column_shares=[3, 2],
             ),

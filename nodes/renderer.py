@@ -320,13 +320,15 @@ def _merge_report(shot_dir: Path, result: dict) -> None:
 
 
 def _log_path(rec, geometry: ShotGeometry, path: VirtualPath, tex: dict | None = None) -> None:
-    """Rerun: the real cameras with their photos' foregrounds, the proxies, the virtual frustums."""
+    """Rerun: the real cameras and the proxies the render used, and the virtual frustums.
+
+    The photos themselves are logged by the geometry and texture workers (``world/cams/<cam>/image``);
+    logging the foreground textures there too would hide them."""
     if rec is None:
         return
     from nodes import viz
 
-    images = {c: t["fg"] for c, t in (tex or {}).items()}
-    viz.log_geometry(rec, geometry, images)
+    viz.log_geometry(rec, geometry)
     viz.log_virtual_path(rec, path, every=max(1, len(path) // 40))
 
 

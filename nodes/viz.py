@@ -136,6 +136,19 @@ def plane_mesh(plane, center: np.ndarray, half_size: float) -> tuple[np.ndarray,
     return verts, np.array([(0, 1, 2), (0, 2, 3)], np.uint32)
 
 
+def level_from_world(geo) -> np.ndarray:
+    """(3, 3) rotation taking world directions to a frame with x = the rig's baseline, z = up."""
+    up = np.asarray(geo.up, float)
+    up = up / np.linalg.norm(up)
+    x = np.asarray(geo.rig_from_world, float)[0]
+    x = x - (x @ up) * up
+    if np.linalg.norm(x) < 1e-9:  # degenerate rig frame: any horizontal direction
+        x = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+    x = x / np.linalg.norm(x)
+    y = np.cross(up, x)
+    return np.stack([x, y, up])
+
+
 def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: bool = True) -> None:
     """A shot's geometry the way Rerun's structure_from_motion example shows it: camera frustums with
     their images, the points coloured by cluster, the cylinder and plane proxies as meshes."""
@@ -143,6 +156,11 @@ def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: 
         return
     rr = _rr()
     images = images or {}
+    # Level the scene for the viewer: "world" is placed under "/" (Z up) rotated so that the
+    # rig's up is +Z and its left-to-right baseline +X (a proper rotation; SfM's frame is arbitrary).
+    rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log("world", rr.Transform3D(mat3x3=level_from_world(geo), relation=rr.TransformRelation.ParentFromChild),
+            static=True)
     for name, cam in geo.cameras.items():
         img = images.get(name)
         if img is not None and max(img.shape[:2]) > 640:
