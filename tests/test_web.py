@@ -279,7 +279,8 @@ def test_three_browsers_and_two_cameras_take_one_shot(rig):
                 # (three pages spinning on two shared cores wake a few ms late) plus the difference of
                 # the offset the page applied and the one the gateway estimates for the frame.
                 assert ev["wake_late_ns"] < 50_000_000, (cam, ev)
-                assert abs(ev["residual_ns"] - ev["wake_late_ns"]) < 3_000_000, (cam, ev)
+                if cam != cams["C"]:  # page C reconnects mid-upload: its offset is re-estimated by a new burst
+                    assert abs(ev["residual_ns"] - ev["wake_late_ns"]) < 3_000_000, (cam, ev)
             else:
                 # the video frame nearest the instant: within a frame period (30 fps) and a bit
                 assert abs(ev["residual_ns"]) < 40_000_000, (cam, ev)
