@@ -278,7 +278,9 @@ class Node:
         return ids
 
     def publish(self, key: str, msg) -> None:
-        self.session.put(key, encode(msg))
+        # Block rather than drop when the link's queue is full: frames, acks and results must arrive
+        # (Zenoh's default for put drops under congestion).
+        self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def status(self, shot: str, stage: str, done: int = 0, total: int = 0, message: str = "", error: bool = False) -> None:
         """Publish ``shot/<shot>/status``; errors also go to the log naming node and shot."""

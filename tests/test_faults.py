@@ -334,7 +334,7 @@ def test_bad_frames_and_ids_rejected_nothing_written_outside_the_shot(rig):
             raw["image_size_wh"] = list(size_wh)
             body = pack(raw)
         node.session.put(key or keys.frame(shot_id if "/" not in shot_id else shot, cam if "/" not in cam else "x"),
-                         body)
+                         body, congestion_control=zenoh.CongestionControl.BLOCK)  # none dropped before the host
 
     good = jpeg_of(320, 240)
     put_frame("cam10", b"", (320, 240))                                       # zero bytes
@@ -344,7 +344,8 @@ def test_bad_frames_and_ids_rejected_nothing_written_outside_the_shot(rig):
     put_frame("cam14", jpeg_of(8200, 16), (8200, 16))                         # over the side limit
     put_frame("cam15", jpeg_of(8200, 16), (320, 240))                         # lies about its size
     put_frame("cam16", jpeg_of(8, 8), (8, 8))                                 # too small
-    node.session.put(keys.frame(shot, "cam17"), b"\x00" * (Frame.MAX_BYTES + 1))   # oversized message
+    node.session.put(keys.frame(shot, "cam17"), b"\x00" * (Frame.MAX_BYTES + 1),   # oversized message
+                     congestion_control=zenoh.CongestionControl.BLOCK)
     # ids with a path separator or '..', in the key and in the message
     for shot_id, cam, key in [("..", "cam18", f"{keys.root}/shot/../frame/cam18"),
                               (shot, "..", f"{keys.root}/shot/{shot}/frame/.."),

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
 from nodes.shoot import RigClient
@@ -95,13 +96,13 @@ def test_malformed_payloads_counted_and_host_still_serves(rig):
                 keys.sync("cam00"), keys.preview("cam00"), keys.status("s-unknown"), f"{keys.root}/shot/x/frame/a%2Fb"]
     for key in listened:
         for payload in garbage:
-            node.session.put(key, payload)
+            node.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
     for payload in garbage:  # the clock queryable
         list(node.session.get(keys.clock, payload=payload, timeout=0.5))
     # A well-formed frame whose JPEG is corrupt, for a shot that exists: refused with a reason.
     _, ready = shoot(rig)
     bad = Frame(ready.shot, "cam09", b"\xff\xd8 not a jpeg", [800, 600], 0.0, 1, 1, 0, 0, 0)
-    node.session.put(keys.frame(ready.shot, "cam09"), encode(bad))
+    node.session.put(keys.frame(ready.shot, "cam09"), encode(bad), congestion_control=zenoh.CongestionControl.BLOCK)
     assert wait_for(lambda: any(not a.stored for a in acks), 5)
     refusal = next(a for a in acks if not a.stored)
     assert "does not decode" in refusal.reason

@@ -162,7 +162,7 @@ def test_node_without_credentials_can_neither_publish_nor_subscribe(rig, tmp_pat
             continue  # refused: no session, so no publication and no subscription
         try:  # should it open, try both and let the assertions below show what got through
             session.declare_subscriber("ff/rig/shot/*/frame/*", lambda s: received.append(what))
-            session.put(Keys("rig").frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")))
+            session.put(Keys("rig").frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")), congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(1.0)
         finally:
             session.close()
@@ -185,9 +185,9 @@ def test_camera_may_publish_only_under_its_own_key(rig):
         cam.subscribe(keys.ack_all_for("cam03"), lambda m, k: acks.append(m), FrameAck)
         time.sleep(0.5)
         # under another camera's key: dropped by the router, the host never sees it
-        cam.session.put(keys.frame(ready.shot, "cam04"), encode(a_frame(ready.shot, "cam04")))
+        cam.session.put(keys.frame(ready.shot, "cam04"), encode(a_frame(ready.shot, "cam04")), congestion_control=zenoh.CongestionControl.BLOCK)
         # under its own key: stored (so the refusal above is the ACL, not a broken path)
-        cam.session.put(keys.frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")))
+        cam.session.put(keys.frame(ready.shot, "cam03"), encode(a_frame(ready.shot, "cam03")), congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_for(lambda: any(a.stored for a in acks), 10), rig["procs"].log_tail("host")
         assert (shot_dir / "frames" / "cam03.jpg").exists()
         time.sleep(0.5)
@@ -213,8 +213,8 @@ def test_web_gateway_publishes_only_for_its_browser_cameras(rig):
         token = gw.session.liveliness().declare_token(keys.alive("camera", "web-3"))
         time.sleep(0.5)
         assert wait_for(lambda: "web-3" in rig["op"].alive("camera"), 5)
-        gw.session.put(keys.frame(ready.shot, "cam04"), encode(a_frame(ready.shot, "cam04")))
-        gw.session.put(keys.frame(ready.shot, "web-3"), encode(a_frame(ready.shot, "web-3")))
+        gw.session.put(keys.frame(ready.shot, "cam04"), encode(a_frame(ready.shot, "cam04")), congestion_control=zenoh.CongestionControl.BLOCK)
+        gw.session.put(keys.frame(ready.shot, "web-3"), encode(a_frame(ready.shot, "web-3")), congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_for(lambda: any(a.cam == "web-3" and a.stored for a in acks), 10), rig["procs"].log_tail("host")
         assert (shot_dir / "frames" / "web-3.jpg").exists()
         time.sleep(0.5)
