@@ -72,8 +72,16 @@ class HostClockSync:
         if not self.net_sleep():
             self.lost += 1
             return False
-        replies = self.node.session.get(self.node.keys.clock, payload=encode(ClockRequest(seq, t0)),
-                                        timeout=CLOCK_QUERY_TIMEOUT_NS / 1e9)
+        session = self.node.session
+        if session is None or self.node.stopping.is_set():
+            return False
+        try:
+            replies = list(session.get(self.node.keys.clock, payload=encode(ClockRequest(seq, t0)),
+                                       timeout=CLOCK_QUERY_TIMEOUT_NS / 1e9))
+        except Exception:  # zenoh.ZError once the session closes under this thread
+            if self.node.stopping.is_set():
+                return False
+            raise
         reply = None
         for r in replies:
             if r.ok is not None:

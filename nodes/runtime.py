@@ -280,7 +280,17 @@ class Node:
     def publish(self, key: str, msg) -> None:
         # Block rather than drop when the link's queue is full: frames, acks and results must arrive
         # (Zenoh's default for put drops under congestion).
-        self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+        payload = encode(msg)
+        session = self.session
+        if session is None:  # closed: the node is stopping
+            return
+        try:
+            session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        except Exception as exc:  # zenoh.ZError once the session closes under a background thread
+            if self.stopping.is_set():
+                self.log.debug("not published while stopping: %s (%s)", key, exc)
+                return
+            raise
 
     def status(self, shot: str, stage: str, done: int = 0, total: int = 0, message: str = "", error: bool = False) -> None:
         """Publish ``shot/<shot>/status``; errors also go to the log naming node and shot."""
