@@ -118,6 +118,9 @@ def test_camera_killed_before_shot_is_named_missing(rig):
     procs = rig["procs"]
     procs.kill("cam02")
     assert wait_for(lambda: "cam02" not in rig["node"].alive("camera"), 10)
+    # the host's own liveliness subscriber may hear of it a moment after the router: wait for its log line
+    host_log = Path(procs.log_dir) / "host.log"
+    assert wait_for(lambda: "camera cam02 left" in host_log.read_text(), 10), procs.log_tail("host")
     t0 = time.monotonic()
     _, ready = shoot(rig)
     assert ready.missing == ["cam02"]
