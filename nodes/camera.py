@@ -148,9 +148,6 @@ class HostClockSync:
         return int(round(e.host_from_local_ns)), e.uncertainty_ns  # ints: a float ns loses 256 ns at 1e18
 
 
-TRANSIENT_REFUSALS = ("not stored:", "host error:")  # the host's reasons that a resend may overcome
-
-
 class Camera:
     def __init__(self, node: Node, args: argparse.Namespace, clock, source, net: NetworkModel | None):
         self.node, self.args, self.clock, self.source, self.net = node, args, clock, source, net
@@ -371,9 +368,9 @@ class Camera:
                 drop = True
             elif msg.shot in self.pending:
                 self.node.log.error("shot %s: host refused the frame: %s", msg.shot, msg.reason)
-                # A full disk or a host fault may pass: keep resending. Anything else (an unknown
-                # shot, a frame the host judged malformed) will be refused again: drop it.
-                drop = not msg.reason.startswith(TRANSIENT_REFUSALS)
+                # The host says whether a resend may succeed (a full disk, a host fault); anything
+                # else (an unknown shot, a frame it judged malformed) would be refused again.
+                drop = not msg.retry
                 if drop:
                     self.pending.pop(msg.shot, None)
                     self.last_sent_ns.pop(msg.shot, None)

@@ -409,24 +409,26 @@ class Host:
 
     def _store_and_ack(self, msg: Frame) -> None:
         try:
-            reason = self._store_frame(msg)
+            answer = self._store_frame(msg)
         except Exception as exc:  # never leave a camera without an answer
             self.node.log.exception("shot %s: storing frame %s failed", msg.shot, msg.cam)
-            reason = f"host error: {exc}"
-        if reason is None:
+            answer = (f"host error: {exc}", True)
+        if answer is None:
             return
-        self.node.publish(self.node.keys.ack(msg.shot, msg.cam), FrameAck(msg.shot, msg.cam, reason == "", reason))
+        reason, retry = answer
+        self.node.publish(self.node.keys.ack(msg.shot, msg.cam), FrameAck(msg.shot, msg.cam, reason == "", reason, retry))
 
-    def _store_frame(self, msg: Frame) -> str | None:
-        """Store one frame; returns "" when stored, the reason it was refused, or None (no answer due)."""
+    def _store_frame(self, msg: Frame) -> tuple[str, bool] | None:
+        """Store one frame; returns ``(reason, retry)``: reason "" when stored, else why it was refused,
+        retry True when a resend may succeed (disk full, host fault); None when no answer is due."""
         with self.lock:
             s = self._known_shot(msg.shot)
             if s is None:
                 self.node.log.warning("frame from %s for unknown shot %s refused", msg.cam, msg.shot)
-                return f"unknown shot {msg.shot}"
+                return f"unknown shot {msg.shot}", False
             if msg.cam in s.delivered:
                 self.node.counters["duplicate_frames"] += 1
-                return ""  # already on disk: acknowledge again so the camera drops it
+                return "", False  # already on disk: acknowledge again so the camera drops it
             if msg.cam in s.storing:
                 return None  # a resend racing the first copy: that one will answer
             s.storing.add(msg.cam)
@@ -436,18 +438,18 @@ class Host:
             with self.lock:
                 s.storing.discard(msg.cam)
 
-    def _check_and_write(self, s: ShotState, msg: Frame) -> str:
+    def _check_and_write(self, s: ShotState, msg: Frame) -> tuple[str, bool]:
         # Decoding at 1/8 scale reads every entropy-coded block (a truncated or corrupt file fails)
         # but skips most of the IDCT: a third of the cost of a full decode.
         img = cv2.imdecode(np.frombuffer(msg.jpeg, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
         if img is None:
-            return self._reject(s, msg.cam, "the JPEG does not decode (corrupt or not a JPEG)")
+            return self._reject(s, msg.cam, "the JPEG does not decode (corrupt or not a JPEG)"), False
         h8, w8 = img.shape[:2]
         w, h = msg.image_size_wh
         if (w8, h8) != (-(-w // 8), -(-h // 8)):
-            return self._reject(s, msg.cam, f"image is about {w8 * 8}x{h8 * 8} but the frame says {msg.image_size_wh}")
+            return self._reject(s, msg.cam, f"image is about {w8 * 8}x{h8 * 8} but the frame says {msg.image_size_wh}"), False
         if max(w, h) > MAX_IMAGE_SIDE_PX or min(w, h) < 16:
-            return self._reject(s, msg.cam, f"image size {w}x{h} outside 16..{MAX_IMAGE_SIDE_PX} px")
+            return self._reject(s, msg.cam, f"image size {w}x{h} outside 16..{MAX_IMAGE_SIDE_PX} px"), False
         evidence = {
             "cam": msg.cam, "shot": msg.shot, "image_size_wh": list(msg.image_size_wh),
             "focal_px_guess": msg.focal_px_guess, "capture_at_ns": msg.capture_at_ns,
@@ -461,7 +463,7 @@ class Host:
             write_atomic(s.dir / "frames" / f"{msg.cam}.jpg", msg.jpeg)
             write_json(s.dir / "frames" / f"{msg.cam}.json", evidence)
         except (OSError, StoreError) as exc:
-            return self._reject(s, msg.cam, f"not stored: {exc}")
+            return self._reject(s, msg.cam, f"not stored: {exc}"), True
         with self.lock:
             late = s.ready
             if late:
@@ -480,7 +482,7 @@ class Host:
         viz.log_encoded_jpeg(self.rr, f"capture/{msg.cam}", msg.jpeg)
         if complete and not late:
             self._announce_ready(s)
-        return ""
+        return "", False
 
     def _reject(self, s: ShotState, cam: str, reason: str) -> str:
         self.node.counters["rejected_frames"] += 1

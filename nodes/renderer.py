@@ -236,7 +236,7 @@ def render_shot(
                      full_loop=bool(closed) and geo.layout == "ring")
     timings = {"path": time.perf_counter() - t0}
     renderer = Renderer(sources, geo.cylinder, blend=blend, room=room, depth_radius=depth_radius, points_fg=pts_fg)
-    _log_path(rec, geo, path, tex)
+    _log_path(rec, geo, path)
 
     out_path = Path(output) if output else shot_dir / VIDEO_NAME
     keep = gif or frames_dir is not None
@@ -319,7 +319,7 @@ def _merge_report(shot_dir: Path, result: dict) -> None:
 # --------------------------------------------------------------------------- rerun
 
 
-def _log_path(rec, geometry: ShotGeometry, path: VirtualPath, tex: dict | None = None) -> None:
+def _log_path(rec, geometry: ShotGeometry, path: VirtualPath) -> None:
     """Rerun: the real cameras and the proxies the render used, and the virtual frustums.
 
     The photos themselves are logged by the geometry and texture workers (``world/cams/<cam>/image``);

@@ -9,6 +9,7 @@ frame of the running stream nearest the instant.
 from __future__ import annotations
 
 import threading
+from abc import ABC, abstractmethod
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -35,12 +36,15 @@ class Captured:
     focal_px_guess: float = 0.0
 
 
-class Source:
+class Source(ABC):
+    """A camera source. ``can_still``: it can expose at a chosen instant (else stream frames only)."""
+
     id_hint: str | None = None
     can_still = False
 
+    @abstractmethod
     def capture(self, target_local_ns: int, mode: str) -> Captured:
-        raise NotImplementedError
+        """The frame for an instant on the camera's clock, ``mode`` ``still`` or ``stream``."""
 
     def prepare(self, target_local_ns: int, phase_align: bool) -> None:
         """Called when a trigger arrives, before the instant (stream phase alignment)."""

@@ -438,7 +438,7 @@ class Gateway:
             else:
                 log.error("shot %s: host refused the frame of %s: %s", msg.shot, msg.cam, msg.reason)
                 c.refused[msg.shot] = msg.reason
-                if msg.reason.startswith("unknown shot"):  # as the camera does: other refusals are resent
+                if not msg.retry:  # as the camera does: only what may succeed later is resent
                     c.pending.pop(msg.shot, None)
                     c.last_sent_ns.pop(msg.shot, None)
                 state = WebUploadState(msg.shot, "refused", f"the host refused the photo: {msg.reason}")

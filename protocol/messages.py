@@ -124,6 +124,7 @@ class FrameAck:
     cam: str
     stored: bool                            # True: on disk at the host; the camera may drop it
     reason: str = ""                        # why not stored ("" when stored)
+    retry: bool = False                     # not stored for now (disk full, host fault): send it again
 
 
 @message("shot_ready")

@@ -515,8 +515,9 @@ class InProcessHost:
         s = self.host.shoot(request_id="r1")
         if s is None:
             return None, None
-        return s, self.host._store_frame(Frame(s.shot, "cam00", jpeg, [320, 240], 0.0, s.capture_at_ns,
-                                               s.capture_at_ns, 0, 0, 0))
+        reason, _ = self.host._store_frame(Frame(s.shot, "cam00", jpeg, [320, 240], 0.0, s.capture_at_ns,
+                                                 s.capture_at_ns, 0, 0, 0))
+        return s, reason
 
     def close(self):
         self.node.__exit__(None, None, None)
@@ -593,14 +594,14 @@ def test_full_disk_refuses_frames_and_shots_and_leaves_no_partial_file(small_dis
         filler = fill(small_disk, 200_000)
         frame = Frame(s2.shot, "cam00", jpeg_of(320, 240, 1), [320, 240], 0.0, 1, 1, 0, 0, 0)
         # 1. the reserve check refuses the frame before writing anything
-        reason = h.host._store_frame(frame)
-        assert "disk nearly full" in reason
+        reason, retry = h.host._store_frame(frame)
+        assert "disk nearly full" in reason and retry  # the camera keeps it and sends it again
         # 2. without the reserve the write itself fails (ENOSPC) and cleans up after itself
         h.host.args.min_free_mb = -1000.0
         big = Frame(s2.shot, "cam00", jpeg_of(1200, 900, 2), [1200, 900], 0.0, 1, 1, 0, 0, 0)
         assert len(big.jpeg) > 300_000
-        reason = h.host._store_frame(big)
-        assert "not stored" in reason and "No space left" in reason
+        reason, retry = h.host._store_frame(big)
+        assert "not stored" in reason and "No space left" in reason and retry
         assert not (s2.dir / "frames" / "cam00.jpg").exists() and no_partial_files(data)
         h.host.args.min_free_mb = 1.0
         # 3. a new shot is refused with a clear error, published for the asker
@@ -610,7 +611,7 @@ def test_full_disk_refuses_frames_and_shots_and_leaves_no_partial_file(small_dis
         assert refusal.error and "disk nearly full" in refusal.message
         # 4. space freed: the camera's resend is stored
         filler.unlink()
-        assert h.host._store_frame(frame) == ""
+        assert h.host._store_frame(frame) == ("", False)
         assert (s2.dir / "frames" / "cam00.jpg").read_bytes() == frame.jpeg and no_partial_files(data)
     finally:
         h.close()

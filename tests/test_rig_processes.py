@@ -106,6 +106,7 @@ def test_malformed_payloads_counted_and_host_still_serves(rig):
     assert wait_for(lambda: any(not a.stored for a in acks), 5)
     refusal = next(a for a in acks if not a.stored)
     assert "does not decode" in refusal.reason
+    assert not refusal.retry  # a malformed frame would be refused again: the camera drops it
     log = (Path(rig["procs"].log_dir) / "host.log").read_text()
     assert log.count("bad message") + log.count("bad frame") + log.count("bad clock query") >= len(listened) * 4
     assert rig["procs"].alive("host")

@@ -20,26 +20,24 @@ class ImageMissingError(ImageReadError, FileNotFoundError):
     """The image file does not exist."""
 
 
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file as (H, W, 3) uint8 RGB (EXIF orientation applied)."""
+def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ImageMissingError(f"image {path} does not exist; check the path")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(path), flags)
     if img is None:
         raise ImageReadError(f"image {path} cannot be decoded (corrupt, or not PNG/JPEG/...)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 RGB (EXIF orientation applied)."""
+    return cv2.cvtColor(_imread(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def read_gray(path: str | os.PathLike) -> np.ndarray:
     """Read an image file as (H, W) uint8."""
-    path = Path(path)
-    if not path.is_file():
-        raise ImageMissingError(f"image {path} does not exist; check the path")
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise ImageReadError(f"image {path} cannot be decoded (corrupt, or not PNG/JPEG/...)")
-    return img
+    return _imread(path, cv2.IMREAD_GRAYSCALE)
 
 
 def encode_image(image: np.ndarray, ext: str = ".png", jpeg_quality: int = 92) -> bytes:
