@@ -71,7 +71,11 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
             wait_until(lambda: len(got) >= 2, 60, "the second geometry message")
             assert got[1].shot == "shot-2" and got[1].geometry["source"] == "reuse"
             assert [m.shot for m in got] == ["shot-1", "shot-2"]  # shot-1 once despite the repeats
-            done = [s for s in status if s.node == "geo1" and s.done == 1 and s.total == 1]
+            def done_statuses():
+                return [s for s in status if s.node == "geo1" and s.done == 1 and s.total == 1]
+            # the worker publishes its "done" status just after the geometry message
+            wait_until(lambda: len(done_statuses()) >= 2, 10, "the second shot's done status")
+            done = done_statuses()
             assert [s.shot for s in done] == ["shot-1", "shot-2"] and not any(s.error for s in status)
             assert "sfm" in done[0].message and "reuse" in done[1].message
             proc.send_signal(signal.SIGTERM)
