@@ -1,7 +1,8 @@
 """``freezeframe bench pipeline``: trigger to encoded video on the simulated rig, stage by stage.
 
 Runs the demo's rig (separate processes) for two shots: a cold one (structure from motion) and a
-warm one that reuses the calibration because the rig did not move. Stages use the DESIGN.md
+warm one that reuses the calibration because the rig did not move. The simulator's truth
+(``truth/``, for ``bench quality``) is not written: it is evaluation material, not pipeline work. Stages use the DESIGN.md
 ``stages_s`` names (the paper's Figure 8 table). Repeats ``--runs`` times and reports medians.
 """
 
@@ -33,7 +34,8 @@ def main(args: argparse.Namespace) -> int:
     for run in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="ff-bench-pipeline-") as tmp:
             ns = argparse.Namespace(cameras=args.cameras, shots=2, profile=args.profile, rerun=["off"], data=tmp,
-                                    rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0, progress=False)
+                                    rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0, progress=False,
+                                    sim_truth=False)  # evaluation material, not pipeline work
             reports, _ = run_rig(ns, log=log)
             cold.append(reports[0])
             warm.append(reports[1])

@@ -108,7 +108,8 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
     procs = ProcessGroup(run_dir / "logs")
     reports: list[dict] = []
     try:
-        procs.start("host", freezeframe_cmd("host", "--listen", endpoint, *common, "--sim-truth",
+        sim_truth = ["--sim-truth"] if getattr(args, "sim_truth", True) else []
+        procs.start("host", freezeframe_cmd("host", "--listen", endpoint, *common, *sim_truth,
                                             *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "host")))
         time.sleep(0.5)
         client_common = ["--connect", endpoint, *common]

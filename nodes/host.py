@@ -10,6 +10,9 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import itertools
+import os
+import subprocess
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -530,12 +533,17 @@ class Host:
             self._assign_shot(s)
 
     def _write_sim_truth(self, s: ShotState) -> None:
-        from sim.rigtruth import write_truth_from_frames
-
+        # Evaluation material, not pipeline work: a separate process at the lowest CPU priority,
+        # so its ~2 CPU-seconds per shot never delay the geometry, the textures or the video.
+        cmd = [sys.executable, "-m", "sim.rigtruth", str(s.dir), *sorted(s.delivered)]
         try:
-            write_truth_from_frames(s.dir, s.delivered)
-        except Exception:
-            self.node.log.exception("shot %s: writing the simulator's truth failed", s.shot)
+            out = subprocess.run(cmd, preexec_fn=lambda: os.nice(19), capture_output=True, text=True, timeout=600)
+        except (OSError, subprocess.SubprocessError) as exc:
+            self.node.log.error("shot %s: writing the simulator's truth failed: %s", s.shot, exc)
+            return
+        if out.returncode != 0:
+            self.node.log.error("shot %s: writing the simulator's truth failed (exit %d): %s", s.shot, out.returncode,
+                                out.stderr.strip().splitlines()[-1:] or "")
 
     # -- texture work -------------------------------------------------------------------
     def _assign_shot(self, s: ShotState) -> None:

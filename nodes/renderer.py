@@ -14,6 +14,7 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -32,7 +33,7 @@ log = logging.getLogger("renderer")
 VIDEO_NAME = "bullet_time.mp4"
 GIF_NAME = "bullet_time.gif"
 PLAN_THREADS = 2
-PLAN_CHUNK_FRAMES = 48  # frames planned (maps precomputed) at a time, to bound memory
+PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
 
 
 class RenderInputError(ValueError):
@@ -114,28 +115,35 @@ def colour_gains(geometry: ShotGeometry, tex: dict[str, dict[str, np.ndarray]], 
 # --------------------------------------------------------------------------- rendering
 
 
-def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, chunk: int = PLAN_CHUNK_FRAMES):
-    """Yield rendered frames in path order; plans are computed a chunk at a time.
+def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead: int = PLAN_LOOKAHEAD_FRAMES):
+    """Yield rendered frames in path order while the next ones are planned on other threads.
 
-    ``timings["path"]`` accumulates planning seconds, ``timings["rendering"]`` rendering seconds.
+    Planning (numpy and OpenCV on whole arrays, which release the GIL) runs on
+    ``PLAN_THREADS`` threads at most ``lookahead`` frames ahead of rendering, which bounds the
+    maps held in memory. ``timings["path"]`` accumulates planning seconds summed over those
+    threads, ``timings["rendering"]`` rendering seconds.
     """
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
-        chunk = min(chunk, 8)
-    def plan(k: int) -> FramePlan:
-        names = [path.order[int(i)] for i in path.sources[k]]
-        return renderer.plan(path.cameras[k], names, list(path.weights[k]))
+        lookahead = min(lookahead, 8)
 
-    # Planning is numpy and OpenCV on whole arrays, which release the GIL: two threads use both cores.
+    def plan(k: int) -> tuple[FramePlan, float]:
+        t0 = time.perf_counter()
+        names = [path.order[int(i)] for i in path.sources[k]]
+        return renderer.plan(path.cameras[k], names, list(path.weights[k])), time.perf_counter() - t0
+
     with ThreadPoolExecutor(max_workers=PLAN_THREADS) as pool:
-        for start in range(0, len(path), chunk):
-            t0 = time.perf_counter()
-            plans: list[FramePlan] = list(pool.map(plan, range(start, min(start + chunk, len(path)))))
-            timings["path"] = timings.get("path", 0.0) + time.perf_counter() - t0
-            for p in plans:
-                t1 = time.perf_counter()
-                frame = renderer.render(p)
-                timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
-                yield frame
+        pending: deque = deque()
+        submitted = 0
+        for k in range(len(path)):
+            while submitted < len(path) and submitted < k + lookahead:
+                pending.append(pool.submit(plan, submitted))
+                submitted += 1
+            p, plan_s = pending.popleft().result()
+            timings["path"] = timings.get("path", 0.0) + plan_s
+            t1 = time.perf_counter()
+            frame = renderer.render(p)
+            timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
+            yield frame
 
 
 def render_shot(
@@ -242,7 +250,7 @@ def render_shot(
     keep = gif or frames_dir is not None
     kept: list[np.ndarray] = []
     lumas = []
-    writer = H264Writer(out_path, fps=fps, crf=crf)
+    writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
     try:
         for k, frame in enumerate(iter_frames(renderer, path, timings)):
             writer.write(frame)

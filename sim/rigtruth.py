@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
+import sys
+from pathlib import Path
 
 from sim.scene import arc_rig, default_scene
 from sim.truth import write_truth
@@ -28,3 +31,27 @@ def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dic
     cameras = {cam: type(c)(cam, c.image_size_wh, c.K, c.dist, c.R, c.t) for cam, c in cameras.items()}
     write_truth(shot_dir, scene, cameras, {cam: int(s["true_exposure_ns"]) for cam, s in sims.items()})
     return sorted(cameras)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sim.rigtruth SHOT_DIR [CAM ...]``: truth from the stored ``frames/<cam>.json``.
+
+    The host runs this in a separate process at the lowest CPU priority: the truth is material
+    for evaluation (``bench quality``, tests), not part of the shot's pipeline, and rendering it
+    costs about two CPU-seconds per 8-camera shot that must not delay textures or the video.
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args:
+        print("usage: python -m sim.rigtruth SHOT_DIR [CAM ...]", file=sys.stderr)
+        return 2
+    shot_dir, cams = Path(args[0]), args[1:]
+    frames = shot_dir / "frames"
+    paths = [frames / f"{c}.json" for c in cams] if cams else sorted(frames.glob("*.json"))
+    evidence = {p.stem: json.loads(p.read_text()) for p in paths if p.is_file()}
+    written = write_truth_from_frames(shot_dir, evidence)
+    print(f"truth for {len(written)} simulated camera(s) in {shot_dir / 'truth'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

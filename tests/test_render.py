@@ -16,8 +16,8 @@ from viewsynth.camera import CameraModel
 from viewsynth.colormatch import brightness_jumps, match_colours, solve_gains
 from viewsynth.metrics import psnr, ssim
 from viewsynth.path import look_at_rotation, make_path
-from viewsynth.render import (Renderer, intersect_cylinder, pixel_rays, plan_path, plane_homography,
-                              prepare_source)
+from viewsynth.render import (Renderer, _project_map, intersect_cylinder, intersect_cylinder_pinhole, pixel_rays,
+                              plan_path, plane_homography, prepare_source)
 from viewsynth.scene import Cylinder, Plane, ShotGeometry
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -104,6 +104,45 @@ def test_cylinder_intersection_is_the_near_surface():
     # from above the cylinder, a ray straight down hits the top cap (up is -y)
     X, n, hit = intersect_cylinder(np.array([0.1, -2.0, 0.0]), np.array([[0.0, 1.0, 0.0]]), CYL)
     assert hit[0] and np.allclose(X[0], [0.1, -0.85, 0.0]) and np.allclose(n[0], UP)
+
+
+@pytest.mark.parametrize("eye", [[0.0, -0.5, -3.0], [0.4, -2.2, -1.5], [0.05, 0.1, 0.0]],
+                         ids=["side", "above-sees-cap", "inside"])
+def test_pinhole_cylinder_fields_agree_with_the_general_intersection(eye):
+    """The planner's fast path (affine fields over the ROI) gives the hits, source maps and
+    facing of ``intersect_cylinder`` on ``pixel_rays``, up to float32 rounding at the outline."""
+    size = (160, 120)
+    K = np.array([[110.0, 0, 79.5], [0, 110.0, 59.5], [0, 0, 1]])
+    eye = np.array(eye)
+    R = look_at_rotation(eye, np.array([0.0, 0.0, 0.3]) if eye[2] == 0 else np.zeros(3), UP)
+    virtual = CameraModel("v", size, K, np.zeros(5), R, -R @ eye)
+    src = _cameras(3, size=size)["c02"]
+    roi = (7, 3, 151, 117)
+    fast = intersect_cylinder_pinhole(virtual, CYL, roi)
+    X, normal, hit = intersect_cylinder(virtual.center, pixel_rays(virtual, roi), CYL)
+    assert hit.any()
+    differ = fast.hit != hit
+    assert differ.sum() <= 0.002 * hit.size
+    both = fast.hit & hit
+    Xf = virtual.center + fast.lam[..., None].astype(np.float64) * pixel_rays(virtual, roi)
+    err = np.linalg.norm(Xf[both] - X[both], axis=1)
+    # float32 loses most near grazing rays (the outline); what rendering uses is the maps below
+    assert np.median(err) < 1e-5 and err.max() < 1e-3
+    mx, my, inside, faces = fast.project(src)
+    mx0, my0, inside0 = _project_map(src, X, hit)
+    faces0 = np.einsum("...i,...i->...", normal, src.center - X) > 0
+    ok = both & inside & inside0
+    assert ok.any()
+    assert np.abs(mx[ok] - mx0[ok]).max() < 1e-2 and np.abs(my[ok] - my0[ok]).max() < 1e-2
+    assert (inside != inside0)[both].sum() <= 0.002 * hit.size
+    assert (faces != faces0)[ok].sum() <= 0.002 * hit.size
+    assert np.all(mx[~fast.hit] < 0)  # no hit: outside every image
+
+
+def test_pinhole_cylinder_fields_refuse_a_distorted_camera():
+    cam = _cameras(1, dist=np.array([-0.1, 0.0, 0.0, 0.0, 0.0]))["c00"]
+    with pytest.raises(ValueError, match="pinhole"):
+        intersect_cylinder_pinhole(cam, CYL, (0, 0, 10, 10))
 
 
 # --------------------------------------------------------------------------- rendering
@@ -234,18 +273,21 @@ def test_solve_gains_closes_a_loop_in_least_squares():
 # --------------------------------------------------------------------------- video and stage
 
 
-def test_h264_writer_writes_yuv420p_that_decodes(tmp_path):
+@pytest.mark.parametrize("background", [False, True], ids=["inline", "encoder-thread"])
+def test_h264_writer_writes_yuv420p_that_decodes(tmp_path, background):
     from viewsynth.video import H264Writer, probe, read_frames, write_gif
 
     frames = [np.full((61, 81, 3), 10 * k, np.uint8) for k in range(12)]  # odd size: padded to even
-    with H264Writer(tmp_path / "v.mp4", fps=24) as w:
+    frames[6][:, :40] = (200, 30, 30)  # colour survives the I420 conversion
+    with H264Writer(tmp_path / "v.mp4", fps=24, background=background, queue_frames=2) as w:
         for f in frames:
             w.write(f)
     info = probe(tmp_path / "v.mp4")
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p" and info["frames"] == 12
     assert (info["width"], info["height"]) == (82, 62)
     back = read_frames(tmp_path / "v.mp4", [6])[0]
-    assert abs(float(back[:61, :81].mean()) - 60) < 3
+    assert np.abs(back[4:57, 4:36].astype(int).mean(axis=(0, 1)) - (200, 30, 30)).max() < 6
+    assert abs(float(back[4:57, 46:77].mean()) - 60) < 3
     assert not list(tmp_path.glob(".*"))  # no temporary left behind
     g = write_gif(tmp_path / "v.gif", frames[:4], fps=10)
     assert g.read_bytes()[:6] == b"GIF89a"

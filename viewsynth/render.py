@@ -193,6 +193,130 @@ def intersect_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> t
     return X, normal, hit
 
 
+@dataclass
+class PinholeCylinderHits:
+    """First hits of a pinhole camera's pixel rays with a closed cylinder, over a ROI.
+
+    For a pinhole camera the ray through pixel (x, y) is ``d = D @ (x, y, 1)`` with ``D =
+    R^T K^-1``, so every dot product of ``d`` with a fixed vector is an affine function of the
+    pixel, and ``|d|^2`` a quadratic one. The hits are kept as the ray parameter ``lam`` (the
+    point is ``origin + lam * d``) on (h, w) float32 grids, never as (h, w, 3) point arrays:
+    planning a frame this way is several times faster than ``intersect_cylinder`` on
+    ``pixel_rays`` (same results to float32 precision; the tests compare them).
+
+    Attributes:
+        origin: (3,) the camera centre, world units.
+        D: (3, 3) ``R^T K^-1`` (float64).
+        xs: (1, w) float32 pixel x of the ROI's columns; ys: (h, 1) float32 pixel y of its rows.
+        lam: (h, w) float32 ray parameter of the hit (0 where there is none).
+        hit: (h, w) bool.
+        cap_sign: (h, w) float32: 0 on the side, +1 / -1 on the top / bottom cap.
+        A, B: (h, w) float32 ``|d_perp|^2`` and ``2 d_perp . w_perp`` (reused by ``faces``).
+        cyl: the cylinder.
+    """
+
+    origin: np.ndarray
+    D: np.ndarray
+    xs: np.ndarray
+    ys: np.ndarray
+    lam: np.ndarray
+    hit: np.ndarray
+    cap_sign: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    cyl: Cylinder
+
+    def field(self, v: np.ndarray) -> np.ndarray:
+        """(h, w) float32 ``v . d`` for a fixed (3,) vector ``v`` (3x3 ``v`` gives three fields)."""
+        c = np.asarray(v, float) @ self.D  # (3,) or (k, 3): coefficients of x, y, 1
+        return (np.float32(c[0]) * self.xs + (np.float32(c[1]) * self.ys + np.float32(c[2]))).astype(np.float32, copy=False)
+
+    def project(self, src: CameraModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Source pixel maps of the hits in pinhole camera ``src``.
+
+        Returns:
+            mx, my (h, w) float32 source pixel coordinates (``INVALID_COORD`` where the hit is
+            missing or outside ``src``), inside (h, w) bool, faces (h, w) bool: the surface at
+            the hit faces ``src`` (its outward normal points towards the source's centre).
+        """
+        lam = self.lam
+        G = src.K @ src.R @ self.D  # homogeneous source pixel of d, per unit of lam
+        c = src.K @ (src.R @ self.origin + src.t)
+        p = [np.float32(c[i]) + lam * (np.float32(G[i, 0]) * self.xs + (np.float32(G[i, 1]) * self.ys + np.float32(G[i, 2])))
+             for i in range(3)]
+        z = p[2]
+        ok = self.hit & (z > 1e-9)
+        zi = np.float32(1.0) / np.where(ok, z, np.float32(1.0))
+        u, v = p[0] * zi, p[1] * zi
+        w, h = src.image_size_wh
+        inside = ok & (u > -1) & (u < w) & (v > -1) & (v < h)
+        bad = np.float32(INVALID_COORD)
+        mx = np.where(inside, u, bad)
+        my = np.where(inside, v, bad)
+        # faces: outward normal . (src centre - X) > 0, with X = origin + lam d
+        cyl, a = self.cyl, self.cyl.axis
+        e = src.center - self.origin
+        w_perp = (self.origin - cyl.center) - ((self.origin - cyl.center) @ a) * a
+        e_perp = e - (e @ a) * a
+        side = np.float32(w_perp @ e) + lam * (self.field(e_perp) - np.float32(0.5) * self.B) - lam * lam * self.A
+        cap = self.cap_sign * (np.float32(a @ e) - lam * self.field(a))
+        faces = np.where(self.cap_sign == 0, side > 0, cap > 0)
+        return mx, my, inside, faces
+
+
+def intersect_cylinder_pinhole(cam: CameraModel, cyl: Cylinder, roi: tuple[int, int, int, int]) -> PinholeCylinderHits:
+    """``intersect_cylinder`` for the rays of a pinhole camera's pixels in ``roi`` = (x0, y0, x1, y1).
+
+    Args:
+        cam: a camera without lens distortion.
+        cyl: the closed cylinder (side and caps).
+
+    Returns:
+        The hits as affine fields (``PinholeCylinderHits``).
+    """
+    if np.any(cam.dist != 0):
+        raise RenderError(f"intersect_cylinder_pinhole needs a pinhole camera; {cam.name} has distortion")
+    x0, y0, x1, y1 = roi
+    xs = np.arange(x0, x1, dtype=np.float32)[None, :]
+    ys = np.arange(y0, y1, dtype=np.float32)[:, None]
+    D = cam.R.T @ np.linalg.inv(cam.K)
+    o = np.asarray(cam.center, float)
+    a, r, hh = cyl.axis, cyl.radius, cyl.half_height
+    w = o - cyl.center
+    w_par = float(w @ a)
+    w_perp = w - w_par * a
+    f32 = np.float32
+    Dx, Dy, D0 = D[:, 0], D[:, 1], D[:, 2]
+    # |d|^2 = |D0 + x Dx + y Dy|^2, separable apart from the xy term
+    dd = ((f32(Dx @ Dx) * xs + f32(2 * Dx @ D0)) * xs + ((f32(Dy @ Dy) * ys + f32(2 * Dy @ D0)) * ys + f32(D0 @ D0))
+          + f32(2 * Dx @ Dy) * (xs * ys))
+    hits = PinholeCylinderHits(o, D, xs, ys, None, None, None, None, None, cyl)  # type: ignore[arg-type]
+    d_par = hits.field(a)
+    A = dd - d_par * d_par
+    B = f32(2.0) * hits.field(w_perp)
+    C = f32(w_perp @ w_perp - r * r)
+    disc = B * B - f32(4.0) * A * C
+    inf = f32(np.inf)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        sq = np.sqrt(np.maximum(disc, f32(0.0)))
+        inv2a = f32(0.5) / A
+        usable = (disc >= 0) & (A > 1e-18)
+        best = np.full(A.shape, inf, np.float32)
+        for lam in ((-B - sq) * inv2a, (-B + sq) * inv2a):
+            ok = usable & (lam > 1e-9) & (np.abs(f32(w_par) + lam * d_par) <= hh) & (lam < best)
+            best = np.where(ok, lam, best)
+        cap_sign = np.zeros(A.shape, np.float32)
+        for s in (1.0, -1.0):
+            lam = f32(s * hh - w_par) / d_par
+            ok = (np.abs(d_par) > 1e-18) & (lam > 1e-9) & (C + lam * (B + lam * A) <= 0) & (lam < best)
+            best = np.where(ok, lam, best)
+            cap_sign = np.where(ok, f32(s), cap_sign)
+    hit = np.isfinite(best)
+    hits.lam = np.where(hit, best, f32(0.0))
+    hits.hit, hits.cap_sign, hits.A, hits.B = hit, cap_sign, A, B
+    return hits
+
+
 def intersect_proxy(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder, depth_radius: float | None = None,
                     depth_plane: Plane | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The foreground proxy: the cylinder, or a slimmer depth surface inside its outline.
@@ -341,6 +465,32 @@ def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np
     mx = np.where(inside, u, INVALID_COORD).astype(np.float32)
     my = np.where(inside, v, INVALID_COORD).astype(np.float32)
     return mx, my, inside
+
+
+def _first_source_weight_u8(w0: float, first: tuple[np.ndarray, np.ndarray],
+                            second: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(h, w) uint8 per-pixel weight (255 = all) of the first of two sources with frame weights
+    ``w0`` and ``1 - w0`` (both > 0).
+
+    ``first`` and ``second`` are each ``(covers, sees)`` (h, w) bool: the hit projects into the
+    source, and (with visibility) also faces it. A source that does not see a point hands its
+    weight to the other; where neither sees it, the same rule applies to coverage; where neither
+    covers it, the frame weights stay.
+    """
+    q0 = int(np.clip(round(w0 * 255.0), 0, 255))
+    # code = sees0 + 2 sees1 + 4 covers0 + 8 covers1 -> weight
+    lut = np.empty(16, np.uint8)
+    for code in range(16):
+        s0, s1, c0, c1 = code & 1, code & 2, code & 4, code & 8
+        if s0 or s1:
+            lut[code] = q0 if (s0 and s1) else (255 if s0 else 0)
+        elif c0 or c1:
+            lut[code] = q0 if (c0 and c1) else (255 if c0 else 0)
+        else:
+            lut[code] = q0
+    code = first[1].view(np.uint8) | (second[1].view(np.uint8) << 1) | (first[0].view(np.uint8) << 2) \
+        | (second[0].view(np.uint8) << 3)
+    return lut[code]
 
 
 def enclose_masks(cyl: Cylinder, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], pct: float = 98.0,
@@ -571,34 +721,37 @@ class Renderer:
         if roi is None:
             return plan
         x0, y0, x1, y1 = roi
-        if full_rays is not None:
-            rays = full_rays[y0:y1, x0:x1]
-        else:
-            rays = pixel_rays(virtual, roi)
         plane = None
         if self.points_fg is not None:
             plane = subject_plane(self.points_fg, [s.cam for s in srcs], self.cylinder, self.plane_max_thickness)
+        if full_rays is not None:
+            rays = full_rays[y0:y1, x0:x1]
+        elif plane is not None or self.depth_radius is not None:
+            rays = pixel_rays(virtual, roi)
+        else:
+            rays = None
         plan.fg_plane = plane
-        X, normal, hit = intersect_proxy(virtual.center, rays, self.cylinder, self.depth_radius, plane)
-        wpix, seen = [], np.zeros(hit.shape, bool)
-        for s, wgt in zip(srcs, ws):
-            mx, my, inside = _project_map(s.cam, X, hit)
-            faces = np.einsum("...i,...i->...", normal, s.cam.center - X) > 0
+        if rays is None:  # the plain cylinder seen by a pinhole camera: affine fields, no point arrays
+            hits = intersect_cylinder_pinhole(virtual, self.cylinder, roi)
+            project = hits.project
+            seen = np.zeros(hits.hit.shape, bool)
+        else:
+            X, normal, hit = intersect_proxy(virtual.center, rays, self.cylinder, self.depth_radius, plane)
+            seen = np.zeros(hit.shape, bool)
+
+            def project(cam: CameraModel):
+                mx, my, inside = _project_map(cam, X, hit)
+                return mx, my, inside, np.einsum("...i,...i->...", normal, cam.center - X) > 0
+        inside_faces = []
+        for s in srcs:
+            mx, my, inside, faces = project(s.cam)
             seen |= inside & faces
             plan.fg_maps.append(cv2.convertMaps(mx, my, cv2.CV_16SC2))
-            wpix.append((wgt * inside, wgt * (inside & faces)))
+            inside_faces.append((inside, inside & faces if self.visibility else inside))
         if keep_seen:
             plan.fg_seen = seen
         if len(srcs) == 2:
-            w0 = wpix[0][1] if self.visibility else wpix[0][0]
-            w1 = wpix[1][1] if self.visibility else wpix[1][0]
-            tot = w0 + w1
-            fb = tot <= 0  # neither faces the point: fall back to coverage, then to frame weights
-            w0 = np.where(fb, wpix[0][0], w0)
-            w1 = np.where(fb, wpix[1][0], w1)
-            tot = w0 + w1
-            r0 = np.where(tot > 0, w0 / np.where(tot > 0, tot, 1.0), ws[0])
-            q = np.clip(np.rint(r0 * 255.0), 0, 255).astype(np.uint8)
+            q = _first_source_weight_u8(ws[0], inside_faces[0], inside_faces[1])
             if np.any(np.abs(q.astype(np.int16) - int(round(ws[0] * 255))) > 1):
                 plan.fg_w0 = q
         return plan
@@ -618,11 +771,10 @@ class Renderer:
         if len(vs) < 2:
             return
         for k in (0, 1):
-            take = (vs[1 - k] < 255) & (vs[k] == 255)  # the other source misses these pixels
-            ys, xs = np.nonzero(take)
-            if len(ys):
-                x0, y0, x1, y1 = int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
-                plan.bg_fix.append((k, (x0, y0, x1, y1), take[y0:y1, x0:x1].astype(np.uint8)))
+            take = ((vs[1 - k] < 255) & (vs[k] == 255)).view(np.uint8)  # the other source misses these pixels
+            x0, y0, bw, bh = cv2.boundingRect(take)
+            if bw and bh:
+                plan.bg_fix.append((k, (x0, y0, x0 + bw, y0 + bh), take[y0:y0 + bh, x0:x0 + bw].copy()))
 
     # ----- rendering
     def render(self, plan: FramePlan, aux: bool = False):

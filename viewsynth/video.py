@@ -8,7 +8,9 @@ pixel (edge replicated). Every file is written to a temporary name and renamed.
 from __future__ import annotations
 
 import os
+import queue
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -44,11 +46,17 @@ class H264Writer:
         crf: x264 constant rate factor (lower = better; 18-23 is visually good).
         preset: x264 preset (``ultrafast`` .. ``veryslow``).
 
+        background: encode on a thread of its own (x264 releases the GIL), so the caller can
+            render the next frame meanwhile; ``write`` then only converts the frame to I420 and
+            queues it (at most ``queue_frames``), and errors surface at the next ``write`` or at
+            ``close``.
+
     Use as a context manager; ``write(rgb)`` takes (H, W, 3) uint8 RGB frames of one size.
-    ``encode_s`` accumulates the seconds spent encoding.
+    ``encode_s`` accumulates the seconds spent converting and encoding.
     """
 
-    def __init__(self, path: str | os.PathLike, fps: float = 30.0, crf: int = 20, preset: str = "superfast"):
+    def __init__(self, path: str | os.PathLike, fps: float = 30.0, crf: int = 20, preset: str = "superfast",
+                 background: bool = False, queue_frames: int = 8):
         import av
         from fractions import Fraction
 
@@ -56,7 +64,8 @@ class H264Writer:
         self._tmp = _tmp_in(self.path)
         self.fps = fps
         self.frames = 0
-        self.encode_s = 0.0
+        self._convert_s = 0.0  # caller's thread
+        self._x264_s = 0.0  # encoder's thread (the caller's without ``background``)
         self._size = None
         try:
             self._container = av.open(str(self._tmp), mode="w", format="mp4", options={"movflags": "+faststart"})
@@ -68,10 +77,18 @@ class H264Writer:
         self._stream.pix_fmt = "yuv420p"
         self._stream.options = {"crf": str(int(crf)), "preset": preset}
         self._av = av
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        if background:
+            self._queue = queue.Queue(maxsize=max(1, int(queue_frames)))
+            self._thread = threading.Thread(target=self._encode_loop, name="h264-encoder", daemon=True)
+            self._thread.start()
 
     def write(self, rgb: np.ndarray) -> None:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise VideoError(f"frames must be (H, W, 3) uint8 RGB, got {rgb.shape} {rgb.dtype}")
+        self._raise_encoder_error()
         t0 = time.perf_counter()
         frame = _even(rgb)
         if self._size is None:
@@ -79,15 +96,52 @@ class H264Writer:
             self._stream.height, self._stream.width = self._size
         elif frame.shape[:2] != self._size:
             raise VideoError(f"frame {self.frames} is {frame.shape[:2]}, earlier frames {self._size}")
-        vf = self._av.VideoFrame.from_ndarray(frame, format="rgb24")
+        # OpenCV's I420 (BT.601, limited range, like swscale's) averages the chroma; it is faster too.
+        vf = self._av.VideoFrame.from_ndarray(cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420), format="yuv420p")
+        self.frames += 1
+        self._convert_s += time.perf_counter() - t0
+        if self._queue is not None:
+            self._queue.put(vf)
+        else:
+            self._encode(vf)
+
+    def _encode(self, vf) -> None:
+        t0 = time.perf_counter()
         for packet in self._stream.encode(vf):
             self._container.mux(packet)
-        self.frames += 1
-        self.encode_s += time.perf_counter() - t0
+        self._x264_s += time.perf_counter() - t0
+
+    def _encode_loop(self) -> None:
+        while True:
+            vf = self._queue.get()
+            if vf is None:
+                return
+            if self._error is None:
+                try:
+                    self._encode(vf)
+                except BaseException as exc:  # handed to the caller's thread
+                    self._error = exc
+
+    @property
+    def encode_s(self) -> float:
+        """Seconds spent converting and encoding (summed over both threads)."""
+        return self._convert_s + self._x264_s
+
+    def _raise_encoder_error(self) -> None:
+        if self._error is not None:
+            raise VideoError(f"encoding {self.path} failed: {self._error}") from self._error
+
+    def _stop_thread(self) -> None:
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
 
     def close(self) -> Path:
+        self._stop_thread()
         t0 = time.perf_counter()
         try:
+            self._raise_encoder_error()
             if self.frames:
                 for packet in self._stream.encode():
                     self._container.mux(packet)
@@ -95,7 +149,7 @@ class H264Writer:
         except BaseException:
             self._tmp.unlink(missing_ok=True)
             raise
-        self.encode_s += time.perf_counter() - t0
+        self._x264_s += time.perf_counter() - t0
         if not self.frames:
             self._tmp.unlink(missing_ok=True)
             raise VideoError(f"no frames were written to {self.path}")
@@ -104,6 +158,7 @@ class H264Writer:
 
     def abort(self) -> None:
         try:
+            self._stop_thread()
             self._container.close()
         finally:
             self._tmp.unlink(missing_ok=True)
