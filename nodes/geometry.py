@@ -26,6 +26,7 @@ import numpy as np
 
 from viewsynth import imageio
 from viewsynth.camera import CalibrationError, CameraModel, load_calibration, save_calibration
+from viewsynth.parallel import thread_map
 from viewsynth.scene import BACKGROUND, ShotGeometry
 
 log = logging.getLogger("freezeframe.geometry")
@@ -170,7 +171,7 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
     shot_dir = Path(shot_dir)
     t_start = time.perf_counter()
     files = frame_files(shot_dir)
-    images = {c: read_rgb(p) for c, p in files.items()}
+    images = dict(zip(files, thread_map(read_rgb, files.values())))
     sizes = {c: (im.shape[1], im.shape[0]) for c, im in images.items()}
     t_read = time.perf_counter() - t_start
     stages: dict[str, float] = {}
@@ -188,7 +189,8 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
 
         cams, prev_geo, checks = reused
         t0 = time.perf_counter()
-        feats = {c: detect(images[c], cams[c], "orb", REUSE_ORB_FEATURES, REUSE_ORB_SIDE_PX) for c in cams}
+        feats = dict(zip(cams, thread_map(lambda c: detect(images[c], cams[c], "orb", REUSE_ORB_FEATURES,
+                                                           REUSE_ORB_SIDE_PX), cams)))
         t1 = time.perf_counter()
         order = [c for c in prev_geo.order if c in cams]
         pairs = order_pairs(order, loop=prev_geo.layout == "ring")
@@ -217,7 +219,7 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
             from viewsynth.triangulate import detect
 
             t0 = time.perf_counter()
-            feats = {c: detect(images[c], cams[c], "sift") for c in cams}
+            feats = dict(zip(cams, thread_map(lambda c: detect(images[c], cams[c], "sift"), cams)))
             t1 = time.perf_counter()
             tri = triangulate_known({c: images[c] for c in cams}, cams, kind="sift", features=feats)
             t2 = time.perf_counter()
@@ -277,7 +279,8 @@ def _try_reuse(prev_dir: Path, images: dict[str, np.ndarray]):
     if len(current) < max(2, len(prev_geo.cameras) - len(prev_geo.dropped)) or set(images) - set(prev_geo.cameras):
         log.info("camera set changed since %s: computing everything", prev_dir.name)
         return None
-    prev_images = {c: read_rgb(prev_files[c]) for c in current if c in prev_files}
+    have = [c for c in current if c in prev_files]
+    prev_images = dict(zip(have, thread_map(lambda c: read_rgb(prev_files[c]), have)))
     ok, checks = rig_unchanged(prev_images, current)
     if not ok:
         moved = {c: m.reason for c, m in checks.items() if m.moved}

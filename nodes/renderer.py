@@ -24,15 +24,18 @@ import numpy as np
 from viewsynth import imageio
 from viewsynth.camera import CameraModel, write_atomic
 from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
+from viewsynth.parallel import thread_map
 from viewsynth.path import VirtualPath, make_path
 from viewsynth.render import FramePlan, Renderer, SourceView, enclose_masks, prepare_source
 from viewsynth.scene import ShotGeometry
+from viewsynth.textures import Textures
 
 log = logging.getLogger("renderer")
 
 VIDEO_NAME = "bullet_time.mp4"
 GIF_NAME = "bullet_time.gif"
 PLAN_THREADS = 2
+DECODED_SHOTS_KEPT = 4  # the renderer node holds decoded textures of at most this many shots
 PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
 
 
@@ -57,18 +60,24 @@ def read_gray(path: Path) -> np.ndarray:
         raise RenderInputError(str(exc)) from None
 
 
+def texture_arrays(t: Textures) -> dict[str, np.ndarray]:
+    """``{"fg": RGB, "alpha": (H, W), "bg": RGB, "mask": (H, W)}`` of one camera's decoded textures."""
+    return {"fg": np.ascontiguousarray(t.foreground[..., :3]), "alpha": np.ascontiguousarray(t.foreground[..., 3]),
+            "bg": t.background, "mask": t.mask}
+
+
 def load_textures(shot_dir: Path, cams: list[str]) -> dict[str, dict[str, np.ndarray]]:
-    """``{cam: {"fg": RGB, "alpha": (H, W), "bg": RGB, "mask": (H, W)}}`` for cameras with all three files.
+    """``{cam: texture_arrays}`` for cameras with all three files (read on a few threads).
 
     The alpha matte is the foreground PNG's alpha (the feathered subject mask); the soft mask
     stands in where the PNG has no alpha channel.
     """
-    out = {}
     tdir = shot_dir / "textures"
-    for cam in cams:
+
+    def load(cam: str) -> dict[str, np.ndarray] | None:
         fg_p, bg_p, mk_p = tdir / f"{cam}_fg.png", tdir / f"{cam}_bg.jpg", tdir / f"{cam}_mask.png"
         if not (fg_p.exists() and bg_p.exists() and mk_p.exists()):
-            continue
+            return None
         fg = cv2.imread(str(fg_p), cv2.IMREAD_UNCHANGED)
         if fg is None:
             raise RenderInputError(f"cannot read {fg_p}")
@@ -77,8 +86,9 @@ def load_textures(shot_dir: Path, cams: list[str]) -> dict[str, dict[str, np.nda
             rgb, alpha = cv2.cvtColor(fg[..., :3], cv2.COLOR_BGR2RGB), np.ascontiguousarray(fg[..., 3])
         else:
             rgb, alpha = cv2.cvtColor(fg if fg.ndim == 3 else cv2.cvtColor(fg, cv2.COLOR_GRAY2BGR), cv2.COLOR_BGR2RGB), mask
-        out[cam] = {"fg": rgb, "alpha": alpha, "bg": read_rgb(bg_p), "mask": mask}
-    return out
+        return {"fg": rgb, "alpha": alpha, "bg": read_rgb(bg_p), "mask": mask}
+
+    return {cam: t for cam, t in zip(cams, thread_map(load, cams)) if t is not None}
 
 
 def camera_for_image(cam: CameraModel, wh: tuple[int, int]) -> CameraModel:
@@ -97,12 +107,14 @@ def plane_for(geometry: ShotGeometry):
 def build_sources(geometry: ShotGeometry, tex: dict[str, dict[str, np.ndarray]],
                   gains: dict[str, np.ndarray] | None = None) -> dict[str, SourceView]:
     planes = plane_for(geometry)
-    out = {}
-    for cam, t in tex.items():
+
+    def prepare(cam: str) -> SourceView:
+        t = tex[cam]
         h, w = t["bg"].shape[:2]
         c = camera_for_image(geometry.cameras[cam], (w, h))
-        out[cam] = prepare_source(c, t["fg"], t["alpha"], t["bg"], planes(cam), None if gains is None else gains.get(cam))
-    return out
+        return prepare_source(c, t["fg"], t["alpha"], t["bg"], planes(cam), None if gains is None else gains.get(cam))
+
+    return dict(zip(tex, thread_map(prepare, list(tex))))
 
 
 def colour_gains(geometry: ShotGeometry, tex: dict[str, dict[str, np.ndarray]], order: list[str],
@@ -170,6 +182,7 @@ def render_shot(
     crf: int = 20,
     rec=None,
     progress=None,
+    textures: dict[str, dict[str, np.ndarray]] | None = None,
 ) -> dict:
     """Render the shot's bullet-time video.
 
@@ -189,6 +202,8 @@ def render_shot(
         gif: also write ``bullet_time.gif``; frames_dir: also write the frames as PNG there.
         output: the video path (default ``<shot_dir>/bullet_time.mp4``).
         rec: a rerun RecordingStream or None; progress: callable ``(done, total)`` or None.
+        textures: cameras' textures already decoded (``texture_arrays``), e.g. from the texture
+            messages as they came in; the others are read from ``textures/``.
 
     Returns:
         ``{"shot", "video", "frame_count", "fps", "size_wh", "cameras", "stages_s": {"path",
@@ -203,7 +218,8 @@ def render_shot(
             raise RenderInputError(f"{shot_dir} has no geometry.json (run the geometry stage first)")
         geometry = ShotGeometry.load(shot_dir)
     order = list(cameras) if cameras else list(geometry.order)
-    tex = load_textures(shot_dir, order)
+    given = {c: t for c, t in (textures or {}).items() if c in order}
+    tex = {**load_textures(shot_dir, [c for c in order if c not in given]), **given}
     missing = [c for c in order if c not in tex]
     if len(tex) < 2:
         raise RenderInputError(f"{shot_dir}: textures for {len(tex)} of {len(order)} cameras "
@@ -1023,6 +1039,7 @@ class RendererWorker:
         self.done: set[str] = set()
         self.queued: set[str] = set()
         self.jobs: "queue.Queue[str]" = queue.Queue()
+        self.decoded: dict[str, dict[str, dict[str, np.ndarray]]] = {}  # shot -> cam -> texture_arrays
 
     def _dir(self, shot: str) -> Path:
         from nodes.runtime import shot_dir_for
@@ -1063,12 +1080,23 @@ class RendererWorker:
         self._check(msg.shot)
 
     def on_texture(self, msg, key: str) -> None:
-        from viewsynth.textures import texture_paths
+        from viewsynth.textures import decode_textures, texture_paths
 
         paths = texture_paths(self._dir(msg.shot) / "textures", msg.cam)
         if not paths["fg"].exists():
             for k, data in (("mask", msg.mask_png), ("bg", msg.bg_jpg), ("fg", msg.fg_png)):  # fg last
                 write_atomic(paths[k], data)
+        try:  # decoded now, while the other cameras are still being textured
+            arrays = texture_arrays(decode_textures(msg.fg_png, msg.bg_jpg, msg.mask_png))
+        except ValueError as exc:
+            self.node.log.warning("shot %s: textures of %s do not decode (%s); reading the files instead",
+                                  msg.shot, msg.cam, exc)
+        else:
+            with self.lock:
+                if msg.shot not in self.done:
+                    self.decoded.setdefault(msg.shot, {})[msg.cam] = arrays
+                    while len(self.decoded) > DECODED_SHOTS_KEPT:  # shots that never render
+                        self.decoded.pop(next(iter(self.decoded)))
         self._check(msg.shot)
 
     def _check(self, shot: str, timed_out: bool = False) -> None:
@@ -1100,6 +1128,7 @@ class RendererWorker:
         shot_dir = self._dir(shot)
         with self.lock:
             g = self.geometry[shot]
+            decoded = self.decoded.pop(shot, {})
         total = 0
 
         def progress(done: int, n: int) -> None:
@@ -1110,7 +1139,7 @@ class RendererWorker:
 
         try:
             res = render_shot(shot_dir, geometry=g, gif=self.args.gif, crf=self.args.crf, rec=node.rr,
-                              progress=progress, **_path_kwargs(self.args))
+                              progress=progress, textures=decoded, **_path_kwargs(self.args))
         except (RenderInputError, ValueError, OSError) as exc:
             node.counters["failed_renders"] += 1
             node.status(shot, "render", 0, total, f"{type(exc).__name__}: {exc}", error=True)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from viewsynth.parallel import thread_map
 from viewsynth.triangulate import to_gray
 
 CHECK_SIDE_PX = 320
@@ -89,18 +90,24 @@ def camera_moved(previous: np.ndarray, current: np.ndarray, max_shift_px: float 
     return MoveCheck(False, shift, n_in, len(matches), f"static: {n_in}/{len(matches)} matches, shift {shift:.2f} px")
 
 
-def rig_unchanged(previous: dict[str, np.ndarray], current: dict[str, np.ndarray], **kwargs) -> tuple[bool, dict[str, MoveCheck]]:
+def rig_unchanged(previous: dict[str, np.ndarray], current: dict[str, np.ndarray], threads: int | None = None,
+                  **kwargs) -> tuple[bool, dict[str, MoveCheck]]:
     """Every camera of ``current`` has a previous frame and did not move.
+
+    Args:
+        threads: cameras checked at once (``viewsynth.parallel.thread_map``).
+        kwargs: ``camera_moved`` options.
 
     Returns:
         (unchanged, per-camera MoveCheck); a camera without a previous frame counts as moved.
     """
-    checks: dict[str, MoveCheck] = {}
-    for cam, img in current.items():
+    def check(cam: str) -> MoveCheck:
         if cam not in previous:
-            checks[cam] = MoveCheck(True, float("inf"), 0, 0, "no previous frame")
-        else:
-            checks[cam] = camera_moved(previous[cam], img, **kwargs)
+            return MoveCheck(True, float("inf"), 0, 0, "no previous frame")
+        return camera_moved(previous[cam], current[cam], **kwargs)
+
+    cams = list(current)
+    checks = dict(zip(cams, thread_map(check, cams, threads)))
     return (bool(checks) and not any(c.moved for c in checks.values())), checks
 
 

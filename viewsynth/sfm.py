@@ -313,16 +313,15 @@ def _extract_opencv(db_path: Path, image_dir: Path, names: dict[str, str], opts:
     Keypoints are written in COLMAP's pixel convention (pixel centre at +0.5) and at full
     resolution. Two images at a time (OpenCV releases the GIL: 25 % faster on 2 cores).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     import pycolmap
+
+    from viewsynth.parallel import thread_map
 
     db = pycolmap.Database.open(db_path)
     try:
         imgs = [(img.image_id, img.name) for img in db.read_all_images()]
-        workers = (os.cpu_count() or 1) if opts.num_threads < 0 else max(1, opts.num_threads)
-        with ThreadPoolExecutor(max_workers=min(workers, 4)) as pool:
-            feats = list(pool.map(lambda item: _opencv_sift(image_dir / item[1], opts), imgs))
+        feats = thread_map(lambda item: _opencv_sift(image_dir / item[1], opts), imgs,
+                           None if opts.num_threads < 0 else opts.num_threads)
         for (image_id, _), (kp, d8) in zip(imgs, feats):
             db.write_keypoints(image_id, kp)
             db.write_descriptors(image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, d8))

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel
+from viewsynth.parallel import thread_map
 
 
 @dataclass
@@ -259,9 +260,8 @@ def triangulate_known(images: dict[str, np.ndarray], cameras: dict[str, CameraMo
     """
     names = [n for n in sorted(images) if n in cameras]
     feats = dict(features or {})
-    for n in names:
-        if n not in feats:
-            feats[n] = detect(images[n], cameras[n], kind, max_features, max_side_px)
+    todo = [n for n in names if n not in feats]
+    feats.update(zip(todo, thread_map(lambda n: detect(images[n], cameras[n], kind, max_features, max_side_px), todo)))
     scale = max(max(cameras[n].image_size_wh) / max_side_px for n in names) if names else 1.0
     scale = max(scale, 1.0)
     epi_px = max_epipolar_px if max_epipolar_px is not None else 2.5 * scale
@@ -272,10 +272,15 @@ def triangulate_known(images: dict[str, np.ndarray], cameras: dict[str, CameraMo
     # per camera: feature index -> [(point index in the concatenated output)], for confirm_views
     owners: dict[str, dict[int, list[int]]] = {n: {} for n in names}
     count = 0
-    for a, b in pairs if pairs is not None else camera_pairs({n: cameras[n] for n in names}):
+    pair_list = list(pairs if pairs is not None else camera_pairs({n: cameras[n] for n in names}))
+
+    def match_pair(ab: tuple[str, str]):
+        a, b = ab
         F = fundamental_from_cameras(cameras[a], cameras[b])
         m = match_guided(feats[a], feats[b], F, epi_px, ratio, max_distance)
-        X, e, keep = triangulate_pair(cameras[a], cameras[b], feats[a].uv[m[:, 0]], feats[b].uv[m[:, 1]], err_px)
+        return (m,) + tuple(triangulate_pair(cameras[a], cameras[b], feats[a].uv[m[:, 0]], feats[b].uv[m[:, 1]], err_px))
+
+    for (a, b), (m, X, e, keep) in zip(pair_list, thread_map(match_pair, pair_list)):
         stats[f"{a}-{b}"] = int(len(X))
         if len(X):
             uv = feats[a].uv[m[keep, 0]]
