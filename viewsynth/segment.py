@@ -450,10 +450,23 @@ class GrabCutSegmenter:
             cv2.fillPoly(inside, [np.round(outline * k).astype(np.int32)], 1)
             gc[inside > 0] = cv2.GC_PR_FGD
         r = max(1, round(self.seed_radius_px))
-        fg_uv = foreground_pixels(geometry, cam) * k
-        for u, v in np.round(fg_uv).astype(int):
-            if 0 <= v < sh and 0 <= u < sw and (outline is None or inside[v, u]):
-                cv2.circle(gc, (int(u), int(v)), r, cv2.GC_FGD, -1)
+        disc = cv2.circle(np.zeros((2 * r + 1, 2 * r + 1), np.uint8), (r, r), r, 1, -1)  # cv2.circle's own footprint
+
+        def seed(uv: np.ndarray, keep: np.ndarray, label: int) -> None:
+            """Discs of radius r around the points ``uv`` (N, 2) where ``keep`` (N,) holds."""
+            dots = np.zeros((sh, sw), np.uint8)
+            iu, iv = uv[keep, 0], uv[keep, 1]
+            dots[iv, iu] = 1
+            gc[cv2.dilate(dots, disc) > 0] = label
+
+        def in_image(uv: np.ndarray) -> np.ndarray:
+            return (uv[:, 0] >= 0) & (uv[:, 0] < sw) & (uv[:, 1] >= 0) & (uv[:, 1] < sh)
+
+        fg_uv = np.round(foreground_pixels(geometry, cam) * k).astype(int).reshape(-1, 2)
+        ok = in_image(fg_uv)
+        if outline is not None:
+            ok[ok] = inside[fg_uv[ok, 1], fg_uv[ok, 0]] > 0
+        seed(fg_uv, ok, cv2.GC_FGD)
         labels = np.asarray(geometry.labels)
         if len(geometry.points):
             bg = geometry.points[labels != FOREGROUND]
@@ -467,11 +480,13 @@ class GrabCutSegmenter:
                     ox, oy = outline[:, 0] * k[0], outline[:, 1] * k[1]
                     grow = COLUMN_BAND * float(oy.max() - oy.min())
                     band = (float(ox.min()) - r, float(ox.max()) + r, float(oy.min()) - grow, float(oy.max()) + grow)
-                for (u, v), zz in zip(np.round(uv).astype(int), z):
-                    if zz > 0 and 0 <= v < sh and 0 <= u < sw and not inside[v, u]:
-                        if band is not None and band[0] <= u <= band[1] and band[2] <= v <= band[3]:
-                            continue
-                        cv2.circle(gc, (int(u), int(v)), r, cv2.GC_BGD, -1)
+                iuv = np.round(uv).astype(int).reshape(-1, 2)
+                ok = (np.asarray(z) > 0) & in_image(iuv)
+                ok[ok] = inside[iuv[ok, 1], iuv[ok, 0]] == 0
+                if band is not None:
+                    u, v = iuv[:, 0], iuv[:, 1]
+                    ok &= ~((band[0] <= u) & (u <= band[1]) & (band[2] <= v) & (v <= band[3]))
+                seed(iuv, ok, cv2.GC_BGD)
         if not np.any((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)):
             return np.zeros((h, w), np.float32), box
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)

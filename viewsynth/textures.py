@@ -50,8 +50,7 @@ def make_textures(image: np.ndarray, mask: np.ndarray, alpha: np.ndarray, backgr
     if background.shape != image.shape:
         raise ValueError(f"background shape {background.shape} does not match the image {image.shape}")
     a = _to_u8(alpha)
-    fg = np.dstack([image, a])
-    fg[a == 0, :3] = 0
+    fg = cv2.merge([cv2.copyTo(np.ascontiguousarray(image), a), a])  # RGB kept where alpha > 0, zero elsewhere
     return Textures(foreground=fg, background=np.ascontiguousarray(background, dtype=np.uint8), mask=_to_u8(mask))
 
 
