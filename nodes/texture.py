@@ -232,6 +232,7 @@ class TextureWorker:
         self.geometries: dict[str, ShotGeometry] = {}
         self.geometry_deadline: dict[str, float] = {}
         self.lock = threading.Lock()
+        self.geometry_arrived = threading.Condition(self.lock)
         self.done = 0
 
     def on_job(self, job: TextureJob, key: str) -> None:
@@ -247,10 +248,15 @@ class TextureWorker:
             return
         with self.lock:
             self.geometries[msg.shot] = g
+            self.geometry_arrived.notify_all()
         self.node.log.info("geometry of shot %s: %d cameras", msg.shot, len(g.cameras))
 
     def geometry_for(self, shot: str, shot_dir: Path) -> ShotGeometry | None:
-        """The shot's geometry, waiting for it at most ``--geometry-wait-s`` per shot."""
+        """The shot's geometry, waiting for it at most ``--geometry-wait-s`` per shot.
+
+        Woken by the geometry message; the shot folder is looked at every half second too, for
+        a geometry published before this worker subscribed.
+        """
         with self.lock:
             deadline = self.geometry_deadline.setdefault(shot, time.monotonic() + self.args.geometry_wait_s)
         while True:
@@ -261,9 +267,12 @@ class TextureWorker:
                 if g is not None:
                     with self.lock:
                         self.geometries[shot] = g
-            if g is not None or time.monotonic() >= deadline or self.node.stopping.is_set():
+            left = deadline - time.monotonic()
+            if g is not None or left <= 0 or self.node.stopping.is_set():
                 return g
-            time.sleep(0.1)
+            with self.lock:
+                if shot not in self.geometries:
+                    self.geometry_arrived.wait(timeout=min(0.5, left))
 
     def run_job(self, job: TextureJob) -> None:
         node = self.node
