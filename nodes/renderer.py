@@ -270,7 +270,7 @@ def render_shot(
     try:
         for k, frame in enumerate(iter_frames(renderer, path, timings)):
             writer.write(frame)
-            lumas.append(mean_luma(frame[::4, ::4]))
+            lumas.append(mean_luma(frame))
             if keep:
                 kept.append(frame)
             _log_frame(rec, k, frame, path.cameras[k])

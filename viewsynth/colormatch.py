@@ -131,9 +131,16 @@ def match_colours(cameras: dict[str, CameraModel], order: list[str], backgrounds
 
 
 def mean_luma(rgb: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """Mean Rec. 601 luma of an RGB image (optionally inside ``mask``)."""
-    y = rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
-    return float(y[mask.astype(bool)].mean() if mask is not None else y.mean())
+    """Mean Rec. 601 luma of an RGB image (optionally inside ``mask``).
+
+    Luma is linear in R, G, B, so its mean is the luma of the channel means (``cv2.mean``).
+    """
+    img = np.ascontiguousarray(rgb)
+    m = None if mask is None else np.ascontiguousarray(mask).astype(bool).view(np.uint8)
+    if m is not None and not m.any():
+        return float("nan")
+    r, g, b, _ = cv2.mean(img, mask=m)
+    return float(r * 0.299 + g * 0.587 + b * 0.114)
 
 
 def brightness_jumps(frames_luma: np.ndarray, switch_frames: np.ndarray) -> dict:
