@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import itertools
-import os
 import subprocess
 import sys
 import threading
@@ -535,15 +534,15 @@ class Host:
     def _write_sim_truth(self, s: ShotState) -> None:
         # Evaluation material, not pipeline work: a separate process at the lowest CPU priority,
         # so its ~2 CPU-seconds per shot never delay the geometry, the textures or the video.
-        cmd = [sys.executable, "-m", "sim.rigtruth", str(s.dir), *sorted(s.delivered)]
+        cmd = [sys.executable, "-m", "sim.rigtruth", "--nice", "19", str(s.dir), *sorted(s.delivered)]
         try:
-            out = subprocess.run(cmd, preexec_fn=lambda: os.nice(19), capture_output=True, text=True, timeout=600)
+            out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         except (OSError, subprocess.SubprocessError) as exc:
             self.node.log.error("shot %s: writing the simulator's truth failed: %s", s.shot, exc)
             return
         if out.returncode != 0:
-            self.node.log.error("shot %s: writing the simulator's truth failed (exit %d): %s", s.shot, out.returncode,
-                                out.stderr.strip().splitlines()[-1:] or "")
+            last = (out.stderr.strip().splitlines() or [""])[-1]
+            self.node.log.error("shot %s: writing the simulator's truth failed (exit %d): %s", s.shot, out.returncode, last)
 
     # -- texture work -------------------------------------------------------------------
     def _assign_shot(self, s: ShotState) -> None:

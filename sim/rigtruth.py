@@ -34,17 +34,22 @@ def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dic
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sim.rigtruth SHOT_DIR [CAM ...]``: truth from the stored ``frames/<cam>.json``.
+    """``python -m sim.rigtruth [--nice N] SHOT_DIR [CAM ...]``: truth from the stored ``frames/<cam>.json``.
 
     The host runs this in a separate process at the lowest CPU priority: the truth is material
     for evaluation (``bench quality``, tests), not part of the shot's pipeline, and rendering it
     costs about two CPU-seconds per 8-camera shot that must not delay textures or the video.
     """
-    args = list(sys.argv[1:] if argv is None else argv)
-    if not args:
-        print("usage: python -m sim.rigtruth SHOT_DIR [CAM ...]", file=sys.stderr)
-        return 2
-    shot_dir, cams = Path(args[0]), args[1:]
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m sim.rigtruth", description="write truth/ of a live simulated shot")
+    p.add_argument("--nice", type=int, default=0, help="lower this process's CPU priority by this much first")
+    p.add_argument("shot_dir", type=Path)
+    p.add_argument("cams", nargs="*", help="cameras (default: every frames/*.json)")
+    a = p.parse_args(argv)
+    if a.nice:
+        os.nice(a.nice)
+    shot_dir, cams = a.shot_dir, a.cams
     frames = shot_dir / "frames"
     paths = [frames / f"{c}.json" for c in cams] if cams else sorted(frames.glob("*.json"))
     evidence = {p.stem: json.loads(p.read_text()) for p in paths if p.is_file()}
