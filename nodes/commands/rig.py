@@ -106,7 +106,7 @@ def register(sub, bench_sub) -> None:
     p = bench_sub.add_parser("pipeline", help="trigger to video on the simulated rig: cold and warm shot, per stage")
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--profile", default="lan")
-    p.add_argument("--runs", type=int, default=1, help="repeat the whole measurement and report medians")
+    p.add_argument("--runs", type=int, default=3, help="repeat the whole measurement and report medians (default 3)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=lambda a: __import__("nodes.bench_pipeline", fromlist=["main"]).main(a))
 
