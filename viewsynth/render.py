@@ -227,9 +227,8 @@ class PinholeCylinderHits:
     cyl: Cylinder
 
     def field(self, v: np.ndarray) -> np.ndarray:
-        """(h, w) float32 ``v . d`` for a fixed (3,) vector ``v`` (3x3 ``v`` gives three fields)."""
-        c = np.asarray(v, float) @ self.D  # (3,) or (k, 3): coefficients of x, y, 1
-        return (np.float32(c[0]) * self.xs + (np.float32(c[1]) * self.ys + np.float32(c[2]))).astype(np.float32, copy=False)
+        """(h, w) float32 ``v . d`` for a fixed (3,) vector ``v``."""
+        return _ray_field(self.D, v, self.xs, self.ys)
 
     def project(self, src: CameraModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Source pixel maps of the hits in pinhole camera ``src``.
@@ -264,6 +263,12 @@ class PinholeCylinderHits:
         return mx, my, inside, faces
 
 
+def _ray_field(D: np.ndarray, v: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """(h, w) float32 ``v . (D @ (x, y, 1))`` over the grid of columns ``xs`` (1, w), rows ``ys`` (h, 1)."""
+    c = np.asarray(v, float) @ D  # coefficients of x, y, 1
+    return (np.float32(c[0]) * xs + (np.float32(c[1]) * ys + np.float32(c[2]))).astype(np.float32, copy=False)
+
+
 def intersect_cylinder_pinhole(cam: CameraModel, cyl: Cylinder, roi: tuple[int, int, int, int]) -> PinholeCylinderHits:
     """``intersect_cylinder`` for the rays of a pinhole camera's pixels in ``roi`` = (x0, y0, x1, y1).
 
@@ -290,10 +295,9 @@ def intersect_cylinder_pinhole(cam: CameraModel, cyl: Cylinder, roi: tuple[int, 
     # |d|^2 = |D0 + x Dx + y Dy|^2, separable apart from the xy term
     dd = ((f32(Dx @ Dx) * xs + f32(2 * Dx @ D0)) * xs + ((f32(Dy @ Dy) * ys + f32(2 * Dy @ D0)) * ys + f32(D0 @ D0))
           + f32(2 * Dx @ Dy) * (xs * ys))
-    hits = PinholeCylinderHits(o, D, xs, ys, None, None, None, None, None, cyl)  # type: ignore[arg-type]
-    d_par = hits.field(a)
+    d_par = _ray_field(D, a, xs, ys)
     A = dd - d_par * d_par
-    B = f32(2.0) * hits.field(w_perp)
+    B = f32(2.0) * _ray_field(D, w_perp, xs, ys)
     C = f32(w_perp @ w_perp - r * r)
     disc = B * B - f32(4.0) * A * C
     inf = f32(np.inf)
@@ -312,9 +316,7 @@ def intersect_cylinder_pinhole(cam: CameraModel, cyl: Cylinder, roi: tuple[int, 
             best = np.where(ok, lam, best)
             cap_sign = np.where(ok, f32(s), cap_sign)
     hit = np.isfinite(best)
-    hits.lam = np.where(hit, best, f32(0.0))
-    hits.hit, hits.cap_sign, hits.A, hits.B = hit, cap_sign, A, B
-    return hits
+    return PinholeCylinderHits(o, D, xs, ys, np.where(hit, best, f32(0.0)), hit, cap_sign, A, B, cyl)
 
 
 def intersect_proxy(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder, depth_radius: float | None = None,
