@@ -21,6 +21,7 @@ from nodes.report import STAGES
 def _median_report(reports: list[dict]) -> dict:
     return {
         "total_s": round(statistics.median(r["total_s"] for r in reports), 3),
+        "totals_s": [round(r["total_s"], 3) for r in reports],  # every run, for the spread
         "stages_s": {k: round(statistics.median(r["stages_s"].get(k, 0.0) for r in reports), 3) for k in STAGES},
         "geometry_source": [r.get("geometry_source") for r in reports],
         "frame_count": [r.get("frame_count") for r in reports],
