@@ -131,10 +131,7 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
         if rerun_mode != "off":
             ns.rerun = node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "demo")[1:]
         with Node(ns, "tool") as node:
-            if node.rr is not None:
-                from nodes.blueprint import rig_blueprint
-
-                node.rr.send_blueprint(rig_blueprint([f"cam{i:02d}" for i in range(args.cameras)]))
+            aimed = False  # the blueprint goes out once, aimed at the first shot's geometry
             if args.progress:
                 node.subscribe(node.keys.status_all, Progress().on_status, Status)
             rig = RigClient(node)
@@ -164,6 +161,8 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
                             why += f"; the {role} worker died:\n{procs.log_tail(role)}"
                     raise UserError(f"shot {shoot.shot}: {why}", 1)
                 shot_dir = Path(ready.shot_dir)
+                if not aimed and node.rr is not None:
+                    aimed = _send_blueprint(node.rr, args.cameras, shot_dir)
                 info = read_json(shot_dir / "shot.json", {})
                 total_s = (time.time_ns() - info["trigger"]["triggered_ns"]) / 1e9
                 report = write_report(shot_dir, total_s=total_s)
@@ -171,12 +170,32 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
                                 "shot_dir": str(shot_dir)})
                 log(f"shot {shoot.shot}: video {result.video_path} ({result.frame_count} frames)")
                 log("\n".join("    " + line for line in format_stages(report).splitlines()))
+            if not aimed and node.rr is not None:
+                _send_blueprint(node.rr, args.cameras, None)
     finally:
         procs.stop_all()
     recording = None
     if rerun_mode == "save":
         recording = merge_recordings(sorted(rerun_dir.glob("*.rrd")), final_rrd)
     return reports, recording
+
+
+def _send_blueprint(rec, n_cameras: int, shot_dir: Path | None) -> bool:
+    """Send the rig's blueprint, with the 3D eye behind the cameras when ``shot_dir`` has a
+    geometry. Sent once per recording: a viewer opening a saved recording keeps the first
+    blueprint it finds, so it goes out when the eye can be aimed (after the first shot)."""
+    from nodes import viz
+    from nodes.blueprint import rig_blueprint
+    from viewsynth.scene import ShotGeometry
+
+    eye = None
+    if shot_dir is not None:
+        try:
+            eye = viz.rig_eye(ShotGeometry.load(shot_dir))
+        except (OSError, ValueError, KeyError):
+            eye = None  # the viewer frames the whole scene
+    rec.send_blueprint(rig_blueprint([f"cam{i:02d}" for i in range(n_cameras)], eye=eye))
+    return True
 
 
 def main(args: argparse.Namespace) -> int:

@@ -261,6 +261,7 @@ def render_shot(
     timings = {"path": time.perf_counter() - t0}
     renderer = Renderer(sources, geo.cylinder, blend=blend, room=room, depth_radius=depth_radius, points_fg=pts_fg)
     _log_path(rec, geo, path)
+    frame_depth = 0.8 * _frustum_depth(geo) if rec is not None else 0.3
 
     out_path = Path(output) if output else shot_dir / VIDEO_NAME
     keep = gif or frames_dir is not None
@@ -273,7 +274,7 @@ def render_shot(
             lumas.append(mean_luma(frame))
             if keep:
                 kept.append(frame)
-            _log_frame(rec, k, frame, path.cameras[k])
+            _log_frame(rec, k, frame, path.cameras[k], frame_depth)
             if progress is not None:
                 progress(k + 1, len(path))
         writer.close()
@@ -353,15 +354,22 @@ def _log_path(rec, geometry: ShotGeometry, path: VirtualPath) -> None:
     from nodes import viz
 
     viz.log_geometry(rec, geometry)
-    viz.log_virtual_path(rec, path, every=max(1, len(path) // 40))
+    # Fewer, smaller virtual frustums than real ones: the real cameras and their photos stand out.
+    viz.log_virtual_path(rec, path, every=max(1, len(path) // 8), image_plane_distance=0.4 * _frustum_depth(geometry))
 
 
-def _log_frame(rec, k: int, frame: np.ndarray, cam: CameraModel | None = None) -> None:
+def _frustum_depth(geometry: ShotGeometry) -> float:
+    from nodes import viz
+
+    return viz.frustum_depth(geometry)
+
+
+def _log_frame(rec, k: int, frame: np.ndarray, cam: CameraModel | None = None, depth: float = 0.3) -> None:
     if rec is None:
         return
     from nodes import viz
 
-    viz.log_render_frame(rec, k, frame, cam)
+    viz.log_render_frame(rec, k, frame, cam, image_plane_distance=depth)
 
 
 # --------------------------------------------------------------------------- CLI handlers

@@ -25,16 +25,21 @@ def _rr():
     return rr
 
 
-def log_camera(rec, cam, image: np.ndarray | None = None, path: str | None = None, static: bool = True) -> None:
-    """A camera frustum (cam_from_world pose, pinhole) and optionally its image."""
+def log_camera(rec, cam, image: np.ndarray | None = None, path: str | None = None, static: bool = True,
+               image_plane_distance: float = 0.3) -> None:
+    """A camera frustum (cam_from_world pose, pinhole) and optionally its image.
+
+    ``image_plane_distance`` (world units) is how far in front of the camera its image is drawn
+    (``frustum_depth`` gives one that suits the scene's scale)."""
     if rec is None:
         return
     rr = _rr()
     path = path or f"world/cams/{cam.name}"
     # COLMAP/OpenCV poses are cam_from_world: the child (camera) from the parent (world).
-    rec.log(path, rr.Transform3D(translation=cam.t, mat3x3=cam.R, relation=rr.TransformRelation.ChildFromParent), static=static)
+    rec.log(path, rr.Transform3D(translation=cam.t, mat3x3=cam.R, relation=rr.TransformRelation.ChildFromParent),
+            rr.TransformAxes3D(0.0), static=static)  # the frustum says enough: no axis arrows
     rec.log(path, rr.Pinhole(image_from_camera=cam.K, resolution=list(cam.image_size_wh), camera_xyz=rr.ViewCoordinates.RDF,
-                             image_plane_distance=0.3), static=static)
+                             image_plane_distance=float(image_plane_distance)), static=static)
     if image is not None:
         rec.log(f"{path}/image", rr.Image(image).compress(jpeg_quality=80), static=static)
 
@@ -149,6 +154,30 @@ def level_from_world(geo) -> np.ndarray:
     return np.stack([x, y, up])
 
 
+def frustum_depth(geo) -> float:
+    """Image-plane distance for the real cameras' frustums: an eighth of the median distance from
+    the cameras to the subject, so the photos are large enough to see at any scene scale (SfM's
+    units are arbitrary) and neighbours' photos barely overlap."""
+    d = [float(np.linalg.norm(c.center - geo.cylinder.center)) for c in geo.cameras.values()]
+    return 0.125 * float(np.median(d)) if d else 0.3
+
+
+def rig_eye(geo) -> tuple[list[float], list[float]]:
+    """(eye position, look target) for the 3D view, in the levelled frame of ``log_geometry``:
+    behind the cameras and above them, looking at the subject, so that the frustums show their
+    photos in front of the scene."""
+    L = level_from_world(geo)
+    target = L @ geo.cylinder.center
+    centers = np.array([L @ c.center for c in geo.cameras.values()])
+    back = centers.mean(0) - target
+    back[2] = 0.0
+    dist = float(np.linalg.norm(back))
+    if dist < 1e-9:  # cameras all round the subject: look from one side
+        back, dist = np.array([0.0, -1.0, 0.0]), float(np.linalg.norm(centers - target, axis=1).mean())
+    eye = target + back / np.linalg.norm(back) * 1.7 * dist + np.array([0.0, 0.0, 0.35 * dist])
+    return eye.tolist(), target.tolist()
+
+
 def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: bool = True) -> None:
     """A shot's geometry the way Rerun's structure_from_motion example shows it: camera frustums with
     their images, the points coloured by cluster, the cylinder and plane proxies as meshes."""
@@ -161,6 +190,7 @@ def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: 
     rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world", rr.Transform3D(mat3x3=level_from_world(geo), relation=rr.TransformRelation.ParentFromChild),
             static=True)
+    depth = frustum_depth(geo)
     for name, cam in geo.cameras.items():
         img = images.get(name)
         if img is not None and max(img.shape[:2]) > 640:
@@ -169,7 +199,7 @@ def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: 
             s = 640 / max(img.shape[:2])
             img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
             cam = cam.scaled(img.shape[1] / cam.image_size_wh[0], img.shape[0] / cam.image_size_wh[1])
-        log_camera(rec, cam, img, path=f"world/cams/{name}", static=static)
+        log_camera(rec, cam, img, path=f"world/cams/{name}", static=static, image_plane_distance=depth)
     if len(geo.points):
         cols = np.array([CLUSTER_COLORS.get(int(l), (200, 200, 200)) for l in geo.labels], np.uint8)
         rec.log("world/points", rr.Points3D(geo.points, colors=cols, radii=rr.Radius.ui_points(2.0)), static=static)
@@ -190,22 +220,23 @@ def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: 
 
 # --- render ---
 
-def log_virtual_path(rec, path, every: int = 1, real_images: dict[str, np.ndarray] | None = None) -> None:
+def log_virtual_path(rec, path, every: int = 1, real_images: dict[str, np.ndarray] | None = None,
+                     image_plane_distance: float = 0.15) -> None:
     """The virtual cameras as frustums ``world/virtual/<k>`` (static), optionally the real images."""
     if rec is None:
         return
     for k in range(0, len(path.cameras), max(1, int(every))):
-        log_camera(rec, path.cameras[k], path=f"world/virtual/{k}", static=True)
+        log_camera(rec, path.cameras[k], path=f"world/virtual/{k}", static=True, image_plane_distance=image_plane_distance)
     if real_images:
         for cam, img in real_images.items():
             log_image(rec, f"world/cams/{cam}/image", img, static=True)
 
 
-def log_render_frame(rec, k: int, frame: np.ndarray, cam=None) -> None:
+def log_render_frame(rec, k: int, frame: np.ndarray, cam=None, image_plane_distance: float = 0.3) -> None:
     """Rendered frame ``k`` as ``render/frame`` on the ``frame`` timeline (and the moving camera)."""
     if rec is None:
         return
     set_frame(rec, k)
     log_image(rec, "render/frame", frame)
     if cam is not None:
-        log_camera(rec, cam, path="world/virtual/current", static=False)
+        log_camera(rec, cam, path="world/virtual/current", static=False, image_plane_distance=image_plane_distance)

@@ -145,6 +145,20 @@ def test_pinhole_cylinder_fields_refuse_a_distorted_camera():
         intersect_cylinder_pinhole(cam, CYL, (0, 0, 10, 10))
 
 
+def test_rerun_eye_looks_at_the_subject_from_behind_and_above_the_cameras():
+    from nodes import viz
+
+    cams = _cameras()
+    geo = _geometry(cams)
+    eye, target = (np.array(v) for v in viz.rig_eye(geo))
+    L = viz.level_from_world(geo)
+    centroid = np.mean([L @ c.center for c in cams.values()], axis=0)
+    assert np.allclose(target, L @ CYL.center)
+    assert np.linalg.norm(eye - target) > np.linalg.norm(centroid - target)  # behind the cameras...
+    assert (eye - target) @ (centroid - target) > 0  # ...on their side of the subject
+    assert eye[2] > centroid[2]  # and above them (the levelled frame is Z up)
+
+
 # --------------------------------------------------------------------------- rendering
 
 
