@@ -240,7 +240,7 @@ def kill_restart_and_finish(rig, pipeline, role: str, when) -> tuple[object, Pat
     for cam in ("cam00", "cam01", "cam02"):
         for name in (f"{cam}_fg.png", f"{cam}_bg.jpg", f"{cam}_mask.png"):
             assert (shot_dir / "textures" / name).exists()
-    assert no_partial_files(shot_dir)
+    assert no_partial_files_left(shot_dir), partial_files(shot_dir)
     return shoot, shot_dir, before
 
 
@@ -285,7 +285,7 @@ def test_pipeline_workers_killed_mid_shot_finish_after_restart(rig):
                     and sorted(info["textures_done"]) == ["cam00", "cam01", "cam02"])
         assert wait_for(finished, 120), (log_from(rig, "host", offset), rig["procs"].log_tail("renderer"))
         assert "announced again" in log_from(rig, "host", offset)
-        assert no_partial_files(shot_dir)
+        assert no_partial_files_left(shot_dir), partial_files(shot_dir)
         assert wait_for(lambda: "host" in rig["node"].alive("host"), 15)
         assert rig["client"].wait_synced(CAMERAS, 20)
     finally:
@@ -578,8 +578,18 @@ def fill(mnt: Path, leave_bytes: int) -> Path:
     return filler
 
 
+def partial_files(root: Path) -> list[Path]:
+    return [p for p in root.rglob("*") if p.name.endswith(".tmp")]
+
+
 def no_partial_files(root: Path) -> bool:
-    return not [p for p in root.rglob("*") if p.name.endswith(".tmp")]
+    return not partial_files(root)
+
+
+def no_partial_files_left(root: Path, settle_s: float = 10.0) -> bool:
+    """No temporary file stays behind: one being written right now (report.json just after the
+    video, shot.json on every message) is renamed within milliseconds, a left-over one never."""
+    return wait_for(lambda: not partial_files(root), settle_s)
 
 
 def test_full_disk_refuses_frames_and_shots_and_leaves_no_partial_file(small_disk):
