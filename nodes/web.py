@@ -84,6 +84,8 @@ from sim.clock import SystemClock
 from viewsynth.camera import write_atomic
 
 HELLO_TIMEOUT_S = 10.0                      # a connection that says nothing by then is closed
+HANDSHAKE_TIMEOUT_S = 30.0                  # TLS + WebSocket opening handshake (websockets' default 10 s is tight for phones on weak Wi-Fi)
+LOOP_STALL_WARN_S = 2.0                     # the event loop not running for this long is logged
 RIG_RETRY_S = 2.0                           # pause between attempts to reach the rig's router
 # A browser's exchanges jitter by milliseconds (event loop, timer coarsening): fit a drift only
 # over a window this long, where it is pinned; shorter windows take the weighted mean.
@@ -845,7 +847,9 @@ class Gateway:
                     self._server = await serve(self.handler, host, port, ssl=ssl_ctx,
                                                process_request=self.process_request,
                                                compression=None, max_size=WEB_UPLOAD_CHUNK_BYTES + 64 * 1024,
-                                               ping_interval=10, ping_timeout=20, server_header="freezeframe")
+                                               ping_interval=10, ping_timeout=20, server_header="freezeframe",
+                                               open_timeout=HANDSHAKE_TIMEOUT_S)
+                    asyncio.get_running_loop().create_task(self._watch_loop())
                 except OSError as exc:
                     failure.append(exc)
                 finally:
@@ -859,6 +863,16 @@ class Gateway:
         started.wait(10)
         if failure:
             raise NodeStartError(f"cannot serve the camera page on {host}:{port}: {failure[0]}")
+
+    @staticmethod
+    async def _watch_loop(period_s: float = 1.0) -> None:
+        """Log when the event loop did not run for a while: every page's messages and handshakes wait then."""
+        while True:
+            t0 = time.monotonic()
+            await asyncio.sleep(period_s)
+            stall = time.monotonic() - t0 - period_s
+            if stall > LOOP_STALL_WARN_S:
+                log.warning("the web server's event loop did not run for %.1f s: pages and handshakes waited", stall)
 
     def stop_server(self) -> None:
         if self.loop is not None and getattr(self, "_server", None) is not None:
