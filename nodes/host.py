@@ -319,10 +319,7 @@ class Host:
                     if s is None:
                         continue
                     s.ready_mono_s = time.monotonic()
-                    on_disk = {c for c in s.delivered if c not in s.textures_done and texture_complete(s.dir, c)}
-                    if on_disk:  # written by a worker while this host was down: its message was lost
-                        s.textures_done |= on_disk
-                        self._write_shot_json(s, info.get("status", "ready"))
+                    self._adopt_stored_textures(s, info.get("status", "ready"))
                     textures_left = [c for c in s.delivered if c not in s.textures_done]
                     self._assign_shot(s)
                 if textures_left or not all((s.dir / f).exists() for f in REANNOUNCE_FOR.values()):
@@ -545,7 +542,18 @@ class Host:
             self.node.log.error("shot %s: writing the simulator's truth failed (exit %d): %s", s.shot, out.returncode, last)
 
     # -- texture work -------------------------------------------------------------------
+    def _adopt_stored_textures(self, s: ShotState, status: str = "ready") -> None:
+        """Count as done the cameras whose textures are complete on disk but unrecorded: a worker
+        wrote them while this host was down or not yet subscribed, and its message was lost."""
+        on_disk = {c for c in s.delivered if c not in s.textures_done and texture_complete(s.dir, c)}
+        if on_disk:
+            s.textures_done |= on_disk
+            for c in on_disk:
+                s.jobs.pop(c, None)
+            self._write_shot_json(s, status)
+
     def _assign_shot(self, s: ShotState) -> None:
+        self._adopt_stored_textures(s)
         for cam in sorted(s.delivered):
             if cam not in s.jobs and cam not in s.textures_done and not texture_complete(s.dir, cam):
                 self._assign(s, cam, attempt=1)
@@ -562,6 +570,7 @@ class Host:
     def _assign_pending(self) -> None:
         for s in self.shots.values():
             if s.ready:
+                self._adopt_stored_textures(s)
                 for cam in sorted(s.delivered):
                     if cam not in s.textures_done and cam not in s.jobs and not texture_complete(s.dir, cam):
                         self._assign(s, cam, 1)

@@ -523,6 +523,31 @@ class InProcessHost:
         self.node.__exit__(None, None, None)
 
 
+def test_textures_stored_while_the_host_did_not_listen_count_as_done(tmp_path):
+    """A worker finished a camera while the host was restarting, so its texture message was lost.
+    When a worker joins, the host finds the complete files and records the camera as done instead
+    of waiting for it forever (the rig test saw this race once)."""
+    from viewsynth.camera import write_atomic
+    from viewsynth.textures import texture_paths
+
+    h = InProcessHost(host_args(tmp_path / "data"))
+    try:
+        s, reason = h.shoot_and_store(jpeg_of(320, 240))
+        assert reason == "" and wait_for(lambda: s.ready, 5)
+        assert "cam00" not in s.textures_done  # no worker yet: the job waits
+        paths = texture_paths(s.dir / "textures", "cam00")
+        for k in ("mask", "bg"):
+            write_atomic(paths[k], b"stand-in")
+        h.host.on_alive("ff/disk/alive/texture/w1", True)  # fg missing: not complete, so handed out
+        assert "cam00" not in s.textures_done and s.jobs.get("cam00") == "w1"
+        write_atomic(paths["fg"], b"stand-in")  # the worker's last file; its message is lost
+        h.host.on_alive("ff/disk/alive/texture/w2", True)
+        assert "cam00" in s.textures_done and "cam00" not in s.jobs
+        assert json.loads((s.dir / "shot.json").read_text())["textures_done"] == ["cam00"]
+    finally:
+        h.close()
+
+
 def test_keep_n_retention_removes_the_oldest_shots(tmp_path):
     h = InProcessHost(host_args(tmp_path / "data", keep=3))
     try:
