@@ -319,9 +319,8 @@ class Host:
                     if s is None:
                         continue
                     s.ready_mono_s = time.monotonic()
-                    self._adopt_stored_textures(s, info.get("status", "ready"))
+                    self._assign_shot(s)  # counts the textures written while this host was down
                     textures_left = [c for c in s.delivered if c not in s.textures_done]
-                    self._assign_shot(s)
                 if textures_left or not all((s.dir / f).exists() for f in REANNOUNCE_FOR.values()):
                     again.append(s)
                 continue
@@ -542,7 +541,7 @@ class Host:
             self.node.log.error("shot %s: writing the simulator's truth failed (exit %d): %s", s.shot, out.returncode, last)
 
     # -- texture work -------------------------------------------------------------------
-    def _adopt_stored_textures(self, s: ShotState, status: str = "ready") -> None:
+    def _adopt_stored_textures(self, s: ShotState) -> None:
         """Count as done the cameras whose textures are complete on disk but unrecorded: a worker
         wrote them while this host was down or not yet subscribed, and its message was lost."""
         on_disk = {c for c in s.delivered if c not in s.textures_done and texture_complete(s.dir, c)}
@@ -550,7 +549,7 @@ class Host:
             s.textures_done |= on_disk
             for c in on_disk:
                 s.jobs.pop(c, None)
-            self._write_shot_json(s, status)
+            self._write_shot_json(s, "ready")
 
     def _assign_shot(self, s: ShotState) -> None:
         self._adopt_stored_textures(s)

@@ -22,6 +22,25 @@ def freezeframe_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "nodes", *args]
 
 
+def stop_process(p: subprocess.Popen, timeout_s: float = 8.0) -> int | None:
+    """SIGTERM to the process group of ``p`` (started with ``start_new_session``), SIGKILL after
+    ``timeout_s``; returns its exit code."""
+    if p.poll() is None:
+        try:
+            os.killpg(p.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        try:
+            p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(timeout=5)
+    return p.returncode
+
+
 class ProcessGroup:
     """Processes started together and stopped together (also on Ctrl-C)."""
 
@@ -50,19 +69,7 @@ class ProcessGroup:
 
     def stop(self, name: str, timeout_s: float = 8.0) -> int | None:
         p = self.procs.get(name)
-        if p is None:
-            return None
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                p.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout=5)
-        return p.returncode
+        return None if p is None else stop_process(p, timeout_s)
 
     def stop_all(self, timeout_s: float = 8.0) -> None:
         # Stop the leaves first (cameras, workers), the host last.

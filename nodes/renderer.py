@@ -260,8 +260,7 @@ def render_shot(
                      full_loop=bool(closed) and geo.layout == "ring")
     timings = {"path": time.perf_counter() - t0}
     renderer = Renderer(sources, geo.cylinder, blend=blend, room=room, depth_radius=depth_radius, points_fg=pts_fg)
-    _log_path(rec, geo, path)
-    frame_depth = 0.8 * _frustum_depth(geo) if rec is not None else 0.3
+    frame_depth = _log_path(rec, geo, path)
 
     out_path = Path(output) if output else shot_dir / VIDEO_NAME
     keep = gif or frames_dir is not None
@@ -344,27 +343,27 @@ def _merge_report(shot_dir: Path, result: dict) -> None:
 # --------------------------------------------------------------------------- rerun
 
 
-def _log_path(rec, geometry: ShotGeometry, path: VirtualPath) -> None:
+def _log_path(rec, geometry: ShotGeometry, path: VirtualPath) -> float:
     """Rerun: the real cameras and the proxies the render used, and the virtual frustums.
 
     The photos themselves are logged by the geometry and texture workers (``world/cams/<cam>/image``);
-    logging the foreground textures there too would hide them."""
+    logging the foreground textures there too would hide them.
+
+    Returns:
+        the image-plane distance for the moving virtual camera's frustum.
+    """
     if rec is None:
-        return
+        return 0.0
     from nodes import viz
 
     viz.log_geometry(rec, geometry)
+    depth = viz.frustum_depth(geometry)
     # Fewer, smaller virtual frustums than real ones: the real cameras and their photos stand out.
-    viz.log_virtual_path(rec, path, every=max(1, len(path) // 8), image_plane_distance=0.4 * _frustum_depth(geometry))
+    viz.log_virtual_path(rec, path, every=max(1, len(path) // 8), image_plane_distance=0.4 * depth)
+    return 0.8 * depth
 
 
-def _frustum_depth(geometry: ShotGeometry) -> float:
-    from nodes import viz
-
-    return viz.frustum_depth(geometry)
-
-
-def _log_frame(rec, k: int, frame: np.ndarray, cam: CameraModel | None = None, depth: float = 0.3) -> None:
+def _log_frame(rec, k: int, frame: np.ndarray, cam: CameraModel | None, depth: float) -> None:
     if rec is None:
         return
     from nodes import viz

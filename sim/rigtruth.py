@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -40,8 +41,6 @@ def main(argv: list[str] | None = None) -> int:
     for evaluation (``bench quality``, tests), not part of the shot's pipeline, and rendering it
     costs about two CPU-seconds per 8-camera shot that must not delay textures or the video.
     """
-    import argparse
-
     p = argparse.ArgumentParser(prog="python -m sim.rigtruth", description="write truth/ of a live simulated shot")
     p.add_argument("--nice", type=int, default=0, help="lower this process's CPU priority by this much first")
     p.add_argument("shot_dir", type=Path)

@@ -32,6 +32,34 @@ def tool_node(endpoint: str, data: Path, node_id: str = "test-tool"):
         yield node
 
 
+@contextlib.contextmanager
+def sim_rig(tmp: Path, n_cameras: int, camera_cmd, host_extra: tuple[str, ...] = ()):
+    """A host and ``n_cameras`` camera processes on a free loopback port, synchronised, with a tool
+    node: yields ``{tmp, endpoint, data, procs, node, client, host_cmd}``; stops them all after.
+
+    ``camera_cmd(endpoint, i)`` is camera ``i``'s command line.
+    """
+    from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
+    from nodes.shoot import RigClient
+
+    data = tmp / "data"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = ProcessGroup(tmp / "logs")
+    host_cmd = freezeframe_cmd("host", "--listen", endpoint, "--data", str(data), *host_extra)
+    try:
+        procs.start("host", host_cmd)
+        assert wait_for(lambda: port_listening(endpoint), 30), procs.log_tail("host")
+        for i in range(n_cameras):
+            procs.start(f"cam{i:02d}", camera_cmd(endpoint, i))
+        with tool_node(endpoint, data) as node:
+            client = RigClient(node)
+            assert client.wait_synced(n_cameras, 60), procs.log_tail("host") + procs.log_tail("cam00")
+            yield {"tmp": tmp, "endpoint": endpoint, "data": data, "procs": procs, "node": node, "client": client,
+                   "host_cmd": host_cmd}
+    finally:
+        procs.stop_all()
+
+
 def wait_until(cond, timeout_s: float, what: str) -> None:
     """Wait for ``cond()``; fail the test naming ``what`` when it does not come true in time."""
     from nodes.procs import wait_for

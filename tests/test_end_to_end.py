@@ -8,7 +8,6 @@ import subprocess
 from pathlib import Path
 
 import av
-import pytest
 
 from nodes.procs import freezeframe_cmd
 from sim.shot import make_sim_shot

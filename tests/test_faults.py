@@ -28,12 +28,11 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
-from nodes.shoot import RigClient
+from nodes.procs import free_port, freezeframe_cmd, wait_for
 from nodes.store import StoreError, safe_relpath, shot_path
 from protocol.errors import ProtocolError
 from protocol.messages import ClockReport, Frame, FrameAck, Status, decode, encode, message_types
-from tests.conftest import tool_node
+from tests.conftest import sim_rig
 
 CAMERAS = 3
 UPLOAD_DELAY_S = 1.5
@@ -50,22 +49,10 @@ def camera_cmd(endpoint: str, i: int, cam_data: Path, *extra: str) -> list[str]:
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("faults")
-    data = tmp / "data"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = ProcessGroup(tmp / "logs")
-    host_cmd = freezeframe_cmd("host", "--listen", endpoint, "--data", str(data), "--frame-timeout-s",
-                               str(FRAME_TIMEOUT_S))
-    procs.start("host", host_cmd)
-    assert wait_for(lambda: "listening" in procs.log_tail("host", 50), 30), procs.log_tail("host")
     cam_data = {f"cam{i:02d}": tmp / f"camdata{i}" for i in range(CAMERAS)}
-    for i, (cam, d) in enumerate(cam_data.items()):
-        procs.start(cam, camera_cmd(endpoint, i, d))
-    with tool_node(endpoint, data) as node:
-        client = RigClient(node)
-        assert client.wait_synced(CAMERAS, 60), procs.log_tail("host") + procs.log_tail("cam00")
-        yield {"tmp": tmp, "endpoint": endpoint, "data": data, "procs": procs, "node": node, "client": client,
-               "host_cmd": host_cmd, "cam_data": cam_data}
-    procs.stop_all()
+    with sim_rig(tmp, CAMERAS, lambda endpoint, i: camera_cmd(endpoint, i, cam_data[f"cam{i:02d}"]),
+                 ("--frame-timeout-s", str(FRAME_TIMEOUT_S))) as rig:
+        yield {**rig, "cam_data": cam_data}
 
 
 def request(rig, settings_: dict | None = None):

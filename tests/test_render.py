@@ -394,6 +394,7 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
     import sys
     import time
 
+    from nodes.procs import stop_process
     from nodes.runtime import Node
     from protocol.messages import GeometryMsg, Result, Status, TextureMsg
     from viewsynth.textures import encode_textures, make_textures
@@ -442,12 +443,8 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
             assert probe(res.video_path)["frames"] == 12
             assert any(s.stage == "render" and s.done == s.total == 12 for s in statuses)
     finally:
-        if proc is not None and proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        if proc is not None:
+            stop_process(proc, 15)
         for sg, h in old.items():
             signal.signal(sg, h)
     assert proc.returncode == 0, proc.stdout.read().decode()[-2000:]

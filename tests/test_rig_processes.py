@@ -16,33 +16,22 @@ import numpy as np
 import pytest
 import zenoh
 
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
-from nodes.shoot import RigClient
+from nodes.procs import free_port, freezeframe_cmd, wait_for
 from protocol.codec import pack
 from protocol.messages import Frame, FrameAck, encode
-from tests.conftest import tool_node
+from tests.conftest import sim_rig
 
 CAMERAS = 3
 
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("rig")
-    data = tmp / "data"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = ProcessGroup(tmp / "logs")
-    procs.start("host", freezeframe_cmd("host", "--listen", endpoint, "--data", str(data), "--frame-timeout-s", "3",
-                                        "--sim-truth"))
-    assert wait_for(lambda: port_listening(endpoint), 30), procs.log_tail("host")
-    for i in range(CAMERAS):
-        procs.start(f"cam{i:02d}", freezeframe_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-index",
-                                                   str(i), "--sim-cameras", str(CAMERAS), "--sim-profile", "lan",
-                                                   "--resync-s", "2"))
-    with tool_node(endpoint, data) as node:
-        client = RigClient(node)
-        assert client.wait_synced(CAMERAS, 60), procs.log_tail("host") + procs.log_tail("cam00")
-        yield {"endpoint": endpoint, "data": data, "procs": procs, "node": node, "client": client}
-    procs.stop_all()
+    def camera(endpoint: str, i: int) -> list[str]:
+        return freezeframe_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-index", str(i),
+                               "--sim-cameras", str(CAMERAS), "--sim-profile", "lan", "--resync-s", "2")
+
+    with sim_rig(tmp_path_factory.mktemp("rig"), CAMERAS, camera, ("--frame-timeout-s", "3", "--sim-truth")) as rig:
+        yield rig
 
 
 def shoot(rig, timeout_s: float = 20.0):

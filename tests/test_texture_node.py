@@ -11,7 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from nodes.procs import free_port
+from nodes.procs import free_port, stop_process
 from tests.conftest import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,12 +91,7 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
             assert not list((shot_dir / "textures").glob(".*.tmp"))
     finally:
         for p in workers.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_process(p, 10)
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
 
