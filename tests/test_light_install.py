@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("pycolmap", "onnxruntime", "onnx", "rerun", "rerun_bindings", "scipy", "skimage", "av", "tflite",
          "torch", "sklearn", "matplotlib", "PIL")
 LIGHT_DISTRIBUTIONS = {"eclipse-zenoh", "msgpack", "numpy", "opencv-python-headless"}
-PROJECT_PACKAGES = {"protocol", "nodes", "sim", "viewsynth", "web"}
+PROJECT_PACKAGES = {"protocol", "nodes", "pipeline", "bench", "sim", "viewsynth", "web"}
 
 # Runs `freezeframe ARGS...` with the heavy packages made unimportable; at exit writes the top-level
 # modules loaded after interpreter start-up (what the camera itself pulled in).
