@@ -15,7 +15,7 @@ import sys
 import tempfile
 
 from nodes.demo import run_rig
-from nodes.report import STAGES
+from pipeline.report import STAGES
 
 
 def _median_report(reports: list[dict]) -> dict:

@@ -23,7 +23,7 @@ import numpy as np
 from nodes.procs import ProcessGroup, free_port, freezeframe_cmd
 from nodes.runtime import Node
 from nodes.shoot import RigClient
-from nodes.store import read_json
+from pipeline.shotdir import read_json
 from protocol.constants import NS_PER_MS
 
 

@@ -20,10 +20,10 @@ from pathlib import Path
 
 from nodes.errors import UserError
 from nodes.procs import ProcessGroup, free_port, freezeframe_cmd
-from nodes.report import format_stages, write_report
+from pipeline.report import format_stages, write_report
 from nodes.runtime import DEFAULT_PORT, Node, parse_rerun_option
 from nodes.shoot import RigClient
-from nodes.store import read_json
+from pipeline.shotdir import read_json
 from protocol.messages import Status
 
 SEGMENTER_NOTE = ("segmenter: geometry (GrabCut seeded by the projected point cloud), because the simulated subject "

@@ -23,7 +23,7 @@ import numpy as np
 
 from nodes import viz
 from nodes.runtime import Node, listen_endpoints
-from nodes.store import (
+from pipeline.shotdir import (
     StoreError,
     check_free_space,
     prune_shots,

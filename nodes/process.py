@@ -19,10 +19,10 @@ from tqdm import tqdm
 
 from nodes.camera import encode_jpeg
 from nodes.errors import UserError
-from nodes.report import format_stages, write_report
+from pipeline.report import format_stages, write_report
 from nodes.runtime import open_rerun
 from nodes.sources import IMAGE_SUFFIXES
-from nodes.store import write_json
+from pipeline.shotdir import write_json
 from protocol.ids import sanitize_id
 from viewsynth.camera import write_atomic
 

@@ -29,7 +29,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nodes.procs import free_port, freezeframe_cmd, wait_for
-from nodes.store import StoreError, safe_relpath, shot_path
+from pipeline.shotdir import StoreError, safe_relpath, shot_path
 from protocol.errors import ProtocolError
 from protocol.messages import ClockReport, Frame, FrameAck, Status, decode, encode, message_types
 from tests.conftest import sim_rig
@@ -551,7 +551,7 @@ def test_keep_n_retention_removes_the_oldest_shots(tmp_path):
 
 
 def test_prune_keeps_the_newest_and_never_the_protected(tmp_path):
-    from nodes.store import prune_shots
+    from pipeline.shotdir import prune_shots
 
     names = [f"20261213-0600{i:02d}-{i:03d}" for i in range(6)]
     for n in names:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nodes.store import read_json, write_json
+from pipeline.shotdir import read_json, write_json
 
 STAGES = ("capture_transfer", "features", "matching", "mapping", "proxies", "segmentation", "inpainting",
           "path", "rendering", "encoding")

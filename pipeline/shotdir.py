@@ -1,0 +1,257 @@
+"""The shot folder of DESIGN.md ("Files"): the one owner of its paths, its JSON I/O and its staging.
+
+::
+
+    DIR/shots/<shot>/
+        shot.json  calibration.json  geometry.json  points.ply  bullet_time.mp4  report.json
+        frames/<cam>.jpg  frames/<cam>.json          (timing evidence)
+        textures/<cam>_fg.png (RGBA)  <cam>_bg.jpg  <cam>_mask.png
+        depth/<cam>.png (16-bit mm)  depth/<cam>_conf.png
+        clips/<cam>.mp4  clips/<cam>.json           (clip mode)
+        truth/                                      (simulated shots)
+
+Every file is written to a temporary name and renamed (``write_atomic``). Nothing here talks to
+Zenoh; the host, the workers, the offline commands and the benches all name files through this.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocol.ids import check_id
+from viewsynth.camera import CameraModel, save_calibration, write_atomic
+
+SHOTS = "shots"
+FRAMES, TEXTURES, DEPTH, CLIPS, TRUTH = "frames", "textures", "depth", "clips", "truth"
+SHOT_JSON, CALIBRATION_JSON, REPORT_JSON = "shot.json", "calibration.json", "report.json"
+GEOMETRY_JSON, POINTS_PLY, VIDEO = "geometry.json", "points.ply", "bullet_time.mp4"
+TEXTURE_KINDS = ("fg", "bg", "mask")
+TEXTURE_SUFFIX = {"fg": "_fg.png", "bg": "_bg.jpg", "mask": "_mask.png"}
+
+# What the host's store serves (``store/<shot>/**``): these top-level files, and files under these folders.
+STORE_ALLOWED_TOP = (FRAMES, TEXTURES, TRUTH)
+STORE_ALLOWED_FILES = (SHOT_JSON, CALIBRATION_JSON, GEOMETRY_JSON, POINTS_PLY, VIDEO, REPORT_JSON)
+
+
+class StoreError(ValueError):
+    """A request would read or write outside the store, or the disk refused."""
+
+
+def write_json(path: Path, obj) -> None:
+    """``obj`` as indented, key-sorted JSON, written atomically."""
+    write_atomic(Path(path), json.dumps(obj, indent=2, sort_keys=True).encode())
+
+
+def read_json(path: Path, default=None):
+    """The JSON at ``path``, or ``default`` when there is no such file (a bad file raises)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        return default
+
+
+def shots_root(data_dir: Path) -> Path:
+    """``DIR/shots``: every shot folder of a data folder."""
+    return Path(data_dir) / SHOTS
+
+
+def shot_path(data_dir: Path, shot: str) -> Path:
+    """``DIR/shots/<shot>``; the shot id is checked (it becomes a file name)."""
+    return shots_root(data_dir) / check_id(shot, "shot id")
+
+
+def safe_relpath(relpath: str) -> str:
+    """Accept only ``<file>`` of STORE_ALLOWED_FILES or ``<top>/<name>[/<name>]`` with plain names."""
+    parts = relpath.split("/")
+    if any(p in ("", ".", "..") or "\\" in p or "\x00" in p for p in parts):
+        raise StoreError(f"unsafe store path {relpath!r}")
+    if len(parts) == 1 and parts[0] in STORE_ALLOWED_FILES:
+        return relpath
+    if parts[0] in STORE_ALLOWED_TOP and 2 <= len(parts) <= 3:
+        return relpath
+    raise StoreError(f"store path {relpath!r} is not part of a shot folder")
+
+
+@dataclass(frozen=True)
+class ShotDir:
+    """One shot folder. ``ShotDir(path)`` for any folder (offline commands, benches);
+    ``ShotDir.of(data_dir, shot)`` for ``DIR/shots/<shot>``."""
+
+    root: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "root", Path(self.root))
+
+    @classmethod
+    def of(cls, data_dir: Path, shot: str) -> ShotDir:
+        return cls(shot_path(data_dir, shot))
+
+    @property
+    def shot(self) -> str:
+        return self.root.name
+
+    # -- paths ------------------------------------------------------------------------------
+    @property
+    def frames_dir(self) -> Path:
+        return self.root / FRAMES
+
+    def frame_jpg(self, cam: str) -> Path:
+        return self.root / FRAMES / f"{cam}.jpg"
+
+    def frame_json(self, cam: str) -> Path:
+        """The frame's timing evidence (``FrameMsg`` fields the host keeps)."""
+        return self.root / FRAMES / f"{cam}.json"
+
+    def frame_cams(self) -> list[str]:
+        """The cameras with a ``frames/<cam>.jpg``, sorted."""
+        return sorted(p.stem for p in self.frames_dir.glob("*.jpg"))
+
+    @property
+    def shot_json(self) -> Path:
+        return self.root / SHOT_JSON
+
+    @property
+    def calibration_json(self) -> Path:
+        return self.root / CALIBRATION_JSON
+
+    @property
+    def geometry_json(self) -> Path:
+        return self.root / GEOMETRY_JSON
+
+    @property
+    def points_ply(self) -> Path:
+        return self.root / POINTS_PLY
+
+    @property
+    def video(self) -> Path:
+        return self.root / VIDEO
+
+    @property
+    def report_json(self) -> Path:
+        return self.root / REPORT_JSON
+
+    @property
+    def textures_dir(self) -> Path:
+        return self.root / TEXTURES
+
+    def texture_paths(self, cam: str) -> dict[str, Path]:
+        """``{"fg": textures/<cam>_fg.png, "bg": textures/<cam>_bg.jpg, "mask": textures/<cam>_mask.png}``."""
+        return {k: self.root / TEXTURES / f"{cam}{TEXTURE_SUFFIX[k]}" for k in TEXTURE_KINDS}
+
+    def has_textures(self, cam: str) -> bool:
+        """All three texture files of ``cam`` are on disk."""
+        return all(p.is_file() for p in self.texture_paths(cam).values())
+
+    def has_geometry(self) -> bool:
+        return self.geometry_json.is_file() and self.points_ply.is_file()
+
+    def depth(self, cam: str) -> Path:
+        """16-bit depth in millimetres."""
+        return self.root / DEPTH / f"{cam}.png"
+
+    def depth_conf(self, cam: str) -> Path:
+        return self.root / DEPTH / f"{cam}_conf.png"
+
+    def clip(self, cam: str) -> Path:
+        return self.root / CLIPS / f"{cam}.mp4"
+
+    def clip_json(self, cam: str) -> Path:
+        """Per-frame host times of ``clips/<cam>.mp4``."""
+        return self.root / CLIPS / f"{cam}.json"
+
+    @property
+    def truth_dir(self) -> Path:
+        return self.root / TRUTH
+
+    def store_path(self, relpath: str) -> Path:
+        """The file a ``store/<shot>/<relpath>`` query names (checked by ``safe_relpath``)."""
+        return self.root / safe_relpath(relpath)
+
+    # -- JSON -------------------------------------------------------------------------------
+    def read_shot(self, default=None):
+        return read_json(self.shot_json, default)
+
+    def write_shot(self, info: dict) -> None:
+        write_json(self.shot_json, info)
+
+    def read_report(self, default=None):
+        return read_json(self.report_json, default)
+
+    def write_report(self, report: dict) -> None:
+        """Only ``pipeline.report`` calls this: it is the one writer of ``report.json``."""
+        write_json(self.report_json, report)
+
+    # -- writing ----------------------------------------------------------------------------
+    def write_frame(self, cam: str, jpeg: bytes, evidence: dict) -> None:
+        """``frames/<cam>.jpg`` and its evidence, each atomically (the JPEG first: a reader that
+        sees the evidence finds the image)."""
+        write_atomic(self.frame_jpg(cam), jpeg)
+        write_json(self.frame_json(cam), evidence)
+
+    def write_textures(self, cam: str, encoded: dict[str, bytes]) -> dict[str, Path]:
+        """Write ``{"fg": png, "bg": jpg, "mask": png}`` bytes to ``textures/``; returns the paths."""
+        paths = self.texture_paths(cam)
+        for k in TEXTURE_KINDS:
+            write_atomic(paths[k], encoded[k])
+        return paths
+
+    def stage(self, frames: dict[str, tuple[bytes, dict]], shot_info: dict | None = None,
+              calibration: dict[str, CameraModel] | None = None) -> None:
+        """Lay out a shot folder as the host would, for the offline command, benches and tools.
+
+        Args:
+            frames: ``{cam: (jpeg bytes, evidence)}``; evidence gets ``cam`` and ``shot`` if absent.
+            shot_info: ``shot.json`` (None: none written).
+            calibration: the cameras for ``calibration.json`` (None: none written).
+        """
+        for cam, (jpeg, evidence) in frames.items():
+            self.write_frame(cam, jpeg, {"cam": cam, "shot": self.shot, **evidence})
+        if calibration is not None:
+            save_calibration(self.calibration_json, calibration)
+        if shot_info is not None:
+            self.write_shot(shot_info)
+
+
+def check_free_space(path: Path, need_bytes: int, reserve_bytes: int) -> None:
+    """Raise StoreError when writing ``need_bytes`` would leave less than ``reserve_bytes`` free."""
+    path.mkdir(parents=True, exist_ok=True)
+    free = shutil.disk_usage(path).free
+    if free - need_bytes < reserve_bytes:
+        raise StoreError(
+            f"disk nearly full at {path}: {free // 2**20} MiB free, {reserve_bytes // 2**20} MiB reserve; "
+            "free space or lower --keep"
+        )
+
+
+def prune_shots(data_dir: Path, keep: int, protect: set[str] = frozenset()) -> list[str]:
+    """Delete all but the newest ``keep`` shot folders (name order = time order); returns removed ids.
+
+    ``keep`` 0 removes every shot not in ``protect`` (the host calls it with ``--keep`` - 1 before
+    a new shot); protected shots are neither removed nor counted.
+    """
+    root = shots_root(data_dir)
+    if keep < 0 or not root.is_dir():
+        return []
+    shots = sorted(p for p in root.iterdir() if p.is_dir() and p.name not in protect)
+    removed = []
+    for p in shots[:max(0, len(shots) - keep)]:
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p.name)
+    return removed
+
+
+def remove_partial_files(data_dir: Path) -> list[Path]:
+    """Remove the temporary files a killed writer left (``write_atomic``'s ``.<name>.*.tmp``)."""
+    root = shots_root(data_dir)
+    removed = []
+    if root.is_dir():
+        for p in root.rglob(".*.tmp"):
+            try:
+                p.unlink()
+                removed.append(p)
+            except OSError:
+                pass
+    return removed
