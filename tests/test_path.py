@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viewsynth.camera import CameraModel
+from viewsynth.camera import CameraModel, rotation_angle_deg
 from viewsynth.path import (PathError, gaussian_rotation, look_at_rotation, make_path, path_parameter,
                             project_to_so3)
 from viewsynth.scene import Cylinder, Plane, ShotGeometry
@@ -36,11 +36,6 @@ def _rig(n=6, arc_deg=60.0, radius=3.0, ring=False, size=(800, 600), jitter=0.0,
                         up=UP, rig_from_world=rig, rig_origin=np.zeros(3))
 
 
-def _angle_deg(Ra, Rb):
-    c = (np.trace(Ra @ Rb.T) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
-
-
 def test_project_to_so3_is_a_rotation_and_fixes_rotations():
     rng = np.random.default_rng(1)
     for _ in range(20):
@@ -65,8 +60,8 @@ def test_weighted_sum_of_rotations_is_not_a_rotation_but_the_average_is():
     R = gaussian_rotation(mid, C, Rs, sigma=0.5)
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-10) and np.linalg.det(R) == pytest.approx(1.0)
     # halfway between two cameras: about halfway between their rotations
-    a, b = _angle_deg(R, Rs[1]), _angle_deg(R, Rs[2])
-    assert a == pytest.approx(b, rel=0.25) and a + b == pytest.approx(_angle_deg(Rs[1], Rs[2]), rel=0.1)
+    a, b = rotation_angle_deg(R, Rs[1]), rotation_angle_deg(R, Rs[2])
+    assert a == pytest.approx(b, rel=0.25) and a + b == pytest.approx(rotation_angle_deg(Rs[1], Rs[2]), rel=0.1)
 
 
 @pytest.mark.parametrize("ring", [False, True])
@@ -101,7 +96,7 @@ def test_without_the_exact_correction_the_gaussian_average_misses_the_end_camera
     geo = _rig(5, jitter=0.15)
     path = make_path(geo, n_frames=25, exact=False, sigma=1.0)
     real = geo.cameras[geo.order[0]]
-    assert _angle_deg(path.cameras[0].R, real.R) > 0.05  # what the exact correction is for
+    assert rotation_angle_deg(path.cameras[0].R, real.R) > 0.05  # what the exact correction is for
 
 
 def test_arc_path_is_ordered_left_to_right_uniform_and_smooth():
@@ -116,7 +111,7 @@ def test_arc_path_is_ordered_left_to_right_uniform_and_smooth():
     d2 = np.linalg.norm(np.diff(path.centers, 2, axis=0), axis=1)
     assert d2.max() < 0.05 * np.linalg.norm(np.diff(path.centers, axis=0), axis=1).mean()
     # orientation changes smoothly: no step much larger than the typical one
-    rot_steps = np.array([_angle_deg(a.R, b.R) for a, b in zip(path.cameras[:-1], path.cameras[1:])])
+    rot_steps = np.array([rotation_angle_deg(a.R, b.R) for a, b in zip(path.cameras[:-1], path.cameras[1:])])
     assert rot_steps.max() < 2.5 * np.median(rot_steps)
     # the source weights change continuously (no jump at the switch from one camera to the next)
     w_near = np.array([dict(zip(path.sources[k], path.weights[k])).get(path.sources[k, 0]) for k in range(len(path))])

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 pycolmap = pytest.importorskip("pycolmap")
+pytestmark = pytest.mark.unit
 
 from nodes.geometry import process_shot  # noqa: E402
 from sim.shot import make_sim_shot  # noqa: E402
 from sim.truth import load_truth  # noqa: E402
-from viewsynth.camera import CameraModel, load_calibration  # noqa: E402
+from viewsynth.camera import CameraModel, load_calibration, rotation_angle_deg  # noqa: E402
 from viewsynth.proxies import score_plane  # noqa: E402
 from viewsynth.reuse import camera_moved  # noqa: E402
 from viewsynth.scene import FOREGROUND, Plane, ShotGeometry, read_ply  # noqa: E402
@@ -174,7 +175,24 @@ def test_convention_similarity_alignment():
     cams = {f"c{i}": CameraModel(f"c{i}", (640, 480), np.eye(3), R=np.eye(3), t=rng.normal(size=3)) for i in range(4)}
     moved = {k: CameraModel(k, c.image_size_wh, c.K, R=c.R @ R.T, t=3 * c.t - c.R @ R.T @ tw) for k, c in cams.items()}
     e = pose_errors(moved, cams)
-    assert e["rotation_error_deg_median"] < 1e-6 and e["center_error_pct_median"] < 1e-6
+    assert e["rotation_error_deg_median"] < 1e-9 and e["center_error_pct_median"] < 1e-6
+
+
+def test_convention_rotation_angle_deg():
+    """rotation_angle_deg(R_a, R_b) is the angle of R_a R_b^T, exact to rounding at 0, tiny and 180 degrees."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    for deg in (0.0, 1e-7, 1e-3, 37.0, 179.999, 180.0):
+        axis = rng.normal(size=3)
+        Rb = Rotation.random(random_state=rng).as_matrix()
+        Ra = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix() @ Rb
+        assert rotation_angle_deg(Ra, Rb) == pytest.approx(deg, abs=1e-10)
+    assert rotation_angle_deg(np.eye(3), np.eye(3)) == 0.0
+    batch = Rotation.random(5, random_state=rng).as_matrix()
+    assert np.allclose(rotation_angle_deg(batch, np.eye(3)), np.degrees(Rotation.from_matrix(batch).magnitude()))
+    with pytest.raises(ValueError, match="3, 3"):
+        rotation_angle_deg(np.eye(4), np.eye(3))
 
 
 def test_cameras_alike():

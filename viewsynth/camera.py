@@ -128,6 +128,49 @@ class CameraModel:
             raise CalibrationError(f"camera {name!r}: bad entry ({exc}); expected image_size_wh, K, dist, R, t") from exc
 
 
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray | float:
+    """Angle of the relative rotation ``R_a R_b^T``, in degrees, in [0, 180].
+
+    Taken as ``atan2(sin, cos)`` with ``2 sin = |vee(D - D^T)|`` and ``2 cos = trace(D) - 1``:
+    well-conditioned at every angle, unlike ``arccos((trace - 1) / 2)``, whose rounding noise
+    near 0 degrees is about 1e-6 degrees (the square root of the float epsilon).
+
+    Args:
+        R_a, R_b: (3, 3) or (..., 3, 3) rotation matrices (broadcast against each other).
+
+    Returns:
+        float for a single pair, else (...,) array.
+    """
+    R_a = np.asarray(R_a, dtype=np.float64)
+    R_b = np.asarray(R_b, dtype=np.float64)
+    if R_a.shape[-2:] != (3, 3) or R_b.shape[-2:] != (3, 3):
+        raise ValueError(f"rotation_angle_deg needs (..., 3, 3) matrices, got {R_a.shape} and {R_b.shape}")
+    D = R_a @ np.swapaxes(R_b, -1, -2)
+    skew = np.stack([D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]], -1)
+    cos2 = np.trace(D, axis1=-2, axis2=-1) - 1.0
+    angle = np.degrees(np.arctan2(np.linalg.norm(skew, axis=-1), cos2))
+    return float(angle) if angle.ndim == 0 else angle
+
+
+def vector_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray | float:
+    """Angle between vectors, in degrees, in [0, 180]: ``atan2(|a x b|, a . b)``.
+
+    Well-conditioned near 0 and 180 degrees, unlike ``arccos`` of the normalised dot product.
+
+    Args:
+        a, b: (3,) or (..., 3) vectors of any non-zero length (broadcast against each other).
+
+    Returns:
+        float for a single pair, else (...,) array.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape[-1:] != (3,) or b.shape[-1:] != (3,):
+        raise ValueError(f"vector_angle_deg needs (..., 3) vectors, got {a.shape} and {b.shape}")
+    angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+    return float(angle) if angle.ndim == 0 else angle
+
+
 def write_atomic(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename."""
     path = Path(path)

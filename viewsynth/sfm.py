@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from viewsynth.camera import CameraModel
+from viewsynth.camera import CameraModel, rotation_angle_deg
 
 log = logging.getLogger(__name__)
 
@@ -408,8 +408,7 @@ def pose_errors(estimated: dict[str, CameraModel], truth: dict[str, CameraModel]
     for c in common:
         # world_est = (R^T (x_true - t)) / s  ->  R_cam_true_est = R_est @ R^T
         R_aligned = estimated[c].R @ R.T
-        dR = R_aligned @ truth[c].R.T
-        rot[c] = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        rot[c] = rotation_angle_deg(R_aligned, truth[c].R)
         cen[c] = float(100 * np.linalg.norm(s * R @ estimated[c].center + t - truth[c].center) / extent)
     out.update(rotation_error_deg=rot, center_error_pct=cen,
                rotation_error_deg_median=float(np.median(list(rot.values()))),

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from viewsynth.camera import CameraModel
+from viewsynth.camera import CameraModel, vector_angle_deg
 from viewsynth.parallel import thread_map
 
 
@@ -204,8 +204,7 @@ def triangulate_pair(cam_a: CameraModel, cam_b: CameraModel, uv_a: np.ndarray, u
     err = 0.5 * (np.linalg.norm(pa - uv_a, axis=1) + np.linalg.norm(pb - uv_b, axis=1))
     ra = X - cam_a.center
     rb = X - cam_b.center
-    cosang = np.sum(ra * rb, axis=1) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1) + 1e-12)
-    angle = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+    angle = vector_angle_deg(ra, rb)
     keep = np.isfinite(X).all(1) & (za > 0) & (zb > 0) & (err <= max_error_px) & (angle >= min_angle_deg)
     return X[keep], err[keep], keep
 
@@ -224,7 +223,7 @@ def camera_pairs(cameras: dict[str, CameraModel], max_axis_angle_deg: float = 12
     angle, keeping pairs within ``max_axis_angle_deg`` (wider pairs match badly and cost time)."""
     names = sorted(cameras)
     axes = np.array([cameras[n].R[2] for n in names])
-    ang = np.degrees(np.arccos(np.clip(axes @ axes.T, -1, 1)))
+    ang = vector_angle_deg(axes[:, None], axes[None])
     out = set()
     for i in range(len(names)):
         for j in np.argsort(ang[i])[1:max_neighbors + 1]:
