@@ -18,7 +18,7 @@ import numpy as np
 
 from nodes.runtime import Node
 from nodes.sources import Captured, SourceError, open_source
-from protocol.clock import ClockEstimator, ClockSample, single_exchange_estimate
+from protocol.clock import ClockEstimator, SystemClock, single_exchange_estimate, sleep_until
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
     CLOCK_BURST_COUNT,
@@ -33,7 +33,7 @@ from protocol.constants import (
 from protocol.errors import ProtocolError
 from protocol.ids import sanitize_id
 from protocol.messages import ClockReply, ClockReport, ClockRequest, Frame, FrameAck, Preview, Shoot, decode, encode
-from sim.clock import SkewedClock, SystemClock, random_camera_clock, sleep_until
+from sim.clock import SkewedClock, random_camera_clock
 from viewsynth.imageio import encode_image
 from sim.network import NetworkModel
 from viewsynth.camera import write_atomic

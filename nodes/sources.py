@@ -18,8 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from protocol.clock import nearest_frame_ns, phase_shift_ns
-from sim.clock import sleep_until
+from protocol.clock import nearest_frame_ns, phase_shift_ns, sleep_until
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 

@@ -39,7 +39,7 @@ from websockets.exceptions import ConnectionClosed
 
 from nodes.camera import HostClockSync
 from nodes.runtime import Node, NodeStartError, default_node_id
-from protocol.clock import ClockEstimator
+from protocol.clock import ClockEstimator, SystemClock
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
     CLOCK_BURST_COUNT,
@@ -80,7 +80,6 @@ from protocol.messages import (
     encode,
     encode_json,
 )
-from sim.clock import SystemClock
 from viewsynth.camera import write_atomic
 
 HELLO_TIMEOUT_S = 10.0                      # a connection that says nothing by then is closed

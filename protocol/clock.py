@@ -11,11 +11,13 @@ Convention:
     The true offset lies within ``+/- delay_ns`` of the estimate (the asymmetry bound).
     ``host_from_local_drift_ppm`` is d(host_from_local_ns)/d(local time) in parts per million.
 
-All functions are pure; time comes in as integers (ns).
+The math is pure; time comes in as integers (ns). ``SystemClock`` and ``sleep_until`` are the
+injectable clock every node uses (the simulator's clocks in ``sim/clock.py`` have the same shape).
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -29,6 +31,35 @@ from protocol.constants import (
     TRIGGER_ALLOWANCE_NS,
     TRIGGER_UNCERTAINTY_SIGMAS,
 )
+
+
+class SystemClock:
+    """The machine's wall clock, nanoseconds since the epoch (the injectable clock's real form)."""
+
+    def now_ns(self) -> int:
+        return time.time_ns()
+
+    def to_true_ns(self, local_ns: int) -> int:
+        return int(local_ns)
+
+    def from_true_ns(self, true_ns: int) -> int:
+        return int(true_ns)
+
+
+def sleep_until(clock, target_ns: int, spin_ns: int = 2_000_000) -> int:
+    """Sleep until ``clock.now_ns() >= target_ns``; the last ``spin_ns`` are spun for precision.
+
+    Returns how late the wake-up was (ns, >= 0), measured on ``clock``.
+    """
+    while True:
+        remaining = target_ns - clock.now_ns()
+        if remaining <= 0:
+            break
+        if remaining > spin_ns:
+            time.sleep((remaining - spin_ns) / 1e9)
+        else:
+            time.sleep(0)
+    return max(0, clock.now_ns() - target_ns)
 
 
 def offset_and_delay(t0_ns: int, t1_ns: int, t2_ns: int, t3_ns: int) -> tuple[float, float]:
@@ -109,8 +140,29 @@ class ClockEstimator:
         self.samples.append(s)
         return stepped
 
+    def shift_local_clock(self, step_ns: int) -> None:
+        """The local clock jumped by ``step_ns`` (seen without the network): move every sample with it.
+
+        A sample's local instant moves by the step and its offset by minus the step, so the fit
+        keeps describing the host's clock through the new local one (``host = local + offset``).
+        Counts as a clock step.
+        """
+        self.samples = deque((ClockSample(s.local_ns + step_ns, s.host_from_local_ns - step_ns, s.rtt_ns)
+                              for s in self.samples), maxlen=self.samples.maxlen)
+        self.steps += 1
+
     def ready(self) -> bool:
         return len(self.samples) > 0
+
+    def local_from_host_ns(self, host_ns: int) -> tuple[int, ClockEstimate]:
+        """The local instant that is ``host_ns`` on the host's clock, and the estimate there.
+
+        ``local = host - host_from_local_ns(local)``: the offset is taken once at the newest sample,
+        then again at the instant found, so the drift up to that instant is included.
+        """
+        local_ns = int(host_ns - self.estimate().host_from_local_ns)
+        est = self.estimate(local_ns)
+        return int(host_ns - round(est.host_from_local_ns)), est
 
     def _best_indices(self, local: np.ndarray, rtt: np.ndarray) -> np.ndarray:
         """The smallest round trips, chosen per time segment so the fit spans the whole window."""

@@ -1,4 +1,4 @@
-"""Injectable clocks: the real one and simulated ones with offset, drift and steps.
+"""Simulated clocks with offset, drift and steps (the real one is ``protocol.clock.SystemClock``).
 
 Convention:
     A simulated camera clock reads ``local = true + offset_ns + drift_ppm * 1e-6 * (true - epoch_ns)``
@@ -12,19 +12,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
-
-class SystemClock:
-    """The machine's wall clock, nanoseconds since the epoch."""
-
-    def now_ns(self) -> int:
-        return time.time_ns()
-
-    def to_true_ns(self, local_ns: int) -> int:
-        return int(local_ns)
-
-    def from_true_ns(self, true_ns: int) -> int:
-        return int(true_ns)
 
 
 @dataclass
@@ -55,19 +42,3 @@ def random_camera_clock(rng: np.random.Generator, max_offset_s: float = 5.0, max
         offset_ns=int(rng.uniform(-max_offset_s, max_offset_s) * 1e9),
         drift_ppm=float(rng.uniform(-max_drift_ppm, max_drift_ppm)),
     )
-
-
-def sleep_until(clock, target_ns: int, spin_ns: int = 2_000_000) -> int:
-    """Sleep until ``clock.now_ns() >= target_ns``; the last ``spin_ns`` are spun for precision.
-
-    Returns how late the wake-up was (ns, >= 0), measured on ``clock``.
-    """
-    while True:
-        remaining = target_ns - clock.now_ns()
-        if remaining <= 0:
-            break
-        if remaining > spin_ns:
-            time.sleep((remaining - spin_ns) / 1e9)
-        else:
-            time.sleep(0)
-    return max(0, clock.now_ns() - target_ns)

@@ -230,6 +230,41 @@ def test_clock_step_detected_and_window_restarts():
     assert est.estimate().host_from_local_ns == pytest.approx(-3_000_000_000, abs=1e3)
 
 
+def test_convention_local_clock_shift_keeps_the_host_time():
+    """A local clock step seen without the network (shift_local_clock): the samples move with it, so
+    the estimate maps the new local time to the same host time, and the step is counted."""
+    clock = SkewedClock(offset_ns=500_000_000, drift_ppm=30.0, epoch_ns=0)
+    est = ClockEstimator()
+    true_ns = 10**12
+    for _ in range(40):
+        true_ns += 10**8
+        est.add_exchange(*simulate_exchange(clock, true_ns, 400_000, 400_000))
+    local_before = clock.from_true_ns(true_ns)
+    host_before = est.estimate(local_before).to_host_ns(local_before)
+    clock.step(-2_000_000_000)
+    est.shift_local_clock(-2_000_000_000)
+    local_after = clock.from_true_ns(true_ns)
+    assert est.steps == 1
+    assert est.estimate(local_after).to_host_ns(local_after) == pytest.approx(host_before, abs=1_000)
+    # the next exchange agrees with the moved window: no second step
+    assert not est.add_exchange(*simulate_exchange(clock, true_ns + 10**8, 400_000, 400_000))
+
+
+def test_convention_local_from_host_inverts_host_from_local():
+    """local_from_host_ns(host) is the local instant with local + host_from_local_ns(local) = host,
+    drift included, for an instant seconds after the newest sample."""
+    clock = SkewedClock(offset_ns=-1_500_000_000, drift_ppm=-40.0, epoch_ns=0)
+    est = ClockEstimator()
+    true_ns = 10**12
+    for _ in range(60):
+        true_ns += 10**8
+        est.add_exchange(*simulate_exchange(clock, true_ns, 300_000, 300_000))
+    host_target_ns = true_ns + 3 * 10**9
+    local_ns, e = est.local_from_host_ns(host_target_ns)
+    assert e.to_host_ns(local_ns) == pytest.approx(host_target_ns, abs=1)
+    assert local_ns == pytest.approx(clock.from_true_ns(host_target_ns), abs=50_000)
+
+
 def test_trigger_plan_covers_worst_camera():
     at = plan_capture_at_ns(1000, [5e6, 20e6], [1e6, 2e6], allowance_ns=100_000_000, sigmas=3)
     assert at == 1000 + 20e6 + 6e6 + 100_000_000

@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 from nodes.sources import FolderSource, OpenCVSource, SourceError, VideoSource, open_source
-from sim.clock import SystemClock
+from protocol.clock import SystemClock
 
 
 @pytest.fixture()
