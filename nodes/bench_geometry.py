@@ -61,8 +61,13 @@ def _stages(geo_stages: dict) -> dict:
 
 def _proxy_errors(geo, truth: dict) -> dict:
     """Proxies and labels against the simulated truth, after aligning the SfM frame to the true one."""
+    from viewsynth.camera import vector_angle_deg
     from viewsynth.scene import FOREGROUND
     from viewsynth.sfm import align_similarity
+
+    def undirected_deg(a, b):  # axes and normals have no sign
+        deg = vector_angle_deg(a, b)
+        return min(deg, 180.0 - deg)
 
     common = sorted(set(geo.cameras) & set(truth["cameras"]))
     s, R, t = align_similarity(np.array([geo.cameras[c].center for c in common]),
@@ -74,13 +79,13 @@ def _proxy_errors(geo, truth: dict) -> dict:
         "cylinder_center_error_m": float(np.linalg.norm(c_true - tc.center)),
         "cylinder_radius_error_pct": float(100 * (s * cyl.radius - tc.radius) / tc.radius),
         "cylinder_height_error_pct": float(100 * (s * cyl.half_height - tc.half_height) / tc.half_height),
-        "cylinder_axis_error_deg": float(np.degrees(np.arccos(min(1.0, abs(axis @ tc.axis))))),
+        "cylinder_axis_error_deg": undirected_deg(axis, tc.axis),
     }
     tp = truth["plane"]
     for kind, pl in {**geo.plane_candidates}.items():
         n = R @ pl.normal
         p = s * R @ pl.point + t
-        out[f"plane_{kind}_normal_error_deg"] = float(np.degrees(np.arccos(min(1.0, abs(n @ tp.normal)))))
+        out[f"plane_{kind}_normal_error_deg"] = undirected_deg(n, tp.normal)
         out[f"plane_{kind}_offset_error_m"] = float(abs((p - tp.point) @ tp.normal))
     # labels: a foreground point should project inside the true subject mask of the cameras that see it
     pts_true = (s * (R @ geo.points.T)).T + t
