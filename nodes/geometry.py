@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from viewsynth import imageio
-from viewsynth.camera import CalibrationError, CameraModel, load_calibration, save_calibration
+from viewsynth.camera import CalibrationError, CameraModel, save_calibration
+from viewsynth.importers import load_calibration
 from viewsynth.parallel import thread_map
 from viewsynth.scene import BACKGROUND, ShotGeometry
 

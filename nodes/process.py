@@ -109,7 +109,8 @@ def main(args: argparse.Namespace) -> int:
     from nodes.geometry import process_shot
     from nodes.renderer import render_shot
     from nodes.texture import texture_camera
-    from viewsynth.camera import CalibrationError, load_calibration
+    from viewsynth.camera import CalibrationError
+    from viewsynth.importers import load_calibration
     from viewsynth.sfm import SfMError
 
     t_start = time.perf_counter()

@@ -767,7 +767,7 @@ def _read_video_frame(path: Path, index: int) -> np.ndarray:
 def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, frame: int = 0,
                   colour_match: bool = False, save: str | Path | None = None, proxies: str = "auto") -> dict:
     """Dispatch on the dataset: simulated shot, shot folder, Middlebury folder or Pose2Sim (videos)."""
-    from viewsynth.camera import load_calibration
+    from viewsynth.importers import load_calibration
 
     d = Path(dataset)
     save = Path(save) if save else None

@@ -22,7 +22,8 @@ import numpy as np
 from nodes.errors import UserError
 from nodes.runtime import open_rerun_stream, parse_rerun_option
 from viewsynth import chessboard, imageio, stereo
-from viewsynth.camera import CalibrationError, CameraModel, load_calibration, save_calibration, write_atomic
+from viewsynth.camera import CalibrationError, CameraModel, save_calibration, write_atomic
+from viewsynth.importers import load_calibration
 from viewsynth.metrics import psnr, ssim
 from viewsynth.scene import write_ply
 

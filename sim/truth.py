@@ -25,7 +25,8 @@ import numpy as np
 from sim.scene import SceneRenderer, SimScene
 from sim.stopwatch import shown_ms
 from viewsynth.imageio import write_image
-from viewsynth.camera import CameraModel, load_calibration, save_calibration, write_atomic
+from viewsynth.camera import CameraModel, save_calibration, write_atomic
+from viewsynth.importers import load_calibration
 from viewsynth.scene import Cylinder, Plane
 
 TRUTH_VERSION = 1

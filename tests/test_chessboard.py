@@ -12,7 +12,7 @@ import pytest
 
 from nodes import cli
 from viewsynth import chessboard
-from viewsynth.camera import load_calibration
+from viewsynth.importers import load_calibration
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BOARDS = DATA / "calib" / "chessboard_stereo"

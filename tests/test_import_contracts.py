@@ -156,12 +156,14 @@ def _cycles(edges: dict[str, dict[str, Import]]) -> list[list[Import]]:
     return cycles
 
 
-def module_level_edges() -> dict[str, dict[str, Import]]:
-    """Module-level imports between project modules (first statement per pair)."""
+def project_edges(include_lazy: bool = False, within: tuple[str, ...] = PACKAGES) -> dict[str, dict[str, Import]]:
+    """Imports between project modules under ``within`` (first statement per pair); module-level
+    only unless ``include_lazy``."""
     modules = project_modules()
     edges: dict[str, dict[str, Import]] = {}
     for i in import_graph():
-        if not i.lazy and i.imported in modules and i.imported != i.importer:
+        if (include_lazy or not i.lazy) and i.imported in modules and i.imported != i.importer \
+                and _under(i.importer, within) and _under(i.imported, within):
             edges.setdefault(i.importer, {}).setdefault(i.imported, i)
     return edges
 
@@ -195,7 +197,18 @@ def test_sim_imports_only_protocol_and_viewsynth():
     assert not bad, "sim/ builds on protocol/ and viewsynth/ only; forbidden imports:\n" + "\n".join(bad)
 
 
+def _cycle_text(cycles: list[list[Import]]) -> str:
+    return "\n".join("  " + " -> ".join([c[0].importer] + [f"{i.imported} ({i.path}:{i.line})" for i in c])
+                     for c in cycles)
+
+
 def test_no_import_cycles():
-    cycles = _cycles(module_level_edges())
-    text = ["  " + " -> ".join([c[0].importer] + [f"{i.imported} ({i.path}:{i.line})" for i in c]) for c in cycles]
-    assert not cycles, "module-level import cycles:\n" + "\n".join(text)
+    cycles = _cycles(project_edges())
+    assert not cycles, "module-level import cycles:\n" + _cycle_text(cycles)
+
+
+def test_no_import_cycles_in_the_pure_rooms_not_even_lazy_ones():
+    """viewsynth/, protocol/ and sim/ are layered: a lazy import must not close a circle either
+    (viewsynth.camera <-> viewsynth.importers was one)."""
+    cycles = _cycles(project_edges(include_lazy=True, within=("viewsynth", "protocol", "sim")))
+    assert not cycles, "import cycles (lazy imports included):\n" + _cycle_text(cycles)

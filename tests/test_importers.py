@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from viewsynth.camera import CalibrationError, load_calibration
-from viewsynth.importers import read_qualisys_qca
+from viewsynth.camera import CalibrationError
+from viewsynth.importers import load_calibration, read_qualisys_qca
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DINO = DATA / "multiview" / "dinoSparseRing"

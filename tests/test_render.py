@@ -351,7 +351,7 @@ def test_render_command_refuses_a_folder_without_geometry(tmp_path):
 @pytest.mark.skipif(not (DATA / "multiview" / "dinoSparseRing" / "dinoSR_par.txt").exists(),
                     reason="shared data multiview/dinoSparseRing is absent")
 def test_middlebury_ring_path_is_a_loop_of_valid_rotations():
-    from viewsynth.camera import load_calibration
+    from viewsynth.importers import load_calibration
 
     cams = load_calibration(DATA / "multiview" / "dinoSparseRing" / "dinoSR_par.txt")
     C = np.array([c.center for c in cams.values()])

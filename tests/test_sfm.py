@@ -15,7 +15,8 @@ pytestmark = pytest.mark.unit
 from nodes.geometry import process_shot  # noqa: E402
 from sim.shot import make_sim_shot  # noqa: E402
 from sim.truth import load_truth  # noqa: E402
-from viewsynth.camera import CameraModel, load_calibration, rotation_angle_deg  # noqa: E402
+from viewsynth.camera import CameraModel, rotation_angle_deg  # noqa: E402
+from viewsynth.importers import load_calibration  # noqa: E402
 from viewsynth.proxies import score_plane  # noqa: E402
 from viewsynth.reuse import camera_moved  # noqa: E402
 from viewsynth.scene import FOREGROUND, Plane, ShotGeometry, read_ply  # noqa: E402

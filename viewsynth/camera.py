@@ -1,5 +1,8 @@
 """Camera models and the rig calibration file (``calibration.json``).
 
+Reading any rig calibration (this format or another tool's) is ``viewsynth.importers.load_calibration``;
+this module imports nothing of the project, so every other module can build on it.
+
 Convention:
     World-to-camera poses, OpenCV/COLMAP style: ``x ~ K [R | t] X`` with the
     camera's y axis down and z forward. ``R``, ``t`` are ``cam_from_world``.
@@ -210,28 +213,3 @@ def calibration_from_dict(d: dict, source: str = "calibration") -> dict[str, Cam
             f"{source}: not a freezeframe calibration (need version {CALIBRATION_VERSION} and a 'cameras' map)"
         )
     return {name: CameraModel.from_dict(name, c) for name, c in d["cameras"].items()}
-
-
-def load_calibration(path: str | os.PathLike, **importer_options) -> dict[str, CameraModel]:
-    """Read a rig calibration: ``calibration.json``, Middlebury ``*_par.txt`` or Qualisys ``.qca.txt``.
-
-    Raises:
-        CalibrationError: the file is missing, unreadable or not one of the known formats.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CalibrationError(f"calibration file {path} does not exist")
-    name = path.name.lower()
-    if name.endswith("_par.txt"):
-        from viewsynth.importers import read_middlebury_par
-
-        return read_middlebury_par(path, **importer_options)
-    if name.endswith(".qca.txt") or name.endswith(".qca"):
-        from viewsynth.importers import read_qualisys_qca
-
-        return read_qualisys_qca(path, **importer_options)
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CalibrationError(f"calibration file {path} is not readable JSON: {exc}") from exc
-    return calibration_from_dict(d, str(path))

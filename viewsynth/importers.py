@@ -1,16 +1,19 @@
-"""Importers for rig calibrations from other tools: Middlebury ``*_par.txt``, Qualisys ``.qca.txt``.
+"""Reading rig calibrations: ``calibration.json`` and other tools' files (Middlebury ``*_par.txt``,
+Qualisys ``.qca.txt``).
 
-Both return ``dict[str, CameraModel]`` keyed by the camera id (the image file stem for
+The importers return ``dict[str, CameraModel]`` keyed by the camera id (the image file stem for
 Middlebury, the camera ``serial`` for Qualisys), in the freezeframe convention:
 
 Convention:
     ``x ~ K [R | t] X`` with ``R``, ``t`` cam_from_world, image origin top-left, y down.
 
-``viewsynth.camera.load_calibration`` dispatches to these by file name.
+``load_calibration`` dispatches to them by file name. This module builds on ``viewsynth.camera``, never
+the other way round.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import struct
@@ -19,12 +22,37 @@ from pathlib import Path
 
 import numpy as np
 
-from viewsynth.camera import CalibrationError, CameraModel
+from viewsynth.camera import CalibrationError, CameraModel, calibration_from_dict
 
 log = logging.getLogger(__name__)
 
 #: Qualisys stores focal length and principal point in sub-pixel units of 1/64 pixel.
 QUALISYS_SUBPIXELS = 64.0
+
+
+def load_calibration(path: str | os.PathLike, **importer_options) -> dict[str, CameraModel]:
+    """Read a rig calibration: ``calibration.json``, Middlebury ``*_par.txt`` or Qualisys ``.qca.txt``.
+
+    Args:
+        path: the file; its name picks the format.
+        importer_options: passed to ``read_middlebury_par`` / ``read_qualisys_qca``.
+
+    Raises:
+        CalibrationError: the file is missing, unreadable or not one of the known formats.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError(f"calibration file {path} does not exist")
+    name = path.name.lower()
+    if name.endswith("_par.txt"):
+        return read_middlebury_par(path, **importer_options)
+    if name.endswith(".qca.txt") or name.endswith(".qca"):
+        return read_qualisys_qca(path, **importer_options)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CalibrationError(f"calibration file {path} is not readable JSON: {exc}") from exc
+    return calibration_from_dict(d, str(path))
 
 
 def image_size_of(path: str | os.PathLike) -> tuple[int, int] | None:
