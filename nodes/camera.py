@@ -7,23 +7,19 @@ acknowledges it (resent every second and after a reconnect).
 
 from __future__ import annotations
 
-import argparse
-import itertools
 import threading
 import time
-from collections import deque
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from nodes.runtime import Node
+from nodes.runtime import Node, NodeOptions
+from nodes.runtime.clocksync import HostClockSync, burst_count
 from nodes.sources import Captured, SourceError, open_source
-from protocol.clock import ClockEstimator, SystemClock, single_exchange_estimate, sleep_until
+from protocol.clock import SystemClock, sleep_until
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
-    CLOCK_BURST_COUNT,
-    CLOCK_BURST_GAP_NS,
-    CLOCK_QUERY_TIMEOUT_NS,
     CLOCK_STEP_THRESHOLD_NS,
     CLOCK_WATCH_BRACKET_NS,
     CLOCK_WATCH_PERIOD_NS,
@@ -32,11 +28,33 @@ from protocol.constants import (
 )
 from protocol.errors import ProtocolError
 from protocol.ids import sanitize_id
-from protocol.messages import ClockReply, ClockReport, ClockRequest, Frame, FrameAck, Preview, Shoot, decode, encode
-from sim.clock import SkewedClock, random_camera_clock
-from viewsynth.imageio import encode_image
-from sim.network import NetworkModel
+from protocol.messages import Frame, FrameAck, Preview, Shoot, decode, encode
 from viewsynth.camera import write_atomic
+from viewsynth.imageio import encode_image
+
+
+@dataclass(frozen=True, kw_only=True)
+class CameraConfig(NodeOptions):
+    """``freezeframe camera`` (nodes/commands/rig.py has each option's help)."""
+
+    source: str = "sim"                # sim | opencv:<index-or-url> | video:<file> | folder:<dir>
+    capture: str = "still"             # still | stream
+    fps: float | None = None           # stream frame rate (sim default 30)
+    phase_align: bool = False
+    jpeg_quality: int = 92
+    max_width: int = 800               # px; 0 = never downscale
+    resync_s: float = 5.0              # seconds between clock bursts
+    preview_s: float = 0.0             # seconds between aiming thumbnails; 0 = off
+    sim_index: int = 0
+    sim_cameras: int = 8
+    sim_seed: int = 0
+    sim_size: tuple[int, int] = (800, 600)   # (W, H) px
+    sim_offset_s: float | None = None  # None: random within 5 s
+    sim_drift_ppm: float | None = None  # None: random within 50 ppm
+    sim_profile: str = "none"          # network profile: none, lan, wifi, congested
+    sim_step_at_s: float = 0.0
+    sim_step_ms: float = 0.0
+    sim_upload_delay_s: float = 0.0
 
 
 
@@ -50,107 +68,11 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int, max_width: int) -> tuple[by
     return encode_image(image_rgb, ".jpg", quality), (image_rgb.shape[1], image_rgb.shape[0]), scale
 
 
-class HostClockSync:
-    """This machine's ``host_from_local`` estimate, kept up to date by bursts of ``clock`` queries.
-
-    Shared by the camera and the web gateway. ``net_sleep(reliable=False) -> bool`` applies a
-    simulated one-way delay (False = the message is lost); by default there is none.
-    """
-
-    def __init__(self, node: Node, clock, net_sleep=None):
-        self.node, self.clock = node, clock
-        self.net_sleep = net_sleep or (lambda reliable=False: True)
-        self.estimator = ClockEstimator()
-        self.last_exchange: tuple[int, int, int, int] | None = None
-        self.seq = itertools.count(1)
-        self.lost = 0
-        self.lock = threading.Lock()
-
-    def exchange(self) -> bool:
-        seq = next(self.seq)
-        t0 = self.clock.now_ns()
-        if not self.net_sleep():
-            self.lost += 1
-            return False
-        session = self.node.session
-        if session is None or self.node.stopping.is_set():
-            return False
-        try:
-            replies = list(session.get(self.node.keys.clock, payload=encode(ClockRequest(seq, t0)),
-                                       timeout=CLOCK_QUERY_TIMEOUT_NS / 1e9))
-        except Exception:  # zenoh.ZError once the session closes under this thread
-            if self.node.stopping.is_set():
-                return False
-            raise
-        reply = None
-        for r in replies:
-            if r.ok is not None:
-                try:
-                    reply = decode(r.ok.payload.to_bytes(), ClockReply)
-                except ProtocolError as exc:
-                    self.node.log.warning("bad clock reply: %s", exc)
-        if reply is None or reply.seq != seq:
-            self.lost += 1
-            return False
-        if not self.net_sleep():
-            self.lost += 1
-            return False
-        t3 = self.clock.now_ns()
-        with self.lock:
-            if self.estimator.add_exchange(t0, reply.t1_ns, reply.t2_ns, t3):
-                self.node.log.warning("clock step detected: re-synchronising")
-            self.last_exchange = (t0, reply.t1_ns, reply.t2_ns, t3)
-        return True
-
-    def burst(self, count: int) -> None:
-        for _ in range(count):
-            if self.node.stopping.is_set():
-                return
-            self.exchange()
-            time.sleep(CLOCK_BURST_GAP_NS / 1e9)
-
-    def run(self, resync_s: float, after_burst) -> None:
-        """Sync now, then a shorter burst every ``resync_s``; ``after_burst()`` follows each burst."""
-        self.burst(CLOCK_BURST_COUNT)
-        after_burst()
-        self.node.log.info("clock synchronised: %s", self.describe())
-        while not self.node.wait(resync_s):
-            self.burst(max(4, CLOCK_BURST_COUNT // 3))
-            after_burst()
-            if len(self.estimator.samples) < 4:  # after a clock step the window restarted
-                self.burst(CLOCK_BURST_COUNT)
-                after_burst()
-
-    def ready(self) -> bool:
-        with self.lock:
-            return self.estimator.ready()
-
-    def estimate(self, local_ns: int | None = None):
-        """The estimator's ClockEstimate at ``local_ns`` (default now), or None before any sample."""
-        with self.lock:
-            if not self.estimator.ready():
-                return None
-            return self.estimator.estimate(self.clock.now_ns() if local_ns is None else local_ns)
-
-    def describe(self) -> str:
-        e = self.estimate()
-        if e is None:
-            return "no samples"
-        return (f"offset {e.host_from_local_ns / 1e6:+.3f} ms +/- {e.uncertainty_ns / 1e6:.3f} ms, "
-                f"delay {e.delay_ns / 1e6:.2f} ms, drift {e.host_from_local_drift_ppm:+.1f} ppm, {e.samples} samples")
-
-    def offset_at(self, local_ns: int, method: str) -> tuple[float, float]:
-        with self.lock:
-            if method == "single" and self.last_exchange is not None:
-                e = single_exchange_estimate(*self.last_exchange)
-            else:
-                e = self.estimator.estimate(local_ns)
-        return int(round(e.host_from_local_ns)), e.uncertainty_ns  # ints: a float ns loses 256 ns at 1e18
-
-
 class Camera:
-    def __init__(self, node: Node, args: argparse.Namespace, clock, source, net: NetworkModel | None):
-        self.node, self.args, self.clock, self.source, self.net = node, args, clock, source, net
+    """A camera node's state: clock client, frames awaiting the host's ack (memory and outbox)."""
+
+    def __init__(self, node: Node, config: CameraConfig, clock, source, net=None):
+        self.node, self.config, self.clock, self.source, self.net = node, config, clock, source, net
         self.sync = HostClockSync(node, clock, self._net_sleep)
         self.lock = threading.Lock()
         self.pending: dict[str, Frame] = {}      # shot -> frame not yet acknowledged
@@ -173,64 +95,44 @@ class Camera:
         return True
 
     def report(self) -> None:
-        with self.sync.lock:
-            if not self.sync.estimator.ready():
-                return
-            est = self.sync.estimator.estimate(self.clock.now_ns())
-            steps = self.sync.estimator.steps
-        self.node.publish(self.node.keys.sync(self.node.id), ClockReport(
-            self.node.id, int(est.host_from_local_ns), int(est.uncertainty_ns), int(est.asymmetry_bound_ns),
-            int(est.delay_ns), int(est.max_delay_ns), est.host_from_local_drift_ppm, est.samples, self.sync.lost,
-            steps, self.clock.now_ns()))
+        report = self.sync.report(self.node.id)
+        if report is not None:
+            self.node.publish(self.node.keys.sync(self.node.id), report)
 
     def sync_loop(self) -> None:
-        self.sync.run(self.args.resync_s, self.report)
+        self.sync.run(self.config.resync_s, self.report)
 
     def resync_loop(self) -> None:
         """A full burst and a report whenever ``self.resync`` is set (host back, clock step)."""
         while not self.node.stopping.is_set():
             if self.resync.wait(0.25):
                 self.resync.clear()
-                self.sync.burst(CLOCK_BURST_COUNT)
+                self.sync.burst(burst_count(0))
                 self.report()
-                self.node.log.info("clock re-synchronised: %s", self.describe_sync())
+                self.node.log.info("clock re-synchronised: %s", self.sync.describe())
 
     def clock_watch_loop(self) -> None:
         """Notice a wall-clock step (NTP step, the user setting the time) at once, without the network.
 
         The wall clock minus the monotonic clock only moves by drift (microseconds per second);
-        a jump beyond CLOCK_STEP_THRESHOLD_NS is a step: the estimator's samples are moved by it,
-        so the next shot is placed right already, and a full burst confirms the new offset.
+        a jump beyond CLOCK_STEP_THRESHOLD_NS is a step: the estimate is moved by it, so the next
+        shot is placed right already, and a full burst confirms the new offset.
         """
-        est = self.sync.estimator
         last = self._wall_minus_monotonic_ns()
-        steps_seen = est.steps
+        steps_seen = self.sync.steps()
         while not self.node.wait(CLOCK_WATCH_PERIOD_NS / NS_PER_S):
             now = self._wall_minus_monotonic_ns()
-            with self.sync.lock:
-                restarted = est.steps != steps_seen
-                steps_seen = est.steps
-            if now is None or last is None:
-                last = now if now is not None else last
-                continue
-            step_ns = now - last
-            last = now
-            if abs(step_ns) <= CLOCK_STEP_THRESHOLD_NS:
-                continue
-            with self.sync.lock:
-                # An exchange since the last check may have revealed the step already: the window
-                # then restarted from samples taken after it, which must not be moved.
-                if not restarted and est.steps == steps_seen:
-                    est.samples = deque((ClockSample(s.local_ns + step_ns, s.host_from_local_ns - step_ns, s.rtt_ns)
-                                         for s in est.samples), maxlen=est.samples.maxlen)
-                    est.steps += 1
-                    if self.sync.last_exchange is not None:
-                        t0, t1, t2, t3 = self.sync.last_exchange
-                        self.sync.last_exchange = (t0 + step_ns, t1, t2, t3 + step_ns)
-                steps_seen = est.steps
-            self.node.counters["clock_steps"] += 1
-            self.node.log.warning("wall clock stepped by %+.1f ms: estimate moved, re-synchronising", step_ns / 1e6)
-            self.resync.set()
+            step_ns = None if now is None or last is None else now - last
+            last = now if now is not None else last
+            if step_ns is not None and abs(step_ns) > CLOCK_STEP_THRESHOLD_NS:
+                # An exchange since the last check may have revealed the step already (the window
+                # restarted after it): then the estimate is left alone.
+                self.sync.shift_local_clock(step_ns, unless_steps_changed_from=steps_seen)
+                self.node.counters["clock_steps"] += 1
+                self.node.log.warning("wall clock stepped by %+.1f ms: estimate moved, re-synchronising",
+                                      step_ns / 1e6)
+                self.resync.set()
+            steps_seen = self.sync.steps()
 
     def _wall_minus_monotonic_ns(self, tries: int = 5) -> int | None:
         """The wall clock minus the monotonic clock, read between two monotonic readings less than
@@ -258,12 +160,6 @@ class Camera:
                 threading.Thread(target=self.send, args=(shot,), daemon=True).start()
         self.host_seen = True
 
-    def describe_sync(self) -> str:
-        return self.sync.describe()
-
-    def offset_at(self, local_ns: int, method: str) -> tuple[float, float]:
-        return self.sync.offset_at(local_ns, method)
-
     # -- capture ------------------------------------------------------------------------
     def on_shoot(self, msg: Shoot, key: str) -> None:
         if msg.expected and self.node.id not in msg.expected:
@@ -276,13 +172,9 @@ class Camera:
             self.node.log.error("shot %s: no clock sync yet, cannot place the instant", msg.shot)
             return
         method = msg.settings.get("clock_method", "filtered")
-        now_local = self.clock.now_ns()
-        offset, _ = self.offset_at(now_local, method)
-        target_local = int(msg.capture_at_ns - offset)
-        offset, unc = self.offset_at(target_local, method)  # the offset at the instant (drift)
-        target_local = int(msg.capture_at_ns - offset)
-        mode = msg.settings.get("capture_mode", self.args.capture)
-        phase_align = bool(msg.settings.get("phase_align", self.args.phase_align))
+        target_local, offset, unc = self.sync.local_from_host_ns(msg.capture_at_ns, method)
+        mode = msg.settings.get("capture_mode", self.config.capture)
+        phase_align = bool(msg.settings.get("phase_align", self.config.phase_align))
         if target_local < self.clock.now_ns():
             self.node.log.warning("shot %s: trigger arrived %.1f ms after the instant", msg.shot,
                                   (self.clock.now_ns() - target_local) / 1e6)
@@ -290,7 +182,7 @@ class Camera:
         wake_late_ns = sleep_until(self.clock, target_local)
         try:
             cap: Captured = self.source.capture(target_local, mode if mode == "stream" or self.source.can_still else "stream")
-            jpeg, size_wh, scale = encode_jpeg(cap.image, self.args.jpeg_quality, self.args.max_width)
+            jpeg, size_wh, scale = encode_jpeg(cap.image, self.config.jpeg_quality, self.config.max_width)
         except SourceError as exc:
             self.node.status(msg.shot, "capture", 0, 1, f"camera {self.node.id}: {exc}", True)
             return
@@ -300,16 +192,15 @@ class Camera:
             focal_px_guess=float(cap.focal_px_guess * scale), capture_at_ns=msg.capture_at_ns,
             frame_host_ns=frame_host_ns, residual_ns=frame_host_ns - msg.capture_at_ns,
             host_from_local_ns=int(offset), offset_uncertainty_ns=int(unc), wake_late_ns=int(wake_late_ns),
-            capture_mode=mode, source=self.args.source, extra={**cap.extra, "clock_method": method},
+            capture_mode=mode, source=self.config.source, extra={**cap.extra, "clock_method": method},
         )
         with self.lock:
             self.pending[msg.shot] = frame
         self.spool(frame)
         self.node.log.info("shot %s: captured (residual %.3f ms, woke %.3f ms late)", msg.shot,
                            frame.residual_ns / 1e6, wake_late_ns / 1e6)
-        upload_delay_s = float(getattr(self.args, "sim_upload_delay_s", 0.0) or 0.0)
-        if upload_delay_s > 0:
-            time.sleep(upload_delay_s)  # a slow uplink (simulation): the frame waits in the outbox
+        if self.config.sim_upload_delay_s > 0:
+            time.sleep(self.config.sim_upload_delay_s)  # a slow uplink (simulation): the frame waits in the outbox
         self.send(msg.shot)
 
     # -- outbox -------------------------------------------------------------------------
@@ -389,7 +280,7 @@ class Camera:
                 self.send(shot)
 
     def preview_loop(self) -> None:
-        while not self.node.wait(self.args.preview_s):
+        while not self.node.wait(self.config.preview_s):
             img = self.source.preview()
             if img is None:
                 continue
@@ -397,22 +288,35 @@ class Camera:
             self.node.publish(self.node.keys.preview(self.node.id), Preview(self.node.id, jpeg, self.clock.now_ns()))
 
 
-def make_clock(args: argparse.Namespace):
-    if not args.source.startswith("sim"):
+def make_clock(config: CameraConfig):
+    """The camera's clock: the system clock, or for ``--source sim`` a skewed simulated one."""
+    if not config.source.startswith("sim"):
         return SystemClock()
-    if args.sim_offset_s is not None or args.sim_drift_ppm is not None:
-        return SkewedClock(int((args.sim_offset_s or 0.0) * NS_PER_S), args.sim_drift_ppm or 0.0)
-    return random_camera_clock(np.random.default_rng(args.sim_seed * 7919 + args.sim_index))
+    from sim.clock import SkewedClock, random_camera_clock  # the simulator only when asked for
+
+    if config.sim_offset_s is not None or config.sim_drift_ppm is not None:
+        return SkewedClock(int((config.sim_offset_s or 0.0) * NS_PER_S), config.sim_drift_ppm or 0.0)
+    return random_camera_clock(np.random.default_rng(config.sim_seed * 7919 + config.sim_index))
 
 
-def main(args: argparse.Namespace) -> int:
-    clock = make_clock(args)
-    source = open_source(args.source, clock, args)
-    node_id = args.node_id or (sanitize_id(source.id_hint) if source.id_hint else None)
-    net = NetworkModel(args.sim_profile, seed=args.sim_seed * 104729 + args.sim_index) if args.sim_profile != "none" else None
+def make_network(config: CameraConfig):
+    """The simulated network on this camera's traffic (``--sim-profile``), None for none."""
+    if config.sim_profile == "none":
+        return None
+    from sim.network import NetworkModel
+
+    return NetworkModel(config.sim_profile, seed=config.sim_seed * 104729 + config.sim_index)
+
+
+def main(config: CameraConfig) -> int:
+    clock = make_clock(config)
+    source = open_source(config.source, clock, config.fps, config.sim_index, config.sim_cameras, config.sim_seed,
+                         config.sim_size)
+    node_id = config.node_id or (sanitize_id(source.id_hint) if source.id_hint else None)
+    net = make_network(config)
     try:
-        with Node(args, "camera", node_id) as node:
-            cam = Camera(node, args, clock, source, net)
+        with Node(config, "camera", node_id) as node:
+            cam = Camera(node, config, clock, source, net)
             node.subscribe(node.keys.shoot, cam.on_shoot, Shoot)
             node.subscribe(node.keys.ack_all_for(node.id), cam.on_ack, FrameAck)
             node.watch_liveliness(node.keys.alive_all("host"), cam.on_host_alive)
@@ -423,17 +327,15 @@ def main(args: argparse.Namespace) -> int:
                        threading.Thread(target=cam.resend_loop, daemon=True),
                        threading.Thread(target=cam.resync_loop, daemon=True),
                        threading.Thread(target=cam.clock_watch_loop, daemon=True)]
-            step_ms = float(getattr(args, "sim_step_ms", 0.0) or 0.0)
-            if step_ms and isinstance(clock, SkewedClock):
-                timer = threading.Timer(float(getattr(args, "sim_step_at_s", 0.0) or 0.0), clock.step,
-                                        (int(step_ms * NS_PER_MS),))
+            if config.sim_step_ms and hasattr(clock, "step"):
+                timer = threading.Timer(config.sim_step_at_s, clock.step, (int(config.sim_step_ms * NS_PER_MS),))
                 timer.daemon = True
                 timer.start()
-            if args.preview_s > 0:
+            if config.preview_s > 0:
                 threads.append(threading.Thread(target=cam.preview_loop, daemon=True))
             for t in threads:
                 t.start()
-            print(f"freezeframe camera {node.id}: source {args.source}, capture {args.capture}", flush=True)
+            print(f"freezeframe camera {node.id}: source {config.source}, capture {config.capture}", flush=True)
             node.wait()
     finally:
         source.close()

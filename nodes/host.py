@@ -7,7 +7,6 @@ Publishes ``cmd/shoot``, ``shot/<s>/ack/<cam>``, ``shot/<s>/ready``, ``work/text
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 import itertools
 import subprocess
@@ -21,8 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nodes import viz
-from nodes.runtime import Node, listen_endpoints
+from nodes.runtime import Node, NodeOptions, listen_endpoints, viz
 from pipeline.shotdir import (
     StoreError,
     check_free_space,
@@ -62,6 +60,23 @@ from protocol.messages import (
     encode,
 )
 from viewsynth.camera import write_atomic
+
+@dataclass(frozen=True, kw_only=True)
+class HostConfig(NodeOptions):
+    """``freezeframe host`` (nodes/commands/rig.py has each option's help)."""
+
+    mode: str = "router"
+    allowance_ms: float = 100.0       # trigger allowance on top of the largest delay (paper: 100)
+    frame_timeout_s: float = 8.0      # frames later than capture + this are missing
+    shots: int = 0                    # fire this many shots by itself
+    interval: float = 5.0             # seconds between those shots
+    wait_cameras: int = 1
+    first_shot_after_s: float = 1.0
+    forget_s: float = 600.0           # a camera offline longer than this is no longer expected
+    keep: int = 0                     # keep only the newest N shots (0 = all)
+    min_free_mb: float = 200.0        # refuse new shots and frames below this free space
+    sim_truth: bool = False           # write truth/ for frames from simulated cameras
+
 
 TEXTURE_FILES = ("{cam}_fg.png", "{cam}_bg.jpg", "{cam}_mask.png")
 REANNOUNCE_FOR = {"geometry": "geometry.json", "renderer": "bullet_time.mp4"}  # role -> the file it makes
@@ -122,9 +137,9 @@ def texture_complete(shot_dir: Path, cam: str) -> bool:
 class Host:
     """The host's state machine; Zenoh callbacks call its methods."""
 
-    def __init__(self, node: Node, args: argparse.Namespace, clock=time.time_ns):
+    def __init__(self, node: Node, config: HostConfig, clock=time.time_ns):
         self.node = node
-        self.args = args
+        self.config = config
         self.clock = clock
         self.lock = threading.RLock()
         self.shots: dict[str, ShotState] = {}
@@ -132,8 +147,8 @@ class Host:
         self.workers: list[str] = []
         self.sync: dict[str, ClockReport] = {}
         self.counter = itertools.count(1)
-        self.allowance_ns = int(args.allowance_ms * NS_PER_MS)
-        self.deadline_ns = int(args.frame_timeout_s * NS_PER_S)
+        self.allowance_ns = int(config.allowance_ms * NS_PER_MS)
+        self.deadline_ns = int(config.frame_timeout_s * NS_PER_S)
         self.rr = node.rr
         self.worker_cycle = 0
         self.known: dict[str, float] = {}  # camera id -> last seen (monotonic s)
@@ -193,7 +208,7 @@ class Host:
         textures it reads from the shot folder.
         """
         output = REANNOUNCE_FOR[role]
-        recent = time.monotonic() - self.args.forget_s
+        recent = time.monotonic() - self.config.forget_s
         todo = [s for s in self.shots.values()
                 if s.ready and s.ready_mono_s >= recent and s.delivered and not (s.dir / output).exists()]
         if todo:
@@ -230,7 +245,7 @@ class Host:
         with self.lock:
             unsynced = sorted(c for c in self.cameras if c not in self.sync)
             cams = sorted(c for c in self.cameras if c in self.sync)
-            forget_before = time.monotonic() - self.args.forget_s
+            forget_before = time.monotonic() - self.config.forget_s
             offline = sorted(c for c, seen in self.known.items()
                              if c not in self.cameras and seen >= forget_before)
             if unsynced:
@@ -243,15 +258,15 @@ class Host:
                 self._refuse(request_id, "no synchronised camera is live"
                              + (f" (synchronising: {', '.join(unsynced)})" if unsynced else ""))
                 return None
-            if self.args.keep:
+            if self.config.keep:
                 # Keep the newest keep-1 shots plus the new one; a shot still capturing or with
                 # texture jobs out is never removed.
                 busy = {x.shot for x in self.shots.values() if not x.ready or x.jobs}
-                for gone in prune_shots(self.node.data_dir, self.args.keep - 1, protect=busy):
+                for gone in prune_shots(self.node.data_dir, self.config.keep - 1, protect=busy):
                     self.shots.pop(gone, None)
-                    self.node.log.info("shot %s removed (--keep %d)", gone, self.args.keep)
+                    self.node.log.info("shot %s removed (--keep %d)", gone, self.config.keep)
             try:
-                check_free_space(self.node.data_dir, 64 * 2**20, int(self.args.min_free_mb) * 2**20)
+                check_free_space(self.node.data_dir, 64 * 2**20, int(self.config.min_free_mb) * 2**20)
             except StoreError as exc:
                 self.node.log.error("shot refused: %s", exc)
                 self._refuse(request_id, f"shot refused: {exc}")
@@ -313,7 +328,7 @@ class Host:
                 continue
             triggered_ns = (info.get("trigger") or {}).get("triggered_ns", 0)
             if info.get("status") in ("ready", "done") and info.get("delivered") \
-                    and self.clock() - triggered_ns <= self.args.forget_s * NS_PER_S:
+                    and self.clock() - triggered_ns <= self.config.forget_s * NS_PER_S:
                 with self.lock:
                     s = self._known_shot(d.name)
                     if s is None:
@@ -353,7 +368,7 @@ class Host:
         write_json(s.dir / "shot.json", {
             **prev,
             "shot": s.shot,
-            "rig": self.node.args.rig,
+            "rig": self.config.rig,
             "status": status,
             "trigger": {"capture_at_ns": s.capture_at_ns, "deadline_ns": s.deadline_ns,
                         "triggered_ns": s.triggered_ns, "request_id": s.request_id,
@@ -457,7 +472,7 @@ class Host:
             "attempt": msg.attempt, "received_host_ns": self.clock(), "extra": msg.extra,
         }
         try:
-            check_free_space(s.dir, len(msg.jpeg), int(self.args.min_free_mb) * 2**20)
+            check_free_space(s.dir, len(msg.jpeg), int(self.config.min_free_mb) * 2**20)
             write_atomic(s.dir / "frames" / f"{msg.cam}.jpg", msg.jpeg)
             write_json(s.dir / "frames" / f"{msg.cam}.json", evidence)
         except (OSError, StoreError) as exc:
@@ -522,7 +537,7 @@ class Host:
                           ShotReady(s.shot, str(s.dir), sorted(s.delivered), missing, s.capture_at_ns))
         self.node.status(s.shot, "ready", len(s.delivered), len(s.expected),
                          "missing: " + ", ".join(missing) if missing else "all frames stored", bool(missing))
-        if len(s.delivered) and self.args.sim_truth:
+        if len(s.delivered) and self.config.sim_truth:
             threading.Thread(target=self._write_sim_truth, args=(s,), daemon=True).start()
         with self.lock:
             self._assign_shot(s)
@@ -635,9 +650,9 @@ class Host:
             self.node.log.warning("shot %s: %s reports %s: %s", msg.shot, msg.node, msg.stage, msg.message)
 
 
-def main(args: argparse.Namespace) -> int:
-    with Node(args, "host", args.node_id or "host") as node:
-        host = Host(node, args)
+def main(config: HostConfig) -> int:
+    with Node(config, "host", config.node_id or "host") as node:
+        host = Host(node, config)
         keys = node.keys
         node.queryable(keys.clock, host.on_clock_query)
         node.queryable(keys.store_all, host.on_store_query)
@@ -649,15 +664,15 @@ def main(args: argparse.Namespace) -> int:
         node.subscribe(keys.preview_all, host.on_preview, Preview)
         node.subscribe(keys.status_all, host.on_status, Status)
         host.resume()
-        print(f"freezeframe host: rig {args.rig}, data {node.data_dir}, listening on "
-              f"{', '.join(listen_endpoints(args)) or 'tcp/0.0.0.0:7447'}", flush=True)
+        print(f"freezeframe host: rig {config.rig}, data {node.data_dir}, listening on "
+              f"{', '.join(listen_endpoints(config)) or 'tcp/0.0.0.0:7447'}", flush=True)
         fired = 0
-        next_at = time.monotonic() + args.first_shot_after_s
+        next_at = time.monotonic() + config.first_shot_after_s
         while not node.stopping.is_set():
-            if fired < args.shots and time.monotonic() >= next_at:
-                if len(host.cameras) >= args.wait_cameras and all(c in host.sync for c in host.cameras):
+            if fired < config.shots and time.monotonic() >= next_at:
+                if len(host.cameras) >= config.wait_cameras and all(c in host.sync for c in host.cameras):
                     if host.shoot() is not None:
                         fired += 1
-                    next_at = time.monotonic() + args.interval
+                    next_at = time.monotonic() + config.interval
             node.wait(0.05)
         return 0

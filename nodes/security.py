@@ -44,6 +44,7 @@ import ipaddress
 import json
 import os
 import secrets
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,44 +76,90 @@ def _cert_pem(cert) -> bytes:
     return cert.public_bytes(serialization.Encoding.PEM)
 
 
-def make_ca(common_name: str, days: int = CERT_DAYS):
-    """A self-signed CA: ``(key, cert)``."""
+def build_certificate(common_name: str, names: list[str] = (), issuer: tuple | None = None, ca: bool = False,
+                      server_auth: bool = False, days: int = CERT_DAYS):
+    """The one certificate builder: ``(key, cert)``, an EC P-256 key and its X.509 certificate.
+
+    Args:
+        common_name: the subject's CN.
+        names: DNS names or IPs for the SubjectAlternativeName (none: no SAN).
+        issuer: ``(ca_key, ca_cert)`` that signs it; None: self-signed.
+        ca: a certificate authority (may sign certificates, not be a server).
+        server_auth: marked for TLS server use (ExtendedKeyUsage).
+        days: validity from now; it starts a day ago, so a device whose clock is behind accepts it.
+    """
     key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    signer_key, issuer_name = (key, subject) if issuer is None else (issuer[0], issuer[1].subject)
     now = dt.datetime.now(dt.timezone.utc)
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
-                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
-            .sign(key, hashes.SHA256()))
-    return key, cert
+    builder = (x509.CertificateBuilder().subject_name(subject).issuer_name(issuer_name).public_key(key.public_key())
+               .serial_number(x509.random_serial_number())
+               .not_valid_before(now - dt.timedelta(days=1)).not_valid_after(now + dt.timedelta(days=days))
+               .add_extension(x509.BasicConstraints(ca=ca, path_length=0 if ca else None), critical=True))
+    if ca:
+        builder = builder.add_extension(x509.KeyUsage(
+            digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+            key_encipherment=False, data_encipherment=False, key_agreement=False, encipher_only=False,
+            decipher_only=False), critical=True)
+    if names:
+        alt = []
+        for n in dict.fromkeys(names):
+            try:
+                alt.append(x509.IPAddress(ipaddress.ip_address(n)))
+            except ValueError:
+                alt.append(x509.DNSName(n))
+        builder = builder.add_extension(x509.SubjectAlternativeName(alt), critical=False)
+    if server_auth:
+        builder = builder.add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+    return key, builder.sign(signer_key, hashes.SHA256())
+
+
+def make_ca(common_name: str, days: int = CERT_DAYS):
+    """The rig's certificate authority: ``(key, cert)``, self-signed."""
+    return build_certificate(common_name, ca=True, days=days)
 
 
 def make_server_cert(ca_key, ca_cert, names: list[str], days: int = CERT_DAYS):
-    """A TLS server certificate for the router, valid for every DNS name or IP in ``names``."""
+    """A TLS server certificate for the router, signed by the rig's CA, valid for every DNS name or IP in ``names``."""
     if not names:
         raise SecurityError("the router certificate needs at least one host name or IP")
-    key = ec.generate_private_key(ec.SECP256R1())
-    alt = []
-    for n in names:
+    return build_certificate(names[0], names, issuer=(ca_key, ca_cert), server_auth=True, days=days)
+
+
+def certificate_names(cert_path: Path) -> set[str]:
+    """The DNS names and IPs a PEM certificate's SubjectAlternativeName covers.
+
+    Raises:
+        SecurityError: the file is not a certificate with a SubjectAlternativeName.
+    """
+    try:
+        san = x509.load_pem_x509_certificate(Path(cert_path).read_bytes()).extensions.get_extension_for_class(
+            x509.SubjectAlternativeName).value
+    except (ValueError, x509.ExtensionNotFound) as exc:
+        raise SecurityError(f"cannot read the certificate {cert_path}: {exc}") from None
+    return {str(v) for v in san.get_values_for_type(x509.IPAddress)} | set(san.get_values_for_type(x509.DNSName))
+
+
+def ensure_self_signed(folder: Path, hosts: list[str], common_name: str) -> tuple[Path, Path, bool]:
+    """``(cert.pem, key.pem, made)`` in ``folder``: kept when they cover ``hosts``, else made anew
+    (self-signed, valid for ``hosts``, localhost, 127.0.0.1 and this machine's name).
+
+    Raises:
+        SecurityError: an existing certificate cannot be read (the message says to delete it).
+    """
+    cert_path, key_path = Path(folder) / "cert.pem", Path(folder) / "key.pem"
+    if cert_path.exists() and key_path.exists():
         try:
-            alt.append(x509.IPAddress(ipaddress.ip_address(n)))
-        except ValueError:
-            alt.append(x509.DNSName(n))
-    now = dt.datetime.now(dt.timezone.utc)
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, names[0])]))
-            .issuer_name(ca_cert.subject).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
-            .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-            .sign(ca_key, hashes.SHA256()))
-    return key, cert
+            covered = certificate_names(cert_path)
+        except SecurityError as exc:
+            raise SecurityError(f"{exc}; delete it to make a new one") from None
+        if all(h in covered for h in hosts):
+            return cert_path, key_path, False
+    key, cert = build_certificate(common_name, [*hosts, "localhost", "127.0.0.1", socket.gethostname()])
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    _write(key_path, _key_pem(key), private=True)
+    _write(cert_path, _cert_pem(cert))
+    return cert_path, key_path, True
 
 
 # --- access control ------------------------------------------------------------------------
@@ -311,6 +358,34 @@ def write_rig_security(d: Path, rig: str, cameras: list[str], hosts: list[str] |
         role_paths[role] = d / f"{role}.json5"
         _write(role_paths[role], _dump(client_config(endpoint, role, users[role], ca_pem)), private=True)
     return RigSecurity(d, host_path, cam_paths, role_paths, users, endpoint)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SecurityInitConfig:
+    """``freezeframe security init``."""
+
+    dir: str                          # output folder
+    rig: str = "rig"
+    cameras: str = "8"                # a count (cam00..) or comma-separated ids
+    host: tuple[str, ...] = ()        # the host's LAN names or IPs for its certificate
+    connect_host: str | None = None   # the name or IP the nodes connect to (default: the first host)
+    port: int = DEFAULT_PORT
+    force: bool = False
+
+
+def init_main(config: SecurityInitConfig) -> int:
+    """Write the rig's security files and say how each node starts with them."""
+    sec = write_rig_security(Path(config.dir), config.rig, parse_cameras(config.cameras), hosts=list(config.host),
+                             port=config.port, connect_host=config.connect_host, force=config.force)
+    print(f"rig {config.rig}: CA, router certificate and Zenoh configs written to {sec.dir}")
+    print(f"clients connect to {sec.endpoint}")
+    print(f"host:     freezeframe host --zenoh-config {sec.host_config}")
+    for cam, path in sec.camera_configs.items():
+        print(f"camera:   freezeframe camera --id {cam} --zenoh-config {path}")
+    for role, path in sec.role_configs.items():
+        print(f"{role + ':':9s} --zenoh-config {path}")
+    print(f"keep {sec.dir / 'ca-key.pem'} off the rig; each camera needs only its own camera-<id>.json5")
+    return 0
 
 
 def parse_cameras(spec: str) -> list[str]:

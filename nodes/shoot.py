@@ -7,17 +7,26 @@ Publishes ``cmd/shoot-request``; subscribes ``cmd/shoot`` (to learn the shot id)
 
 from __future__ import annotations
 
-import argparse
 import secrets
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
-from nodes.runtime import Node
+from nodes.runtime import Node, NodeOptions
 from protocol.messages import ClockReport, Result, Shoot, ShootRequest, ShotReady, Status
 
 EXIT_OK, EXIT_FAILED, EXIT_MISSING = 0, 1, 3
 REFUSED_PREFIX = "refused-"
+
+
+@dataclass(frozen=True, kw_only=True)
+class ShootConfig(NodeOptions):
+    """``freezeframe shoot``."""
+
+    timeout_s: float = 60.0
+    wait_cameras: int = 0            # first wait until this many cameras are synchronised
+    clock_method: str | None = None  # filtered | single (the benchmarks' baseline); None: the cameras' default
 
 
 class RigClient:
@@ -82,15 +91,15 @@ class RigClient:
         return self._wait(lambda: self.results.get(shot), timeout_s)
 
 
-def main(args: argparse.Namespace) -> int:
-    with Node(args, "tool", args.node_id or f"shoot-{secrets.token_hex(4)}") as node:
+def main(config: ShootConfig) -> int:
+    with Node(config, "tool", config.node_id or f"shoot-{secrets.token_hex(4)}") as node:
         rig = RigClient(node)
         time.sleep(0.3)  # let the subscriptions reach the router before asking
-        if args.wait_cameras and not rig.wait_synced(args.wait_cameras, args.timeout_s):
-            print(f"freezeframe shoot: error: only {len(rig.synced)} of {args.wait_cameras} cameras synchronised "
-                  f"within {args.timeout_s:.0f} s", file=sys.stderr, flush=True)
+        if config.wait_cameras and not rig.wait_synced(config.wait_cameras, config.timeout_s):
+            print(f"freezeframe shoot: error: only {len(rig.synced)} of {config.wait_cameras} cameras synchronised "
+                  f"within {config.timeout_s:.0f} s", file=sys.stderr, flush=True)
             return EXIT_FAILED
-        settings = {"clock_method": args.clock_method} if args.clock_method else {}
+        settings = {"clock_method": config.clock_method} if config.clock_method else {}
         request_id = rig.request(settings)
         shoot = rig.wait_shot(request_id, 5.0)
         if shoot is None and request_id in rig.refusals:
@@ -102,9 +111,9 @@ def main(args: argparse.Namespace) -> int:
             return EXIT_FAILED
         print(f"shot {shoot.shot}: {len(shoot.expected)} cameras, capture in "
               f"{max(0, shoot.capture_at_ns - time.time_ns()) / 1e6:.0f} ms", flush=True)
-        ready = rig.wait_ready(shoot.shot, (shoot.deadline_ns - time.time_ns()) / 1e9 + args.timeout_s)
+        ready = rig.wait_ready(shoot.shot, (shoot.deadline_ns - time.time_ns()) / 1e9 + config.timeout_s)
         if ready is None:
-            print(f"freezeframe shoot: error: shot {shoot.shot} not ready within {args.timeout_s:.0f} s", file=sys.stderr, flush=True)
+            print(f"freezeframe shoot: error: shot {shoot.shot} not ready within {config.timeout_s:.0f} s", file=sys.stderr, flush=True)
             return EXIT_FAILED
         print(f"shot {ready.shot}")
         print(f"folder {ready.shot_dir}")

@@ -216,13 +216,14 @@ class FolderSource(Source):
         return Captured(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), target_local_ns, {"file": f.name})
 
 
-def open_source(spec: str, clock, args) -> Source:
-    """Parse ``--source`` and open it."""
+def open_source(spec: str, clock, fps: float | None = None, sim_index: int = 0, sim_cameras: int = 8,
+                sim_seed: int = 0, sim_size_wh: tuple[int, int] = (800, 600)) -> Source:
+    """Parse ``--source`` and open it (``fps``: stream rate, sim default 30; ``sim_*``: the simulated arc)."""
     kind, _, rest = spec.partition(":")
     if kind == "sim":
-        return SimSource(clock, args.sim_index, args.sim_cameras, args.sim_seed, tuple(args.sim_size), args.fps or 30.0)
+        return SimSource(clock, sim_index, sim_cameras, sim_seed, tuple(sim_size_wh), fps or 30.0)
     if kind == "opencv" and rest:
-        return OpenCVSource(clock, rest, args.fps)
+        return OpenCVSource(clock, rest, fps)
     if kind == "video" and rest:
         return VideoSource(clock, rest)
     if kind == "folder" and rest:

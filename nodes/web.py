@@ -13,11 +13,8 @@ docs/web.md has the exchange, the states and the decisions.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
-import datetime as dt
 import hashlib
-import ipaddress
 import json
 import logging
 import math
@@ -37,12 +34,12 @@ import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from nodes.camera import HostClockSync
-from nodes.runtime import Node, NodeStartError, default_node_id
+from nodes.runtime import Node, NodeOptions, NodeStartError, default_node_id
+from nodes.runtime.clocksync import HostClockSync, burst_count
+from nodes.security import SecurityError, ensure_self_signed
 from protocol.clock import ClockEstimator, SystemClock
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
-    CLOCK_BURST_COUNT,
     CLOCK_BURST_GAP_NS,
     MAX_IMAGE_SIDE_PX,
     NS_PER_MS,
@@ -114,6 +111,25 @@ RESULT_RE = re.compile(r"/results/([A-Za-z0-9_-]{1,64})\.mp4")
 log = logging.getLogger("web")
 
 
+@dataclass(frozen=True, kw_only=True)
+class WebConfig(NodeOptions):
+    """``freezeframe web`` (nodes/commands/web.py has each option's help)."""
+
+    port: int = 8443                 # HTTPS port
+    host: str = "0.0.0.0"            # address to serve on
+    url_host: str | None = None      # the address phones use (default: this machine's LAN address)
+    cert: str | None = None          # a PEM certificate (default: DATA/web/cert.pem, self-signed)
+    key: str | None = None           # the PEM private key of cert
+    no_qr: bool = False
+    width: int = 1920                # ideal capture size asked of the phone (px)
+    height: int = 1080
+    capture: str = "auto"            # auto | still | stream
+    jpeg_quality: int = 92
+    max_width: int = 0               # px; 0 = never downscale
+    max_upload_mb: float = 16.0      # MiB
+    resync_s: float = 5.0            # seconds between clock bursts (gateway and pages)
+
+
 # -- HTTPS ------------------------------------------------------------------------------
 
 def lan_address() -> str:
@@ -130,48 +146,16 @@ def lan_address() -> str:
 
 
 def ensure_certificate(folder: Path, hosts: list[str]) -> tuple[Path, Path]:
-    """A self-signed certificate and key in ``folder`` (made on first run), valid for ``hosts``."""
-    cert_path, key_path = folder / "cert.pem", folder / "key.pem"
-    from cryptography import x509
-
-    if cert_path.exists() and key_path.exists():
-        try:
-            san = x509.load_pem_x509_certificate(cert_path.read_bytes()).extensions.get_extension_for_class(
-                x509.SubjectAlternativeName).value
-            covered = ({str(v) for v in san.get_values_for_type(x509.IPAddress)}
-                       | set(san.get_values_for_type(x509.DNSName)))
-        except (ValueError, x509.ExtensionNotFound) as exc:
-            raise NodeStartError(f"cannot read the gateway's certificate {cert_path}: {exc}; "
-                                 "delete it to make a new one") from None
-        if all(h in covered for h in hosts):
-            return cert_path, key_path
-        log.warning("the certificate in %s does not name %s (the address changed?): making a new one", folder,
-                    ", ".join(h for h in hosts if h not in covered))
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    names: list[x509.GeneralName] = []
-    for h in dict.fromkeys(hosts + ["localhost", "127.0.0.1", socket.gethostname()]):
-        try:
-            names.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            names.append(x509.DNSName(h))
-    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"freezeframe web gateway on {socket.gethostname()}")])
-    now = dt.datetime.now(dt.timezone.utc)
-    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
-            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(days=1))
-            .not_valid_after(now + dt.timedelta(days=825))
-            .add_extension(x509.SubjectAlternativeName(names), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .sign(key, hashes.SHA256()))
-    folder.mkdir(parents=True, exist_ok=True)
-    write_atomic(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                             serialization.NoEncryption()))
-    key_path.chmod(0o600)
-    write_atomic(cert_path, cert.public_bytes(serialization.Encoding.PEM))
-    log.info("made a self-signed certificate for %s in %s", ", ".join(dict.fromkeys(hosts)), folder)
+    """The gateway's self-signed certificate and key in ``folder`` (made on first run, and again
+    when the address phones use is not among its names)."""
+    existed = (folder / "cert.pem").exists()
+    try:
+        cert_path, key_path, made = ensure_self_signed(folder, hosts, f"freezeframe web gateway on {socket.gethostname()}")
+    except SecurityError as exc:
+        raise NodeStartError(f"the gateway's certificate: {exc}") from None
+    if made:
+        log.log(logging.WARNING if existed else logging.INFO, "made a self-signed certificate for %s in %s%s",
+                ", ".join(dict.fromkeys(hosts)), folder, " (the old one did not name that address)" if existed else "")
     return cert_path, key_path
 
 
@@ -247,8 +231,8 @@ def validate_jpeg(data: bytes, declared_wh: list[int]) -> tuple[int, int]:
 class Gateway:
     """The gateway's state; the asyncio loop runs the WebSocket side, Zenoh threads the rig side."""
 
-    def __init__(self, args: argparse.Namespace, data_dir: Path, node_id: str, clock=None):
-        self.args = args
+    def __init__(self, config: WebConfig, data_dir: Path, node_id: str, clock=None):
+        self.config = config
         self.data_dir = data_dir
         self.node_id = node_id
         self.clock = clock or SystemClock()
@@ -261,31 +245,19 @@ class Gateway:
         self.rig_up = False
         self.loop: asyncio.AbstractEventLoop | None = None
         self.results: dict[str, str] = {}      # shot -> video url
-        self.max_upload_bytes = min(WEB_MAX_UPLOAD_BYTES, int(args.max_upload_mb * 2**20))
+        self.max_upload_bytes = min(WEB_MAX_UPLOAD_BYTES, int(config.max_upload_mb * 2**20))
         self.static_dir = resources.files("web")
         self.counters: dict[str, int] = {}
-        # the gateway's own offset, cached after each burst: (host_from_local at ref, ref local, drift ppm, est)
-        self._gw: tuple[float, int, float, object] | None = None
 
     # -- host time ----------------------------------------------------------------------
     def host_now_ns(self) -> int | None:
         """The host's time now by the gateway's estimate, or None before it is synced."""
-        gw = self._gw
-        if gw is None:
-            return None
-        local = self.clock.now_ns()
-        off, ref, drift_ppm, _ = gw
-        return int(local + off + drift_ppm * 1e-6 * (local - ref))
-
-    def _after_gateway_burst(self) -> None:
-        est = self.sync.estimate() if self.sync is not None else None
-        if est is not None:
-            self._gw = (est.host_from_local_ns, self.clock.now_ns(), est.host_from_local_drift_ppm, est)
-        self._update_rig_state()
+        sync = self.sync
+        return None if sync is None else sync.host_now_ns()
 
     def _update_rig_state(self) -> None:
         with self.lock:
-            up = self.node is not None and bool(self.hosts) and self._gw is not None
+            up = self.node is not None and bool(self.hosts) and self.sync is not None and self.sync.latest() is not None
             changed = up != self.rig_up
             self.rig_up = up
             if changed and up:
@@ -297,12 +269,12 @@ class Gateway:
 
     def _rig_msg(self) -> WebRig:
         if self.rig_up:
-            return WebRig(True, f"rig {self.args.rig}: host reachable, gateway synchronised")
+            return WebRig(True, f"rig {self.config.rig}: host reachable, gateway synchronised")
         if self.node is None:
-            where = ", ".join(self.args.connect) or "the default address"
+            where = ", ".join(self.config.connect) or "the default address"
             return WebRig(False, f"waiting for the rig: no router at {where}")
         if not self.hosts:
-            return WebRig(False, f"waiting for the rig: the host of rig {self.args.rig} is not running")
+            return WebRig(False, f"waiting for the rig: the host of rig {self.config.rig} is not running")
         return WebRig(False, "waiting for the rig: synchronising the gateway's clock with the host")
 
     # -- sending (from any thread) ------------------------------------------------------
@@ -343,7 +315,7 @@ class Gateway:
             for c in self.cams.values():
                 if c.ws is not None and c.camera_ok:
                     self._declare(c)
-        threading.Thread(target=self.sync.run, args=(self.args.resync_s, self._after_gateway_burst),
+        threading.Thread(target=self.sync.run, args=(self.config.resync_s, self._update_rig_state),
                          daemon=True, name="gateway-sync").start()
         threading.Thread(target=self._resend_loop, daemon=True, name="resend").start()
         self._update_rig_state()
@@ -354,7 +326,6 @@ class Gateway:
                 self._undeclare(c)
             self.node = None
             self.sync = None
-            self._gw = None
             self.hosts.clear()
         self._update_rig_state()
 
@@ -385,15 +356,14 @@ class Gateway:
         c.shoots[msg.shot] = msg
         c.missed.pop(msg.shot, None)
         # the offset at the instant (drift included), found on the browser's clock
-        target_local = int(msg.capture_at_ns - c.estimator.estimate().host_from_local_ns)
-        offset_ns = c.estimator.estimate(target_local).host_from_local_ns
-        capture = msg.settings.get("capture_mode", self.args.capture)
+        offset_ns = c.estimator.local_from_host_ns(msg.capture_at_ns)[1].host_from_local_ns
+        capture = msg.settings.get("capture_mode", self.config.capture)
         if capture not in ("auto", "still", "stream"):
-            capture = self.args.capture
+            capture = self.config.capture
         self._post(c.ws, WebShoot(msg.shot, msg.capture_at_ns // 1000, msg.deadline_ns // 1000,
                                   int(round(offset_ns / 1000)), capture,
-                                  int(msg.settings.get("jpeg_quality", self.args.jpeg_quality)),
-                                  int(msg.settings.get("max_width", self.args.max_width))))
+                                  int(msg.settings.get("jpeg_quality", self.config.jpeg_quality)),
+                                  int(msg.settings.get("max_width", self.config.max_width))))
 
     def on_shoot(self, msg: Shoot, key: str) -> None:
         with self.lock:
@@ -497,10 +467,9 @@ class Gateway:
 
     def _report(self, c: WebCam):
         """Publish ``sync/<cam>`` (the browser's offset to the host) and return the WebSync for the page."""
-        gw = self._gw
-        if gw is None or not c.estimator.ready():
+        gest = self.sync.latest() if self.sync is not None else None
+        if gest is None or not c.estimator.ready():
             return None
-        gest = gw[3]
         est = c.estimator.estimate()
         b_local_ns = (self.host_now_ns() or 0) - int(est.host_from_local_ns)  # the browser's clock now
         unc = math.hypot(est.uncertainty_ns, gest.uncertainty_ns)
@@ -598,8 +567,8 @@ class Gateway:
         log.info("%s %s from %s (%s)", c.cam, "reconnected" if resumed else "connected", peer,
                  hello.user_agent[:120] or "no user agent")
         await ws.send(encode_json(WebWelcome(
-            c.cam, c.token, self.node_id, self.args.rig, [self.args.width, self.args.height], self.args.capture,
-            self.args.jpeg_quality, self.args.max_width, WEB_UPLOAD_CHUNK_BYTES, self.max_upload_bytes)))
+            c.cam, c.token, self.node_id, self.config.rig, [self.config.width, self.config.height], self.config.capture,
+            self.config.jpeg_quality, self.config.max_width, WEB_UPLOAD_CHUNK_BYTES, self.max_upload_bytes)))
         await ws.send(encode_json(self._rig_msg()))
         for shot in hello.pending:
             with self.lock:
@@ -677,8 +646,8 @@ class Gateway:
             with self.lock:
                 due = self.rig_up and c.camera_ok and c.ws is ws and time.monotonic() >= c.next_burst_mono
                 if due:
-                    count = CLOCK_BURST_COUNT if len(c.estimator.samples) < 4 else max(4, CLOCK_BURST_COUNT // 3)
-                    c.next_burst_mono = time.monotonic() + self.args.resync_s
+                    count = burst_count(len(c.estimator.samples))
+                    c.next_burst_mono = time.monotonic() + self.config.resync_s
             if due:
                 await ws.send(encode_json(WebBurst(count, CLOCK_BURST_GAP_NS / NS_PER_MS)))
 
@@ -795,8 +764,8 @@ class Gateway:
             frame_local_ns = b.frame_local_us * 1000
             est = c.estimator.estimate(frame_local_ns)
             shoot = c.shoots.get(b.shot)
-        gw = self._gw
-        g_unc = gw[3].uncertainty_ns if gw is not None else 0.0
+        gw = self.sync.latest() if self.sync is not None else None
+        g_unc = gw.uncertainty_ns if gw is not None else 0.0
         offset_ns = int(round(est.host_from_local_ns))
         capture_at_ns = shoot.capture_at_ns if shoot is not None else b.capture_at_us * 1000
         frame_host_ns = frame_local_ns + offset_ns
@@ -810,7 +779,7 @@ class Gateway:
                 "gateway": self.node_id, "page_attempt": b.attempt, "frame_local_us": b.frame_local_us,
                 "target_local_us": b.target_local_us, "page_host_from_local_us": b.host_from_local_us,
                 "browser_uncertainty_ns": int(est.uncertainty_ns), "gateway_uncertainty_ns": int(g_unc),
-                "gateway_host_from_local_ns": int(gw[0]) if gw is not None else 0,
+                "gateway_host_from_local_ns": int(gw.host_from_local_ns) if gw is not None else 0,
                 "samples": est.samples, "lost": c.lost, "page": b.evidence,
             }},
         )
@@ -888,14 +857,14 @@ class Gateway:
             self.loop.call_soon_threadsafe(self.loop.stop)
 
 
-def main(args: argparse.Namespace) -> int:
-    data_dir = Path(args.data).resolve()
-    node_id = check_id(args.node_id or f"gateway-{default_node_id()}", "node id")
-    url_host = args.url_host or (args.host if args.host not in ("0.0.0.0", "::", "") else lan_address())
-    if args.cert or args.key:
-        if not (args.cert and args.key):
+def main(config: WebConfig) -> int:
+    data_dir = Path(config.data).resolve()
+    node_id = check_id(config.node_id or f"gateway-{default_node_id()}", "node id")
+    url_host = config.url_host or (config.host if config.host not in ("0.0.0.0", "::", "") else lan_address())
+    if config.cert or config.key:
+        if not (config.cert and config.key):
             raise NodeStartError("--cert and --key go together")
-        cert_path, key_path = Path(args.cert), Path(args.key)
+        cert_path, key_path = Path(config.cert), Path(config.key)
     else:
         cert_path, key_path = ensure_certificate(data_dir / "web", [url_host])
     ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
@@ -904,14 +873,14 @@ def main(args: argparse.Namespace) -> int:
     except (OSError, ssl.SSLError) as exc:
         raise NodeStartError(f"cannot use the certificate {cert_path} / {key_path}: {exc}") from None
     logging.getLogger("websockets").setLevel(logging.WARNING)
-    gateway = Gateway(args, data_dir, node_id)
-    gateway.start_server(args.host, args.port, ctx)
-    port = args.port
+    gateway = Gateway(config, data_dir, node_id)
+    gateway.start_server(config.host, config.port, ctx)
+    port = config.port
     url = f"https://{url_host}:{port}/" if ":" not in url_host else f"https://[{url_host}]:{port}/"
-    print(f"freezeframe web {node_id}: open {url} on each phone (rig {args.rig})", flush=True)
+    print(f"freezeframe web {node_id}: open {url} on each phone (rig {config.rig})", flush=True)
     print(f"certificate {cert_path} (SHA-256 {certificate_fingerprint(cert_path)}): the browser warns once about "
           "a self-signed certificate; accept it for this address", flush=True)
-    if not args.no_qr:
+    if not config.no_qr:
         print(qr_text(url), flush=True)
 
     stop = threading.Event()
@@ -926,7 +895,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         while not stop.is_set():
             try:
-                with Node(args, "web", node_id) as node:
+                with Node(config, "web", node_id) as node:
                     # Node installed its own signal handlers: they set node.stopping.
                     gateway.attach(node)
                     node.wait()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 from pathlib import Path
 
@@ -18,10 +17,11 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
-def node_args(endpoint: str, data: Path, node_id: str, rig: str = "rig") -> argparse.Namespace:
-    """Options of a client node on an explicit loopback endpoint, scouting off."""
-    return argparse.Namespace(rig=rig, mode="client", listen=[], connect=[endpoint], multicast="off",
-                              zenoh_config=None, node_id=node_id, data=str(data), rerun=["off"], recording_id=None)
+def node_args(endpoint: str, data: Path, node_id: str, rig: str = "rig"):
+    """A ``NodeOptions`` of a client node on an explicit loopback endpoint, scouting off."""
+    from nodes.runtime.options import NodeOptions
+
+    return NodeOptions(rig=rig, mode="client", connect=(endpoint,), node_id=node_id, data=str(data))
 
 
 @contextlib.contextmanager
@@ -39,7 +39,7 @@ def sim_rig(tmp: Path, n_cameras: int, camera_cmd, host_extra: tuple[str, ...] =
 
     ``camera_cmd(endpoint, i)`` is camera ``i``'s command line.
     """
-    from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
+    from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
     from nodes.shoot import RigClient
 
     data = tmp / "data"
@@ -62,7 +62,7 @@ def sim_rig(tmp: Path, n_cameras: int, camera_cmd, host_extra: tuple[str, ...] =
 
 def wait_until(cond, timeout_s: float, what: str) -> None:
     """Wait for ``cond()``; fail the test naming ``what`` when it does not come true in time."""
-    from nodes.procs import wait_for
+    from nodes.runtime.procs import wait_for
 
     if not wait_for(cond, timeout_s, interval_s=0.05):
         raise AssertionError(f"timed out waiting for {what}")

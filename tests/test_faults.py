@@ -14,7 +14,6 @@ host object in-process (a small tmpfs when this machine lets us mount one).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -28,7 +27,7 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nodes.procs import free_port, freezeframe_cmd, wait_for
+from nodes.runtime.procs import free_port, freezeframe_cmd, wait_for
 from pipeline.shotdir import StoreError, safe_relpath, shot_path
 from protocol.errors import ProtocolError
 from protocol.messages import ClockReport, Frame, FrameAck, Status, decode, encode, message_types
@@ -113,19 +112,19 @@ class _StubNode:
 def test_clock_watch_moves_the_estimate_by_a_step_at_once(tmp_path, step_ms):
     import threading
 
-    from nodes.camera import Camera
+    from nodes.camera import Camera, CameraConfig
     from sim.clock import SkewedClock
 
     clock = SkewedClock(offset_ns=1_234_000_000, drift_ppm=0.0)
-    cam = Camera(_StubNode(tmp_path), argparse.Namespace(), clock, source=None, net=None)
+    cam = Camera(_StubNode(tmp_path), CameraConfig(), clock, source=None)
     now = time.time_ns()
     for k in range(30):  # exchanges of the past seconds, 1 ms each way, host = true time
         t_true = now - (30 - k) * 100_000_000
-        cam.sync.estimator.add_exchange(clock.from_true_ns(t_true), t_true + 1_000_000, t_true + 1_050_000,
-                                        clock.from_true_ns(t_true + 2_050_000))
+        cam.sync.add_exchange(clock.from_true_ns(t_true), t_true + 1_000_000, t_true + 1_050_000,
+                              clock.from_true_ns(t_true + 2_050_000))
 
     def host_error_ms() -> float:
-        e = cam.sync.estimator.estimate(clock.now_ns())
+        e = cam.sync.estimate(clock.now_ns())
         return (e.to_host_ns(clock.now_ns()) - time.time_ns()) / 1e6
 
     assert abs(host_error_ms()) < 1.0
@@ -137,7 +136,7 @@ def test_clock_watch_moves_the_estimate_by_a_step_at_once(tmp_path, step_ms):
         assert abs(host_error_ms()) > abs(step_ms) / 2  # the wall clock jumped: the estimate is off
         assert cam.resync.wait(2.0)                     # noticed within a watch period, burst asked for
         assert abs(host_error_ms()) < 1.0               # and the estimate already follows the step
-        assert cam.sync.estimator.steps == 1 and cam.node.counters["clock_steps"] == 1
+        assert cam.sync.steps() == 1 and cam.node.counters["clock_steps"] == 1
     finally:
         cam.node.stopping.set()
         watcher.join(2)
@@ -146,16 +145,16 @@ def test_clock_watch_moves_the_estimate_by_a_step_at_once(tmp_path, step_ms):
 def test_clock_watch_leaves_a_window_the_estimator_restarted_alone(tmp_path):
     import threading
 
-    from nodes.camera import Camera
+    from nodes.camera import Camera, CameraConfig
     from sim.clock import SkewedClock
 
     clock = SkewedClock(offset_ns=0, drift_ppm=0.0)
-    cam = Camera(_StubNode(tmp_path), argparse.Namespace(), clock, source=None, net=None)
+    cam = Camera(_StubNode(tmp_path), CameraConfig(), clock, source=None)
 
     def exchange_now():
         t_true = time.time_ns()
-        return cam.sync.estimator.add_exchange(clock.from_true_ns(t_true), t_true + 1_000_000, t_true + 1_050_000,
-                                               clock.from_true_ns(t_true + 2_050_000))
+        return cam.sync.add_exchange(clock.from_true_ns(t_true), t_true + 1_000_000, t_true + 1_050_000,
+                                     clock.from_true_ns(t_true + 2_050_000))
     for _ in range(10):
         exchange_now()
     watcher = threading.Thread(target=cam.clock_watch_loop, daemon=True)
@@ -165,9 +164,9 @@ def test_clock_watch_leaves_a_window_the_estimator_restarted_alone(tmp_path):
         clock.step(3_000_000_000)
         assert exchange_now()  # an exchange right after the step reveals it first: the window restarts
         assert cam.resync.wait(2.0)
-        e = cam.sync.estimator.estimate(clock.now_ns())
+        e = cam.sync.estimate(clock.now_ns())
         assert abs(e.to_host_ns(clock.now_ns()) - time.time_ns()) < 1_000_000  # not moved a second time
-        assert cam.sync.estimator.steps == 1
+        assert cam.sync.steps() == 1
     finally:
         cam.node.stopping.set()
         watcher.join(2)
@@ -476,12 +475,12 @@ def test_clock_step_is_noticed_and_resynced(rig):
 
 # --- disk -------------------------------------------------------------------------------
 
-def host_args(data: Path, **kw) -> argparse.Namespace:
-    base = dict(rig="disk", mode="router", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[], multicast="off",
-                zenoh_config=None, node_id="host", data=str(data), rerun=["off"], recording_id=None,
-                allowance_ms=20.0, frame_timeout_s=2.0, forget_s=600.0, keep=0, min_free_mb=0.0, sim_truth=False)
-    base.update(kw)
-    return argparse.Namespace(**base)
+def host_args(data: Path, **kw):
+    from nodes.host import HostConfig
+
+    base = dict(rig="disk", mode="router", listen=(f"tcp/127.0.0.1:{free_port()}",), node_id="host", data=str(data),
+                allowance_ms=20.0, frame_timeout_s=2.0, min_free_mb=0.0)
+    return HostConfig(**{**base, **kw})
 
 
 class InProcessHost:

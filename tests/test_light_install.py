@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import pytest
 
-from nodes.procs import ProcessGroup, free_port, wait_for
+from nodes.runtime.procs import ProcessGroup, free_port, wait_for
 from nodes.shoot import RigClient
 from protocol.messages import Preview
 from tests.conftest import tool_node
@@ -141,9 +141,12 @@ def test_camera_help_and_import_chain_stay_light(tmp_path):
              "from nodes.cli import build_parser\n"
              "args = build_parser().parse_args(['camera', '--source', 'sim', '--sim-cameras', '2'])\n"
              "import nodes.camera as camera\n"
+             "from nodes.commands import config_from_args\n"
              "from nodes.sources import open_source\n"
-             "clock = camera.make_clock(args)\n"
-             "src = open_source(args.source, clock, args)\n"
+             "config = config_from_args(camera.CameraConfig, args)\n"
+             "clock = camera.make_clock(config)\n"
+             "src = open_source(config.source, clock, config.fps, config.sim_index, config.sim_cameras, "
+             "config.sim_seed, config.sim_size)\n"
              "cap = src.capture(clock.now_ns(), 'still')\n"
              "jpeg, size, _ = camera.encode_jpeg(cap.image, 90, 800)\n"
              "print(json.dumps({'size': size, 'modules': sorted({m.partition('.')[0] for m in sys.modules} - STARTUP)}))\n")

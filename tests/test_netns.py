@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pytest
 
-from nodes.procs import ProcessGroup, freezeframe_cmd, wait_for
+from nodes.runtime.procs import ProcessGroup, freezeframe_cmd, wait_for
 from sim.network import get_profile
 
 CAMERAS = 3

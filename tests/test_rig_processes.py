@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from nodes.procs import free_port, freezeframe_cmd, wait_for
+from nodes.runtime.procs import free_port, freezeframe_cmd, wait_for
 from protocol.codec import pack
 from protocol.messages import Frame, FrameAck, encode
 from tests.conftest import sim_rig

@@ -10,7 +10,6 @@ valid credentials cannot publish under another camera's key, subscribe to frames
 
 from __future__ import annotations
 
-import argparse
 import base64
 import json
 import subprocess
@@ -21,8 +20,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
-from nodes.runtime import Node
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
+from nodes.runtime import Node, NodeOptions
 from nodes.security import access_control, make_ca, write_rig_security
 from nodes.shoot import RigClient
 from protocol.keys import Keys
@@ -32,10 +31,9 @@ RUN_CAMS = ["cam00", "cam01", "cam02"]
 ALL_CAMS = RUN_CAMS + ["cam03", "cam04"]   # cam03, cam04: credentials only, used by the tests
 
 
-def secure_args(config: Path, endpoint: str, data: Path, node_id: str) -> argparse.Namespace:
-    return argparse.Namespace(rig="rig", mode="client", listen=[], connect=[endpoint], multicast="off",
-                              zenoh_config=str(config), node_id=node_id, data=str(data), rerun=["off"],
-                              recording_id=None)
+def secure_args(config: Path, endpoint: str, data: Path, node_id: str) -> NodeOptions:
+    return NodeOptions(rig="rig", mode="client", connect=(endpoint,), zenoh_config=str(config), node_id=node_id,
+                       data=str(data))
 
 
 def open_raw(config: dict, endpoint: str) -> zenoh.Session:

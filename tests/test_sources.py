@@ -4,7 +4,6 @@ device, read by the same code path)."""
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import cv2
@@ -67,12 +66,11 @@ def test_folder_source_honours_exif_orientation(tmp_path):
 
 
 def test_bad_sources_named(tmp_path):
-    args = argparse.Namespace(fps=None)
     with pytest.raises(SourceError, match="unknown camera source 'usb'"):
-        open_source("usb", SystemClock(), args)
+        open_source("usb", SystemClock())
     with pytest.raises(SourceError, match="does not exist"):
-        open_source(f"video:{tmp_path / 'none.mp4'}", SystemClock(), args)
+        open_source(f"video:{tmp_path / 'none.mp4'}", SystemClock())
     with pytest.raises(SourceError, match="holds no images"):
-        open_source(f"folder:{tmp_path}", SystemClock(), args)
+        open_source(f"folder:{tmp_path}", SystemClock())
     with pytest.raises(SourceError, match="cannot open OpenCV source"):
-        open_source(f"opencv:{tmp_path / 'nothing.mjpg'}", SystemClock(), args)
+        open_source(f"opencv:{tmp_path / 'nothing.mjpg'}", SystemClock())

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 import pytest
 
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
 from nodes.shoot import RigClient
 from protocol.messages import Result
 from tests.conftest import tool_node

@@ -4,23 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from nodes.runtime import add_node_args
+from nodes.commands import command
+from nodes.runtime.options import add_node_args
 
-
-def _run_node(module: str):
-    def handler(args: argparse.Namespace) -> int:
-        import importlib
-
-        from nodes.cli import UserError
-        from nodes.runtime import NodeStartError
-        from nodes.sources import SourceError
-
-        try:
-            return importlib.import_module(module).main(args)
-        except (NodeStartError, SourceError) as exc:
-            raise UserError(str(exc), 1) from None
-
-    return handler
+# Start-up errors of a node (unreachable router, unusable source): one line, exit 1.
+NODE_ERRORS = ("nodes.runtime.errors:NodeStartError", "nodes.sources:SourceError")
 
 
 def register(sub, bench_sub) -> None:
@@ -37,7 +25,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--keep", type=int, default=0, help="keep only the newest N shots (0 = keep all)")
     p.add_argument("--min-free-mb", type=float, default=200.0, help="refuse new shots and frames below this free space")
     p.add_argument("--sim-truth", action="store_true", help="write truth/ for frames from simulated cameras")
-    p.set_defaults(func=_run_node("nodes.host"))
+    p.set_defaults(func=command("nodes.host", "HostConfig", errors=NODE_ERRORS))
 
     p = sub.add_parser("camera", help="run a camera: sync its clock, capture at the instant, upload")
     add_node_args(p)
@@ -61,14 +49,14 @@ def register(sub, bench_sub) -> None:
     g.add_argument("--sim-step-ms", type=float, default=0.0, help="make this camera's wall clock jump by this much once")
     g.add_argument("--sim-upload-delay-s", type=float, default=0.0,
                    help="hold each frame this long before its first upload (a slow uplink; the frame waits in the outbox)")
-    p.set_defaults(func=_run_node("nodes.camera"))
+    p.set_defaults(func=command("nodes.camera", "CameraConfig", errors=NODE_ERRORS))
 
     p = sub.add_parser("shoot", help="ask the host for a shot and wait until it is stored")
     add_node_args(p)
     p.add_argument("--timeout-s", type=float, default=60.0)
     p.add_argument("--wait-cameras", type=int, default=0, help="first wait until this many cameras are synchronised")
     p.add_argument("--clock-method", choices=["filtered", "single"], default=None, help=argparse.SUPPRESS)
-    p.set_defaults(func=_run_node("nodes.shoot"))
+    p.set_defaults(func=command("nodes.shoot", "ShootConfig", errors=NODE_ERRORS))
 
     p = sub.add_parser("demo", help="a whole simulated rig on this machine, ending in a bullet-time video")
     p.add_argument("--cameras", type=int, default=8)

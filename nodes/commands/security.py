@@ -6,23 +6,14 @@ import argparse
 
 
 def _security_init(args: argparse.Namespace) -> int:
-    from nodes.cli import UserError
-    from nodes.security import SecurityError, parse_cameras, write_rig_security
+    from nodes.commands import config_from_args
+    from nodes.errors import UserError
+    from nodes.security import SecurityError, SecurityInitConfig, init_main
 
     try:
-        sec = write_rig_security(args.dir, args.rig, parse_cameras(args.cameras), hosts=args.host,
-                                 port=args.port, connect_host=args.connect_host, force=args.force)
-    except (SecurityError, ValueError) as exc:
+        return init_main(config_from_args(SecurityInitConfig, args))
+    except (SecurityError, ValueError) as exc:  # a bad request: exit 2, as argparse's own errors
         raise UserError(str(exc), 2) from None
-    print(f"rig {args.rig}: CA, router certificate and Zenoh configs written to {sec.dir}")
-    print(f"clients connect to {sec.endpoint}")
-    print(f"host:     freezeframe host --zenoh-config {sec.host_config}")
-    for cam, path in sec.camera_configs.items():
-        print(f"camera:   freezeframe camera --id {cam} --zenoh-config {path}")
-    for role, path in sec.role_configs.items():
-        print(f"{role + ':':9s} --zenoh-config {path}")
-    print(f"keep {sec.dir / 'ca-key.pem'} off the rig; each camera needs only its own camera-<id>.json5")
-    return 0
 
 
 def register(sub, bench_sub) -> None:

@@ -2,22 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
-
-from nodes.runtime import add_node_args
+from nodes.commands import command
+from nodes.runtime.options import add_node_args
 
 DEFAULT_WEB_PORT = 8443
-
-
-def _run(args: argparse.Namespace) -> int:
-    from nodes.cli import UserError
-    from nodes.runtime import NodeStartError
-    from nodes.web import main
-
-    try:
-        return main(args)
-    except NodeStartError as exc:
-        raise UserError(str(exc), 1) from None
 
 
 def register(sub, bench_sub) -> None:
@@ -42,4 +30,4 @@ def register(sub, bench_sub) -> None:
     g.add_argument("--max-width", type=int, default=0, help="downscale wider photos to this width (0 = never)")
     g.add_argument("--max-upload-mb", type=float, default=16.0, help="refuse larger photo uploads (MiB)")
     g.add_argument("--resync-s", type=float, default=5.0, help="seconds between clock bursts (gateway and pages)")
-    p.set_defaults(func=_run)
+    p.set_defaults(func=command("nodes.web", "WebConfig", errors=("nodes.runtime.errors:NodeStartError",)))

@@ -78,13 +78,6 @@ def set_frame(rec, index: int) -> None:
     rec.set_time("frame", sequence=int(index))
 
 
-def log_text(rec, path: str, text: str, level: str = "INFO") -> None:
-    if rec is None:
-        return
-    rr = _rr()
-    rec.log(path, rr.TextLog(text, level=level))
-
-
 # --- texture ---
 
 def log_texture(rec, cam: str, image: np.ndarray, textures, static: bool = False) -> None:
