@@ -14,10 +14,9 @@ from viewsynth.inpaint import (
     fill_from_views,
     hole_from_mask,
     inpaint_background,
-    plane_homography,
 )
 from viewsynth.metrics import psnr
-from viewsynth.scene import Plane
+from viewsynth.scene import Plane, homography_dst_from_src
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +42,7 @@ def _look_at(name, center, target=(0.0, 0.0, 2.0)):
     return CameraModel(name, (320, 240), K, np.zeros(5), R, -R @ np.asarray(center, float))
 
 
-def test_convention_plane_homography_maps_dst_pixels_to_src_pixels():
+def test_convention_homography_dst_from_src_maps_src_pixels_to_dst_pixels():
     a = _look_at("a", np.array([0.0, -0.2, -1.0]))
     b = _look_at("b", np.array([0.8, 0.1, -0.7]))
     plane = Plane([0.0, 0.0, 2.0], [0.1, 0.0, -1.0])
@@ -55,9 +54,26 @@ def test_convention_plane_homography_maps_dst_pixels_to_src_pixels():
     X = plane.point + rng.uniform(-1, 1, (20, 1)) * u + rng.uniform(-1, 1, (20, 1)) * v
     xa, _ = a.project(X)
     xb, _ = b.project(X)
-    H = plane_homography(a, b, plane)  # H_src_from_dst with dst = a, src = b
+    H = homography_dst_from_src(b, a, plane)  # x_b ~ H x_a
     p = np.c_[xa, np.ones(20)] @ H.T
     assert np.abs(p[:, :2] / p[:, 2:] - xb).max() < 1e-8
+    # not rescaled: the third coordinate is the depth in dst over the depth in src
+    za = (X @ a.R.T + a.t)[:, 2]
+    zb = (X @ b.R.T + b.t)[:, 2]
+    assert np.allclose(p[:, 2], zb / za)
+    # the other direction is its inverse
+    H_ab = homography_dst_from_src(a, b, plane)
+    assert np.allclose(H_ab @ H / (H_ab @ H)[2, 2], np.eye(3), atol=1e-10)
+    # cv2.warpPerspective(src_image, H, dst_size) puts a src pixel where dst sees the same plane point
+    img = np.zeros((240, 320), np.uint8)
+    u, v = np.rint(xa[0]).astype(int)
+    img[v - 1:v + 2, u - 1:u + 2] = 255
+    warped = cv2.warpPerspective(img, H, (320, 240))
+    m = cv2.moments(warped)
+    q = H @ [u, v, 1.0]
+    assert np.allclose([m["m10"] / m["m00"], m["m01"] / m["m00"]], q[:2] / q[2], atol=0.5)
+    with pytest.raises(ValueError, match="passes through camera a"):
+        homography_dst_from_src(b, a, Plane(a.center, [0.0, 0.0, 1.0]))
 
 
 @pytest.mark.parametrize("method", ["telea", "ns", "pyramid"])
@@ -131,7 +147,7 @@ def test_unknown_method_and_bad_hole_are_refused():
 def test_texture_camera_writes_the_three_files(sim, tmp_path):
     import shutil
 
-    from nodes.texture import texture_camera
+    from pipeline.texture import texture_camera
     from viewsynth.segment import make_segmenter
     from viewsynth.textures import decode_textures, texture_paths
 
@@ -158,7 +174,7 @@ def test_texture_camera_writes_the_three_files(sim, tmp_path):
 def test_texture_camera_without_geometry_uses_telea(sim, tmp_path):
     import shutil
 
-    from nodes.texture import texture_camera
+    from pipeline.texture import texture_camera
     from tests.tflite_reference import installed_models
     from viewsynth.segment import make_segmenter
 
@@ -174,7 +190,7 @@ def test_texture_camera_without_geometry_uses_telea(sim, tmp_path):
 
 
 def test_texture_camera_missing_frame(tmp_path):
-    from nodes.texture import texture_camera
+    from pipeline.texture import texture_camera
     from viewsynth.segment import make_segmenter
 
     with pytest.raises(FileNotFoundError, match="cam09"):

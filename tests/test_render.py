@@ -17,8 +17,8 @@ from viewsynth.colormatch import brightness_jumps, match_colours, solve_gains
 from viewsynth.metrics import psnr, ssim
 from viewsynth.path import look_at_rotation, make_path
 from viewsynth.render import (Renderer, _project_map, intersect_cylinder, intersect_cylinder_pinhole, pixel_rays,
-                              plan_path, plane_homography, prepare_source)
-from viewsynth.scene import Cylinder, Plane, ShotGeometry
+                              plan_path, prepare_source)
+from viewsynth.scene import Cylinder, Plane, ShotGeometry, homography_dst_from_src
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 UP = np.array([0.0, -1.0, 0.0])  # world y down, as in the simulator
@@ -87,7 +87,7 @@ def _renderer(cams, data, skip=(), **kw):
 def test_convention_homography_maps_virtual_pixels_to_source_pixels_through_the_plane():
     cams = _cameras(3)
     v, s = cams["c00"], cams["c02"]
-    H = plane_homography(v, s, PLANE)
+    H = homography_dst_from_src(s, v, PLANE)
     X = np.array([[0.3, -0.2, 2.0], [-0.7, 0.4, 2.0]])  # on the plane
     uv_v, _ = v.project(X)
     uv_s, _ = s.project(X)

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel
-from viewsynth.scene import Plane
+from viewsynth.scene import Plane, homography_dst_from_src
 
 MIN_OVERLAP_PX = 200
 DARK_LEVEL = 24  # background pixels at or below this (0..255) in any channel are not compared
@@ -48,13 +48,11 @@ def pair_ratio(cam_i: CameraModel, bg_i: np.ndarray, mask_i: np.ndarray, cam_j: 
     Returns:
         (3,) ratio and the number of pixels it was measured on (0: no overlap, ratio ones).
     """
-    from viewsynth.render import plane_homography
-
     ci, bi = _small(cam_i, bg_i, work_width_px)
     _, mi = _small(cam_i, mask_i, work_width_px)
     cj, bj = _small(cam_j, bg_j, work_width_px)
     _, mj = _small(cam_j, mask_j, work_width_px)
-    H = plane_homography(ci, cj, plane)  # i pixel -> j pixel
+    H = homography_dst_from_src(cj, ci, plane)  # j from i: WARP_INVERSE_MAP brings j's image into i
     wh = ci.image_size_wh
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     bj_in_i = cv2.warpPerspective(bj, H, wh, flags=flags, borderMode=cv2.BORDER_CONSTANT)

@@ -5,14 +5,13 @@ Methods:
     ``ns``         Navier-Stokes (Bertalmio et al.), ``cv2.INPAINT_NS``.
     ``pyramid``    Telea at a reduced scale, upscaled and pasted into the hole only: several
                    times faster, blurrier.
-    ``multiview``  first copy what a neighbouring camera saw, warped through the background
-                   plane's homography (``plane_homography``), then inpaint (Telea) only what no
-                   camera saw.
+    ``multiview``  first copy what a neighbouring camera saw, each hole pixel back-projected
+                   onto the background plane and looked up in that camera, then inpaint (Telea)
+                   only what no camera saw.
 
 Convention:
     Images are RGB uint8 (H, W, 3). A hole mask is uint8 (H, W), 255 = to fill (bool and
-    0..1 float masks are accepted: non-zero = hole). Homographies map homogeneous pixels:
-    ``x_src ~ H_src_from_dst @ x_dst``.
+    0..1 float masks are accepted: non-zero = hole).
 """
 
 from __future__ import annotations
@@ -94,30 +93,6 @@ def inpaint_pyramid(image: np.ndarray, hole: np.ndarray, scale: float = 0.25, ra
     sel = hole > 0
     out[sel] = up[sel]
     return out
-
-
-def plane_homography(cam_dst: CameraModel, cam_src: CameraModel, plane: Plane) -> np.ndarray:
-    """Homography induced by a world plane, from ``cam_dst``'s pixels to ``cam_src``'s.
-
-    Convention:
-        With cam_from_world poses, the plane ``n . X = c`` is ``n_d . X_d = d_d`` in the
-        destination camera's frame (``n_d = R_d n``, ``d_d = c + n_d . t_d``), and
-        ``X_s = (R_rel + t_rel n_d^T / d_d) X_d`` for points on it, so
-        ``H_src_from_dst = K_s (R_rel + t_rel n_d^T / d_d) K_d^-1`` with
-        ``R_rel = R_s R_d^T``, ``t_rel = t_s - R_rel t_d``. Lens distortion is ignored.
-
-    Returns:
-        (3, 3) ``H_src_from_dst``: ``x_src ~ H @ x_dst``.
-    """
-    n_d = cam_dst.R @ plane.normal
-    c = float(plane.normal @ plane.point)
-    d_d = c + float(n_d @ cam_dst.t)
-    if abs(d_d) < 1e-12:
-        raise ValueError(f"the plane passes through camera {cam_dst.name}'s centre")
-    R_rel = cam_src.R @ cam_dst.R.T
-    t_rel = cam_src.t - R_rel @ cam_dst.t
-    H = cam_src.K @ (R_rel + np.outer(t_rel, n_d) / d_d) @ np.linalg.inv(cam_dst.K)
-    return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
 
 
 @dataclass

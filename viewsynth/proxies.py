@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from viewsynth.camera import CameraModel
-from viewsynth.scene import BACKGROUND, FOREGROUND, Cylinder, Plane
+from viewsynth.scene import BACKGROUND, FOREGROUND, Cylinder, Plane, homography_dst_from_src
 
 RING_COVERAGE_DEG = 180.0
 
@@ -464,18 +464,6 @@ def per_camera_planes(points_bg: np.ndarray, cameras: dict[str, CameraModel], fa
     return out
 
 
-def plane_homography(plane: Plane, cam_src: CameraModel, cam_dst: CameraModel) -> np.ndarray:
-    """(3, 3) H with ``x_dst ~ H x_src`` for points on ``plane`` (undistorted pixels)."""
-    R = cam_dst.R @ cam_src.R.T
-    t = cam_dst.t - R @ cam_src.t
-    n_c = cam_src.R @ plane.normal  # plane in the source camera frame: n_c . X = d
-    d = float(n_c @ (cam_src.R @ plane.point + cam_src.t))
-    if abs(d) < 1e-12:
-        raise ValueError(f"plane passes through camera {cam_src.name}")
-    H = cam_dst.K @ (R + np.outer(t, n_c) / d) @ np.linalg.inv(cam_src.K)
-    return H / H[2, 2]
-
-
 def cylinder_mask(cyl: Cylinder, cam: CameraModel, dilate_px: int = 8) -> np.ndarray:
     """(H, W) uint8 mask (255 inside) of the cylinder's image in ``cam``."""
     import cv2
@@ -518,7 +506,7 @@ def score_plane(planes: Plane | dict[str, Plane], cameras: dict[str, CameraModel
         ca, cb = cameras[a], cameras[b]
         s = min(1.0, max_side_px / max(cb.image_size_wh))
         try:
-            H = plane_homography(pl, ca, cb)
+            H = homography_dst_from_src(cb, ca, pl)
         except ValueError:
             continue
         S_b = np.diag([s, s, 1.0])

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel
-from viewsynth.scene import Cylinder, Plane
+from viewsynth.scene import Cylinder, Plane, homography_dst_from_src
 
 INVALID_COORD = -16.0  # map value outside every image: BORDER_CONSTANT gives 0 there
 
@@ -115,19 +115,6 @@ def prepare_source(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray, bg_r
 
 
 # --------------------------------------------------------------------------- geometry
-
-
-def plane_homography(virtual: CameraModel, source: CameraModel, plane: Plane) -> np.ndarray:
-    """``H_src_from_virtual`` (3, 3): virtual pixel -> source pixel through ``plane`` (pinhole both)."""
-    n_v = virtual.R @ plane.normal
-    d_v = float(plane.normal @ plane.point + n_v @ virtual.t)
-    if abs(d_v) < 1e-12:
-        raise RenderError(f"the background plane passes through virtual camera {virtual.name}")
-    R_rel = source.R @ virtual.R.T
-    t_rel = source.t - R_rel @ virtual.t
-    # Not rescaled: the third homogeneous coordinate keeps the sign of the source depth over
-    # the virtual depth, which ``_covers`` reads.
-    return source.K @ (R_rel + np.outer(t_rel, n_v) / d_v) @ np.linalg.inv(virtual.K)
 
 
 def pixel_rays(cam: CameraModel, roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
@@ -702,7 +689,12 @@ class Renderer:
         room_hit = intersect_room(virtual.center, full_rays, self.room) if self.room is not None else None
         for s in srcs:
             if not by_rays:
-                bg.append(("H", plane_homography(virtual, s.cam, s.plane)))
+                # H_src_from_virtual, not rescaled: ``_covers`` reads the sign of its depth ratio
+                try:
+                    H = homography_dst_from_src(s.cam, virtual, s.plane)
+                except ValueError as exc:
+                    raise RenderError(f"background plane: {exc}") from exc
+                bg.append(("H", H))
                 continue
             if room_hit is not None:
                 mx, my, _ = _project_map(s.cam, room_hit[0], room_hit[1])

@@ -50,6 +50,39 @@ class Plane:
         return cls(d["point"], d["normal"])
 
 
+def homography_dst_from_src(cam_dst: CameraModel, cam_src: CameraModel, plane: Plane) -> np.ndarray:
+    """The homography a world plane induces from ``cam_src``'s pixels to ``cam_dst``'s.
+
+    Convention:
+        ``x_dst ~ H @ x_src`` for homogeneous pixels ``(u, v, 1)`` of points on ``plane``
+        (pinhole: lens distortion ignored). With cam_from_world poses the plane ``n . X = c`` is
+        ``n_s . X_s = d_s`` in the source camera's frame (``n_s = R_s n``, ``d_s = c + n_s . t_s``),
+        and ``X_d = (R_rel + t_rel n_s^T / d_s) X_s`` on it, with ``R_rel = R_d R_s^T``,
+        ``t_rel = t_d - R_rel t_s``; so ``H = K_d (R_rel + t_rel n_s^T / d_s) K_s^-1``.
+        H is not rescaled: the third coordinate of ``H @ (u, v, 1)`` is the point's depth in
+        ``cam_dst`` over its depth in ``cam_src`` (positive when it is in front of both).
+        For ``cv2.warpPerspective(src_image, H, dst_size)``; with ``cv2.WARP_INVERSE_MAP`` it
+        takes ``dst``'s image into ``src``'s pixels.
+
+    Args:
+        cam_dst, cam_src: the cameras (in the order of the name: dst from src).
+        plane: the world plane.
+
+    Returns:
+        (3, 3) ``H_dst_from_src``.
+
+    Raises:
+        ValueError: the plane passes through ``cam_src``'s centre (no homography).
+    """
+    n_s = cam_src.R @ plane.normal
+    d_s = float(plane.normal @ plane.point + n_s @ cam_src.t)
+    if abs(d_s) < 1e-12:
+        raise ValueError(f"the plane passes through camera {cam_src.name}'s centre")
+    R_rel = cam_dst.R @ cam_src.R.T
+    t_rel = cam_dst.t - R_rel @ cam_src.t
+    return cam_dst.K @ (R_rel + np.outer(t_rel, n_s) / d_s) @ np.linalg.inv(cam_src.K)
+
+
 @dataclass
 class Cylinder:
     """A vertical cylinder proxy for the subject.
