@@ -229,40 +229,31 @@ def robust_inliers(points: np.ndarray, k: float = 8.0) -> np.ndarray:
 
 
 def kmeans(features: np.ndarray, k: int = 2, seed: int = 0, iters: int = 50, restarts: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """Lloyd's k-means with k-means++ seeding and restarts (deterministic for a seed).
+    """k-means with k-means++ seeding and restarts: ``cv2.kmeans`` (deterministic for a seed).
 
     Args:
-        features: (N, D) float.
+        features: (N, D) or (N,) float (clustered in float32, as cv2 requires).
         k: clusters.
+        seed: OpenCV's RNG seed, set before clustering (``cv2.setRNGSeed``: its RNG is per thread).
+        iters: Lloyd iterations per restart at most.
+        restarts: k-means++ seedings tried; the least compact result is kept.
 
     Returns:
-        (N,) int labels in [0, k) and (k, D) centres of the best restart (least inertia).
+        (N,) int labels in [0, k) and (k, D) float64 centres (the mean of each cluster).
     """
+    import cv2
+
     X = np.asarray(features, dtype=np.float64)
     if X.ndim == 1:
         X = X[:, None]
     if X.ndim != 2 or len(X) < k:
         raise ValueError(f"k-means needs (N, D) features with N >= k = {k}, got shape {X.shape}")
-    rng = np.random.default_rng(seed)
-    best = (np.inf, None, None)
-    for _ in range(restarts):
-        centers = [X[rng.integers(len(X))]]
-        for _ in range(1, k):
-            d2 = np.min([((X - c) ** 2).sum(1) for c in centers], axis=0)
-            p = d2 / d2.sum() if d2.sum() > 0 else None
-            centers.append(X[rng.choice(len(X), p=p)])
-        C = np.array(centers)
-        for _ in range(iters):
-            lab = np.argmin(((X[:, None, :] - C[None]) ** 2).sum(2), axis=1)
-            newC = np.array([X[lab == j].mean(0) if np.any(lab == j) else C[j] for j in range(k)])
-            if np.allclose(newC, C):
-                break
-            C = newC
-        lab = np.argmin(((X[:, None, :] - C[None]) ** 2).sum(2), axis=1)
-        inertia = ((X - C[lab]) ** 2).sum()
-        if inertia < best[0]:
-            best = (inertia, lab, C)
-    return best[1], best[2]
+    cv2.setRNGSeed(int(seed))
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, int(iters), 1e-6)
+    _, lab, _ = cv2.kmeans(X.astype(np.float32), k, None, criteria, int(restarts), cv2.KMEANS_PP_CENTERS)
+    lab = lab.ravel().astype(np.int64)
+    centers = np.array([X[lab == j].mean(0) if np.any(lab == j) else np.full(X.shape[1], np.nan) for j in range(k)])
+    return lab, centers
 
 
 def split_foreground(points: np.ndarray, rig_from_world: np.ndarray, up: np.ndarray, subject: np.ndarray,
