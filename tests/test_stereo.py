@@ -211,20 +211,6 @@ def test_bad_pixel_rate_ignores_unknown_truth():
     assert stereo.bad_pixel_rate(est, truth, 1.0) == pytest.approx(100 / 3)
 
 
-def test_inpaint_only_changes_holes(pair):
-    left = pair[0]
-    holes = np.zeros((H, W), np.uint8)
-    holes[40:44, 50:60] = 255
-    damaged = left.copy()
-    damaged[holes > 0] = 0
-    for method in ("telea", "ns"):
-        out = stereo.inpaint(damaged, holes, method)
-        np.testing.assert_array_equal(out[holes == 0], left[holes == 0])
-        assert out[holes > 0].mean() > 20  # filled, not left black
-    with pytest.raises(ValueError, match="telea"):
-        stereo.inpaint(left, holes, "magic")
-
-
 def test_distortion_maps_identity_without_distortion():
     mx, my = stereo.distortion_maps(_K(), np.zeros(5), (W, H))
     ys, xs = np.mgrid[0:H, 0:W]

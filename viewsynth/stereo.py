@@ -2,7 +2,8 @@
 
 The method of the report "Novel View Generation Using Sparse Views": from a rectified stereo
 pair, compute disparity, turn it into a point cloud, move the cloud by a rigid transform,
-project it into the new view, mark what no point reached as holes (255) and inpaint them.
+project it into the new view, mark what no point reached as holes (255) and inpaint them
+(``viewsynth.inpaint``).
 
 Convention:
     Rectified pair: the right camera is the left one translated by ``+baseline`` along the
@@ -20,6 +21,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from viewsynth.inpaint import inpaint_background
 
 #: Left-right consistency tolerance, pixels.
 LR_TOLERANCE_PX = 1.0
@@ -502,33 +505,6 @@ def sample_source(depth_novel: np.ndarray, K_novel: np.ndarray, R_src_from_novel
 
 
 # ---------------------------------------------------------------------------------------------
-# Holes
-# ---------------------------------------------------------------------------------------------
-
-
-def inpaint(image: np.ndarray, holes: np.ndarray, method: str = "telea", radius_px: float = 3.0) -> np.ndarray:
-    """Fill the holes of an image with OpenCV's Telea or Navier-Stokes inpainting.
-
-    Args:
-        image: (H, W, 3) uint8 RGB.
-        holes: (H, W) uint8, 255 (non-zero) = hole.
-        method: ``"telea"`` or ``"ns"``.
-        radius_px: neighbourhood radius, pixels.
-
-    Returns:
-        (H, W, 3) uint8, equal to ``image`` outside the holes.
-    """
-    flags = {"telea": cv2.INPAINT_TELEA, "ns": cv2.INPAINT_NS}
-    if method not in flags:
-        raise ValueError(f"inpainting method must be 'telea' or 'ns', got {method!r}")
-    _check_same_size(image, holes, "image and hole mask")
-    mask = (np.asarray(holes) > 0).astype(np.uint8) * 255
-    if not mask.any():
-        return image.copy()
-    return cv2.inpaint(np.ascontiguousarray(image), mask, radius_px, flags[method])
-
-
-# ---------------------------------------------------------------------------------------------
 # Rectification
 # ---------------------------------------------------------------------------------------------
 
@@ -667,7 +643,7 @@ def render_novel_view(image_src: np.ndarray, disp_src: np.ndarray, K_src: np.nda
     R_sn, t_sn = invert_pose(R_novel_from_src, t_novel_from_src)
     warped, holes = sample_source(depth_novel, K_novel, R_sn, t_sn, image_src, K_src, disp_src,
                                   K_src[0, 0] * baseline, valid_src=valid_src)
-    image = warped.copy() if inpaint_method is None else inpaint(warped, holes, inpaint_method)
+    image = warped.copy() if inpaint_method is None else inpaint_background(warped, holes, inpaint_method)[0]
     return NovelView(image, warped, holes, depth_novel)
 
 
@@ -729,7 +705,7 @@ def distort_view(view: NovelView, maps: tuple[np.ndarray, np.ndarray], inpaint_m
                       borderMode=cv2.BORDER_CONSTANT).astype(np.float64)
     depth[depth <= 0] = np.nan
     warped[holes > 0] = 0
-    return NovelView(inpaint(warped, holes, inpaint_method), warped, holes, depth)
+    return NovelView(inpaint_background(warped, holes, inpaint_method)[0], warped, holes, depth)
 
 
 def forward_warp_baseline(image_src: np.ndarray, disp_raw: np.ndarray, K_src: np.ndarray, baseline: float,
@@ -746,7 +722,7 @@ def forward_warp_baseline(image_src: np.ndarray, disp_raw: np.ndarray, K_src: np
     depth, vals = splat_depth(pn, K_novel, size_wh, 1.0, values=cols)
     holes = np.where(np.isfinite(depth), 0, 255).astype(np.uint8)
     warped = vals.astype(np.uint8)
-    return NovelView(inpaint(warped, holes, inpaint_method), warped, holes, depth)
+    return NovelView(inpaint_background(warped, holes, inpaint_method)[0], warped, holes, depth)
 
 
 def bad_pixel_rate(disp: np.ndarray, disp_true: np.ndarray, threshold_px: float) -> float:
