@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -415,12 +414,3 @@ def convert_tflite(tflite_bytes: bytes, extra_outputs: tuple[str, ...] = ()):
         ConversionError: unsupported operator, quantised integer weights, or a shape mismatch.
     """
     return _Converter(bytes(tflite_bytes), extra_outputs).convert()
-
-
-def convert_file(tflite_path: str | Path, onnx_path: str | Path) -> ConversionReport:
-    """Convert ``tflite_path`` and write the ONNX model atomically to ``onnx_path``."""
-    from viewsynth.camera import write_atomic
-
-    model, report = convert_tflite(Path(tflite_path).read_bytes())
-    write_atomic(onnx_path, model.SerializeToString())
-    return report
