@@ -14,6 +14,7 @@ host object in-process (a small tmpfs when this machine lets us mount one).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -506,6 +507,7 @@ class InProcessHost:
         return s, reason
 
     def close(self):
+        self.host.close()
         self.node.__exit__(None, None, None)
 
 
@@ -529,7 +531,8 @@ def test_textures_stored_while_the_host_did_not_listen_count_as_done(tmp_path):
         write_atomic(paths["fg"], b"stand-in")  # the worker's last file; its message is lost
         h.host.on_alive("ff/disk/alive/texture/w2", True)
         assert "cam00" in s.textures_done and "cam00" not in s.jobs
-        assert json.loads((s.dir / "shot.json").read_text())["textures_done"] == ["cam00"]
+        # shot.json follows the state within the recorder's coalescing delay
+        assert wait_for(lambda: json.loads((s.dir / "shot.json").read_text())["textures_done"] == ["cam00"], 5)
     finally:
         h.close()
 
@@ -618,13 +621,13 @@ def test_full_disk_refuses_frames_and_shots_and_leaves_no_partial_file(small_dis
         reason, retry = h.host._store_frame(frame)
         assert "disk nearly full" in reason and retry  # the camera keeps it and sends it again
         # 2. without the reserve the write itself fails (ENOSPC) and cleans up after itself
-        h.host.args.min_free_mb = -1000.0
+        h.host.config = dataclasses.replace(h.host.config, min_free_mb=-1000.0)
         big = Frame(s2.shot, "cam00", jpeg_of(1200, 900, 2), [1200, 900], 0.0, 1, 1, 0, 0, 0)
         assert len(big.jpeg) > 300_000
         reason, retry = h.host._store_frame(big)
         assert "not stored" in reason and "No space left" in reason and retry
         assert not (s2.dir / "frames" / "cam00.jpg").exists() and no_partial_files(data)
-        h.host.args.min_free_mb = 1.0
+        h.host.config = dataclasses.replace(h.host.config, min_free_mb=1.0)
         # 3. a new shot is refused with a clear error, published for the asker
         assert h.host.shoot(request_id="r3") is None
         assert wait_for(lambda: any(m.shot == "refused-r3" for m in h.statuses), 5)
