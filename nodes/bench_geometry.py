@@ -107,7 +107,7 @@ def _proxy_errors(geo, truth: dict) -> dict:
 
 
 def bench_sim(work: Path, n_cameras: int, warm_repeat: int = 3) -> dict:
-    from nodes.geometry import process_shot
+    from pipeline.geometry import process_shot
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
     from viewsynth.sfm import pose_errors
@@ -194,7 +194,7 @@ def bench_sceaux(work: Path, root: Path) -> dict:
 
 
 def bench_dino(work: Path, root: Path) -> dict:
-    from nodes.geometry import process_shot
+    from pipeline.geometry import process_shot
     from viewsynth.importers import read_middlebury_par
     from viewsynth.sfm import SfMError, SfMOptions, pose_errors, run_sfm
 
@@ -252,7 +252,7 @@ def pose2sim_shot(root: Path, shot: Path, frame: int = POSE2SIM_FRAME) -> dict[s
 
 def overlay(geo, shot: Path, path: Path, height_px: int = 480) -> None:
     """Foreground (red) and background (blue) points and the cylinder outline drawn on each frame, side by side."""
-    from nodes.geometry import frame_files
+    from pipeline.geometry import frame_files
     from viewsynth.proxies import cylinder_mask
 
     files = frame_files(shot)
@@ -274,7 +274,7 @@ def overlay(geo, shot: Path, path: Path, height_px: int = 480) -> None:
 
 
 def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
-    from nodes.geometry import process_shot
+    from pipeline.geometry import process_shot
     from viewsynth.importers import read_qualisys_qca
     from viewsynth.sfm import SfMError, SfMOptions, pose_errors, run_sfm
 
@@ -305,7 +305,7 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
                  "stages_s": {**_stages(geo.stages_s), "segmentation": float(geo.stages_s.get("segmentation", 0.0))},
                  "total_s": total}
         if seg is not None:
-            from nodes.geometry import read_rgb, subject_masks
+            from pipeline.geometry import read_rgb, subject_masks
             from viewsynth.reuse import silhouette_evidence
 
             if masks is None:

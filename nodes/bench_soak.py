@@ -19,7 +19,7 @@ from pathlib import Path
 
 import psutil
 
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
 from nodes.runtime import Node
 from nodes.shoot import RigClient
 from protocol.constants import NS_PER_MS, NS_PER_S

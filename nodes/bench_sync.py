@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
 from nodes.runtime import Node
 from nodes.shoot import RigClient
 from pipeline.shotdir import read_json

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from nodes.errors import UserError
-from nodes.procs import ProcessGroup, free_port, freezeframe_cmd
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
 from pipeline.report import format_stages, write_report
 from nodes.runtime import DEFAULT_PORT, Node, parse_rerun_option
 from nodes.shoot import RigClient
@@ -184,7 +184,7 @@ def _send_blueprint(rec, n_cameras: int, shot_dir: Path | None) -> bool:
     """Send the rig's blueprint, with the 3D eye behind the cameras when ``shot_dir`` has a
     geometry. Sent once per recording: a viewer opening a saved recording keeps the first
     blueprint it finds, so it goes out when the eye can be aimed (after the first shot)."""
-    from nodes import viz
+    from nodes.runtime import viz
     from nodes.blueprint import rig_blueprint
     from viewsynth.scene import ShotGeometry
 

@@ -233,3 +233,27 @@ def install(dest: str | os.PathLike | None = None, wheel: str | os.PathLike | No
     }
     write_atomic(manifest_path, json.dumps(manifest, indent=2).encode())
     return InstallResult(dest, files, diffs, rels, time.perf_counter() - t0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelsInstallConfig:
+    """``freezeframe models install``."""
+
+    dest: str | None = None  # cache folder (default ``models_dir()``)
+    wheel: str | None = None  # an already downloaded mediapipe wheel
+    force: bool = False  # reinstall even when the models are there
+
+
+def main(config: ModelsInstallConfig) -> int:
+    """Install the models and print where they are."""
+    logging.getLogger("freezeframe.models").setLevel(logging.INFO)
+    try:
+        res = install(dest=config.dest, wheel=config.wheel, force=config.force)
+    except ImportError as exc:
+        raise InstallError(f"{exc}; install the server extra: pip install 'freezeframe[server]'") from None
+    for name, path in res.files.items():
+        diff = res.max_abs_diff.get(name)
+        extra = f" (max |ONNX - reference| {diff:.1e})" if diff is not None else ""
+        print(f"{name}: {path}{extra}")
+    print(f"models in {res.models_dir} ({res.seconds:.1f} s)")
+    return 0

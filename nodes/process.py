@@ -8,9 +8,9 @@ geometry, the textures, ``bullet_time.mp4`` and ``report.json``.
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -19,12 +19,12 @@ from tqdm import tqdm
 
 from nodes.camera import encode_jpeg
 from nodes.errors import UserError
-from pipeline.report import format_stages, write_report
-from nodes.runtime import open_rerun
+from nodes.runtime import open_rerun_stream, parse_rerun_option
+from nodes.runtime.options import DEFAULT_DATA
 from nodes.sources import IMAGE_SUFFIXES
-from pipeline.shotdir import write_json
+from pipeline.report import format_stages, write_report
+from pipeline.shotdir import ShotDir
 from protocol.ids import sanitize_id
-from viewsynth.camera import write_atomic
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
 MIN_CAMERAS = 3
@@ -76,19 +76,17 @@ def collect_inputs(folder: Path, frame: int | None, time_s: float | None) -> dic
     return out
 
 
-def stage_shot(shot_dir: Path, inputs: dict[str, tuple[np.ndarray, dict]], max_width: int) -> None:
+def stage_shot(shot: ShotDir, inputs: dict[str, tuple[np.ndarray, dict]], max_width: int) -> None:
     """Write ``frames/`` and ``shot.json`` as the host would."""
     now = time.time_ns()
+    frames = {}
     for cam, (img, ev) in inputs.items():
         jpeg, size_wh, scale = encode_jpeg(img, 95, max_width)
-        write_atomic(shot_dir / "frames" / f"{cam}.jpg", jpeg)
-        write_json(shot_dir / "frames" / f"{cam}.json", {"cam": cam, "shot": shot_dir.name, "image_size_wh": list(size_wh),
-                                                         "focal_px_guess": 0.0, "capture_at_ns": now,
-                                                         "original_size_wh": [img.shape[1], img.shape[0]],
-                                                         "scale": scale, **ev})
-    write_json(shot_dir / "shot.json", {"shot": shot_dir.name, "status": "ready", "expected": sorted(inputs),
-                                        "delivered": sorted(inputs), "missing": [], "offline": True,
-                                        "trigger": {"triggered_ns": now, "capture_at_ns": now}})
+        frames[cam] = (jpeg, {"image_size_wh": list(size_wh), "focal_px_guess": 0.0, "capture_at_ns": now,
+                              "original_size_wh": [img.shape[1], img.shape[0]], "scale": scale, **ev})
+    shot.stage(frames, shot_info={"shot": shot.shot, "status": "ready", "expected": sorted(inputs),
+                                  "delivered": sorted(inputs), "missing": [], "offline": True,
+                                  "trigger": {"triggered_ns": now, "capture_at_ns": now}})
 
 
 def pick_segmenter(kind: str | None, model: str | None):
@@ -105,10 +103,30 @@ def pick_segmenter(kind: str | None, model: str | None):
         raise UserError(str(exc)) from None
 
 
-def main(args: argparse.Namespace) -> int:
-    from nodes.geometry import process_shot
-    from nodes.renderer import render_shot
-    from nodes.texture import texture_camera
+@dataclass(frozen=True, kw_only=True)
+class ProcessConfig:
+    """``freezeframe process``."""
+
+    input: str  # a folder of photos of one instant, or of synchronised videos
+    calib: str | None = None  # calibration.json, Middlebury *_par.txt or Qualisys .qca.txt
+    frame: int | None = None  # videos: the frame index (default 0)
+    time_s: float | None = None  # videos: the time in seconds
+    segmenter: str | None = None  # selfie | geometry | onnx; None = selfie when installed, else geometry
+    seg_model: str | None = None
+    max_width: int = 800  # downscale wider images to this width (0 = never)
+    duration_s: float = 4.0
+    proxies: str = "auto"  # auto | geometry | masks
+    fps: float = 30.0
+    name: str | None = None  # the shot id; None = the input folder's name + time
+    data: str = DEFAULT_DATA
+    rerun: tuple[str, ...] = ("off",)
+
+
+def main(args: ProcessConfig) -> int:
+    from nodes.renderer import RerunRenderLog
+    from pipeline.geometry import process_shot
+    from pipeline.render import render_shot
+    from pipeline.texture import NeighbourMasks, texture_camera
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
     from viewsynth.sfm import SfMError
@@ -117,9 +135,10 @@ def main(args: argparse.Namespace) -> int:
     folder = Path(args.input)
     inputs = collect_inputs(folder, args.frame, args.time_s)
     shot = sanitize_id(args.name or f"{folder.name}-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}", "shot")
-    shot_dir = Path(args.data).resolve() / "shots" / shot
+    folder = ShotDir.of(Path(args.data).resolve(), shot)
+    shot_dir = folder.root
     print(f"shot {shot}: {len(inputs)} cameras ({', '.join(sorted(inputs))}) -> {shot_dir}", flush=True)
-    stage_shot(shot_dir, inputs, args.max_width)
+    stage_shot(folder, inputs, args.max_width)
     calibration = None
     if args.calib:
         try:
@@ -131,7 +150,7 @@ def main(args: argparse.Namespace) -> int:
             raise UserError(f"the calibration {args.calib} has no camera named {', '.join(unknown)} "
                             f"(it has {', '.join(sorted(calibration))}); name the files after its cameras")
     segmenter = pick_segmenter(args.segmenter, args.seg_model)
-    rec = open_rerun(argparse.Namespace(rerun=args.rerun, recording_id=f"process-{shot}", rig="process"), "process")
+    rec = open_rerun_stream(*parse_rerun_option(args.rerun), f"process-{shot}")
     print("geometry: " + ("known calibration, triangulating" if calibration else "structure from motion"), flush=True)
     try:
         # A person model also gives silhouettes: the geometry uses them (visual hull) to place the
@@ -143,8 +162,9 @@ def main(args: argparse.Namespace) -> int:
     if geometry.dropped:
         print(f"geometry: cameras not registered, left out: {', '.join(geometry.dropped)}", flush=True)
     texture_seconds = {}
+    masks = NeighbourMasks()
     for cam in tqdm(geometry.order, desc="textures", unit="camera"):
-        out = texture_camera(shot_dir, cam, geometry, segmenter)
+        out = texture_camera(shot_dir, cam, geometry, segmenter, masks=masks)
         texture_seconds[cam] = out["stages_s"]
     proxies = args.proxies
     if proxies == "auto":
@@ -153,10 +173,11 @@ def main(args: argparse.Namespace) -> int:
         proxies = "masks" if geometry.layout == "ring" else "geometry"
     print(f"rendering with {proxies} proxies ({geometry.layout} rig)", flush=True)
     bar = tqdm(desc="rendering", unit="frame")
-    result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, rec=rec, proxies=proxies,
+    result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, proxies=proxies,
+                         observer=RerunRenderLog(rec) if rec is not None else None,
                          progress=lambda done, total: (setattr(bar, "total", total), bar.update(done - bar.n)))
     bar.close()
-    report = write_report(shot_dir, texture_seconds=texture_seconds, render_stages=result["stages_s"],
+    report = write_report(shot_dir, texture_seconds=texture_seconds, render=result,
                           total_s=time.perf_counter() - t_start)
     print(format_stages(report), flush=True)
     print(f"video: {result['video']}", flush=True)

@@ -1,33 +1,46 @@
-"""``report.json``: one shot's figures in the DESIGN.md shape, from what the stages left in its folder."""
+"""``report.json``: one shot's figures in the DESIGN.md shape, from what the stages left in its folder.
+
+The one writer of ``report.json``: the renderer (node or ``freezeframe render``) writes it after
+each video, ``freezeframe process`` and ``demo`` rewrite it with their wall time.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.shotdir import read_json, write_json
+from pipeline.shotdir import ShotDir, read_json
 
 STAGES = ("capture_transfer", "features", "matching", "mapping", "proxies", "segmentation", "inpainting",
           "path", "rendering", "encoding")
 
 
+RENDER_KEYS = ("video", "frame_count", "fps", "size_wh", "fps_render")
+
+
 def build_report(shot_dir: Path, texture_seconds: dict[str, dict] | None = None,
-                 render_stages: dict | None = None, total_s: float | None = None) -> dict:
+                 render_stages: dict | None = None, total_s: float | None = None, render: dict | None = None) -> dict:
     """Collect the stage seconds of a shot folder into the report.
 
     Args:
         shot_dir: the shot folder (``shot.json``, ``geometry.json``, ``report.json`` as present).
         texture_seconds: per camera ``{"segmentation": s, "inpainting": s}`` (default: from shot.json).
-        render_stages: the renderer's ``{"path", "rendering", "encoding"}`` (default: from report.json).
+        render_stages: the renderer's ``{"path", "rendering", "encoding"}`` (default: ``render``'s,
+            else from report.json).
         total_s: wall time trigger to video (default: sum of the stages).
+        render: ``pipeline.render.render_shot``'s result: kept as ``render`` (video, frames, fps).
 
     Returns:
         ``{shot, cameras, sync, stages_s, total_s, ...}``: segmentation and inpainting are summed
         over cameras (a single texture worker's wall time).
     """
     shot_dir = Path(shot_dir)
-    shot = read_json(shot_dir / "shot.json", {}) or {}
-    geometry = read_json(shot_dir / "geometry.json", {}) or {}
-    previous = read_json(shot_dir / "report.json", {}) or {}
+    folder = ShotDir(shot_dir)
+    shot = folder.read_shot({}) or {}
+    geometry = read_json(folder.geometry_json, {}) or {}
+    previous = folder.read_report({}) or {}
+    if render is not None:
+        render_stages = render_stages if render_stages is not None else render["stages_s"]
+        previous = {**previous, "render": {k: render[k] for k in RENDER_KEYS}}
     stages = {k: 0.0 for k in STAGES}
     if shot.get("capture_transfer_s"):
         stages["capture_transfer"] = float(shot["capture_transfer_s"])
@@ -60,8 +73,9 @@ def build_report(shot_dir: Path, texture_seconds: dict[str, dict] | None = None,
 
 
 def write_report(shot_dir: Path, **kwargs) -> dict:
+    """``build_report`` written to ``report.json`` (atomically); returns the report."""
     report = build_report(shot_dir, **kwargs)
-    write_json(Path(shot_dir) / "report.json", report)
+    ShotDir(shot_dir).write_report(report)
     return report
 
 

@@ -3,7 +3,7 @@
 ::
 
     DIR/shots/<shot>/
-        shot.json  calibration.json  geometry.json  points.ply  bullet_time.mp4  report.json
+        shot.json  calibration.json  geometry.json  points.ply  bullet_time.mp4 (.gif)  report.json
         frames/<cam>.jpg  frames/<cam>.json          (timing evidence)
         textures/<cam>_fg.png (RGBA)  <cam>_bg.jpg  <cam>_mask.png
         depth/<cam>.png (16-bit mm)  depth/<cam>_conf.png
@@ -27,7 +27,7 @@ from viewsynth.camera import CameraModel, save_calibration, write_atomic
 SHOTS = "shots"
 FRAMES, TEXTURES, DEPTH, CLIPS, TRUTH = "frames", "textures", "depth", "clips", "truth"
 SHOT_JSON, CALIBRATION_JSON, REPORT_JSON = "shot.json", "calibration.json", "report.json"
-GEOMETRY_JSON, POINTS_PLY, VIDEO = "geometry.json", "points.ply", "bullet_time.mp4"
+GEOMETRY_JSON, POINTS_PLY, VIDEO, VIDEO_GIF = "geometry.json", "points.ply", "bullet_time.mp4", "bullet_time.gif"
 TEXTURE_KINDS = ("fg", "bg", "mask")
 TEXTURE_SUFFIX = {"fg": "_fg.png", "bg": "_bg.jpg", "mask": "_mask.png"}
 
@@ -130,6 +130,11 @@ class ShotDir:
         return self.root / VIDEO
 
     @property
+    def gif(self) -> Path:
+        """The video as a GIF (on request)."""
+        return self.root / VIDEO_GIF
+
+    @property
     def report_json(self) -> Path:
         return self.root / REPORT_JSON
 
@@ -192,9 +197,12 @@ class ShotDir:
         write_json(self.frame_json(cam), evidence)
 
     def write_textures(self, cam: str, encoded: dict[str, bytes]) -> dict[str, Path]:
-        """Write ``{"fg": png, "bg": jpg, "mask": png}`` bytes to ``textures/``; returns the paths."""
+        """Write ``{"fg": png, "bg": jpg, "mask": png}`` bytes to ``textures/``; returns the paths.
+
+        The foreground goes last: a reader that finds ``<cam>_fg.png`` finds all three.
+        """
         paths = self.texture_paths(cam)
-        for k in TEXTURE_KINDS:
+        for k in ("mask", "bg", "fg"):
             write_atomic(paths[k], encoded[k])
         return paths
 

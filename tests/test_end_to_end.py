@@ -9,7 +9,7 @@ from pathlib import Path
 
 import av
 
-from nodes.procs import freezeframe_cmd
+from nodes.runtime.procs import freezeframe_cmd
 from sim.shot import make_sim_shot
 
 

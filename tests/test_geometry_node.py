@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from nodes.procs import free_port
+from nodes.runtime.procs import free_port
 from tests.conftest import wait_until
 
 pytest.importorskip("pycolmap")

@@ -126,7 +126,7 @@ def test_bad_files_raise_calibration_error(tmp_path):
 def test_pose2sim_known_calibration_foreground_is_the_person(tmp_path):
     """Known-calibration path with the subject's silhouettes: the foreground cylinder stands on the
     person, whose cap (found by colour, triangulated) is at its top."""
-    from nodes.geometry import process_shot
+    from pipeline.geometry import process_shot
     from viewsynth.segment import ModelError, make_segmenter
 
     try:

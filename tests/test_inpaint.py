@@ -21,7 +21,7 @@ from viewsynth.scene import Plane, homography_dst_from_src
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    from nodes.bench_texture import truth_geometry
+    from bench.texture import truth_geometry
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
 

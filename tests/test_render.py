@@ -146,7 +146,7 @@ def test_pinhole_cylinder_fields_refuse_a_distorted_camera():
 
 
 def test_rerun_eye_looks_at_the_subject_from_behind_and_above_the_cameras():
-    from nodes import viz
+    from nodes.runtime import viz
 
     cams = _cameras()
     geo = _geometry(cams)
@@ -308,25 +308,26 @@ def test_h264_writer_writes_yuv420p_that_decodes(tmp_path, background):
 
 
 def _shot_folder(tmp_path, cams, data):
-    from viewsynth.textures import encode_textures, make_textures, texture_paths
-    from viewsynth.camera import write_atomic
+    from pipeline.shotdir import ShotDir
+    from viewsynth.textures import encode_textures, make_textures
 
     geo = _geometry(cams)
     geo.save(tmp_path)
     for n, (img, mask, bg) in data.items():
-        enc = encode_textures(make_textures(img, mask, mask, bg))
-        for k, p in texture_paths(tmp_path / "textures", n).items():
-            write_atomic(p, enc[k])
+        ShotDir(tmp_path).write_textures(n, encode_textures(make_textures(img, mask, mask, bg)))
     return geo
 
 
+DESIGN_REPORT_KEYS = {"shot", "cameras", "sync", "stages_s", "total_s"}
+
+
 def test_render_shot_writes_the_video_and_reports_timings(tmp_path, scene):
-    from nodes.renderer import render_shot
+    from pipeline.render import render_and_report
     from viewsynth.video import probe, read_frames
 
     cams, data = scene
     _shot_folder(tmp_path, cams, data)
-    res = render_shot(tmp_path, n_frames=30, fps=15, gif=True)
+    res = render_and_report(tmp_path, n_frames=30, fps=15, gif=True)
     video = Path(res["video"])
     assert video == tmp_path / "bullet_time.mp4" and video.exists()
     info = probe(video)
@@ -336,7 +337,8 @@ def test_render_shot_writes_the_video_and_reports_timings(tmp_path, scene):
     first, last = read_frames(video, [0, 29])
     assert psnr(first, data["c00"][0]) > 28 and psnr(last, data["c04"][0]) > 28  # starts and ends on the real views
     rep = json.loads((tmp_path / "report.json").read_text())
-    assert set(rep["stages_s"]) >= {"path", "rendering", "encoding"}
+    assert set(rep) >= DESIGN_REPORT_KEYS and set(rep["stages_s"]) >= {"path", "rendering", "encoding"}
+    assert rep["render"]["frame_count"] == 30 and rep["stages_s"]["rendering"] == res["stages_s"]["rendering"]
 
 
 def test_render_command_refuses_a_folder_without_geometry(tmp_path):
@@ -386,7 +388,6 @@ def test_middlebury_ring_path_is_a_loop_of_valid_rotations():
 def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp_path):
     """The renderer as a process on loopback Zenoh: geometry and textures arrive as messages,
     the video and a ``Result`` come out."""
-    import argparse
     import os
     import signal
     import socket
@@ -394,8 +395,8 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
     import sys
     import time
 
-    from nodes.procs import stop_process
-    from nodes.runtime import Node
+    from nodes.runtime.procs import stop_process
+    from nodes.runtime import Node, NodeOptions
     from protocol.messages import GeometryMsg, Result, Status, TextureMsg
     from viewsynth.textures import encode_textures, make_textures
     from viewsynth.video import probe
@@ -407,9 +408,8 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     rig = f"r{os.getpid()}"
-    args = argparse.Namespace(rig=rig, mode="router", listen=[f"tcp/127.0.0.1:{port}"], connect=[], multicast="off",
-                              zenoh_config=None, node_id="tool", data=str(tmp_path / "tool"), rerun=["off"],
-                              recording_id=None)
+    args = NodeOptions(rig=rig, mode="router", listen=(f"tcp/127.0.0.1:{port}",), node_id="tool",
+                       data=str(tmp_path / "tool"))
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, "-m", "nodes.cli", "renderer", "--connect", f"tcp/127.0.0.1:{port}", "--rig", rig,
            "--id", "rend", "--data", str(tmp_path / "rdata"), "--frames", "12", "--fps", "12"]
@@ -442,6 +442,9 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
             assert Path(res.video_path) == tmp_path / "rdata" / "shots" / "s1" / "bullet_time.mp4"
             assert probe(res.video_path)["frames"] == 12
             assert any(s.stage == "render" and s.done == s.total == 12 for s in statuses)
+            # the renderer alone (no demo, no process) leaves the whole DESIGN.md report
+            rep = json.loads((tmp_path / "rdata" / "shots" / "s1" / "report.json").read_text())
+            assert set(rep) >= DESIGN_REPORT_KEYS and rep["render"]["frame_count"] == 12
     finally:
         if proc is not None:
             stop_process(proc, 15)
@@ -453,7 +456,7 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
 def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):
     import rerun as rr
 
-    from nodes import viz
+    from nodes.runtime import viz
 
     cams, data = scene
     path = make_path(_geometry(cams), n_frames=5)
@@ -471,7 +474,7 @@ def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):
 
 
 def test_bench_quality_on_a_simulated_shot_reaches_35_db_where_a_source_saw(tmp_path):
-    from nodes.renderer import bench_quality
+    from bench.quality import bench_quality
     from sim.shot import make_sim_shot
 
     make_sim_shot(tmp_path / "shot", n_cameras=8, image_size_wh=(400, 300), seed=1)
@@ -483,7 +486,7 @@ def test_bench_quality_on_a_simulated_shot_reaches_35_db_where_a_source_saw(tmp_
 
 
 def test_bench_render_reports_speed_and_the_colour_match_removes_the_switch_jump():
-    from nodes.renderer import bench_render
+    from bench.render import bench_render
 
     res = bench_render((320, 240), n_cameras=6, n_frames=40)
     assert res["fps"] > 0 and res["encode_ms_per_frame"] > 0 and res["frames"] == 40

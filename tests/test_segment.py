@@ -32,7 +32,7 @@ def models_dir():
 @pytest.fixture(scope="module")
 def sim_small(tmp_path_factory):
     """A 4-camera simulated shot at 400x300 with its truth and a truth geometry."""
-    from nodes.bench_texture import truth_geometry
+    from bench.texture import truth_geometry
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
 

@@ -12,7 +12,7 @@ import pytest
 pycolmap = pytest.importorskip("pycolmap")
 pytestmark = pytest.mark.unit
 
-from nodes.geometry import process_shot  # noqa: E402
+from pipeline.geometry import process_shot  # noqa: E402
 from sim.shot import make_sim_shot  # noqa: E402
 from sim.truth import load_truth  # noqa: E402
 from viewsynth.camera import CameraModel, rotation_angle_deg  # noqa: E402

@@ -11,7 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from nodes.procs import free_port, stop_process
+from nodes.runtime.procs import free_port, stop_process
 from tests.conftest import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,10 +36,10 @@ def test_missing_model_stops_the_worker_with_a_clear_error(tmp_path, monkeypatch
 
 @pytest.mark.timeout(120)
 def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
-    from nodes.bench_texture import truth_geometry
-    from nodes.cli import build_parser
-    from nodes.host import Host, ShotState, texture_complete
+    from bench.texture import truth_geometry
+    from nodes.host import Host, HostConfig, ShotState
     from nodes.runtime import Node
+    from pipeline.shotdir import ShotDir
     from protocol.messages import TextureMsg
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
@@ -54,8 +54,7 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
 
     port = free_port()
     rig = f"t{os.getpid()}"
-    args = build_parser().parse_args(["host", "--listen", f"tcp/127.0.0.1:{port}", "--data", str(data),
-                                      "--id", "host", "--rig", rig])
+    args = HostConfig(listen=(f"tcp/127.0.0.1:{port}",), data=str(data), node_id="host", rig=rig)
     old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     workers = {}
     try:
@@ -73,7 +72,7 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
             s.delivered = {c: {} for c in cams}
             with host.lock:
                 host.shots[shot] = s
-            host._announce_ready(s)
+            host.announce_ready(s)
             assert set(s.jobs.values()) == {"w1", "w2"}  # the shot is shared
 
             wait_until(lambda: any(n == "w2" for _, n, _ in seen), 40, "a texture from w2")
@@ -82,7 +81,7 @@ def test_two_workers_share_a_shot_and_a_killed_worker_loses_nothing(tmp_path):
             wait_until(lambda: set(s.textures_done) == set(cams), 60, "every camera's textures")
 
             for cam in cams:
-                assert texture_complete(shot_dir, cam), cam
+                assert ShotDir(shot_dir).has_textures(cam), cam
             computed = Counter(cam for cam, _, seg in seen if seg != "stored")
             assert all(computed[c] == 1 for c in cams), computed  # each computed and stored once
             assert {n for _, n, _ in seen} == {"w1", "w2"}
@@ -100,7 +99,7 @@ def test_rerun_logging_of_a_texture(tmp_path):
     import numpy as np
     import rerun as rr
 
-    from nodes import viz
+    from nodes.runtime import viz
     from viewsynth.textures import make_textures
 
     rec = rr.RecordingStream("freezeframe", recording_id="test-texture")

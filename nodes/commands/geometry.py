@@ -4,40 +4,10 @@ from __future__ import annotations
 
 import argparse
 
+from nodes.commands import command
 from nodes.runtime import add_node_args
 
-
-def _geometry(args: argparse.Namespace) -> int:
-    from nodes.cli import UserError
-    from nodes.geometry import GeometryError, main
-    from nodes.runtime import NodeStartError
-    from viewsynth.camera import CalibrationError
-    from viewsynth.sfm import SfMError
-
-    try:
-        return main(args)
-    except (NodeStartError, GeometryError, SfMError, CalibrationError) as exc:
-        raise UserError(str(exc), 1) from None
-
-
-def _sfm(args: argparse.Namespace) -> int:
-    import json
-
-    from nodes.cli import UserError
-    from nodes.geometry import GeometryError, sfm_folder
-    from protocol.errors import ProtocolError
-    from viewsynth.sfm import SfMError
-
-    shared = {"auto": None, "shared": True, "per-image": False}[args.camera_mode]
-    try:
-        geo = sfm_folder(args.images_dir, args.out, focal_px=args.focal_px, max_image_size=args.max_image_size,
-                         shared_camera=shared, max_features=args.max_features)
-    except (GeometryError, SfMError, ProtocolError, ValueError) as exc:
-        raise UserError(str(exc), 1) from None
-    print(json.dumps({"out": str(args.out), "registered": sorted(geo.cameras), "dropped": geo.dropped,
-                      "points": int(len(geo.points)), "reprojection_error_px": round(geo.reprojection_error_px, 3),
-                      "layout": geo.layout, "order": geo.order, "stages_s": geo.stages_s}))
-    return 0
+_STAGE_ERRORS = ("pipeline.geometry:GeometryError", "viewsynth.sfm:SfMError", "viewsynth.camera:CalibrationError")
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -60,7 +30,8 @@ def register(sub, bench_sub) -> None:
                         "`freezeframe models install`); for rigs whose cameras are too far apart to match")
     p.add_argument("--once", metavar="SHOT_DIR", default=None,
                    help="process this one shot folder and exit (no Zenoh); prints a JSON summary")
-    p.set_defaults(func=_geometry)
+    p.set_defaults(func=command("nodes.geometry", "GeometryConfig",
+                                    errors=("nodes.runtime:NodeStartError", *_STAGE_ERRORS)))
 
     p = sub.add_parser("sfm", help="structure from motion on photos you already have: DIR/calibration.json + DIR/points.ply")
     p.add_argument("images_dir", help="folder of JPEG/PNG photos (camera ids = file stems)")
@@ -71,7 +42,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--max-features", type=int, default=4096, help="SIFT keypoints per image")
     p.add_argument("--camera-mode", choices=["auto", "shared", "per-image"], default="auto",
                    help="one shared camera model, one per image, or decide from image sizes (default)")
-    p.set_defaults(func=_sfm)
+    p.set_defaults(func=command("pipeline.geometry", "SfmConfig", entry="sfm_main",
+                                errors=("pipeline.geometry:GeometryError", "viewsynth.sfm:SfMError",
+                                        "protocol.errors:ProtocolError", "builtins:ValueError")))
 
     p = bench_sub.add_parser("geometry", help="geometry on the simulated rig and the shared real sets: errors and seconds")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -1,20 +1,14 @@
 """CLI of the renderer: ``render <shot-dir>``, the ``renderer`` node, ``bench render``, ``bench quality``.
 
-Only argparse here; each handler imports ``nodes.renderer`` (OpenCV, SciPy, PyAV, ...) when it runs.
+Only argparse here; each handler imports its module (OpenCV, SciPy, PyAV, ...) when it runs.
 """
 
 from __future__ import annotations
 
 import argparse
 
-
-def _handler(module: str, name: str):
-    def run(args: argparse.Namespace) -> int:
-        import importlib
-
-        return getattr(importlib.import_module(module), name)(args)
-
-    return run
+from nodes.commands import command
+from pipeline.options import PathOptions
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -30,30 +24,30 @@ def _size(text: str) -> tuple[int, int]:
 def add_path_args(p: argparse.ArgumentParser) -> None:
     """Options of the virtual camera path and the blending (shared by ``render`` and ``renderer``)."""
     g = p.add_argument_group("virtual camera path")
-    g.add_argument("--fps", type=float, default=30.0, help="video frame rate (default 30)")
-    g.add_argument("--duration", type=float, default=4.0, help="video length in seconds (default 4)")
+    g.add_argument("--fps", type=float, default=PathOptions.fps, help="video frame rate (default 30)")
+    g.add_argument("--duration", type=float, default=PathOptions.duration, help="video length in seconds (default 4)")
     g.add_argument("--frames", type=int, default=None, help="number of virtual cameras (overrides --duration)")
     g.add_argument("--size", type=_size, default=None, help="output size WxH (default: the images' size)")
-    g.add_argument("--orientation", choices=["gaussian", "look-at"], default="gaussian",
+    g.add_argument("--orientation", choices=["gaussian", "look-at"], default=PathOptions.orientation,
                    help="Gaussian-weighted real rotations (paper) or aimed at the subject's centre")
     g.add_argument("--sigma", type=float, default=None,
                    help="Gaussian width for the orientations, world units (default: half the camera spacing)")
     g.add_argument("--loop", action="store_true", help="there and back")
-    g.add_argument("--easing", choices=["none", "smoothstep", "sine"], default="none", help="ease in and out")
+    g.add_argument("--easing", choices=["none", "smoothstep", "sine"], default=PathOptions.easing, help="ease in and out")
     g.add_argument("--cameras", default=None, help="comma-separated cameras to fly through, in order (default: all)")
-    g.add_argument("--ring-path", choices=["auto", "loop", "arc"], default="auto",
+    g.add_argument("--ring-path", choices=["auto", "loop", "arc"], default=PathOptions.ring_path,
                    help="on a ring: full loop around the subject or an arc from the first to the last camera "
                         "(auto: loop unless --cameras is given)")
-    g.add_argument("--blend", choices=["two", "nearest"], default="two",
+    g.add_argument("--blend", choices=["two", "nearest"], default=PathOptions.blend,
                    help="blend the two nearest cameras (default) or show the nearest only (paper)")
     g.add_argument("--no-colour-match", action="store_true", help="do not match colours across cameras")
-    g.add_argument("--proxies", choices=["geometry", "masks"], default="geometry",
+    g.add_argument("--proxies", choices=["geometry", "masks"], default=PathOptions.proxies,
                    help="geometry: the shot's cylinder and planes (paper); masks: a cylinder from the silhouettes and "
                         "a floor-and-wall background (rings of few cameras far apart)")
-    g.add_argument("--fg-depth", choices=["cylinder", "points"], default="cylinder",
+    g.add_argument("--fg-depth", choices=["cylinder", "points"], default=PathOptions.fg_depth,
                    help="foreground depth: the cylinder (paper) or, per frame, the plane of the foreground points "
                         "the two source cameras see where it is flat enough")
-    g.add_argument("--crf", type=int, default=20, help="x264 quality, lower is better (default 20)")
+    g.add_argument("--crf", type=int, default=PathOptions.crf, help="x264 quality, lower is better (default 20)")
 
 
 def register(sub, bench_sub) -> None:
@@ -69,7 +63,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the frames as PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     add_rerun_args(p)
-    p.set_defaults(func=_handler("nodes.renderer", "cmd_render"))
+    p.set_defaults(func=command("nodes.renderer", "RenderConfig", entry="render_main", errors=(
+        "pipeline.render:RenderInputError", "viewsynth.path:PathError", "viewsynth.render:RenderError",
+        "viewsynth.video:VideoError", "builtins:ValueError")))
 
     p = sub.add_parser("renderer", help="run the renderer node: render each shot once its geometry and textures are in")
     add_node_args(p)
@@ -77,7 +73,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--gif", action="store_true", help="also write bullet_time.gif")
     p.add_argument("--wait-s", type=float, default=120.0,
                    help="after the geometry, wait this long for missing textures before rendering with what is in")
-    p.set_defaults(func=_handler("nodes.renderer", "main"))
+    p.set_defaults(func=command("nodes.renderer", "RendererConfig", errors=("nodes.runtime:NodeStartError",)))
 
     p = bench_sub.add_parser("render", help="renderer speed: frames per second at 800x600 without encoding, encode time")
     p.add_argument("--size", type=_size, default=(800, 600), help="frame size (default 800x600)")
@@ -88,7 +84,7 @@ def register(sub, bench_sub) -> None:
                    help="for the colour-match check: per-camera exposure gains drawn in 1 +- this (default 0.15)")
     p.add_argument("--out", default=None, help="keep the simulated shot and videos in this folder")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_handler("nodes.renderer", "cmd_bench_render"))
+    p.set_defaults(func=command("bench.render", "BenchRenderConfig"))
 
     p = bench_sub.add_parser("quality", help="render a held-out real view from the others; PSNR/SSIM vs nearest photo",
                              description="Renders the view of one real camera from the other cameras (its image "
@@ -105,4 +101,5 @@ def register(sub, bench_sub) -> None:
                         "and a floor-and-wall background (auto: masks for the Pose2Sim videos)")
     p.add_argument("--save", default=None, metavar="DIR", help="write rendered, real and baseline images here")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_handler("nodes.renderer", "cmd_bench_quality"))
+    p.set_defaults(func=command("bench.quality", "BenchQualityConfig", errors=(
+        "pipeline.render:RenderInputError", "viewsynth.camera:CalibrationError", "builtins:FileNotFoundError")))

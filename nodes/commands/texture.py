@@ -4,13 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from nodes.commands import command
 from nodes.runtime import add_node_args
-
-# Defaults shared with nodes.texture (kept here so that parsing the CLI stays light).
-DEFAULT_NEIGHBOURS = 4
-DEFAULT_HOLE_DILATE_PX = 4
-GEOMETRY_WAIT_S = 5.0
-INPAINT_METHODS = ("telea", "ns", "pyramid", "multiview")
+from pipeline.options import GEOMETRY_WAIT_S, INPAINT_METHODS, SegmenterOptions, TextureOptions
 
 
 def add_segmenter_args(p: argparse.ArgumentParser) -> None:
@@ -21,78 +17,32 @@ def add_segmenter_args(p: argparse.ArgumentParser) -> None:
                         "(--seg-model), or geometry (GrabCut seeded from the geometry, for subjects that are not people)")
     g.add_argument("--seg-model", metavar="PATH", help="an ONNX segmentation model (implies --segmenter onnx)")
     g.add_argument("--seg-input-size", metavar="WxH", help="model input size (default: from the model)")
-    g.add_argument("--seg-layout", choices=["nhwc", "nchw"], default="nchw", help="input layout of --seg-model")
-    g.add_argument("--seg-range", type=float, default=1.0, help="scale pixels to 0..this before mean/std (1 or 255)")
-    g.add_argument("--seg-mean", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("R", "G", "B"))
-    g.add_argument("--seg-std", type=float, nargs=3, default=[1.0, 1.0, 1.0], metavar=("R", "G", "B"))
+    g.add_argument("--seg-layout", choices=["nhwc", "nchw"], default=SegmenterOptions.seg_layout, help="input layout of --seg-model")
+    g.add_argument("--seg-range", type=float, default=SegmenterOptions.seg_range, help="scale pixels to 0..this before mean/std (1 or 255)")
+    g.add_argument("--seg-mean", type=float, nargs=3, default=list(SegmenterOptions.seg_mean), metavar=("R", "G", "B"))
+    g.add_argument("--seg-std", type=float, nargs=3, default=list(SegmenterOptions.seg_std), metavar=("R", "G", "B"))
     g.add_argument("--seg-bgr", action="store_true", help="feed BGR instead of RGB")
-    g.add_argument("--seg-output", choices=["prob", "logit", "softmax"], default="prob",
+    g.add_argument("--seg-output", choices=["prob", "logit", "softmax"], default=SegmenterOptions.seg_output,
                    help="what the model outputs: probability, logit (sigmoid applied) or per-class scores")
-    g.add_argument("--seg-channel", type=int, default=0, help="output channel of the subject (softmax: its class)")
+    g.add_argument("--seg-channel", type=int, default=SegmenterOptions.seg_channel, help="output channel of the subject (softmax: its class)")
     g.add_argument("--seg-no-crop", action="store_true", help="run on the whole frame even with geometry")
     g.add_argument("--seg-refine", action="store_true",
                    help="without geometry, run a second pass on a crop around the first mask")
-    g.add_argument("--seg-threads", type=int, default=0, help="onnxruntime threads (0 = its default)")
+    g.add_argument("--seg-threads", type=int, default=SegmenterOptions.seg_threads, help="onnxruntime threads (0 = its default)")
 
 
 def add_worker_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("textures")
-    g.add_argument("--inpaint", choices=list(INPAINT_METHODS), default="multiview",
+    g.add_argument("--inpaint", choices=list(INPAINT_METHODS), default=TextureOptions.inpaint,
                    help="background inpainting: multiview (neighbours through the plane, then Telea; default), "
                         "telea (the paper's), ns, pyramid (fast, blurred)")
-    g.add_argument("--neighbours", type=int, default=DEFAULT_NEIGHBOURS, help="cameras the multi-view fill reads")
-    g.add_argument("--hole-dilate-px", type=int, default=DEFAULT_HOLE_DILATE_PX, help="grow the subject's hole by this")
+    g.add_argument("--neighbours", type=int, default=TextureOptions.neighbours, help="cameras the multi-view fill reads")
+    g.add_argument("--hole-dilate-px", type=int, default=TextureOptions.hole_dilate_px, help="grow the subject's hole by this")
     g.add_argument("--geometry-wait-s", type=float, default=GEOMETRY_WAIT_S,
                    help="wait this long per shot for the geometry before texturing without it")
     g.add_argument("--throttle-s", type=float, default=0.0, help="pause before each job (share a busy machine)")
 
 
-
-
-def _models_install(args: argparse.Namespace) -> int:
-    import logging
-
-    from nodes.cli import UserError
-    from nodes.models import InstallError, install
-
-    logging.getLogger("freezeframe.models").setLevel(logging.INFO)
-    try:
-        res = install(dest=args.dest, wheel=args.wheel, force=args.force)
-    except InstallError as exc:
-        raise UserError(str(exc), 1) from None
-    except ImportError as exc:
-        raise UserError(f"{exc}; install the server extra: pip install 'freezeframe[server]'", 1) from None
-    for name, path in res.files.items():
-        diff = res.max_abs_diff.get(name)
-        extra = f" (max |ONNX - reference| {diff:.1e})" if diff is not None else ""
-        print(f"{name}: {path}{extra}")
-    print(f"models in {res.models_dir} ({res.seconds:.1f} s)")
-    return 0
-
-
-def _texture_node(args: argparse.Namespace) -> int:
-    from nodes.cli import UserError
-    from nodes.runtime import NodeStartError
-    from viewsynth.segment import ModelError
-
-    from nodes import texture
-
-    try:
-        return texture.main(args)
-    except (NodeStartError, ModelError, ValueError) as exc:
-        raise UserError(str(exc), 1) from None
-
-
-def _bench_texture(args: argparse.Namespace) -> int:
-    from nodes.cli import UserError
-    from viewsynth.segment import ModelError
-
-    from nodes import bench_texture
-
-    try:
-        return bench_texture.main(args)
-    except ModelError as exc:
-        raise UserError(str(exc), 1) from None
 
 
 def register(sub, bench_sub) -> None:
@@ -104,13 +54,14 @@ def register(sub, bench_sub) -> None:
                                   "else ~/.cache/freezeframe/models)")
     q.add_argument("--wheel", help="use this already downloaded mediapipe-0.10.21 wheel instead of downloading it")
     q.add_argument("--force", action="store_true", help="reinstall even when the models are there")
-    q.set_defaults(func=_models_install)
+    q.set_defaults(func=command("nodes.models", "ModelsInstallConfig", errors=("nodes.models:InstallError",)))
 
     p = sub.add_parser("texture", help="run a texture worker: segmentation, textures, background inpainting")
     add_node_args(p)
     add_segmenter_args(p)
     add_worker_args(p)
-    p.set_defaults(func=_texture_node)
+    p.set_defaults(func=command("nodes.texture", "TextureConfig", errors=(
+        "nodes.runtime:NodeStartError", "viewsynth.segment:ModelError", "builtins:ValueError")))
 
     p = bench_sub.add_parser("texture", help="segmentation speed and IoU, inpainting speed and hole PSNR")
     add_segmenter_args(p)
@@ -121,4 +72,4 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--geometry-worker", action="store_true",
                    help="also segment with the geometry worker's output (known cameras; ~15 s more)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_bench_texture)
+    p.set_defaults(func=command("bench.texture", "BenchTextureConfig", errors=("viewsynth.segment:ModelError",)))

@@ -16,24 +16,27 @@ On a simulated shot (``sim.shot.make_sim_shot``, 800x600, the default 8-camera a
 
 The geometry is the simulator's truth (true cameras and proxies, points sampled on the true
 cylinder and plane): it measures the texture stage, not the geometry worker.
-``--geometry-worker`` also runs ``nodes.geometry.process_shot`` with the known cameras and
+``--geometry-worker`` also runs ``pipeline.geometry.process_shot`` with the known cameras and
 reports the GrabCut / auto IoU with its output.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import platform
 import statistics
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from pipeline.options import SegmenterOptions
+from pipeline.shotdir import ShotDir
 from viewsynth import imageio
 from viewsynth.inpaint import SourceView, hole_from_mask, inpaint_background
 from viewsynth.metrics import psnr
@@ -142,10 +145,10 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
         shot = Path(tmp) / "sim"
         make_sim_shot(shot, n_cameras=cameras, image_size_wh=(800, 600), seed=seed)
         truth = load_truth(shot)
-        images = {c: imageio.read_rgb(shot / "frames" / f"{c}.jpg") for c in truth["cameras"]}
+        images = {c: imageio.read_rgb(ShotDir(shot).frame_jpg(c)) for c in truth["cameras"]}
         worker_geometry = None
         if geometry_worker:
-            from nodes.geometry import process_shot
+            from pipeline.geometry import process_shot
 
             t0 = time.perf_counter()
             worker_geometry = process_shot(shot, calibration=truth["cameras"], save=False)
@@ -256,12 +259,24 @@ def _box(m: np.ndarray):
     return [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1] if len(xs) else None
 
 
-def main(args: argparse.Namespace) -> int:
-    from nodes.texture import segmenter_from_args
+@dataclass(frozen=True, kw_only=True)
+class BenchTextureConfig(SegmenterOptions):
+    """``freezeframe bench texture``."""
+
+    cameras: int = 8  # simulated cameras
+    seed: int = 0
+    repeats: int = 5  # timed runs per image (after one warm-up)
+    out: str | None = None  # write mask overlays and inpainted backgrounds here (PNG)
+    geometry_worker: bool = False  # also segment with the geometry stage's output (~15 s more)
+    json: bool = False  # print one JSON object
+
+
+def main(args: BenchTextureConfig) -> int:
+    from pipeline.texture import make_segmenter_from
 
     # The person model measured: --seg-model (an ONNX file) or the installed selfie model.
     kind = args.segmenter if args.segmenter in ("selfie", "onnx") else ("onnx" if args.seg_model else None)
-    seg = segmenter_from_args(argparse.Namespace(**{**vars(args), "segmenter": kind})) if kind else None
+    seg = make_segmenter_from(dataclasses.replace(args, segmenter=kind)) if kind else None
     res = run(cameras=args.cameras, seed=args.seed, repeats=args.repeats, out_dir=args.out, segmenter=seg,
               geometry_worker=args.geometry_worker)
     if args.json:

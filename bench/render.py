@@ -1,0 +1,189 @@
+"""``freezeframe bench render``: renderer speed on the simulated rig (frames per second without
+encoding, encode time) and the colour-match check (brightness steps at camera switches)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.render import build_sources, colour_gains, iter_frames, load_textures, read_rgb
+from pipeline.shotdir import ShotDir
+from viewsynth.colormatch import brightness_jumps, mean_luma
+from viewsynth.path import VirtualPath, make_path
+from viewsynth.render import Renderer, plan_path
+from viewsynth.scene import ShotGeometry
+
+
+def geometry_from_truth(truth: dict) -> ShotGeometry:
+    """A ``ShotGeometry`` of a simulated shot from its truth (exact proxies; arc, left to right)."""
+    cams = truth["cameras"]
+    order = sorted(cams, key=lambda c: cams[c].center[0])
+    up = np.array([0.0, -1.0, 0.0])  # the simulator's world has y down
+    rig = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    return ShotGeometry(cameras=dict(cams), order=order, layout="arc", points=np.zeros((0, 3)),
+                        colors=np.zeros((0, 3), np.uint8), labels=np.zeros(0, np.int8), cylinder=truth["cylinder"],
+                        plane=truth["plane"], up=up, rig_from_world=rig, rig_origin=np.zeros(3), source="truth")
+
+
+def write_truth_textures(shot_dir: Path, truth: dict, gains: dict[str, np.ndarray] | None = None) -> None:
+    """``textures/`` of a simulated shot from its photos and true masks and backgrounds
+    (optionally with per-camera exposure gains, as phones metering differently)."""
+    from viewsynth.render import apply_gain
+    from viewsynth.textures import encode_textures, make_textures
+
+    shot = ShotDir(shot_dir)
+    for c in truth["cameras"]:
+        img = read_rgb(shot.frame_jpg(c))
+        bg = truth["backgrounds"][c]
+        if gains is not None:
+            img, bg = apply_gain(img, gains[c]), apply_gain(bg, gains[c])
+        m = truth["masks"][c]
+        shot.write_textures(c, encode_textures(make_textures(img, m, m, bg)))
+
+
+def _luma_run(renderer: Renderer, path: VirtualPath) -> tuple[np.ndarray, list[np.ndarray]]:
+    lum, keep = [], []
+    for k, frame in enumerate(iter_frames(renderer, path, {})):
+        lum.append(mean_luma(frame[::2, ::2]))
+        if k in (0, len(path) // 2):
+            keep.append(frame)
+    return np.array(lum), keep
+
+
+def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, threads: int = 1,
+                 exposure_spread: float = 0.15, out: str | Path | None = None) -> dict:
+    """Renderer speed on the simulated rig and the colour-match check.
+
+    Returns:
+        ``{"fps", "encode_ms_per_frame", "plan_ms_per_frame", "size_wh", "frames", "threads",
+        "colour_match": {...brightness steps per variant...}, "video", ...}``.
+    """
+    import shutil
+    import tempfile
+
+    from sim.shot import make_sim_shot
+    from sim.truth import load_truth
+    from viewsynth.video import H264Writer
+
+    prev_threads = cv2.getNumThreads()
+    cv2.setNumThreads(int(threads))
+    td = None
+    try:
+        if out is None:
+            td = tempfile.mkdtemp(prefix="ff-bench-render-")
+            root = Path(td)
+        else:
+            root = Path(out)
+        shot = root / "sim_shot"
+        t0 = time.perf_counter()
+        make_sim_shot(shot, n_cameras=n_cameras, image_size_wh=tuple(size_wh), seed=0)
+        sim_s = time.perf_counter() - t0
+        truth = load_truth(shot)
+        geo = geometry_from_truth(truth)
+        geo.save(shot)
+        write_truth_textures(shot, truth)
+        tex = load_textures(shot, geo.order)
+
+        # --- speed: plan once, then render all frames (no encoding), then encode them
+        views = build_sources(geo, tex, colour_gains(geo, tex, geo.order, False)[0])
+        path = make_path(geo, n_frames=n_frames, image_size_wh=tuple(size_wh))
+        renderer = Renderer(views, geo.cylinder)
+        t0 = time.perf_counter()
+        plans = plan_path(renderer, path)
+        plan_s = time.perf_counter() - t0
+        renderer.render(plans[0])  # warm-up
+        passes, cpu_passes = [], []
+        for _ in range(3):  # the machine is shared: the best of three passes, all three reported
+            frames = []
+            t0, c0 = time.perf_counter(), time.thread_time()
+            for p in plans:
+                frames.append(renderer.render(p))
+            passes.append(time.perf_counter() - t0)
+            cpu_passes.append(time.thread_time() - c0)
+        render_s = min(passes)
+        render_cpu_s = min(cpu_passes)
+        plan_mb = sum(p.nbytes for p in plans) / 1e6
+        del plans
+        video = ShotDir(shot).video
+        with H264Writer(video, fps=30) as w:
+            for f in frames:
+                w.write(f)
+        encode_s = w.encode_s
+        del frames
+
+        # --- colour match: cameras with different exposures (phones meter each shot differently)
+        rng = np.random.default_rng(7)
+        cam_gain = {c: np.full(3, 1.0 + rng.uniform(-exposure_spread, exposure_spread)) * rng.uniform(0.97, 1.03, 3)
+                    for c in geo.order}
+        write_truth_textures(shot, truth, cam_gain)
+        tex_g = load_textures(shot, geo.order)
+        fitted, _ = colour_gains(geo, tex_g, geo.order, False)
+        variants = {}
+        for name, blend, match in (("nearest_no_match", "nearest", False), ("two_no_match", "two", False),
+                                   ("nearest_match", "nearest", True), ("two_match", "two", True)):
+            v = build_sources(geo, tex_g, fitted if match else None)
+            lum, _ = _luma_run(Renderer(v, geo.cylinder, blend=blend), path)
+            variants[name] = {k: round(x, 3) for k, x in brightness_jumps(lum, path.switch_frames()).items()}
+        # how well the fitted gains undo the applied exposures (up to a common factor)
+        ratio = np.array([fitted[c] * cam_gain[c] for c in geo.order])
+        spread = float(np.max(np.abs(ratio / np.exp(np.log(ratio).mean(axis=0)) - 1.0)))
+        res = {
+            "fps": round(len(path) / render_s, 1),
+            "encode_ms_per_frame": round(1000 * encode_s / len(path), 2),
+            "render_ms_per_frame": round(1000 * render_s / len(path), 2),
+            "fps_passes": [round(len(path) / t, 1) for t in passes],
+            # CPU seconds of this thread: what one core does when the machine is busy with others
+            "fps_cpu": round(len(path) / render_cpu_s, 1) if render_cpu_s > 0 else None,
+            "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+            "plan_ms_per_frame": round(1000 * plan_s / len(path), 2),
+            "plan_mb": round(plan_mb, 1),
+            "size_wh": list(size_wh), "frames": len(path), "cameras": n_cameras, "threads": int(threads),
+            "encoder": "libx264 yuv420p crf 20 preset superfast (PyAV)",
+            "sim_shot_s": round(sim_s, 2),
+            "colour_match": {
+                "exposure_spread": exposure_spread,
+                "applied_gains": {c: np.round(g, 4).tolist() for c, g in cam_gain.items()},
+                "residual_gain_error": round(spread, 4),
+                "switch_frames": path.switch_frames().tolist(),
+                "brightness_steps": variants,
+            },
+            "video": str(video) if out is not None else None,
+        }
+        return res
+    finally:
+        cv2.setNumThreads(prev_threads)
+        if td is not None:
+            shutil.rmtree(td, ignore_errors=True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class BenchRenderConfig:
+    """``freezeframe bench render``."""
+
+    size: tuple[int, int] = (800, 600)  # frame (W, H)
+    cameras: int = 8  # simulated cameras
+    frames: int = 120  # virtual cameras rendered
+    threads: int = 1  # OpenCV threads (1: one core)
+    exposure_spread: float = 0.15  # per-camera exposure gains drawn in 1 +- this
+    out: str | None = None  # keep the simulated shot and videos here
+    json: bool = False
+
+
+def main(args: BenchRenderConfig) -> int:
+    res = bench_render(tuple(args.size), args.cameras, args.frames, args.threads, args.exposure_spread, args.out)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        st = res["colour_match"]["brightness_steps"]
+        print(f"render {res['size_wh'][0]}x{res['size_wh'][1]}: {res['fps']} fps on {res['threads']} thread(s) ({res['fps_cpu']} per CPU second) "
+              f"(planning {res['plan_ms_per_frame']} ms/frame once per path), encoding {res['encode_ms_per_frame']} ms/frame")
+        for k, v in st.items():
+            print(f"  {k:18s} brightness step at switches: mean {v['switch_mean']:.2f}, max {v['switch_max']:.2f}; "
+                  f"largest step anywhere {v['overall_max']:.2f} (luma 0..255)")
+    return 0

@@ -1,0 +1,406 @@
+"""The render stage: virtual camera path, two-pass proxy rendering, ``bullet_time.mp4`` (no Zenoh).
+
+``render_shot(shot_dir, ...)`` reads ``geometry.json`` and the textures of a shot folder
+(``ShotDir.texture_paths``), matches colours across cameras, builds the path, plans the maps,
+renders every frame and encodes H.264. ``render_and_report`` is the offline ``freezeframe
+render`` and the renderer node's work: the video, then ``report.json`` (``pipeline.report``).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from pipeline.report import write_report
+from pipeline.shotdir import ShotDir
+from viewsynth import imageio
+from viewsynth.camera import CameraModel
+from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
+from viewsynth.parallel import thread_map
+from viewsynth.path import VirtualPath, make_path
+from viewsynth.render import FramePlan, Renderer, SourceView, enclose_masks, prepare_source
+from viewsynth.scene import ShotGeometry
+from viewsynth.textures import Textures
+
+log = logging.getLogger("freezeframe.renderer")
+
+PLAN_THREADS = 2
+PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
+
+
+class RenderObserver(Protocol):
+    """What watches a render (the nodes' Rerun logging): the path once, then every frame."""
+
+    def path(self, geometry: ShotGeometry, path: VirtualPath) -> None: ...
+
+    def frame(self, k: int, frame: np.ndarray, cam: CameraModel | None) -> None: ...
+
+
+class RenderInputError(ValueError):
+    """The shot folder lacks what the renderer needs."""
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    try:
+        return imageio.read_rgb(path)
+    except imageio.ImageReadError as exc:
+        raise RenderInputError(str(exc)) from None
+
+
+def read_gray(path: Path) -> np.ndarray:
+    try:
+        return imageio.read_gray(path)
+    except imageio.ImageReadError as exc:
+        raise RenderInputError(str(exc)) from None
+
+
+def texture_arrays(t: Textures) -> dict[str, np.ndarray]:
+    """``{"fg": RGB, "alpha": (H, W), "bg": RGB, "mask": (H, W)}`` of one camera's decoded textures."""
+    return {"fg": np.ascontiguousarray(t.foreground[..., :3]), "alpha": np.ascontiguousarray(t.foreground[..., 3]),
+            "bg": t.background, "mask": t.mask}
+
+
+def load_textures(shot_dir: Path, cams: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """``{cam: texture_arrays}`` for cameras with all three files (read on a few threads).
+
+    The alpha matte is the foreground PNG's alpha (the feathered subject mask); the soft mask
+    stands in where the PNG has no alpha channel.
+    """
+    shot = ShotDir(shot_dir)
+
+    def load(cam: str) -> dict[str, np.ndarray] | None:
+        paths = shot.texture_paths(cam)
+        fg_p, bg_p, mk_p = paths["fg"], paths["bg"], paths["mask"]
+        if not (fg_p.exists() and bg_p.exists() and mk_p.exists()):
+            return None
+        fg = cv2.imread(str(fg_p), cv2.IMREAD_UNCHANGED)
+        if fg is None:
+            raise RenderInputError(f"cannot read {fg_p}")
+        mask = read_gray(mk_p)
+        if fg.ndim == 3 and fg.shape[2] == 4:
+            rgb, alpha = cv2.cvtColor(fg[..., :3], cv2.COLOR_BGR2RGB), np.ascontiguousarray(fg[..., 3])
+        else:
+            rgb, alpha = cv2.cvtColor(fg if fg.ndim == 3 else cv2.cvtColor(fg, cv2.COLOR_GRAY2BGR), cv2.COLOR_BGR2RGB), mask
+        return {"fg": rgb, "alpha": alpha, "bg": read_rgb(bg_p), "mask": mask}
+
+    return {cam: t for cam, t in zip(cams, thread_map(load, cams)) if t is not None}
+
+
+def camera_for_image(cam: CameraModel, wh: tuple[int, int]) -> CameraModel:
+    """The camera for an image of size ``wh`` (scaled intrinsics when the sizes differ)."""
+    if tuple(cam.image_size_wh) == tuple(wh):
+        return cam
+    w0, h0 = cam.image_size_wh
+    sc = cam.scaled(wh[0] / w0, wh[1] / h0)
+    return CameraModel(cam.name, wh, sc.K, sc.dist, sc.R, sc.t)
+
+
+def plane_for(geometry: ShotGeometry):
+    return lambda cam: geometry.planes.get(cam, geometry.plane)
+
+
+def build_sources(geometry: ShotGeometry, tex: dict[str, dict[str, np.ndarray]],
+                  gains: dict[str, np.ndarray] | None = None) -> dict[str, SourceView]:
+    planes = plane_for(geometry)
+
+    def prepare(cam: str) -> SourceView:
+        t = tex[cam]
+        h, w = t["bg"].shape[:2]
+        c = camera_for_image(geometry.cameras[cam], (w, h))
+        return prepare_source(c, t["fg"], t["alpha"], t["bg"], planes(cam), None if gains is None else gains.get(cam))
+
+    return dict(zip(tex, thread_map(prepare, list(tex))))
+
+
+def colour_gains(geometry: ShotGeometry, tex: dict[str, dict[str, np.ndarray]], order: list[str],
+                 closed: bool) -> tuple[dict[str, np.ndarray], dict]:
+    cams = {c: camera_for_image(geometry.cameras[c], tex[c]["bg"].shape[1::-1]) for c in tex}
+    return match_colours(cams, [c for c in order if c in tex], {c: t["bg"] for c, t in tex.items()},
+                         {c: t["mask"] for c, t in tex.items()}, plane_for(geometry), closed=closed)
+
+
+def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead: int = PLAN_LOOKAHEAD_FRAMES):
+    """Yield rendered frames in path order while the next ones are planned on other threads.
+
+    Planning (numpy and OpenCV on whole arrays, which release the GIL) runs on
+    ``PLAN_THREADS`` threads at most ``lookahead`` frames ahead of rendering, which bounds the
+    maps held in memory. ``timings["path"]`` accumulates planning seconds summed over those
+    threads, ``timings["rendering"]`` rendering seconds.
+    """
+    if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
+        lookahead = min(lookahead, 8)
+
+    def plan(k: int) -> tuple[FramePlan, float]:
+        t0 = time.perf_counter()
+        names = [path.order[int(i)] for i in path.sources[k]]
+        return renderer.plan(path.cameras[k], names, list(path.weights[k])), time.perf_counter() - t0
+
+    with ThreadPoolExecutor(max_workers=PLAN_THREADS) as pool:
+        pending: deque = deque()
+        submitted = 0
+        for k in range(len(path)):
+            while submitted < len(path) and submitted < k + lookahead:
+                pending.append(pool.submit(plan, submitted))
+                submitted += 1
+            p, plan_s = pending.popleft().result()
+            timings["path"] = timings.get("path", 0.0) + plan_s
+            t1 = time.perf_counter()
+            frame = renderer.render(p)
+            timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
+            yield frame
+
+
+def render_shot(
+    shot_dir: str | Path,
+    geometry: ShotGeometry | None = None,
+    fps: float = 30.0,
+    duration_s: float = 4.0,
+    n_frames: int | None = None,
+    size_wh: tuple[int, int] | None = None,
+    orientation: str = "gaussian",
+    sigma: float | None = None,
+    loop: bool = False,
+    easing: str = "none",
+    cameras: list[str] | None = None,
+    full_loop: bool | None = None,
+    colour_match: bool = True,
+    blend: str = "two",
+    fit_cylinder: bool = True,
+    proxies: str = "geometry",
+    fg_depth: str = "cylinder",
+    gif: bool = False,
+    frames_dir: str | Path | None = None,
+    output: str | Path | None = None,
+    crf: int = 20,
+    observer: RenderObserver | None = None,
+    progress=None,
+    textures: dict[str, dict[str, np.ndarray]] | None = None,
+) -> dict:
+    """Render the shot's bullet-time video.
+
+    Args:
+        shot_dir: the shot folder (``geometry.json`` unless ``geometry`` is given, ``textures/``).
+        fps, duration_s, n_frames: the video's rate and length (``n_frames`` wins).
+        size_wh: output size (default: the textures' most common size).
+        orientation, sigma, loop, easing, cameras, full_loop: the path (``viewsynth.path.make_path``).
+        colour_match: per-channel gains across cameras before blending.
+        blend: ``"two"`` nearest cameras (default) or ``"nearest"`` (the paper's one camera).
+        fit_cylinder: grow the cylinder until it holds the subject masks (``enclose_masks``).
+        proxies: ``"geometry"`` (the shot's cylinder and planes) or ``"masks"`` (a cylinder from
+            the silhouettes, with a slim depth core, and a floor-and-wall background: rings of
+            few cameras far apart).
+        fg_depth: ``"cylinder"`` (paper) or ``"points"``: per frame, the plane of the foreground
+            points both source cameras see, where they are flat enough (``subject_plane``).
+        gif: also write ``bullet_time.gif``; frames_dir: also write the frames as PNG there.
+        output: the video path (default ``<shot_dir>/bullet_time.mp4``).
+        observer: told the path and each frame (the nodes' Rerun logging), or None.
+        progress: callable ``(done, total)`` or None.
+        textures: cameras' textures already decoded (``texture_arrays``), e.g. from the texture
+            messages as they came in; the others are read from ``textures/``.
+
+    Returns:
+        ``{"shot", "video", "frame_count", "fps", "size_wh", "cameras", "stages_s": {"path",
+        "rendering", "encoding"}, "fps_render", "gains", "switch_frames", "gif", "frames_dir"}``.
+    """
+    from viewsynth.video import H264Writer, write_frames, write_gif
+
+    shot_dir = Path(shot_dir)
+    t_start = time.perf_counter()
+    if geometry is None:
+        if not ShotDir(shot_dir).geometry_json.exists():
+            raise RenderInputError(f"{shot_dir} has no geometry.json (run the geometry stage first)")
+        geometry = ShotGeometry.load(shot_dir)
+    order = list(cameras) if cameras else list(geometry.order)
+    given = {c: t for c, t in (textures or {}).items() if c in order}
+    tex = {**load_textures(shot_dir, [c for c in order if c not in given]), **given}
+    missing = [c for c in order if c not in tex]
+    if len(tex) < 2:
+        raise RenderInputError(f"{shot_dir}: textures for {len(tex)} of {len(order)} cameras "
+                               f"(missing {', '.join(missing)}); the renderer needs at least 2")
+    if missing:
+        log.warning("rendering without cameras %s (no textures)", ", ".join(missing))
+    order = [c for c in order if c in tex]
+    if size_wh is None:
+        sizes = [t["bg"].shape[1::-1] for t in tex.values()]
+        size_wh = max(set(sizes), key=sizes.count)
+    geo = with_texture_cameras(geometry, tex)
+    cylinder_in = geo.cylinder
+    masks = {c: t["mask"] for c, t in tex.items()}
+    room, depth_radius = None, None
+    if proxies == "masks":
+        geo.cylinder = cylinder_from_masks(geo.cameras, masks, geo.up)
+        depth_radius = cylinder_from_masks(geo.cameras, masks, geo.up, pct=50.0).radius
+        room = room_for(geo.cameras, geo.cylinder, masks)
+    elif proxies != "geometry":
+        raise RenderInputError(f"proxies must be 'geometry' or 'masks', got {proxies!r}")
+    elif fit_cylinder:
+        geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, masks)
+    if fg_depth not in ("cylinder", "points"):
+        raise RenderInputError(f"fg_depth must be 'cylinder' or 'points', got {fg_depth!r}")
+    from viewsynth.scene import FOREGROUND
+
+    pts_fg = geometry.points[geometry.labels == FOREGROUND] if fg_depth == "points" and len(geometry.points) else None
+
+    t0 = time.perf_counter()
+    closed = (full_loop if full_loop is not None else (geo.layout == "ring" and not cameras and len(order) >= 3))
+    gains, gain_report = colour_gains(geo, tex, order, bool(closed) and geo.layout == "ring") if colour_match else ({}, {})
+    sources = build_sources(geo, tex, gains if colour_match else None)
+    t_prepare = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    path = make_path(geo, n_frames=n_frames, duration_s=duration_s, fps=fps, sigma=sigma, orientation=orientation,
+                     loop=loop, easing=easing, image_size_wh=size_wh, cameras=order,
+                     full_loop=bool(closed) and geo.layout == "ring")
+    timings = {"path": time.perf_counter() - t0}
+    renderer = Renderer(sources, geo.cylinder, blend=blend, room=room, depth_radius=depth_radius, points_fg=pts_fg)
+    if observer is not None:
+        observer.path(geo, path)
+
+    out_path = Path(output) if output else ShotDir(shot_dir).video
+    keep = gif or frames_dir is not None
+    kept: list[np.ndarray] = []
+    lumas = []
+    writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
+    try:
+        for k, frame in enumerate(iter_frames(renderer, path, timings)):
+            writer.write(frame)
+            lumas.append(mean_luma(frame))
+            if keep:
+                kept.append(frame)
+            if observer is not None:
+                observer.frame(k, frame, path.cameras[k])
+            if progress is not None:
+                progress(k + 1, len(path))
+        writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    timings["encoding"] = writer.encode_s
+    gif_path = write_gif(ShotDir(shot_dir).gif, kept[:: max(1, round(fps / 15))], fps=min(fps, 15.0)) if gif else None
+    frame_paths = write_frames(frames_dir, kept) if frames_dir is not None else []
+    n = len(path)
+    result = {
+        "shot": shot_dir.name,
+        "video": str(out_path),
+        "frame_count": n,
+        "fps": fps,
+        "size_wh": list(size_wh),
+        "cameras": order,
+        "missing_textures": missing,
+        "layout": geo.layout,
+        "closed_loop": path.closed,
+        "sigma": path.sigma,
+        "blend": blend,
+        "colour_match": colour_match,
+        "cylinder": {"geometry": cylinder_in.to_dict(), "rendered": geo.cylinder.to_dict()},
+        "proxies": proxies, "fg_depth": fg_depth, "room": room.to_dict() if room is not None else None,
+        "gains": {c: np.round(g, 4).tolist() for c, g in gains.items()},
+        "gain_pairs": gain_report.get("pairs", []),
+        "switch_frames": path.switch_frames().tolist(),
+        "brightness_steps": brightness_jumps(np.array(lumas), path.switch_frames()),
+        "stages_s": {"path": round(timings["path"], 4), "rendering": round(timings.get("rendering", 0.0), 4),
+                     "encoding": round(timings["encoding"], 4)},
+        "prepare_s": round(t_prepare, 4),
+        "fps_render": round(n / timings["rendering"], 1) if timings.get("rendering") else None,
+        "total_s": round(time.perf_counter() - t_start, 4),
+        "gif": str(gif_path) if gif_path else None,
+        "frames_dir": str(frames_dir) if frames_dir is not None else None,
+        "frames_written": len(frame_paths),
+    }
+    return result
+
+
+def with_texture_cameras(geometry: ShotGeometry, tex: dict) -> ShotGeometry:
+    """A copy of the geometry whose cameras match the textures' sizes."""
+    geo = copy.copy(geometry)
+    geo.cameras = dict(geometry.cameras)
+    for c, t in tex.items():
+        geo.cameras[c] = camera_for_image(geometry.cameras[c], t["bg"].shape[1::-1])
+    return geo
+
+
+def cylinder_from_masks(cams: dict[str, CameraModel], masks: dict[str, np.ndarray], up: np.ndarray,
+                        pct: float = 95.0):
+    """A subject cylinder from the silhouettes alone (for few cameras far apart, where too few
+    points triangulate): the axis (along ``up``) through the least-squares meeting point of the
+    rays through the masks' centroids, radius and height from the rays of the mask pixels.
+
+    Bench helper (the geometry stage's proxies come from triangulated points)."""
+    from viewsynth.scene import Cylinder
+
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for c, m in masks.items():
+        ys, xs = np.nonzero(m > 127)
+        if len(xs) < 50:
+            continue
+        cam = cams[c]
+        n = cv2.undistortPoints(np.array([[[xs.mean(), ys.mean()]]]), cam.K, cam.dist).reshape(2)
+        d = cam.R.T @ np.array([n[0], n[1], 1.0])
+        d /= np.linalg.norm(d)
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ cam.center
+    if np.linalg.matrix_rank(A) < 3:
+        raise RenderInputError("the subject's masks do not fix its position (need 2+ cameras that see it)")
+    centre = np.linalg.solve(A, b)
+    seed = Cylinder(centre, up, 0.05, 0.05)
+    return enclose_masks(seed, cams, masks, pct=pct, max_growth=200.0)
+
+
+def room_for(cams: dict[str, CameraModel], cyl, masks: dict[str, np.ndarray] | None = None, margin: float = 1.05):
+    """A floor-and-wall background for a ring: the floor under the subject's feet, the wall
+    ``margin`` times the farthest camera's distance from the subject's axis.
+
+    The floor's height is the median, over cameras, of the height at which the ray through the
+    lowest mask pixel passes closest to the subject's axis (the feet stand on the floor); the
+    cylinder's bottom without masks."""
+    from viewsynth.render import Room
+    from viewsynth.scene import Plane
+
+    a = cyl.axis
+    heights = []
+    for c, m in (masks or {}).items():
+        ys, xs = np.nonzero(m > 127)
+        if len(ys) < 50 or c not in cams:
+            continue
+        cam = cams[c]
+        yb = ys.max()
+        xb = xs[ys >= yb - 3].mean()
+        n = cv2.undistortPoints(np.array([[[xb, yb]]], float), cam.K, cam.dist).reshape(2)
+        d = cam.R.T @ np.array([n[0], n[1], 1.0])
+        w = cam.center - cyl.center
+        w_perp, d_perp = w - (w @ a) * a, d - (d @ a) * a
+        lam = -(d_perp @ w_perp) / max(float(d_perp @ d_perp), 1e-18)
+        heights.append(float((w + lam * d) @ a))
+    h_floor = float(np.median(heights)) if heights else -cyl.half_height
+    floor = Plane(cyl.center + h_floor * a, a)
+    rel = np.array([c.center for c in cams.values()]) - cyl.center
+    dist = np.linalg.norm(rel - (rel @ a)[:, None] * a, axis=1)
+    return Room(floor, cyl.center.copy(), margin * float(dist.max()))
+
+
+def render_and_report(shot_dir: str | Path, total_s: float | None = None, **render) -> dict:
+    """``render_shot``, then the shot's ``report.json`` with the render's figures.
+
+    Args:
+        total_s: trigger to video in seconds (the renderer node's wall time); None = sum of the stages.
+        render: ``render_shot``'s keyword arguments.
+
+    Returns:
+        ``render_shot``'s result.
+    """
+    result = render_shot(shot_dir, **render)
+    try:
+        write_report(shot_dir, render=result, total_s=total_s)
+    except (OSError, ValueError) as exc:  # the video is there: a bad report.json must not undo it
+        log.warning("%s: report.json not written: %s", shot_dir, exc)
+    return result

@@ -1,0 +1,199 @@
+"""The texture stage: one camera's segmentation, textures and background inpainting (no Zenoh).
+
+``texture_camera`` reads ``frames/<cam>.jpg`` of a shot folder and writes the camera's three
+texture files (``ShotDir.texture_paths``); the texture worker, ``freezeframe process`` and the
+benchmarks call it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.options import SegmenterOptions, TextureOptions
+from pipeline.shotdir import ShotDir
+from viewsynth import imageio
+from viewsynth.inpaint import METHODS, SourceView, hole_from_mask, inpaint_background
+from viewsynth.scene import ShotGeometry
+from viewsynth.segment import SELFIE_SPEC, AutoSegmenter, OnnxSpec, cylinder_outline, make_segmenter, segment_image
+from viewsynth.textures import encode_textures, make_textures
+
+log = logging.getLogger("freezeframe.texture")
+
+DEFAULT_NEIGHBOURS = TextureOptions.neighbours
+DEFAULT_HOLE_DILATE_PX = TextureOptions.hole_dilate_px
+
+
+# --- the stage function ----------------------------------------------------------------
+
+read_rgb = imageio.read_rgb  # raises ImageReadError (a ValueError) naming the file
+
+
+def load_geometry(shot_dir: str | Path) -> ShotGeometry | None:
+    """The shot's ``geometry.json`` + ``points.ply`` if the geometry worker wrote them, else None."""
+    shot_dir = Path(shot_dir)
+    if not ShotDir(shot_dir).has_geometry():
+        return None
+    try:
+        return ShotGeometry.load(shot_dir)
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+        log.warning("%s: geometry unreadable (%s); going on without it", shot_dir, exc)
+        return None
+
+
+def neighbour_cameras(geometry: ShotGeometry, cam: str, shot: ShotDir, k: int) -> list[str]:
+    """Up to ``k`` other cameras of the geometry with a stored frame, nearest centre first."""
+    if cam not in geometry.cameras:
+        return []
+    c0 = geometry.cameras[cam].center
+    others = [n for n in geometry.cameras if n != cam and shot.frame_jpg(n).is_file()]
+    return sorted(others, key=lambda n: float(np.linalg.norm(geometry.cameras[n].center - c0)))[:k]
+
+
+def proxy_mask(geometry, cam: str, size_wh: tuple[int, int], grow: float = 0.25) -> np.ndarray | None:
+    """(H, W) uint8 0/255: the cylinder proxy's outline in ``cam``, grown by ``grow`` of its width; None without one."""
+    outline = cylinder_outline(geometry, cam)
+    if outline is None:
+        return None
+    w, h = size_wh
+    k = np.array([w, h], float) / np.array(geometry.cameras[cam].image_size_wh, float)
+    m = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(m, [np.round(outline * k).astype(np.int32)], 255)
+    width = float(np.ptp(outline[:, 0]) * k[0])
+    r = max(3, int(round(grow * width)))
+    return cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+
+
+class NeighbourMasks:
+    """Subject masks of neighbouring views: the stored ``textures/<cam>_mask.png`` when there is
+    one, else a stand-in made here (and kept for the next camera of the same shot).
+
+    Its owner (the texture worker, or one offline run) drops a shot's masks with ``drop`` once the
+    shot needs no more textures; ``max_items`` bounds it for shots never dropped.
+    """
+
+    def __init__(self, max_items: int = 64):
+        self.items: dict[tuple[str, str], np.ndarray] = {}
+        self.max_items = max_items
+        self.lock = threading.Lock()
+
+    def drop(self, shot_dir: str | Path) -> None:
+        """Forget every mask of one shot folder."""
+        with self.lock:
+            for key in [k for k in self.items if k[0] == str(shot_dir)]:
+                del self.items[key]
+
+    def get(self, shot_dir: Path, cam: str, image: np.ndarray, segmenter, geometry) -> np.ndarray:
+        key = (str(shot_dir), cam)
+        with self.lock:
+            if key in self.items:
+                return self.items[key]
+        path = ShotDir(shot_dir).texture_paths(cam)["mask"]
+        m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
+        if m is None or m.shape != image.shape[:2]:
+            # Not segmented yet (another worker has it, or it comes later): the foreground proxy's
+            # outline, grown, is a cheap conservative stand-in (those pixels are never copied).
+            m = proxy_mask(geometry, cam, image.shape[1::-1])
+            if m is None:
+                m = segment_image(image, segmenter, geometry, cam).mask
+        with self.lock:
+            if len(self.items) >= self.max_items:
+                self.items.pop(next(iter(self.items)))
+            self.items[key] = m
+        return m
+
+
+def texture_camera(shot_dir: str | Path, cam: str, geometry_or_None: ShotGeometry | None, segmenter,
+                   inpaint: str = "multiview", neighbours: int = DEFAULT_NEIGHBOURS,
+                   hole_dilate_px: int = DEFAULT_HOLE_DILATE_PX, feather_px: float | None = None,
+                   write: bool = True, masks: NeighbourMasks | None = None) -> dict:
+    """Segment one camera's frame, build its textures, inpaint its background, write the files.
+
+    Reads ``frames/<cam>.jpg``; writes ``textures/<cam>_fg.png`` (RGBA), ``<cam>_bg.jpg`` and
+    ``<cam>_mask.png`` atomically. With geometry, the segmenter crops around the subject (or
+    seeds GrabCut) and ``multiview`` first copies the background from the ``neighbours``
+    nearest cameras through the background plane; without geometry it falls back to Telea.
+    ``masks`` keeps the neighbours' masks across the cameras of a shot (None: this call only).
+
+    Returns:
+        ``{"cam", "files": {fg, bg, mask}, "encoded": {fg, bg, mask} bytes, "textures":
+        Textures, "segmenter", "box", "inpaint": info, "stages_s": {"segmentation",
+        "inpainting"}, "geometry": bool, "image_size_wh"}``.
+    """
+    if inpaint not in METHODS:
+        raise ValueError(f"unknown inpainting method {inpaint!r}; one of {', '.join(METHODS)}")
+    shot_dir = Path(shot_dir)
+    shot = ShotDir(shot_dir)
+    masks = masks if masks is not None else NeighbourMasks()
+    image = read_rgb(shot.frame_jpg(cam))
+    geometry = geometry_or_None
+    if geometry is not None and cam not in geometry.cameras:
+        log.info("camera %s is not registered in the geometry; texturing it without", cam)
+        geometry = None
+    seg = segment_image(image, segmenter, geometry, cam, feather_px=feather_px)
+    t0 = time.perf_counter()
+    hole = hole_from_mask(seg.mask, hole_dilate_px)
+    sources, plane, camera = [], None, None
+    if inpaint == "multiview" and geometry is not None:
+        camera = geometry.cameras[cam]
+        plane = geometry.planes.get(cam, geometry.plane)
+        for n in neighbour_cameras(geometry, cam, shot, neighbours):
+            try:
+                img_n = read_rgb(shot.frame_jpg(n))
+            except (FileNotFoundError, ValueError) as exc:
+                log.warning("neighbour %s skipped: %s", n, exc)
+                continue
+            sources.append(SourceView(img_n, masks.get(shot_dir, n, img_n, segmenter, geometry), geometry.cameras[n]))
+    background, info = inpaint_background(image, hole, inpaint, camera=camera, sources=sources, plane=plane)
+    inpaint_s = time.perf_counter() - t0
+    tex = make_textures(image, seg.mask, seg.alpha, background)
+    encoded = encode_textures(tex)
+    paths = shot.write_textures(cam, encoded) if write else shot.texture_paths(cam)
+    h, w = image.shape[:2]
+    return {
+        "cam": cam,
+        "files": {k: str(p) for k, p in paths.items()},
+        "encoded": encoded,
+        "textures": tex,
+        "image": image,
+        "segmenter": seg.backend,
+        "box": list(seg.box),
+        "inpaint": info,
+        "stages_s": {"segmentation": seg.seconds, "inpainting": inpaint_s},
+        "geometry": geometry is not None,
+        "image_size_wh": [w, h],
+    }
+
+
+# --- the segmenter the options name ---------------------------------------------------
+
+def make_segmenter_from(args: SegmenterOptions):
+    """Build the segmenter the options describe (raises ModelError / ValueError)."""
+    kind = args.segmenter or "auto"  # auto: the person model (--seg-model or selfie), GrabCut where it finds none
+    size = None
+    if args.seg_input_size:
+        try:
+            w, h = (int(v) for v in args.seg_input_size.lower().split("x"))
+            size = (w, h)
+        except ValueError:
+            raise ValueError(f"--seg-input-size {args.seg_input_size!r}: expected WxH, e.g. 512x512") from None
+    if kind == "selfie":
+        spec = OnnxSpec(**{**SELFIE_SPEC.__dict__, "crop": not args.seg_no_crop, "refine": args.seg_refine})
+        return make_segmenter("selfie", args.seg_model, spec, threads=args.seg_threads)
+    if kind == "onnx":
+        spec = OnnxSpec(input_size_wh=size, layout=args.seg_layout, input_range=args.seg_range,
+                        mean=tuple(args.seg_mean), std=tuple(args.seg_std), bgr=args.seg_bgr, output=args.seg_output,
+                        channel=args.seg_channel, crop=not args.seg_no_crop, refine=args.seg_refine)
+        return make_segmenter("onnx", args.seg_model, spec, threads=args.seg_threads)
+    if kind == "auto":
+        person_kind = "onnx" if args.seg_model else "selfie"
+        person = make_segmenter_from(dataclasses.replace(args, segmenter=person_kind))
+        return AutoSegmenter(person, make_segmenter("geometry"))
+    return make_segmenter("geometry")
