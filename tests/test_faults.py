@@ -515,15 +515,15 @@ def test_textures_stored_while_the_host_did_not_listen_count_as_done(tmp_path):
     """A worker finished a camera while the host was restarting, so its texture message was lost.
     When a worker joins, the host finds the complete files and records the camera as done instead
     of waiting for it forever (the rig test saw this race once)."""
+    from pipeline.shotdir import ShotDir
     from viewsynth.camera import write_atomic
-    from viewsynth.textures import texture_paths
 
     h = InProcessHost(host_args(tmp_path / "data"))
     try:
         s, reason = h.shoot_and_store(jpeg_of(320, 240))
         assert reason == "" and wait_for(lambda: s.ready, 5)
         assert "cam00" not in s.textures_done  # no worker yet: the job waits
-        paths = texture_paths(s.dir / "textures", "cam00")
+        paths = ShotDir(s.dir).texture_paths("cam00")
         for k in ("mask", "bg"):
             write_atomic(paths[k], b"stand-in")
         h.host.on_alive("ff/disk/alive/texture/w1", True)  # fg missing: not complete, so handed out

@@ -147,15 +147,16 @@ def test_unknown_method_and_bad_hole_are_refused():
 def test_texture_camera_writes_the_three_files(sim, tmp_path):
     import shutil
 
+    from pipeline.shotdir import ShotDir
     from pipeline.texture import texture_camera
     from viewsynth.segment import make_segmenter
-    from viewsynth.textures import decode_textures, texture_paths
+    from viewsynth.textures import decode_textures
 
     shot, truth, images, geometry = sim
     work = tmp_path / "shot"
     shutil.copytree(shot / "frames", work / "frames")
     res = texture_camera(work, "cam02", geometry, make_segmenter("geometry"), inpaint="multiview")
-    paths = texture_paths(work / "textures", "cam02")
+    paths = ShotDir(work).texture_paths("cam02")
     assert all(p.is_file() for p in paths.values())
     t = decode_textures(paths["fg"].read_bytes(), paths["bg"].read_bytes(), paths["mask"].read_bytes())
     assert t.foreground.shape == (300, 400, 4) and t.background.shape == (300, 400, 3) and t.mask.shape == (300, 400)

@@ -5,7 +5,8 @@ Convention:
     subject alpha; RGB is zero where alpha is zero (so it is literally I o M_F there).
     ``background``: RGB uint8 (H, W, 3), the image with the subject's hole inpainted
     (I o M_B, completed). ``mask``: uint8 (H, W) 0..255, the soft subject mask.
-    Files: ``<cam>_fg.png`` (RGBA PNG), ``<cam>_bg.jpg`` (JPEG), ``<cam>_mask.png`` (grey PNG).
+    Files: ``encode_textures`` gives an RGBA PNG, a JPEG and a grey PNG; their names in a shot
+    folder are ``pipeline.shotdir.ShotDir.texture_paths``'s.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from viewsynth.imageio import ImageReadError, decode_image, encode_image
 
 BG_JPEG_QUALITY = 92
 
@@ -56,27 +59,18 @@ def make_textures(image: np.ndarray, mask: np.ndarray, alpha: np.ndarray, backgr
 
 def encode_textures(t: Textures, jpeg_quality: int = BG_JPEG_QUALITY) -> dict[str, bytes]:
     """The three files' bytes: ``fg`` (PNG RGBA), ``bg`` (JPEG), ``mask`` (PNG)."""
-    ok1, fg = cv2.imencode(".png", cv2.cvtColor(t.foreground, cv2.COLOR_RGBA2BGRA))
-    ok2, bg = cv2.imencode(".jpg", cv2.cvtColor(t.background, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    ok3, mk = cv2.imencode(".png", t.mask)
-    if not (ok1 and ok2 and ok3):
-        raise ValueError("could not encode the textures")
-    return {"fg": fg.tobytes(), "bg": bg.tobytes(), "mask": mk.tobytes()}
+    return {"fg": encode_image(t.foreground, ".png"), "bg": encode_image(t.background, ".jpg", jpeg_quality),
+            "mask": encode_image(t.mask, ".png")}
 
 
 def decode_textures(fg_png: bytes, bg_jpg: bytes, mask_png: bytes) -> Textures:
     """Inverse of ``encode_textures`` (RGB/RGBA in memory)."""
-    fg = cv2.imdecode(np.frombuffer(fg_png, np.uint8), cv2.IMREAD_UNCHANGED)
-    bg = cv2.imdecode(np.frombuffer(bg_jpg, np.uint8), cv2.IMREAD_COLOR)
-    mk = cv2.imdecode(np.frombuffer(mask_png, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if fg is None or bg is None or mk is None or fg.ndim != 3 or fg.shape[2] != 4:
+    try:
+        fg = decode_image(fg_png, cv2.IMREAD_UNCHANGED)
+        bg = decode_image(bg_jpg, cv2.IMREAD_COLOR)
+        mk = decode_image(mask_png, cv2.IMREAD_GRAYSCALE)
+    except ImageReadError:
+        fg = None
+    if fg is None or fg.ndim != 3 or fg.shape[2] != 4:
         raise ValueError("texture files are not an RGBA PNG, a JPEG and a grey PNG")
-    return Textures(cv2.cvtColor(fg, cv2.COLOR_BGRA2RGBA), cv2.cvtColor(bg, cv2.COLOR_BGR2RGB), mk)
-
-
-def texture_paths(textures_dir, cam: str) -> dict[str, object]:
-    """``{"fg": .../<cam>_fg.png, "bg": .../<cam>_bg.jpg, "mask": .../<cam>_mask.png}``."""
-    from pathlib import Path
-
-    d = Path(textures_dir)
-    return {"fg": d / f"{cam}_fg.png", "bg": d / f"{cam}_bg.jpg", "mask": d / f"{cam}_mask.png"}
+    return Textures(fg, bg, mk)
