@@ -1,4 +1,10 @@
-"""Image files in and out: RGB in memory, atomic writes. The one place that converts BGR."""
+"""Images in and out: RGB in memory, atomic writes. The one place that converts OpenCV's BGR.
+
+Convention:
+    Every array the project passes around is RGB (H, W, 3) or RGBA (H, W, 4) uint8, or grey
+    (H, W). OpenCV decodes, encodes and draws in BGR(A): whatever crosses into or out of OpenCV
+    does it here (files, encoded bytes, frames of ``cv2.VideoCapture``, colour maps).
+"""
 
 from __future__ import annotations
 
@@ -30,9 +36,51 @@ def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
     return img
 
 
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file as (H, W, 3) uint8 RGB (EXIF orientation applied)."""
-    return cv2.cvtColor(_imread(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+def rgb_from_bgr(image: np.ndarray) -> np.ndarray:
+    """OpenCV's (H, W, 3) BGR or (H, W, 4) BGRA -> RGB / RGBA (a new array; grey passes through)."""
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA)
+    if image.ndim == 2:
+        return image.copy()
+    raise ValueError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
+
+
+def bgr_from_rgb(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) RGB or (H, W, 4) RGBA -> OpenCV's BGR / BGRA (a new array; grey passes through)."""
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA)
+    if image.ndim == 2:
+        return image.copy()
+    raise ValueError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
+
+
+def read_rgb(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 RGB (EXIF orientation applied).
+
+    Args:
+        flags: ``cv2.IMREAD_COLOR`` or a reduced colour read (``cv2.IMREAD_REDUCED_COLOR_4``).
+    """
+    return rgb_from_bgr(_imread(path, flags))
+
+
+def decode_image(data: bytes, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    """Encoded image bytes (JPEG, PNG, ...) -> RGB (H, W, 3), RGBA (H, W, 4) or grey (H, W) uint8.
+
+    Args:
+        flags: ``cv2.IMREAD_*``: ``COLOR`` (RGB), ``UNCHANGED`` (keeps alpha), ``GRAYSCALE``,
+            ``REDUCED_*`` (decoded at 1/2, 1/4, 1/8 size).
+
+    Raises:
+        ImageReadError: the bytes are not a decodable image.
+    """
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if img is None:
+        raise ImageReadError(f"{len(data)} bytes cannot be decoded as an image (corrupt, or not PNG/JPEG/...)")
+    return rgb_from_bgr(img) if img.ndim == 3 else img
 
 
 def read_gray(path: str | os.PathLike) -> np.ndarray:
@@ -42,10 +90,7 @@ def read_gray(path: str | os.PathLike) -> np.ndarray:
 
 def encode_image(image: np.ndarray, ext: str = ".png", jpeg_quality: int = 92) -> bytes:
     """Encode RGB (H, W, 3), RGBA (H, W, 4) or grey (H, W) uint8 as PNG or JPEG bytes."""
-    if image.ndim == 3 and image.shape[2] == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    elif image.ndim == 3 and image.shape[2] == 4:
-        image = cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA)
+    image = bgr_from_rgb(image) if image.ndim == 3 and image.shape[2] in (3, 4) else image
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if ext in (".jpg", ".jpeg") else []
     ok, buf = cv2.imencode(ext, image, params)
     if not ok:

@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from viewsynth.imageio import bgr_from_rgb
 from viewsynth.scene import FOREGROUND, ShotGeometry
 
 MODEL_FILES = {"selfie": "selfie_segmentation.onnx", "selfie_landscape": "selfie_segmentation_landscape.onnx"}
@@ -358,8 +359,8 @@ class OnnxSegmenter:
         """Run the model on a whole RGB image (resized to the input); float32 mask at the model size."""
         s = self.spec
         x = cv2.resize(image, self.size_wh, interpolation=cv2.INTER_AREA).astype(np.float32)
-        if s.bgr:
-            x = x[:, :, ::-1]
+        if s.bgr:  # a model trained on OpenCV-decoded images
+            x = bgr_from_rgb(x)
         x *= s.input_range / 255.0
         if any(s.mean) or any(v != 1 for v in s.std):
             x = (x - np.asarray(s.mean, np.float32)) / np.asarray(s.std, np.float32)
@@ -490,7 +491,7 @@ class GrabCutSegmenter:
         if not np.any((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)):
             return np.zeros((h, w), np.float32), box
         bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-        bgr = cv2.cvtColor(small, cv2.COLOR_RGB2BGR)
+        bgr = bgr_from_rgb(small)
         # Outside the grown subject box every pixel is certain background: run GrabCut on the box
         # and a ring of background around it (its colour model still sees the background).
         ring = max(8, round(0.1 * max(sw, sh)))

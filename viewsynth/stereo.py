@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from viewsynth.imageio import rgb_from_bgr
 from viewsynth.inpaint import inpaint_background
 
 #: Left-right consistency tolerance, pixels.
@@ -741,4 +742,4 @@ def disparity_preview(disp: np.ndarray, drange: DisparityRange | None = None) ->
     lo = float(drange.min_px) if drange else float(np.nanmin(d))
     hi = float(drange.max_px) if drange else float(np.nanmax(d))
     g = np.clip((d - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.uint8)
-    return cv2.cvtColor(cv2.applyColorMap(g, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    return rgb_from_bgr(cv2.applyColorMap(g, cv2.COLORMAP_TURBO))

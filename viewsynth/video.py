@@ -1,4 +1,5 @@
-"""Writing the bullet-time video: H.264 yuv420p MP4 (PyAV, libx264), an optional GIF, frames.
+"""Writing the bullet-time video: H.264 yuv420p MP4 (PyAV, libx264), an optional GIF, frames;
+reading one frame of a video (OpenCV, which the light install has too).
 
 opencv-python-headless cannot write H.264 (only mp4v, which browsers do not play); PyAV's
 wheels bundle libx264. yuv420p needs even dimensions: an odd width or height is padded by one
@@ -16,6 +17,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from viewsynth.imageio import encode_image, rgb_from_bgr
 
 
 class VideoError(RuntimeError):
@@ -205,11 +208,12 @@ def write_frames(folder: str | os.PathLike, frames, prefix: str = "frame", ext: 
     folder = Path(folder)
     out = []
     for k, f in enumerate(frames):
-        ok, buf = cv2.imencode(f".{ext}", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise VideoError(f"cannot encode frame {k} as {ext}")
+        try:
+            data = encode_image(f, f".{ext}")
+        except ValueError as exc:
+            raise VideoError(f"cannot encode frame {k} as {ext}") from exc
         p = folder / f"{prefix}_{k:04d}.{ext}"
-        write_atomic(p, buf.tobytes())
+        write_atomic(p, data)
         out.append(p)
     return out
 
@@ -236,3 +240,38 @@ def read_frames(path: str | os.PathLike, indices: list[int] | None = None) -> li
             if want is None or k in want:
                 out.append(fr.to_ndarray(format="rgb24"))
     return out
+
+
+def read_video_frame(path: str | os.PathLike, frame_index: int | None = None,
+                     time_s: float | None = None) -> tuple[np.ndarray, int]:
+    """One frame of a video file as (H, W, 3) uint8 RGB, by index or by time (OpenCV's decoder).
+
+    Args:
+        path: the video file.
+        frame_index: 0-based frame number (default 0).
+        time_s: seconds from the start instead, rounded to the nearest frame at the file's rate
+            (30 fps when the file does not say); wins over ``frame_index``.
+
+    Returns:
+        (RGB image, the frame index read).
+
+    Raises:
+        VideoError: the file cannot be opened, has no such frame, or the frame does not decode.
+    """
+    path = Path(path)
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise VideoError(f"video {path} cannot be read by OpenCV")
+        fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        index = int(round(time_s * fps)) if time_s is not None else int(frame_index or 0)
+        if not 0 <= index < max(count, 1):
+            raise VideoError(f"video {path.name} has {count} frames; frame {index} does not exist")
+        cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, img = cap.read()
+    finally:
+        cap.release()
+    if not ok:
+        raise VideoError(f"cannot read frame {index} of {path}")
+    return rgb_from_bgr(img), index
