@@ -8,7 +8,6 @@ every process it started, also on Ctrl-C.
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 import shutil
 import socket
@@ -16,18 +15,36 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from nodes.errors import UserError
+from nodes.runtime import DEFAULT_PORT, Node, NodeOptions, parse_rerun_option
+from nodes.runtime.options import DEFAULT_DATA
 from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
-from pipeline.report import format_stages, write_report
-from nodes.runtime import DEFAULT_PORT, Node, parse_rerun_option
 from nodes.shoot import RigClient
-from pipeline.shotdir import read_json
+from pipeline.report import format_stages, write_report
+from pipeline.shotdir import ShotDir
 from protocol.messages import Status
 
 SEGMENTER_NOTE = ("segmenter: geometry (GrabCut seeded by the projected point cloud), because the simulated subject "
                   "is a textured cylinder, not a person; the selfie model is for real people")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoConfig:
+    """``freezeframe demo``."""
+
+    cameras: int = 8
+    shots: int = 1
+    profile: str = "lan"  # simulated network: none, lan, wifi, congested
+    rerun: tuple[str, ...] | None = None  # None = save under DATA/runs/<session>/
+    data: str = DEFAULT_DATA
+    rig: str = "demo"
+    seed: int = 0
+    texture_workers: int = 2  # texture worker processes (each image goes to one)
+    start_timeout_s: float = 120.0
+    shot_timeout_s: float = 300.0
 
 
 def port_free(port: int) -> bool:
@@ -79,8 +96,11 @@ def merge_recordings(parts: list[Path], out: Path) -> Path | None:
     return out
 
 
-def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | None]:
+def run_rig(args: DemoConfig, log=print, progress: bool = False,
+            sim_truth: bool = True) -> tuple[list[dict], Path | None]:
     """Start the simulated rig, take ``args.shots`` shots through the whole pipeline, stop it.
+
+    ``progress`` prints the rig's status messages; ``sim_truth`` has the host write ``truth/``.
 
     Returns:
         the shots' reports (with ``video`` and ``shot_dir``), and the merged Rerun recording (or None).
@@ -108,8 +128,8 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
     procs = ProcessGroup(run_dir / "logs")
     reports: list[dict] = []
     try:
-        sim_truth = ["--sim-truth"] if getattr(args, "sim_truth", True) else []
-        procs.start("host", freezeframe_cmd("host", "--listen", endpoint, *common, *sim_truth,
+        truth_flag = ["--sim-truth"] if sim_truth else []
+        procs.start("host", freezeframe_cmd("host", "--listen", endpoint, *common, *truth_flag,
                                             *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "host")))
         time.sleep(0.5)
         client_common = ["--connect", endpoint, *common]
@@ -126,13 +146,11 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, f"texture-{w}")))
         procs.start("renderer", freezeframe_cmd("renderer", *client_common, "--id", "renderer",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "renderer")))
-        ns = argparse.Namespace(rig=args.rig, mode="client", listen=[], connect=[endpoint], multicast="off",
-                                zenoh_config=None, node_id="demo", data=str(data), rerun=["off"], recording_id=session)
-        if rerun_mode != "off":
-            ns.rerun = node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "demo")[1:]
-        with Node(ns, "tool") as node:
+        tool = NodeOptions(rig=args.rig, connect=(endpoint,), node_id="demo", data=str(data), recording_id=session,
+                           rerun=tuple(node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "demo")[1:]))
+        with Node(tool, "tool") as node:
             aimed = False  # the blueprint goes out once, aimed at the first shot's geometry
-            if args.progress:
+            if progress:
                 node.subscribe(node.keys.status_all, Progress().on_status, Status)
             rig = RigClient(node)
             log(f"  waiting for {args.cameras} cameras to start and synchronise their clocks ...")
@@ -163,7 +181,7 @@ def run_rig(args: argparse.Namespace, log=print) -> tuple[list[dict], Path | Non
                 shot_dir = Path(ready.shot_dir)
                 if not aimed and node.rr is not None:
                     aimed = _send_blueprint(node.rr, args.cameras, shot_dir)
-                info = read_json(shot_dir / "shot.json", {})
+                info = ShotDir(shot_dir).read_shot({})
                 total_s = (time.time_ns() - info["trigger"]["triggered_ns"]) / 1e9
                 report = write_report(shot_dir, total_s=total_s)
                 reports.append({**report, "video": result.video_path, "frame_count": result.frame_count,
@@ -185,7 +203,7 @@ def _send_blueprint(rec, n_cameras: int, shot_dir: Path | None) -> bool:
     geometry. Sent once per recording: a viewer opening a saved recording keeps the first
     blueprint it finds, so it goes out when the eye can be aimed (after the first shot)."""
     from nodes.runtime import viz
-    from nodes.blueprint import rig_blueprint
+    from nodes.runtime.blueprint import rig_blueprint
     from viewsynth.scene import ShotGeometry
 
     eye = None
@@ -198,10 +216,9 @@ def _send_blueprint(rec, n_cameras: int, shot_dir: Path | None) -> bool:
     return True
 
 
-def main(args: argparse.Namespace) -> int:
-    args.progress = True
+def main(args: DemoConfig) -> int:
     try:
-        reports, recording = run_rig(args, log=lambda s: print(s, flush=True))
+        reports, recording = run_rig(args, log=lambda s: print(s, flush=True), progress=True)
     except KeyboardInterrupt:
         print("\ninterrupted: the rig is stopped", flush=True)
         return 130

@@ -101,6 +101,10 @@ class ShotDir:
     def frame_jpg(self, cam: str) -> Path:
         return self.root / FRAMES / f"{cam}.jpg"
 
+    def frame_image(self, cam: str, suffix: str = ".jpg") -> Path:
+        """``frames/<cam><suffix>``: offline material may stage PNG frames as they are."""
+        return self.root / FRAMES / f"{cam}{suffix}"
+
     def frame_json(self, cam: str) -> Path:
         """The frame's timing evidence (``FrameMsg`` fields the host keeps)."""
         return self.root / FRAMES / f"{cam}.json"
@@ -182,6 +186,10 @@ class ShotDir:
     def write_shot(self, info: dict) -> None:
         write_json(self.shot_json, info)
 
+    def read_frame_evidence(self, cam: str, default=None):
+        """``frames/<cam>.json``, or ``default`` when the frame has none."""
+        return read_json(self.frame_json(cam), default)
+
     def read_report(self, default=None):
         return read_json(self.report_json, default)
 
@@ -190,10 +198,10 @@ class ShotDir:
         write_json(self.report_json, report)
 
     # -- writing ----------------------------------------------------------------------------
-    def write_frame(self, cam: str, jpeg: bytes, evidence: dict) -> None:
-        """``frames/<cam>.jpg`` and its evidence, each atomically (the JPEG first: a reader that
+    def write_frame(self, cam: str, jpeg: bytes, evidence: dict, suffix: str = ".jpg") -> None:
+        """``frames/<cam>.jpg`` and its evidence, each atomically (the image first: a reader that
         sees the evidence finds the image)."""
-        write_atomic(self.frame_jpg(cam), jpeg)
+        write_atomic(self.frame_image(cam, suffix), jpeg)
         write_json(self.frame_json(cam), evidence)
 
     def write_textures(self, cam: str, encoded: dict[str, bytes]) -> dict[str, Path]:
@@ -207,16 +215,17 @@ class ShotDir:
         return paths
 
     def stage(self, frames: dict[str, tuple[bytes, dict]], shot_info: dict | None = None,
-              calibration: dict[str, CameraModel] | None = None) -> None:
+              calibration: dict[str, CameraModel] | None = None, suffix: str = ".jpg") -> None:
         """Lay out a shot folder as the host would, for the offline command, benches and tools.
 
         Args:
-            frames: ``{cam: (jpeg bytes, evidence)}``; evidence gets ``cam`` and ``shot`` if absent.
+            frames: ``{cam: (image bytes, evidence)}``; evidence gets ``cam`` and ``shot`` if absent.
             shot_info: ``shot.json`` (None: none written).
             calibration: the cameras for ``calibration.json`` (None: none written).
+            suffix: the frames' file suffix (``.jpg``; ``.png`` for PNG material kept as it is).
         """
-        for cam, (jpeg, evidence) in frames.items():
-            self.write_frame(cam, jpeg, {"cam": cam, "shot": self.shot, **evidence})
+        for cam, (image, evidence) in frames.items():
+            self.write_frame(cam, image, {"cam": cam, "shot": self.shot, **evidence}, suffix)
         if calibration is not None:
             save_calibration(self.calibration_json, calibration)
         if shot_info is not None:

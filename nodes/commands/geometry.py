@@ -2,18 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
-
 from nodes.commands import command
 from nodes.runtime import add_node_args
 
 _STAGE_ERRORS = ("pipeline.geometry:GeometryError", "viewsynth.sfm:SfMError", "viewsynth.camera:CalibrationError")
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from nodes.bench_geometry import main
-
-    return main(args)
 
 
 def register(sub, bench_sub) -> None:
@@ -54,4 +46,4 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--warm-repeat", type=int, default=3, help="runs of the warm (reused calibration) shot; the median is reported")
     p.add_argument("--data-root", default=None, help="the shared real data (default ../shared/data next to the project)")
     p.add_argument("--out", default=None, help="keep the work folders and overlay images here (default: a temporary folder)")
-    p.set_defaults(func=_bench)
+    p.set_defaults(func=command("bench.geometry", "BenchGeometryConfig"))

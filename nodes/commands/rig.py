@@ -70,7 +70,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--texture-workers", type=int, default=2, help="texture worker processes (each image goes to one)")
     p.add_argument("--start-timeout-s", type=float, default=120.0)
     p.add_argument("--shot-timeout-s", type=float, default=300.0)
-    p.set_defaults(func=lambda a: __import__("nodes.demo", fromlist=["main"]).main(a))
+    p.set_defaults(func=command("nodes.demo", "DemoConfig"))
 
     p = sub.add_parser("process", help="the whole pipeline, offline, on photos or synchronised videos you already have")
     p.add_argument("input", help="a folder of photos taken at one instant, or of synchronised videos (one per camera)")
@@ -89,14 +89,14 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--name", default=None, help="the shot id (default: the input folder's name + time)")
     p.add_argument("--data", default="./freezeframe-data")
     p.add_argument("--rerun", nargs="+", default=["off"], metavar="MODE", help="off | save PATH | connect [URL] | spawn")
-    p.set_defaults(func=lambda a: __import__("nodes.process", fromlist=["main"]).main(a))
+    p.set_defaults(func=command("nodes.process", "ProcessConfig"))
 
     p = bench_sub.add_parser("pipeline", help="trigger to video on the simulated rig: cold and warm shot, per stage")
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--profile", default="lan")
     p.add_argument("--runs", type=int, default=3, help="repeat the whole measurement and report medians (default 3)")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=lambda a: __import__("nodes.bench_pipeline", fromlist=["main"]).main(a))
+    p.set_defaults(func=command("bench.pipeline", "BenchPipelineConfig"))
 
     p = bench_sub.add_parser("sync", help="the paper's stopwatch experiment on the simulated rig")
     p.add_argument("--cameras", type=int, default=8)
@@ -107,4 +107,4 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--phase-align", action="store_true")
     p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=lambda a: __import__("nodes.bench_sync", fromlist=["main"]).main(a))
+    p.set_defaults(func=command("bench.sync", "BenchSyncConfig"))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from nodes.commands import command
+
 
 def _security_init(args: argparse.Namespace) -> int:
     from nodes.commands import config_from_args
@@ -43,4 +45,4 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--memory-at", type=int, nargs="+", default=[10, 100], help="shot numbers to sample RSS at")
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.add_argument("--out", default=None, help="also write the JSON result to this file")
-    p.set_defaults(func=lambda a: __import__("nodes.bench_soak", fromlist=["main"]).main(a))
+    p.set_defaults(func=command("bench.soak", "BenchSoakConfig"))

@@ -10,27 +10,40 @@ samples the resident memory (RSS) of every process at the shots named by ``--mem
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import psutil
 
-from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
+from bench.common import shot_evidence, tool_options
 from nodes.runtime import Node
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
 from nodes.shoot import RigClient
+from pipeline.shotdir import ShotDir
 from protocol.constants import NS_PER_MS, NS_PER_S
 from protocol.messages import Status
 
 RIG = "soak"
 
 
-def _node_args(endpoint: str, data: Path, node_id: str) -> argparse.Namespace:
-    return argparse.Namespace(rig=RIG, mode="client", listen=[], connect=[endpoint], multicast="off",
-                              zenoh_config=None, node_id=node_id, data=str(data), rerun=["off"], recording_id=None)
+@dataclass(frozen=True, kw_only=True)
+class BenchSoakConfig:
+    """``freezeframe bench soak``."""
+
+    shots: int = 100
+    cameras: int = 6
+    profile: str = "congested"  # simulated network: none, lan, wifi, congested
+    interval_s: float = 0.5  # pause between a shot's end and the next request
+    sim_size: tuple[int, int] = (640, 480)  # W, H
+    keep: int = 0  # host --keep (0 = keep all)
+    data: str | None = None  # None = a temporary folder
+    memory_at: tuple[int, ...] = (10, 100)  # shot numbers to sample RSS at
+    json: bool = False
+    out: str | None = None  # also write the JSON result here
 
 
 def _rss_mb(procs: ProcessGroup) -> dict[str, float]:
@@ -46,16 +59,13 @@ def _rss_mb(procs: ProcessGroup) -> dict[str, float]:
 def _shot_record(index: int, shot: str | None, outcome: str, reason: str, seconds: float,
                  shot_dir: Path | None) -> dict:
     rec = {"index": index, "shot": shot, "outcome": outcome, "reason": reason, "seconds": round(seconds, 3)}
-    if shot_dir is None or not (shot_dir / "shot.json").exists():
+    found = shot_evidence(shot_dir) if shot_dir is not None else None
+    if found is None:
         return rec
-    info = json.loads((shot_dir / "shot.json").read_text())
+    info, evidence = found
     capture_at = info["trigger"]["capture_at_ns"]
     errors_ms, residual_ms = {}, {}
-    for cam in info.get("delivered", []):
-        ev_path = shot_dir / "frames" / f"{cam}.json"
-        if not ev_path.exists():
-            continue
-        ev = json.loads(ev_path.read_text())
+    for cam, ev in evidence.items():
         true_ns = ev.get("extra", {}).get("sim", {}).get("true_exposure_ns")
         if true_ns is not None:
             errors_ms[cam] = (true_ns - capture_at) / NS_PER_MS
@@ -115,7 +125,7 @@ def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: flo
                 "--sim-cameras", str(cameras), "--sim-size", str(sim_size[0]), str(sim_size[1]),
                 "--sim-profile", profile, "--data", str(data / f"cam{i:02d}")))
         time.sleep(1.0)
-        with Node(_node_args(endpoint, data, "soak-bench"), "tool") as node:
+        with Node(tool_options(endpoint, data, "soak-bench", rig=RIG), "tool") as node:
             client = RigClient(node)
 
             def on_status(msg: Status, key: str) -> None:
@@ -135,7 +145,7 @@ def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: flo
                 else:
                     wait_s = (shoot.deadline_ns - time.time_ns()) / NS_PER_S + 30
                     ready = client.wait_ready(shoot.shot, wait_s)
-                    shot_dir = data / "shots" / shoot.shot
+                    shot_dir = ShotDir.of(data, shoot.shot).root
                     if ready is None:
                         records.append(_shot_record(index, shoot.shot, "not ready", f"no ready within {wait_s:.0f} s",
                                                     time.monotonic() - t0, shot_dir))
@@ -199,7 +209,7 @@ def print_table(res: dict) -> None:
               f"{w['median_uncertainty_ms']!s:>10s} {w['median_delay_ms']!s:>12s} {w['median_shot_s']!s:>10s}")
 
 
-def main(args: argparse.Namespace) -> int:
+def main(args: BenchSoakConfig) -> int:
     tmp = None
     if args.data:
         data = Path(args.data)

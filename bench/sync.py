@@ -10,21 +10,37 @@ out of the sync figure), and trigger-to-stored times.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
+import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
+from bench.common import shot_evidence, tool_options
 from nodes.runtime import Node
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
 from nodes.shoot import RigClient
-from pipeline.shotdir import read_json
+from pipeline.shotdir import ShotDir
 from protocol.constants import NS_PER_MS
+
+
+@dataclass(frozen=True, kw_only=True)
+class BenchSyncConfig:
+    """``freezeframe bench sync``."""
+
+    cameras: int = 8
+    trials: int = 10
+    profile: str = "wifi"
+    capture: str = "still"  # still | stream
+    fps: float = 30.0
+    phase_align: bool = False
+    port: int = 0  # router port; 0 = a free one
+    json: bool = False
 
 
 def stopwatch_quads(n_cameras: int, size_wh=(800, 600), seed: int = 0) -> dict[str, np.ndarray]:
@@ -39,11 +55,11 @@ def read_shot(shot_dir: Path, quads: dict[str, np.ndarray]) -> dict:
     """Stopwatch readings (ms, absolute), exact exposures and wake lateness of one stored shot."""
     from sim.scene import read_stopwatch, unwrap_ms
 
-    info = read_json(shot_dir / "shot.json")
+    info, evidence = shot_evidence(shot_dir)
     read_ms, true_ns, wake_ns, unreadable = {}, {}, {}, []
     for cam in info["delivered"]:
-        ev = read_json(shot_dir / "frames" / f"{cam}.json")
-        img = cv2.cvtColor(cv2.imread(str(shot_dir / "frames" / f"{cam}.jpg")), cv2.COLOR_BGR2RGB)
+        ev = evidence[cam]
+        img = cv2.cvtColor(cv2.imread(str(ShotDir(shot_dir).frame_jpg(cam))), cv2.COLOR_BGR2RGB)
         shown = read_stopwatch(img, quads[cam])
         if shown is None:
             unreadable.append(cam)
@@ -55,7 +71,7 @@ def read_shot(shot_dir: Path, quads: dict[str, np.ndarray]) -> dict:
             "missing": info["missing"], "info": info}
 
 
-def run(args: argparse.Namespace, log) -> dict:
+def run(args: BenchSyncConfig, log) -> dict:
     port = args.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     with tempfile.TemporaryDirectory(prefix="ff-bench-sync-") as tmp:
@@ -72,10 +88,7 @@ def run(args: argparse.Namespace, log) -> dict:
                     cmd.append("--phase-align")
                 procs.start(f"cam{i:02d}", cmd)
             quads = stopwatch_quads(args.cameras)
-            ns = argparse.Namespace(rig="rig", mode="client", listen=[], connect=[endpoint], multicast="off",
-                                    zenoh_config=None, node_id="bench-sync", data=str(data), rerun=["off"],
-                                    recording_id=None)
-            with Node(ns, "tool") as node:
+            with Node(tool_options(endpoint, data, "bench-sync"), "tool") as node:
                 rig = RigClient(node)
                 if not rig.wait_synced(args.cameras, 90):
                     raise RuntimeError(f"only {len(rig.synced)} of {args.cameras} cameras synchronised in 90 s:\n"
@@ -126,9 +139,9 @@ def run(args: argparse.Namespace, log) -> dict:
     }
 
 
-def main(args: argparse.Namespace) -> int:
-    log = (lambda s: None) if args.json else (lambda s: print(s, flush=True))
-    out = run(args, log if not args.json else (lambda s: print(s, file=__import__("sys").stderr, flush=True)))
+def main(args: BenchSyncConfig) -> int:
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
+    out = run(args, log)
     if args.json:
         print(json.dumps(out))
     else:

@@ -8,14 +8,24 @@ warm one that reuses the calibration because the rig did not move. The simulator
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
 import tempfile
+from dataclasses import dataclass
 
-from nodes.demo import run_rig
+from nodes.demo import DemoConfig, run_rig
 from pipeline.report import STAGES
+
+
+@dataclass(frozen=True, kw_only=True)
+class BenchPipelineConfig:
+    """``freezeframe bench pipeline``."""
+
+    cameras: int = 8
+    profile: str = "lan"
+    runs: int = 3  # repeat the whole measurement and report medians
+    json: bool = False
 
 
 def _median_report(reports: list[dict]) -> dict:
@@ -29,15 +39,14 @@ def _median_report(reports: list[dict]) -> dict:
     }
 
 
-def main(args: argparse.Namespace) -> int:
+def main(args: BenchPipelineConfig) -> int:
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     cold, warm = [], []
     for run in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="ff-bench-pipeline-") as tmp:
-            ns = argparse.Namespace(cameras=args.cameras, shots=2, profile=args.profile, rerun=["off"], data=tmp,
-                                    rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0, progress=False,
-                                    sim_truth=False)  # evaluation material, not pipeline work
-            reports, _ = run_rig(ns, log=log)
+            rig = DemoConfig(cameras=args.cameras, shots=2, profile=args.profile, rerun=("off",), data=tmp,
+                             rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0)
+            reports, _ = run_rig(rig, log=log, sim_truth=False)  # truth/: evaluation material, not pipeline work
             cold.append(reports[0])
             warm.append(reports[1])
     out = {"cameras": args.cameras, "profile": args.profile, "cold": _median_report(cold), "warm": _median_report(warm)}

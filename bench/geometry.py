@@ -24,10 +24,14 @@ import os
 import shutil
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from nodes.errors import UserError
+from pipeline.shotdir import ShotDir
 
 log = logging.getLogger("freezeframe.bench.geometry")
 
@@ -219,9 +223,7 @@ def bench_dino(work: Path, root: Path) -> dict:
     out["total_s"] = time.perf_counter() - t0
     # the known-calibration path on the same views
     shot = work / "dino-shot"
-    (shot / "frames").mkdir(parents=True, exist_ok=True)
-    for c, p in files.items():
-        shutil.copyfile(p, shot / "frames" / p.name)
+    ShotDir(shot).stage({c: (p.read_bytes(), {}) for c, p in files.items()}, suffix=".png")
     t0 = time.perf_counter()
     geo = process_shot(shot, calibration=par)
     out["calibration_path"] = {"points": int(len(geo.points)), "foreground_points": int((geo.labels == 1).sum()),
@@ -234,8 +236,7 @@ def bench_dino(work: Path, root: Path) -> dict:
 def pose2sim_shot(root: Path, shot: Path, frame: int = POSE2SIM_FRAME) -> dict[str, tuple[int, int]]:
     """Frame ``frame`` of each Pose2Sim video into ``shot/frames/<cam>.jpg`` (+ .json); returns the sizes."""
     vids = sorted((root / "person" / "pose2sim_4cam" / "videos").glob("cam*.mp4"))
-    sizes = {}
-    (shot / "frames").mkdir(parents=True, exist_ok=True)
+    sizes, frames = {}, {}
     for v in vids:
         cap = cv2.VideoCapture(str(v))
         cap.set(cv2.CAP_PROP_POS_FRAMES, frame)
@@ -243,10 +244,12 @@ def pose2sim_shot(root: Path, shot: Path, frame: int = POSE2SIM_FRAME) -> dict[s
         cap.release()
         if not ok:
             raise RuntimeError(f"cannot read frame {frame} of {v}")
-        cv2.imwrite(str(shot / "frames" / f"{v.stem}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if not ok:
+            raise RuntimeError(f"cannot encode frame {frame} of {v}")
         sizes[v.stem] = (img.shape[1], img.shape[0])
-        (shot / "frames" / f"{v.stem}.json").write_text(json.dumps({"cam": v.stem, "image_size_wh": list(sizes[v.stem]),
-                                                                    "focal_px_guess": 0.0}))
+        frames[v.stem] = (jpeg.tobytes(), {"image_size_wh": list(sizes[v.stem]), "focal_px_guess": 0.0})
+    ShotDir(shot).stage(frames)
     return sizes
 
 
@@ -309,7 +312,7 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
             from viewsynth.reuse import silhouette_evidence
 
             if masks is None:
-                masks = subject_masks({c: read_rgb(shot / "frames" / f"{c}.jpg") for c in sizes}, seg)
+                masks = subject_masks({c: read_rgb(ShotDir(shot).frame_jpg(c)) for c in sizes}, seg)
             ev = silhouette_evidence(geo.points, masks, geo.cameras)
             fg = geo.labels == 1
             # how much of F falls on the person's (selfie) silhouettes in most views that see it
@@ -320,7 +323,7 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
             overlay(geo, shot, path)
             entry["overlay"] = str(path)
         out[key] = entry
-    files = {c: shot / "frames" / f"{c}.jpg" for c in sizes}
+    files = {c: ShotDir(shot).frame_jpg(c) for c in sizes}
     t0 = time.perf_counter()
     try:
         res = run_sfm(files, {c: truth[c].K[0, 0] for c in files}, SfMOptions(max_image_size=1280, max_num_features=4096))
@@ -335,7 +338,19 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
     return out
 
 
-def main(args) -> int:
+@dataclass(frozen=True, kw_only=True)
+class BenchGeometryConfig:
+    """``freezeframe bench geometry``."""
+
+    json: bool = False
+    sets: str = "sim,sceaux_castle,dino_sparse_ring,pose2sim"  # comma-separated
+    cameras: int = 8  # simulated cameras
+    warm_repeat: int = 3  # runs of the warm (reused calibration) shot; the median is reported
+    data_root: str | None = None  # the shared real data; None = ../shared/data next to the project
+    out: str | None = None  # keep the work folders and overlay images here
+
+
+def main(args: BenchGeometryConfig) -> int:
     _quiet_colmap()
     logging.getLogger("viewsynth.importers").setLevel(logging.ERROR)  # the 1088/1080 warning, expected here
     root = Path(args.data_root) if args.data_root else default_data_root()
@@ -361,8 +376,6 @@ def main(args) -> int:
             elif name == "pose2sim":
                 results[name] = bench_pose2sim(work, root, keep)
             else:
-                from nodes.cli import UserError
-
                 raise UserError(f"unknown set {name!r}: choose from sim, sceaux_castle, dino_sparse_ring, pose2sim")
     finally:
         if not keep:
