@@ -252,7 +252,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
     d = float(q0 @ q1)
     if d < 0.0:
         q1, d = -q1, -d
-    if d > 0.9995:                                   # nearly equal: lerp is exact to 1e-7 and stable
+    if d > 1.0 - 1e-9:                               # nearly equal (< 9e-5 rad): lerp is exact to 1e-13
         q = q0 + u * (q1 - q0)
         return q / np.linalg.norm(q)
     theta = np.arccos(min(d, 1.0))

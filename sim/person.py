@@ -12,10 +12,12 @@ Convention (sim world frame, ``sim.scene``: metres, y down, z from the rig to th
     to the path's point on the floor (``y = FLOOR_Y_M``).
     Walk time: ``walk_s = true_ns / 1e9 * motion_speed``; the animation phase is
     ``walk_s mod CYCLE_S`` (the file's 48 keys at 1/24 .. 2 s; the key at 2 s closes the loop at
-    0 s), and the distance along the path is ``walk_s * ground speed`` (the speed at which a
-    planted foot moves backwards in the file, scaled), modulo the path's length.
+    0 s), and the distance along the path is the distance the planted foot has moved backwards
+    in the file up to that phase (``PersonModel.walk_distance_m``: whole strides plus the
+    cumulative planted-foot speed within the cycle, scaled), so the root's speed follows the
+    foot on the floor through the cycle and the feet do not slide; modulo the path's length.
     The path (``WalkPath``): a stadium on the floor, two straight runs along x at
-    ``z = -+WALK_TURN_RADIUS_M`` joined by half circles, walked counter-clockwise as seen from
+    ``z = WALK_CENTER_Z_M -+ WALK_TURN_RADIUS_M`` joined by half circles, walked counter-clockwise as seen from
     above (front run left to right). It stays in front of the wall and inside every view of a
     60-degree ``arc_rig``, and far enough from the cameras that the head never hides the
     stopwatch (``PERSON_STOPWATCH_RECT_M`` in ``sim.scene``, tested).
@@ -39,8 +41,9 @@ PERSON_GLB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "p
 PERSON_HEIGHT_M = 1.75
 FLOOR_Y_M = 0.85                      # the floor under the default scene's subject (its bottom, y down)
 CYCLE_S = 2.0                         # the walk cycle: keys 1/24 .. 2 s, the 2 s key closing the loop at 0
-WALK_HALF_LENGTH_M = 0.9              # the straight runs go from x = -0.9 to x = +0.9
-WALK_TURN_RADIUS_M = 0.45             # half circles at the ends: the runs at z = -0.45 (front) and z = +0.45
+WALK_HALF_LENGTH_M = 0.6              # the straight runs go from x = -0.6 to x = +0.6
+WALK_TURN_RADIUS_M = 0.4              # half circles at the ends: the runs 0.8 m apart
+WALK_CENTER_Z_M = 0.2                 # the path's centre, 0.2 m behind the rig's aim point: runs at z = -0.2 and 0.6
 NS_PER_S = 1_000_000_000
 # glTF scene frame (Y up, walking towards +Z) -> sim frame (y down, facing the rig at heading 0).
 SIM_FROM_GLTF = np.diag([1.0, -1.0, -1.0])
@@ -59,8 +62,9 @@ class PersonModel:
         glb: the parsed file; mesh_node: the skinned mesh's node; skin_joints: (J,) node indices;
         inverse_bind: (J, 4, 4); channels: the walk's animation channels.
         rest_height: the bind pose's height (glTF scene frame, file units).
-        ground_speed: how fast a planted foot moves backwards in the file (file units / s):
-            the speed the figure must travel at for its feet not to slide.
+        foot_speed: (N,) how fast the planted foot moves backwards in the file (file units / s)
+            at the phases ``k * CYCLE_S / N``: the speed the figure must travel at for its
+            feet not to slide.
     """
 
     positions: np.ndarray
@@ -75,7 +79,7 @@ class PersonModel:
     inverse_bind: np.ndarray
     channels: tuple[gltf.Channel, ...]
     rest_height: float
-    ground_speed: float
+    foot_speed: np.ndarray
 
     @property
     def scale(self) -> float:
@@ -83,9 +87,25 @@ class PersonModel:
         return PERSON_HEIGHT_M / self.rest_height
 
     @property
+    def stride_m(self) -> float:
+        """Distance walked per cycle (two steps), sim metres."""
+        return float(self._cumulative_m()[-1])
+
+    @property
     def ground_speed_mps(self) -> float:
-        """The walking speed in the sim, metres per second at ``motion_speed`` 1."""
-        return self.ground_speed * self.scale
+        """The mean walking speed in the sim, metres per second at ``motion_speed`` 1."""
+        return self.stride_m / CYCLE_S
+
+    def _cumulative_m(self) -> np.ndarray:
+        """(N + 1,) distance walked from phase 0 to phase ``k * CYCLE_S / N``, sim metres (trapezoids)."""
+        v = self.foot_speed * self.scale
+        return np.concatenate([[0.0], np.cumsum(0.5 * (v + np.roll(v, -1)) * (CYCLE_S / len(v)))])
+
+    def walk_distance_m(self, walk_s: float) -> float:
+        """Distance along the path at walk time ``walk_s``: whole strides plus the cycle's planted-foot travel."""
+        cycles, phase = divmod(float(walk_s), CYCLE_S)
+        cum = self._cumulative_m()
+        return cycles * float(cum[-1]) + float(np.interp(phase, np.linspace(0.0, CYCLE_S, len(cum)), cum))
 
     def posed_gltf(self, anim_s: float, mesh_node_inverse: bool = True) -> np.ndarray:
         """(V, 3) vertices in the glTF scene frame at animation time ``anim_s`` (seconds, looped)."""
@@ -158,13 +178,14 @@ def load_person(path: str | os.PathLike = PERSON_GLB) -> PersonModel:
         inverse_bind=gltf.read_accessor(glb, skin["inverseBindMatrices"]).astype(np.float64),
         channels=tuple(gltf.read_animation(glb, 0)),
         rest_height=0.0,
-        ground_speed=0.0,
+        foot_speed=np.zeros(1),
     )
     G = gltf.global_matrices(glb.nodes, gltf.local_matrices(glb.nodes))
     rest = positions @ G[mesh_node, :3, :3].T + G[mesh_node, :3, 3]
     model = _replace(model, rest_height=float(rest[:, 1].max() - rest[:, 1].min()))
-    model = _replace(model, ground_speed=_planted_foot_speed(model))
-    for a in (model.positions, model.joints, model.weights, model.uv, model.triangles, model.texture, model.inverse_bind):
+    model = _replace(model, foot_speed=_planted_foot_speed(model))
+    for a in (model.positions, model.joints, model.weights, model.uv, model.triangles, model.texture, model.inverse_bind,
+              model.foot_speed):
         a.setflags(write=False)
     return model
 
@@ -173,21 +194,26 @@ def _replace(model: PersonModel, **changes) -> PersonModel:
     return PersonModel(**{**model.__dict__, **changes})
 
 
-def _planted_foot_speed(model: PersonModel, samples: int = 96, contact_band: float = 0.01) -> float:
-    """How fast the vertices touching the ground move backwards (file units / s), median over a cycle.
+def _planted_foot_speed(model: PersonModel, samples: int = 96, contact_band: float = 0.01) -> np.ndarray:
+    """(samples,) how fast the vertices touching the ground move backwards (file units / s) through a cycle.
 
-    At each of ``samples`` instants the vertices within ``contact_band`` of the lowest one are
-    the planted foot; their velocity along -Z (the walk's backward direction, a 1/240 s
-    difference) is taken, and the median over the cycle is the ground speed. The file's walk
-    gives about 0.95 units/s (2 s cycle: a 1.9-unit stride per cycle, two steps).
+    At each phase ``k * CYCLE_S / samples`` the vertices within ``contact_band`` of the lowest
+    one are the planted foot; their median velocity along -Z (the walk's backward direction, a
+    1/240 s difference) is its speed. Where the lowest vertices move forwards (the swinging foot
+    brushing lower than the planted one at the hand-over) the phase is filled from its
+    neighbours; a 3-phase circular mean smooths the rest. The file's walk varies between about
+    0.3 and 1.3 units/s, 0.75 on average (a 1.5-unit stride per 2 s cycle, two steps).
     """
     dt = 1.0 / 240.0
-    speeds = []
-    for t in np.arange(samples) * (CYCLE_S / samples):
+    speeds = np.empty(samples)
+    for k, t in enumerate(np.arange(samples) * (CYCLE_S / samples)):
         a, b = model.posed_gltf(t), model.posed_gltf(t + dt)
         low = a[:, 1] <= a[:, 1].min() + contact_band
-        speeds.append(float(np.median(-(b[low, 2] - a[low, 2]) / dt)))
-    return float(np.median(speeds))
+        speeds[k] = float(np.median(-(b[low, 2] - a[low, 2]) / dt))
+    ok = speeds > 0
+    idx = np.arange(samples)
+    speeds = np.interp(idx, idx[ok], speeds[ok], period=samples)
+    return (np.roll(speeds, 1) + speeds + np.roll(speeds, -1)) / 3.0
 
 
 # --- the path --------------------------------------------------------------------------
@@ -196,13 +222,14 @@ def _planted_foot_speed(model: PersonModel, samples: int = 96, contact_band: flo
 class WalkPath:
     """A stadium on the floor: straight runs along x, half circles at the ends (sim frame, metres).
 
-    Walked counter-clockwise seen from above (-y): the front run (``z = -turn_radius``, near
-    the rig) from left to right, the right half circle, the back run right to left, the left
+    Walked counter-clockwise seen from above (-y): the front run (``z = center_z - turn_radius``,
+    near the rig) from left to right, the right half circle, the back run right to left, the left
     half circle.
     """
 
     half_length_m: float = WALK_HALF_LENGTH_M
     turn_radius_m: float = WALK_TURN_RADIUS_M
+    center_z_m: float = WALK_CENTER_Z_M
 
     @property
     def length_m(self) -> float:
@@ -210,6 +237,10 @@ class WalkPath:
 
     def at(self, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
         """The floor point (3,) (y = 0) and unit heading (3,) at a distance along the path (wrapped)."""
+        point, heading = self._at_origin(distance_m)
+        return point + np.array([0.0, 0.0, self.center_z_m]), heading
+
+    def _at_origin(self, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
         L, r = 2.0 * self.half_length_m, self.turn_radius_m
         s = float(distance_m) % self.length_m
         arc = math.pi * r
@@ -253,7 +284,7 @@ def person_vertices(true_time_ns: int, motion_speed: float = 1.0, model: PersonM
     """(V, 3) float64 world vertices (sim frame, metres) of the walking figure at a true instant."""
     model = model or load_person()
     t = walk_time_s(true_time_ns, motion_speed)
-    point, heading = path.at(t * model.ground_speed_mps)
+    point, heading = path.at(model.walk_distance_m(t))
     M = world_from_gltf(point, heading, model.scale)
     return model.posed_gltf(t) @ M[:3, :3].T + M[:3, 3]
 

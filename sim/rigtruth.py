@@ -15,8 +15,9 @@ from sim.truth import write_truth
 def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dict]) -> list[str]:
     """Write ``truth/`` for the simulated cameras among ``evidence`` (cam -> frames/<cam>.json dict).
 
-    Simulated cameras put ``extra.sim = {index, n_cameras, seed, image_size_wh, true_exposure_ns}`` in
-    their frames; the truth uses the same scene and arc, so it matches what they rendered.
+    Simulated cameras put ``extra.sim = {index, n_cameras, seed, image_size_wh, true_exposure_ns}``
+    (and ``subject``, ``motion_speed``: absent = ``"cylinder"``, 1.0) in their frames; the truth
+    uses the same scene and arc, so it matches what they rendered.
 
     Returns:
         the camera ids the truth covers (empty when no frame is simulated).
@@ -25,7 +26,8 @@ def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dic
     if not sims:
         return []
     first = next(iter(sims.values()))
-    scene = default_scene(int(first["seed"]))
+    scene = default_scene(int(first["seed"]), subject=str(first.get("subject", "cylinder")),
+                          motion_speed=float(first.get("motion_speed", 1.0)))
     rig = list(arc_rig(int(first["n_cameras"]), image_size_wh=tuple(first["image_size_wh"]), scene=scene).values())
     cameras = {cam: rig[int(s["index"])] for cam, s in sims.items()}
     # Renamed cameras (--id) keep their own ids in the truth.

@@ -1,9 +1,12 @@
-"""The simulated scene: exactly the paper's proxies, textured, with a stopwatch, ray-cast.
+"""The simulated scene: a textured wall with a stopwatch, and a subject in front of it.
 
-A textured background plane, a textured vertical cylinder (the subject) in front of it, and on
-the plane a stopwatch display (``sim.stopwatch``) that shows the true time. Images are rendered
-exactly by ray casting with 3 x 3 supersampling and a box downsample, so later stages
-(structure from motion, proxies, textures, rendering) can be checked against the truth.
+A textured background plane, a subject in front of it, and on the plane a stopwatch display
+(``sim.stopwatch``) that shows the true time. Two subjects (``SimScene.subject``):
+``"cylinder"``, exactly the paper's proxies (a textured vertical cylinder, still: the
+paper-check scene), ray-cast; and ``"person"``, the walking CesiumMan humanoid of
+``sim.person`` (its pose a function of the true time), rasterised. Images are rendered with
+3 x 3 supersampling and a box downsample, so later stages (structure from motion, proxies,
+textures, rendering) can be checked against the truth.
 
 Convention (world frame, metres; see docs/sim.md):
     Origin at the subject's centre (on the cylinder axis, at mid-height). ``x`` to the right as
@@ -37,13 +40,17 @@ import cv2
 import numpy as np
 
 from sim.stopwatch import draw_stopwatch, read_stopwatch, shown_ms, unwrap_ms  # noqa: F401  (re-exported API)
+from sim import person as person_mod
 from viewsynth.camera import CameraModel
 from viewsynth.scene import Cylinder, Plane
 
 __all__ = [
     "SimScene", "default_scene", "arc_rig", "look_at_pose", "SceneRenderer", "read_stopwatch",
-    "procedural_texture", "shown_ms", "unwrap_ms",
+    "procedural_texture", "shown_ms", "unwrap_ms", "SUBJECTS",
 ]
+
+#: The subjects a scene can hold: the walking person, or the paper's cylinder (still).
+SUBJECTS = ("person", "cylinder")
 
 # --- default scene sizes (metres) ------------------------------------------------------
 SUBJECT_RADIUS_M = 0.30
@@ -55,6 +62,10 @@ PLANE_V_MIN_M = -3.5                       # top edge of the plane (y down): 3.5
 CYLINDER_TEXTURE_WH = (512, 462)           # circumference 1.885 m -> 3.68 mm texels (~0.9 px at 2.7 m)
 STOPWATCH_RECT_M = (-1.20, -1.45, 1.20, -1.00)   # (u0, v0, u1, v1): 2.4 m x 0.45 m above the subject
 STOPWATCH_TEXEL_M = 0.002                  # the display face is drawn at 2 mm per texel
+# With the person the display sits 0.1 m higher (2.2 m x 0.4 m, narrower to stay in the outer
+# views): the 1.75 m figure's head (y = -0.90) stays under every camera's line of sight to its
+# bottom edge on the whole walk, and its top edge stays inside 4:3 frames (tests/test_sim_person.py reads it in every view of the 8-camera arc).
+PERSON_STOPWATCH_RECT_M = (-1.10, -1.50, 1.10, -1.10)
 
 # --- default rig ---------------------------------------------------------------------
 ARC_RADIUS_M = 3.0
@@ -78,6 +89,10 @@ class SimScene:
         stopwatch_rect_m: (u0, v0, u1, v1) the display's rectangle in plane coordinates; (u0, v0)
             is its top-left corner.
         seed: the texture seed.
+        subject: ``"cylinder"`` (the cylinder above is the subject, still) or ``"person"``
+            (the walking figure of ``sim.person``; the cylinder is then only the region the rig
+            looks at and is not drawn).
+        motion_speed: the person's walk runs this many times faster than real time (> 0).
     """
 
     plane: Plane
@@ -90,8 +105,14 @@ class SimScene:
     cylinder_texture: np.ndarray
     stopwatch_rect_m: tuple[float, float, float, float]
     seed: int = 0
+    subject: str = "cylinder"
+    motion_speed: float = 1.0
 
     def __post_init__(self) -> None:
+        if self.subject not in SUBJECTS:
+            raise ValueError(f"SimScene: subject must be one of {SUBJECTS}, got {self.subject!r}")
+        if not (math.isfinite(self.motion_speed) and self.motion_speed > 0):
+            raise ValueError(f"SimScene: motion_speed must be > 0, got {self.motion_speed}")
         self.plane_u_axis = _unit(self.plane_u_axis)
         self.plane_v_axis = _unit(self.plane_v_axis)
         self.cylinder_ref_dir = _unit(self.cylinder_ref_dir)
@@ -146,6 +167,9 @@ class SimScene:
             "stopwatch_rect_m": list(map(float, self.stopwatch_rect_m)),
             "stopwatch_corners_world": self.stopwatch_corners_world().tolist(),
             "seed": int(self.seed),
+            "subject": self.subject,
+            "motion_speed": float(self.motion_speed),
+            **({"person": person_description()} if self.subject == "person" else {}),
             "world_frame": "origin at the subject centre; x right (rig left to right), y down, z from the rig to the background; metres",
         }
 
@@ -263,7 +287,19 @@ def _cylinder_texture(seed: int) -> np.ndarray:
     return tex
 
 
-def default_scene(seed: int = 0, plane_extent_m: tuple[float, float, float, float] | None = None) -> SimScene:
+def person_description() -> dict:
+    """The person subject for ``scene.json``: model, scale, floor, path and speed (sim frame, metres)."""
+    model = person_mod.load_person()
+    path = person_mod.WalkPath()
+    return {"model": person_mod.PERSON_GLB.name, "height_m": person_mod.PERSON_HEIGHT_M, "scale": model.scale,
+            "floor_y_m": person_mod.FLOOR_Y_M, "cycle_s": person_mod.CYCLE_S,
+            "ground_speed_mps": model.ground_speed_mps,
+            "path": {"shape": "stadium", "half_length_m": path.half_length_m, "turn_radius_m": path.turn_radius_m,
+                     "length_m": path.length_m}}
+
+
+def default_scene(seed: int = 0, plane_extent_m: tuple[float, float, float, float] | None = None,
+                  subject: str = "cylinder", motion_speed: float = 1.0) -> SimScene:
     """The default scene (metres, world frame in the module docstring).
 
     A 1.7 m tall, 0.3 m radius cylinder centred at the origin (axis up = world -y), a plane
@@ -278,6 +314,10 @@ def default_scene(seed: int = 0, plane_extent_m: tuple[float, float, float, floa
             that see more of it (wide or portrait frames look far along the plane); rounded out
             to whole 256-texel blocks. None = the default. Beyond the textured rectangle the
             texture repeats mirrored (``SceneRenderer.plane_covers_view`` is then False).
+        subject: ``"cylinder"`` (today's paper-check scene, unchanged) or ``"person"`` (the
+            walking figure, ``sim.person``, and the stopwatch raised to
+            ``PERSON_STOPWATCH_RECT_M``); the rig aims at the same centre either way.
+        motion_speed: the person's walk speed factor (1 = real time).
     """
     if plane_extent_m is None:
         w, h = PLANE_TEXTURE_WH
@@ -304,8 +344,10 @@ def default_scene(seed: int = 0, plane_extent_m: tuple[float, float, float, floa
         cylinder=Cylinder([0.0, 0.0, 0.0], [0.0, -1.0, 0.0], SUBJECT_RADIUS_M, SUBJECT_HEIGHT_M / 2),
         cylinder_ref_dir=np.array([0.0, 0.0, -1.0]),
         cylinder_texture=cyl_tex,
-        stopwatch_rect_m=STOPWATCH_RECT_M,
+        stopwatch_rect_m=PERSON_STOPWATCH_RECT_M if subject == "person" else STOPWATCH_RECT_M,
         seed=int(seed),
+        subject=subject,
+        motion_speed=float(motion_speed),
     )
 
 
@@ -405,7 +447,9 @@ class SceneRenderer:
     ``__init__`` ray-casts every subsample (plane by its homography, the cylinder by a per-ray
     quadratic inside the subject's bounding box), keeps the downsampled static image, the
     subject coverage, the background without the subject, and the subsamples of the stopwatch's
-    bounding box; ``render(t)`` only redraws the stopwatch there.
+    bounding box; ``render(t)`` only redraws the stopwatch there. With the person subject the
+    static part is the wall alone and ``render(t)`` also poses and rasterises the figure at ``t``
+    (``sim.person.rasterize_mesh`` on the same subsamples, about 0.2 s at 800 x 600).
 
     Args:
         scene: the scene.
@@ -467,10 +511,14 @@ class SceneRenderer:
         self.plane_covers_view = bool(plane_hit.all() and uv[:, 0].min() >= u_min and uv[:, 0].max() <= u_max
                                       and uv[:, 1].min() >= v_min and uv[:, 1].max() <= v_max)
 
-        # Cylinder: per-subsample ray casting inside its bounding box.
+        # Cylinder: per-subsample ray casting inside its bounding box. The person is drawn per
+        # instant (render): keep the plane's subsamples for it.
         full_ss = plane_ss.copy()
         hit_ss = np.zeros((h * s, w * s), np.float32)
-        self._subject_box = self._cylinder_box()
+        self._person = scene.subject == "person"
+        self._plane_ss = plane_ss if self._person else None
+        self._person_cache: tuple[int, np.ndarray, person_mod.MeshRaster | None] | None = None
+        self._subject_box = None if self._person else self._cylinder_box()
         if self._subject_box is not None:
             bx0, by0, bx1, by1 = self._subject_box
             col_ss, hit = self._cast_cylinder(bx0, by0, bx1, by1)
@@ -531,8 +579,8 @@ class SceneRenderer:
         return cv2.undistortPoints(px.reshape(-1, 1, 2), self.camera.K, self.camera.dist, None, None, None,
                                    criteria).reshape(-1, 2)
 
-    def _norm_grid(self, x0: int, y0: int, x1: int, y1: int) -> tuple[np.ndarray, np.ndarray]:
-        """Normalised coordinates (xn, yn) of the subsamples of pixels [x0, x1) x [y0, y1).
+    def _norm_grid(self, x0: int, y0: int, x1: int, y1: int, s: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised coordinates (xn, yn) of the s x s subsamples of pixels [x0, x1) x [y0, y1) (s: default supersample).
 
         Returns:
             two (h * s, w * s) float arrays (float64 pinhole, float32 distorted). With lens distortion the undistortion is solved
@@ -540,7 +588,7 @@ class SceneRenderer:
             (the map is smooth: the interpolation error is far below 1e-3 px for moderate
             distortion).
         """
-        s = self.supersample
+        s = self.supersample if s is None else int(s)
         xs, ys = _ss_pixel_grid(x0, y0, x1, y1, s)
         if not self._distorted:
             K_inv = np.linalg.inv(self.camera.K)
@@ -586,10 +634,14 @@ class SceneRenderer:
             return None
         return x0, y0, x1, y1
 
-    def _cast_cylinder(self, x0: int, y0: int, x1: int, y1: int) -> tuple[np.ndarray, np.ndarray]:
-        """Colours (h*s, w*s, 3) uint8 and hits (h*s, w*s) bool of the cylinder in a pixel box."""
+    def _cast_cylinder(self, x0: int, y0: int, x1: int, y1: int, s: int | None = None,
+                       depth: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Colours (h*s, w*s, 3) uint8 and hits (h*s, w*s) bool of the cylinder in a pixel box.
+
+        With ``depth``: (camera z of the hit (h*s, w*s) float, metres; inf where none, hits) instead.
+        """
         scene, cyl = self.scene, self.scene.cylinder
-        Xn, Yn = self._norm_grid(x0, y0, x1, y1)
+        Xn, Yn = self._norm_grid(x0, y0, x1, y1, s)
         d = np.stack([Xn, Yn, np.ones_like(Xn)], axis=-1) @ self.camera.R   # (h, w, 3) world ray directions
         C = self.camera.center
         a = cyl.axis
@@ -623,6 +675,8 @@ class SceneRenderer:
             n, p0 = scene.plane.normal, scene.plane.point
             lam_plane = (n @ (p0 - C)) / (d @ n)
             hit &= ~((lam_plane > 0) & (lam_plane < lam))
+        if depth:                                # d has camera z 1: the ray parameter is the depth
+            return np.where(hit, lam, np.inf), hit
         lam_f = np.where(hit, lam, 0.0)
         P = m + lam_f[..., None] * d                               # hit point relative to the centre
         e1 = scene.cylinder_ref_dir
@@ -645,34 +699,116 @@ class SceneRenderer:
             true_time_ns: the time the stopwatch shows (ns since the epoch, 1 ms resolution);
                 None = the stopwatch switched off.
 
+        With the person the figure is posed at ``true_time_ns`` (``sim.person``; None poses it
+        at walk time 0 with the stopwatch off) and rasterised over the wall and the stopwatch.
+
         Returns:
             (H, W, 3) uint8 RGB.
         """
-        return self._with_stopwatch(self._static, true_time_ns, with_subject=True)
+        if not self._person:
+            return self._with_stopwatch(self._static, true_time_ns, with_subject=True)
+        out = self._with_stopwatch(self._background_static, true_time_ns, with_subject=False)
+        raster = self._person_at(true_time_ns)[1]
+        if raster is None:
+            return out
+        s = self.supersample
+        x0, y0, x1, y1 = raster.box
+        base = self._plane_ss[y0 * s:y1 * s, x0 * s:x1 * s].copy()
+        if self._sw_box is not None:
+            # Where the figure's box meets the display's, its subsamples show the display.
+            sx0, sy0, sx1, sy1 = self._sw_box
+            ix0, iy0, ix1, iy1 = max(x0, sx0), max(y0, sy0), min(x1, sx1), min(y1, sy1)
+            if ix1 > ix0 and iy1 > iy0:
+                comp = self._stopwatch_ss(true_time_ns, with_subject=False)
+                base[(iy0 - y0) * s:(iy1 - y0) * s, (ix0 - x0) * s:(ix1 - x0) * s] = \
+                    comp[(iy0 - sy0) * s:(iy1 - sy0) * s, (ix0 - sx0) * s:(ix1 - sx0) * s]
+        base[raster.hit] = raster.colour[raster.hit]
+        out[y0:y1, x0:x1] = np.clip(np.rint(_box_down(base.astype(np.float32), s)), 0, 255).astype(np.uint8)
+        return out
 
     def background(self, true_time_ns: int | None = None) -> np.ndarray:
         """The view without the subject (plane and stopwatch), (H, W, 3) uint8 RGB."""
         return self._with_stopwatch(self._background_static, true_time_ns, with_subject=False)
 
-    def subject_mask(self) -> np.ndarray:
-        """(H, W) uint8 anti-aliased coverage of the subject, 0..255 (255 = all subsamples hit it)."""
-        return self._mask.copy()
+    def subject_mask(self, true_time_ns: int | None = None) -> np.ndarray:
+        """(H, W) uint8 anti-aliased coverage of the subject, 0..255 (255 = all subsamples hit it).
+
+        ``true_time_ns`` poses the person (None = walk time 0); the cylinder ignores it.
+        """
+        if not self._person:
+            return self._mask.copy()
+        w, h = self.image_size_wh
+        mask = np.zeros((h, w), np.uint8)
+        raster = self._person_at(true_time_ns)[1]
+        if raster is not None:
+            x0, y0, x1, y1 = raster.box
+            cover = _box_down(raster.hit.astype(np.float32), self.supersample)
+            mask[y0:y1, x0:x1] = np.clip(np.rint(cover * 255), 0, 255).astype(np.uint8)
+        return mask
+
+    def depth(self, true_time_ns: int | None = None) -> np.ndarray:
+        """(H, W) float32 depth at the pixel centres: camera z (metres) of the nearest surface, inf where none.
+
+        The subject (the person posed at ``true_time_ns``, None = walk time 0; or the
+        cylinder) where it covers the pixel centre, else the wall (the stopwatch lies on it).
+        """
+        w, h = self.image_size_wh
+        scene, C = self.scene, self.camera.center
+        Xn, Yn = self._norm_grid(0, 0, w, h, 1)
+        d = np.stack([Xn, Yn, np.ones_like(Xn)], axis=-1) @ self.camera.R     # camera z of d is 1
+        n, p0 = scene.plane.normal, scene.plane.point
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = (n @ (p0 - C)) / (d @ n)
+        out = np.where(lam > 0, lam, np.inf).astype(np.float32)
+        if self._person:
+            verts = self._person_at(true_time_ns)[0]
+            box = person_mod.mesh_box(self.camera, verts)
+            if box is not None:
+                model = person_mod.load_person()
+                r = person_mod.rasterize_mesh(self.camera, verts, model.triangles, model.uv, model.texture, box, 1)
+                x0, y0, x1, y1 = box
+                out[y0:y1, x0:x1] = np.minimum(out[y0:y1, x0:x1], r.depth_m)
+        elif self._subject_box is not None:
+            x0, y0, x1, y1 = self._subject_box
+            z, _ = self._cast_cylinder(x0, y0, x1, y1, 1, depth=True)
+            out[y0:y1, x0:x1] = np.minimum(out[y0:y1, x0:x1], z.astype(np.float32))
+        return out
+
+    def subject_vertices(self, true_time_ns: int | None = None) -> np.ndarray | None:
+        """(V, 3) world vertices (metres) of the person posed at ``true_time_ns``; None for the cylinder."""
+        return self._person_at(true_time_ns)[0].copy() if self._person else None
+
+    def _person_at(self, true_time_ns: int | None) -> tuple[np.ndarray, person_mod.MeshRaster | None]:
+        """The person's world vertices and raster at an instant (the last instant is cached)."""
+        t = 0 if true_time_ns is None else int(true_time_ns)
+        if self._person_cache is None or self._person_cache[0] != t:
+            model = person_mod.load_person()
+            verts = person_mod.person_vertices(t, self.scene.motion_speed, model)
+            box = person_mod.mesh_box(self.camera, verts)
+            raster = None if box is None else person_mod.rasterize_mesh(
+                self.camera, verts, model.triangles, model.uv, model.texture, box, self.supersample)
+            self._person_cache = (t, verts, raster)
+        return self._person_cache[1], self._person_cache[2]
 
     def stopwatch_quad(self) -> np.ndarray:
         """(4, 2) float pixel corners of the stopwatch: top-left, top-right, bottom-right, bottom-left."""
         return self._quad.copy()
+
+    def _stopwatch_ss(self, true_time_ns: int | None, with_subject: bool) -> np.ndarray:
+        """The subsamples of the stopwatch's bounding box, display composited: (h*s, w*s, 3) uint8."""
+        base_ss, w_face, w_base = self._sw_layers[with_subject]
+        face = draw_stopwatch(true_time_ns, self._face_wh)
+        # Straight (not premultiplied) face colours; the coverage is in w_face.
+        warped = cv2.remap(face, self._sw_map_x, self._sw_map_y, interpolation=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        return cv2.blendLinear(warped, base_ss, w_face, w_base)
 
     def _with_stopwatch(self, static: np.ndarray, true_time_ns: int | None, with_subject: bool) -> np.ndarray:
         """``static`` with the stopwatch's bounding box re-rendered from its subsamples."""
         out = static.copy()
         if self._sw_box is None:
             return out
-        base_ss, w_face, w_base = self._sw_layers[with_subject]
-        face = draw_stopwatch(true_time_ns, self._face_wh)
-        # Straight (not premultiplied) face colours; the coverage is in w_face.
-        warped = cv2.remap(face, self._sw_map_x, self._sw_map_y, interpolation=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-        comp = cv2.blendLinear(warped, base_ss, w_face, w_base)
+        comp = self._stopwatch_ss(true_time_ns, with_subject)
         x0, y0, x1, y1 = self._sw_box
         out[y0:y1, x0:x1] = cv2.resize(comp, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
         return out

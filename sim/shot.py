@@ -46,7 +46,8 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int = 95) -> bytes:
 def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh=(800, 600), seed: int = 0,
                   time_ns: int | None = None, jpeg_quality: int = 95, *, arc_deg: float = 60.0,
                   capture_offsets_ns: dict[str, int] | None = None, shot_id: str | None = None,
-                  write_calibration: bool = False, supersample: int = 3) -> dict[str, CameraModel]:
+                  write_calibration: bool = False, supersample: int = 3, subject: str = "cylinder",
+                  motion_speed: float = 1.0) -> dict[str, CameraModel]:
     """Write a complete simulated shot folder (frames, shot.json, truth/).
 
     Args:
@@ -63,6 +64,9 @@ def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh
         shot_id: the shot id; None = the folder's name when it is a valid id, else ``"sim"``.
         write_calibration: also write the true rig as ``calibration.json`` (known-rig shot).
         supersample: subsamples per pixel side.
+        subject: ``"cylinder"`` (the paper-check scene) or ``"person"`` (the walking figure,
+            posed at each camera's own true capture instant).
+        motion_speed: the person's walk speed factor.
 
     Returns:
         the true cameras by id (left to right).
@@ -74,7 +78,7 @@ def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh
         raise ValueError(f"make_sim_shot: invalid shot id {shot_id!r} (need [A-Za-z0-9_-]{{1,64}})")
     capture_at_ns = DEFAULT_SHOT_TIME_NS if time_ns is None else int(time_ns)
     offsets = dict(capture_offsets_ns or {})
-    scene = default_scene(seed)
+    scene = default_scene(seed, subject=subject, motion_speed=motion_speed)
     cameras = arc_rig(n_cameras, image_size_wh, arc_deg=arc_deg, scene=scene)
     unknown = sorted(set(offsets) - set(cameras))
     if unknown:
@@ -99,7 +103,8 @@ def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh
             "capture_mode": "still",
             "source": "sim-offline",
             "attempt": 1,
-            "extra": {"sim_seed": int(seed), "jpeg_quality": int(jpeg_quality)},
+            "extra": {"sim_seed": int(seed), "sim_subject": scene.subject, "sim_motion_speed": scene.motion_speed,
+                      "jpeg_quality": int(jpeg_quality)},
         }
         write_atomic(shot_dir / "frames" / f"{name}.json", json.dumps(meta, indent=2).encode())
     write_truth(shot_dir, scene, cameras, true_ns, renderers)
@@ -116,7 +121,8 @@ def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh
         "status": "complete",
         "source": "sim-offline",
         "sim": {"seed": int(seed), "n_cameras": int(n_cameras), "arc_deg": float(arc_deg),
-                "image_size_wh": list(cameras[names[0]].image_size_wh), "jpeg_quality": int(jpeg_quality)},
+                "image_size_wh": list(cameras[names[0]].image_size_wh), "jpeg_quality": int(jpeg_quality),
+                "subject": scene.subject, "motion_speed": scene.motion_speed},
     }
     write_atomic(shot_dir / "shot.json", json.dumps(shot, indent=2).encode())
     return cameras
