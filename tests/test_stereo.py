@@ -11,8 +11,11 @@ import pytest
 
 from nodes import cli
 from viewsynth import stereo
+from viewsynth.imageio import read_rgb, write_image
 from viewsynth.metrics import psnr
 from viewsynth.scene import read_ply
+
+pytestmark = pytest.mark.unit
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -224,8 +227,8 @@ def test_distortion_maps_identity_without_distortion():
 def _write_pair(tmp_path: Path, pair) -> tuple[Path, Path]:
     left, right = pair[0], pair[1]
     lp, rp = tmp_path / "left.png", tmp_path / "right.png"
-    cv2.imwrite(str(lp), cv2.cvtColor(left, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(rp), cv2.cvtColor(right, cv2.COLOR_RGB2BGR))
+    write_image(lp, left)
+    write_image(rp, right)
     return lp, rp
 
 
@@ -237,7 +240,7 @@ def test_convention_pose_is_new_camera_in_left_frame(tmp_path, pair, how):
     rc = cli.main(["stereo", str(lp), str(rp), "--rectified", "--focal", "100", "--baseline", "0.1", *how,
                    "--out", str(out)])
     assert rc == 0
-    novel = cv2.cvtColor(cv2.imread(str(out / "novel.png")), cv2.COLOR_BGR2RGB)
+    novel = read_rgb(out / "novel.png")
     mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_UNCHANGED)
     assert novel.shape == pair[1].shape and mask.shape == (H, W) and set(np.unique(mask)) <= {0, 255}
     assert psnr(novel, pair[1], mask == 0) > 30.0
@@ -296,7 +299,7 @@ needs_tsukuba = pytest.mark.skipif(not (DATA / "stereo" / "tsukuba" / "im3.png")
 
 @needs_tsukuba
 def test_tsukuba_right_view_beats_target_and_baseline():
-    from nodes.stereo import run_bench
+    from bench.stereo import run_bench
 
     r = run_bench(DATA, ["tsukuba"])["tsukuba"]
     assert r["psnr_seen_db"] >= 28.8

@@ -1,13 +1,14 @@
 """CLI for the two-view method: ``calibrate``, ``stereo`` and ``bench stereo``.
 
-Only argparse here; each handler imports ``nodes.stereo`` (OpenCV, scikit-image, ...) when it runs.
+Only argparse here; each handler imports its module (OpenCV, scikit-image, ...) when it runs.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from nodes.commands import command
 
 
 def _floats(n: int, what: str):
@@ -48,7 +49,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--name", default=None, help="camera name for a mono calibration (default: the images' prefix)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.set_defaults(func=_calibrate)
+    p.set_defaults(func=command("nodes.calibrate", "CalibrateConfig"))
 
     p = sub.add_parser("stereo",
                        help="two-view novel view synthesis (disparity, point cloud, reprojection, inpainting)",
@@ -78,58 +79,10 @@ def register(sub, bench_sub) -> None:
                         "all pixels of the filled disparity (fewer holes on textureless or repetitive surfaces)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     _add_rerun(p)
-    p.set_defaults(func=_stereo)
+    p.set_defaults(func=command("nodes.stereo", "StereoConfig"))
 
     p = bench_sub.add_parser("stereo", help="right view from the left colours on the shared Middlebury pairs")
     p.add_argument("--data-dir", type=Path, default=None, help="shared data folder (default ../shared/data)")
     p.add_argument("--scenes", default=None, help="comma-separated subset of tsukuba,venus,aloe")
     p.add_argument("--json", action="store_true", help="print one JSON object keyed by scene")
-    p.set_defaults(func=_bench)
-
-
-def _calibrate(args) -> int:
-    from nodes import stereo
-    from nodes.cli import UserError
-
-    if not args.square > 0:
-        raise UserError(f"--square must be positive (metres), got {args.square}")
-    report = stereo.calibrate(args.folder, args.board, args.square, args.out, name=args.name)
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        stereo.print_calibration(report)
-        print(f"wrote {args.out / 'calibration.json'}")
-    return 0
-
-
-def _stereo(args) -> int:
-    from nodes import stereo
-    from nodes.cli import UserError
-
-    if args.rectified and (args.focal is None or args.baseline is None):
-        raise UserError("--rectified needs --focal F (pixels) and --baseline B")
-    if args.block_size < 1 or args.block_size % 2 == 0:
-        raise UserError(f"--block-size must be a positive odd number, got {args.block_size}")
-    cfg = stereo.StereoConfig(
-        left=args.left, right=args.right, out_dir=args.out, calib=args.calib, left_cam=args.left_cam,
-        right_cam=args.right_cam, focal_px=args.focal, baseline=args.baseline, pose=args.pose,
-        to_right=args.to_right, inpaint=args.inpaint, max_disparity_px=args.max_disparity,
-        block_size=args.block_size, points=args.points, rerun=stereo.parse_rerun(args.rerun),
-    )
-    summary = stereo.run_stereo(cfg)
-    print(f"wrote {args.out}/novel.png, mask.png, disparity.npy, disparity.png, points.ply "
-          f"(disparity {summary['disparity_range_px'][0]}..{summary['disparity_range_px'][1]} px, "
-          f"holes {summary['holes_pct']:.1f} %, {summary['seconds']:.1f} s)")
-    return 0
-
-
-def _bench(args) -> int:
-    from nodes import stereo
-
-    scenes = args.scenes.split(",") if args.scenes else None
-    results = stereo.run_bench(args.data_dir, scenes)
-    if args.json:
-        print(json.dumps(results, indent=2))
-    else:
-        stereo.print_bench(results)
-    return 0
+    p.set_defaults(func=command("bench.stereo", "BenchStereoConfig"))
