@@ -14,6 +14,8 @@ from nodes import cli
 from viewsynth import chessboard
 from viewsynth.importers import load_calibration
 
+pytestmark = pytest.mark.unit
+
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BOARDS = DATA / "calib" / "chessboard_stereo"
 

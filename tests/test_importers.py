@@ -11,6 +11,10 @@ import pytest
 
 from viewsynth.camera import CalibrationError
 from viewsynth.importers import load_calibration, read_qualisys_qca
+from viewsynth.imageio import write_image
+from viewsynth.video import read_video_frame
+
+pytestmark = pytest.mark.unit
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DINO = DATA / "multiview" / "dinoSparseRing"
@@ -22,12 +26,7 @@ needs_p2s = pytest.mark.skipif(not QCA.is_file(), reason=f"shared data {P2S} is 
 
 
 def video_frame(cam: str, index: int = 30) -> np.ndarray:
-    cap = cv2.VideoCapture(str(P2S / "videos" / f"{cam}.mp4"))
-    cap.set(cv2.CAP_PROP_POS_FRAMES, index)
-    ok, img = cap.read()
-    cap.release()
-    assert ok, f"cannot read frame {index} of {cam}.mp4"
-    return img[..., ::-1].copy()
+    return read_video_frame(P2S / "videos" / f"{cam}.mp4", index)[0]
 
 
 @needs_dino
@@ -138,7 +137,7 @@ def test_pose2sim_known_calibration_foreground_is_the_person(tmp_path):
     imgs = {}
     for c in ("cam01", "cam02", "cam03", "cam04"):
         imgs[c] = video_frame(c)
-        cv2.imwrite(str(frames / f"{c}.jpg"), imgs[c][..., ::-1])
+        write_image(frames / f"{c}.jpg", imgs[c])
     geo = process_shot(tmp_path / "shot", calibration=QCA, segmenter=seg)
     assert geo.layout == "ring" and geo.source == "calibration"
     assert geo.cameras["cam01"].image_size_wh == (1080, 1920)  # the real width, not the declared 1088

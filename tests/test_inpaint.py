@@ -15,8 +15,11 @@ from viewsynth.inpaint import (
     hole_from_mask,
     inpaint_background,
 )
+from viewsynth.imageio import read_rgb
 from viewsynth.metrics import psnr
 from viewsynth.scene import Plane, homography_dst_from_src
+
+pytestmark = pytest.mark.unit
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +31,7 @@ def sim(tmp_path_factory):
     d = tmp_path_factory.mktemp("sim") / "s1"
     make_sim_shot(d, n_cameras=5, image_size_wh=(400, 300), seed=2)
     truth = load_truth(d)
-    images = {c: cv2.cvtColor(cv2.imread(str(d / "frames" / f"{c}.jpg")), cv2.COLOR_BGR2RGB) for c in truth["cameras"]}
+    images = {c: read_rgb(d / "frames" / f"{c}.jpg") for c in truth["cameras"]}
     return d, truth, images, truth_geometry(truth, n_fg=1500, n_bg=3000)
 
 

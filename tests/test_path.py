@@ -10,6 +10,8 @@ from viewsynth.path import (PathError, gaussian_rotation, look_at_rotation, make
                             project_to_so3)
 from viewsynth.scene import Cylinder, Plane, ShotGeometry
 
+pytestmark = pytest.mark.unit
+
 UP = np.array([0.0, -1.0, 0.0])  # world y down, as in the simulator
 TARGET = np.array([0.0, 0.0, 0.0])
 

@@ -11,6 +11,8 @@ from viewsynth.proxies import (build_geometry, fit_cylinder, kmeans, paper_plane
                                rig_layout, rig_up, robust_inliers, split_foreground)
 from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
 
+pytestmark = pytest.mark.unit
+
 UP = np.array([0.0, -1.0, 0.0])  # the simulated world's y is down
 
 

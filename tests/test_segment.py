@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
 from tests.tflite_reference import DATA, installed_models
+from viewsynth.imageio import read_rgb
 from viewsynth.segment import (
     ModelError,
     OnnxSpec,
@@ -17,6 +17,9 @@ from viewsynth.segment import (
     segment_image,
     subject_box,
 )
+from viewsynth.video import read_video_frame
+
+pytestmark = pytest.mark.unit
 
 POSE2SIM = DATA / "person" / "pose2sim_4cam" / "videos"
 
@@ -43,7 +46,7 @@ def sim_small(tmp_path_factory):
 
 
 def _read(p):
-    return cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+    return read_rgb(p)
 
 
 # --- crop and paste ------------------------------------------------------------------------
@@ -139,12 +142,7 @@ def test_selfie_mask_has_the_input_size_with_and_without_crop(models_dir, sim_sm
 @pytest.mark.skipif(not POSE2SIM.is_dir(), reason=f"{POSE2SIM} is absent (shared data)")
 def test_selfie_finds_the_pose2sim_person(models_dir):
     seg = make_segmenter("selfie", models_dir / "selfie_segmentation.onnx")
-    cap = cv2.VideoCapture(str(POSE2SIM / "cam03.mp4"))
-    cap.set(cv2.CAP_PROP_POS_FRAMES, 30)
-    ok, frame = cap.read()
-    cap.release()
-    assert ok
-    img = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+    img, _ = read_video_frame(POSE2SIM / "cam03.mp4", 30)
     m = segment_image(img, seg).mask >= 0.5
     assert m.shape == img.shape[:2]
     assert 0.02 < m.mean() < 0.15  # one person, standing, in a 1088x1920 portrait frame

@@ -16,6 +16,7 @@ from pipeline.geometry import process_shot  # noqa: E402
 from sim.shot import make_sim_shot  # noqa: E402
 from sim.truth import load_truth  # noqa: E402
 from viewsynth.camera import CameraModel, rotation_angle_deg  # noqa: E402
+from viewsynth.imageio import read_rgb  # noqa: E402
 from viewsynth.importers import load_calibration  # noqa: E402
 from viewsynth.proxies import score_plane  # noqa: E402
 from viewsynth.reuse import camera_moved  # noqa: E402
@@ -76,7 +77,7 @@ def test_geometry_of_simulated_shot(sim_shot, sim_geometry):
 
 def test_true_plane_renders_better_than_a_wrong_one(sim_shot, sim_geometry):
     truth = load_truth(sim_shot)
-    images = {c: cv2.imread(str(sim_shot / "frames" / f"{c}.jpg"))[..., ::-1].copy() for c in truth["cameras"]}
+    images = {c: read_rgb(sim_shot / "frames" / f"{c}.jpg") for c in truth["cameras"]}
     order = sorted(truth["cameras"])
     good = score_plane(truth["plane"], truth["cameras"], order, images, truth["cylinder"])
     wrong = score_plane(Plane([0, 0, 1.0], [0, 0, -1]), truth["cameras"], order, images, truth["cylinder"])
@@ -97,7 +98,7 @@ def test_reuse_when_nothing_moved(sim_shot, sim_geometry, tmp_path):
 
 
 def test_camera_moved_detects_a_shift_and_accepts_jpeg_noise(sim_shot):
-    img = cv2.imread(str(sim_shot / "frames" / "cam02.jpg"))[..., ::-1].copy()
+    img = read_rgb(sim_shot / "frames" / "cam02.jpg")
     ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 70])
     noisy = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
     assert not camera_moved(img, noisy).moved

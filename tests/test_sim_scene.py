@@ -13,7 +13,10 @@ from sim.shot import DEFAULT_SHOT_TIME_NS, encode_jpeg, make_sim_shot
 from sim.stopwatch import (DATA_BITS, VALUE_MODULUS_MS, decode_bits, draw_stopwatch, encode_bits, shown_ms,
                            unwrap_ms)
 from sim.truth import load_truth, write_truth
+from viewsynth.imageio import read_rgb
 from viewsynth.metrics import psnr
+
+pytestmark = pytest.mark.unit
 
 T0_NS = 1_765_612_345_678_901_234
 
@@ -243,7 +246,7 @@ def test_make_sim_shot_writes_all_files(tmp_path):
             assert key in meta
         assert meta["cam"] == name and meta["shot"] == "s0001" and meta["image_size_wh"] == [640, 480]
         assert meta["focal_px_guess"] == pytest.approx(cams[name].K[0, 0])
-        img = cv2.imread(str(shot_dir / "frames" / f"{name}.jpg"))[..., ::-1]
+        img = read_rgb(shot_dir / "frames" / f"{name}.jpg")
         assert img.shape == (480, 640, 3)
         assert truth["capture_ns"][name] == T0_NS + offsets[name]
         assert read_stopwatch(img, truth["stopwatch"][name]) == shown_ms(T0_NS + offsets[name])

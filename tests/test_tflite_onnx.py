@@ -20,6 +20,8 @@ from tests.tflite_reference import (
     transpose_conv_bias,
 )
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.fixture(scope="session")
 def models():
