@@ -1,0 +1,463 @@
+"""The subject's visual hull from every camera's soft mask, and its depth map in each camera.
+
+Voxel carving on a grid sized to the subject, robust to a bad mask: each camera votes, for each
+voxel in its frustum, a signed distance in metres to its silhouette's cone (positive inside,
+from the mask's distance transform in pixels times ``z / f``); the hull's field is the
+(k+1)-th smallest vote, so a voxel survives when at most ``k`` cameras see it outside their
+mask, and a voxel outside a camera's image gets no vote from it. Marching cubes (scikit-image)
+on that field at level 0 gives a mesh whose vertices lie within a small fraction of a voxel of
+the cones' intersection (the field is close to a distance, not a 0/1 occupancy). The mesh is
+drawn into each camera with a z-buffer (``viewsynth.raster``) for the per-camera depth map.
+
+Cameras that would spoil the hull are reported (``CameraIssue``) and left out: an empty mask,
+a mask that covers the frame, a mask inconsistent with the hull of the others (most of it
+projects outside the hull, or most of the hull's projection is outside it).
+
+Convention:
+    Masks are (H, W) uint8 0..255 or float 0..1, subject high, at the camera's image size;
+    a pixel is on the subject when its value is >= half the range. World units are the
+    calibration's (metres for a rig). Depth maps are float32 (H, W) camera z, 0 = none.
+    The voxel grid's voxel ``(i, j, l)`` has its centre at ``origin + voxel_m * (i, j, l)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from viewsynth.camera import CameraModel
+from viewsynth.raster import rasterize
+
+MIN_MASK_FRACTION = 1e-3  # below: an empty mask
+MAX_MASK_FRACTION = 0.98  # above: a mask that covers the frame (segmentation failed)
+INCONSISTENT_FRACTION = 0.5  # "most of its mask projects outside the hull"
+_REMAP_ROW = 1024  # cv2.remap maps must stay under 32767 columns
+
+
+@dataclass(frozen=True)
+class CameraIssue:
+    """A camera left out of the hull or of the depth maps.
+
+    Attributes:
+        camera: camera id.
+        reason: ``"empty_mask"``, ``"full_mask"``, ``"missing_mask"``, ``"inconsistent"``,
+            ``"outside_box"`` or ``"no_depth"``.
+        detail: a sentence with the measured figure.
+    """
+
+    camera: str
+    reason: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A regular grid: voxel ``(i, j, l)`` is centred at ``origin + voxel_m * (i, j, l)``.
+
+    Attributes:
+        origin: (3,) world centre of voxel (0, 0, 0).
+        voxel_m: voxel side, world units.
+        shape: (nx, ny, nz) voxel counts.
+    """
+
+    origin: np.ndarray
+    voxel_m: float
+    shape: tuple[int, int, int]
+
+    def centres(self) -> np.ndarray:
+        """(nx * ny * nz, 3) float32 voxel centres, C order (``l`` fastest)."""
+        axes = [np.arange(n, dtype=np.float32) * np.float32(self.voxel_m) + np.float32(o)
+                for n, o in zip(self.shape, self.origin)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+    @classmethod
+    def around(cls, lo: np.ndarray, hi: np.ndarray, voxels: int) -> "VoxelGrid":
+        """A grid covering the box [lo, hi] with ``voxels`` along its longest side."""
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo):
+            raise ValueError(f"VoxelGrid.around needs lo < hi, (3,) each, got {lo} and {hi}")
+        voxel_m = float((hi - lo).max()) / max(int(voxels) - 1, 1)
+        shape = tuple(int(np.ceil((h - l) / voxel_m)) + 1 for l, h in zip(lo, hi))
+        return cls(lo, voxel_m, shape)
+
+
+@dataclass(frozen=True)
+class Hull:
+    """A visual hull.
+
+    Attributes:
+        grid: the voxel grid.
+        field_m: (nx, ny, nz) float32, the (k+1)-th smallest signed distance to the cameras'
+            cones (world units, > 0 inside the hull, clipped to a few voxels).
+        vertices: (V, 3) mesh vertices, world units.
+        triangles: (T, 3) vertex indices.
+        cameras: ids of the cameras carved with.
+        k: cameras allowed to see a hull voxel outside their mask.
+        issues: cameras left out, with the reason.
+    """
+
+    grid: VoxelGrid
+    field_m: np.ndarray
+    vertices: np.ndarray
+    triangles: np.ndarray
+    cameras: tuple[str, ...]
+    k: int
+    issues: tuple[CameraIssue, ...]
+
+    @property
+    def occupancy(self) -> np.ndarray:
+        """(nx, ny, nz) bool, the voxel centre is inside the hull."""
+        return self.field_m > 0
+
+
+def mask_unit(mask: np.ndarray) -> np.ndarray:
+    """(H, W) float32 in [0, 1] from a uint8 0..255 or float 0..1 mask (a trailing channel axis
+    of size 1 is dropped)."""
+    m = np.asarray(mask)
+    if m.ndim == 3 and m.shape[2] == 1:
+        m = m[:, :, 0]
+    if m.ndim != 2:
+        raise ValueError(f"a mask must be (H, W), got {m.shape}")
+    if m.dtype == np.uint8:
+        return m.astype(np.float32) / 255.0
+    return m.astype(np.float32)
+
+
+def screen_masks(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+                 min_fraction: float = MIN_MASK_FRACTION,
+                 max_fraction: float = MAX_MASK_FRACTION) -> tuple[list[str], list[CameraIssue]]:
+    """Cameras whose mask can carve: present, of the camera's size, neither empty nor full.
+
+    Returns:
+        (usable camera ids in the cameras' order, issues for the others).
+    """
+    usable, issues = [], []
+    for name, cam in cameras.items():
+        if name not in masks:
+            issues.append(CameraIssue(name, "missing_mask", f"camera {name}: no mask"))
+            continue
+        m = mask_unit(masks[name])
+        w, h = cam.image_size_wh
+        if m.shape != (h, w):
+            raise ValueError(f"camera {name}: mask is {m.shape[::-1]} (w, h) but the camera is {(w, h)}")
+        frac = float((m >= 0.5).mean())
+        if frac < min_fraction:
+            issues.append(CameraIssue(name, "empty_mask", f"camera {name}: mask covers {frac:.2%} of the frame"))
+        elif frac > max_fraction:
+            issues.append(CameraIssue(name, "full_mask", f"camera {name}: mask covers {frac:.2%} of the frame"))
+        else:
+            usable.append(name)
+    return usable, issues
+
+
+def silhouette_distance_px(mask: np.ndarray) -> np.ndarray:
+    """(H, W) float32 signed distance to the silhouette's edge in pixels, > 0 on the subject.
+
+    The edge lies half-way between a subject pixel and a background one, hence the 0.5.
+    """
+    on = (mask_unit(mask) >= 0.5).astype(np.uint8)
+    d_in = cv2.distanceTransform(on, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d_out = cv2.distanceTransform(1 - on, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(on > 0, d_in - 0.5, 0.5 - d_out).astype(np.float32)
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray, border: float = 0.0) -> np.ndarray:
+    """(N,) or (N, C) float32 values of ``image`` at pixel positions ``uv`` (N, 2), bilinear,
+    ``border`` outside the image."""
+    uv = np.asarray(uv, np.float32).reshape(-1, 2)
+    n = len(uv)
+    pad = -n % _REMAP_ROW
+    mx = np.pad(uv[:, 0], (0, pad)).reshape(-1, _REMAP_ROW)
+    my = np.pad(uv[:, 1], (0, pad)).reshape(-1, _REMAP_ROW)
+    img = np.asarray(image, np.float32)
+    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    return out.reshape(-1, *img.shape[2:])[:n]
+
+
+def _project_grid(grid: VoxelGrid, cam: CameraModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, z) float32 of every voxel centre, each (nx, ny, nz): the camera coordinates are a
+    sum of one term per grid axis (separable), far cheaper than projecting N points."""
+    axes = [np.arange(n, dtype=np.float64) * grid.voxel_m for n in grid.shape]
+    base = cam.R @ np.asarray(grid.origin, float) + cam.t
+    terms = [np.outer(a, cam.R[:, i]).astype(np.float32) for i, a in enumerate(axes)]  # (n_i, 3)
+    xc = [terms[0][:, None, None, c] + terms[1][None, :, None, c] + (terms[2][None, None, :, c] + np.float32(base[c]))
+          for c in range(3)]
+    z = xc[2]
+    if np.any(cam.dist):  # lens distortion: the general projection
+        uv, _ = cam.project(grid.centres())
+        return (uv[:, 0].reshape(grid.shape).astype(np.float32), uv[:, 1].reshape(grid.shape).astype(np.float32), z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = np.float32(1.0) / z
+        u = xc[0] * iz * np.float32(cam.K[0, 0]) + (xc[1] * iz * np.float32(cam.K[0, 1]) + np.float32(cam.K[0, 2]))
+        v = xc[1] * iz * np.float32(cam.K[1, 1]) + np.float32(cam.K[1, 2])
+    return u, v, z
+
+
+def _votes_m(grid: VoxelGrid, cam: CameraModel, sdf_px: np.ndarray, tolerance_px: float,
+             clip_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's votes: (nx, ny, nz) float32 signed distance in world units and bool in frustum."""
+    u, v, z = _project_grid(grid, cam)
+    w, h = cam.image_size_wh
+    seen = (z > 0) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
+    d_px = cv2.remap(sdf_px, u.reshape(-1, grid.shape[2]), v.reshape(-1, grid.shape[2]), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).reshape(grid.shape)
+    f = np.float32(0.5 * (cam.K[0, 0] + cam.K[1, 1]))
+    d_m = np.clip((d_px + np.float32(tolerance_px)) * (np.maximum(z, 0) / f), -clip_m, clip_m)
+    return d_m.astype(np.float32), seen
+
+
+def carve(grid: VoxelGrid, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], k: int,
+          tolerance_px: float = 1.0, clip_m: float = np.inf, min_views: int | None = None,
+          sdf_px: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """The hull's field on a voxel grid: the (k+1)-th smallest camera vote.
+
+    Args:
+        grid: the voxel grid (world frame).
+        cameras, masks: camera id -> CameraModel / (H, W) mask (the cameras in ``cameras`` vote).
+        k: cameras allowed to see a voxel outside their mask.
+        tolerance_px: the masks grow by this much (calibration error).
+        clip_m: votes are clipped to [-clip_m, clip_m] (world units).
+        min_views: a voxel in fewer cameras' frustums is outside (``-clip_m``); default half
+            the cameras and at least ``k + 2``, so that a voxel seen by few cameras (far from
+            the subject, in few frustums) is not kept for lack of votes.
+        sdf_px: optional precomputed ``silhouette_distance_px`` per camera.
+
+    Returns:
+        (nx, ny, nz) float32 field, > 0 inside the hull.
+    """
+    k = int(k)
+    if min_views is None:
+        min_views = max(k + 2, (len(cameras) + 1) // 2)
+    big = np.float32(np.inf)
+    # The k+1 smallest votes so far, sorted: low[0] <= low[1] <= ... (inf = no vote yet).
+    low = np.full((k + 1, *grid.shape), big, np.float32)
+    seen_n = np.zeros(grid.shape, np.int32)
+    for name, cam in cameras.items():
+        sdf = sdf_px[name] if sdf_px is not None else silhouette_distance_px(masks[name])
+        v, seen = _votes_m(grid, cam, sdf, tolerance_px, clip_m)
+        v[~seen] = big
+        seen_n += seen
+        for i in range(k + 1):  # insert v into the sorted list, carrying the larger one on
+            lo_i = np.minimum(low[i], v)
+            np.maximum(low[i], v, out=v)
+            low[i] = lo_i
+    fallback = np.float32(-clip_m if np.isfinite(clip_m) else -1.0)
+    return np.where(seen_n >= max(min_views, 1), low[-1], fallback).astype(np.float32)
+
+
+def auto_k(n_cameras: int) -> int:
+    """Outside votes tolerated by default: 0 under 4 cameras, else 1 (one bad mask)."""
+    return 0 if n_cameras < 4 else 1
+
+
+def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], k: int | None = None,
+                voxels: int = 40, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """The subject's bounding box from the masks' back-projected rays.
+
+    The point nearest (least squares) to the rays through the masks' centroids is the centre;
+    a cube around it sized from the masks' extents (4x the largest half-extent seen by a camera
+    at that depth) is carved coarsely; the box of the surviving voxels, padded by ``pad`` of its
+    size and one coarse voxel, is returned.
+
+    Returns:
+        (lo (3,), hi (3,)) world corners.
+    """
+    names = [c for c in cameras if c in masks]
+    if len(names) < 2:
+        raise ValueError(f"subject_box needs 2 or more cameras with masks, got {len(names)}")
+    A, b, rays = np.zeros((3, 3)), np.zeros(3), []
+    for c in names:
+        cam, m = cameras[c], mask_unit(masks[c]) >= 0.5
+        ys, xs = np.nonzero(m)
+        if len(xs) == 0:
+            continue
+        ray = cam.R.T @ np.linalg.solve(cam.K, [xs.mean(), ys.mean(), 1.0])
+        ray /= np.linalg.norm(ray)
+        P = np.eye(3) - np.outer(ray, ray)
+        A += P
+        b += P @ cam.center
+        rays.append((c, xs, ys))
+    centre = np.linalg.lstsq(A, b, rcond=None)[0]
+    half = 0.0
+    for c, xs, ys in rays:
+        cam = cameras[c]
+        uv, z = cam.project(centre[None])
+        if z[0] <= 0:
+            continue
+        ext_px = max(np.abs(xs - uv[0, 0]).max(), np.abs(ys - uv[0, 1]).max())
+        half = max(half, ext_px * z[0] / cam.K[0, 0])
+    if half <= 0:
+        raise ValueError("subject_box: the masks' centre is behind every camera")
+    half *= 4.0
+    grid = VoxelGrid.around(centre - half, centre + half, voxels)
+    use = {c: cameras[c] for c, _, _ in rays}
+    inside = carve(grid, use, masks, auto_k(len(use)) if k is None else k) > 0
+    if not inside.any():
+        raise ValueError("subject_box: the masks' cones do not intersect (calibration or masks wrong)")
+    idx = np.argwhere(inside)
+    lo = grid.origin + grid.voxel_m * (idx.min(axis=0) - 1)
+    hi = grid.origin + grid.voxel_m * (idx.max(axis=0) + 1)
+    margin = pad * (hi - lo) + grid.voxel_m
+    return lo - margin, hi + margin
+
+
+def _mesh(field: np.ndarray, grid: VoxelGrid, fallback: float) -> tuple[np.ndarray, np.ndarray]:
+    from skimage.measure import marching_cubes
+
+    if not (field > 0).any():
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    padded = np.pad(field, 1, constant_values=fallback)  # a closed surface where the subject touches the box
+    verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(grid.voxel_m,) * 3)
+    return verts - grid.voxel_m + grid.origin, faces.astype(np.int64)
+
+
+def visual_hull(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+                box: tuple[np.ndarray, np.ndarray] | None = None, voxels: int = 128, k: int | None = None,
+                tolerance_px: float = 1.0, check_consistency: bool = True) -> Hull:
+    """The visual hull of the cameras' masks, with a mesh.
+
+    Args:
+        cameras: camera id -> CameraModel (world frame of the rig).
+        masks: camera id -> (H, W) mask at the camera's image size.
+        box: (lo, hi) world box of the subject; default ``subject_box`` from the masks.
+        voxels: voxels along the box's longest side.
+        k: cameras allowed to see a hull voxel outside their mask; default ``auto_k`` of the
+            usable cameras.
+        tolerance_px: the masks grow by this much (calibration error).
+        check_consistency: drop the cameras the hull says are inconsistent (``hull_consistency``)
+            and carve again without them.
+
+    Returns:
+        ``Hull``; its ``issues`` name every camera left out.
+
+    Raises:
+        ValueError: fewer than 2 usable cameras.
+    """
+    usable, issues = screen_masks(cameras, masks)
+    if len(usable) < 2:
+        raise ValueError(f"visual_hull needs 2 or more usable masks, got {len(usable)}: "
+                         + "; ".join(i.detail for i in issues))
+    sdf = {c: silhouette_distance_px(masks[c]) for c in usable}
+    hull = _carve_hull(cameras, masks, usable, sdf, box, voxels, k, tolerance_px, tuple(issues))
+    if not check_consistency:
+        return hull
+    bad = hull_consistency(hull, {c: cameras[c] for c in usable}, masks)
+    if not bad or len(usable) - len(bad) < 2:
+        return hull
+    keep = [c for c in usable if c not in {b.camera for b in bad}]
+    return _carve_hull(cameras, masks, keep, sdf, box, voxels, k, tolerance_px, tuple(issues) + tuple(bad))
+
+
+def _carve_hull(cameras, masks, names, sdf, box, voxels, k, tolerance_px, issues) -> Hull:
+    use = {c: cameras[c] for c in names}
+    k = auto_k(len(use)) if k is None else int(k)
+    lo, hi = subject_box(use, masks, k) if box is None else box
+    grid = VoxelGrid.around(lo, hi, voxels)
+    clip_m = 3.0 * grid.voxel_m  # the field is only needed near the surface
+    field = carve(grid, use, masks, k, tolerance_px, clip_m, sdf_px=sdf)
+    occ = field > 0
+    if box is not None and (occ[[0, -1]].any() or occ[:, [0, -1]].any() or occ[:, :, [0, -1]].any()):
+        issues = issues + (CameraIssue("*", "outside_box", "the subject reaches the given box's faces: "
+                                       "the hull is cut there"),)
+    verts, tris = _mesh(field, grid, -clip_m)
+    return Hull(grid, field, verts, tris, tuple(names), k, issues)
+
+
+def hull_depth(hull: Hull, cam: CameraModel) -> np.ndarray:
+    """(H, W) float32 depth of the hull mesh along the camera's z (world units), 0 = none."""
+    w, h = cam.image_size_wh
+    if len(hull.triangles) == 0:
+        return np.zeros((h, w), np.float32)
+    uv, z = cam.project(hull.vertices)
+    r = rasterize(uv, z, hull.triangles, (w, h))
+    return np.where(r.hit, r.depth, 0).astype(np.float32)
+
+
+def hull_consistency(hull: Hull, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+                     max_fraction: float = INCONSISTENT_FRACTION) -> list[CameraIssue]:
+    """Cameras inconsistent with the hull: most of the mask falls outside the hull's projection,
+    or most of the hull's projection falls outside the mask (both > ``max_fraction``)."""
+    bad = []
+    for c, cam in cameras.items():
+        sil = hull_depth(hull, cam) > 0
+        on = mask_unit(masks[c]) >= 0.5
+        out = float((on & ~sil).sum()) / max(int(on.sum()), 1)
+        miss = float((sil & ~on).sum()) / max(int(sil.sum()), 1)
+        if out > max_fraction or miss > max_fraction:
+            bad.append(CameraIssue(c, "inconsistent", f"camera {c}: {out:.0%} of its mask is outside the hull "
+                                   f"of the others, {miss:.0%} of the hull's projection outside its mask"))
+    return bad
+
+
+def backproject(depth: np.ndarray, cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """World points of a depth map's valid pixels (pinhole; undistorted pixels).
+
+    Args:
+        depth: (H, W) camera z, 0 = none.
+
+    Returns:
+        ((N, 3) world points, (N, 2) int pixel (x, y)).
+    """
+    ys, xs = np.nonzero(depth > 0)
+    z = depth[ys, xs].astype(np.float64)
+    Kinv = np.linalg.inv(cam.K)
+    rays = np.stack([xs, ys, np.ones_like(xs)], axis=1).astype(np.float64) @ Kinv.T
+    Xc = rays * z[:, None]
+    return (Xc - cam.t) @ cam.R, np.stack([xs, ys], axis=1)
+
+
+def hull_confidence(depth: np.ndarray, cam: CameraModel, cameras: dict[str, CameraModel],
+                    masks: dict[str, np.ndarray], edge_px: float = 4.0, tolerance_px: float = 1.0) -> np.ndarray:
+    """(H, W) float32 confidence in [0, 1] of a hull depth map, 0 where there is no depth.
+
+    The product of the fraction of the other cameras that see the pixel's surface point on
+    their silhouette (among those that have it in their frame; 1 when none has) and the
+    distance to the depth map's edge over ``edge_px`` (clipped to 1): near the silhouette's
+    edge the hull's surface is grazing and its depth least certain.
+    """
+    h, w = depth.shape
+    conf = np.zeros((h, w), np.float32)
+    pts, pix = backproject(depth, cam)
+    if len(pts) == 0:
+        return conf
+    inside = np.zeros(len(pts), np.float32)
+    seen = np.zeros(len(pts), np.float32)
+    for c, other in cameras.items():
+        if c == cam.name or c not in masks:
+            continue
+        uv, z = other.project(pts)
+        ow, oh = other.image_size_wh
+        ok = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= ow - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= oh - 0.5)
+        d = sample_bilinear(silhouette_distance_px(masks[c]), np.where(ok[:, None], uv, 0.0))
+        seen += ok
+        inside += ok & (d + tolerance_px >= 0)
+    agree = np.where(seen > 0, inside / np.maximum(seen, 1), 1.0)
+    edge = cv2.distanceTransform((depth > 0).astype(np.uint8), cv2.DIST_L2, 3)
+    conf[pix[:, 1], pix[:, 0]] = agree * np.clip(edge[pix[:, 1], pix[:, 0]] / edge_px, 0, 1)
+    return conf
+
+
+def hull_depths(hull: Hull, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+                names: list[str] | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], list[CameraIssue]]:
+    """Depth and confidence maps of the hull in each camera.
+
+    Args:
+        names: the cameras to draw (default all of ``cameras``); confidence uses every camera
+            of the hull with a mask.
+
+    Returns:
+        (camera id -> (H, W) float32 depth, 0 = none; camera id -> (H, W) float32 confidence;
+        issues: ``"no_depth"`` for a camera the hull does not cover at all, left out of both dicts).
+    """
+    voters = {c: cameras[c] for c in hull.cameras if c in cameras}
+    depths, confs, issues = {}, {}, []
+    for c in (list(cameras) if names is None else names):
+        d = hull_depth(hull, cameras[c])
+        if not (d > 0).any():
+            issues.append(CameraIssue(c, "no_depth", f"camera {c}: the hull does not project into its image"))
+            continue
+        depths[c] = d
+        confs[c] = hull_confidence(d, cameras[c], voters, masks)
+    return depths, confs, issues
