@@ -2,7 +2,7 @@
 
 Enough for a skinned, animated, textured mesh such as the Khronos sample ``CesiumMan.glb``:
 accessors (every componentType, ``normalized``, interleaved ``byteStride``), the embedded
-image (decoded with ``cv2.imdecode``), node transforms (``matrix`` or TRS), animation sampling
+image (decoded by ``viewsynth.imageio.decode_image``), node transforms (``matrix`` or TRS), animation sampling
 (LINEAR: translation/scale lerp, rotation slerp; STEP; CUBICSPLINE) and linear-blend skinning.
 
 Convention (glTF 2.0 specification):
@@ -22,8 +22,9 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
+
+from viewsynth.imageio import ImageReadError, decode_image
 
 GLB_MAGIC = 0x46546C67            # b"glTF"
 CHUNK_JSON = 0x4E4F534A
@@ -130,11 +131,11 @@ def read_image_rgb(glb: Glb, index: int) -> np.ndarray:
         raise ValueError(f"image {index}: only images embedded in the GLB's buffer are supported")
     view = glb.doc["bufferViews"][img["bufferView"]]
     start = int(view.get("byteOffset", 0))
-    raw = np.frombuffer(glb.bin, np.uint8, count=int(view["byteLength"]), offset=start)
-    bgr = cv2.imdecode(raw, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"image {index}: OpenCV cannot decode its {img.get('mimeType', 'data')}")
-    return np.ascontiguousarray(bgr[..., ::-1])
+    raw = glb.bin[start:start + int(view["byteLength"])]
+    try:
+        return decode_image(raw)
+    except ImageReadError:
+        raise ValueError(f"image {index}: OpenCV cannot decode its {img.get('mimeType', 'data')}") from None
 
 
 # --- transforms ----------------------------------------------------------------------------

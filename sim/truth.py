@@ -26,13 +26,12 @@ import json
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from sim.person import load_person
 from sim.scene import SceneRenderer, SimScene
 from sim.stopwatch import shown_ms
-from viewsynth.imageio import write_image
+from viewsynth.imageio import ImageReadError, read_gray, read_rgb, write_image
 from viewsynth.camera import CameraModel, save_calibration, write_atomic
 from viewsynth.importers import load_calibration
 from viewsynth.scene import Cylinder, Plane
@@ -146,11 +145,11 @@ def load_truth(shot_dir: str | os.PathLike) -> dict:
     scene = json.loads((truth / "scene.json").read_text())
     masks, backgrounds = {}, {}
     for name in cameras:
-        m = cv2.imread(str(truth / "masks" / f"{name}.png"), cv2.IMREAD_GRAYSCALE)
-        b = cv2.imread(str(truth / "background" / f"{name}.png"), cv2.IMREAD_COLOR)
-        if m is None or b is None:
-            raise FileNotFoundError(f"{truth}: mask or background of {name} is missing or unreadable")
-        masks[name], backgrounds[name] = m, np.ascontiguousarray(b[..., ::-1])
+        try:
+            masks[name] = read_gray(truth / "masks" / f"{name}.png")
+            backgrounds[name] = read_rgb(truth / "background" / f"{name}.png")
+        except ImageReadError:
+            raise FileNotFoundError(f"{truth}: mask or background of {name} is missing or unreadable") from None
     depths = {n: np.load(truth / "depth" / f"{n}.npy") for n in cameras if (truth / "depth" / f"{n}.npy").is_file()}
     meshes = {n: read_mesh_ply(truth / "mesh" / f"{n}.ply") for n in cameras if (truth / "mesh" / f"{n}.ply").is_file()}
     return {
