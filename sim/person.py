@@ -264,8 +264,8 @@ def walk_time_s(true_time_ns: int, motion_speed: float = 1.0) -> float:
     if not motion_speed > 0:
         raise ValueError(f"motion_speed must be > 0, got {motion_speed}")
     whole_s, rest_ns = divmod(int(true_time_ns), NS_PER_S)
-    # Split so the fractional second keeps ns precision before the product.
-    return (whole_s % 86_400_000) * float(motion_speed) + rest_ns / NS_PER_S * float(motion_speed)
+    # Split: the fraction keeps ns precision (a float of the epoch ns would round to 256 ns).
+    return whole_s * float(motion_speed) + rest_ns / NS_PER_S * float(motion_speed)
 
 
 def world_from_gltf(position_m: np.ndarray, heading: np.ndarray, scale: float) -> np.ndarray:
