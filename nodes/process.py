@@ -13,7 +13,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -25,27 +24,11 @@ from nodes.sources import IMAGE_SUFFIXES
 from pipeline.report import format_stages, write_report
 from pipeline.shotdir import ShotDir
 from protocol.ids import sanitize_id
+from viewsynth.imageio import ImageReadError, read_rgb
+from viewsynth.video import VideoError, read_video_frame
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
 MIN_CAMERAS = 3
-
-
-def read_video_frame(path: Path, frame: int | None, time_s: float | None) -> tuple[np.ndarray, int]:
-    """One RGB frame of a video, by index or by time; returns (image, index)."""
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise UserError(f"video {path} cannot be read by OpenCV")
-    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-    index = int(round(time_s * fps)) if time_s is not None else int(frame or 0)
-    if not 0 <= index < max(count, 1):
-        raise UserError(f"video {path.name} has {count} frames; frame {index} does not exist")
-    cap.set(cv2.CAP_PROP_POS_FRAMES, index)
-    ok, img = cap.read()
-    cap.release()
-    if not ok:
-        raise UserError(f"cannot read frame {index} of {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), index
 
 
 def collect_inputs(folder: Path, frame: int | None, time_s: float | None) -> dict[str, tuple[np.ndarray, dict]]:
@@ -59,15 +42,19 @@ def collect_inputs(folder: Path, frame: int | None, time_s: float | None) -> dic
     bad = []
     if videos and not photos:
         for v in tqdm(videos, desc="reading videos", unit="video", leave=False):
-            img, index = read_video_frame(v, frame, time_s)
+            try:
+                img, index = read_video_frame(v, frame_index=frame, time_s=time_s)
+            except VideoError as exc:
+                raise UserError(str(exc)) from None
             out[sanitize_id(v.stem, "cam")] = (img, {"source": f"video:{v.name}", "video_frame": index})
     else:
         for p in photos:
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # honours the EXIF orientation
-            if img is None:
+            try:
+                img = read_rgb(p)  # honours the EXIF orientation
+            except ImageReadError:
                 bad.append(p.name)
                 continue
-            out[sanitize_id(p.stem, "cam")] = (cv2.cvtColor(img, cv2.COLOR_BGR2RGB), {"source": f"file:{p.name}"})
+            out[sanitize_id(p.stem, "cam")] = (img, {"source": f"file:{p.name}"})
     if bad:
         print(f"freezeframe process: skipped unreadable images: {', '.join(bad)}", flush=True)
     if len(out) < MIN_CAMERAS:
