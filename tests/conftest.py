@@ -66,3 +66,54 @@ def wait_until(cond, timeout_s: float, what: str) -> None:
 
     if not wait_for(cond, timeout_s, interval_s=0.05):
         raise AssertionError(f"timed out waiting for {what}")
+
+
+class RrdContents:
+    """What an ``.rrd`` file holds, read back with rerun-sdk's own reader (``rerun.chunk.RrdReader``).
+
+    ``recording_ids``: the ids of its recordings; ``rows``: rows logged per entity path (``/a/b``);
+    ``values(entity, column)``: every value of one column (``"Transform3D:translation"``) in file order.
+    """
+
+    def __init__(self, path: Path):
+        import warnings
+
+        from rerun.chunk import RrdReader
+
+        with warnings.catch_warnings():  # `rerun --save` writes no footer: the reader scans the file, as we want
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            reader = RrdReader(path)
+        entries = reader.recordings()
+        self.recording_ids = {e.recording_id for e in entries}
+        self.rows: dict[str, int] = {}
+        self._columns: dict[tuple[str, str], list] = {}
+        for entry in entries:
+            for chunk in reader.stream(store=entry).to_chunks():
+                path_ = str(chunk.entity_path)
+                self.rows[path_] = self.rows.get(path_, 0) + chunk.num_rows
+                batch = chunk.to_record_batch()
+                for name in batch.schema.names:
+                    if ":" in name:  # Archetype:component (not the row id or the timelines)
+                        self._columns.setdefault((path_, name), []).extend(batch.column(name).to_pylist())
+
+    def values(self, entity: str, column: str) -> list:
+        return [v for v in self._columns.get((entity, column), []) if v is not None]
+
+    def pose(self, entity: str):
+        """``(R (3, 3), t (3,))`` of the last Transform3D at ``entity`` (Rerun stores the matrix column-major)."""
+        import numpy as np
+
+        mats, ts = self.values(entity, "Transform3D:mat3x3"), self.values(entity, "Transform3D:translation")
+        assert mats and ts, f"no Transform3D at {entity}: {sorted(self.rows)}"
+        return np.asarray(mats[-1][0], float).reshape(3, 3).T, np.asarray(ts[-1][0], float)
+
+    def image_shape(self, entity: str) -> tuple[int, ...]:
+        """(H, W, C) of the last image logged at ``entity`` (an encoded JPEG/PNG, decoded here)."""
+        import cv2
+        import numpy as np
+
+        blobs = self.values(entity, "EncodedImage:blob")
+        assert blobs, f"no encoded image at {entity}: {sorted(self.rows)}"
+        img = cv2.imdecode(np.asarray(blobs[-1][0], np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img is not None, f"the image at {entity} does not decode"
+        return img.shape

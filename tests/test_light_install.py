@@ -34,7 +34,7 @@ import pytest
 from nodes.runtime.procs import ProcessGroup, free_port, wait_for
 from nodes.shoot import RigClient
 from protocol.messages import Preview
-from tests.conftest import tool_node
+from tests.conftest import RrdContents, tool_node
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("pycolmap", "onnxruntime", "onnx", "rerun", "rerun_bindings", "scipy", "skimage", "av", "tflite",
@@ -244,8 +244,9 @@ def test_light_cameras_shoot_and_previews_reach_rerun(tmp_path):
             assert shoot is not None, procs.log_tail("host")
             ready = client.wait_ready(shoot.shot, 20)
             assert ready is not None and ready.delivered == ["cam00", "phone1"], procs.log_tail("host")
-            assert wait_for(lambda: {p.cam for p in previews} == {"cam00", "phone1"}
-                            and len(previews) >= 4, 10), f"{len(previews)} previews"
+            # two previews of each (the simulated one renders its scene: slow on a loaded machine)
+            assert wait_for(lambda: all(sum(p.cam == cam for p in previews) >= 2 for cam in light), 30), \
+                f"{len(previews)} previews"
         shot_dir = Path(ready.shot_dir)
         assert (shot_dir / "frames" / "cam00.jpg").stat().st_size > 10_000
         phone = json.loads((shot_dir / "frames" / "phone1.json").read_text())
@@ -259,25 +260,18 @@ def test_light_cameras_shoot_and_previews_reach_rerun(tmp_path):
         assert "VIOLATION" not in logs[cam] and "Traceback" not in logs[cam], logs[cam]
         modules = json.loads(modules_file.read_text())
         assert not set(HEAVY) & set(modules) and unexplained(modules) == [], (cam, unexplained(modules))
-    cli = rerun_cli()
-    if cli is None:
-        pytest.skip("no `rerun` command (rerun-sdk, the server extra) to read the host's recording")
-    rows, ids = rerun_rows(cli, rrd)
-    assert ids == {"light-test"}, ids  # the --recording-id
-    for cam in light:
-        assert rows.get(f"/preview/{cam}", 0) >= 2, rows
-        assert f"/capture/{cam}" in rows and f"/sync/{cam}/delay_ms" in rows, rows
-
-
-def rerun_rows(cli: str, rrd: Path) -> tuple[dict[str, int], set[str]]:
-    """Rows per entity path and the recording ids of an .rrd file (``rerun rrd print``)."""
-    printed = subprocess.run([cli, "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60)
-    assert printed.returncode == 0, printed.stderr
-    rows: dict[str, int] = {}
-    for n, entity in re.findall(r"^Chunk\(\S+\) with (\d+) rows .* - (/\S+) - ", printed.stdout, re.M):
-        rows[entity] = rows.get(entity, 0) + int(n)
-    ids = set(re.findall(r'StoreId\(\s*Recording,\s*"freezeframe",\s*"([^"]+)"', printed.stdout))
-    return rows, ids
+    pytest.importorskip("rerun", reason="rerun-sdk (the server extra) reads the host's recording")
+    rec = RrdContents(rrd)
+    assert rec.recording_ids == {"light-test"}, rec.recording_ids  # the --recording-id
+    for cam, size_wh in (("cam00", (800, 600)), ("phone1", (640, 480))):
+        assert rec.rows.get(f"/preview/{cam}", 0) >= 2, rec.rows
+        assert f"/sync/{cam}/delay_ms" in rec.rows, rec.rows
+        assert rec.image_shape(f"/capture/{cam}") == (size_wh[1], size_wh[0], 3)  # the stored frame, as sent
+        assert rec.image_shape(f"/preview/{cam}")[1] == 240                       # the aiming thumbnail's width
+    sim_offsets_ms = [v[0] for v in rec.values("/sync/cam00/offset_ms", "Scalars:scalars")]
+    phone_offsets_ms = [v[0] for v in rec.values("/sync/phone1/offset_ms", "Scalars:scalars")]
+    assert sim_offsets_ms and all(abs(o) < 5_100 for o in sim_offsets_ms)  # the simulated clock: within 5 s
+    assert phone_offsets_ms and all(abs(o) < 50 for o in phone_offsets_ms)  # this machine's own clock
 
 
 def test_nodes_streaming_to_one_viewer_share_one_recording(tmp_path):
@@ -305,7 +299,7 @@ def test_nodes_streaming_to_one_viewer_share_one_recording(tmp_path):
         time.sleep(0.5)
         assert procs.stop("camera") == 0 and procs.stop("host") == 0
         procs.stop("viewer")
-    rows, ids = rerun_rows(cli, rrd)
-    assert ids == {"one-view"}, ids
-    assert rows.get("/__properties", 0) >= 2, rows       # one per node: host and camera
-    assert "/sync/cam00/delay_ms" in rows and rows.get("/preview/cam00", 0) >= 1, rows
+    rec = RrdContents(rrd)
+    assert rec.recording_ids == {"one-view"}, rec.recording_ids
+    assert rec.rows.get("/__properties", 0) >= 2, rec.rows       # one per node: host and camera
+    assert "/sync/cam00/delay_ms" in rec.rows and rec.rows.get("/preview/cam00", 0) >= 1, rec.rows
