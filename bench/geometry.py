@@ -32,6 +32,8 @@ import numpy as np
 
 from nodes.errors import UserError
 from pipeline.shotdir import ShotDir
+from viewsynth.imageio import encode_image, read_rgb
+from viewsynth.video import read_video_frame
 
 log = logging.getLogger("freezeframe.bench.geometry")
 
@@ -179,9 +181,8 @@ def bench_sceaux(work: Path, root: Path) -> dict:
     t1 = time.perf_counter()
     images = {}
     for c in res.cameras:
-        img = cv2.imread(str(files[c]), cv2.IMREAD_REDUCED_COLOR_4)
-        img = cv2.resize(img, res.cameras[c].image_size_wh, interpolation=cv2.INTER_LINEAR)
-        images[c] = np.ascontiguousarray(img[..., ::-1])
+        img = read_rgb(files[c], cv2.IMREAD_REDUCED_COLOR_4)
+        images[c] = cv2.resize(img, res.cameras[c].image_size_wh, interpolation=cv2.INTER_LINEAR)
     t2 = time.perf_counter()
     geo = build_geometry(res.cameras, res.points, res.colors, images=images, source="sfm")
     t3 = time.perf_counter()
@@ -238,17 +239,10 @@ def pose2sim_shot(root: Path, shot: Path, frame: int = POSE2SIM_FRAME) -> dict[s
     vids = sorted((root / "person" / "pose2sim_4cam" / "videos").glob("cam*.mp4"))
     sizes, frames = {}, {}
     for v in vids:
-        cap = cv2.VideoCapture(str(v))
-        cap.set(cv2.CAP_PROP_POS_FRAMES, frame)
-        ok, img = cap.read()
-        cap.release()
-        if not ok:
-            raise RuntimeError(f"cannot read frame {frame} of {v}")
-        ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
-        if not ok:
-            raise RuntimeError(f"cannot encode frame {frame} of {v}")
+        img, _ = read_video_frame(v, frame)
+        jpeg = encode_image(img, ".jpg", jpeg_quality=95)
         sizes[v.stem] = (img.shape[1], img.shape[0])
-        frames[v.stem] = (jpeg.tobytes(), {"image_size_wh": list(sizes[v.stem]), "focal_px_guess": 0.0})
+        frames[v.stem] = (jpeg, {"image_size_wh": list(sizes[v.stem]), "focal_px_guess": 0.0})
     ShotDir(shot).stage(frames)
     return sizes
 
