@@ -41,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
 
     The host runs this in a separate process at the lowest CPU priority: the truth is material
     for evaluation (``bench quality``, tests), not part of the shot's pipeline, and rendering it
-    costs about two CPU-seconds per 8-camera shot that must not delay textures or the video.
+    costs about two CPU-seconds per 8-camera shot of the cylinder (about ten with the person:
+    each camera rasterises the figure for its mask and its depth) that must not delay textures
+    or the video.
     """
     p = argparse.ArgumentParser(prog="python -m sim.rigtruth", description="write truth/ of a live simulated shot")
     p.add_argument("--nice", type=int, default=0, help="lower this process's CPU priority by this much first")
