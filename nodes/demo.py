@@ -21,7 +21,7 @@ from pathlib import Path
 from nodes.errors import UserError
 from nodes.runtime import DEFAULT_PORT, Node, NodeOptions, parse_rerun_option
 from nodes.runtime.options import DEFAULT_DATA
-from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
 from nodes.shoot import RigClient
 from pipeline.report import format_stages, write_report
 from pipeline.shotdir import ShotDir
@@ -131,7 +131,12 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
         truth_flag = ["--sim-truth"] if sim_truth else []
         procs.start("host", freezeframe_cmd("host", "--listen", endpoint, *common, *truth_flag,
                                             *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "host")))
-        time.sleep(0.5)
+        # The clients give up on a router they cannot reach within 3 s: wait for its port (a loaded
+        # machine can take longer than that to start the host).
+        if not wait_for(lambda: not port_free(port) or not procs.alive("host"), args.start_timeout_s):
+            raise UserError(f"the host did not listen on {endpoint} within {args.start_timeout_s:.0f} s", 1)
+        if not procs.alive("host"):
+            raise UserError(f"the host exited at start:\n{procs.log_tail('host')}", 1)
         client_common = ["--connect", endpoint, *common]
         for i in range(args.cameras):
             procs.start(f"cam{i:02d}", freezeframe_cmd(

@@ -8,9 +8,12 @@ import subprocess
 from pathlib import Path
 
 import av
+import pytest
 
 from nodes.runtime.procs import freezeframe_cmd
 from sim.shot import make_sim_shot
+
+pytestmark = pytest.mark.process
 
 
 def video_frames(path: Path) -> tuple[int, str, str]:

@@ -16,6 +16,8 @@ from tests.conftest import wait_until
 
 pytest.importorskip("pycolmap")
 
+pytestmark = pytest.mark.process
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

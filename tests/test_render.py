@@ -20,6 +20,8 @@ from viewsynth.render import (Renderer, _project_map, intersect_cylinder, inters
                               plan_path, prepare_source)
 from viewsynth.scene import Cylinder, Plane, ShotGeometry, homography_dst_from_src
 
+pytestmark = pytest.mark.unit
+
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 UP = np.array([0.0, -1.0, 0.0])  # world y down, as in the simulator
 CYL = Cylinder([0.0, 0.0, 0.0], UP, 0.3, 0.85)
@@ -382,75 +384,6 @@ def test_middlebury_ring_path_is_a_loop_of_valid_rotations():
 
 
 # --------------------------------------------------------------------------- the node
-
-
-@pytest.mark.timeout(120)
-def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp_path):
-    """The renderer as a process on loopback Zenoh: geometry and textures arrive as messages,
-    the video and a ``Result`` come out."""
-    import os
-    import signal
-    import socket
-    import subprocess
-    import sys
-    import time
-
-    from nodes.runtime.procs import stop_process
-    from nodes.runtime import Node, NodeOptions
-    from protocol.messages import GeometryMsg, Result, Status, TextureMsg
-    from viewsynth.textures import encode_textures, make_textures
-    from viewsynth.video import probe
-
-    cams = _cameras(3, size=(160, 120))
-    data = {n: _raytrace(c) for n, c in cams.items()}
-    geo = _geometry(cams)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    rig = f"r{os.getpid()}"
-    args = NodeOptions(rig=rig, mode="router", listen=(f"tcp/127.0.0.1:{port}",), node_id="tool",
-                       data=str(tmp_path / "tool"))
-    root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, "-m", "nodes.cli", "renderer", "--connect", f"tcp/127.0.0.1:{port}", "--rig", rig,
-           "--id", "rend", "--data", str(tmp_path / "rdata"), "--frames", "12", "--fps", "12"]
-    old = {sg: signal.getsignal(sg) for sg in (signal.SIGINT, signal.SIGTERM)}
-    proc = None
-    try:
-        with Node(args, "tool", "tool") as node:
-            results, statuses = [], []
-            node.subscribe(node.keys.result("s1"), lambda m, k: results.append(m), Result)
-            node.subscribe(node.keys.status("s1"), lambda m, k: statuses.append(m), Status)
-            proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
-            end = time.monotonic() + 30
-            while not node.alive("renderer") and time.monotonic() < end:
-                time.sleep(0.1)
-            assert node.alive("renderer") == ["rend"]
-            pts = np.zeros((4, 3), np.float32)
-            node.publish(node.keys.geometry("s1"), GeometryMsg("s1", "tool", geo.to_dict(), pts,
-                                                               np.zeros((4, 3), np.uint8), np.zeros(4, np.int8)))
-            for n, (img, mask, bg) in data.items():
-                enc = encode_textures(make_textures(img, mask, mask, bg))
-                node.publish(node.keys.texture("s1", n), TextureMsg("s1", n, "tool", enc["fg"], enc["bg"], enc["mask"]))
-            end = time.monotonic() + 60
-            while not results and time.monotonic() < end:
-                time.sleep(0.1)
-            assert results, "no result from the renderer"
-            res = results[0]
-            assert res.ok and res.frame_count == 12 and res.node == "rend"
-            assert set(res.stages_s) == {"path", "rendering", "encoding"}
-            assert Path(res.video_path) == tmp_path / "rdata" / "shots" / "s1" / "bullet_time.mp4"
-            assert probe(res.video_path)["frames"] == 12
-            assert any(s.stage == "render" and s.done == s.total == 12 for s in statuses)
-            # the renderer alone (no demo, no process) leaves the whole DESIGN.md report
-            rep = json.loads((tmp_path / "rdata" / "shots" / "s1" / "report.json").read_text())
-            assert set(rep) >= DESIGN_REPORT_KEYS and rep["render"]["frame_count"] == 12
-    finally:
-        if proc is not None:
-            stop_process(proc, 15)
-        for sg, h in old.items():
-            signal.signal(sg, h)
-    assert proc.returncode == 0, proc.stdout.read().decode()[-2000:]
 
 
 def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):

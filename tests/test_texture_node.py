@@ -14,6 +14,8 @@ import pytest
 from nodes.runtime.procs import free_port, stop_process
 from tests.conftest import wait_until
 
+pytestmark = pytest.mark.process
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
