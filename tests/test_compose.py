@@ -21,6 +21,8 @@ yaml = pytest.importorskip("yaml", reason="PyYAML is needed to read compose.yaml
 from nodes.cli import build_parser  # noqa: E402
 from nodes.runtime import parse_rerun_option, zenoh_config  # noqa: E402
 
+pytestmark = pytest.mark.unit
+
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "compose.yaml"
 SERVICES = {"host", "cam0", "cam1", "cam2", "cam3", "geometry", "texture", "renderer", "shoot"}

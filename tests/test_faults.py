@@ -109,6 +109,7 @@ class _StubNode:
         return self.stopping.wait(timeout_s)
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("step_ms", [-800.0, 2500.0])
 def test_clock_watch_moves_the_estimate_by_a_step_at_once(tmp_path, step_ms):
     import threading
@@ -143,6 +144,7 @@ def test_clock_watch_moves_the_estimate_by_a_step_at_once(tmp_path, step_ms):
         watcher.join(2)
 
 
+@pytest.mark.unit
 def test_clock_watch_leaves_a_window_the_estimator_restarted_alone(tmp_path):
     import threading
 
@@ -231,6 +233,7 @@ def kill_restart_and_finish(rig, pipeline, role: str, when) -> tuple[object, Pat
     return shoot, shot_dir, before
 
 
+@pytest.mark.process
 def test_pipeline_workers_killed_mid_shot_finish_after_restart(rig):
     """Runs first, while no shot is pending: a worker that joins gets the shots still lacking its work."""
     pipeline = start_pipeline(rig)
@@ -282,6 +285,7 @@ def test_pipeline_workers_killed_mid_shot_finish_after_restart(rig):
 
 # --- bad input --------------------------------------------------------------------------
 
+@pytest.mark.unit
 @pytest.mark.parametrize("cls", sorted(message_types().values(), key=lambda c: c.TYPE), ids=lambda c: c.TYPE)
 def test_every_message_type_has_a_size_limit(cls):
     with pytest.raises(ProtocolError, match="exceeds the limit"):
@@ -291,6 +295,7 @@ def test_every_message_type_has_a_size_limit(cls):
 @settings(max_examples=400, deadline=None)
 @given(st.lists(st.sampled_from(list("ab./\\\x00%*$") + ["..", "/", "frames", "textures", "shot.json"]),
                 max_size=12).map("".join))
+@pytest.mark.unit
 def test_fuzz_store_paths_stay_inside_the_shot_folder(relpath):
     root = Path("/data/shots/s1")
     try:
@@ -301,6 +306,7 @@ def test_fuzz_store_paths_stay_inside_the_shot_folder(relpath):
     assert resolved.is_relative_to(root) and resolved != root
 
 
+@pytest.mark.process
 def test_bad_frames_and_ids_rejected_nothing_written_outside_the_shot(rig):
     node, keys = rig["node"], rig["node"].keys
     _, ready = shoot_ready(rig)
@@ -375,6 +381,7 @@ def test_bad_frames_and_ids_rejected_nothing_written_outside_the_shot(rig):
 
 # --- faults -----------------------------------------------------------------------------
 
+@pytest.mark.process
 def test_late_frames_are_stored_with_their_own_shot(rig):
     # Shot A with a deadline shorter than the cameras' uplink: all its frames arrive after it was
     # announced ready, while shot B is being taken.
@@ -396,6 +403,7 @@ def test_late_frames_are_stored_with_their_own_shot(rig):
     assert info_b["late"] == [] and sorted(info_b["delivered"]) == ["cam00", "cam01", "cam02"]
 
 
+@pytest.mark.process
 def test_camera_killed_mid_upload_delivers_after_restart(rig):
     procs = rig["procs"]
     shoot = request(rig)
@@ -420,6 +428,7 @@ def test_camera_killed_mid_upload_delivers_after_restart(rig):
     assert ready2.missing == []
 
 
+@pytest.mark.process
 def test_host_killed_mid_shot_resumes_and_cameras_resync(rig):
     procs, node = rig["procs"], rig["node"]
     shoot = request(rig)
@@ -453,6 +462,7 @@ def test_host_killed_mid_shot_resumes_and_cameras_resync(rig):
     assert sorted(ready.delivered) == ["cam00", "cam01", "cam02"] and ready.missing == []
 
 
+@pytest.mark.process
 def test_clock_step_is_noticed_and_resynced(rig):
     procs = rig["procs"]
     procs.stop("cam00")
@@ -511,6 +521,7 @@ class InProcessHost:
         self.node.__exit__(None, None, None)
 
 
+@pytest.mark.zenoh
 def test_textures_stored_while_the_host_did_not_listen_count_as_done(tmp_path):
     """A worker finished a camera while the host was restarting, so its texture message was lost.
     When a worker joins, the host finds the complete files and records the camera as done instead
@@ -537,6 +548,7 @@ def test_textures_stored_while_the_host_did_not_listen_count_as_done(tmp_path):
         h.close()
 
 
+@pytest.mark.zenoh
 def test_keep_n_retention_removes_the_oldest_shots(tmp_path):
     h = InProcessHost(host_args(tmp_path / "data", keep=3))
     try:
@@ -552,6 +564,7 @@ def test_keep_n_retention_removes_the_oldest_shots(tmp_path):
         h.close()
 
 
+@pytest.mark.unit
 def test_prune_keeps_the_newest_and_never_the_protected(tmp_path):
     from pipeline.shotdir import prune_shots
 
@@ -606,6 +619,7 @@ def no_partial_files_left(root: Path, settle_s: float = 10.0) -> bool:
     return wait_for(lambda: not partial_files(root), settle_s)
 
 
+@pytest.mark.zenoh
 def test_full_disk_refuses_frames_and_shots_and_leaves_no_partial_file(small_disk):
     data = small_disk / "data"
     h = InProcessHost(host_args(data, min_free_mb=1.0))

@@ -119,6 +119,7 @@ def unexplained(modules: list[str]) -> list[str]:
     return sorted(m for m in modules if m not in allowed and not re.fullmatch(r"_cython_\w+|cython_runtime", m))
 
 
+@pytest.mark.unit
 def test_pyproject_keeps_the_heavy_packages_in_extras():
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert {_dist_name(d) for d in meta["dependencies"]} == LIGHT_DISTRIBUTIONS
@@ -126,6 +127,7 @@ def test_pyproject_keeps_the_heavy_packages_in_extras():
     assert {"pycolmap", "onnxruntime", "rerun-sdk", "scipy", "scikit-image"} <= server
 
 
+@pytest.mark.process
 def test_camera_help_and_import_chain_stay_light(tmp_path):
     out_file = tmp_path / "modules.json"
     env = {**os.environ, "FF_MODULES_OUT": str(out_file)}
@@ -161,6 +163,7 @@ def test_camera_help_and_import_chain_stay_light(tmp_path):
     assert unexplained(result["modules"]) == []
 
 
+@pytest.mark.unit
 def test_label_thumbnail_draws_the_camera_id():
     from nodes.host import label_thumbnail
 
@@ -218,6 +221,7 @@ def mjpeg_stream(fps: float = 15.0):
         server.server_close()
 
 
+@pytest.mark.process
 def test_light_cameras_shoot_and_previews_reach_rerun(tmp_path):
     """Two light cameras, a simulated one and a phone-app style MJPEG stream, beside a real host."""
     port = free_port()
@@ -274,6 +278,7 @@ def test_light_cameras_shoot_and_previews_reach_rerun(tmp_path):
     assert phone_offsets_ms and all(abs(o) < 50 for o in phone_offsets_ms)  # this machine's own clock
 
 
+@pytest.mark.process
 def test_nodes_streaming_to_one_viewer_share_one_recording(tmp_path):
     cli = rerun_cli()
     if cli is None:

@@ -29,6 +29,8 @@ import pytest
 from nodes.runtime.procs import ProcessGroup, freezeframe_cmd, wait_for
 from sim.network import get_profile
 
+pytestmark = pytest.mark.process
+
 CAMERAS = 3
 PORT = 7447
 PROFILE = "wifi"

@@ -21,6 +21,8 @@ from protocol.messages import Frame, GeometryMsg, Shoot, Status, decode, encode,
 from sim.clock import SkewedClock
 from sim.network import NetworkModel
 
+pytestmark = pytest.mark.unit
+
 
 def make_frame(**kw):
     base = dict(shot="s1", cam="cam00", jpeg=b"\xff\xd8jpeg", image_size_wh=[800, 600], focal_px_guess=700.0,

@@ -21,6 +21,8 @@ from protocol.codec import pack
 from protocol.messages import Frame, FrameAck, encode
 from tests.conftest import sim_rig
 
+pytestmark = pytest.mark.process
+
 CAMERAS = 3
 
 

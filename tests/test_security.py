@@ -85,6 +85,7 @@ def shoot(rig):
     return ready
 
 
+@pytest.mark.unit
 def test_acl_block_is_default_deny_and_per_camera():
     acl = access_control("lab", ["cam00", "cam01"])
     assert acl["enabled"] and acl["default_permission"] == "deny"
@@ -100,6 +101,7 @@ def test_acl_block_is_default_deny_and_per_camera():
     assert users == {"cam00", "cam01", "web", "worker", "operator"}
 
 
+@pytest.mark.process
 def test_pipeline_runs_under_access_control(rig):
     """First in the module (no shot pending): the workers' rules suffice for a whole shot to its video."""
     procs, sec, endpoint = rig["procs"], rig["sec"], rig["endpoint"]
@@ -124,6 +126,7 @@ def test_pipeline_runs_under_access_control(rig):
             procs.stop(role)
 
 
+@pytest.mark.process
 def test_shot_completes_over_tls_with_authentication(rig):
     ready = shoot(rig)
     assert sorted(ready.delivered) == RUN_CAMS and ready.missing == []
@@ -134,6 +137,7 @@ def test_shot_completes_over_tls_with_authentication(rig):
     assert out.returncode == 0, out.stdout + out.stderr
 
 
+@pytest.mark.process
 def test_node_without_credentials_can_neither_publish_nor_subscribe(rig, tmp_path):
     sec, endpoint = rig["sec"], rig["endpoint"]
     ready = shoot(rig)
@@ -171,6 +175,7 @@ def test_node_without_credentials_can_neither_publish_nor_subscribe(rig, tmp_pat
     assert not (shot_dir / "frames" / "cam03.jpg").exists()
 
 
+@pytest.mark.process
 def test_camera_may_publish_only_under_its_own_key(rig):
     sec, endpoint = rig["sec"], rig["endpoint"]
     keys = Keys("rig")
@@ -200,6 +205,7 @@ def test_camera_may_publish_only_under_its_own_key(rig):
     assert "cam04" not in log
 
 
+@pytest.mark.process
 def test_web_gateway_publishes_only_for_its_browser_cameras(rig):
     sec, endpoint = rig["sec"], rig["endpoint"]
     keys = Keys("rig")

@@ -14,6 +14,8 @@ from PIL import Image
 from nodes.sources import FolderSource, OpenCVSource, SourceError, VideoSource, open_source
 from protocol.clock import SystemClock
 
+pytestmark = pytest.mark.unit
+
 
 @pytest.fixture()
 def video_file(tmp_path):

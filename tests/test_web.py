@@ -246,6 +246,7 @@ def request_shot(rig, allowance_ms: float):
 
 # -- the tests --------------------------------------------------------------------------
 
+@pytest.mark.process
 def test_three_browsers_and_two_cameras_take_one_shot(rig):
     pages, cams = rig["pages"], rig["cams"]
     pages.js("A", "freezeframe.debug.delayUploadMs = 2500")     # time to look at "captured"
@@ -302,6 +303,7 @@ def test_three_browsers_and_two_cameras_take_one_shot(rig):
     assert not list(shot_dir.rglob("*.tmp"))
 
 
+@pytest.mark.process
 def test_browser_clock_estimate_next_to_node_camera(rig):
     client, cams = rig["client"], rig["cams"]
     shot_dir = rig.get("shot1")
@@ -340,6 +342,7 @@ def test_browser_clock_estimate_next_to_node_camera(rig):
     assert web_unc < 2.0
 
 
+@pytest.mark.process
 def test_page_shows_the_bullet_time_video(rig):
     import av
 
@@ -370,6 +373,7 @@ def test_page_shows_the_bullet_time_video(rig):
     assert (rig["data"] / "web" / "results" / f"{shot_dir.name}.mp4").stat().st_size == video.stat().st_size
 
 
+@pytest.mark.process
 def test_page_recovers_after_a_screen_lock(rig):
     """A screen lock as the page sees it: the camera track ends and the connection drops; then the page
     is visible again. The next shot (the oversized test) expects this camera again.
@@ -389,6 +393,7 @@ def test_page_recovers_after_a_screen_lock(rig):
     pages.shot("A", "after-screen-lock")
 
 
+@pytest.mark.process
 def test_old_page_is_refused_with_a_clear_message(rig):
     pages = rig["pages"]
     assert pages.wait_state("old", "refused", 10), pages.ff("old")
@@ -399,6 +404,7 @@ def test_old_page_is_refused_with_a_clear_message(rig):
     assert "refused a page of another version" in web_log(rig)
 
 
+@pytest.mark.process
 def test_browser_without_camera_permission(rig):
     driver = chrome(["--deny-permission-prompts"])   # no fake UI: the permission prompt is denied
     try:
@@ -419,6 +425,7 @@ def test_browser_without_camera_permission(rig):
         driver.quit()
 
 
+@pytest.mark.process
 def test_oversized_upload_is_refused_and_nothing_half_written(rig):
     pages, cams = rig["pages"], rig["cams"]
     pages.js("B", "freezeframe.debug.padUploadBytes = 1200000")   # over the gateway's --max-upload-mb 1
@@ -447,6 +454,7 @@ def _recv_type(ws, type_name: str, timeout_s: float = 5.0) -> dict:
             return body
 
 
+@pytest.mark.process
 def test_raw_websocket_bad_input_is_answered_and_logged(rig):
     import ssl
 
@@ -511,6 +519,7 @@ def test_raw_websocket_bad_input_is_answered_and_logged(rig):
     assert rig["procs"].alive("web")
 
 
+@pytest.mark.unit
 def test_web_messages_validate_like_every_message():
     """Tier 1 (no browser): the JSON web messages go through the protocol's validation."""
     from protocol.errors import ProtocolError
