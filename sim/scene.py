@@ -441,6 +441,11 @@ def _box_down(img: np.ndarray, s: int) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
+def _require_instant(true_time_ns: int | None, what: str) -> None:
+    if true_time_ns is None:
+        raise ValueError(f"SceneRenderer.{what}: the person moves, pass the true instant (ns)")
+
+
 class SceneRenderer:
     """Renders one camera's view of a ``SimScene``: static part once, stopwatch per capture.
 
@@ -733,10 +738,11 @@ class SceneRenderer:
     def subject_mask(self, true_time_ns: int | None = None) -> np.ndarray:
         """(H, W) uint8 anti-aliased coverage of the subject, 0..255 (255 = all subsamples hit it).
 
-        ``true_time_ns`` poses the person (None = walk time 0); the cylinder ignores it.
+        ``true_time_ns`` poses the person (required: it moves); the cylinder ignores it.
         """
         if not self._person:
             return self._mask.copy()
+        _require_instant(true_time_ns, "subject_mask")
         w, h = self.image_size_wh
         mask = np.zeros((h, w), np.uint8)
         raster = self._person_at(true_time_ns)[1]
@@ -749,8 +755,8 @@ class SceneRenderer:
     def depth(self, true_time_ns: int | None = None) -> np.ndarray:
         """(H, W) float32 depth at the pixel centres: camera z (metres) of the nearest surface, inf where none.
 
-        The subject (the person posed at ``true_time_ns``, None = walk time 0; or the
-        cylinder) where it covers the pixel centre, else the wall (the stopwatch lies on it).
+        The subject (the person posed at ``true_time_ns``, required; or the cylinder) where it
+        covers the pixel centre, else the wall (the stopwatch lies on it).
         """
         w, h = self.image_size_wh
         scene, C = self.scene, self.camera.center
@@ -761,6 +767,7 @@ class SceneRenderer:
             lam = (n @ (p0 - C)) / (d @ n)
         out = np.where(lam > 0, lam, np.inf).astype(np.float32)
         if self._person:
+            _require_instant(true_time_ns, "depth")
             verts = self._person_at(true_time_ns)[0]
             box = person_mod.mesh_box(self.camera, verts)
             if box is not None:
@@ -776,7 +783,10 @@ class SceneRenderer:
 
     def subject_vertices(self, true_time_ns: int | None = None) -> np.ndarray | None:
         """(V, 3) world vertices (metres) of the person posed at ``true_time_ns``; None for the cylinder."""
-        return self._person_at(true_time_ns)[0].copy() if self._person else None
+        if not self._person:
+            return None
+        _require_instant(true_time_ns, "subject_vertices")
+        return self._person_at(true_time_ns)[0].copy()
 
     def _person_at(self, true_time_ns: int | None) -> tuple[np.ndarray, person_mod.MeshRaster | None]:
         """The person's world vertices and raster at an instant (the last instant is cached)."""

@@ -199,6 +199,8 @@ def test_pose_depends_on_true_time_only_and_motion_speed_shows_15_ms(scene, cams
     a = SceneRenderer(scene, cams["cam01"]).subject_vertices(T0_NS)
     b = SceneRenderer(scene, cams["cam06"]).subject_vertices(T0_NS)
     np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError):
+        SceneRenderer(scene, cams["cam01"]).subject_mask()               # the person's truth needs its instant
     assert walk_time_s(T0_NS, 4.0) == pytest.approx(4.0 * walk_time_s(T0_NS, 1.0), rel=1e-15)
     assert walk_time_s(T0_NS + 1_000, 1.0) - walk_time_s(T0_NS, 1.0) == pytest.approx(1e-6, abs=3e-7)  # float64 at 1.8e9 s
     fast = default_scene(0, subject="person", motion_speed=4.0)
