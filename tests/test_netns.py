@@ -60,7 +60,7 @@ NAME_RE = re.compile(r"^ff(?:h|r|c\d+)-(\d+)-[0-9a-f]{4}$")
 
 
 def delete_stale_namespaces() -> None:
-    """Namespaces this test left behind in an earlier run that was killed (its pid is gone)."""
+    """Network namespaces this test left behind in an earlier run that was killed (its pid is gone)."""
     out = _run(["ip", "netns", "list"])
     for line in out.stdout.splitlines():
         name = line.split()[0] if line.split() else ""
@@ -69,7 +69,7 @@ def delete_stale_namespaces() -> None:
             _run(["ip", "netns", "del", name])
 
 
-class Namespaces:
+class NetnsGroup:
     """Network namespaces of one test run (names unique per run: pid and a random tag), deleted by ``delete``.
 
     Interface names need only be unique inside their namespace, so they are fixed.
@@ -139,7 +139,7 @@ def netns_rig(tmp_path_factory):
     if reason:
         pytest.skip(reason)
     delete_stale_namespaces()
-    nets = Namespaces()
+    nets = NetnsGroup()
     try:
         nets.add(nets.host)
         probe = _run(exec_in(nets.host, [sys.executable, "-c", "pass"]))
