@@ -24,12 +24,12 @@ from pipeline.geometry import (
     latest_geometry_shot,
     make_silhouette_segmenter,
     process_shot,
-    read_rgb,
     shot_calibration,
     summary,
 )
 from protocol.messages import GeometryMsg, ShotReady
 from viewsynth.camera import CalibrationError
+from viewsynth.imageio import read_rgb
 from viewsynth.sfm import SfMError
 
 
@@ -83,7 +83,7 @@ class GeometryWorker:
                     + (f", dropped {', '.join(geo.dropped)}" if geo.dropped else ""))
         if node.rr is not None:
             files = frame_files(shot.root)
-            viz.log_geometry(node.rr, geo, {c: read_rgb(files[c]) for c in geo.cameras if c in files})
+            viz.log_geometry(node.rr, geo, {c: read_rgb(files[c], error=GeometryError) for c in geo.cameras if c in files})
         self.previous = shot.root
 
 

@@ -47,14 +47,6 @@ class GeometryError(ValueError):
 
 # --- reading a shot ------------------------------------------------------------------------
 
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Image file -> (H, W, 3) RGB uint8; an unreadable file is a GeometryError naming it."""
-    try:
-        return imageio.read_rgb(path)
-    except imageio.ImageReadError as exc:
-        raise GeometryError(str(exc)) from None
-
-
 def frame_files(shot_dir: str | os.PathLike) -> dict[str, Path]:
     """camera id -> image file in ``shot_dir/frames/``."""
     frames = ShotDir(shot_dir).frames_dir
@@ -174,7 +166,7 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
     shot_dir = Path(shot_dir)
     t_start = time.perf_counter()
     files = frame_files(shot_dir)
-    images = dict(zip(files, thread_map(read_rgb, files.values())))
+    images = dict(zip(files, thread_map(lambda p: imageio.read_rgb(p, error=GeometryError), files.values())))
     sizes = {c: (im.shape[1], im.shape[0]) for c, im in images.items()}
     t_read = time.perf_counter() - t_start
     stages: dict[str, float] = {}
@@ -283,7 +275,7 @@ def _try_reuse(prev_dir: Path, images: dict[str, np.ndarray]):
         log.info("camera set changed since %s: computing everything", prev_dir.name)
         return None
     have = [c for c in current if c in prev_files]
-    prev_images = dict(zip(have, thread_map(lambda c: read_rgb(prev_files[c]), have)))
+    prev_images = dict(zip(have, thread_map(lambda c: imageio.read_rgb(prev_files[c], error=GeometryError), have)))
     ok, checks = rig_unchanged(prev_images, current)
     if not ok:
         moved = {c: m.reason for c, m in checks.items() if m.moved}
@@ -331,7 +323,7 @@ def sfm_folder(images_dir: str | os.PathLike, out_dir: str | os.PathLike, focal_
 
 
 def _read_small(path: Path, size_wh: tuple[int, int]) -> np.ndarray:
-    img = read_rgb(path)
+    img = imageio.read_rgb(path, error=GeometryError)
     if (img.shape[1], img.shape[0]) != tuple(size_wh):
         img = cv2.resize(img, tuple(size_wh), interpolation=cv2.INTER_AREA)
     return img

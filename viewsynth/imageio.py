@@ -26,13 +26,13 @@ class ImageMissingError(ImageReadError, FileNotFoundError):
     """The image file does not exist."""
 
 
-def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
+def _imread(path: str | os.PathLike, flags: int, error: type[Exception]) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
-        raise ImageMissingError(f"image {path} does not exist; check the path")
+        raise (ImageMissingError if error is ImageReadError else error)(f"image {path} does not exist; check the path")
     img = cv2.imread(str(path), flags)
     if img is None:
-        raise ImageReadError(f"image {path} cannot be decoded (corrupt, or not PNG/JPEG/...)")
+        raise error(f"image {path} cannot be decoded (corrupt, or not PNG/JPEG/...)")
     return img
 
 
@@ -58,13 +58,19 @@ def bgr_from_rgb(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
 
 
-def read_rgb(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+def read_rgb(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR, *,
+             error: type[Exception] = ImageReadError) -> np.ndarray:
     """Read an image file as (H, W, 3) uint8 RGB (EXIF orientation applied).
 
     Args:
         flags: ``cv2.IMREAD_COLOR`` or a reduced colour read (``cv2.IMREAD_REDUCED_COLOR_4``).
+        error: the exception raised, with a message naming the file, when it is missing or
+            unreadable: a stage passes its own (``GeometryError``, ``UserError``...).
+
+    Raises:
+        ImageMissingError (a FileNotFoundError), ImageReadError, or ``error``.
     """
-    return rgb_from_bgr(_imread(path, flags))
+    return rgb_from_bgr(_imread(path, flags, error))
 
 
 def decode_image(data: bytes, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
@@ -83,9 +89,9 @@ def decode_image(data: bytes, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
     return rgb_from_bgr(img) if img.ndim == 3 else img
 
 
-def read_gray(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file as (H, W) uint8."""
-    return _imread(path, cv2.IMREAD_GRAYSCALE)
+def read_gray(path: str | os.PathLike, *, error: type[Exception] = ImageReadError) -> np.ndarray:
+    """Read an image file as (H, W) uint8; ``error`` as for ``read_rgb``."""
+    return _imread(path, cv2.IMREAD_GRAYSCALE, error)
 
 
 def encode_image(image: np.ndarray, ext: str = ".png", jpeg_quality: int = 92) -> bytes:
