@@ -302,11 +302,11 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
                  "stages_s": {**_stages(geo.stages_s), "segmentation": float(geo.stages_s.get("segmentation", 0.0))},
                  "total_s": total}
         if seg is not None:
-            from pipeline.geometry import read_rgb, subject_masks
+            from pipeline.geometry import GeometryError, subject_masks
             from viewsynth.reuse import silhouette_evidence
 
             if masks is None:
-                masks = subject_masks({c: read_rgb(ShotDir(shot).frame_jpg(c)) for c in sizes}, seg)
+                masks = subject_masks({c: read_rgb(ShotDir(shot).frame_jpg(c), error=GeometryError) for c in sizes}, seg)
             ev = silhouette_evidence(geo.points, masks, geo.cameras)
             fg = geo.labels == 1
             # how much of F falls on the person's (selfie) silhouettes in most views that see it
