@@ -2,10 +2,25 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from nodes.runtime import NodeOptions
 from pipeline.shotdir import ShotDir
+
+#: The shared real data sets (``../shared/data`` next to the project).
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def finite_or_none(obj):
+    """The same structure with NaN / inf floats as ``None`` (valid JSON); other values as they are."""
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_none(v) for v in obj]
+    if isinstance(obj, float):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
 
 
 def tool_options(endpoint: str, data: Path, node_id: str, rig: str = "rig") -> NodeOptions:

@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench.common import SHARED_DATA
 from nodes.errors import UserError
 from pipeline.shotdir import ShotDir
 from viewsynth.imageio import encode_image, read_rgb
@@ -39,10 +40,6 @@ log = logging.getLogger("freezeframe.bench.geometry")
 
 SIM_T0_NS = 1_767_268_800_000_000_000
 POSE2SIM_FRAME = 30
-
-
-def default_data_root() -> Path:
-    return Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def _quiet_colmap() -> None:
@@ -347,7 +344,7 @@ class BenchGeometryConfig:
 def main(args: BenchGeometryConfig) -> int:
     _quiet_colmap()
     logging.getLogger("viewsynth.importers").setLevel(logging.ERROR)  # the 1088/1080 warning, expected here
-    root = Path(args.data_root) if args.data_root else default_data_root()
+    root = Path(args.data_root) if args.data_root else SHARED_DATA
     sets = [s.strip() for s in args.sets.split(",") if s.strip()]
     keep = args.out is not None
     base = Path(args.out) if keep else Path(tempfile.mkdtemp(prefix="ff-bench-geometry-"))

@@ -27,6 +27,7 @@ from pipeline.render import (
     room_for,
     with_texture_cameras,
 )
+from bench.common import finite_or_none
 from pipeline.shotdir import ShotDir
 from viewsynth.camera import CameraModel
 from viewsynth.colormatch import match_colours
@@ -59,10 +60,6 @@ def _metrics(img: np.ndarray, ref: np.ndarray, fg_mask: np.ndarray | None) -> di
         out["fg_psnr_db"] = round(psnr(img, ref, fg_mask), 3)
         out["fg_ssim"] = round(ssim(img, ref, fg_mask), 4)
     return out
-
-
-def _finite(v):
-    return None if v is None or not np.isfinite(v) else v
 
 
 def _quad_mask(shape_hw: tuple[int, int], quad: np.ndarray, grow_px: int = 3) -> np.ndarray:
@@ -142,7 +139,7 @@ def quality_sim(shot_dir: Path, holdout: str, colour_match: bool = False, save: 
         "seen_ssim": round(ssim(img, ref, seen), 4),
         "seen_fraction": round(float(seen.mean()), 4),
         "bg_seen_psnr_db": round(psnr(img, ref, seen & (m == 0)), 3),
-        "fg_seen_psnr_db": _finite(round(psnr(img, ref, seen & (m > 0)), 3)),
+        "fg_seen_psnr_db": finite_or_none(round(psnr(img, ref, seen & (m > 0)), 3)),
         "vs_photo": {**_metrics(img, photos[holdout], m > 127),
                      "seen_psnr_db": round(psnr(img, photos[holdout], seen), 3),
                      "photo_vs_lossless_psnr_db": round(psnr(photos[holdout], ref), 3) if lossless else None},

@@ -12,14 +12,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench.common import SHARED_DATA, finite_or_none
 from nodes.errors import UserError
 from nodes.stereo import disparity_range_for, read_rgb, synthesize
 from viewsynth import stereo
 from viewsynth.metrics import psnr, ssim
 
 log = logging.getLogger("freezeframe.bench.stereo")
-
-DEFAULT_DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 #: The benchmark's scenes: (left, right, ground truth or None, ground-truth scale).
 BENCH_SCENES = {
@@ -47,10 +46,6 @@ def main(config: BenchStereoConfig) -> int:
     else:
         print_bench(results)
     return 0
-
-
-def _nan_to_none(v: float) -> float | None:
-    return None if v is None or not math.isfinite(v) else float(v)
 
 
 def bench_scene(left: np.ndarray, right: np.ndarray, disp_true: np.ndarray | None, block_size: int = 5) -> dict:
@@ -84,7 +79,7 @@ def bench_scene(left: np.ndarray, right: np.ndarray, disp_true: np.ndarray | Non
     novel = res["view"].image
     return {
         "psnr_db": psnr(novel, right), "psnr_seen_db": psnr(novel, right, seen), "ssim": ssim(novel, right),
-        "bad1_pct": _nan_to_none(bad1), "bad2_pct": _nan_to_none(bad2), "seconds": seconds,
+        "bad1_pct": finite_or_none(bad1), "bad2_pct": finite_or_none(bad2), "seconds": seconds,
         "baseline": {"psnr_db": psnr(base.image, right), "psnr_seen_db": psnr(base.image, right, seen),
                      "ssim": ssim(base.image, right), "seconds": base_seconds},
         "disparity_range_px": [drange.min_px, drange.max_px], "seen_strip_px": strip,
@@ -94,7 +89,7 @@ def bench_scene(left: np.ndarray, right: np.ndarray, disp_true: np.ndarray | Non
 
 def run_bench(data_dir: str | Path | None = None, scenes: list[str] | None = None) -> dict:
     """``freezeframe bench stereo``: every shared scene that is present, keyed by name."""
-    data = Path(data_dir) if data_dir else DEFAULT_DATA_DIR
+    data = Path(data_dir) if data_dir else SHARED_DATA
     results = {}
     for name in scenes or list(BENCH_SCENES):
         if name not in BENCH_SCENES:
@@ -109,21 +104,10 @@ def run_bench(data_dir: str | Path | None = None, scenes: list[str] | None = Non
             raw = cv2.imread(str(data / gt_rel), cv2.IMREAD_UNCHANGED)
             if raw is not None:
                 gt = raw.astype(np.float32) / scale
-        results[name] = _finite_or_none(bench_scene(left, right, gt))
+        results[name] = finite_or_none(bench_scene(left, right, gt))
     if not results:
         raise UserError(f"no stereo scene found under {data}/stereo; give --data-dir")
     return results
-
-
-def _finite_or_none(obj):
-    """The same structure with NaN / inf floats as ``None`` (valid JSON)."""
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_none(v) for v in obj]
-    if isinstance(obj, float):
-        return _nan_to_none(obj)
-    return obj
 
 
 def print_bench(results: dict) -> None:

@@ -35,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench.common import SHARED_DATA
 from pipeline.options import SegmenterOptions
 from pipeline.shotdir import ShotDir
 from viewsynth import imageio
@@ -43,8 +44,7 @@ from viewsynth.metrics import psnr
 from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
 from viewsynth.segment import OnnxSpec, make_segmenter, segment_image
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-POSE2SIM_VIDEOS = DATA / "person" / "pose2sim_4cam" / "videos"
+POSE2SIM_VIDEOS = SHARED_DATA / "person" / "pose2sim_4cam" / "videos"
 # A box around the astronaut (Eileen Collins) in skimage.data.astronaut() (512x512), drawn by
 # eye: her head, suit and the helmet she holds; (x0, y0, x1, y1), x1/y1 exclusive.
 ASTRONAUT_BOX = (15, 10, 505, 512)
