@@ -32,6 +32,8 @@ from viewsynth.camera import CalibrationError
 from viewsynth.imageio import read_rgb
 from viewsynth.sfm import SfMError
 
+HANDLED_SHOTS_KEPT = 256  # shot ids remembered, so a shot announced again is not computed again
+
 
 @dataclass(frozen=True, kw_only=True)
 class GeometryConfig(NodeOptions):
@@ -50,7 +52,7 @@ class GeometryWorker:
     def __init__(self, node: Node, config: GeometryConfig, segmenter):
         self.node, self.config, self.segmenter = node, config, segmenter
         self.previous = Path(config.previous) if config.previous else None
-        self.handled: set[str] = set()
+        self.handled: dict[str, None] = {}  # insertion-ordered: the last HANDLED_SHOTS_KEPT shot ids
         self.jobs: JobLoop[ShotReady] = JobLoop(node, "geometry", self.run, lambda r: (r.shot, "geometry"), poll_s=0.2)
 
     def on_ready(self, ready: ShotReady, key: str) -> None:
@@ -61,7 +63,9 @@ class GeometryWorker:
         if shot_id in self.handled:  # announced again (a host restart, a retry): already done
             node.log.debug("shot %s: already handled", shot_id)
             return
-        self.handled.add(shot_id)
+        self.handled[shot_id] = None
+        while len(self.handled) > HANDLED_SHOTS_KEPT:
+            self.handled.pop(next(iter(self.handled)))
         shot = worker_shot_dir(node, shot_id, ready.shot_dir)
         present = ensure_local_frames(node, shot, list(ready.delivered))
         node.status(shot_id, "geometry", 0, 1, f"{len(present)} frames")

@@ -30,6 +30,7 @@ from viewsynth.scene import ShotGeometry
 from viewsynth.textures import decode_textures
 
 DONE_SHOTS_KEPT = 64  # ids of rendered shots remembered, so a late texture does not start a shot again
+LIVE_SHOTS_KEPT = 8  # shots waiting for their geometry or textures; the oldest beyond this are given up
 
 
 class RerunRenderLog:
@@ -121,7 +122,8 @@ class RendererWorker:
     A shot is rendered when its geometry and the textures of every camera of the geometry are
     in, or ``wait_s`` after the geometry with whatever is in (at least 2 cameras). Callbacks run
     on Zenoh's threads; rendering runs on the worker thread. A shot's state is dropped once it is
-    rendered; only its id is remembered (the last DONE_SHOTS_KEPT).
+    rendered (or given up: more than LIVE_SHOTS_KEPT newer shots came first); only its id is
+    remembered (the last DONE_SHOTS_KEPT).
     """
 
     def __init__(self, node: Node, config: RendererConfig):
@@ -139,6 +141,12 @@ class RendererWorker:
         s = self.live.get(shot)
         if s is None:
             s = self.live[shot] = LiveShot(worker_shot_dir(self.node, shot, given_dir))
+            waiting = [k for k, v in self.live.items() if not v.queued and k != shot]
+            for old in waiting[:max(0, len(self.live) - LIVE_SHOTS_KEPT)]:
+                self.node.log.warning("shot %s: given up (still no geometry or textures, %d newer shots)",
+                                      old, LIVE_SHOTS_KEPT)
+                del self.live[old]
+                self._remember_done(old)
         elif given_dir and Path(given_dir).is_dir():
             s.shot_dir = ShotDir(given_dir)
         return s
@@ -219,13 +227,17 @@ class RendererWorker:
         for shot in late:
             self._check(shot, timed_out=True)
 
+    def _remember_done(self, shot: str) -> None:
+        """Record ``shot`` as finished (with the lock held); only the last DONE_SHOTS_KEPT are kept."""
+        self.done[shot] = None
+        while len(self.done) > DONE_SHOTS_KEPT:
+            self.done.pop(next(iter(self.done)))
+
     def _finish(self, shot: str) -> LiveShot:
         """Drop the shot's state (it is rendered, or failed for good); returns it."""
         with self.lock:
             s = self.live.pop(shot)
-            self.done[shot] = None
-            while len(self.done) > DONE_SHOTS_KEPT:
-                self.done.pop(next(iter(self.done)))
+            self._remember_done(shot)
         return s
 
     def run(self, shot: str) -> None:

@@ -71,6 +71,18 @@ def test_the_renderer_drops_a_shot_once_rendered_and_writes_the_whole_report(nod
     assert worker.live == {} and worker.jobs.jobs.empty()
 
 
+def test_the_renderer_gives_up_the_oldest_waiting_shots(node):
+    from nodes.renderer import LIVE_SHOTS_KEPT, RendererConfig, RendererWorker
+    from protocol.messages import ShotReady
+
+    worker = RendererWorker(node, RendererConfig())
+    shots = [f"w{k}" for k in range(LIVE_SHOTS_KEPT + 2)]
+    for s in shots:  # announced, but no geometry ever comes
+        worker.on_ready(ShotReady(s, ""), "")
+    assert list(worker.live) == shots[-LIVE_SHOTS_KEPT:]
+    assert set(shots[:2]) <= set(worker.done)
+
+
 def test_the_texture_worker_keeps_geometries_of_live_shots_only(node):
     from nodes.texture import LIVE_SHOTS_KEPT, TextureConfig, TextureWorker
     from protocol.messages import GeometryMsg, Result
