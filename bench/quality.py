@@ -23,7 +23,6 @@ from pipeline.render import (
     colour_gains,
     cylinder_from_masks,
     load_textures,
-    read_rgb,
     room_for,
     with_texture_cameras,
 )
@@ -31,8 +30,10 @@ from bench.common import finite_or_none
 from pipeline.shotdir import ShotDir
 from viewsynth.camera import CameraModel
 from viewsynth.colormatch import match_colours
+from viewsynth.imageio import encode_image, read_rgb
 from viewsynth.render import Renderer, enclose_masks, prepare_source
 from viewsynth.scene import ShotGeometry
+from viewsynth.video import VideoError, read_video_frame
 
 log = __import__("logging").getLogger("freezeframe.bench.quality")
 
@@ -100,7 +101,7 @@ def quality_sim(shot_dir: Path, holdout: str, colour_match: bool = False, save: 
     cams = truth["cameras"]
     if holdout not in cams:
         raise RenderInputError(f"camera {holdout!r} is not in {shot_dir} (cameras: {', '.join(sorted(cams))})")
-    photos = {c: read_rgb(ShotDir(shot_dir).frame_jpg(c)) for c in cams}
+    photos = {c: read_rgb(ShotDir(shot_dir).frame_jpg(c), error=RenderInputError) for c in cams}
     lossless = _sim_lossless_photos(shot_dir, truth, photos)
     images = lossless or photos
     src_names, weights = _nearest_others(cams, holdout)
@@ -169,10 +170,11 @@ def _staged_shot(tmp: Path, images: dict[str, np.ndarray], cams: dict[str, Camer
     and texture stages (the held-out camera is not in it)."""
     frames = {}
     for c, img in images.items():
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 98])
-        if not ok:
-            raise RenderInputError(f"cannot encode frame {c}")
-        frames[c] = (buf.tobytes(), {"image_size_wh": [img.shape[1], img.shape[0]],
+        try:
+            jpeg = encode_image(img, ".jpg", jpeg_quality=98)
+        except ValueError as exc:
+            raise RenderInputError(f"cannot encode frame {c}") from exc
+        frames[c] = (jpeg, {"image_size_wh": [img.shape[1], img.shape[0]],
                                      "focal_px_guess": float(cams[c].K[0, 0])})
     ShotDir(tmp).stage(frames, calibration={c: cams[c] for c in images})
 
@@ -295,20 +297,10 @@ def _recipe_textures(shot_dir: Path, images: dict[str, np.ndarray], mask_fn) -> 
 
 
 def _read_video_frame(path: Path, index: int) -> np.ndarray:
-    cap = cv2.VideoCapture(str(path))
     try:
-        if not cap.isOpened():
-            raise RenderInputError(f"cannot open video {path}")
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        if n and not 0 <= index < n:
-            raise RenderInputError(f"--frame {index}: {path.name} has {n} frames")
-        cap.set(cv2.CAP_PROP_POS_FRAMES, index)
-        ok, frame = cap.read()
-        if not ok:
-            raise RenderInputError(f"cannot read frame {index} of {path}")
-        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-    finally:
-        cap.release()
+        return read_video_frame(path, index)[0]
+    except VideoError as exc:
+        raise RenderInputError(str(exc)) from None
 
 
 def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, frame: int = 0,
@@ -328,7 +320,7 @@ def bench_quality(dataset: str | Path, holdout: str, calib: str | None = None, f
     pars = sorted(d.glob("*_par.txt"))
     if pars and calib is None:
         cams = load_calibration(pars[0])
-        images = {c: read_rgb(p) for c in cams for p in [d / f"{c}.png"] if p.exists()}
+        images = {c: read_rgb(p, error=RenderInputError) for c in cams for p in [d / f"{c}.png"] if p.exists()}
         fg = middlebury_mask(images[holdout]) > 127 if holdout in images else None
         res = quality_known_rig("middlebury", images, cams, holdout, "README threshold recipe", colour_match, save,
                                 str(d), fg, mask_fn=middlebury_mask)
@@ -373,12 +365,12 @@ def quality_shot(shot_dir: Path, holdout: str, save: Path | None = None) -> dict
     geo_t = with_texture_cameras(geo, tex)
     geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
     views = build_sources(geo_t, tex)
-    ref = read_rgb(ShotDir(shot_dir).frame_jpg(holdout))
+    ref = read_rgb(ShotDir(shot_dir).frame_jpg(holdout), error=RenderInputError)
     hold_cam = camera_for_image(geo.cameras[holdout], (ref.shape[1], ref.shape[0]))
     src_names, weights = _nearest_others({**{c: geo_t.cameras[c] for c in views}, holdout: hold_cam}, holdout)
     r = Renderer(views, geo_t.cylinder)
     img = r.render(r.plan(hold_cam, src_names, weights))
-    base = read_rgb(ShotDir(shot_dir).frame_jpg(src_names[0]))
+    base = read_rgb(ShotDir(shot_dir).frame_jpg(src_names[0]), error=RenderInputError)
     res = {"dataset": str(shot_dir), "kind": "shot", "holdout": holdout, "sources": src_names,
            "weights": [round(w, 4) for w in weights], **_metrics(img, ref, None),
            "baseline": {"camera": src_names[0], **_metrics(base, ref, None)}}

@@ -12,9 +12,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.render import build_sources, colour_gains, iter_frames, load_textures, read_rgb
+from pipeline.render import RenderInputError, build_sources, colour_gains, iter_frames, load_textures
 from pipeline.shotdir import ShotDir
 from viewsynth.colormatch import brightness_jumps, mean_luma
+from viewsynth.imageio import read_rgb
 from viewsynth.path import VirtualPath, make_path
 from viewsynth.render import Renderer, plan_path
 from viewsynth.scene import ShotGeometry
@@ -39,7 +40,7 @@ def write_truth_textures(shot_dir: Path, truth: dict, gains: dict[str, np.ndarra
 
     shot = ShotDir(shot_dir)
     for c in truth["cameras"]:
-        img = read_rgb(shot.frame_jpg(c))
+        img = read_rgb(shot.frame_jpg(c), error=RenderInputError)
         bg = truth["backgrounds"][c]
         if gains is not None:
             img, bg = apply_gain(img, gains[c]), apply_gain(bg, gains[c])

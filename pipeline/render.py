@@ -48,20 +48,6 @@ class RenderInputError(ValueError):
     """The shot folder lacks what the renderer needs."""
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    try:
-        return imageio.read_rgb(path)
-    except imageio.ImageReadError as exc:
-        raise RenderInputError(str(exc)) from None
-
-
-def read_gray(path: Path) -> np.ndarray:
-    try:
-        return imageio.read_gray(path)
-    except imageio.ImageReadError as exc:
-        raise RenderInputError(str(exc)) from None
-
-
 def texture_arrays(t: Textures) -> dict[str, np.ndarray]:
     """``{"fg": RGB, "alpha": (H, W), "bg": RGB, "mask": (H, W)}`` of one camera's decoded textures."""
     return {"fg": np.ascontiguousarray(t.foreground[..., :3]), "alpha": np.ascontiguousarray(t.foreground[..., 3]),
@@ -81,15 +67,13 @@ def load_textures(shot_dir: Path, cams: list[str]) -> dict[str, dict[str, np.nda
         fg_p, bg_p, mk_p = paths["fg"], paths["bg"], paths["mask"]
         if not (fg_p.exists() and bg_p.exists() and mk_p.exists()):
             return None
-        fg = cv2.imread(str(fg_p), cv2.IMREAD_UNCHANGED)
-        if fg is None:
-            raise RenderInputError(f"cannot read {fg_p}")
-        mask = read_gray(mk_p)
+        fg = imageio.read_image(fg_p, error=RenderInputError)  # RGBA, or RGB / grey without alpha
+        mask = imageio.read_gray(mk_p, error=RenderInputError)
         if fg.ndim == 3 and fg.shape[2] == 4:
-            rgb, alpha = cv2.cvtColor(fg[..., :3], cv2.COLOR_BGR2RGB), np.ascontiguousarray(fg[..., 3])
+            rgb, alpha = np.ascontiguousarray(fg[..., :3]), np.ascontiguousarray(fg[..., 3])
         else:
-            rgb, alpha = cv2.cvtColor(fg if fg.ndim == 3 else cv2.cvtColor(fg, cv2.COLOR_GRAY2BGR), cv2.COLOR_BGR2RGB), mask
-        return {"fg": rgb, "alpha": alpha, "bg": read_rgb(bg_p), "mask": mask}
+            rgb, alpha = (fg if fg.ndim == 3 else np.dstack([fg] * 3)), mask
+        return {"fg": rgb, "alpha": alpha, "bg": imageio.read_rgb(bg_p, error=RenderInputError), "mask": mask}
 
     return {cam: t for cam, t in zip(cams, thread_map(load, cams)) if t is not None}
 

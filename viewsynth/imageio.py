@@ -58,6 +58,14 @@ def bgr_from_rgb(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
 
 
+def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED, *,
+               error: type[Exception] = ImageReadError) -> np.ndarray:
+    """Read an image file as it is stored: RGB (H, W, 3), RGBA (H, W, 4) or grey (H, W); ``error``
+    as for ``read_rgb``."""
+    img = _imread(path, flags, error)
+    return rgb_from_bgr(img) if img.ndim == 3 else img
+
+
 def read_rgb(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR, *,
              error: type[Exception] = ImageReadError) -> np.ndarray:
     """Read an image file as (H, W, 3) uint8 RGB (EXIF orientation applied).
