@@ -263,3 +263,21 @@ def phase_shift_ns(frame_period_ns: int, some_frame_ns: int, target_ns: int) -> 
     if phase >= frame_period_ns / 2:
         phase -= frame_period_ns
     return int(phase)
+
+
+def still_exposure_local_ns(target_local_ns: int, trigger_arrived_local_ns: int) -> tuple[int, bool]:
+    """When a still camera can expose, camera clock (ns): ``max(target, trigger arrival)``, and whether it is late.
+
+    A still camera cannot expose before it knows the instant: a trigger that arrives after the
+    target (a slow or retransmitted message) gives an exposure at the arrival, ``late = True``.
+    Process wake-up lateness is not part of this (it is reported beside the frame).
+
+    Args:
+        target_local_ns: the instant the trigger asks for, on the camera's clock.
+        trigger_arrived_local_ns: when the trigger reached the camera, on the same clock.
+
+    Returns:
+        (exposure_local_ns, late): late is True when the trigger arrived after the target.
+    """
+    target, arrived = int(target_local_ns), int(trigger_arrived_local_ns)
+    return (arrived, True) if arrived > target else (target, False)
