@@ -1,0 +1,311 @@
+"""CPU rendering of a virtual view from the source cameras' depth maps (issue 15, "Rendering").
+
+Each source's depth map becomes a mesh once per shot (``prepare_depth_source``): one vertex per
+``step_px`` pixels, two triangles per grid cell, a cell split where the depth jumps (a surface
+steeper than ``max_slope`` to the source's ray: an occlusion edge, not a surface). The
+silhouette's edge is sharp although the grid is coarse: the mesh reaches ``step_px`` past the
+depth map (nearest depth) and the source's own soft mask, sampled at full resolution, is the
+alpha.
+
+A frame (``render_depth_view``): the nearest ``n_blend`` sources' meshes are drawn into the
+virtual camera with a z-buffer (``viewsynth.raster``), each vertex carrying its source pixel
+and an unstructured-lumigraph penalty (the angle at the surface point between the virtual ray
+and the source ray, plus a resolution term when the source is farther than the virtual camera).
+Per pixel, a source counts where its surface is the front one (z-test against the nearest of
+all drawn surfaces: a source whose depth says it sees something else there does not paint the
+hidden side), weighted ``conf * max(0, 1 - p / p_k) / (p + eps)`` (Buehler et al. 2001) with
+``p_k`` the penalty of the next source not blended (the weight of a source reaches 0 just as it
+leaves the blended set: no jump along a path). Colour is the full-resolution photo remapped
+through the per-pixel source coordinates. What none of them saw is filled from the next
+sources, then from ``background``.
+
+Convention:
+    Images RGB uint8 (H, W, 3), undistorted (pinhole: ``dist`` is ignored); depth float32
+    (H, W) camera z in world units, 0 = none; masks and confidence float32 0..1 (uint8 masks
+    0..255 accepted). Pixel centres at integer coordinates (``cv2.remap``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from viewsynth.camera import CameraModel
+from viewsynth.hull import CameraIssue, mask_unit
+from viewsynth.raster import rasterize
+
+ULR_EPS_RAD = np.deg2rad(0.5)  # a source within half a degree of the virtual ray is taken as it is
+RESOLUTION_PENALTY = 0.1  # radians of penalty per 100 % of extra distance from the source
+VISIBILITY_TOLERANCE = 0.01  # a source's surface within 1 % of the front depth is the front surface
+_OFF_IMAGE = -16.0  # a remap coordinate outside every image
+
+
+@dataclass(frozen=True)
+class DepthSource:
+    """A source camera's depth mesh, built once per shot.
+
+    Attributes:
+        cam: the source camera.
+        image: (H, W, 3) uint8 RGB photo.
+        alpha: (H, W) float32 0..1 subject mask (1 = subject).
+        vertices: (V, 3) world points of the mesh.
+        vertex_px: (V, 2) float32 their source pixel (x, y).
+        vertex_conf: (V,) float32 confidence 0..1.
+        triangles: (T, 3) vertex indices.
+    """
+
+    cam: CameraModel
+    image: np.ndarray
+    alpha: np.ndarray
+    vertices: np.ndarray
+    vertex_px: np.ndarray
+    vertex_conf: np.ndarray
+    triangles: np.ndarray
+
+    @property
+    def centroid(self) -> np.ndarray:
+        """(3,) mean of the mesh's vertices."""
+        return self.vertices.mean(axis=0)
+
+
+@dataclass(frozen=True)
+class DepthRender:
+    """A rendered virtual view.
+
+    Attributes:
+        rgb: (H, W, 3) uint8.
+        alpha: (H, W) float32 0..1, the subject's coverage (1 - the background's share).
+        coverage: (H, W) bool, some source's mesh was drawn at the pixel.
+        blended: names of the sources blended; filled: of those that filled holes.
+    """
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    coverage: np.ndarray
+    blended: tuple[str, ...]
+    filled: tuple[str, ...]
+
+
+def fill_nearest(depth: np.ndarray, radius_px: float) -> np.ndarray:
+    """(H, W) float32 depth with the empty pixels within ``radius_px`` of a valid one set to the
+    nearest valid value (0 elsewhere)."""
+    valid = depth > 0
+    if not valid.any():
+        return depth.astype(np.float32)
+    dist, labels = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 5,
+                                                   labelType=cv2.DIST_LABEL_PIXEL)
+    ys, xs = np.nonzero(valid)
+    lut = np.zeros(labels.max() + 1, np.float32)
+    lut[labels[ys, xs]] = depth[ys, xs]
+    out = np.where(dist <= radius_px, lut[labels], 0).astype(np.float32)
+    out[valid] = depth[valid]
+    return out
+
+
+def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4,
+               max_slope: float = 6.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A depth map as a grid mesh, split where the depth jumps.
+
+    Args:
+        depth: (H, W) camera z (world units), 0 = none.
+        cam: the camera (pinhole).
+        step_px: grid spacing in pixels (the last row and column are included).
+        max_slope: a triangle is dropped when its depth span exceeds ``max_slope`` times its
+            pixel span at that depth (``step_px * z / f``): steeper than ~80 degrees to the ray.
+
+    Returns:
+        ((V, 3) world vertices, (V, 2) float32 pixel (x, y) of each, (T, 3) triangles).
+    """
+    h, w = depth.shape
+    if (w, h) != tuple(cam.image_size_wh):
+        raise ValueError(f"depth is {(w, h)} (w, h) but camera {cam.name} is {cam.image_size_wh}")
+    xs = np.unique(np.r_[np.arange(0, w, step_px), w - 1])
+    ys = np.unique(np.r_[np.arange(0, h, step_px), h - 1])
+    z = depth[np.ix_(ys, xs)].astype(np.float64)
+    node = np.full(z.shape, -1, np.int64)
+    valid = z > 0
+    node[valid] = np.arange(int(valid.sum()))
+    gx, gy = np.meshgrid(xs, ys)
+    px = np.stack([gx[valid], gy[valid]], axis=1).astype(np.float64)
+    zv = z[valid]
+    rays = np.c_[px, np.ones(len(px))] @ np.linalg.inv(cam.K).T
+    verts = (rays * zv[:, None] - cam.t) @ cam.R
+    a, b, c, d = node[:-1, :-1], node[:-1, 1:], node[1:, :-1], node[1:, 1:]
+    tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([b, d, c], -1).reshape(-1, 3)])
+    tris = tris[np.all(tris >= 0, axis=1)]
+    if len(tris):
+        tz = zv[tris]
+        f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+        tris = tris[(tz.max(axis=1) - tz.min(axis=1)) <= max_slope * step_px * tz.min(axis=1) / f]
+    return verts, px.astype(np.float32), tris
+
+
+def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray, alpha: np.ndarray | None = None,
+                         conf: np.ndarray | None = None, step_px: int = 4,
+                         max_slope: float = 6.0) -> DepthSource | CameraIssue:
+    """A source's depth mesh (once per shot).
+
+    Args:
+        cam: the source camera.
+        image: (H, W, 3) uint8 RGB.
+        depth: (H, W) float32 camera z, 0 = none.
+        alpha: (H, W) subject mask; default the depth map's support.
+        conf: (H, W) float32 0..1 confidence; default 1.
+        step_px, max_slope: see ``depth_mesh``.
+
+    Returns:
+        ``DepthSource``, or a ``CameraIssue`` ``"no_depth"`` when the depth has no valid pixel.
+    """
+    w, h = cam.image_size_wh
+    if image.shape != (h, w, 3) or depth.shape != (h, w):
+        raise ValueError(f"camera {cam.name}: image {image.shape} and depth {depth.shape} must be ({h}, {w}[, 3])")
+    if not (depth > 0).any():
+        return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map has no valid pixel")
+    a = (depth > 0).astype(np.float32) if alpha is None else mask_unit(alpha)
+    grown = fill_nearest(depth, 1.5 * step_px)  # the mesh reaches past the edge; alpha cuts it
+    verts, px, tris = depth_mesh(grown, cam, step_px, max_slope)
+    if len(tris) == 0:
+        return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map gives no triangle")
+    c = np.ones(len(px), np.float32)
+    if conf is not None:
+        cf = cv2.dilate(np.asarray(conf, np.float32), np.ones((3, 3), np.uint8))  # the grown rim keeps its neighbours'
+        c = np.maximum(cf[px[:, 1].astype(int), px[:, 0].astype(int)], 1e-3)
+    return DepthSource(cam, np.ascontiguousarray(image), a, verts, px, c, tris)
+
+
+def view_angles_rad(virtual: CameraModel, sources: dict[str, DepthSource], at: np.ndarray) -> dict[str, float]:
+    """Angle at the point ``at`` (3,) between the virtual camera's ray and each source's ray."""
+    v = virtual.center - at
+    v = v / np.linalg.norm(v)
+    out = {}
+    for name, s in sources.items():
+        d = s.cam.center - at
+        out[name] = float(np.arccos(np.clip(np.dot(v, d / np.linalg.norm(d)), -1.0, 1.0)))
+    return out
+
+
+@dataclass(frozen=True)
+class _Layer:
+    depth: np.ndarray  # (h, w) float32, inf = none
+    colour: np.ndarray  # (h, w, 3) float32
+    alpha: np.ndarray  # (h, w) float32
+    penalty: np.ndarray  # (h, w) float32 radians
+    conf: np.ndarray  # (h, w) float32
+
+
+def _draw_source(virtual: CameraModel, src: DepthSource, roi: tuple[int, int, int, int]) -> _Layer:
+    """One source's mesh drawn into the virtual camera's pixel box ``roi`` (x0, y0, x1, y1)."""
+    x0, y0, x1, y1 = roi
+    uv, z = virtual.project(src.vertices, distort=False)
+    uv = uv - np.array([x0, y0])
+    to_v = virtual.center - src.vertices
+    to_s = src.cam.center - src.vertices
+    d_v = np.linalg.norm(to_v, axis=1)
+    d_s = np.linalg.norm(to_s, axis=1)
+    angle = np.arccos(np.clip(np.einsum("ij,ij->i", to_v, to_s) / (d_v * d_s), -1.0, 1.0))
+    penalty = angle + RESOLUTION_PENALTY * np.maximum(d_s / d_v - 1.0, 0.0)
+    attrs = np.c_[src.vertex_px, penalty, src.vertex_conf]
+    r = rasterize(uv, z, src.triangles, (x1 - x0, y1 - y0), attrs)
+    hit = r.hit
+    mx = np.where(hit, r.attrs[:, :, 0], _OFF_IMAGE).astype(np.float32)
+    my = np.where(hit, r.attrs[:, :, 1], _OFF_IMAGE).astype(np.float32)
+    colour = cv2.remap(src.image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT).astype(np.float32)
+    alpha = cv2.remap(src.alpha, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return _Layer(r.depth, colour, alpha, r.attrs[:, :, 2], r.attrs[:, :, 3])
+
+
+def _roi(virtual: CameraModel, sources: list[DepthSource]) -> tuple[int, int, int, int] | None:
+    w, h = virtual.image_size_wh
+    boxes = []
+    for s in sources:
+        uv, z = virtual.project(s.vertices, distort=False)
+        ok = z > 0
+        if not ok.any():
+            continue
+        if not ok.all():
+            return 0, 0, w, h
+        boxes.append((uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()))
+    if not boxes:
+        return None
+    b = np.array(boxes)
+    x0, y0 = max(0, int(np.floor(b[:, 0].min()))), max(0, int(np.floor(b[:, 1].min())))
+    x1, y1 = min(w, int(np.ceil(b[:, 2].max())) + 1), min(h, int(np.ceil(b[:, 3].max())) + 1)
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Premultiplied colour (h, w, 3), alpha (h, w) and the weight sum (h, w) of the layers
+    (z-test against the front one, unstructured-lumigraph weights)."""
+    front = np.minimum.reduce([l.depth for l in layers])
+    tol = np.float32(1.0 + VISIBILITY_TOLERANCE)
+    acc_c = np.zeros(layers[0].colour.shape, np.float32)
+    acc_a = np.zeros(front.shape, np.float32)
+    acc_w = np.zeros(front.shape, np.float32)
+    for l in layers:
+        p = l.penalty
+        wgt = np.maximum(1.0 - p / np.float32(p_k), 0.0) / (p + np.float32(ULR_EPS_RAD)) * l.conf
+        wgt = np.where(np.isfinite(l.depth) & (l.depth <= front * tol), wgt, 0).astype(np.float32)
+        wa = wgt * l.alpha
+        acc_c += wa[:, :, None] * l.colour
+        acc_a += wa
+        acc_w += wgt
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(acc_w > 0, 1.0 / acc_w, 0).astype(np.float32)
+    return acc_c * inv[:, :, None], acc_a * inv, acc_w
+
+
+def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], background: np.ndarray | None = None,
+                      n_blend: int = 3, n_fill: int = 2, at: np.ndarray | None = None) -> DepthRender:
+    """Render the virtual camera from the sources' depth meshes.
+
+    Args:
+        virtual: the virtual camera (pinhole; its ``dist`` is ignored).
+        sources: camera id -> ``DepthSource``.
+        background: (H, W, 3) uint8 behind the subject at the virtual size; default black.
+        n_blend: sources blended (the nearest by angle at ``at``).
+        n_fill: further sources that fill what the blended ones did not see.
+        at: (3,) the point the angles are measured at; default the sources' mesh centroid.
+
+    Returns:
+        ``DepthRender`` with the (H, W, 3) uint8 image and the (H, W) coverage.
+    """
+    w, h = virtual.image_size_wh
+    bg = np.zeros((h, w, 3), np.uint8) if background is None else np.asarray(background)
+    if bg.shape != (h, w, 3):
+        raise ValueError(f"background is {bg.shape}, the virtual camera is ({h}, {w}, 3)")
+    if not sources:
+        raise ValueError("render_depth_view needs at least one source")
+    centre = np.mean([s.centroid for s in sources.values()], axis=0) if at is None else np.asarray(at, float)
+    angles = view_angles_rad(virtual, sources, centre)
+    ranked = sorted(sources, key=angles.get)
+    blend, fill = ranked[:n_blend], ranked[n_blend:n_blend + n_fill]
+    # The ULR threshold: the next source's angle, so a source's weight reaches 0 as it leaves the set.
+    p_k = angles[ranked[n_blend]] if len(ranked) > n_blend else max(angles[blend[-1]] * 1.5, np.deg2rad(5.0))
+    p_k = max(p_k, np.deg2rad(1.0))
+    rgb = bg.copy()
+    alpha = np.zeros((h, w), np.float32)
+    coverage = np.zeros((h, w), bool)
+    roi = _roi(virtual, [sources[c] for c in blend + fill])
+    if roi is None:
+        return DepthRender(rgb, alpha, coverage, tuple(blend), ())
+    x0, y0, x1, y1 = roi
+    col, a, wsum = _blend([_draw_source(virtual, sources[c], roi) for c in blend], p_k)
+    used_fill = []
+    for c in fill:
+        hole = wsum <= 0
+        if not hole.any():
+            break
+        lay = _draw_source(virtual, sources[c], roi)
+        take = hole & np.isfinite(lay.depth)
+        if take.any():
+            used_fill.append(c)
+            col[take] = lay.colour[take] * lay.alpha[take, None]
+            a[take] = lay.alpha[take]
+            wsum[take] = 1.0
+    out = col + (1.0 - a)[:, :, None] * bg[y0:y1, x0:x1].astype(np.float32)
+    rgb[y0:y1, x0:x1] = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+    alpha[y0:y1, x0:x1] = a
+    coverage[y0:y1, x0:x1] = wsum > 0
+    return DepthRender(rgb, alpha, coverage, tuple(blend), tuple(used_fill))
