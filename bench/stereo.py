@@ -14,8 +14,9 @@ import numpy as np
 
 from bench.common import SHARED_DATA, finite_or_none
 from nodes.errors import UserError
-from nodes.stereo import disparity_range_for, read_rgb, synthesize
+from nodes.stereo import disparity_range_for, synthesize
 from viewsynth import stereo
+from viewsynth.imageio import read_rgb
 from viewsynth.metrics import psnr, ssim
 
 log = logging.getLogger("freezeframe.bench.stereo")
@@ -98,7 +99,7 @@ def run_bench(data_dir: str | Path | None = None, scenes: list[str] | None = Non
         if not (data / l_rel).is_file() or not (data / r_rel).is_file():
             log.warning("scene %s: %s or %s missing under %s, skipped", name, l_rel, r_rel, data)
             continue
-        left, right = read_rgb(data / l_rel), read_rgb(data / r_rel)
+        left, right = read_rgb(data / l_rel, error=UserError), read_rgb(data / r_rel, error=UserError)
         gt = None
         if gt_rel and (data / gt_rel).is_file():
             raw = cv2.imread(str(data / gt_rel), cv2.IMREAD_UNCHANGED)

@@ -25,14 +25,6 @@ from viewsynth.scene import write_ply
 log = logging.getLogger("freezeframe.stereo")
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """Read an image as RGB; a missing or unreadable file is a ``UserError`` naming it."""
-    try:
-        return imageio.read_rgb(path)
-    except imageio.ImageReadError as exc:
-        raise UserError(str(exc)) from None
-
-
 def parse_rerun(values: list[str] | None) -> tuple[str, str | None]:
     """``--rerun off | save PATH | connect [URL] | spawn`` -> (mode, argument)."""
     try:
@@ -234,7 +226,7 @@ def run_stereo(cfg: StereoConfig) -> dict:
     """``freezeframe stereo``: read, rectify, synthesize, write ``novel.png``, ``mask.png``,
     ``disparity.npy``, ``disparity.png``, ``points.ply`` and ``stereo.json`` under ``cfg.out``."""
     t_start = time.perf_counter()
-    left, right = read_rgb(cfg.left), read_rgb(cfg.right)
+    left, right = imageio.read_rgb(cfg.left, error=UserError), imageio.read_rgb(cfg.right, error=UserError)
     if left.shape != right.shape:
         raise UserError(f"{cfg.left} is {left.shape[1]}x{left.shape[0]} but {cfg.right} is "
                         f"{right.shape[1]}x{right.shape[0]}; a stereo pair needs images of the same size")

@@ -310,8 +310,6 @@ def test_tsukuba_right_view_beats_target_and_baseline():
 
 @needs_tsukuba
 def test_estimated_range_covers_tsukuba_truth():
-    from nodes.stereo import read_rgb
-
     left = read_rgb(DATA / "stereo/tsukuba/im3.png")
     right = read_rgb(DATA / "stereo/tsukuba/im4.png")
     truth = cv2.imread(str(DATA / "stereo/tsukuba/disp3.pgm"), cv2.IMREAD_UNCHANGED) / 16.0
