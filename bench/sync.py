@@ -18,7 +18,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from bench.common import shot_evidence, tool_options
@@ -27,6 +26,7 @@ from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
 from nodes.shoot import RigClient
 from pipeline.shotdir import ShotDir
 from protocol.constants import NS_PER_MS
+from viewsynth.imageio import read_rgb
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,7 +59,7 @@ def read_shot(shot_dir: Path, quads: dict[str, np.ndarray]) -> dict:
     read_ms, true_ns, wake_ns, unreadable = {}, {}, {}, []
     for cam in info["delivered"]:
         ev = evidence[cam]
-        img = cv2.cvtColor(cv2.imread(str(ShotDir(shot_dir).frame_jpg(cam))), cv2.COLOR_BGR2RGB)
+        img = read_rgb(ShotDir(shot_dir).frame_jpg(cam))
         shown = read_stopwatch(img, quads[cam])
         if shown is None:
             unreadable.append(cam)
