@@ -43,6 +43,7 @@ from viewsynth.inpaint import SourceView, hole_from_mask, inpaint_background
 from viewsynth.metrics import psnr
 from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
 from viewsynth.segment import OnnxSpec, make_segmenter, segment_image
+from viewsynth.video import VideoError, read_video_frame
 
 POSE2SIM_VIDEOS = SHARED_DATA / "person" / "pose2sim_4cam" / "videos"
 # A box around the astronaut (Eileen Collins) in skimage.data.astronaut() (512x512), drawn by
@@ -110,19 +111,16 @@ def _overlay(image: np.ndarray, mask: np.ndarray, box=None) -> np.ndarray:
 
 def _save(out_dir: Path | None, name: str, image: np.ndarray) -> None:
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(out_dir / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        imageio.write_image(out_dir / name, image)
 
 
 def pose2sim_frames(frame_index: int = 30) -> dict[str, np.ndarray]:
     frames = {}
     for path in sorted(POSE2SIM_VIDEOS.glob("cam0*.mp4")):
-        cap = cv2.VideoCapture(str(path))
-        cap.set(cv2.CAP_PROP_POS_FRAMES, frame_index)
-        ok, f = cap.read()
-        cap.release()
-        if ok:
-            frames[path.stem] = cv2.cvtColor(f, cv2.COLOR_BGR2RGB)
+        try:
+            frames[path.stem] = read_video_frame(path, frame_index)[0]
+        except VideoError:  # a camera without that frame is left out, as the bench always did
+            continue
     return frames
 
 
