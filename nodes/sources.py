@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from protocol.clock import nearest_frame_ns, phase_shift_ns, sleep_until
+from viewsynth.imageio import ImageReadError, read_rgb, rgb_from_bgr
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -143,11 +144,11 @@ class OpenCVSource(Source):
         else:
             i, _ = nearest_frame_ns(np.array([s for s, _ in items]), target_local_ns)
             stamp, frame = items[i]
-        return Captured(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), stamp, {"ring": len(items)})
+        return Captured(rgb_from_bgr(frame), stamp, {"ring": len(items)})
 
     def preview(self) -> np.ndarray | None:
         with self.lock:
-            return cv2.cvtColor(self.ring[-1][1], cv2.COLOR_BGR2RGB) if self.ring else None
+            return rgb_from_bgr(self.ring[-1][1]) if self.ring else None
 
     def close(self) -> None:
         self.running = False
@@ -179,7 +180,7 @@ class VideoSource(Source):
             ok, frame = self.cap.read()
         if not ok:
             raise SourceError(f"cannot read frame {index} of the video")
-        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+        return rgb_from_bgr(frame)
 
     def capture(self, target_local_ns: int, mode: str) -> Captured:
         k = round((target_local_ns - self.start_ns) / self.period_ns)
@@ -210,10 +211,11 @@ class FolderSource(Source):
     def capture(self, target_local_ns: int, mode: str) -> Captured:
         f = self.files[self.next % len(self.files)]
         self.next += 1
-        img = cv2.imread(str(f), cv2.IMREAD_COLOR)  # applies the EXIF orientation
-        if img is None:
-            raise SourceError(f"image {f} is not readable")
-        return Captured(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), target_local_ns, {"file": f.name})
+        try:
+            img = read_rgb(f)  # applies the EXIF orientation
+        except ImageReadError:
+            raise SourceError(f"image {f} is not readable") from None
+        return Captured(img, target_local_ns, {"file": f.name})
 
 
 def open_source(spec: str, clock, fps: float | None = None, sim_index: int = 0, sim_cameras: int = 8,

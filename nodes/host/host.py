@@ -41,6 +41,7 @@ from protocol.messages import (
     encode,
 )
 from viewsynth.camera import write_atomic
+from viewsynth.imageio import ImageReadError, decode_image
 
 
 def label_thumbnail(jpeg: bytes, label: str) -> np.ndarray | None:
@@ -48,17 +49,18 @@ def label_thumbnail(jpeg: bytes, label: str) -> np.ndarray | None:
 
     White text on a black box, sized to the thumbnail's width; None when ``jpeg`` does not decode.
     """
-    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
+    try:
+        rgb = decode_image(jpeg)
+    except ImageReadError:
         return None
-    scale = max(0.4, bgr.shape[1] / 480)
+    scale = max(0.4, rgb.shape[1] / 480)
     thickness = max(1, round(1.5 * scale))
     pad = max(2, round(4 * scale))
     (text_w, text_h), baseline = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
-    cv2.rectangle(bgr, (0, 0), (text_w + 2 * pad, text_h + baseline + 2 * pad), (0, 0, 0), -1)
-    cv2.putText(bgr, label, (pad, pad + text_h), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness,
+    cv2.rectangle(rgb, (0, 0), (text_w + 2 * pad, text_h + baseline + 2 * pad), (0, 0, 0), -1)
+    cv2.putText(rgb, label, (pad, pad + text_h), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness,
                 cv2.LINE_AA)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return rgb
 
 
 class Host:
