@@ -53,10 +53,10 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from nodes.runtime.options import DEFAULT_PORT
 from protocol.ids import check_id
 from protocol.keys import Keys
 
-DEFAULT_PORT = 7447
 CERT_DAYS = 825
 ROLE_USERS = ("web", "worker", "operator")
 

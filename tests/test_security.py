@@ -213,7 +213,7 @@ def test_web_gateway_publishes_only_for_its_browser_cameras(rig):
     shot_dir = Path(ready.shot_dir)
     with Node(secure_args(sec.role_configs["web"], endpoint, rig["data"], "gw"), "web") as gw:
         acks = []
-        gw.subscribe(f"{keys.root}/shot/*/ack/*", lambda m, k: acks.append(m), FrameAck)  # as nodes/web.py does
+        gw.subscribe(f"{keys.root}/shot/*/ack/*", lambda m, k: acks.append(m), FrameAck)  # as nodes/web/gateway.py does
         token = gw.session.liveliness().declare_token(keys.alive("camera", "web-3"))
         time.sleep(0.5)
         assert wait_for(lambda: "web-3" in rig["op"].alive("camera"), 5)
