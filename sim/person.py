@@ -283,10 +283,30 @@ def person_vertices(true_time_ns: int, motion_speed: float = 1.0, model: PersonM
                     path: WalkPath = WalkPath()) -> np.ndarray:
     """(V, 3) float64 world vertices (sim frame, metres) of the walking figure at a true instant."""
     model = model or load_person()
+    t, M = _placement(true_time_ns, motion_speed, model, path)
+    return model.posed_gltf(t) @ M[:3, :3].T + M[:3, 3]
+
+
+def joint_positions_world(true_time_ns: int, motion_speed: float = 1.0, model: PersonModel | None = None,
+                          path: WalkPath = WalkPath()) -> np.ndarray:
+    """(J, 3) float64 world positions (sim frame, metres) of the skin's joints at a true instant.
+
+    Each joint's origin (its global matrix's translation) placed like the vertices: the
+    animation's own root motion plus the scripted path and heading. Row k is the joint
+    ``model.skin_joints[k]``.
+    """
+    model = model or load_person()
+    t, M = _placement(true_time_ns, motion_speed, model, path)
+    G = gltf.global_matrices(model.glb.nodes, gltf.local_matrices(model.glb.nodes, model.pose_overrides(t)))
+    origins = G[list(model.skin_joints), :3, 3]
+    return origins @ M[:3, :3].T + M[:3, 3]
+
+
+def _placement(true_time_ns: int, motion_speed: float, model: PersonModel, path: WalkPath) -> tuple[float, np.ndarray]:
+    """Walk time (s) and the (4, 4) world-from-glTF placement at a true instant."""
     t = walk_time_s(true_time_ns, motion_speed)
     point, heading = path.at(model.walk_distance_m(t))
-    M = world_from_gltf(point, heading, model.scale)
-    return model.posed_gltf(t) @ M[:3, :3].T + M[:3, 3]
+    return t, world_from_gltf(point, heading, model.scale)
 
 
 # --- rasterisation ---------------------------------------------------------------------

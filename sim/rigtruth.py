@@ -6,10 +6,87 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
-from sim.scene import arc_rig, default_scene
+import numpy as np
+
+from sim.scene import SceneRenderer, SimScene, arc_rig, default_scene
 from sim.truth import write_truth
+from viewsynth.camera import CameraModel
+
+
+def sim_world(params: Mapping, image_size_wh: tuple[int, int] | None = None) -> tuple[SimScene, list[CameraModel]]:
+    """The simulated world a camera rendered, from its parameters: the scene and the arc, left to right.
+
+    Args:
+        params: a frame's ``extra.sim`` (``seed``, ``n_cameras``, ``image_size_wh``, and
+            ``subject``, ``motion_speed``: absent = ``"cylinder"``, 1.0) or a ``make_sim_shot``
+            ``shot.json``'s ``sim`` (the same keys and ``arc_deg``; absent = 60).
+        image_size_wh: (width, height) pixels of the rig; None = ``params["image_size_wh"]``.
+            Another size gives the same cameras at that resolution (``arc_rig``'s focal and
+            principal point follow the size).
+
+    Returns:
+        (scene, cameras): the ``SimScene`` and the arc's cameras in index order (ids ``cam00``..).
+    """
+    scene = default_scene(int(params["seed"]), subject=str(params.get("subject", "cylinder")),
+                          motion_speed=float(params.get("motion_speed", 1.0)))
+    size = tuple(int(v) for v in (image_size_wh or params["image_size_wh"]))
+    rig = arc_rig(int(params["n_cameras"]), image_size_wh=size, arc_deg=float(params.get("arc_deg", 60.0)), scene=scene)
+    return scene, list(rig.values())
+
+
+@dataclass(frozen=True)
+class TrueView:
+    """A lossless render of a simulated camera at a true instant (evaluation reference).
+
+    Attributes:
+        image: (H, W, 3) uint8 RGB, never JPEG-coded.
+        subject_mask: (H, W) uint8 anti-aliased subject coverage, 255 = subject.
+        depth_m: (H, W) float32 camera z (metres) of the nearest surface at each pixel centre, inf where none.
+        camera: the true camera (named as asked).
+    """
+
+    image: np.ndarray
+    subject_mask: np.ndarray
+    depth_m: np.ndarray
+    camera: CameraModel
+
+
+def render_true_view(params: Mapping, cam_name: str, true_ns: int, image_size_wh: tuple[int, int] | None = None,
+                     supersample: int = 3) -> TrueView:
+    """Render a camera of the simulated arc at a true instant, with its mask and depth then.
+
+    The same world as the rig's photos and ``write_truth_from_frames`` (one reconstruction,
+    ``sim_world``): for ``bench quality``'s held-out camera, pass that camera's frame's
+    ``extra.sim`` and its ``true_exposure_ns``.
+
+    Args:
+        params: as for ``sim_world``. With an ``index`` (a frame's ``extra.sim``) the camera is
+            the arc's camera at that index (whatever its id, ``--id`` renames it); without one
+            ``cam_name`` must be an arc id (``cam00``..).
+        cam_name: the camera's id (the returned camera's name).
+        true_ns: the true instant (ns since the epoch): the figure's pose and the stopwatch.
+        image_size_wh: render size (width, height), pixels; None = the rig's.
+        supersample: subsamples per pixel side (3 as the photos).
+
+    Raises:
+        KeyError: no ``index`` and ``cam_name`` is not an arc id.
+    """
+    scene, rig = sim_world(params, image_size_wh)
+    if "index" in params:
+        cam = rig[int(params["index"])]
+    else:
+        by_id = {c.name: c for c in rig}
+        if cam_name not in by_id:
+            raise KeyError(f"render_true_view: {cam_name!r} is not a camera of the {len(rig)}-camera arc and params have no index")
+        cam = by_id[cam_name]
+    cam = CameraModel(cam_name, cam.image_size_wh, cam.K, cam.dist, cam.R, cam.t)
+    r = SceneRenderer(scene, cam, supersample=supersample)
+    t = int(true_ns)
+    return TrueView(image=r.render(t), subject_mask=r.subject_mask(t), depth_m=r.depth(t), camera=cam)
 
 
 def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dict]) -> list[str]:
@@ -25,10 +102,7 @@ def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dic
     sims = {cam: ev["extra"]["sim"] for cam, ev in evidence.items() if isinstance(ev.get("extra", {}).get("sim"), dict)}
     if not sims:
         return []
-    first = next(iter(sims.values()))
-    scene = default_scene(int(first["seed"]), subject=str(first.get("subject", "cylinder")),
-                          motion_speed=float(first.get("motion_speed", 1.0)))
-    rig = list(arc_rig(int(first["n_cameras"]), image_size_wh=tuple(first["image_size_wh"]), scene=scene).values())
+    scene, rig = sim_world(next(iter(sims.values())))
     cameras = {cam: rig[int(s["index"])] for cam, s in sims.items()}
     # Renamed cameras (--id) keep their own ids in the truth.
     cameras = {cam: type(c)(cam, c.image_size_wh, c.K, c.dist, c.R, c.t) for cam, c in cameras.items()}

@@ -419,6 +419,34 @@ def arc_rig(n_cameras: int = 8, image_size_wh=(800, 600), arc_deg: float = 60.0,
     return cams
 
 
+#: The default error of a simulated camera's focal-length guess: EXIF-like, +-5 %.
+FOCAL_GUESS_REL_ERROR = 0.05
+
+
+def focal_guess_px(true_fx: float, seed: int, index: int, rel_error: float = FOCAL_GUESS_REL_ERROR) -> float:
+    """A simulated camera's focal-length guess, pixels: the truth times ``1 + e``, never the truth.
+
+    Real frames carry a focal length from EXIF (the lens' nominal focal and the sensor's nominal
+    width), a few percent off the calibrated one. ``e`` is uniform in ``[-rel_error, rel_error)``,
+    drawn from a generator seeded by (scene seed, camera index) only: the same camera gets the
+    same guess in every frame, process and shot of that rig; different cameras differ.
+
+    Args:
+        true_fx: the true focal length, pixels (> 0).
+        seed: the scene's seed; index: the camera's index in the arc (>= 0).
+        rel_error: the error's bound, a fraction (0 < rel_error < 1).
+    """
+    if not 0.0 < rel_error < 1.0:
+        raise ValueError(f"focal_guess_px: rel_error must be in (0, 1), got {rel_error}")
+    if not true_fx > 0:
+        raise ValueError(f"focal_guess_px: true_fx must be > 0, got {true_fx}")
+    # A fixed tag keeps this stream apart from the other per-camera draws (the frame train's phase).
+    e = float(np.random.default_rng([int(seed), int(index), 0xF0CA1]).uniform(-rel_error, rel_error))
+    if e == 0.0:                        # probability ~2**-53; still never the truth
+        e = rel_error / 2.0
+    return float(true_fx) * (1.0 + e)
+
+
 # --- rendering -----------------------------------------------------------------------
 
 def _ss_pixel_grid(x0: int, y0: int, x1: int, y1: int, s: int) -> tuple[np.ndarray, np.ndarray]:
