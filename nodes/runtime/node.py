@@ -12,7 +12,6 @@ import json
 import logging
 import signal
 import threading
-import time
 from collections import Counter
 from pathlib import Path
 from typing import Callable
