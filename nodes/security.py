@@ -126,20 +126,6 @@ def make_server_cert(ca_key, ca_cert, names: list[str], days: int = CERT_DAYS):
     return build_certificate(names[0], names, issuer=(ca_key, ca_cert), server_auth=True, days=days)
 
 
-def certificate_names(cert_path: Path) -> set[str]:
-    """The DNS names and IPs a PEM certificate's SubjectAlternativeName covers.
-
-    Raises:
-        SecurityError: the file is not a certificate with a SubjectAlternativeName.
-    """
-    try:
-        san = x509.load_pem_x509_certificate(Path(cert_path).read_bytes()).extensions.get_extension_for_class(
-            x509.SubjectAlternativeName).value
-    except (ValueError, x509.ExtensionNotFound) as exc:
-        raise SecurityError(f"cannot read the certificate {cert_path}: {exc}") from None
-    return {str(v) for v in san.get_values_for_type(x509.IPAddress)} | set(san.get_values_for_type(x509.DNSName))
-
-
 def ensure_self_signed(folder: Path, hosts: list[str], common_name: str) -> tuple[Path, Path, bool]:
     """``(cert.pem, key.pem, made)`` in ``folder``: kept when they cover ``hosts``, else made anew
     (self-signed, valid for ``hosts``, localhost, 127.0.0.1 and this machine's name).
@@ -150,9 +136,11 @@ def ensure_self_signed(folder: Path, hosts: list[str], common_name: str) -> tupl
     cert_path, key_path = Path(folder) / "cert.pem", Path(folder) / "key.pem"
     if cert_path.exists() and key_path.exists():
         try:
-            covered = certificate_names(cert_path)
-        except SecurityError as exc:
-            raise SecurityError(f"{exc}; delete it to make a new one") from None
+            san = x509.load_pem_x509_certificate(cert_path.read_bytes()).extensions.get_extension_for_class(
+                x509.SubjectAlternativeName).value
+        except (ValueError, x509.ExtensionNotFound) as exc:
+            raise SecurityError(f"cannot read the certificate {cert_path}: {exc}; delete it to make a new one") from None
+        covered = {str(v) for v in san.get_values_for_type(x509.IPAddress)} | set(san.get_values_for_type(x509.DNSName))
         if all(h in covered for h in hosts):
             return cert_path, key_path, False
     key, cert = build_certificate(common_name, [*hosts, "localhost", "127.0.0.1", socket.gethostname()])
