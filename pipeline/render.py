@@ -26,7 +26,7 @@ from viewsynth.camera import CameraModel
 from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
 from viewsynth.parallel import thread_map
 from viewsynth.path import VirtualPath, make_path
-from viewsynth.render import FramePlan, Renderer, SourceView, enclose_masks, prepare_source
+from viewsynth.render import FramePlan, Renderer, SourceView, enclose_masks, plan_frame, prepare_source
 from viewsynth.scene import ShotGeometry
 from viewsynth.textures import Textures
 
@@ -124,8 +124,7 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
 
     def plan(k: int) -> tuple[FramePlan, float]:
         t0 = time.perf_counter()
-        names = [path.order[int(i)] for i in path.sources[k]]
-        return renderer.plan(path.cameras[k], names, list(path.weights[k])), time.perf_counter() - t0
+        return plan_frame(renderer, path, k), time.perf_counter() - t0
 
     with ThreadPoolExecutor(max_workers=PLAN_THREADS) as pool:
         pending: deque = deque()

@@ -852,10 +852,13 @@ def render_filled(renderer: Renderer, virtual: CameraModel, ranked: list[str], w
     return img, seen
 
 
+def plan_frame(renderer: Renderer, path, k: int) -> FramePlan:
+    """The plan of frame ``k`` of a ``viewsynth.path.VirtualPath``: its virtual camera, blended
+    from the path's source cameras with the path's weights."""
+    names = [path.order[int(i)] for i in path.sources[k]]
+    return renderer.plan(path.cameras[k], names, list(path.weights[k]))
+
+
 def plan_path(renderer: Renderer, path) -> list[FramePlan]:
     """Plans for every virtual camera of a ``viewsynth.path.VirtualPath`` (computed once per path)."""
-    plans = []
-    for cam, src, w in zip(path.cameras, path.sources, path.weights):
-        names = [path.order[int(i)] for i in src]
-        plans.append(renderer.plan(cam, names, list(w)))
-    return plans
+    return [plan_frame(renderer, path, k) for k in range(len(path))]
