@@ -65,4 +65,19 @@ def test_cli_surface_unchanged():
         SNAPSHOT.parent.mkdir(exist_ok=True)
         SNAPSHOT.write_text(json.dumps(current, indent=1, sort_keys=True) + "\n")
     expected = json.loads(SNAPSHOT.read_text())
-    assert current == expected, "the CLI changed; if deliberate, regenerate tests/snapshots/cli.json"
+    now, was = _flatten(current), _flatten(expected)
+    changes = sorted(f"{k}: {was.get(k, '<absent>')!r} -> {now.get(k, '<absent>')!r}"
+                     for k in set(now) | set(was) if now.get(k) != was.get(k))
+    assert not changes, "the CLI changed (if deliberate, regenerate tests/snapshots/cli.json):\n" + "\n".join(changes)
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict[str, object]:
+    """``{"camera --fps.default": 30.0, ...}``: one entry per command, option and property."""
+    out: dict[str, object] = {}
+    for option, props in tree["options"].items():
+        for prop, value in props.items():
+            out[f"{prefix}{option}.{prop}"] = value
+    for name, child in tree["commands"].items():
+        out[f"{prefix}{name}"] = "<command>"
+        out.update(_flatten(child, f"{prefix}{name} "))
+    return out
