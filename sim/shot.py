@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.scene import SceneRenderer, arc_rig, default_scene
+from sim.scene import SceneRenderer, arc_rig, default_scene, focal_guess_px
 from sim.truth import write_truth
 from viewsynth.imageio import encode_image
 from viewsynth.camera import CameraModel, save_calibration, write_atomic
@@ -84,7 +84,7 @@ def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh
     if unknown:
         raise ValueError(f"make_sim_shot: capture_offsets_ns names unknown cameras {unknown}")
     renderers, true_ns = {}, {}
-    for name, cam in cameras.items():
+    for index, (name, cam) in enumerate(cameras.items()):
         r = SceneRenderer(scene, cam, supersample=supersample)
         renderers[name] = r
         true_ns[name] = capture_at_ns + int(offsets.get(name, 0))
@@ -93,7 +93,7 @@ def make_sim_shot(shot_dir: str | os.PathLike, n_cameras: int = 8, image_size_wh
             "cam": name,
             "shot": shot_id,
             "image_size_wh": list(cam.image_size_wh),
-            "focal_px_guess": float(cam.K[0, 0]),
+            "focal_px_guess": focal_guess_px(float(cam.K[0, 0]), seed, index),  # EXIF-like, never the truth
             "capture_at_ns": capture_at_ns,
             "frame_host_ns": true_ns[name],
             "residual_ns": true_ns[name] - capture_at_ns,

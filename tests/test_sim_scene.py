@@ -245,7 +245,9 @@ def test_make_sim_shot_writes_all_files(tmp_path):
         for key in ("cam", "shot", "image_size_wh", "focal_px_guess", "capture_at_ns", "frame_host_ns"):
             assert key in meta
         assert meta["cam"] == name and meta["shot"] == "s0001" and meta["image_size_wh"] == [640, 480]
-        assert meta["focal_px_guess"] == pytest.approx(cams[name].K[0, 0])
+        # the seeded EXIF-like guess (sim.scene.focal_guess_px), within 5 % and never the truth
+        f_true = cams[name].K[0, 0]
+        assert meta["focal_px_guess"] != f_true and abs(meta["focal_px_guess"] / f_true - 1) <= 0.05
         img = read_rgb(shot_dir / "frames" / f"{name}.jpg")
         assert img.shape == (480, 640, 3)
         assert truth["capture_ns"][name] == T0_NS + offsets[name]
