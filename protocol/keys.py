@@ -35,6 +35,29 @@ class Keys:
     def shoot(self) -> str:
         return f"{self.root}/cmd/shoot"
 
+    @property
+    def preview_request(self) -> str:
+        """Operator -> cameras: send thumbnails while the lease lasts (the console is open)."""
+        return f"{self.root}/cmd/preview-request"
+
+    @property
+    def camera_settings(self) -> str:
+        """Operator -> cameras: lock (or unlock, or report) exposure and white balance."""
+        return f"{self.root}/cmd/camera-settings"
+
+    @property
+    def render_request(self) -> str:
+        """Operator -> renderer: render a stored shot again with other path options."""
+        return f"{self.root}/cmd/render-request"
+
+    def settings(self, cam: str) -> str:
+        """Camera -> operator: what it applied of a ``cmd/camera-settings``."""
+        return f"{self.root}/settings/{check_id(cam, 'camera id')}"
+
+    @property
+    def settings_all(self) -> str:
+        return f"{self.root}/settings/*"
+
     def sync(self, cam: str) -> str:
         return f"{self.root}/sync/{check_id(cam, 'camera id')}"
 
@@ -110,6 +133,11 @@ class Keys:
     @property
     def store_all(self) -> str:
         return f"{self.root}/store/**"
+
+    @property
+    def store_list(self) -> str:
+        """(queryable) host -> anyone: the stored shots, newest first (``store/**`` refuses wildcards)."""
+        return f"{self.root}/store-list"
 
     # previews for aiming (low-rate thumbnails)
     def preview(self, cam: str) -> str:

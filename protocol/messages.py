@@ -198,6 +198,78 @@ class Preview:
     local_ns: int = 0
 
 
+# --- operator console: previews, camera settings, re-renders, the store's listing ----------
+#
+# The console (``freezeframe web``'s ``/console``, docs/web.md) is an operator: it leases
+# thumbnails from every camera while it is open, locks exposure and white balance, asks for
+# shots and re-renders, and lists the host's store.
+
+SETTINGS_MODES = ("lock", "unlock", "report")
+SETTINGS_FIELDS = ("exposure_us", "iso", "wb_kelvin")   # the lockable fields, units in CameraSettings
+MAX_PREVIEW_LEASE_MS = 60_000                # a lease longer than this is refused (a console that went away stops them)
+MAX_LISTED_SHOTS = 100                       # a store listing names at most this many shots
+RENDER_EASINGS = ("none", "smoothstep", "sine")
+RENDER_DURATION_RANGE_S = (0.5, 20.0)
+RENDER_SPEED_RANGE = (0.25, 4.0)
+
+
+@message("preview_request")
+class PreviewRequest:
+    requester: str                          # node id of the asker (the console's gateway)
+    lease_ms: int                           # ms from receipt: send thumbnails until then; 0 = stop now
+    interval_ms: int = 1000                 # ms between thumbnails
+    max_width_px: int = 240                 # thumbnail width, px
+
+
+@message("camera_settings")
+class CameraSettings:
+    requester: str
+    request_id: str                         # an id, echoed in every camera's answer
+    mode: str                               # lock | unlock (back to auto) | report (answer the values in use, change nothing)
+    cams: list[str] = field(default_factory=list)   # the cameras it is for; empty = every camera
+    exposure_us: float = 0.0                # exposure time, microseconds; 0 = not locked
+    iso: float = 0.0                        # sensor gain as ISO (100 = unity gain); 0 = not locked
+    wb_kelvin: float = 0.0                  # white balance, colour temperature in kelvin; 0 = not locked
+
+
+@message("camera_settings_reply")
+class CameraSettingsReply:
+    cam: str
+    request_id: str                         # the CameraSettings answered
+    mode: str
+    locked: bool                            # the camera holds locked values now (kept until an unlock)
+    applied: dict = field(default_factory=dict)       # field -> value applied (SETTINGS_FIELDS, their units)
+    unsupported: dict = field(default_factory=dict)   # field -> why it could not be applied (text)
+    current: dict = field(default_factory=dict)       # field -> the value in use now (auto or locked), where known
+
+
+@message("render_request")
+class RenderRequest:
+    requester: str
+    request_id: str                         # an id; the re-render goes to renders/<request_id>/ of the shot
+    shot: str
+    duration_s: float = 4.0                 # the path's length: duration_s * 30 virtual cameras
+    speed: float = 1.0                      # playback speed: the video runs at 30 * speed fps
+    easing: str = "none"                    # RENDER_EASINGS
+    gif: bool = True                        # also an animated GIF
+    webp: bool = True                       # also an animated WebP
+    boomerang: bool = False                 # also the forth-and-back variant of each
+
+
+@message("store_list_request")
+class StoreListRequest:
+    requester: str
+    limit: int = 20                         # newest shots wanted, 1..MAX_LISTED_SHOTS
+
+
+@message("store_listing")
+class StoreListing:
+    node: str                               # the host that answered
+    shots: list[dict] = field(default_factory=list)   # newest first: {shot, status, triggered_ns (host clock),
+                                            #   delivered, missing, files (store relpaths), report}
+    total: int = 0                          # shots stored (may exceed len(shots))
+
+
 # --- web camera (browser <-> gateway) ------------------------------------------------
 #
 # A phone's browser is a camera through the web gateway (``freezeframe web``, docs/web.md).
@@ -346,9 +418,119 @@ class WebError:
     fatal: bool = False                     # the gateway closes the connection after it
 
 
-WEB_PAGE_MESSAGES = (WebHello, WebCamera, WebClockRequest, WebClockDone, WebUploadBegin, WebPageEvent)
+@message("web_preview_request")
+class WebPreviewRequest:
+    lease_ms: int                           # send thumbnails for this long from now; 0 = stop
+    interval_ms: int = 1000                 # ms between thumbnails
+    max_width_px: int = 240
+
+
+@message("web_preview_begin")
+class WebPreviewBegin:
+    size_bytes: int                         # the thumbnail JPEG's length: the next binary message
+    image_size_wh: list[int]                # pixels
+
+
+@message("web_camera_settings")
+class WebCameraSettings:
+    request_id: str                         # the rig's CameraSettings.request_id
+    mode: str                               # lock | unlock | report
+    exposure_us: float = 0.0                # 0 = not locked (units as in CameraSettings)
+    iso: float = 0.0
+    wb_kelvin: float = 0.0
+
+
+@message("web_settings_reply")
+class WebSettingsReply:
+    request_id: str
+    mode: str
+    locked: bool
+    applied: dict = field(default_factory=dict)
+    unsupported: dict = field(default_factory=dict)
+    current: dict = field(default_factory=dict)
+
+
+# --- the operator console (console page <-> gateway, JSON over /console/ws) ---------------
+
+CONSOLE_PROTOCOL_VERSION = 1
+NOTICE_LEVELS = ("info", "warning", "error")
+
+
+@message("console_hello")
+class ConsoleHello:
+    page_version: int                       # CONSOLE_PROTOCOL_VERSION of console.js
+    token: str = ""                         # a session token of an earlier login ("" = none)
+
+
+@message("console_login")
+class ConsoleLogin:
+    password: str                           # the operator's password (security init's users.txt)
+
+
+@message("console_welcome")
+class ConsoleWelcome:
+    rig: str
+    auth_needed: bool                       # the rig runs with security: the operator's password is asked
+    authed: bool                            # this connection may use the console
+    token: str = ""                         # for the thumbnail and download URLs (``?t=``) and a reload
+    message: str = ""
+
+
+@message("console_state")
+class ConsoleState:
+    rig_up: bool                            # the console's operator session reaches the host
+    message: str
+    cameras: list[dict] = field(default_factory=list)   # one tile each, in sweep order (docs/web.md)
+    shot: dict = field(default_factory=dict)            # the shot in progress or the last one: stages, missing, video
+
+
+@message("console_lock")
+class ConsoleLock:
+    mode: str                               # lock | unlock
+    reference: str = ""                     # the camera whose values everyone takes ("" = the first in the sweep)
+
+
+@message("console_shoot")
+class ConsoleShoot:
+    countdown_s: float = 3.0                # seconds the page counted down (recorded; the gateway asks at once)
+
+
+@message("console_render")
+class ConsoleRender:
+    shot: str
+    duration_s: float = 4.0
+    speed: float = 1.0
+    easing: str = "none"
+    gif: bool = True
+    webp: bool = True
+    boomerang: bool = False
+
+
+@message("console_gallery")
+class ConsoleGallery:
+    limit: int = 20
+
+
+@message("console_gallery_list")
+class ConsoleGalleryList:
+    shots: list[dict] = field(default_factory=list)     # the store listing's entries with download URLs
+
+
+@message("console_notice")
+class ConsoleNotice:
+    level: str                              # NOTICE_LEVELS
+    message: str                            # shown on the page as is
+
+
+CONSOLE_PAGE_MESSAGES = (ConsoleHello, ConsoleLogin, ConsoleLock, ConsoleShoot, ConsoleRender, ConsoleGallery)
+CONSOLE_GATEWAY_MESSAGES = (ConsoleWelcome, ConsoleState, ConsoleGalleryList, ConsoleNotice)
+
+
+WEB_PAGE_MESSAGES = (WebHello, WebCamera, WebClockRequest, WebClockDone, WebUploadBegin, WebPageEvent,
+                     WebPreviewBegin, WebSettingsReply)
 WEB_GATEWAY_MESSAGES = (WebWelcome, WebRig, WebBurst, WebClockReply, WebSync, WebShoot, WebUploadState, WebResult,
-                        WebError)
+                        WebError, WebPreviewRequest, WebCameraSettings)
+JSON_MESSAGES = WEB_PAGE_MESSAGES + WEB_GATEWAY_MESSAGES + CONSOLE_PAGE_MESSAGES + CONSOLE_GATEWAY_MESSAGES
 
 
 def _check_web(msg) -> None:
@@ -372,12 +554,28 @@ def _check_web(msg) -> None:
             check_id(shot, "web_hello pending shot id")
     if isinstance(msg, WebPageEvent) and msg.level not in ("info", "warning", "error"):
         raise ProtocolError(f"web_page_event.level {msg.level!r} is not info, warning or error")
+    if isinstance(msg, WebPreviewBegin):
+        if len(msg.image_size_wh) != 2 or not all(0 < v <= 1024 for v in msg.image_size_wh):
+            raise ProtocolError(f"web_preview_begin.image_size_wh {msg.image_size_wh} must be two sizes in 1..1024 px")
+        if not 0 < msg.size_bytes <= WEB_UPLOAD_CHUNK_BYTES:
+            raise ProtocolError(f"web_preview_begin.size_bytes must be 1..{WEB_UPLOAD_CHUNK_BYTES}")
+    if isinstance(msg, ConsoleNotice) and msg.level not in NOTICE_LEVELS:
+        raise ProtocolError(f"console_notice.level {msg.level!r} is not one of {NOTICE_LEVELS}")
+    if isinstance(msg, ConsoleLock):
+        if msg.mode not in ("lock", "unlock"):
+            raise ProtocolError(f"console_lock.mode {msg.mode!r} is not lock or unlock")
+        if msg.reference:
+            check_id(msg.reference, "console_lock.reference")
+    if isinstance(msg, ConsoleRender):
+        _check_render_options("console_render", msg.duration_s, msg.speed, msg.easing)
+    if isinstance(msg, (WebCameraSettings, WebSettingsReply)):
+        _check_settings(msg)
 
 
 def encode_json(msg) -> str:
     """A web message as JSON text with ``v`` and ``type`` (bytes fields are not allowed)."""
-    if not isinstance(msg, WEB_PAGE_MESSAGES + WEB_GATEWAY_MESSAGES):
-        raise TypeError(f"{type(msg).__name__} is not a web message")
+    if not isinstance(msg, JSON_MESSAGES):
+        raise TypeError(f"{type(msg).__name__} is not a web or console message")
     _check_web(msg)
     body = {"v": SCHEMA_VERSION, "type": msg.TYPE, **{f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}}
     text = json.dumps(body, separators=(",", ":"), allow_nan=False)
@@ -483,6 +681,32 @@ def _check_value(name: str, value, hint, type_name: str):
     return value
 
 
+def _check_render_options(type_name: str, duration_s: float, speed: float, easing: str) -> None:
+    lo, hi = RENDER_DURATION_RANGE_S
+    if not lo <= duration_s <= hi:
+        raise ProtocolError(f"{type_name}.duration_s {duration_s:g} is outside {lo:g}..{hi:g} s")
+    lo, hi = RENDER_SPEED_RANGE
+    if not lo <= speed <= hi:
+        raise ProtocolError(f"{type_name}.speed {speed:g} is outside {lo:g}..{hi:g}")
+    if easing not in RENDER_EASINGS:
+        raise ProtocolError(f"{type_name}.easing {easing!r} is not one of {RENDER_EASINGS}")
+
+
+def _check_settings(msg) -> None:
+    """Mode, request id and fields of the camera-settings messages."""
+    if msg.mode not in SETTINGS_MODES:
+        raise ProtocolError(f"{msg.TYPE}.mode {msg.mode!r} is not one of {SETTINGS_MODES}")
+    check_id(msg.request_id, f"{msg.TYPE}.request_id")
+    for name in SETTINGS_FIELDS:
+        value = getattr(msg, name, 0.0)
+        if not 0.0 <= value <= 1e7:
+            raise ProtocolError(f"{msg.TYPE}.{name} {value:g} must be 0 (not locked) or positive")
+    for name in ("applied", "unsupported", "current"):
+        extra = set(getattr(msg, name, {})) - set(SETTINGS_FIELDS)
+        if extra:
+            raise ProtocolError(f"{msg.TYPE}.{name} names unknown fields {sorted(extra)}; known: {SETTINGS_FIELDS}")
+
+
 def _validate_semantics(msg) -> None:
     for name in _ID_FIELDS:
         if hasattr(msg, name) and not (name == "requester" and getattr(msg, name) == ""):
@@ -504,6 +728,29 @@ def _validate_semantics(msg) -> None:
     if isinstance(msg, ShotReady):
         for cam in msg.delivered + msg.missing:
             check_id(cam, "shot_ready camera id")
+    if isinstance(msg, (CameraSettings, CameraSettingsReply)):
+        _check_settings(msg)
+        for cam in getattr(msg, "cams", []):
+            check_id(cam, "camera_settings camera id")
+        if len(getattr(msg, "cams", [])) > 256:
+            raise ProtocolError("camera_settings names more than 256 cameras")
+    if isinstance(msg, PreviewRequest):
+        if not 0 <= msg.lease_ms <= MAX_PREVIEW_LEASE_MS:
+            raise ProtocolError(f"preview_request.lease_ms {msg.lease_ms} is outside 0..{MAX_PREVIEW_LEASE_MS}")
+        if not 100 <= msg.interval_ms <= 60_000 or not 16 <= msg.max_width_px <= 1024:
+            raise ProtocolError("preview_request: interval_ms must be 100..60000 and max_width_px 16..1024")
+    if isinstance(msg, RenderRequest):
+        check_id(msg.request_id, "render_request.request_id")
+        _check_render_options("render_request", msg.duration_s, msg.speed, msg.easing)
+    if isinstance(msg, StoreListRequest) and not 1 <= msg.limit <= MAX_LISTED_SHOTS:
+        raise ProtocolError(f"store_list_request.limit {msg.limit} is outside 1..{MAX_LISTED_SHOTS}")
+    if isinstance(msg, StoreListing):
+        if len(msg.shots) > MAX_LISTED_SHOTS:
+            raise ProtocolError(f"store_listing names {len(msg.shots)} shots, over {MAX_LISTED_SHOTS}")
+        for entry in msg.shots:
+            check_id(entry.get("shot"), "store_listing shot id")
+            if not isinstance(entry.get("files", []), list) or len(entry.get("files", [])) > 4096:
+                raise ProtocolError("store_listing entry's files must be a list of at most 4096 paths")
     if isinstance(msg, GeometryMsg):
         if msg.points.ndim != 2 or msg.points.shape[1:] != (3,):
             raise ProtocolError(f"geometry.points must have shape (N, 3), got {msg.points.shape}")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.exposure import apply_settings
 from sim.scene import SceneRenderer, SimScene, arc_rig, default_scene
 from sim.truth import write_truth
 from viewsynth.camera import CameraModel
@@ -86,7 +87,10 @@ def render_true_view(params: Mapping, cam_name: str, true_ns: int, image_size_wh
     cam = CameraModel(cam_name, cam.image_size_wh, cam.K, cam.dist, cam.R, cam.t)
     r = SceneRenderer(scene, cam, supersample=supersample)
     t = int(true_ns)
-    return TrueView(image=r.render(t), subject_mask=r.subject_mask(t), depth_m=r.depth(t), camera=cam)
+    # The camera's own exposure and white balance (``sim.exposure``; a frame's extra.sim.exposure):
+    # the truth is what that camera would have recorded, offset included.
+    image = apply_settings(r.render(t), params.get("exposure"))
+    return TrueView(image=image, subject_mask=r.subject_mask(t), depth_m=r.depth(t), camera=cam)
 
 
 def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dict]) -> list[str]:
