@@ -49,6 +49,8 @@ class CameraConfig(NodeOptions):
     sim_cameras: int = 8
     sim_seed: int = 0
     sim_size: tuple[int, int] = (800, 600)   # (W, H) px
+    sim_subject: str = "cylinder"      # person | cylinder
+    motion_speed: float = 1.0          # the person's walk speed factor
     sim_offset_s: float | None = None  # None: random within 5 s
     sim_drift_ppm: float | None = None  # None: random within 50 ppm
     sim_profile: str = "none"          # network profile: none, lan, wifi, congested
@@ -311,7 +313,7 @@ def make_network(config: CameraConfig):
 def main(config: CameraConfig) -> int:
     clock = make_clock(config)
     source = open_source(config.source, clock, config.fps, config.sim_index, config.sim_cameras, config.sim_seed,
-                         config.sim_size)
+                         config.sim_size, config.sim_subject, config.motion_speed)
     node_id = config.node_id or (sanitize_id(source.id_hint) if source.id_hint else None)
     net = make_network(config)
     try:

@@ -57,21 +57,39 @@ class Source(ABC):
 
 
 class SimSource(Source):
-    """A simulated camera of the default arc rig; knows only its own skewed clock."""
+    """A simulated camera of the default arc rig; knows only its own skewed clock.
+
+    ``subject`` ``person`` (walking, ``motion_speed`` times real time) or ``cylinder`` (still).
+    Its frames carry a focal guess with the scene's seeded error (``sim.scene.focal_guess_px``),
+    never the true focal length, and in ``extra.sim`` what ``sim.rigtruth`` needs to render the
+    same world.
+    """
 
     can_still = True
 
     def __init__(self, clock, index: int, n_cameras: int, seed: int, image_size_wh=(800, 600),
-                 fps: float = 30.0, supersample: int = 3):
-        from sim.scene import SceneRenderer, arc_rig, default_scene
+                 fps: float = 30.0, supersample: int = 3, subject: str = "cylinder", motion_speed: float = 1.0):
+        from sim.scene import SceneRenderer, arc_rig, default_scene, focal_guess_px
 
         self.clock = clock
         self.index, self.n_cameras, self.seed = index, n_cameras, seed
-        scene = default_scene(seed)
+        try:
+            scene = default_scene(seed, subject=subject, motion_speed=motion_speed)
+        except ValueError as exc:
+            raise SourceError(f"simulated camera: {exc}") from None
+        self.subject, self.motion_speed = scene.subject, scene.motion_speed
+        if scene.subject == "person":
+            # Parsing the GLB takes 1-2.5 s: here, not in the first capture (that frame would be late).
+            from sim.person import load_person
+
+            load_person()
         cams = arc_rig(n_cameras, image_size_wh=tuple(image_size_wh), scene=scene)
         self.cam = list(cams.values())[index]
         self.id_hint = self.cam.name
         self.renderer = SceneRenderer(scene, self.cam, supersample=supersample)
+        if scene.subject == "person":
+            self.renderer.render(clock.to_true_ns(clock.now_ns()))  # the first render's set-up (~0.25 s) too
+        self.focal_px_guess = focal_guess_px(float(self.cam.K[0, 0]), seed, index)
         rng = np.random.default_rng(seed * 1000 + index)
         self.frame_period_ns = int(1e9 / fps)
         # The sensor's free-running frame train: a random phase on the camera's clock.
@@ -80,7 +98,8 @@ class SimSource(Source):
     def _extra(self, exposure_local_ns: int, true_ns: int) -> dict:
         return {"sim": {"index": self.index, "n_cameras": self.n_cameras, "seed": self.seed,
                         "image_size_wh": list(self.cam.image_size_wh), "true_exposure_ns": int(true_ns),
-                        "exposure_local_ns": int(exposure_local_ns)}}
+                        "exposure_local_ns": int(exposure_local_ns), "subject": self.subject,
+                        "motion_speed": float(self.motion_speed)}}
 
     def prepare(self, target_local_ns: int, phase_align: bool) -> None:
         if phase_align:
@@ -95,7 +114,7 @@ class SimSource(Source):
             sleep_until(self.clock, exposure)  # that frame must have been exposed
         true_ns = self.clock.to_true_ns(exposure)
         image = self.renderer.render(true_ns)
-        return Captured(image, exposure, self._extra(exposure, true_ns), float(self.cam.K[0, 0]))
+        return Captured(image, exposure, self._extra(exposure, true_ns), self.focal_px_guess)
 
     def preview(self) -> np.ndarray | None:
         return self.renderer.render(self.clock.to_true_ns(self.clock.now_ns()))
@@ -219,11 +238,14 @@ class FolderSource(Source):
 
 
 def open_source(spec: str, clock, fps: float | None = None, sim_index: int = 0, sim_cameras: int = 8,
-                sim_seed: int = 0, sim_size_wh: tuple[int, int] = (800, 600)) -> Source:
-    """Parse ``--source`` and open it (``fps``: stream rate, sim default 30; ``sim_*``: the simulated arc)."""
+                sim_seed: int = 0, sim_size_wh: tuple[int, int] = (800, 600), sim_subject: str = "cylinder",
+                motion_speed: float = 1.0) -> Source:
+    """Parse ``--source`` and open it (``fps``: stream rate, sim default 30; ``sim_*``, ``motion_speed``:
+    the simulated arc and its subject)."""
     kind, _, rest = spec.partition(":")
     if kind == "sim":
-        return SimSource(clock, sim_index, sim_cameras, sim_seed, tuple(sim_size_wh), fps or 30.0)
+        return SimSource(clock, sim_index, sim_cameras, sim_seed, tuple(sim_size_wh), fps or 30.0,
+                         subject=sim_subject, motion_speed=motion_speed)
     if kind == "opencv" and rest:
         return OpenCVSource(clock, rest, fps)
     if kind == "video" and rest:

@@ -44,6 +44,9 @@ def register(sub, bench_sub) -> None:
     g.add_argument("--sim-size", type=int, nargs=2, default=[800, 600], metavar=("W", "H"))
     g.add_argument("--sim-offset-s", type=float, default=None, help="clock offset (default: random within 5 s)")
     g.add_argument("--sim-drift-ppm", type=float, default=None, help="clock drift (default: random within 50 ppm)")
+    g.add_argument("--sim-subject", choices=["person", "cylinder"], default="cylinder",
+                   help="the simulated subject: the walking person, or the paper's still cylinder")
+    g.add_argument("--motion-speed", type=float, default=1.0, help="the person walks this many times faster than real time")
     g.add_argument("--sim-profile", default="none", help="network profile on this camera's traffic: none, lan, wifi, congested")
     g.add_argument("--sim-step-at-s", type=float, default=0.0, help="with --sim-step-ms: when (s after start) the clock steps")
     g.add_argument("--sim-step-ms", type=float, default=0.0, help="make this camera's wall clock jump by this much once")
