@@ -16,6 +16,7 @@ import numpy as np
 
 from nodes.runtime import Node, NodeOptions
 from nodes.runtime.clocksync import HostClockSync, burst_count
+from nodes.camera_settings import CameraControls, attach_sim_exposure
 from nodes.sources import Captured, SourceError, open_source
 from protocol.clock import SystemClock, sleep_until
 from protocol.constants import (
@@ -28,7 +29,7 @@ from protocol.constants import (
 )
 from protocol.errors import ProtocolError
 from protocol.ids import sanitize_id
-from protocol.messages import Frame, FrameAck, Preview, Shoot, decode, encode
+from protocol.messages import CameraSettings, Frame, FrameAck, Preview, PreviewRequest, Shoot, decode, encode
 from viewsynth.camera import write_atomic
 from viewsynth.imageio import encode_image
 
@@ -57,6 +58,7 @@ class CameraConfig(NodeOptions):
     sim_step_at_s: float = 0.0
     sim_step_ms: float = 0.0
     sim_upload_delay_s: float = 0.0
+    sim_exposure_spread: float = 0.0   # seeded per-camera auto exposure / white balance offset (0 = none)
 
 
 
@@ -84,6 +86,7 @@ class Camera:
         self.outbox = node.data_dir / "outbox" / node.id
         self.resync = threading.Event()          # set: run a full clock burst now
         self.host_seen = False
+        self.controls = CameraControls(node, source, clock, encode_jpeg)  # exposure lock, leased thumbnails
 
     # -- clock sync ---------------------------------------------------------------------
     def _net_sleep(self, reliable: bool = False) -> bool:
@@ -194,7 +197,7 @@ class Camera:
             focal_px_guess=float(cap.focal_px_guess * scale), capture_at_ns=msg.capture_at_ns,
             frame_host_ns=frame_host_ns, residual_ns=frame_host_ns - msg.capture_at_ns,
             host_from_local_ns=int(offset), offset_uncertainty_ns=int(unc), wake_late_ns=int(wake_late_ns),
-            capture_mode=mode, source=self.config.source, extra={**cap.extra, "clock_method": method},
+            capture_mode=mode, source=self.config.source, extra=self.controls.frame_extra({**cap.extra, "clock_method": method}),
         )
         with self.lock:
             self.pending[msg.shot] = frame
@@ -314,11 +317,15 @@ def main(config: CameraConfig) -> int:
     clock = make_clock(config)
     source = open_source(config.source, clock, config.fps, config.sim_index, config.sim_cameras, config.sim_seed,
                          config.sim_size, config.sim_subject, config.motion_speed)
+    if config.source.startswith("sim"):
+        attach_sim_exposure(source, config.sim_seed, config.sim_index, config.sim_exposure_spread)
     node_id = config.node_id or (sanitize_id(source.id_hint) if source.id_hint else None)
     net = make_network(config)
     try:
         with Node(config, "camera", node_id) as node:
             cam = Camera(node, config, clock, source, net)
+            node.subscribe(node.keys.camera_settings, cam.controls.on_settings, CameraSettings)
+            node.subscribe(node.keys.preview_request, cam.controls.on_preview_request, PreviewRequest)
             node.subscribe(node.keys.shoot, cam.on_shoot, Shoot)
             node.subscribe(node.keys.ack_all_for(node.id), cam.on_ack, FrameAck)
             node.watch_liveliness(node.keys.alive_all("host"), cam.on_host_alive)
@@ -333,6 +340,7 @@ def main(config: CameraConfig) -> int:
                 timer = threading.Timer(config.sim_step_at_s, clock.step, (int(config.sim_step_ms * NS_PER_MS),))
                 timer.daemon = True
                 timer.start()
+            threads.append(threading.Thread(target=cam.controls.preview_lease_loop, daemon=True))
             if config.preview_s > 0:
                 threads.append(threading.Thread(target=cam.preview_loop, daemon=True))
             for t in threads:

@@ -87,8 +87,8 @@ class SimSource(Source):
         self.cam = list(cams.values())[index]
         self.id_hint = self.cam.name
         self.renderer = SceneRenderer(scene, self.cam, supersample=supersample)
-        if scene.subject == "person":
-            self.renderer.render(clock.to_true_ns(clock.now_ns()))  # the first render's set-up (~0.25 s) too
+        if self.subject == "person":
+            self.renderer.render(clock.to_true_ns(clock.now_ns()))  # the first render's set-up (~0.3 s) too
         self.focal_px_guess = focal_guess_px(float(self.cam.K[0, 0]), seed, index)
         rng = np.random.default_rng(seed * 1000 + index)
         self.frame_period_ns = int(1e9 / fps)
