@@ -45,6 +45,7 @@ WALK_HALF_LENGTH_M = 0.6              # the straight runs go from x = -0.6 to x 
 WALK_TURN_RADIUS_M = 0.4              # half circles at the ends: the runs 0.8 m apart
 WALK_CENTER_Z_M = 0.2                 # the path's centre, 0.2 m behind the rig's aim point: runs at z = -0.2 and 0.6
 NS_PER_S = 1_000_000_000
+SPAN_MARGIN = 2                       # rasterize_mesh: columns added on each side of a row's analytic span
 # glTF scene frame (Y up, walking towards +Z) -> sim frame (y down, facing the rig at heading 0).
 SIM_FROM_GLTF = np.diag([1.0, -1.0, -1.0])
 
@@ -390,53 +391,82 @@ def rasterize_mesh(camera: CameraModel, vertices_world: np.ndarray, triangles: n
     ymax = np.minimum(np.floor(np.maximum(np.maximum(ay, by), cy)), H - 1).astype(np.int64)
     keep &= (xmax >= xmin) & (ymax >= ymin)
     ids = np.flatnonzero(keep)
-    colour = np.zeros((H, W, 3), np.uint8)
     depth = np.full((H, W), np.inf, np.float32)
     if len(ids) == 0:
-        return MeshRaster(box, colour, np.zeros((H, W), bool), depth)
-    bw = (xmax - xmin + 1)[ids]
-    counts = bw * (ymax - ymin + 1)[ids]
+        return MeshRaster(box, np.zeros((H, W, 3), np.uint8), np.zeros((H, W), bool), depth)
     # Per-triangle affine barycentrics: l_b = A_b x + B_b y + C_b (same for l_c), l_a = 1 - l_b - l_c.
     inv = 1.0 / area[ids]
     axi, ayi = ax[ids], ay[ids]
     Ab, Bb = (cy - ay)[ids] * inv, -(cx - ax)[ids] * inv
     Ac, Bc = -(by - ay)[ids] * inv, (bx - ax)[ids] * inv
     Cb, Cc = -(Ab * axi + Bb * ayi), -(Ac * axi + Bc * ayi)
-    which = np.repeat(np.arange(len(ids)), counts)
-    start = np.cumsum(counts) - counts
-    local = np.arange(int(counts.sum())) - start[which]
-    qx = (local % bw[which] + xmin[ids][which]).astype(np.float64)
-    qy = (local // bw[which] + ymin[ids][which]).astype(np.float64)
-    lb = Ab[which] * qx + Bb[which] * qy + Cb[which]
-    lc = Ac[which] * qx + Bc[which] * qy + Cc[which]
-    la = 1.0 - lb - lc
     eps = -1e-9
-    inside = (la >= eps) & (lb >= eps) & (lc >= eps)
-    which, qx, qy, la, lb, lc = which[inside], qx[inside], qy[inside], la[inside], lb[inside], lc[inside]
-    t_ids = ids[which]
-    za, zb, zc = (z[tri[t_ids, k]] for k in range(3))
+    # Candidates: per (triangle, subsample row) only the columns the triangle can cover there,
+    # not its whole bounding box (a third of the pairs). Each computed edge function is
+    # monotone in x along a row (rounding is monotone), so the inside columns are one interval;
+    # its analytic bounds, widened by SPAN_MARGIN columns, contain it, and the exact test below
+    # decides, with the same float64 arithmetic as over the whole box: the same image.
+    xmin_i, xmax_i, ymin_i = xmin[ids], xmax[ids], ymin[ids]
+    rows = (ymax[ids] - ymin_i + 1)
+    row_tri = np.repeat(np.arange(len(ids)), rows)
+    row_y = (np.arange(int(rows.sum())) - np.repeat(np.cumsum(rows) - rows, rows) + ymin_i[row_tri]).astype(np.float64)
+    By_b, By_c = Bb[row_tri] * row_y, Bc[row_tri] * row_y        # the per-row terms, as in A x + B y + C
+    lo = xmin_i[row_tri].astype(np.float64)
+    hi = xmax_i[row_tri].astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for A, By, C in ((Ab[row_tri], By_b, Cb[row_tri]), (Ac[row_tri], By_c, Cc[row_tri]),
+                         (-(Ab + Ac)[row_tri], -(By_b + By_c), 1.0 - (Cb + Cc)[row_tri])):
+            # A x + By + C >= eps; an edge nearly parallel to the rows (|A| tiny: the bound's
+            # rounding could exceed the margin) does not narrow the span.
+            x_star = (eps - By - C) / A
+            steep = np.abs(A) > 1e-6
+            lo = np.where(steep & (A > 0), np.maximum(lo, np.ceil(x_star) - SPAN_MARGIN), lo)
+            hi = np.where(steep & (A < 0), np.minimum(hi, np.floor(x_star) + SPAN_MARGIN), hi)
+    lo = np.maximum(lo, xmin_i[row_tri]).astype(np.int64)
+    hi = np.minimum(hi, xmax_i[row_tri]).astype(np.int64)
+    cnt = np.maximum(hi - lo + 1, 0)
+    # Candidates are sorted by triangle: per-triangle values are spread by np.repeat with the
+    # candidate counts (several times faster than fancy indexing, the same values).
+    which = np.repeat(row_tri, cnt)
+    qx_i = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt - lo, cnt)
+    qx = qx_i.astype(np.float64)
+    lb = np.repeat(Ab[row_tri], cnt) * qx + np.repeat(By_b, cnt) + np.repeat(Cb[row_tri], cnt)
+    lc = np.repeat(Ac[row_tri], cnt) * qx + np.repeat(By_c, cnt) + np.repeat(Cc[row_tri], cnt)
+    la = 1.0 - lb - lc
+    keep_c = np.flatnonzero((la >= eps) & (lb >= eps) & (lc >= eps))
+    which, lb, lc = which[keep_c], lb[keep_c], lc[keep_c]
+    la = 1.0 - lb - lc                                                # recomputed: the same values
+    pix = (np.repeat(row_y.astype(np.int64) * W, cnt) + qx_i)[keep_c]
+    per_tri = np.bincount(which, minlength=len(ids))
+    tri_k = tri[ids]
+    za, zb, zc = (np.repeat(z[tri_k[:, k]], per_tri) for k in range(3))
     inv_z = la / za + lb / zb + lc / zc
-    pix = qy.astype(np.int64) * W + qx.astype(np.int64)
     # Nearest per subsample: the largest 1/z. Exact ties (a shared edge) are the same surface
-    # point, so which of them is written last does not matter.
+    # point; of them the last in (triangle, row, column) order is written, as over the box.
     nearest = np.zeros(W * H)
     np.maximum.at(nearest, pix, inv_z)
     win = np.flatnonzero(inv_z == nearest[pix])
     pix_w = pix[win]
     iz = inv_z[win]
     wa, wb, wc = la[win] / za[win] / iz, lb[win] / zb[win] / iz, lc[win] / zc[win] / iz
-    tw = t_ids[win]
+    per_tri_w = np.bincount(which[win], minlength=len(ids))
     uvv = np.asarray(uv, dtype=np.float64)
-    u = wa * uvv[tri[tw, 0], 0] + wb * uvv[tri[tw, 1], 0] + wc * uvv[tri[tw, 2], 0]
-    v = wa * uvv[tri[tw, 0], 1] + wb * uvv[tri[tw, 1], 1] + wc * uvv[tri[tw, 2], 1]
+    u = [np.repeat(uvv[tri_k[:, k], 0], per_tri_w) for k in range(3)]
+    v = [np.repeat(uvv[tri_k[:, k], 1], per_tri_w) for k in range(3)]
+    u = wa * u[0] + wb * u[1] + wc * u[2]
+    v = wa * v[0] + wb * v[1] + wc * v[2]
     th, tw_ = texture.shape[:2]
     # cv2.remap wants maps under 32767 columns: lay the samples out in rows of 1024.
     n, row = len(u), 1024
     pad = -n % row
     map_x = np.pad(np.mod(u, 1.0) * tw_ - 0.5, (0, pad)).astype(np.float32).reshape(-1, row)
     map_y = np.pad(np.mod(v, 1.0) * th - 0.5, (0, pad)).astype(np.float32).reshape(-1, row)
-    looked = cv2.remap(texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:n]
-    colour.reshape(-1, 3)[pix_w] = looked
+    # RGBA texels, one uint32 each: a single scalar scatter (same interpolated RGB per channel).
+    looked = cv2.remap(cv2.cvtColor(texture, cv2.COLOR_RGB2RGBA), map_x, map_y, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_WRAP)
+    rgba = np.zeros(H * W, np.uint32)
+    rgba[pix_w] = looked.reshape(-1, 4).view(np.uint32)[:n, 0]
+    colour = cv2.cvtColor(rgba.view(np.uint8).reshape(H, W, 4), cv2.COLOR_RGBA2RGB)   # contiguous (H, W, 3)
     depth.reshape(-1)[pix_w] = (1.0 / iz).astype(np.float32)
     hit = np.isfinite(depth)
     return MeshRaster(box, colour, hit, depth)

@@ -755,7 +755,7 @@ class SceneRenderer:
                 comp = self._stopwatch_ss(true_time_ns, with_subject=False)
                 base[(iy0 - y0) * s:(iy1 - y0) * s, (ix0 - x0) * s:(ix1 - x0) * s] = \
                     comp[(iy0 - sy0) * s:(iy1 - sy0) * s, (ix0 - sx0) * s:(ix1 - sx0) * s]
-        base[raster.hit] = raster.colour[raster.hit]
+        cv2.copyTo(raster.colour, raster.hit.view(np.uint8), base)          # in place; 2x faster than base[hit] = ...
         out[y0:y1, x0:x1] = np.clip(np.rint(_box_down(base.astype(np.float32), s)), 0, 255).astype(np.uint8)
         return out
 
