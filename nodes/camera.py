@@ -18,7 +18,7 @@ from nodes.runtime import Node, NodeOptions
 from nodes.runtime.clocksync import HostClockSync, burst_count
 from nodes.camera_settings import CameraControls, attach_sim_exposure
 from nodes.sources import Captured, SourceError, open_source
-from protocol.clock import SystemClock, sleep_until
+from protocol.clock import SystemClock, sleep_until, still_exposure_local_ns
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
     CLOCK_STEP_THRESHOLD_NS,
@@ -167,43 +167,66 @@ class Camera:
 
     # -- capture ------------------------------------------------------------------------
     def on_shoot(self, msg: Shoot, key: str) -> None:
+        received_local_ns = self.clock.now_ns()  # in the Zenoh callback: as close to the wire as Python gets
         if msg.expected and self.node.id not in msg.expected:
             return
-        threading.Thread(target=self.capture_for, args=(msg,), daemon=True).start()
+        threading.Thread(target=self.capture_for, args=(msg, received_local_ns), daemon=True).start()
 
-    def capture_for(self, msg: Shoot) -> None:
-        self._net_sleep(reliable=True)  # the trigger's own trip
+    def _trigger_arrival_local_ns(self, received_local_ns: int) -> int:
+        """When the trigger reached this camera, its clock: the Zenoh arrival plus the simulated trip.
+
+        The simulated one-way delay (a loss: a retransmission) is added to the callback's stamp, so
+        this thread's own scheduling is not part of it; the camera waits until then (it cannot act
+        on a trigger it has not received yet).
+        """
+        if self.net is None:
+            return received_local_ns
+        arrived_local_ns = received_local_ns + self.net.reliable_delay_ns()
+        time.sleep(max(0, arrived_local_ns - self.clock.now_ns()) / NS_PER_S)
+        return arrived_local_ns
+
+    def capture_for(self, msg: Shoot, received_local_ns: int) -> None:
+        arrived_local_ns = self._trigger_arrival_local_ns(received_local_ns)
         if not self.sync.ready():
             self.node.log.error("shot %s: no clock sync yet, cannot place the instant", msg.shot)
             return
         method = msg.settings.get("clock_method", "filtered")
         target_local, offset, unc = self.sync.local_from_host_ns(msg.capture_at_ns, method)
         mode = msg.settings.get("capture_mode", self.config.capture)
+        source_mode = mode if mode == "stream" or self.source.can_still else "stream"
         phase_align = bool(msg.settings.get("phase_align", self.config.phase_align))
-        if target_local < self.clock.now_ns():
-            self.node.log.warning("shot %s: trigger arrived %.1f ms after the instant", msg.shot,
-                                  (self.clock.now_ns() - target_local) / 1e6)
-        self.source.prepare(target_local, phase_align)
-        wake_late_ns = sleep_until(self.clock, target_local)
+        late = False
+        if source_mode == "still":
+            # A still exposes once the camera knows the instant: a late trigger gives a late photo.
+            exposure_local, late = still_exposure_local_ns(target_local, arrived_local_ns)
+        else:
+            exposure_local = target_local  # a stream keeps the frame nearest the instant, past or not
+        if late:
+            self.node.counters["late_triggers"] += 1
+            self.node.log.warning("shot %s: trigger arrived %.1f ms after the instant: exposing at its arrival",
+                                  msg.shot, (arrived_local_ns - target_local) / 1e6)
+        self.source.prepare(exposure_local, phase_align)
+        wake_late_ns = sleep_until(self.clock, exposure_local)
         try:
-            cap: Captured = self.source.capture(target_local, mode if mode == "stream" or self.source.can_still else "stream")
+            cap: Captured = self.source.capture(exposure_local, source_mode)
             jpeg, size_wh, scale = encode_jpeg(cap.image, self.config.jpeg_quality, self.config.max_width)
         except SourceError as exc:
             self.node.status(msg.shot, "capture", 0, 1, f"camera {self.node.id}: {exc}", True)
             return
         frame_host_ns = int(cap.exposure_local_ns + offset)
+        evidence = {"clock_method": method, "trigger_arrived_local_ns": int(arrived_local_ns), "late_trigger": late}
         frame = Frame(
             shot=msg.shot, cam=self.node.id, jpeg=jpeg, image_size_wh=list(size_wh),
             focal_px_guess=float(cap.focal_px_guess * scale), capture_at_ns=msg.capture_at_ns,
             frame_host_ns=frame_host_ns, residual_ns=frame_host_ns - msg.capture_at_ns,
             host_from_local_ns=int(offset), offset_uncertainty_ns=int(unc), wake_late_ns=int(wake_late_ns),
-            capture_mode=mode, source=self.config.source, extra=self.controls.frame_extra({**cap.extra, "clock_method": method}),
+            capture_mode=mode, source=self.config.source, extra=self.controls.frame_extra({**cap.extra, **evidence}),
         )
         with self.lock:
             self.pending[msg.shot] = frame
         self.spool(frame)
-        self.node.log.info("shot %s: captured (residual %.3f ms, woke %.3f ms late)", msg.shot,
-                           frame.residual_ns / 1e6, wake_late_ns / 1e6)
+        self.node.log.info("shot %s: captured (residual %.3f ms, woke %.3f ms late%s)", msg.shot,
+                           frame.residual_ns / 1e6, wake_late_ns / 1e6, ", late trigger" if late else "")
         if self.config.sim_upload_delay_s > 0:
             time.sleep(self.config.sim_upload_delay_s)  # a slow uplink (simulation): the frame waits in the outbox
         self.send(msg.shot)
