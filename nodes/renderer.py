@@ -1,6 +1,7 @@
 """``freezeframe renderer`` (the node) and ``freezeframe render`` (offline); the stage is ``pipeline.render``.
 
-The node subscribes ``shot/*/ready``, ``shot/*/geometry`` and ``shot/*/texture/*``; it renders
+The node subscribes ``shot/*/ready``, ``shot/*/geometry``, ``shot/*/texture/*`` and
+``cmd/render-request`` (a re-render, ``nodes.rerender``); it renders
 a shot once its geometry and all its textures are in (or ``--wait-s`` after the geometry with
 what is in), writes ``bullet_time.mp4`` and ``report.json``, and publishes ``shot/<s>/result``
 and status.
@@ -23,7 +24,8 @@ from nodes.runtime.worker import JobLoop, geometry_from_msg, worker_shot_dir
 from pipeline.options import PathOptions
 from pipeline.render import RenderInputError, render_and_report, texture_arrays
 from pipeline.shotdir import ShotDir, read_json
-from protocol.messages import GeometryMsg, Result, ShotReady, TextureMsg
+from nodes.rerender import rerender
+from protocol.messages import GeometryMsg, RenderRequest, Result, ShotReady, TextureMsg
 from viewsynth.camera import CameraModel
 from viewsynth.path import VirtualPath
 from viewsynth.scene import ShotGeometry
@@ -66,6 +68,8 @@ class RenderConfig(PathOptions):
     shot_dir: str
     output: str | None = None  # video path; None = <shot-dir>/bullet_time.mp4
     gif: bool = False
+    webp: bool = False
+    boomerang: bool = False
     save_frames: str | None = None  # also write the frames as PNG here
     json: bool = False  # print the result as JSON
     rerun: tuple[str, ...] = ("off",)
@@ -79,7 +83,8 @@ def render_main(config: RenderConfig) -> int:
         raise UserError(f"{shot_dir} is not a folder")
     rec = open_rerun(config, "render")
     try:
-        res = render_and_report(shot_dir, gif=config.gif, frames_dir=config.save_frames, output=config.output,
+        res = render_and_report(shot_dir, gif=config.gif, webp=config.webp, boomerang=config.boomerang,
+                                frames_dir=config.save_frames, output=config.output,
                                 observer=RerunRenderLog(rec) if rec is not None else None, **config.render_kwargs())
     finally:
         if rec is not None:
@@ -91,6 +96,8 @@ def render_main(config: RenderConfig) -> int:
         print(f"{res['video']}: {res['frame_count']} frames at {res['fps']:g} fps, {res['size_wh'][0]}x{res['size_wh'][1]}; "
               f"path {st['path']:.2f} s, rendering {st['rendering']:.2f} s ({res['fps_render']} fps), "
               f"encoding {st['encoding']:.2f} s")
+        for path in res["variants"].values():
+            print(f"  {path}")
     return 0
 
 
@@ -102,7 +109,14 @@ class RendererConfig(NodeOptions, PathOptions):
     """``freezeframe renderer``."""
 
     gif: bool = False
+    webp: bool = False
+    boomerang: bool = False
     wait_s: float = 120.0  # after the geometry, wait this long for missing textures
+
+
+def describe_job(job) -> tuple[str, str]:
+    """(shot, label) of a render job: a shot id, or a re-render request."""
+    return (job.shot, f"re-render {job.request_id}") if isinstance(job, RenderRequest) else (job, "render")
 
 
 @dataclass
@@ -132,7 +146,8 @@ class RendererWorker:
         self.lock = threading.Lock()
         self.live: dict[str, LiveShot] = {}
         self.done: dict[str, None] = {}  # insertion-ordered set of rendered shot ids
-        self.jobs: JobLoop[str] = JobLoop(node, "render", self.run, lambda s: (s, "render"), idle=self.tick, poll_s=0.2)
+        self.jobs: JobLoop[str | RenderRequest] = JobLoop(node, "render", self.run, describe_job, idle=self.tick,
+                                                          poll_s=0.2)
 
     def _shot(self, shot: str, given_dir: str | None = None) -> LiveShot | None:
         """The live state of ``shot`` (created on first sight), None once it is rendered; with the lock held."""
@@ -240,8 +255,15 @@ class RendererWorker:
             self._remember_done(shot)
         return s
 
-    def run(self, shot: str) -> None:
+    def on_render_request(self, msg: RenderRequest, key: str) -> None:
+        self.node.log.info("re-render %s of shot %s asked by %s", msg.request_id, msg.shot, msg.requester)
+        self.jobs.put(msg)
+
+    def run(self, shot: str | RenderRequest) -> None:
         node, cfg = self.node, self.config
+        if isinstance(shot, RenderRequest):  # a re-render: the shot's folder is read again, its video stays
+            rerender(node, worker_shot_dir(node, shot.shot), cfg.render_kwargs(), shot)
+            return
         s = self._finish(shot)
         total = 0
 
@@ -255,7 +277,8 @@ class RendererWorker:
         triggered_ns = (info.get("trigger") or {}).get("triggered_ns")
         try:
             res = render_and_report(
-                s.shot_dir.root, geometry=s.geometry, gif=cfg.gif, progress=progress, textures=s.decoded or {},
+                s.shot_dir.root, geometry=s.geometry, gif=cfg.gif, webp=cfg.webp, boomerang=cfg.boomerang,
+                progress=progress, textures=s.decoded or {},
                 observer=RerunRenderLog(node.rr) if node.rr is not None else None,
                 total_s=(time.time_ns() - triggered_ns) / 1e9 if triggered_ns else None, **cfg.render_kwargs())
         except (RenderInputError, ValueError, OSError) as exc:
@@ -278,6 +301,7 @@ def main(config: RendererConfig) -> int:
         node.subscribe(node.keys.ready_all, worker.on_ready, ShotReady)
         node.subscribe(node.keys.geometry_all, worker.on_geometry, GeometryMsg)
         node.subscribe(node.keys.texture_all, worker.on_texture, TextureMsg)
+        node.subscribe(node.keys.render_request, worker.on_render_request, RenderRequest)
         print(f"freezeframe renderer: {node.id} on rig {config.rig}", flush=True)
         worker.jobs.serve(join_timeout_s=30)
     return 0

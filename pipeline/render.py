@@ -21,6 +21,7 @@ import numpy as np
 
 from pipeline.report import write_report
 from pipeline.shotdir import ShotDir
+from pipeline.variants import write_variants
 from viewsynth import imageio
 from viewsynth.camera import CameraModel
 from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
@@ -160,6 +161,9 @@ def render_shot(
     proxies: str = "geometry",
     fg_depth: str = "cylinder",
     gif: bool = False,
+    webp: bool = False,
+    boomerang: bool = False,
+    render_id: str | None = None,
     frames_dir: str | Path | None = None,
     output: str | Path | None = None,
     crf: int = 20,
@@ -182,7 +186,9 @@ def render_shot(
             few cameras far apart).
         fg_depth: ``"cylinder"`` (paper) or ``"points"``: per frame, the plane of the foreground
             points both source cameras see, where they are flat enough (``subject_plane``).
-        gif: also write ``bullet_time.gif``; frames_dir: also write the frames as PNG there.
+        gif, webp, boomerang: also write ``bullet_time.gif`` / ``.webp`` / the boomerang (forth and
+            back) of each (``pipeline.variants``); frames_dir: also write the frames as PNG there.
+        render_id: a re-render: its files go to ``renders/<render_id>/`` (``ShotDir.videos``).
         output: the video path (default ``<shot_dir>/bullet_time.mp4``).
         observer: told the path and each frame (the nodes' Rerun logging), or None.
         progress: callable ``(done, total)`` or None.
@@ -191,9 +197,9 @@ def render_shot(
 
     Returns:
         ``{"shot", "video", "frame_count", "fps", "size_wh", "cameras", "stages_s": {"path",
-        "rendering", "encoding"}, "fps_render", "gains", "switch_frames", "gif", "frames_dir"}``.
+        "rendering", "encoding"}, "fps_render", "gains", "switch_frames", "gif", "variants", "frames_dir"}``.
     """
-    from viewsynth.video import H264Writer, write_frames, write_gif
+    from viewsynth.video import H264Writer, write_frames
 
     shot_dir = Path(shot_dir)
     t_start = time.perf_counter()
@@ -247,8 +253,9 @@ def render_shot(
     if observer is not None:
         observer.path(geo, path)
 
-    out_path = Path(output) if output else ShotDir(shot_dir).video
-    keep = gif or frames_dir is not None
+    videos = ShotDir(shot_dir).videos(render_id)
+    out_path = Path(output) if output else videos["mp4"]
+    keep = gif or webp or boomerang or frames_dir is not None
     kept: list[np.ndarray] = []
     lumas = []
     writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
@@ -267,7 +274,7 @@ def render_shot(
         writer.abort()
         raise
     timings["encoding"] = writer.encode_s
-    gif_path = write_gif(ShotDir(shot_dir).gif, kept[:: max(1, round(fps / 15))], fps=min(fps, 15.0)) if gif else None
+    variants = write_variants(videos, kept, fps, gif, webp, boomerang, crf) if gif or webp or boomerang else {}
     frame_paths = write_frames(frames_dir, kept) if frames_dir is not None else []
     n = len(path)
     result = {
@@ -294,7 +301,8 @@ def render_shot(
         "prepare_s": round(t_prepare, 4),
         "fps_render": round(n / timings["rendering"], 1) if timings.get("rendering") else None,
         "total_s": round(time.perf_counter() - t_start, 4),
-        "gif": str(gif_path) if gif_path else None,
+        "gif": variants.get("gif"),
+        "variants": variants,
         "frames_dir": str(frames_dir) if frames_dir is not None else None,
         "frames_written": len(frame_paths),
     }

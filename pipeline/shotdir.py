@@ -28,12 +28,16 @@ SHOTS = "shots"
 FRAMES, TEXTURES, DEPTH, CLIPS, TRUTH = "frames", "textures", "depth", "clips", "truth"
 SHOT_JSON, CALIBRATION_JSON, REPORT_JSON = "shot.json", "calibration.json", "report.json"
 GEOMETRY_JSON, POINTS_PLY, VIDEO, VIDEO_GIF = "geometry.json", "points.ply", "bullet_time.mp4", "bullet_time.gif"
+VIDEO_WEBP, RENDERS, RENDER_JSON = "bullet_time.webp", "renders", "render.json"
+# A render's video files by kind: the mp4, its GIF and animated WebP, and the boomerang (forth and back) of each.
+VIDEO_FILES = {"mp4": VIDEO, "gif": VIDEO_GIF, "webp": VIDEO_WEBP, "boomerang_mp4": "bullet_time_boomerang.mp4",
+               "boomerang_gif": "bullet_time_boomerang.gif", "boomerang_webp": "bullet_time_boomerang.webp"}
 TEXTURE_KINDS = ("fg", "bg", "mask")
 TEXTURE_SUFFIX = {"fg": "_fg.png", "bg": "_bg.jpg", "mask": "_mask.png"}
 
 # What the host's store serves (``store/<shot>/**``): these top-level files, and files under these folders.
-STORE_ALLOWED_TOP = (FRAMES, TEXTURES, TRUTH)
-STORE_ALLOWED_FILES = (SHOT_JSON, CALIBRATION_JSON, GEOMETRY_JSON, POINTS_PLY, VIDEO, REPORT_JSON)
+STORE_ALLOWED_TOP = (FRAMES, TEXTURES, TRUTH, RENDERS)
+STORE_ALLOWED_FILES = (SHOT_JSON, CALIBRATION_JSON, GEOMETRY_JSON, POINTS_PLY, REPORT_JSON, *VIDEO_FILES.values())
 
 
 class StoreError(ValueError):
@@ -137,6 +141,37 @@ class ShotDir:
     def gif(self) -> Path:
         """The video as a GIF (on request)."""
         return self.root / VIDEO_GIF
+
+    def videos(self, render_id: str | None = None) -> dict[str, Path]:
+        """The video files of the shot's render (``VIDEO_FILES`` kinds), or of the re-render
+        ``render_id`` (``renders/<render_id>/``); which exist depends on what was asked."""
+        base = self.root if render_id is None else self.render_dir(render_id)
+        return {kind: base / name for kind, name in VIDEO_FILES.items()}
+
+    def render_dir(self, render_id: str) -> Path:
+        """``renders/<render_id>/``: one re-render (other duration, speed or easing) of the shot."""
+        return self.root / RENDERS / check_id(render_id, "render id")
+
+    def render_json(self, render_id: str) -> Path:
+        """``renders/<render_id>/render.json``: the options and result of that re-render."""
+        return self.render_dir(render_id) / RENDER_JSON
+
+    def render_ids(self) -> list[str]:
+        """The shot's re-renders that finished (their render.json exists), oldest first."""
+        d = self.root / RENDERS
+        return sorted(p.name for p in d.iterdir() if (p / RENDER_JSON).is_file()) if d.is_dir() else []
+
+    def store_files(self) -> list[str]:
+        """The store relpaths of every file the host's store would serve for this shot."""
+        out = []
+        for p in sorted(self.root.rglob("*")):
+            if p.is_file() and not p.name.startswith("."):
+                rel = p.relative_to(self.root).as_posix()
+                try:
+                    out.append(safe_relpath(rel))
+                except StoreError:
+                    continue
+        return out
 
     @property
     def report_json(self) -> Path:

@@ -1,4 +1,4 @@
-"""Writing the bullet-time video: H.264 yuv420p MP4 (PyAV, libx264), an optional GIF, frames;
+"""Writing the bullet-time video: H.264 yuv420p MP4 (PyAV, libx264), optional GIF and animated WebP (Pillow), frames;
 reading one frame of a video (OpenCV, which the light install has too).
 
 opencv-python-headless cannot write H.264 (only mp4v, which browsers do not play); PyAV's
@@ -178,27 +178,45 @@ class H264Writer:
             self.abort()
 
 
-def write_gif(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 15.0, width_px: int = 480) -> Path:
-    """Write an animated GIF (palette per frame, looping), downscaled to ``width_px`` wide."""
+def _pil_frames(frames: list[np.ndarray], width_px: int) -> list:
+    """PIL images of RGB frames, downscaled to ``width_px`` wide (narrower frames keep their size)."""
     from PIL import Image
 
     if not frames:
-        raise VideoError("no frames for the GIF")
-    path = Path(path)
+        raise VideoError("no frames for the animation")
     imgs = []
     for f in frames:
         h, w = f.shape[:2]
         if w > width_px:
             f = cv2.resize(f, (width_px, max(1, round(h * width_px / w))), interpolation=cv2.INTER_AREA)
-        imgs.append(Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE, colors=256))
+        imgs.append(Image.fromarray(f))
+    return imgs
+
+
+def _save_animation(path: Path, imgs: list, fmt: str, fps: float, **options) -> Path:
     tmp = _tmp_in(path)
     try:
-        imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=round(1000 / fps), loop=0)
+        imgs[0].save(tmp, format=fmt, save_all=True, append_images=imgs[1:], duration=round(1000 / fps), loop=0,
+                     **options)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def write_gif(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 15.0, width_px: int = 480) -> Path:
+    """Write an animated GIF (palette per frame, looping), downscaled to ``width_px`` wide."""
+    from PIL import Image
+
+    imgs = [im.convert("P", palette=Image.Palette.ADAPTIVE, colors=256) for im in _pil_frames(frames, width_px)]
+    return _save_animation(Path(path), imgs, "GIF", fps)
+
+
+def write_webp(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 15.0, width_px: int = 480,
+               quality: int = 80) -> Path:
+    """Write an animated WebP (lossy, ``quality`` 0..100, looping), downscaled to ``width_px`` wide."""
+    return _save_animation(Path(path), _pil_frames(frames, width_px), "WEBP", fps, quality=quality, method=4)
 
 
 def write_frames(folder: str | os.PathLike, frames, prefix: str = "frame", ext: str = "png") -> list[Path]:

@@ -50,6 +50,13 @@ def add_path_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--crf", type=int, default=PathOptions.crf, help="x264 quality, lower is better (default 20)")
 
 
+def add_variant_args(p: argparse.ArgumentParser) -> None:
+    """The video's shareable variants beside --gif (pipeline.variants)."""
+    p.add_argument("--webp", action="store_true", help="also write bullet_time.webp (animated WebP)")
+    p.add_argument("--boomerang", action="store_true",
+                   help="also write the boomerang (forth and back) of the video and of each animation asked")
+
+
 def register(sub, bench_sub) -> None:
     from nodes.runtime import add_node_args, add_rerun_args
 
@@ -60,6 +67,7 @@ def register(sub, bench_sub) -> None:
     add_path_args(p)
     p.add_argument("--output", default=None, help="video path (default <shot-dir>/bullet_time.mp4)")
     p.add_argument("--gif", action="store_true", help="also write bullet_time.gif")
+    add_variant_args(p)
     p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the frames as PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     add_rerun_args(p)
@@ -71,6 +79,7 @@ def register(sub, bench_sub) -> None:
     add_node_args(p)
     add_path_args(p)
     p.add_argument("--gif", action="store_true", help="also write bullet_time.gif")
+    add_variant_args(p)
     p.add_argument("--wait-s", type=float, default=120.0,
                    help="after the geometry, wait this long for missing textures before rendering with what is in")
     p.set_defaults(func=command("nodes.renderer", "RendererConfig", errors=("nodes.runtime:NodeStartError",)))

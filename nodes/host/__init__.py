@@ -2,10 +2,11 @@
 
 Publishes ``cmd/shoot``, ``shot/<s>/ack/<cam>``, ``shot/<s>/ready``, ``work/texture/<w>``,
 ``shot/<s>/status``; subscribes ``cmd/shoot-request``, ``shot/*/frame/*``, ``shot/*/texture/*``,
-``sync/*``, ``preview/*``; answers ``clock`` and ``store/**``; watches ``alive/**``.
+``sync/*``, ``preview/*``; answers ``clock``, ``store/**`` and ``store-list`` (``console``); watches
+``alive/**``.
 
 ``host.Host`` is the state machine, ``shots`` the per-shot state and its ``shot.json``,
-``work`` the texture jobs, ``recovery`` what a restart picks up again.
+``work`` the texture jobs, ``recovery`` what a restart picks up again, ``console`` the store's listing.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from nodes.host.console import on_store_list
 from nodes.host.host import Host, label_thumbnail
 from nodes.host.recovery import resume
 from nodes.host.shots import ShotState
@@ -45,6 +47,7 @@ def main(config: HostConfig) -> int:
         keys = node.keys
         node.queryable(keys.clock, host.on_clock_query)
         node.queryable(keys.store_all, host.on_store_query)
+        node.queryable(keys.store_list, lambda query: on_store_list(host, query))
         node.watch_liveliness(f"{keys.root}/alive/**", host.on_alive)
         node.subscribe(keys.shoot_request, host.on_shoot_request, ShootRequest)
         node.subscribe(keys.frame_all, host.on_frame, raw=True)
