@@ -32,6 +32,7 @@ import numpy as np
 
 from bench.common import SHARED_DATA
 from nodes.errors import UserError
+from pipeline.options import SubjectOptions
 from pipeline.shotdir import ShotDir
 from viewsynth.imageio import encode_image, read_rgb
 from viewsynth.video import read_video_frame
@@ -109,20 +110,23 @@ def _proxy_errors(geo, truth: dict) -> dict:
     return out
 
 
-def bench_sim(work: Path, n_cameras: int, warm_repeat: int = 3) -> dict:
+def bench_sim(work: Path, n_cameras: int, warm_repeat: int = 3, subject: str = "person",
+              motion_speed: float = 1.0) -> dict:
     from pipeline.geometry import process_shot
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
     from viewsynth.sfm import pose_errors
 
     shot1, shot2, shot3 = work / "sim-1", work / "sim-2", work / "sim-moved"
-    make_sim_shot(shot1, n_cameras=n_cameras, image_size_wh=(800, 600), seed=0, time_ns=SIM_T0_NS)
+    world = {"subject": subject, "motion_speed": motion_speed}
+    make_sim_shot(shot1, n_cameras=n_cameras, image_size_wh=(800, 600), seed=0, time_ns=SIM_T0_NS, **world)
     truth = load_truth(shot1)
     t0 = time.perf_counter()
     geo = process_shot(shot1)
     total = time.perf_counter() - t0
     err = pose_errors(geo.cameras, truth["cameras"])
     out = {
+        "subject": subject, "motion_speed": motion_speed,
         "cameras": n_cameras, "registered": err["registered"], "dropped": geo.dropped,
         "rotation_error_deg_median": err["rotation_error_deg_median"],
         "center_error_pct_median": err["center_error_pct_median"],
@@ -136,7 +140,8 @@ def bench_sim(work: Path, n_cameras: int, warm_repeat: int = 3) -> dict:
     }
     out.update(_proxy_errors(geo, truth))
     # warm: a second shot of the same rig, one second later
-    make_sim_shot(shot2, n_cameras=n_cameras, image_size_wh=(800, 600), seed=0, time_ns=SIM_T0_NS + 1_000_000_000)
+    make_sim_shot(shot2, n_cameras=n_cameras, image_size_wh=(800, 600), seed=0, time_ns=SIM_T0_NS + 1_000_000_000,
+                  **world)
     runs = []
     for _ in range(max(1, warm_repeat)):  # cheap: repeat, report the median (the machine is shared)
         t0 = time.perf_counter()
@@ -152,7 +157,7 @@ def bench_sim(work: Path, n_cameras: int, warm_repeat: int = 3) -> dict:
     out.update({f"warm_{k}": v for k, v in _proxy_errors(warm, load_truth(shot2)).items() if k.startswith(("cylinder", "foreground"))})
     # moved: the same cameras on a narrower arc: the check must refuse the old poses
     make_sim_shot(shot3, n_cameras=n_cameras, image_size_wh=(800, 600), seed=0, time_ns=SIM_T0_NS + 2_000_000_000,
-                  arc_deg=54.0)
+                  arc_deg=54.0, **world)
     t0 = time.perf_counter()
     moved = process_shot(shot3, previous=shot2)
     out["moved_total_s"] = time.perf_counter() - t0
@@ -330,7 +335,7 @@ def bench_pose2sim(work: Path, root: Path, keep: bool) -> dict:
 
 
 @dataclass(frozen=True, kw_only=True)
-class BenchGeometryConfig:
+class BenchGeometryConfig(SubjectOptions):
     """``freezeframe bench geometry``."""
 
     json: bool = False
@@ -359,7 +364,7 @@ def main(args: BenchGeometryConfig) -> int:
             work.mkdir(parents=True)
             log.info("bench geometry: %s", name)
             if name == "sim":
-                results[name] = bench_sim(work, args.cameras, args.warm_repeat)
+                results[name] = bench_sim(work, args.cameras, args.warm_repeat, args.subject, args.motion_speed)
             elif name == "sceaux_castle":
                 results[name] = bench_sceaux(work, root)
             elif name == "dino_sparse_ring":

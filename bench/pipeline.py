@@ -15,11 +15,12 @@ import tempfile
 from dataclasses import dataclass
 
 from nodes.demo import DemoConfig, run_rig
+from pipeline.options import SubjectOptions
 from pipeline.report import STAGES
 
 
 @dataclass(frozen=True, kw_only=True)
-class BenchPipelineConfig:
+class BenchPipelineConfig(SubjectOptions):
     """``freezeframe bench pipeline``."""
 
     cameras: int = 8
@@ -45,15 +46,17 @@ def main(args: BenchPipelineConfig) -> int:
     for run in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="ff-bench-pipeline-") as tmp:
             rig = DemoConfig(cameras=args.cameras, shots=2, profile=args.profile, rerun=("off",), data=tmp,
-                             rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0)
+                             rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0,
+                             subject=args.subject, motion_speed=args.motion_speed)
             reports, _ = run_rig(rig, log=log, sim_truth=False)  # truth/: evaluation material, not pipeline work
             cold.append(reports[0])
             warm.append(reports[1])
-    out = {"cameras": args.cameras, "profile": args.profile, "cold": _median_report(cold), "warm": _median_report(warm)}
+    out = {"cameras": args.cameras, "profile": args.profile, "subject": args.subject, "motion_speed": args.motion_speed, "cold": _median_report(cold), "warm": _median_report(warm)}
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"\nbench pipeline: {args.cameras} cameras, profile {args.profile}, median of {args.runs} run(s)")
+        print(f"\nbench pipeline: {args.cameras} cameras, subject {args.subject}, profile {args.profile}, "
+              f"median of {args.runs} run(s)")
         print(f"{'stage':18s} {'cold s':>8s} {'warm s':>8s}")
         for k in STAGES:
             print(f"{k:18s} {out['cold']['stages_s'][k]:8.3f} {out['warm']['stages_s'][k]:8.3f}")

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.options import SubjectOptions
 from pipeline.render import RenderInputError, build_sources, colour_gains, iter_frames, load_textures
 from pipeline.shotdir import ShotDir
 from viewsynth.colormatch import brightness_jumps, mean_luma
@@ -58,7 +59,8 @@ def _luma_run(renderer: Renderer, path: VirtualPath) -> tuple[np.ndarray, list[n
 
 
 def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, threads: int = 1,
-                 exposure_spread: float = 0.15, out: str | Path | None = None) -> dict:
+                 exposure_spread: float = 0.15, out: str | Path | None = None, subject: str = "person",
+                 motion_speed: float = 1.0) -> dict:
     """Renderer speed on the simulated rig and the colour-match check.
 
     Returns:
@@ -83,7 +85,8 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             root = Path(out)
         shot = root / "sim_shot"
         t0 = time.perf_counter()
-        make_sim_shot(shot, n_cameras=n_cameras, image_size_wh=tuple(size_wh), seed=0)
+        make_sim_shot(shot, n_cameras=n_cameras, image_size_wh=tuple(size_wh), seed=0, subject=subject,
+                      motion_speed=motion_speed)
         sim_s = time.perf_counter() - t0
         truth = load_truth(shot)
         geo = geometry_from_truth(truth)
@@ -164,7 +167,7 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
 
 
 @dataclass(frozen=True, kw_only=True)
-class BenchRenderConfig:
+class BenchRenderConfig(SubjectOptions):
     """``freezeframe bench render``."""
 
     size: tuple[int, int] = (800, 600)  # frame (W, H)
@@ -177,7 +180,8 @@ class BenchRenderConfig:
 
 
 def main(args: BenchRenderConfig) -> int:
-    res = bench_render(tuple(args.size), args.cameras, args.frames, args.threads, args.exposure_spread, args.out)
+    res = bench_render(tuple(args.size), args.cameras, args.frames, args.threads, args.exposure_spread, args.out,
+                       args.subject, args.motion_speed)
     if args.json:
         print(json.dumps(res, indent=2))
     else:

@@ -20,9 +20,11 @@ from pathlib import Path
 import psutil
 
 from bench.common import shot_evidence, tool_options
+from nodes.demo import sim_camera_args
 from nodes.runtime import Node
 from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
 from nodes.shoot import RigClient
+from pipeline.options import SubjectOptions
 from pipeline.shotdir import ShotDir
 from protocol.constants import NS_PER_MS, NS_PER_S
 from protocol.messages import Status
@@ -31,7 +33,7 @@ RIG = "soak"
 
 
 @dataclass(frozen=True, kw_only=True)
-class BenchSoakConfig:
+class BenchSoakConfig(SubjectOptions):
     """``freezeframe bench soak``."""
 
     shots: int = 100
@@ -105,7 +107,8 @@ def _window_stats(records: list[dict], size: int) -> list[dict]:
 
 
 def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: float = 0.5,
-             sim_size=(640, 480), keep: int = 0, memory_at=(10, 100), log=print) -> dict:
+             sim_size=(640, 480), keep: int = 0, memory_at=(10, 100), log=print,
+             subject: SubjectOptions = SubjectOptions()) -> dict:
     """Run the soak; returns the result dict (see the module docstring)."""
     data = Path(data)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -123,7 +126,7 @@ def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: flo
             procs.start(f"cam{i:02d}", freezeframe_cmd(
                 "camera", "--rig", RIG, "--connect", endpoint, "--source", "sim", "--sim-index", str(i),
                 "--sim-cameras", str(cameras), "--sim-size", str(sim_size[0]), str(sim_size[1]),
-                "--sim-profile", profile, "--data", str(data / f"cam{i:02d}")))
+                "--sim-profile", profile, *sim_camera_args(subject), "--data", str(data / f"cam{i:02d}")))
         time.sleep(1.0)
         with Node(tool_options(endpoint, data, "soak-bench", rig=RIG), "tool") as node:
             client = RigClient(node)
@@ -175,6 +178,7 @@ def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: flo
     errs = [abs(v) for r in records for v in r.get("true_error_ms", {}).values()]
     return {
         "shots": shots, "cameras": cameras, "profile": profile, "sim_size_wh": list(sim_size),
+        "subject": subject.subject, "motion_speed": subject.motion_speed,
         "wall_s": round(time.monotonic() - t_start, 1),
         "outcomes": outcomes,
         "every_shot_explained": all(r["outcome"] == "complete" or r["reason"] for r in records),
@@ -218,7 +222,8 @@ def main(args: BenchSoakConfig) -> int:
         data = Path(tmp.name)
     try:
         res = run_soak(args.shots, args.cameras, args.profile, data, args.interval_s, tuple(args.sim_size),
-                       args.keep, tuple(args.memory_at), log=(lambda s: None) if args.json else print)
+                       args.keep, tuple(args.memory_at), log=(lambda s: None) if args.json else print,
+                       subject=args)
     finally:
         if tmp is not None:
             tmp.cleanup()

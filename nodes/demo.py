@@ -23,16 +23,19 @@ from nodes.runtime import DEFAULT_PORT, Node, NodeOptions, parse_rerun_option
 from nodes.runtime.options import DEFAULT_DATA
 from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
 from nodes.shoot import RigClient
+from pipeline.options import SubjectOptions, segmenter_for_subject
 from pipeline.report import format_stages, write_report
 from pipeline.shotdir import ShotDir
 from protocol.messages import Status
 
-SEGMENTER_NOTE = ("segmenter: geometry (GrabCut seeded by the projected point cloud), because the simulated subject "
-                  "is a textured cylinder, not a person; the selfie model is for real people")
+
+def sim_camera_args(subject: SubjectOptions) -> list[str]:
+    """The simulated camera's subject flags (``freezeframe camera --sim-subject --motion-speed``)."""
+    return ["--sim-subject", subject.subject, "--motion-speed", repr(float(subject.motion_speed))]
 
 
 @dataclass(frozen=True, kw_only=True)
-class DemoConfig:
+class DemoConfig(SubjectOptions):
     """``freezeframe demo``."""
 
     cameras: int = 8
@@ -121,9 +124,11 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
     port = DEFAULT_PORT if port_free(DEFAULT_PORT) else free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     common = ["--rig", args.rig, "--data", str(data), "--recording-id", session]
-    log(f"freezeframe demo: {args.cameras} simulated cameras, network profile {args.profile}, "
-        f"{args.shots} shot(s); data {data}")
-    log(f"  {SEGMENTER_NOTE}")
+    segmenter, why = segmenter_for_subject(args.subject)
+    speed = f" at motion speed {args.motion_speed:g}" if args.subject == "person" else ""
+    log(f"freezeframe demo: {args.cameras} simulated cameras, subject {args.subject}{speed}, network profile "
+        f"{args.profile}, {args.shots} shot(s); data {data}")
+    log(f"  segmenter: {segmenter} ({why})")
     log(f"  logs: {run_dir / 'logs'}")
     procs = ProcessGroup(run_dir / "logs")
     reports: list[dict] = []
@@ -141,13 +146,13 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
         for i in range(args.cameras):
             procs.start(f"cam{i:02d}", freezeframe_cmd(
                 "camera", *client_common, "--source", "sim", "--sim-index", str(i), "--sim-cameras", str(args.cameras),
-                "--sim-profile", args.profile, "--sim-seed", str(args.seed), "--rerun", "off"))
+                "--sim-profile", args.profile, "--sim-seed", str(args.seed), *sim_camera_args(args), "--rerun", "off"))
         procs.start("geometry", freezeframe_cmd("geometry", *client_common, "--id", "geometry",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "geometry")))
         # Two texture workers: the texture stage runs while nothing else does, one per core.
         for w in range(1, args.texture_workers + 1):
             procs.start(f"texture-{w}", freezeframe_cmd(
-                "texture", *client_common, "--id", f"texture-{w}", "--segmenter", "geometry", "--geometry-wait-s", "120",
+                "texture", *client_common, "--id", f"texture-{w}", "--segmenter", segmenter, "--geometry-wait-s", "120",
                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, f"texture-{w}")))
         procs.start("renderer", freezeframe_cmd("renderer", *client_common, "--id", "renderer",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "renderer")))

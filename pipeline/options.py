@@ -10,6 +10,38 @@ from dataclasses import dataclass
 
 INPAINT_METHODS = ("telea", "ns", "pyramid", "multiview")
 GEOMETRY_WAIT_S = 5.0  # the texture worker waits this long per shot for the geometry
+#: The simulator's subjects (``sim.scene.SUBJECTS``, repeated so the CLI parses without the simulator).
+SIM_SUBJECTS = ("person", "cylinder")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SubjectOptions:
+    """The simulated rig's subject (``--subject``, ``--motion-speed``) of the demo and the benches."""
+
+    subject: str = "person"  # person (walking figure) | cylinder (the paper-check scene, still)
+    motion_speed: float = 1.0  # the person's walk speed factor
+
+
+def segmenter_for_subject(subject: str) -> tuple[str, str]:
+    """The segmenter the pipeline uses on a simulated subject, and why (for the output).
+
+    A person: the selfie model when it is installed (as ``freezeframe process``), else GrabCut
+    seeded from the geometry; the cylinder is no person: GrabCut from the geometry.
+
+    Returns:
+        (kind, reason): kind ``"selfie"`` or ``"geometry"`` (``viewsynth.segment.make_segmenter``).
+    """
+    if subject not in SIM_SUBJECTS:
+        raise ValueError(f"unknown simulated subject {subject!r} (one of {', '.join(SIM_SUBJECTS)})")
+    if subject == "cylinder":
+        return "geometry", ("GrabCut seeded by the projected point cloud, because the subject is a textured "
+                            "cylinder, not a person")
+    from viewsynth.segment import default_model_path
+
+    if default_model_path("selfie").exists():
+        return "selfie", "the person model (installed), because the subject is a walking person"
+    return "geometry", ("GrabCut seeded by the projected point cloud: the subject is a person but the person model "
+                        "is not installed (`freezeframe models install`)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from nodes.commands import command
+from nodes.commands.rig import add_subject_args
 from nodes.runtime import add_node_args
 
 _STAGE_ERRORS = ("pipeline.geometry:GeometryError", "viewsynth.sfm:SfMError", "viewsynth.camera:CalibrationError")
@@ -46,4 +47,5 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--warm-repeat", type=int, default=3, help="runs of the warm (reused calibration) shot; the median is reported")
     p.add_argument("--data-root", default=None, help="the shared real data (default ../shared/data next to the project)")
     p.add_argument("--out", default=None, help="keep the work folders and overlay images here (default: a temporary folder)")
+    add_subject_args(p)  # the sim set's subject
     p.set_defaults(func=command("bench.geometry", "BenchGeometryConfig"))

@@ -6,9 +6,19 @@ import argparse
 
 from nodes.commands import command
 from nodes.runtime.options import add_node_args
+from pipeline.options import SIM_SUBJECTS, SubjectOptions
 
 # Start-up errors of a node (unreachable router, unusable source): one line, exit 1.
 NODE_ERRORS = ("nodes.runtime.errors:NodeStartError", "nodes.sources:SourceError")
+
+
+def add_subject_args(p: argparse.ArgumentParser) -> None:
+    """The simulated rig's subject (``pipeline.options.SubjectOptions``): the demo and every bench that builds one."""
+    g = p.add_argument_group("simulated subject")
+    g.add_argument("--subject", choices=list(SIM_SUBJECTS), default=SubjectOptions.subject,
+                   help="person: a walking figure (default); cylinder: the paper's proxies, still (the paper-check scene)")
+    g.add_argument("--motion-speed", type=float, default=SubjectOptions.motion_speed,
+                   help="the person's walk speed factor (default 1.0)")
 
 
 def register(sub, bench_sub) -> None:
@@ -73,6 +83,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--texture-workers", type=int, default=2, help="texture worker processes (each image goes to one)")
     p.add_argument("--start-timeout-s", type=float, default=120.0)
     p.add_argument("--shot-timeout-s", type=float, default=300.0)
+    add_subject_args(p)
     p.set_defaults(func=command("nodes.demo", "DemoConfig"))
 
     p = sub.add_parser("process", help="the whole pipeline, offline, on photos or synchronised videos you already have")
@@ -98,6 +109,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--profile", default="lan")
     p.add_argument("--runs", type=int, default=3, help="repeat the whole measurement and report medians (default 3)")
+    add_subject_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=command("bench.pipeline", "BenchPipelineConfig"))
 
@@ -109,5 +121,6 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--phase-align", action="store_true")
     p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    add_subject_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=command("bench.sync", "BenchSyncConfig"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from nodes.commands import command
+from nodes.commands.rig import add_subject_args
 
 
 def _security_init(args: argparse.Namespace) -> int:
@@ -45,4 +46,5 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--memory-at", type=int, nargs="+", default=[10, 100], help="shot numbers to sample RSS at")
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.add_argument("--out", default=None, help="also write the JSON result to this file")
+    add_subject_args(p)
     p.set_defaults(func=command("bench.soak", "BenchSoakConfig"))

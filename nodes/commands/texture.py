@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from nodes.commands import command
+from nodes.commands.rig import add_subject_args
 from nodes.runtime import add_node_args
 from pipeline.options import GEOMETRY_WAIT_S, INPAINT_METHODS, SegmenterOptions, TextureOptions
 
@@ -71,5 +72,6 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--out", help="write mask overlays and inpainted backgrounds here (PNG)")
     p.add_argument("--geometry-worker", action="store_true",
                    help="also segment with the geometry worker's output (known cameras; ~15 s more)")
+    add_subject_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=command("bench.texture", "BenchTextureConfig", errors=("viewsynth.segment:ModelError",)))
