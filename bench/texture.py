@@ -1,21 +1,26 @@
 """``freezeframe bench texture``: segmentation speed and IoU, inpainting speed and hole PSNR.
 
-On a simulated shot (``sim.shot.make_sim_shot``, 800x600, the default 8-camera arc):
+On a simulated shot (``sim.shot.make_sim_shot``, 800x600, the default 8-camera arc, the
+walking person by default, ``--subject cylinder`` for the paper-check scene):
 
-- segmentation time per image of the selfie model (default segmenter), pre- and
-  post-processing included (read image -> soft mask + feathered alpha at full size), with
-  the whole frame and with the crop around the geometry's subject;
-- mask IoU (mask >= 0.5 against truth mask >= 128) for every segmenter that applies: the
-  selfie model (whole frame, crop) and GrabCut from the geometry. The simulated subject is a
-  textured cylinder, not a person: the selfie model's IoU there says little, so the bench
-  also runs it on the Pose2Sim frames (a real person) and on ``skimage.data.astronaut()``;
+- segmentation time per image of every segmenter the product offers, JPEG decode and pre-
+  and post-processing included (stored JPEG bytes -> soft mask + feathered alpha at full
+  size): the selfie model with the whole frame and with the crop around the geometry's
+  subject, GrabCut seeded from the geometry, and ``auto`` (selfie, GrabCut where it finds no
+  person);
+- mask IoU (mask >= 0.5 against truth mask >= 128) of each of them. The headline
+  (``headline``) is the segmenter the pipeline uses on that subject
+  (``pipeline.options.segmenter_for_subject``: the selfie model, cropped by the geometry, on
+  the person when it is installed; GrabCut on the cylinder). The bench also runs the selfie
+  model on the Pose2Sim frames (a real person) and on ``skimage.data.astronaut()``;
 - inpainting time per image and PSNR inside the hole against the simulator's true background
   for Telea, Navier-Stokes, the quarter-size pyramid and the multi-view fill. The hole is the
   truth mask dilated by 4 px for every method (the same pixels, so the methods compare), the
   multi-view fill reads the 4 nearest cameras with their true subject masks.
 
-The geometry is the simulator's truth (true cameras and proxies, points sampled on the true
-cylinder and plane): it measures the texture stage, not the geometry worker.
+The geometry is the simulator's truth (true cameras and proxies, foreground points sampled on
+the posed person's mesh or the true cylinder, background points on the plane): it measures the
+texture stage, not the geometry worker.
 ``--geometry-worker`` also runs ``pipeline.geometry.process_shot`` with the known cameras and
 reports the GrabCut / auto IoU with its output.
 """
@@ -36,7 +41,7 @@ import cv2
 import numpy as np
 
 from bench.common import SHARED_DATA
-from pipeline.options import SegmenterOptions
+from pipeline.options import SegmenterOptions, SubjectOptions, segmenter_for_subject
 from pipeline.shotdir import ShotDir
 from viewsynth import imageio
 from viewsynth.inpaint import SourceView, hole_from_mask, inpaint_background
@@ -60,7 +65,8 @@ def iou(mask: np.ndarray, truth: np.ndarray) -> float:
 
 def truth_geometry(truth: dict, n_fg: int = 3000, n_bg: int = 6000, seed: int = 0) -> ShotGeometry:
     """A ShotGeometry from the simulator's truth: true cameras, cylinder and plane, and points
-    sampled on the cylinder's side facing the rig (foreground) and on the plane (background)."""
+    sampled on the subject (the posed person's mesh vertices, else the cylinder's side facing
+    the rig: foreground) and on the plane (background)."""
     rng = np.random.default_rng(seed)
     cams = truth["cameras"]
     cyl, plane = truth["cylinder"], truth["plane"]
@@ -72,6 +78,10 @@ def truth_geometry(truth: dict, n_fg: int = 3000, n_bg: int = 6000, seed: int = 
     phi = rng.uniform(-np.pi * 0.6, np.pi * 0.6, n_fg)
     hgt = rng.uniform(-cyl.half_height, cyl.half_height, n_fg)
     fg = cyl.center + cyl.radius * (np.cos(phi)[:, None] * front + np.sin(phi)[:, None] * side) + hgt[:, None] * cyl.axis
+    if truth.get("meshes"):  # the person, posed at the shot's instant (every camera shares it here)
+        verts = next(iter(truth["meshes"].values()))[0]
+        fg = verts[rng.choice(len(verts), size=min(n_fg, len(verts)), replace=False)]
+        n_fg = len(fg)
     u = np.cross(plane.normal, cyl.axis)
     u /= np.linalg.norm(u)
     v = np.cross(plane.normal, u)
@@ -125,7 +135,7 @@ def pose2sim_frames(frame_index: int = 30) -> dict[str, np.ndarray]:
 
 
 def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None = None, segmenter=None,
-        geometry_worker: bool = False) -> dict:
+        geometry_worker: bool = False, subject: str = "person", motion_speed: float = 1.0) -> dict:
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
 
@@ -138,12 +148,15 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     auto = AutoSegmenter(selfie, grabcut)
     result: dict = {"machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
                                 "load_average_1min": round(os.getloadavg()[0], 2)},
-                    "sim": {"cameras": cameras, "image_size_wh": [800, 600], "seed": seed}}
+                    "sim": {"cameras": cameras, "image_size_wh": [800, 600], "seed": seed, "subject": subject,
+                            "motion_speed": motion_speed}}
     with tempfile.TemporaryDirectory(prefix="ff-bench-texture-") as tmp:
         shot = Path(tmp) / "sim"
-        make_sim_shot(shot, n_cameras=cameras, image_size_wh=(800, 600), seed=seed)
+        make_sim_shot(shot, n_cameras=cameras, image_size_wh=(800, 600), seed=seed, subject=subject,
+                      motion_speed=motion_speed)
         truth = load_truth(shot)
-        images = {c: imageio.read_rgb(ShotDir(shot).frame_jpg(c)) for c in truth["cameras"]}
+        jpegs = {c: ShotDir(shot).frame_jpg(c).read_bytes() for c in truth["cameras"]}
+        images = {c: imageio.decode_image(b) for c, b in jpegs.items()}
         worker_geometry = None
         if geometry_worker:
             from pipeline.geometry import process_shot
@@ -159,11 +172,12 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     seg_min_ms = {k: [] for k in seg_ms}
     ious = {k: [] for k in seg_ms}
     for cam in names:
-        img, tm = images[cam], truth["masks"][cam]
+        img, tm, jpeg = images[cam], truth["masks"][cam], jpegs[cam]
         for key, seg, geo in (("selfie_whole_frame", selfie_whole, None), ("selfie_crop", selfie, geometry),
                               ("geometry_grabcut", grabcut, geometry), ("auto", auto, geometry)):
             reps = repeats if key in ("selfie_whole_frame", "selfie_crop") else 1
-            r, dt = _timed(lambda: segment_image(img, seg, geo, cam), reps)
+            # from the stored JPEG, as the texture stage reads it
+            r, dt = _timed(lambda: segment_image(imageio.decode_image(jpeg), seg, geo, cam), reps)
             seg_ms[key].append(dt * 1000)
             seg_min_ms[key].append(_timed.last_min * 1000)
             ious[key].append(iou(r.mask, tm))
@@ -175,14 +189,20 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
             ious[key] = [iou(segment_image(images[c], seg, worker_geometry, c).mask, truth["masks"][c]) for c in names]
     result["segmentation_ms_per_image"] = round(statistics.median(seg_ms["selfie_whole_frame"]), 2)
     result["segmentation"] = {
-        "note": "median ms per 800x600 image, RGB in -> soft mask and feathered alpha at full size out",
+        "note": "median ms per 800x600 image, JPEG bytes in (decode included) -> soft mask and feathered alpha "
+                "at full size out",
         **{k: {"ms_per_image": round(statistics.median(v), 2), "fastest_run_ms": round(min(seg_min_ms[k]), 2)}
            for k, v in seg_ms.items()},
     }
     result["iou"] = {k: round(float(np.mean(v)), 4) for k, v in ious.items()}
-    result["iou_note"] = ("mean over the cameras, mask >= 0.5 vs truth >= 128; the simulated subject is a textured "
-                          "cylinder, not a person: the selfie model returns an empty mask there (see pose2sim for a "
-                          "person); auto = the texture worker's default (selfie, GrabCut where it finds no person)")
+    kind, why = segmenter_for_subject(subject)
+    head = "selfie_crop" if kind == "selfie" else "geometry_grabcut"  # the texture stage crops to the geometry
+    result["headline"] = {"segmenter": kind, "measured_as": head, "why": why, "iou": result["iou"][head],
+                          "ms_per_image": result["segmentation"][head]["ms_per_image"]}
+    result["iou_note"] = ("mean over the cameras, mask >= 0.5 vs truth >= 128, on the simulated " + subject
+                          + (" (a textured cylinder, not a person: the selfie model finds little there)"
+                             if subject == "cylinder" else " (a walking person)")
+                          + "; auto = the texture worker's default (selfie, GrabCut where it finds no person)")
 
     # --- inpainting ---------------------------------------------------------------------
     inp: dict = {}
@@ -258,7 +278,7 @@ def _box(m: np.ndarray):
 
 
 @dataclass(frozen=True, kw_only=True)
-class BenchTextureConfig(SegmenterOptions):
+class BenchTextureConfig(SegmenterOptions, SubjectOptions):
     """``freezeframe bench texture``."""
 
     cameras: int = 8  # simulated cameras
@@ -276,10 +296,13 @@ def main(args: BenchTextureConfig) -> int:
     kind = args.segmenter if args.segmenter in ("selfie", "onnx") else ("onnx" if args.seg_model else None)
     seg = make_segmenter_from(dataclasses.replace(args, segmenter=kind)) if kind else None
     res = run(cameras=args.cameras, seed=args.seed, repeats=args.repeats, out_dir=args.out, segmenter=seg,
-              geometry_worker=args.geometry_worker)
+              geometry_worker=args.geometry_worker, subject=args.subject, motion_speed=args.motion_speed)
     if args.json:
         print(json.dumps(res))
         return 0
+    h = res["headline"]
+    print(f"segmentation on the simulated {args.subject}, the pipeline's segmenter ({h['segmenter']}: {h['why']}): "
+          f"IoU {h['iou']:.3f}, {h['ms_per_image']:.1f} ms/image with JPEG decode")
     print(f"segmentation (selfie, 800x600, whole frame): {res['segmentation_ms_per_image']:.1f} ms/image "
           f"(load average {res['machine']['load_average_1min']})")
     for k, v in res["segmentation"].items():
