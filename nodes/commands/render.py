@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 
 from nodes.commands import command
+from nodes.commands.rig import add_subject_args
 from pipeline.options import PathOptions
 
 
@@ -92,23 +93,32 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--exposure-spread", type=float, default=0.15,
                    help="for the colour-match check: per-camera exposure gains drawn in 1 +- this (default 0.15)")
     p.add_argument("--out", default=None, help="keep the simulated shot and videos in this folder")
+    add_subject_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=command("bench.render", "BenchRenderConfig"))
 
-    p = bench_sub.add_parser("quality", help="render a held-out real view from the others; PSNR/SSIM vs nearest photo",
-                             description="Renders the view of one real camera from the other cameras (its image "
-                                         "unused) and compares it with its real photo.")
-    p.add_argument("--dataset", required=True,
-                   help="a shot folder (with truth/ for simulated shots), a Middlebury folder with *_par.txt, "
-                        "or the Pose2Sim folder (with --calib)")
-    p.add_argument("--holdout", required=True, help="the held-out camera id (the image's file stem, e.g. dinoSR0008)")
+    p = bench_sub.add_parser("quality", help="render a held-out view from the others; PSNR/SSIM/FLIP vs nearest photo",
+                             description="Renders the view of one camera from the other cameras (its photo unused "
+                                         "by every stage) and compares it with the truth and with the nearest photo. "
+                                         "Without --dataset: the simulated person rig end to end (docs/quality.md).")
+    p.add_argument("--dataset", default=None,
+                   help="default: a new simulated rig; a shot folder (with truth/ for simulated shots), a Middlebury "
+                        "folder with *_par.txt, or the Pose2Sim folder (with --calib)")
+    p.add_argument("--holdout", default=None,
+                   help="the held-out camera id (the image's file stem, e.g. dinoSR0008; simulated shots: cam03)")
     p.add_argument("--calib", default=None, help="calibration file (calibration.json, *_par.txt, .qca.txt)")
     p.add_argument("--frame", type=int, default=0, help="video frame index (Pose2Sim videos)")
     p.add_argument("--colour-match", action="store_true", help="match the source cameras' colours first")
     p.add_argument("--proxies", choices=["auto", "geometry", "masks"], default="auto",
                    help="geometry: the geometry stage's cylinder and planes; masks: a cylinder from the silhouettes "
                         "and a floor-and-wall background (auto: masks for the Pose2Sim videos)")
-    p.add_argument("--save", default=None, metavar="DIR", help="write rendered, real and baseline images here")
+    p.add_argument("--oracle", action="store_true",
+                   help="simulated shots: render from the true proxies, masks, backgrounds and lossless sources "
+                        "(the renderer alone; no geometry, segmentation or inpainting stage)")
+    p.add_argument("--cameras", type=int, default=8, help="cameras of the simulated rig (without --dataset)")
+    add_subject_args(p)
+    p.add_argument("--out", "--save", dest="out", default=None, metavar="DIR",
+                   help="write rendered.png, reference.png, baseline.png and subject_mask.png here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=command("bench.quality", "BenchQualityConfig", errors=(
         "pipeline.render:RenderInputError", "viewsynth.camera:CalibrationError", "builtins:FileNotFoundError")))
