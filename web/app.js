@@ -24,6 +24,7 @@
     welcome: null, rigUp: false, rigText: "", sync: null, camera: null, cameraError: "", activity: null,
     pending: {}, uploading: null, fatal: null, lost: 0, uploads: 0, reconnects: 0, everConnected: false,
     history: [], results: [], debug: Object.assign({}, TEST.debug || {}),
+    previews: 0, lock: {}, settingsReplies: [],
   };
 
   const localUs = () => Math.round((performance.timeOrigin + performance.now()) * 1000);
@@ -188,6 +189,8 @@
       case "web_shoot": onShoot(msg); break;
       case "web_upload_state": onUploadState(msg); break;
       case "web_result": onResult(msg); break;
+      case "web_preview_request": onPreviewRequest(msg); break;
+      case "web_camera_settings": onCameraSettings(msg); break;
       case "web_error":
         showMessage(msg.message);
         event(msg.message, "err");
@@ -590,6 +593,87 @@
     $("result").hidden = false;
     event(`bullet-time video of shot ${m.shot} is ready`, "ok");
     v.play().catch(() => {});
+  }
+
+  // -- the console's requests: thumbnails while it is open, the exposure lock ------------------
+  let previewTimer = null;
+  let previewUntil = 0;
+  function onPreviewRequest(m) {
+    previewUntil = performance.now() + m.lease_ms;
+    clearInterval(previewTimer);
+    previewTimer = m.lease_ms ? setInterval(() => sendPreview(m.max_width_px), m.interval_ms) : null;
+  }
+
+  async function sendPreview(width) {
+    if (performance.now() > previewUntil) { clearInterval(previewTimer); previewTimer = null; return; }
+    const v = $("preview");
+    if (!v.videoWidth || ff.uploading) return;
+    const c = document.createElement("canvas");
+    c.width = Math.min(width, v.videoWidth);
+    c.height = Math.max(1, Math.round(v.videoHeight * c.width / v.videoWidth));
+    c.getContext("2d").drawImage(v, 0, 0, c.width, c.height);
+    const blob = await new Promise((res) => c.toBlob(res, "image/jpeg", 0.6));
+    // a photo upload owns the binary messages: no thumbnail then
+    if (!blob || ff.uploading || !ws || ws.readyState !== WebSocket.OPEN) return;
+    send({ type: "web_preview_begin", size_bytes: blob.size, image_size_wh: [c.width, c.height] });
+    ws.send(blob);
+    ff.previews += 1;
+  }
+
+  // field -> [the capability, its manual mode (constraint, value), unit factor from ours to the browser's]
+  const SETTINGS = {
+    exposure_us: ["exposureTime", ["exposureMode", "manual"], 0.01],   // exposureTime is in 100 us
+    iso: ["iso", ["exposureMode", "manual"], 1],
+    wb_kelvin: ["colorTemperature", ["whiteBalanceMode", "manual"], 1],
+  };
+
+  function currentSettings(track) {
+    const s = track && track.getSettings ? track.getSettings() : {};
+    const out = {};
+    for (const [f, [cap, , k]] of Object.entries(SETTINGS)) if (s[cap] > 0) out[f] = s[cap] / k;
+    return out;
+  }
+
+  async function onCameraSettings(m) {
+    const track = ff.stream && ff.stream.getVideoTracks()[0];
+    const caps = track && track.getCapabilities ? track.getCapabilities() : {};
+    const applied = {};
+    const unsupported = {};
+    if (m.mode === "lock") {
+      for (const [f, [cap, [modeName, modeValue], k]] of Object.entries(SETTINGS)) {
+        if (!(m[f] > 0)) continue;
+        if (!track) { unsupported[f] = "the page has no camera"; continue; }
+        const modes = caps[modeName] || [];
+        if (!(cap in caps) || !modes.includes(modeValue)) {
+          unsupported[f] = `this browser offers no manual ${cap} for this camera`;
+          continue;
+        }
+        try {
+          await track.applyConstraints({ advanced: [{ [modeName]: modeValue, [cap]: m[f] * k }] });
+          applied[f] = m[f];
+        } catch (e) {
+          unsupported[f] = `${e.name}: ${e.message}`;
+        }
+      }
+      Object.assign(ff.lock, applied);
+    } else if (m.mode === "unlock") {
+      if (track && (caps.exposureMode || caps.whiteBalanceMode)) {
+        const back = {};
+        if ((caps.exposureMode || []).includes("continuous")) back.exposureMode = "continuous";
+        if ((caps.whiteBalanceMode || []).includes("continuous")) back.whiteBalanceMode = "continuous";
+        await track.applyConstraints({ advanced: [back] }).catch(() => {});
+      }
+      ff.lock = {};
+    }
+    const reply = { request_id: m.request_id, mode: m.mode, locked: Object.keys(ff.lock).length > 0, applied,
+      unsupported, current: currentSettings(track) };
+    ff.settingsReplies.push(reply);
+    send({ type: "web_settings_reply", ...reply });
+    if (m.mode === "lock") {
+      const no = Object.keys(unsupported);
+      event(no.length ? `exposure lock: this camera cannot apply ${no.join(", ")}` : "exposure and white balance locked",
+        no.length ? "warn" : "ok");
+    }
   }
 
   // -- lifecycle -------------------------------------------------------------------------

@@ -60,6 +60,8 @@ class WebCam:
     refused: dict[str, str] = field(default_factory=dict)       # shot -> the host's reason
     missed: dict[str, Shoot] = field(default_factory=dict)      # triggers that came while it reconnected
     sync_logged: bool = False                                   # the first sync of this connection was logged
+    preview_begin: object = None                                # a web_preview_begin whose JPEG comes next
+    camera_settings: dict = field(default_factory=dict)         # its last settings answer (frame evidence)
 
     def ready_for_shots(self) -> bool:
         return self.ws is not None and self.announced and self.estimator.ready()
@@ -73,6 +75,7 @@ class WebCam:
         self.upload = None
         self.next_burst_mono = 0.0
         self.sync_logged = False
+        self.preview_begin = None
 
 
 def validate_jpeg(data: bytes, declared_wh: list[int]) -> tuple[int, int]:
@@ -115,7 +118,7 @@ def frame_from_upload(c: WebCam, b: WebUploadBegin, jpeg: bytes, size_wh: tuple[
             "browser_uncertainty_ns": int(est.uncertainty_ns), "gateway_uncertainty_ns": int(g_unc),
             "gateway_host_from_local_ns": int(gateway.host_from_local_ns) if gateway is not None else 0,
             "samples": est.samples, "lost": c.lost, "page": b.evidence,
-        }},
+        }, "camera_settings": dict(c.camera_settings)},
     )
 
 

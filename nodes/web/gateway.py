@@ -20,6 +20,7 @@ from websockets.exceptions import ConnectionClosed
 
 from nodes.runtime import Node
 from nodes.runtime.clocksync import HostClockSync
+from nodes.web.camctl import BrowserControls
 from nodes.web.cams import WebCam, browser_sync
 from nodes.web.https import LoopThread
 from protocol.clock import SystemClock
@@ -68,6 +69,7 @@ class Gateway:
         self._rig = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rig")
         self._tokens: dict[str, object] = {}   # cam -> liveliness token; the rig thread's alone
         self._resend: asyncio.Task | None = None
+        self.controls = BrowserControls(self)      # the console's previews and settings for the browser cameras
 
     # -- threads and the loop -----------------------------------------------------------
     def _soon(self, fn, *args) -> None:
@@ -134,6 +136,7 @@ class Gateway:
         node.subscribe(keys.shoot, lambda m, k: self._soon(self.on_shoot, m), Shoot)
         node.subscribe(f"{keys.root}/shot/*/ack/*", lambda m, k: self._soon(self.on_ack, m), FrameAck)
         node.subscribe(keys.result_all, lambda m, k: self._soon(self.on_result, m), Result)
+        self.controls.attach(node)
         sync = HostClockSync(node, self.clock)
         asyncio.run_coroutine_threadsafe(self._attached(node, sync), self.server.loop).result(10)
         threading.Thread(target=sync.run, args=(self.config.resync_s, lambda: self._soon(self.update_rig_state)),

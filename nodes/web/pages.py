@@ -35,7 +35,9 @@ from protocol.messages import (
     WebError,
     WebHello,
     WebPageEvent,
+    WebPreviewBegin,
     WebResult,
+    WebSettingsReply,
     WebUploadBegin,
     WebUploadState,
     WebWelcome,
@@ -219,6 +221,7 @@ class Pages:
             c.next_burst_mono = 0.0
             if msg.ok:
                 gw.declare(c)
+                gw.controls.camera_ready(c)
                 log.info("%s: camera %s %s, a camera of the rig", c.cam, msg.label or "(no label)",
                          "x".join(map(str, msg.size_wh)))
             else:
@@ -229,6 +232,10 @@ class Pages:
             log.log(level, "%s page says (%s): %s", c.cam, msg.code, msg.message)
         elif isinstance(msg, WebUploadBegin):
             await ws.send(encode_json(self._upload_begin(c, msg)))
+        elif isinstance(msg, WebPreviewBegin):
+            gw.controls.preview_begin(c, msg)
+        elif isinstance(msg, WebSettingsReply):
+            gw.controls.settings_reply(c, msg)
 
     def _upload_begin(self, c: WebCam, msg: WebUploadBegin) -> WebUploadState:
         limit = self.gw.max_upload_bytes
@@ -248,6 +255,9 @@ class Pages:
         return WebUploadState(msg.shot, "go", "", 0)
 
     async def _on_chunk(self, c: WebCam, ws: ServerConnection, data: bytes) -> None:
+        if c.preview_begin is not None:  # a thumbnail for the console (the page sends none mid-upload)
+            self.gw.controls.preview_data(c, data)
+            return
         up = c.upload
         if up is None:
             log.warning("%s: binary message of %d bytes with no upload announced: dropped", c.cam, len(data))
