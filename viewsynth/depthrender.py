@@ -143,8 +143,8 @@ def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4,
 
 
 def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray, alpha: np.ndarray | None = None,
-                         conf: np.ndarray | None = None, step_px: int = 4,
-                         max_slope: float = 6.0) -> DepthSource | CameraIssue:
+                         conf: np.ndarray | None = None, step_px: int = 4, max_slope: float = 6.0,
+                         edge_px: float | None = None) -> DepthSource | CameraIssue:
     """A source's depth mesh (once per shot).
 
     Args:
@@ -154,6 +154,9 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
         alpha: (H, W) subject mask; default the depth map's support.
         conf: (H, W) float32 0..1 confidence; default 1.
         step_px, max_slope: see ``depth_mesh``.
+        edge_px: the confidence ramps from 0 at the depth map's edge to 1 this far inside
+            (default ``2 * step_px``): at its silhouette a source sees the surface at grazing
+            angles through the coarsest part of its mesh, and another source sees it better.
 
     Returns:
         ``DepthSource``, or a ``CameraIssue`` ``"no_depth"`` when the depth has no valid pixel.
@@ -168,10 +171,12 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
     verts, px, tris = depth_mesh(grown, cam, step_px, max_slope)
     if len(tris) == 0:
         return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map gives no triangle")
-    c = np.ones(len(px), np.float32)
-    if conf is not None:
-        cf = cv2.dilate(np.asarray(conf, np.float32), np.ones((3, 3), np.uint8))  # the grown rim keeps its neighbours'
-        c = np.maximum(cf[px[:, 1].astype(int), px[:, 0].astype(int)], 1e-3)
+    cf = np.ones(depth.shape, np.float32) if conf is None else np.asarray(conf, np.float32)
+    cf = cv2.dilate(cf, np.ones((3, 3), np.uint8))  # the grown rim keeps its neighbours'
+    edge = cv2.distanceTransform((depth > 0).astype(np.uint8), cv2.DIST_L2, 3)
+    ramp = np.clip((edge + 1.0) / (2.0 * step_px if edge_px is None else edge_px), 0, 1)
+    xi, yi = px[:, 0].astype(int), px[:, 1].astype(int)
+    c = np.maximum(cf[yi, xi] * ramp[yi, xi], 1e-3)
     return DepthSource(cam, np.ascontiguousarray(image), a, verts, px, c, tris)
 
 
@@ -238,15 +243,20 @@ def _roi(virtual: CameraModel, sources: list[DepthSource]) -> tuple[int, int, in
 def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Premultiplied colour (h, w, 3), alpha (h, w) and the weight sum (h, w) of the layers
     (z-test against the front one, unstructured-lumigraph weights)."""
-    front = np.minimum.reduce([l.depth for l in layers])
+    # The front surface is the nearest that some source sees as subject: a mesh's rim past its
+    # own silhouette (alpha 0) must not hide the subject behind it.
+    front = np.minimum.reduce([np.where(l.alpha >= 0.5, l.depth, np.inf) for l in layers])
     tol = np.float32(1.0 + VISIBILITY_TOLERANCE)
+    none = ~np.isfinite(front)
     acc_c = np.zeros(layers[0].colour.shape, np.float32)
     acc_a = np.zeros(front.shape, np.float32)
     acc_w = np.zeros(front.shape, np.float32)
     for l in layers:
         p = l.penalty
         wgt = np.maximum(1.0 - p / np.float32(p_k), 0.0) / (p + np.float32(ULR_EPS_RAD)) * l.conf
-        wgt = np.where(np.isfinite(l.depth) & (l.depth <= front * tol), wgt, 0).astype(np.float32)
+        # the same surface as the front one (a rim past a silhouette, nearer than it, is not)
+        same = (l.depth <= front * tol) & (l.depth * tol >= front)
+        wgt = np.where(np.isfinite(l.depth) & (same | none), wgt, 0).astype(np.float32)
         wa = wgt * l.alpha
         acc_c += wa[:, :, None] * l.colour
         acc_a += wa

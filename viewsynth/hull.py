@@ -252,14 +252,15 @@ def auto_k(n_cameras: int) -> int:
     return 0 if n_cameras < 4 else 1
 
 
-def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], k: int | None = None,
-                voxels: int = 40, pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], voxels: int = 40,
+                pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """The subject's bounding box from the masks' back-projected rays.
 
-    The point nearest (least squares) to the rays through the masks' centroids is the centre;
-    a cube around it sized from the masks' extents (4x the largest half-extent seen by a camera
-    at that depth) is carved coarsely; the box of the surviving voxels, padded by ``pad`` of its
-    size and one coarse voxel, is returned.
+    The median of the closest points of pairs of rays through the masks' centroids is the centre;
+    a cube around it sized from the masks' extents (4x the second largest half-extent seen by a
+    camera at that depth, so that one bad mask does not set it) is carved coarsely with
+    ``auto_k`` (one bad mask tolerated from 4 cameras on, whatever the final carve's k); the box
+    of the surviving voxels, padded by ``pad`` of its size and one coarse voxel, is returned.
 
     Returns:
         (lo (3,), hi (3,)) world corners.
@@ -267,33 +268,40 @@ def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], k
     names = [c for c in cameras if c in masks]
     if len(names) < 2:
         raise ValueError(f"subject_box needs 2 or more cameras with masks, got {len(names)}")
-    A, b, rays = np.zeros((3, 3)), np.zeros(3), []
+    rays = []  # (camera, xs, ys, unit direction of the mask's centroid)
     for c in names:
         cam, m = cameras[c], mask_unit(masks[c]) >= 0.5
         ys, xs = np.nonzero(m)
         if len(xs) == 0:
             continue
         ray = cam.R.T @ np.linalg.solve(cam.K, [xs.mean(), ys.mean(), 1.0])
-        ray /= np.linalg.norm(ray)
-        P = np.eye(3) - np.outer(ray, ray)
-        A += P
-        b += P @ cam.center
-        rays.append((c, xs, ys))
-    centre = np.linalg.lstsq(A, b, rcond=None)[0]
-    half = 0.0
-    for c, xs, ys in rays:
+        rays.append((c, xs, ys, ray / np.linalg.norm(ray)))
+    if len(rays) < 2:
+        raise ValueError("subject_box needs 2 or more non-empty masks")
+    # The centre: the median of the pairwise closest points of the centroid rays (one bad mask
+    # moves only its own pairs; a least-squares point would follow it).
+    mids = []
+    for i in range(len(rays)):
+        for j in range(i + 1, len(rays)):
+            mid = _closest_point(cameras[rays[i][0]].center, rays[i][3], cameras[rays[j][0]].center, rays[j][3])
+            if mid is not None:
+                mids.append(mid)
+    if not mids:
+        raise ValueError("subject_box: the masks' centroid rays are parallel")
+    centre = np.median(np.array(mids), axis=0)
+    halves = []
+    for c, xs, ys, _ in rays:
         cam = cameras[c]
         uv, z = cam.project(centre[None])
-        if z[0] <= 0:
-            continue
-        ext_px = max(np.abs(xs - uv[0, 0]).max(), np.abs(ys - uv[0, 1]).max())
-        half = max(half, ext_px * z[0] / cam.K[0, 0])
-    if half <= 0:
+        if z[0] > 0:
+            ext_px = max(np.abs(xs - uv[0, 0]).max(), np.abs(ys - uv[0, 1]).max())
+            halves.append(ext_px * z[0] / cam.K[0, 0])
+    if not halves:
         raise ValueError("subject_box: the masks' centre is behind every camera")
-    half *= 4.0
+    half = 4.0 * sorted(halves)[-2 if len(halves) > 2 else -1]
     grid = VoxelGrid.around(centre - half, centre + half, voxels)
-    use = {c: cameras[c] for c, _, _ in rays}
-    inside = carve(grid, use, masks, auto_k(len(use)) if k is None else k) > 0
+    use = {r[0]: cameras[r[0]] for r in rays}
+    inside = carve(grid, use, masks, auto_k(len(use))) > 0
     if not inside.any():
         raise ValueError("subject_box: the masks' cones do not intersect (calibration or masks wrong)")
     idx = np.argwhere(inside)
@@ -301,6 +309,21 @@ def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], k
     hi = grid.origin + grid.voxel_m * (idx.max(axis=0) + 1)
     margin = pad * (hi - lo) + grid.voxel_m
     return lo - margin, hi + margin
+
+
+def _closest_point(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray) -> np.ndarray | None:
+    """The midpoint of the closest points of two rays (unit directions), None when parallel or
+    when it lies behind either camera."""
+    b = float(d1 @ d2)
+    den = 1.0 - b * b
+    if den < 1e-9:
+        return None
+    w = c1 - c2
+    s = (b * (d2 @ w) - d1 @ w) / den
+    t = ((d2 @ w) - b * (d1 @ w)) / den
+    if s <= 0 or t <= 0:
+        return None
+    return 0.5 * (c1 + s * d1 + c2 + t * d2)
 
 
 def _mesh(field: np.ndarray, grid: VoxelGrid, fallback: float) -> tuple[np.ndarray, np.ndarray]:
@@ -353,7 +376,7 @@ def visual_hull(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
 def _carve_hull(cameras, masks, names, sdf, box, voxels, k, tolerance_px, issues) -> Hull:
     use = {c: cameras[c] for c in names}
     k = auto_k(len(use)) if k is None else int(k)
-    lo, hi = subject_box(use, masks, k) if box is None else box
+    lo, hi = subject_box(use, masks) if box is None else box
     grid = VoxelGrid.around(lo, hi, voxels)
     clip_m = 3.0 * grid.voxel_m  # the field is only needed near the surface
     field = carve(grid, use, masks, k, tolerance_px, clip_m, sdf_px=sdf)

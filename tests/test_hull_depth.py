@@ -1,0 +1,296 @@
+"""Visual hull, per-camera hull depth, photo-consistency refinement and the depth-mesh renderer on
+an analytic sphere: its masks, depth and (solid-textured) photos are ray-cast exactly, and the
+visual hull of its masks is known in closed form (a point is inside camera j's silhouette cone
+when the angle between ``X - C_j`` and ``c - C_j`` is at most ``asin(r / |c - C_j|)``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.scene import look_at_pose
+from viewsynth.camera import CameraModel
+from viewsynth.depthrender import depth_mesh, prepare_depth_source, render_depth_view
+from viewsynth.hull import (CameraIssue, VoxelGrid, hull_depth, hull_depths, screen_masks, subject_box,
+                            visual_hull)
+from viewsynth.metrics import psnr
+from viewsynth.planesweep import refine_depth_photo
+from viewsynth.raster import rasterize
+
+pytestmark = pytest.mark.unit
+
+CENTRE = np.array([0.05, -0.02, 0.03])  # off the origin, so nothing relies on a centred subject
+RADIUS_M = 0.5
+SIZE_WH = (400, 300)
+FOCAL_PX = 500.0
+RING_M = 3.0
+TEXTURE_FREQ = np.array([[9.0, 4.0, 0.0], [0.0, 7.0, 5.0], [6.0, 0.0, -8.0]])  # rad/m per channel
+TEXTURE_AMP = 90.0
+
+
+def ring(n: int, elevations_deg=(20.0, -20.0), azimuth0_deg: float = 0.0, step_deg: float | None = None):
+    """n cameras around CENTRE at RING_M, elevations alternating, looking at CENTRE."""
+    step = 360.0 / n if step_deg is None else step_deg
+    cams = {}
+    for i in range(n):
+        az, el = np.radians(azimuth0_deg + step * i), np.radians(elevations_deg[i % len(elevations_deg)])
+        C = CENTRE + RING_M * np.array([np.cos(el) * np.sin(az), -np.sin(el), -np.cos(el) * np.cos(az)])
+        R, t = look_at_pose(C, CENTRE)
+        K = [[FOCAL_PX, 0, SIZE_WH[0] / 2 - 0.3], [0, FOCAL_PX, SIZE_WH[1] / 2 + 0.2], [0, 0, 1]]
+        cams[f"c{i}"] = CameraModel(f"c{i}", SIZE_WH, K, np.zeros(5), R, t)
+    return cams
+
+
+def pixel_rays(cam: CameraModel, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """(N, 3) world directions with camera z = 1 (so a ray parameter is the depth)."""
+    d_cam = np.stack([xs, ys, np.ones_like(xs)], -1).astype(float) @ np.linalg.inv(cam.K).T
+    return d_cam @ cam.R
+
+
+def sphere_view(cam: CameraModel, texture_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact (H, W) uint8 mask, (H, W) float32 depth (0 = none) and (H, W, 3) uint8 solid-textured
+    photo (sinusoids of ``TEXTURE_FREQ * texture_scale``)."""
+    w, h = cam.image_size_wh
+    ys, xs = np.mgrid[0:h, 0:w]
+    d = pixel_rays(cam, xs.ravel(), ys.ravel())
+    oc = cam.center - CENTRE
+    a, b, c = (d * d).sum(1), 2 * d @ oc, oc @ oc - RADIUS_M**2
+    disc = b * b - 4 * a * c
+    hit = disc >= 0
+    t = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0)
+    X = cam.center + t[:, None] * d
+    rgb = np.where(hit[:, None], 127.5 + TEXTURE_AMP * np.sin(X @ (texture_scale * TEXTURE_FREQ).T), 0)
+    return ((hit * 255).reshape(h, w).astype(np.uint8), t.reshape(h, w).astype(np.float32),
+            np.clip(rgb + 0.5, 0, 255).astype(np.uint8).reshape(h, w, 3))
+
+
+def analytic_hull_depth(cam: CameraModel, voters: dict[str, CameraModel], xs, ys, k: int = 0) -> np.ndarray:
+    """Depth of the first point along each pixel's ray inside all but k of the voters' sphere cones
+    (the exact visual hull of exact masks), to 0.25 mm (a 5 mm search, then 0.25 mm steps
+    behind the last point found outside); 0 where none."""
+    d = pixel_rays(cam, xs, ys)
+
+    def inside(ts: np.ndarray) -> np.ndarray:  # ts (N, S) -> (N, S) bool
+        X = cam.center + ts[:, :, None] * d[:, None, :]
+        outside = np.zeros(ts.shape, int)
+        for v in voters.values():
+            axis = CENTRE - v.center
+            dist = np.linalg.norm(axis)
+            rel = X - v.center
+            cos_pt = (rel @ axis) / (np.linalg.norm(rel, axis=-1) * dist)
+            outside += cos_pt < np.cos(np.arcsin(RADIUS_M / dist))
+        return outside <= k
+
+    dist_c = np.linalg.norm(cam.center - CENTRE)
+    coarse = np.arange(dist_c - 2 * RADIUS_M, dist_c + RADIUS_M, 5e-3)
+    hit = inside(np.broadcast_to(coarse, (len(d), len(coarse))))
+    t0 = coarse[np.maximum(np.argmax(hit, axis=1) - 1, 0)]
+    fine = t0[:, None] + np.arange(0, 5.25e-3, 2.5e-4)[None, :]
+    hit_f = inside(fine)
+    t = fine[np.arange(len(d)), np.argmax(hit_f, axis=1)]
+    return np.where(hit.any(axis=1), t, 0.0)
+
+
+def interior_pixels(mask: np.ndarray, margin_px: int, every: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels at least ``margin_px`` inside the mask (subsampled): a grazing ray's depth is ill-conditioned."""
+    import cv2
+
+    inner = cv2.erode(mask, np.ones((2 * margin_px + 1,) * 2, np.uint8)) > 0
+    ys, xs = np.nonzero(inner)
+    return xs[::every], ys[::every]
+
+
+@pytest.fixture(scope="module")
+def scene8():
+    cams = ring(8)
+    views = {c: sphere_view(cam) for c, cam in cams.items()}
+    masks = {c: v[0] for c, v in views.items()}
+    return cams, views, masks
+
+
+# --- rasteriser --------------------------------------------------------------------------------
+
+def test_rasterize_square_has_no_cracks_and_nearest_wins():
+    px = np.array([[10.3, 10.7], [50.2, 10.1], [10.6, 40.9], [50.8, 40.4]])
+    tris = np.array([[0, 1, 2], [1, 3, 2]])
+    r = rasterize(px, np.full(4, 2.0), tris, (64, 48))
+    # the pixel centres inside the quad (edges are straight between the corners): all drawn, once
+    ys, xs = np.nonzero(r.hit)
+    assert r.hit[11:40, 11:50].all() and not r.hit[:10].any() and not r.hit[:, :10].any()
+    assert np.allclose(r.depth[r.hit], 2.0)
+    # a nearer triangle over part of it wins the z-test there and only there
+    px2 = np.vstack([px, [[20, 15], [30, 15], [20, 30]]])
+    r2 = rasterize(px2, np.r_[np.full(4, 2.0), np.full(3, 1.0)], np.vstack([tris, [[4, 5, 6]]]), (64, 48))
+    assert r2.triangle[20, 22] == 2 and r2.depth[20, 22] == pytest.approx(1.0)
+    assert r2.triangle[35, 45] in (0, 1) and r2.depth[35, 45] == pytest.approx(2.0)
+
+
+def test_convention_rasterize_interpolates_depth_and_attributes_perspective_correctly():
+    """A tilted plane's corners drawn in a pinhole camera: every pixel's depth is the plane's
+    along its ray, and an attribute linear on the plane (its world x) is exact, not screen-linear."""
+    cam = CameraModel("c", (80, 60), [[70, 0, 40], [0, 70, 30], [0, 0, 1]])
+    quad = np.array([[-1.0, -0.8, 2.0], [1.0, -0.8, 4.0], [-1.0, 0.8, 2.0], [1.0, 0.8, 4.0]])
+    uv, z = cam.project(quad)
+    r = rasterize(uv, z, np.array([[0, 1, 2], [1, 3, 2]]), cam.image_size_wh, attrs=quad[:, :1])
+    ys, xs = np.nonzero(r.hit)
+    d = pixel_rays(cam, xs, ys)  # camera = world here; plane z = 3 + x
+    t = 3.0 / (d[:, 2] - d[:, 0])
+    assert np.abs(r.depth[ys, xs] - t).max() < 1e-4
+    assert np.abs(r.attrs[ys, xs, 0] - t * d[:, 0]).max() < 1e-4
+
+
+# --- hull -----------------------------------------------------------------------------------------
+
+def test_subject_box_contains_the_sphere_and_is_sized_to_it(scene8):
+    cams, _, masks = scene8
+    lo, hi = subject_box(cams, masks)
+    assert np.all(lo < CENTRE - RADIUS_M) and np.all(hi > CENTRE + RADIUS_M)
+    assert np.all(hi - lo < 4 * RADIUS_M), "the box is sized to the subject, not to the rig"
+
+
+def test_hull_depth_matches_the_exact_visual_hull_within_a_voxel(scene8):
+    cams, views, masks = scene8
+    hull = visual_hull(cams, masks, voxels=80, k=0, tolerance_px=0.0)
+    assert hull.issues == () and hull.k == 0 and len(hull.triangles) > 1000
+    for c in ("c0", "c3"):
+        d = hull_depth(hull, cams[c])
+        xs, ys = interior_pixels(masks[c], margin_px=10)
+        ref = analytic_hull_depth(cams[c], cams, xs, ys)
+        assert np.all(ref > 0) and np.all(d[ys, xs] > 0)
+        err = np.abs(d[ys, xs] - ref)
+        # the masks' half-pixel quantisation at 3 m is 3 mm, a third of the 16 mm voxel
+        assert err.max() < hull.grid.voxel_m, f"{c}: max error {err.max() * 1000:.1f} mm"
+        # the hull contains the sphere: never behind its surface by more than a voxel
+        assert np.all(d[ys, xs] <= views[c][1][ys, xs] + hull.grid.voxel_m)
+
+
+def test_one_corrupted_mask_is_reported_and_the_k1_hull_stays_right(scene8):
+    cams, _, masks = scene8
+    bad = dict(masks)
+    bad["c5"] = np.zeros_like(masks["c5"])  # a mask of something else: a disc in a corner, clear of the sphere
+    bad["c5"][np.hypot(*np.mgrid[-50:250, -50:350]) < 40] = 255
+    hull = visual_hull(cams, bad, voxels=80, tolerance_px=0.0)
+    assert hull.k == 1  # 8 cameras: one bad mask tolerated
+    assert [(i.camera, i.reason) for i in hull.issues] == [("c5", "inconsistent")]
+    assert "c5" not in hull.cameras
+    # carved with the bad mask and k=1, not checked: the bad camera's vote is outvoted
+    robust = visual_hull(cams, bad, voxels=80, k=1, tolerance_px=0.0, check_consistency=False)
+    good = {c: cam for c, cam in cams.items() if c != "c5"}
+    for c in ("c0", "c2"):
+        xs, ys = interior_pixels(masks[c], margin_px=10)
+        ref = analytic_hull_depth(cams[c], good, xs, ys, k=0)
+        d = hull_depth(robust, cams[c])[ys, xs]
+        assert np.abs(d - ref).max() < robust.grid.voxel_m
+    # and with k=0 the same bad mask carves the sphere away: the tolerance is what saves it
+    fragile = visual_hull(cams, bad, voxels=80, k=0, tolerance_px=0.0, check_consistency=False)
+    assert fragile.occupancy.sum() < 0.2 * robust.occupancy.sum()
+
+
+def test_empty_and_full_masks_are_reported_and_left_out(scene8):
+    cams, _, masks = scene8
+    m = dict(masks)
+    m["c1"] = np.zeros_like(masks["c1"])
+    m["c2"] = np.full_like(masks["c2"], 255)
+    usable, issues = screen_masks(cams, m)
+    assert [(i.camera, i.reason) for i in issues] == [("c1", "empty_mask"), ("c2", "full_mask")]
+    assert "c1" not in usable and "c2" not in usable and len(usable) == 6
+    hull = visual_hull(cams, m, voxels=48)
+    assert {"c1", "c2"}.isdisjoint(hull.cameras) and hull.occupancy.any()
+    assert {(i.camera, i.reason) for i in hull.issues} >= {("c1", "empty_mask"), ("c2", "full_mask")}
+
+
+def test_no_valid_depth_is_a_named_issue(scene8):
+    cams, views, masks = scene8
+    hull = visual_hull(cams, masks, voxels=48)
+    away = CameraModel("away", SIZE_WH, cams["c0"].K, np.zeros(5), *look_at_pose(CENTRE + [0, 0, -3.0], CENTRE + [0, 0, -6.0]))
+    depths, confs, issues = hull_depths(hull, {**cams, "away": away}, masks, names=["c0", "away"])
+    assert list(depths) == ["c0"] and list(confs) == ["c0"]
+    assert [(i.camera, i.reason) for i in issues] == [("away", "no_depth")]
+    c = confs["c0"]
+    assert c.max() == pytest.approx(1.0) and np.all(c[depths["c0"] == 0] == 0)
+    issue = prepare_depth_source(cams["c0"], views["c0"][2], np.zeros_like(views["c0"][1]))
+    assert isinstance(issue, CameraIssue) and (issue.camera, issue.reason) == ("c0", "no_depth")
+
+
+def test_voxel_grid_covers_its_box():
+    g = VoxelGrid.around(np.array([0, 0, 0.0]), np.array([1.0, 0.5, 0.25]), 11)
+    assert g.voxel_m == pytest.approx(0.1) and g.shape == (11, 6, 4)
+    c = g.centres()
+    assert c.shape == (11 * 6 * 4, 3) and np.allclose(c[-1], [1.0, 0.5, 0.3])
+
+
+# --- photo-consistency ---------------------------------------------------------------------------
+
+def test_refine_depth_photo_pulls_a_wrong_depth_onto_the_textured_surface():
+    """Neighbours 25 degrees apart (a 12 mm depth error moves a pixel by about 1.2 px), a texture
+    of 13 px periods (a smooth one matches at every offset: NCC ignores a linear ramp's shift)."""
+    cams = ring(3, elevations_deg=(0.0,), step_deg=25.0)
+    views = {c: sphere_view(cam, texture_scale=8.0) for c, cam in cams.items()}
+    _, true_d, img = views["c1"]
+    start = np.where(true_d > 0, true_d + 0.012, 0).astype(np.float32)  # 12 mm behind the surface
+    refined, conf = refine_depth_photo(start, cams["c1"], img, [(cams[c], views[c][2]) for c in ("c0", "c2")],
+                                       offsets_m=np.linspace(-0.03, 0.01, 41))
+    xs, ys = interior_pixels(views["c1"][0], margin_px=12, every=1)
+    kept = conf[ys, xs] > 0
+    assert kept.mean() > 0.95
+    err = np.abs(refined[ys, xs] - true_d[ys, xs])
+    assert np.median(np.abs(start[ys, xs] - true_d[ys, xs])) == pytest.approx(0.012, abs=1e-4)
+    # 1 mm is a tenth of a pixel of parallax here; the sub-step parabola gets under that
+    assert np.median(err[kept]) < 0.0005 and np.percentile(err[kept], 90) < 0.001
+    assert np.all(refined[true_d == 0] == 0)
+
+
+# --- rendering ------------------------------------------------------------------------------------
+
+def test_depth_mesh_splits_at_a_depth_jump():
+    cam = CameraModel("c", (64, 48), [[60, 0, 32], [0, 60, 24], [0, 0, 1]])
+    d = np.full((48, 64), 2.0, np.float32)
+    d[:, 32:] = 3.0  # a step: 1 m over 4 px at 2 m is far steeper than 6 x 4 px x 2 m / 60 px
+    verts, px, tris = depth_mesh(d, cam, step_px=4)
+    spans = px[tris][:, :, 0]
+    assert not np.any((spans.min(axis=1) < 32) & (spans.max(axis=1) >= 32)), "a triangle bridges the step"
+    # every other cell is kept: columns 0-28 (7 cells) | 32-63 (8), rows 0-44 and 44-47 (12)
+    assert len(tris) == 2 * (7 + 8) * 12
+
+
+def test_render_at_a_source_gives_back_its_photo():
+    cams = ring(3, elevations_deg=(0.0,), step_deg=20.0)
+    srcs = {}
+    for c, cam in cams.items():
+        mask, depth, img = sphere_view(cam)
+        srcs[c] = prepare_depth_source(cam, img, depth, mask)
+    out = render_depth_view(cams["c1"], srcs, n_blend=2, n_fill=0)
+    mask, _, img = sphere_view(cams["c1"])
+    assert out.blended[0] == "c1"
+    inner = interior_pixels(mask, margin_px=3, every=1)
+    assert psnr(out.rgb[inner[1], inner[0]], img[inner[1], inner[0]]) > 40
+
+
+def test_render_between_two_sources_matches_the_true_view():
+    """Sources at -10 and +10 degrees with their exact depth, the virtual camera at 0.
+
+    The bound, from the geometry: the grid mesh (one vertex per 4 px on a sphere of r = 83 px)
+    is a chord surface, at most ``s^2 / (8 r) = 0.024 px`` (1.5 mm at 3 m) inside the sphere,
+    which the 10-degree baseline moves by ``1.5 mm x sin(10 deg) / 6 mm/px < 0.05 px`` in the
+    virtual view; the texture's steepest slope is ``90 x 10 rad/m x 6 mm/px = 5.4`` grey levels
+    per pixel, so the inside error is under 0.3 grey levels plus bilinear resampling of that
+    smooth texture (curvature ``90 x (10 x 6e-3)^2 / 8 = 0.04``) and 8-bit rounding (0.29 rms):
+    well above 40 dB inside. The whole frame adds the silhouette's edge: binary masks resampled
+    bilinearly give up to half a pixel of edge error, about 2 x pi x 83 = 520 edge pixels of
+    rms 70 over 120 000 px: 10 log10(255^2 x 120000 / (520 x 70^2)) = 30 dB.
+    """
+    cams = ring(3, elevations_deg=(0.0,), azimuth0_deg=-10.0, step_deg=10.0)
+    virtual = cams.pop("c1")
+    srcs = {}
+    for c, cam in cams.items():
+        mask, depth, img = sphere_view(cam)
+        srcs[c] = prepare_depth_source(cam, img, depth, mask)
+    out = render_depth_view(virtual, srcs, n_blend=2, n_fill=0)
+    mask, _, truth = sphere_view(virtual)
+    assert set(out.blended) == {"c0", "c2"}
+    xs, ys = interior_pixels(mask, margin_px=2, every=1)
+    inside = psnr(out.rgb[ys, xs], truth[ys, xs])
+    whole = psnr(out.rgb, truth)
+    assert inside > 40.0, f"inside the silhouette {inside:.2f} dB"
+    assert whole > 30.0, f"whole frame {whole:.2f} dB"
+    assert out.coverage[ys, xs].all()
