@@ -68,6 +68,10 @@ def wait_until(cond, timeout_s: float, what: str) -> None:
         raise AssertionError(f"timed out waiting for {what}")
 
 
+# rerun.ColorModel's values (L, RGB, RGBA, BGR, BGRA) -> channels; a colour model is absent for one channel
+RERUN_COLOR_MODEL_CHANNELS = {1: 1, 2: 3, 3: 4, 4: 3, 5: 4}
+
+
 class RrdContents:
     """What an ``.rrd`` file holds, read back with rerun-sdk's own reader (``rerun.chunk.RrdReader``).
 
@@ -108,12 +112,22 @@ class RrdContents:
         return np.asarray(mats[-1][0], float).reshape(3, 3).T, np.asarray(ts[-1][0], float)
 
     def image_shape(self, entity: str) -> tuple[int, ...]:
-        """(H, W, C) of the last image logged at ``entity`` (an encoded JPEG/PNG, decoded here)."""
+        """The numpy shape of the last image logged at ``entity``: (H, W, C), or (H, W) for one channel.
+
+        An encoded JPEG/PNG is decoded here; a raw ``Image``/``SegmentationImage``/``DepthImage``
+        is read from its format (width, height, colour model)."""
         import cv2
         import numpy as np
 
         blobs = self.values(entity, "EncodedImage:blob")
-        assert blobs, f"no encoded image at {entity}: {sorted(self.rows)}"
-        img = cv2.imdecode(np.asarray(blobs[-1][0], np.uint8), cv2.IMREAD_UNCHANGED)
-        assert img is not None, f"the image at {entity} does not decode"
-        return img.shape
+        if blobs:
+            img = cv2.imdecode(np.asarray(blobs[-1][0], np.uint8), cv2.IMREAD_UNCHANGED)
+            assert img is not None, f"the image at {entity} does not decode"
+            return img.shape
+        for archetype in ("Image", "SegmentationImage", "DepthImage"):
+            formats = self.values(entity, f"{archetype}:format")
+            if formats:
+                fmt = formats[-1][0]
+                channels = RERUN_COLOR_MODEL_CHANNELS.get(fmt["color_model"], 1)
+                return (fmt["height"], fmt["width"]) + ((channels,) if channels > 1 else ())
+        raise AssertionError(f"no image at {entity}: {sorted(self.rows)}")

@@ -10,9 +10,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from nodes.runtime.procs import free_port
-from tests.conftest import wait_until
+from tests.conftest import RrdContents, wait_until
 
 pytest.importorskip("pycolmap")
 
@@ -25,10 +26,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.timeout(180)
 def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
-    from nodes.cli import build_parser
     from nodes.runtime import Node
+    from nodes.runtime.options import NodeOptions
     from protocol.messages import GeometryMsg, ShotReady, Status
     from sim.shot import make_sim_shot
+    from viewsynth.camera import CameraModel
 
     data = tmp_path / "data"
     shots = {}
@@ -41,8 +43,7 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
     port = free_port()
     rig = f"g{os.getpid()}"
     rrd = tmp_path / "geo.rrd"
-    args = build_parser().parse_args(["host", "--listen", f"tcp/127.0.0.1:{port}", "--data", str(data),
-                                      "--id", "router", "--rig", rig])
+    args = NodeOptions(rig=rig, mode="router", listen=(f"tcp/127.0.0.1:{port}",), node_id="router", data=str(data))
     old_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     proc = None
     try:
@@ -82,7 +83,17 @@ def test_geometry_node_processes_shots_and_reuses_the_calibration(tmp_path):
             assert "sfm" in done[0].message and "reuse" in done[1].message
             proc.send_signal(signal.SIGTERM)
             assert proc.wait(20) == 0
-        assert rrd.is_file() and rrd.stat().st_size > 10_000
+        # the recording, read back: every camera's frustum and photo, the points and the proxies; the
+        # entities are static, so the last pose logged is the second shot's
+        rec = RrdContents(rrd)
+        assert {f"/world/cams/{c}/image" for c in cams} | {"/world/points", "/world/proxies/cylinder",
+                                                           "/world/proxies/plane"} <= set(rec.rows)
+        cam = CameraModel.from_dict(cams[0], got[-1].geometry["cameras"][cams[0]])
+        R, t = rec.pose(f"/world/cams/{cams[0]}")
+        np.testing.assert_allclose(R, cam.R, atol=1e-6)
+        np.testing.assert_allclose(t, cam.t, atol=1e-6)
+        assert rec.image_shape(f"/world/cams/{cams[0]}/image") == (480, 640, 3)
+        assert len(rec.values("/world/points", "Points3D:positions")[-1]) == got[-1].points.shape[0]
     except AssertionError:
         if proc is not None:
             if proc.poll() is None:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import RrdContents
 from viewsynth.camera import CameraModel
 from viewsynth.colormatch import brightness_jumps, match_colours, solve_gains
 from viewsynth.metrics import psnr, ssim
@@ -400,7 +401,15 @@ def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):
         viz.log_render_frame(rec, k, data["c00"][0], cam)
     viz.log_virtual_path(None, path)  # off: a no-op
     rec.flush()
-    assert (tmp_path / "r.rrd").stat().st_size > 5000
+    del rec
+    got = RrdContents(tmp_path / "r.rrd")
+    assert {f"/world/virtual/{k}" for k in range(5)} | {"/world/virtual/current", "/render/frame"} <= set(got.rows)
+    for k in (0, 4):
+        R, t = got.pose(f"/world/virtual/{k}")
+        np.testing.assert_allclose(R, path.cameras[k].R, atol=1e-6)
+        np.testing.assert_allclose(t, path.cameras[k].t, atol=1e-6)
+    np.testing.assert_allclose(got.pose("/world/virtual/current")[0], path.cameras[-1].R, atol=1e-6)
+    assert got.rows["/render/frame"] == 5 and got.image_shape("/render/frame") == data["c00"][0].shape
 
 
 # --------------------------------------------------------------------------- benches on the simulator

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from nodes import cli
+from tests.conftest import RrdContents
 from viewsynth import stereo
 from viewsynth.imageio import read_rgb, write_image
 from viewsynth.metrics import psnr
@@ -324,7 +325,13 @@ def test_rerun_save_writes_a_recording(tmp_path, pair):
     rrd = tmp_path / "rec" / "stereo.rrd"
     rc = cli.main(["stereo", str(lp), str(rp), "--rectified", "--focal", "100", "--baseline", "0.1", "--to-right",
                    "--out", str(tmp_path / "o"), "--rerun", "save", str(rrd)])
-    assert rc == 0 and rrd.is_file() and rrd.stat().st_size > 10_000
+    assert rc == 0
+    got = RrdContents(rrd)
+    assert {f"/stereo/{e}" for e in ("left", "right", "disparity", "novel", "mask", "points")} <= set(got.rows)
+    assert got.image_shape("/stereo/left") == got.image_shape("/stereo/novel") == (H, W, 3)
+    assert got.image_shape("/stereo/mask") == (H, W)
+    points = json.loads((tmp_path / "o" / "stereo.json").read_text())["points"]
+    assert len(got.values("/stereo/points", "Points3D:positions")[-1]) == points > 0
 
 
 def test_bad_rerun_option_is_a_clear_error(tmp_path, pair, capsys):

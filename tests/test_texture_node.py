@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from nodes.runtime.procs import free_port, stop_process
-from tests.conftest import wait_until
+from tests.conftest import RrdContents, wait_until
 
 pytestmark = pytest.mark.process
 
@@ -112,4 +112,10 @@ def test_rerun_logging_of_a_texture(tmp_path):
     viz.log_texture(rec, "cam00", img, make_textures(img, m, m, img))
     viz.log_texture(None, "cam00", img, make_textures(img, m, m, img))  # off: a no-op
     rec.flush()
-    assert (tmp_path / "t.rrd").stat().st_size > 1000
+    del rec
+    got = RrdContents(tmp_path / "t.rrd")
+    cam = "/world/cams/cam00"
+    assert {f"{cam}/image", f"{cam}/mask", f"{cam}/background"} <= set(got.rows)
+    assert got.image_shape(f"{cam}/image") == (30, 40, 3) and got.image_shape(f"{cam}/background") == (30, 40, 3)
+    assert got.image_shape(f"{cam}/mask") == (30, 40)
+    assert sum(got.values(f"{cam}/mask", "SegmentationImage:buffer")[-1][0]) == 20 * 20  # class 1 = the subject
