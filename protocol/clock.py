@@ -29,6 +29,7 @@ from protocol.constants import (
     CLOCK_WINDOW_SAMPLES,
     NS_PER_S,
     TRIGGER_ALLOWANCE_NS,
+    TRIGGER_RETRANSMIT_NS,
     TRIGGER_UNCERTAINTY_SIGMAS,
 )
 
@@ -231,16 +232,30 @@ def single_exchange_estimate(t0_ns: int, t1_ns: int, t2_ns: int, t3_ns: int) -> 
 
 def plan_capture_at_ns(now_host_ns: int, delays_ns: list[float], uncertainties_ns: list[float],
                        allowance_ns: int = TRIGGER_ALLOWANCE_NS,
-                       sigmas: float = TRIGGER_UNCERTAINTY_SIGMAS) -> int:
+                       sigmas: float = TRIGGER_UNCERTAINTY_SIGMAS, retransmit_ns: int = 0) -> int:
     """When to capture: far enough ahead for the trigger to reach every live camera.
 
-    ``capture_at = now + max_i(delay_i + sigmas * uncertainty_i) + allowance`` (host clock, ns).
-    With no camera estimates yet the allowance alone is used.
+    ``capture_at = now + max_i(delay_i + sigmas * uncertainty_i) + retransmit + allowance`` (host
+    clock, ns). ``retransmit_ns``: one retransmission of the trigger on a lossy link (a TCP loss
+    is resent after the retransmission timeout; a repeated trigger would queue behind the lost
+    one on the same connection, so only the lead can cover it); 0 on a clean link. With no camera
+    estimates yet the allowance (and the retransmission) alone are used.
     """
     if len(delays_ns) != len(uncertainties_ns):
         raise ValueError("delays_ns and uncertainties_ns differ in length")
+    if retransmit_ns < 0:
+        raise ValueError("retransmit_ns must be >= 0")
     worst = max((d + sigmas * u for d, u in zip(delays_ns, uncertainties_ns)), default=0.0)
-    return int(now_host_ns + max(0.0, worst) + allowance_ns)
+    return int(now_host_ns + max(0.0, worst) + retransmit_ns + allowance_ns)
+
+
+def trigger_retransmit_ns(lost_per_camera: list[int], retransmit_ns: int = TRIGGER_RETRANSMIT_NS) -> int:
+    """The lead a trigger needs for one retransmission: ``retransmit_ns`` when any camera's link lost a message.
+
+    ``lost_per_camera``: each camera's lost clock exchanges (``ClockReport.lost``), the only sign
+    of a lossy link the host has; a link that lost none so far gets no extra lead.
+    """
+    return int(retransmit_ns) if any(n > 0 for n in lost_per_camera) else 0
 
 
 def nearest_frame_ns(frame_times_ns: np.ndarray, target_ns: int) -> tuple[int, int]:

@@ -20,6 +20,7 @@ CLOCK_WATCH_BRACKET_NS = 500_000             # a comparison whose monotonic read
 # Trigger
 TRIGGER_ALLOWANCE_NS = 100 * NS_PER_MS       # the paper's allowance
 TRIGGER_UNCERTAINTY_SIGMAS = 3.0             # added on top of the largest one-way delay
+TRIGGER_RETRANSMIT_NS = 200 * NS_PER_MS      # one TCP retransmission (Linux's minimum RTO; sim.network's RETRANSMIT_NS)
 FRAME_DEADLINE_NS = 8 * NS_PER_S             # frames arriving after capture_at + this are late
 CAMERA_RESEND_PERIOD_NS = 1 * NS_PER_S       # an un-acknowledged frame is sent again this often
 RESUME_GRACE_NS = 6 * NS_PER_S               # a shot left capturing by a host restart waits at least this for its frames

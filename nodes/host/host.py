@@ -22,7 +22,7 @@ from nodes.host.shots import ShotRecorder, ShotState, new_shot_id, shot_from_rec
 from nodes.host.work import TextureWork
 from nodes.runtime import Node, viz
 from pipeline.shotdir import ShotDir, StoreError, check_free_space, prune_shots, read_json, shot_path
-from protocol.clock import plan_capture_at_ns
+from protocol.clock import plan_capture_at_ns, trigger_retransmit_ns
 from protocol.constants import MAX_IMAGE_SIDE_PX, NS_PER_MS, NS_PER_S
 from protocol.errors import ProtocolError
 from protocol.ids import check_id
@@ -178,7 +178,8 @@ class Host:
             allowance = int(settings.get("allowance_ms", self.allowance_ns / NS_PER_MS) * NS_PER_MS)
             now = self.clock()
             capture_at = plan_capture_at_ns(now, [r.max_delay_ns for r in reports],
-                                            [r.uncertainty_ns for r in reports], allowance)
+                                            [r.uncertainty_ns for r in reports], allowance,
+                                            retransmit_ns=trigger_retransmit_ns([r.lost for r in reports]))
             timeout_s = settings.get("frame_timeout_s")
             deadline_ns = int(float(timeout_s) * NS_PER_S) if isinstance(timeout_s, (int, float)) and timeout_s > 0 \
                 else self.deadline_ns
