@@ -7,7 +7,10 @@ Its own clock is synced to the host with ``HostClockSync`` (nodes/runtime/clocks
 stamps the browser's clock exchanges with that host time, so the browser's estimate (the same
 ``ClockEstimator``, run here) comes out as host_from_browser directly. Queries ``clock``,
 ``store/<s>/bullet_time.mp4``; subscribes ``cmd/shoot``, ``shot/*/ack/*``, ``shot/*/result``;
-watches ``alive/host/*``. docs/web.md has the exchange, the states and the decisions.
+watches ``alive/host/*``; forwards ``cmd/preview-request`` and ``cmd/camera-settings`` to the pages
+(``camctl``). ``/console`` is the operator's console (``console``, ``console_state``,
+``console_pages``: a second session as the ``operator`` user). docs/web.md has the exchange, the
+states and the decisions.
 
 ``https``: certificate, static page, the loop's thread; ``gateway``: the rig side;
 ``pages``: the page side; ``cams``: a browser camera's state and the pure steps on it.
@@ -26,7 +29,9 @@ from websockets.asyncio.server import serve
 
 from nodes.runtime import Node, NodeOptions, NodeStartError, default_node_id
 from nodes.web.gateway import Gateway
-from nodes.web.https import certificate_fingerprint, ensure_certificate, http_response, lan_address, qr_text
+from nodes.web.console import Console
+from nodes.web.console_pages import ConsolePages
+from nodes.web.https import certificate_fingerprint, ensure_certificate, lan_address, qr_text
 from nodes.web.pages import Pages
 from protocol.ids import check_id
 from protocol.messages import WEB_UPLOAD_CHUNK_BYTES
@@ -80,14 +85,23 @@ def main(config: WebConfig) -> int:
     logging.getLogger("websockets").setLevel(logging.WARNING)
     gateway = Gateway(config, data_dir, node_id)
     pages = Pages(gateway)
+    console = Console(gateway)
+    console_pages = ConsolePages(console)
+
+    async def handler(ws) -> None:  # one server: the camera pages' WebSocket and the console's
+        if ws.request is not None and ws.request.path.split("?", 1)[0] == "/console/ws":
+            await console_pages.handler(ws)
+        else:
+            await pages.handler(ws)
+
     gateway.server.start(lambda: serve(
-        pages.handler, config.host, config.port, ssl=ctx,
-        process_request=lambda conn, req: http_response(conn, req, gateway.static_dir, gateway.results_dir),
+        handler, config.host, config.port, ssl=ctx, process_request=console_pages.process_request,
         compression=None, max_size=WEB_UPLOAD_CHUNK_BYTES + 64 * 1024, ping_interval=10, ping_timeout=20,
         server_header="freezeframe", open_timeout=HANDSHAKE_TIMEOUT_S), f"the camera page on {config.host}:{config.port}")
     port = config.port
     url = f"https://{url_host}:{port}/" if ":" not in url_host else f"https://[{url_host}]:{port}/"
-    print(f"freezeframe web {node_id}: open {url} on each phone (rig {config.rig})", flush=True)
+    print(f"freezeframe web {node_id}: open {url} on each phone (rig {config.rig}); the operator's console is "
+          f"{url}console", flush=True)
     print(f"certificate {cert_path} (SHA-256 {certificate_fingerprint(cert_path)}): the browser warns once about "
           "a self-signed certificate; accept it for this address", flush=True)
     if not config.no_qr:
@@ -117,5 +131,6 @@ def main(config: WebConfig) -> int:
                     waited = True
                 stop.wait(RIG_RETRY_S)
     finally:
+        console.close()
         gateway.server.stop()
     return 0

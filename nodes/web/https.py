@@ -21,7 +21,10 @@ LOOP_STALL_WARN_S = 2.0                     # the event loop not running for thi
 STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
                 "/index.html": ("index.html", "text/html; charset=utf-8"),
                 "/app.js": ("app.js", "text/javascript; charset=utf-8"),
-                "/style.css": ("style.css", "text/css; charset=utf-8")}
+                "/style.css": ("style.css", "text/css; charset=utf-8"),
+                "/console": ("console.html", "text/html; charset=utf-8"),
+                "/console.js": ("console.js", "text/javascript; charset=utf-8"),
+                "/console.css": ("console.css", "text/css; charset=utf-8")}
 # Same-origin only: no code from anywhere else; cross-origin isolation gives performance.now() its
 # finest resolution (5 us in Chromium instead of 100 us).
 SECURITY_HEADERS = {
@@ -96,6 +99,22 @@ def _response(connection, ctype: str, data: bytes, status: int = 200, extra: dic
     return resp
 
 
+def file_response(connection, request, data: bytes, ctype: str, extra: dict | None = None):
+    """A file's bytes, with byte ranges (which video elements ask for)."""
+    rng = re.fullmatch(r"bytes=(\d+)-(\d*)", request.headers.get("Range", ""))
+    if rng:
+        a = int(rng.group(1))
+        b = min(int(rng.group(2)) if rng.group(2) else len(data) - 1, len(data) - 1)
+        if a <= b:
+            return _response(connection, ctype, data[a:b + 1], 206,
+                             {"Content-Range": f"bytes {a}-{b}/{len(data)}", "Accept-Ranges": "bytes", **(extra or {})})
+    return _response(connection, ctype, data, 200, {"Accept-Ranges": "bytes", **(extra or {})})
+
+
+def not_found(connection, text: str = "not found"):
+    return _response(connection, "text/plain; charset=utf-8", (text + "\n").encode(), 404)
+
+
 def http_response(connection, request, static_dir, results_dir: Path):
     """The answer to a plain HTTPS request (websockets' ``process_request``); None for ``/ws``.
 
@@ -103,8 +122,8 @@ def http_response(connection, request, static_dir, results_dir: Path):
     (with byte ranges, which video elements ask for).
     """
     path = request.path.split("?", 1)[0]
-    if path == "/ws":
-        return None  # the WebSocket handshake
+    if path in ("/ws", "/console/ws"):
+        return None  # the WebSocket handshakes (camera pages, console pages)
     if path in STATIC_FILES:
         name, ctype = STATIC_FILES[path]
         return _response(connection, ctype, static_dir.joinpath(name).read_bytes())
@@ -112,15 +131,7 @@ def http_response(connection, request, static_dir, results_dir: Path):
     if m:
         f = results_dir / f"{check_id(m.group(1), 'shot id')}.mp4"
         if f.is_file():
-            data = f.read_bytes()
-            rng = re.fullmatch(r"bytes=(\d+)-(\d*)", request.headers.get("Range", ""))
-            if rng:
-                a = int(rng.group(1))
-                b = min(int(rng.group(2)) if rng.group(2) else len(data) - 1, len(data) - 1)
-                if a <= b:
-                    return _response(connection, "video/mp4", data[a:b + 1], 206,
-                                     {"Content-Range": f"bytes {a}-{b}/{len(data)}", "Accept-Ranges": "bytes"})
-            return _response(connection, "video/mp4", data, 200, {"Accept-Ranges": "bytes"})
+            return file_response(connection, request, f.read_bytes(), "video/mp4")
     return _response(connection, "text/plain; charset=utf-8", b"not found\n", 404)
 
 
