@@ -45,7 +45,7 @@ WALK_HALF_LENGTH_M = 0.6              # the straight runs go from x = -0.6 to x 
 WALK_TURN_RADIUS_M = 0.4              # half circles at the ends: the runs 0.8 m apart
 WALK_CENTER_Z_M = 0.2                 # the path's centre, 0.2 m behind the rig's aim point: runs at z = -0.2 and 0.6
 NS_PER_S = 1_000_000_000
-SPAN_MARGIN = 2                       # rasterize_mesh: columns added on each side of a row's analytic span
+SPAN_MARGIN = 1                       # rasterize_mesh: columns added on each side of a row's analytic span
 # glTF scene frame (Y up, walking towards +Z) -> sim frame (y down, facing the rig at heading 0).
 SIM_FROM_GLTF = np.diag([1.0, -1.0, -1.0])
 
@@ -404,7 +404,7 @@ def rasterize_mesh(camera: CameraModel, vertices_world: np.ndarray, triangles: n
     # Candidates: per (triangle, subsample row) only the columns the triangle can cover there,
     # not its whole bounding box (a third of the pairs). Each computed edge function is
     # monotone in x along a row (rounding is monotone), so the inside columns are one interval;
-    # its analytic bounds, widened by SPAN_MARGIN columns, contain it, and the exact test below
+    # its analytic bounds, widened by their rounding bound and SPAN_MARGIN columns, contain it, and the exact test below
     # decides, with the same float64 arithmetic as over the whole box: the same image.
     xmin_i, xmax_i, ymin_i = xmin[ids], xmax[ids], ymin[ids]
     rows = (ymax[ids] - ymin_i + 1)
@@ -416,12 +416,14 @@ def rasterize_mesh(camera: CameraModel, vertices_world: np.ndarray, triangles: n
     with np.errstate(divide="ignore", invalid="ignore"):
         for A, By, C in ((Ab[row_tri], By_b, Cb[row_tri]), (Ac[row_tri], By_c, Cc[row_tri]),
                          (-(Ab + Ac)[row_tri], -(By_b + By_c), 1.0 - (Cb + Cc)[row_tri])):
-            # A x + By + C >= eps; an edge nearly parallel to the rows (|A| tiny: the bound's
-            # rounding could exceed the margin) does not narrow the span.
+            # A x + By + C >= eps. The computed function crosses eps within ``err`` columns of
+            # x_star (a generous bound on float64 rounding: 1e-12 relative to the terms); a span
+            # is only narrowed where that bound is finite and small.
             x_star = (eps - By - C) / A
-            steep = np.abs(A) > 1e-6
-            lo = np.where(steep & (A > 0), np.maximum(lo, np.ceil(x_star) - SPAN_MARGIN), lo)
-            hi = np.where(steep & (A < 0), np.minimum(hi, np.floor(x_star) + SPAN_MARGIN), hi)
+            err = 1e-12 * (np.abs(A) * W + np.abs(By) + np.abs(C) + 1.0) / np.abs(A)
+            sure = np.isfinite(x_star) & (err < 1.0)
+            lo = np.where(sure & (A > 0), np.maximum(lo, np.ceil(x_star - err) - SPAN_MARGIN), lo)
+            hi = np.where(sure & (A < 0), np.minimum(hi, np.floor(x_star + err) + SPAN_MARGIN), hi)
     lo = np.maximum(lo, xmin_i[row_tri]).astype(np.int64)
     hi = np.minimum(hi, xmax_i[row_tri]).astype(np.int64)
     cnt = np.maximum(hi - lo + 1, 0)

@@ -217,6 +217,47 @@ def test_pose_depends_on_true_time_only_and_motion_speed_shows_15_ms(scene, cams
 
 # --- rendering and truth ----------------------------------------------------------------
 
+def test_rasterizer_row_spans_miss_no_subsample():
+    """rasterize_mesh enumerates per-row spans, not bounding boxes: on random triangles (slivers,
+    edges nearly along the rows, both windings) it covers exactly the subsamples whose edge
+    functions, computed as over the whole box, are all >= 0, with the same nearest depth."""
+    from sim.person import rasterize_mesh
+    from viewsynth.camera import CameraModel
+
+    rng = np.random.default_rng(7)
+    w, h, s = 48, 36, 2
+    K = np.array([[40.0, 0, (w - 1) / 2], [0, 40.0, (h - 1) / 2], [0, 0, 1]])
+    cam = CameraModel("t", (w, h), K, np.zeros(5), np.eye(3), np.zeros(3))
+    n = 150
+    centre = np.column_stack([rng.uniform(-0.7, 0.7, n), rng.uniform(-0.5, 0.5, n), rng.uniform(1.5, 3.0, n)])
+    offs = rng.normal(0, 0.15, (n, 3, 3))
+    offs[: n // 3, :, 1] *= 1e-4                                   # edges nearly along the rows
+    offs[n // 3: n // 2, 2] = offs[n // 3: n // 2, 1] * 1.001      # slivers
+    verts = (centre[:, None, :] + offs).reshape(-1, 3)
+    tris = np.arange(3 * n).reshape(n, 3)
+    tex = rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)
+    r = rasterize_mesh(cam, verts, tris, rng.random((3 * n, 2)), tex, (0, 0, w, h), s, cull_back_faces=False)
+    # Brute force over every subsample of the box, the rasteriser's formulas.
+    px, z = cam.project(verts)
+    gx, gy = s * px[:, 0] + (s - 1) / 2.0, s * px[:, 1] + (s - 1) / 2.0
+    qy, qx = (a.astype(np.float64) for a in np.mgrid[0:h * s, 0:w * s])
+    nearest = np.zeros((h * s, w * s))
+    for a, b, c in tris:
+        area = (gx[b] - gx[a]) * (gy[c] - gy[a]) - (gy[b] - gy[a]) * (gx[c] - gx[a])
+        if abs(area) <= 1e-12:
+            continue
+        inv = 1.0 / area
+        Ab, Bb, Ac, Bc = (gy[c] - gy[a]) * inv, -(gx[c] - gx[a]) * inv, -(gy[b] - gy[a]) * inv, (gx[b] - gx[a]) * inv
+        Cb, Cc = -(Ab * gx[a] + Bb * gy[a]), -(Ac * gx[a] + Bc * gy[a])
+        lb, lc = Ab * qx + Bb * qy + Cb, Ac * qx + Bc * qy + Cc
+        la = 1.0 - lb - lc
+        ins = (la >= -1e-9) & (lb >= -1e-9) & (lc >= -1e-9)
+        nearest = np.where(ins, np.maximum(nearest, la / z[a] + lb / z[b] + lc / z[c]), nearest)
+    assert r.hit.sum() > 500
+    np.testing.assert_array_equal(r.hit, nearest > 0)
+    np.testing.assert_array_equal(r.depth_m[r.hit], (1.0 / nearest[r.hit]).astype(np.float32))
+
+
 def test_rendered_mask_matches_projected_mesh(r03, model):
     for t in (T0_NS, T0_NS + 1_700_000_000):
         mask = r03.subject_mask(t)
