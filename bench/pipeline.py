@@ -47,7 +47,8 @@ def main(args: BenchPipelineConfig) -> int:
         with tempfile.TemporaryDirectory(prefix="ff-bench-pipeline-") as tmp:
             rig = DemoConfig(cameras=args.cameras, shots=2, profile=args.profile, rerun=("off",), data=tmp,
                              rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0,
-                             subject=args.subject, motion_speed=args.motion_speed)
+                             subject=args.subject, motion_speed=args.motion_speed,
+                             sim_exposure_spread=0.0)  # a bench measures time, not the exposure lock
             reports, _ = run_rig(rig, log=log, sim_truth=False)  # truth/: evaluation material, not pipeline work
             cold.append(reports[0])
             warm.append(reports[1])

@@ -48,6 +48,7 @@ class DemoConfig(SubjectOptions):
     texture_workers: int = 2  # texture worker processes (each image goes to one)
     start_timeout_s: float = 120.0
     shot_timeout_s: float = 300.0
+    sim_exposure_spread: float = 1.0  # the cameras' seeded auto-exposure offsets (sim.exposure; 0 = none)
 
 
 def port_free(port: int) -> bool:
@@ -146,7 +147,8 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
         for i in range(args.cameras):
             procs.start(f"cam{i:02d}", freezeframe_cmd(
                 "camera", *client_common, "--source", "sim", "--sim-index", str(i), "--sim-cameras", str(args.cameras),
-                "--sim-profile", args.profile, "--sim-seed", str(args.seed), *sim_camera_args(args), "--rerun", "off"))
+                "--sim-profile", args.profile, "--sim-seed", str(args.seed), *sim_camera_args(args), "--rerun", "off",
+                "--sim-exposure-spread", repr(float(args.sim_exposure_spread))))
         procs.start("geometry", freezeframe_cmd("geometry", *client_common, "--id", "geometry",
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "geometry")))
         # Two texture workers: the texture stage runs while nothing else does, one per core.

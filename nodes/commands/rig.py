@@ -62,6 +62,9 @@ def register(sub, bench_sub) -> None:
     g.add_argument("--sim-step-ms", type=float, default=0.0, help="make this camera's wall clock jump by this much once")
     g.add_argument("--sim-upload-delay-s", type=float, default=0.0,
                    help="hold each frame this long before its first upload (a slow uplink; the frame waits in the outbox)")
+    g.add_argument("--sim-exposure-spread", type=float, default=0.0,
+                   help="give this camera a seeded auto exposure and white balance offset (1 = 0.35 EV, 500 K "
+                        "1-sigma; 0 = none), which a console lock (cmd/camera-settings) replaces")
     p.set_defaults(func=command("nodes.camera", "CameraConfig", errors=NODE_ERRORS))
 
     p = sub.add_parser("shoot", help="ask the host for a shot and wait until it is stored")
@@ -83,6 +86,8 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--texture-workers", type=int, default=2, help="texture worker processes (each image goes to one)")
     p.add_argument("--start-timeout-s", type=float, default=120.0)
     p.add_argument("--shot-timeout-s", type=float, default=300.0)
+    p.add_argument("--sim-exposure-spread", type=float, default=1.0,
+                   help="the cameras' seeded auto exposure / white balance offsets (0 = none; see freezeframe camera)")
     add_subject_args(p)
     p.set_defaults(func=command("nodes.demo", "DemoConfig"))
 
