@@ -647,7 +647,6 @@ class SceneRenderer:
     def _cylinder_box(self) -> tuple[int, int, int, int] | None:
         """Pixel bounding box [x0, x1) x [y0, y1) of the cylinder, None when it is not in view."""
         cyl = self.scene.cylinder
-        w, h = self.image_size_wh
         e1 = self.scene.cylinder_ref_dir
         e2 = np.cross(cyl.axis, e1)
         ang = np.linspace(0, 2 * np.pi, 181)[:-1]
@@ -655,17 +654,8 @@ class SceneRenderer:
         # The rims' polygons circumscribe the circles (radius / cos(half step)).
         r_out = cyl.radius / math.cos(math.pi / len(ang)) * 1.001
         pts = np.concatenate([cyl.center + sgn * cyl.half_height * cyl.axis + r_out * ring for sgn in (-1, 1)])
-        uv, z = self.camera.project(pts)
-        if np.any(z <= 1e-6):
-            return 0, 0, w, h
-        margin = 3 if self._distorted else 1       # distortion bends the outline slightly off the rims' hull
-        x0 = max(0, int(math.floor(uv[:, 0].min())) - margin)
-        y0 = max(0, int(math.floor(uv[:, 1].min())) - margin)
-        x1 = min(w, int(math.ceil(uv[:, 0].max())) + margin + 1)
-        y1 = min(h, int(math.ceil(uv[:, 1].max())) + margin + 1)
-        if x1 <= x0 or y1 <= y0:
-            return None
-        return x0, y0, x1, y1
+        margin_px = 3 if self._distorted else 1       # distortion bends the outline slightly off the rims' hull
+        return person_mod.mesh_box(self.camera, pts, margin_px=margin_px)
 
     def _cast_cylinder(self, x0: int, y0: int, x1: int, y1: int, s: int | None = None,
                        depth: bool = False) -> tuple[np.ndarray, np.ndarray]:

@@ -36,8 +36,11 @@ def _imread(path: str | os.PathLike, flags: int, error: type[Exception]) -> np.n
     return img
 
 
-def rgb_from_bgr(image: np.ndarray) -> np.ndarray:
-    """OpenCV's (H, W, 3) BGR or (H, W, 4) BGRA -> RGB / RGBA (a new array; grey passes through)."""
+def _swap_red_blue(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) or (H, W, 4) with channels 0 and 2 swapped (a new array; grey passes through).
+
+    The swap is its own inverse (OpenCV's BGR2RGB and RGB2BGR are the same code), so both
+    directions below are this one function."""
     if image.ndim == 3 and image.shape[2] == 3:
         return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     if image.ndim == 3 and image.shape[2] == 4:
@@ -47,15 +50,14 @@ def rgb_from_bgr(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
 
 
+def rgb_from_bgr(image: np.ndarray) -> np.ndarray:
+    """OpenCV's (H, W, 3) BGR or (H, W, 4) BGRA -> RGB / RGBA (a new array; grey passes through)."""
+    return _swap_red_blue(image)
+
+
 def bgr_from_rgb(image: np.ndarray) -> np.ndarray:
     """(H, W, 3) RGB or (H, W, 4) RGBA -> OpenCV's BGR / BGRA (a new array; grey passes through)."""
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA)
-    if image.ndim == 2:
-        return image.copy()
-    raise ValueError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
+    return _swap_red_blue(image)
 
 
 def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_UNCHANGED, *,
