@@ -20,16 +20,20 @@ Written files (keys and passwords 0600):
 Client configs embed the CA certificate (``root_ca_certificate_base64``) so one file is all a
 camera needs. What each role may do (router side; anything not listed is denied):
 
-    camera <id>  put   shot/*/frame/<id>, sync/<id>, preview/<id>, shot/*/status
-                 sub   cmd/shoot, shot/*/ack/<id>, alive/host/*   query clock   token alive/camera/<id>
+    camera <id>  put   shot/*/frame/<id>, sync/<id>, preview/<id>, settings/<id>, shot/*/status
+                 sub   cmd/shoot, cmd/camera-settings, cmd/preview-request, shot/*/ack/<id>, alive/host/*
+                 query clock   token alive/camera/<id>
     web          the same for every camera id web-* (Zenoh spells it ``web-$*``), tokens alive/web/* and
                  alive/camera/web-*; also sub shot/*/ack/* (delivered: web-* only), shot/*/result and
                  query store/*/bullet_time.mp4 (the video it shows on the phones)
     worker       put   shot/*/geometry, shot/*/texture/*, shot/*/result, shot/*/status
-                 sub   shot/*/ready, shot/*/geometry, shot/*/texture/*, shot/*/status, work/texture/*
+                 sub   shot/*/ready, shot/*/geometry, shot/*/texture/*, shot/*/status, work/texture/*,
+                       cmd/render-request
                  query store/**   tokens alive/{geometry,texture,renderer}/*
-    operator     put   cmd/shoot-request   sub sync/*, cmd/shoot, shot/*/ready|result|status
-                 query store/**, alive/** (liveliness)   token alive/tool/*
+    operator     put   cmd/shoot-request, cmd/camera-settings, cmd/preview-request, cmd/render-request
+                 sub   sync/*, preview/*, settings/*, cmd/shoot, shot/*/ready|result|status
+                 query store/**, store-list, alive/** (liveliness)   token alive/tool/*
+                 (``freezeframe shoot`` and the web gateway's console, logged in with this password)
 
 No role may subscribe to ``shot/*/frame/*``: frames go to the host alone, and workers read them
 from the host's store. A node without a password (or with a wrong one) cannot open a session at
@@ -159,13 +163,14 @@ def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: list[s
 def _role_rules(prefix: str, keys: Keys, cam_pattern: str, tokens: list[str]) -> list[dict]:
     """Allow rules of a camera-like node publishing as ``cam_pattern`` (an id or ``web-*``)."""
     r = keys.root
+    console_cmds = [keys.camera_settings, keys.preview_request]  # the console's requests to every camera
     return [
         _rule(f"{prefix}-put", ["put"], ["ingress"],
               [f"{r}/shot/*/frame/{cam_pattern}", f"{r}/sync/{cam_pattern}", f"{r}/preview/{cam_pattern}",
-               f"{r}/shot/*/status"]),
+               f"{r}/settings/{cam_pattern}", f"{r}/shot/*/status"]),
         _rule(f"{prefix}-sub", ["declare_subscriber"], ["ingress"],
-              [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}"]),
-        _rule(f"{prefix}-recv", ["put"], ["egress"], [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}"]),
+              [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}", *console_cmds]),
+        _rule(f"{prefix}-recv", ["put"], ["egress"], [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}", *console_cmds]),
         _rule(f"{prefix}-clock", ["query"], ["ingress"], [f"{r}/clock"]),
         _rule(f"{prefix}-clock-reply", ["reply"], ["egress"], [f"{r}/clock"]),
         _rule(f"{prefix}-token", ["liveliness_token"], ["ingress"], tokens),
@@ -211,23 +216,25 @@ def access_control(rig: str, cameras: list[str]) -> dict:
               [f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result", f"{r}/shot/*/status"]),
         _rule("worker-sub", ["declare_subscriber"], ["ingress"],
               [f"{r}/shot/*/ready", f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result",
-               f"{r}/shot/*/status", f"{r}/work/texture/*"]),
+               f"{r}/shot/*/status", f"{r}/work/texture/*", keys.render_request]),
         _rule("worker-recv", ["put"], ["egress"],
               [f"{r}/shot/*/ready", f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result",
-               f"{r}/shot/*/status", f"{r}/work/texture/*"]),
+               f"{r}/shot/*/status", f"{r}/work/texture/*", keys.render_request]),
         _rule("worker-store", ["query"], ["ingress"], [f"{r}/store/**"]),
         _rule("worker-store-reply", ["reply"], ["egress"], [f"{r}/store/**"]),
         _rule("worker-token", ["liveliness_token"], ["ingress"],
               [f"{r}/alive/geometry/*", f"{r}/alive/texture/*", f"{r}/alive/renderer/*"]),
     ]))
+    # status, sync, previews and the cameras' settings answers (the console's tiles)
+    operator_reads = [f"{r}/sync/*", f"{r}/cmd/shoot", f"{r}/shot/*/ready", f"{r}/shot/*/result", f"{r}/shot/*/status",
+                      f"{r}/preview/*", keys.settings_all]
     add("operator", with_common("operator", [
-        _rule("operator-put", ["put"], ["ingress"], [f"{r}/cmd/shoot-request"]),
-        _rule("operator-sub", ["declare_subscriber"], ["ingress"],
-              [f"{r}/sync/*", f"{r}/cmd/shoot", f"{r}/shot/*/ready", f"{r}/shot/*/result", f"{r}/shot/*/status"]),
-        _rule("operator-recv", ["put"], ["egress"],
-              [f"{r}/sync/*", f"{r}/cmd/shoot", f"{r}/shot/*/ready", f"{r}/shot/*/result", f"{r}/shot/*/status"]),
-        _rule("operator-store", ["query"], ["ingress"], [f"{r}/store/**"]),
-        _rule("operator-store-reply", ["reply"], ["egress"], [f"{r}/store/**"]),
+        _rule("operator-put", ["put"], ["ingress"], [f"{r}/cmd/shoot-request", keys.camera_settings,
+                                                     keys.preview_request, keys.render_request]),
+        _rule("operator-sub", ["declare_subscriber"], ["ingress"], operator_reads),
+        _rule("operator-recv", ["put"], ["egress"], operator_reads),
+        _rule("operator-store", ["query"], ["ingress"], [f"{r}/store/**", keys.store_list]),
+        _rule("operator-store-reply", ["reply"], ["egress"], [f"{r}/store/**", keys.store_list]),
         _rule("operator-alive", ["liveliness_query", "declare_liveliness_subscriber"], ["ingress"], [f"{r}/alive/**"]),
         _rule("operator-alive-reply", ["liveliness_token", "reply"], ["egress"], [f"{r}/alive/**"]),
         _rule("operator-token", ["liveliness_token"], ["ingress"], [f"{r}/alive/tool/*"]),
