@@ -27,7 +27,7 @@ import numpy as np
 
 from pipeline.shotdir import CALIBRATION_JSON, GEOMETRY_JSON, ShotDir
 from viewsynth import imageio
-from viewsynth.camera import CalibrationError, CameraModel, save_calibration
+from viewsynth.camera import CameraModel, save_calibration
 from viewsynth.importers import load_calibration
 from viewsynth.parallel import thread_map
 from viewsynth.scene import BACKGROUND, ShotGeometry
