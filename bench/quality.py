@@ -448,9 +448,12 @@ def holdout_in_sfm_frame(true_cams: dict[str, CameraModel], sfm_cams: dict[str, 
                          holdout: str) -> tuple[CameraModel, dict]:
     """The held-out camera's true K and pose mapped into the SfM frame (evaluation only).
 
-    The similarity ``X_true = s R X_sfm + t`` aligns the SfM centres of the other cameras to
-    their true centres (``viewsynth.sfm.align_similarity``); the true camera ``x ~ K (R_c X_true
-    + t_c)`` is then ``x ~ K (R_c R X_sfm + (R_c t + t_c) / s)`` in the SfM frame.
+    The similarity ``X_true = s R X_sfm + t`` aligns the other cameras' SfM poses to their true
+    poses: ``R`` from their orientations (``R_sfm_c ~ R_true_c R``: the rotation nearest the sum
+    of ``R_true_c^T R_sfm_c``), then ``s`` and ``t`` from their centres by least squares. The
+    centres alone do not fix the rotation about an arc's chord (a shallow arc is almost a
+    line: a pitch error of 1-2 degrees, 10-20 px at 800 x 600, fits them as well). The true
+    camera ``x ~ K (R_c X_true + t_c)`` is then ``x ~ K (R_c R X_sfm + (R_c t + t_c) / s)``.
 
     Args:
         true_cams: the true cameras by id (the held-out one among them).
@@ -459,26 +462,32 @@ def holdout_in_sfm_frame(true_cams: dict[str, CameraModel], sfm_cams: dict[str, 
 
     Returns:
         (camera, alignment): the held-out camera in the SfM frame, and ``{"cameras", "scale",
-        "center_rms_m", "center_rms_pct_of_extent"}`` (the fit's residual in the true frame).
+        "center_rms_m", "center_rms_pct_of_extent", "rotation_rms_deg"}`` (the fit's residuals).
 
     Raises:
         RenderInputError: fewer than 3 registered cameras to align.
     """
-    from viewsynth.sfm import align_similarity
+    from viewsynth.camera import rotation_angle_deg
 
     common = sorted((set(sfm_cams) & set(true_cams)) - {holdout})
     if len(common) < 3:
         raise RenderInputError(f"only {len(common)} registered cameras ({', '.join(common)}): need 3 to align the SfM frame")
+    U, _, Vt = np.linalg.svd(sum(true_cams[c].R.T @ sfm_cams[c].R for c in common))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     src = np.array([sfm_cams[c].center for c in common])
     dst = np.array([true_cams[c].center for c in common])
-    s, R, t = align_similarity(src, dst)
+    a, b = src - src.mean(0), dst - dst.mean(0)
+    s = float(np.sum(b * (a @ R.T)) / np.sum(a * a))
+    t = dst.mean(0) - s * R @ src.mean(0)
     resid = np.linalg.norm((s * (R @ src.T)).T + t - dst, axis=1)
     extent = max(float(np.linalg.norm(dst[:, None] - dst[None], axis=2).max()), 1e-12)
+    rot = [rotation_angle_deg(sfm_cams[c].R @ R.T, true_cams[c].R) for c in common]
     tc = true_cams[holdout]
     cam = CameraModel(holdout, tc.image_size_wh, tc.K.copy(), tc.dist.copy(), tc.R @ R, (tc.R @ t + tc.t) / s)
     rms = float(np.sqrt(np.mean(resid ** 2)))
-    return cam, {"cameras": common, "scale": round(float(s), 6), "center_rms_m": round(rms, 5),
-                 "center_rms_pct_of_extent": round(100 * rms / extent, 4)}
+    return cam, {"cameras": common, "scale": round(s, 6), "center_rms_m": round(rms, 5),
+                 "center_rms_pct_of_extent": round(100 * rms / extent, 4),
+                 "rotation_rms_deg": round(float(np.sqrt(np.mean(np.square(rot)))), 4)}
 
 
 def withhold_camera(shot_dir: Path, holdout: str, eval_dir: Path) -> dict:
