@@ -46,7 +46,7 @@ from pipeline.shotdir import ShotDir
 from viewsynth import imageio
 from viewsynth.inpaint import SourceView, hole_from_mask, inpaint_background
 from viewsynth.metrics import psnr
-from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
+from viewsynth.scene import BACKGROUND, FOREGROUND, Cylinder, ShotGeometry
 from viewsynth.segment import OnnxSpec, make_segmenter, segment_image
 from viewsynth.video import VideoError, read_video_frame
 
@@ -82,6 +82,13 @@ def truth_geometry(truth: dict, n_fg: int = 3000, n_bg: int = 6000, seed: int = 
         verts = next(iter(truth["meshes"].values()))[0]
         fg = verts[rng.choice(len(verts), size=min(n_fg, len(verts)), replace=False)]
         n_fg = len(fg)
+        # the cylinder that holds the posed figure (the scene's cylinder is where the person is not)
+        along = (verts - cyl.center) @ cyl.axis
+        mid = cyl.center + 0.5 * (along.min() + along.max()) * cyl.axis
+        radial = verts - mid - np.outer((verts - mid) @ cyl.axis, cyl.axis)
+        centre = mid + 0.5 * (radial.min(0) + radial.max(0))
+        radius = float(np.linalg.norm(verts - centre - np.outer((verts - centre) @ cyl.axis, cyl.axis), axis=1).max())
+        cyl = Cylinder(centre, cyl.axis, radius, 0.5 * float(along.max() - along.min()))
     u = np.cross(plane.normal, cyl.axis)
     u /= np.linalg.norm(u)
     v = np.cross(plane.normal, u)
