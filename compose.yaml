@@ -75,8 +75,12 @@ services:
     command: [geometry, --connect, tcp/host:7447, --data, /data, --id, geometry,
               --rerun, save, /data/rerun/geometry.rrd]
 
-  # texture: segmentation (GrabCut seeded by the geometry: the simulated subject is no person),
-  # foreground and background textures, inpainting. No --id: scaled replicas stay distinct.
+  # texture: segmentation, foreground and background textures, inpainting. The segmenter follows
+  # the simulated subject (as the demo's): these cameras show the cylinder (their default: the
+  # image carries no CesiumMan.glb, which is never copied into the project), no person, so GrabCut
+  # seeded by the geometry; cameras with `--sim-subject person` (the shared data folder mounted
+  # beside the project, sim.person.PERSON_GLB) take `--segmenter selfie` (the model is in the image).
+  # No --id: scaled replicas stay distinct.
   #   subscribes: work/texture/<worker>, shot/*/geometry; queries: store/<s>/**
   #   publishes: shot/<s>/texture/<cam>, shot/<s>/status; declares: alive/texture/<worker>
   texture:
