@@ -20,9 +20,9 @@ from pathlib import Path
 import psutil
 
 from bench.common import shot_evidence, tool_options
-from nodes.demo import sim_camera_args
+from nodes.demo import port_free, sim_camera_args
 from nodes.runtime import Node
-from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
 from nodes.shoot import RigClient
 from pipeline.options import SubjectOptions
 from pipeline.shotdir import ShotDir
@@ -111,7 +111,8 @@ def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: flo
              subject: SubjectOptions = SubjectOptions()) -> dict:
     """Run the soak; returns the result dict (see the module docstring)."""
     data = Path(data)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
     procs = ProcessGroup(data / "logs")
     host_cmd = ["host", "--rig", RIG, "--listen", endpoint, "--data", str(data)]
     if keep:
@@ -122,6 +123,10 @@ def run_soak(shots: int, cameras: int, profile: str, data: Path, interval_s: flo
     t_start = time.monotonic()
     with procs:
         procs.start("host", freezeframe_cmd(*host_cmd))
+        # The clients give up on a router they cannot reach within 3 s: wait for its port (a loaded
+        # machine takes longer than that to start the host), as the demo does.
+        if not wait_for(lambda: not port_free(port) or not procs.alive("host"), 120):
+            raise RuntimeError(f"the host did not listen on {endpoint} within 120 s:\n" + procs.log_tail("host"))
         for i in range(cameras):
             procs.start(f"cam{i:02d}", freezeframe_cmd(
                 "camera", "--rig", RIG, "--connect", endpoint, "--source", "sim", "--sim-index", str(i),

@@ -415,13 +415,13 @@ def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):
 # --------------------------------------------------------------------------- benches on the simulator
 
 
-def test_bench_quality_on_a_simulated_shot_reaches_35_db_where_a_source_saw(tmp_path):
+def test_bench_quality_oracle_on_a_simulated_shot_reaches_35_db_where_a_source_saw(tmp_path):
     from bench.quality import bench_quality
     from sim.shot import make_sim_shot
 
     make_sim_shot(tmp_path / "shot", n_cameras=8, image_size_wh=(400, 300), seed=1)
-    res = bench_quality(tmp_path / "shot", "cam03")
-    assert res["kind"] == "sim" and sorted(res["sources"]) == ["cam02", "cam04"]
+    res = bench_quality(tmp_path / "shot", "cam03", oracle=True)
+    assert res["kind"] == "sim" and res["mode"] == "oracle" and sorted(res["sources"]) == ["cam02", "cam04"]
     assert res["seen_psnr_db"] >= 35 and res["seen_fraction"] > 0.85
     assert res["fg_psnr_db"] is not None and res["fg_psnr_db"] > 28
     assert res["psnr_db"] > res["baseline"]["psnr_db"] + 10 and res["ssim"] > res["baseline"]["ssim"]
@@ -430,7 +430,7 @@ def test_bench_quality_on_a_simulated_shot_reaches_35_db_where_a_source_saw(tmp_
 def test_bench_render_reports_speed_and_the_colour_match_removes_the_switch_jump():
     from bench.render import bench_render
 
-    res = bench_render((320, 240), n_cameras=6, n_frames=40)
+    res = bench_render((320, 240), n_cameras=6, n_frames=40, subject="cylinder")
     assert res["fps"] > 0 and res["encode_ms_per_frame"] > 0 and res["frames"] == 40
     steps = res["colour_match"]["brightness_steps"]
     assert steps["nearest_no_match"]["switch_max"] > 2 * steps["nearest_match"]["switch_max"]
