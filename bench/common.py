@@ -12,15 +12,21 @@ from pipeline.shotdir import ShotDir
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
+def map_floats(obj, fn):
+    """The same structure (dicts; lists and tuples as lists) with every float ``x`` as ``fn(x)``;
+    other values as they are."""
+    if isinstance(obj, dict):
+        return {k: map_floats(v, fn) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [map_floats(v, fn) for v in obj]
+    if isinstance(obj, float):
+        return fn(obj)
+    return obj
+
+
 def finite_or_none(obj):
     """The same structure with NaN / inf floats as ``None`` (valid JSON); other values as they are."""
-    if isinstance(obj, dict):
-        return {k: finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_or_none(v) for v in obj]
-    if isinstance(obj, float):
-        return float(obj) if math.isfinite(obj) else None
-    return obj
+    return map_floats(obj, lambda x: float(x) if math.isfinite(x) else None)
 
 
 def tool_options(endpoint: str, data: Path, node_id: str, rig: str = "rig") -> NodeOptions:

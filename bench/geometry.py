@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bench.common import SHARED_DATA
+from bench.common import SHARED_DATA, map_floats
 from nodes.errors import UserError
 from pipeline.options import SubjectOptions
 from pipeline.shotdir import ShotDir
@@ -47,16 +47,6 @@ def _quiet_colmap() -> None:
     import pycolmap
 
     pycolmap.logging.minloglevel = 2  # warnings and errors only
-
-
-def _round(d):
-    if isinstance(d, dict):
-        return {k: _round(v) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return [_round(v) for v in d]
-    if isinstance(d, float):
-        return round(d, 4)
-    return d
 
 
 def _stages(geo_stages: dict) -> dict:
@@ -378,7 +368,7 @@ def main(args: BenchGeometryConfig) -> int:
             shutil.rmtree(base, ignore_errors=True)
     results["machine"] = {"cpu_count": os.cpu_count(), "load_avg_1m_before": load_before,
                           "load_avg_1m_after": os.getloadavg()[0]}
-    results = _round(results)
+    results = map_floats(results, lambda x: round(x, 4))
     if args.json:
         print(json.dumps(results))
     else:
