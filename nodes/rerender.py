@@ -27,6 +27,8 @@ def rerender_kwargs(base: dict, msg: RenderRequest) -> dict:
 
 def fetch_inputs(node, shot_dir: ShotDir) -> None:
     """A renderer on another machine than the host: the geometry and textures it lacks, from the store."""
+    if shot_dir.shot_json.exists():
+        return  # the host's own folder (same machine): what is not there is not in the store either
     if not shot_dir.geometry_json.exists():
         data = node.fetch_store(shot_dir.shot, GEOMETRY_JSON)
         if data:

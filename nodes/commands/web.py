@@ -31,3 +31,19 @@ def register(sub, bench_sub) -> None:
     g.add_argument("--max-upload-mb", type=float, default=16.0, help="refuse larger photo uploads (MiB)")
     g.add_argument("--resync-s", type=float, default=5.0, help="seconds between clock bursts (gateway and pages)")
     p.set_defaults(func=command("nodes.web", "WebConfig", errors=("nodes.runtime.errors:NodeStartError",)))
+
+    p = bench_sub.add_parser("lock", help="the brightness step at camera switches: exposure lock off/on x colour "
+                                          "matching off/on, on a real rig",
+                             description="Runs a host, simulated cameras with their seeded exposure offsets, a "
+                                         "geometry and a texture worker; takes a shot on auto exposure, locks every "
+                                         "camera (cmd/camera-settings, as the console does), takes another, and "
+                                         "renders each with colour matching off and on.")
+    p.add_argument("--cameras", type=int, default=5)
+    p.add_argument("--size", type=int, nargs=2, default=[480, 360], metavar=("W", "H"), help="camera image size")
+    p.add_argument("--frames", type=int, default=60, help="virtual cameras of each render")
+    p.add_argument("--spread", type=float, default=1.0, help="--sim-exposure-spread of every camera")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timeout-s", type=float, default=240.0, help="per shot: trigger to textures")
+    p.add_argument("--data", default=None, help="keep the rig's data and logs here (default: a temporary folder)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=command("bench.lock", "BenchLockConfig", errors=("nodes.runtime.errors:NodeStartError",)))

@@ -54,6 +54,7 @@ LEASE_RENEW_S = 3.0          # ... and renews this often while a page is open
 PREVIEW_INTERVAL_MS = 1000
 PREVIEW_WIDTH_PX = 240
 LOCK_ANSWER_S = 5.0          # cameras that have not answered a lock by then are named
+UNKNOWN_GRACE_S = 3.0        # a settings answer from a camera not (yet) live is ignored after this
 
 log = logging.getLogger("web.console")
 
@@ -214,16 +215,31 @@ class Console:
 
     def _on_settings(self, msg: CameraSettingsReply, key: str) -> None:
         cam = key.rsplit("/", 1)[-1]
-        if cam != msg.cam or cam not in self.tiles or not self.tiles[cam].alive:
-            text = f"camera settings from an unknown camera {msg.cam!r} (on {key}) ignored: not a live camera of this rig"
-            log.warning(text)
-            self.broadcast(ConsoleNotice("warning", text))
+        if cam != msg.cam:
+            self._unknown_settings(msg, key)
+            return
+        if cam not in self.tiles or not self.tiles[cam].alive:
+            # an answer may overtake the camera's liveliness: it counts once that comes, within the grace
+            asyncio.get_running_loop().call_later(UNKNOWN_GRACE_S, self._check_known, msg, key)
             return
         t = self._tile(cam)
         t.settings = msg
         if msg.mode == "lock" and msg.unsupported:
             self.broadcast(ConsoleNotice("warning", f"{cam} could not lock {', '.join(sorted(msg.unsupported))}: "
                                                     + "; ".join(sorted(set(msg.unsupported.values())))))
+
+    def _check_known(self, msg: CameraSettingsReply, key: str) -> None:
+        t = self.tiles.get(msg.cam)
+        if t is not None and t.alive:
+            if t.settings is None:
+                t.settings = msg
+            return
+        self._unknown_settings(msg, key)
+
+    def _unknown_settings(self, msg: CameraSettingsReply, key: str) -> None:
+        text = f"camera settings from an unknown camera {msg.cam!r} (on {key}) ignored: not a live camera of this rig"
+        log.warning(text)
+        self.broadcast(ConsoleNotice("warning", text))
 
     def _on_shoot(self, msg: Shoot) -> None:
         cs.on_shoot(self.progress, msg)
