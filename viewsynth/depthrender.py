@@ -200,8 +200,14 @@ class _Layer:
     conf: np.ndarray  # (h, w) float32
 
 
-def _draw_source(virtual: CameraModel, src: DepthSource, roi: tuple[int, int, int, int]) -> _Layer:
-    """One source's mesh drawn into the virtual camera's pixel box ``roi`` (x0, y0, x1, y1)."""
+def _draw_source(virtual: CameraModel, src: DepthSource, roi: tuple[int, int, int, int],
+                 raster_scale: float) -> _Layer:
+    """One source's mesh drawn into the virtual camera's pixel box ``roi`` (x0, y0, x1, y1).
+
+    The mesh is rasterised at ``raster_scale`` of the virtual resolution and its per-pixel
+    attributes (source pixel, depth, penalty, confidence) brought back to full resolution by
+    normalised bilinear interpolation (over drawn pixels only); the photo and its mask are then
+    sampled at full resolution, so the silhouette stays sharp."""
     x0, y0, x1, y1 = roi
     uv, z = virtual.project(src.vertices, distort=False)
     uv = uv - np.array([x0, y0])
@@ -212,13 +218,29 @@ def _draw_source(virtual: CameraModel, src: DepthSource, roi: tuple[int, int, in
     angle = np.arccos(np.clip(np.einsum("ij,ij->i", to_v, to_s) / (d_v * d_s), -1.0, 1.0))
     penalty = angle + RESOLUTION_PENALTY * np.maximum(d_s / d_v - 1.0, 0.0)
     attrs = np.c_[src.vertex_px, penalty, src.vertex_conf]
-    r = rasterize(uv, z, src.triangles, (x1 - x0, y1 - y0), attrs)
-    hit = r.hit
-    mx = np.where(hit, r.attrs[:, :, 0], _OFF_IMAGE).astype(np.float32)
-    my = np.where(hit, r.attrs[:, :, 1], _OFF_IMAGE).astype(np.float32)
+    w, h = x1 - x0, y1 - y0
+    if raster_scale >= 1.0:
+        r = rasterize(uv, z, src.triangles, (w, h), attrs)
+        hit, depth, a = r.hit, r.depth, r.attrs
+    else:
+        # pixel centres at integers at both scales: x_low = (x + 0.5) s - 0.5 (cv2.resize's own)
+        ws, hs = max(1, round(w * raster_scale)), max(1, round(h * raster_scale))
+        sx, sy = ws / w, hs / h
+        uvs = np.c_[(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5]
+        r = rasterize(uvs, z, src.triangles, (ws, hs), attrs)
+        hit_low = r.hit.astype(np.float32)
+        stack = np.dstack([r.attrs, np.where(r.hit, r.depth, 0)]) * hit_low[:, :, None]
+        num = cv2.resize(stack, (w, h), interpolation=cv2.INTER_LINEAR)
+        den = cv2.resize(hit_low, (w, h), interpolation=cv2.INTER_LINEAR)
+        hit = den >= 0.5
+        num = num / np.maximum(den, 1e-6)[:, :, None]
+        a = num[:, :, :4]
+        depth = np.where(hit, num[:, :, 4], np.inf).astype(np.float32)
+    mx = np.where(hit, a[:, :, 0], _OFF_IMAGE).astype(np.float32)
+    my = np.where(hit, a[:, :, 1], _OFF_IMAGE).astype(np.float32)
     colour = cv2.remap(src.image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT).astype(np.float32)
     alpha = cv2.remap(src.alpha, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    return _Layer(r.depth, colour, alpha, r.attrs[:, :, 2], r.attrs[:, :, 3])
+    return _Layer(depth, colour, alpha, a[:, :, 2], a[:, :, 3])
 
 
 def _roi(virtual: CameraModel, sources: list[DepthSource]) -> tuple[int, int, int, int] | None:
@@ -238,6 +260,32 @@ def _roi(virtual: CameraModel, sources: list[DepthSource]) -> tuple[int, int, in
     x0, y0 = max(0, int(np.floor(b[:, 0].min()))), max(0, int(np.floor(b[:, 1].min())))
     x1, y1 = min(w, int(np.ceil(b[:, 2].max())) + 1), min(h, int(np.ceil(b[:, 3].max())) + 1)
     return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+_FILL_CELL_PX = 8  # the fill test's grid cell
+
+
+def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi: tuple[int, int, int, int]) -> bool:
+    """Whether some of the source's subject vertices land in a cell of ``hole`` (the ROI's
+    (h, w) bool, nothing drawn) that is mostly hole, on a grid of ``_FILL_CELL_PX``:
+    drawing a fill source costs as much as a blended one, and most frames need none."""
+    x0, y0, x1, y1 = roi
+    xi, yi = src.vertex_px[:, 0].astype(int), src.vertex_px[:, 1].astype(int)
+    on = src.alpha[yi, xi] >= 0.5
+    if not on.any():
+        return False
+    uv, z = virtual.project(src.vertices[on], distort=False)
+    gx = ((uv[:, 0] - x0) // _FILL_CELL_PX).astype(np.int64)
+    gy = ((uv[:, 1] - y0) // _FILL_CELL_PX).astype(np.int64)
+    h, w = hole.shape
+    gh, gw = -(-h // _FILL_CELL_PX), -(-w // _FILL_CELL_PX)
+    ok = (z > 0) & (gx >= 0) & (gx < gw) & (gy >= 0) & (gy < gh)
+    if not ok.any():
+        return False
+    pad = np.ones((gh * _FILL_CELL_PX, gw * _FILL_CELL_PX), bool)
+    pad[:h, :w] = hole
+    cell_hole = pad.reshape(gh, _FILL_CELL_PX, gw, _FILL_CELL_PX).mean(axis=(1, 3)) >= 0.5
+    return bool(cell_hole[gy[ok], gx[ok]].any())
 
 
 def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -267,7 +315,8 @@ def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np
 
 
 def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], background: np.ndarray | None = None,
-                      n_blend: int = 3, n_fill: int = 2, at: np.ndarray | None = None) -> DepthRender:
+                      n_blend: int = 2, n_fill: int = 2, at: np.ndarray | None = None,
+                      raster_scale: float = 0.5) -> DepthRender:
     """Render the virtual camera from the sources' depth meshes.
 
     Args:
@@ -277,6 +326,9 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
         n_blend: sources blended (the nearest by angle at ``at``).
         n_fill: further sources that fill what the blended ones did not see.
         at: (3,) the point the angles are measured at; default the sources' mesh centroid.
+        raster_scale: the meshes are rasterised at this fraction of the virtual resolution
+            (1: full; 0.5 draws a quarter of the pixels, the photos are still sampled at full
+            resolution: only depth-jump edges inside the subject lose sharpness).
 
     Returns:
         ``DepthRender`` with the (H, W, 3) uint8 image and the (H, W) coverage.
@@ -301,13 +353,13 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
     if roi is None:
         return DepthRender(rgb, alpha, coverage, tuple(blend), ())
     x0, y0, x1, y1 = roi
-    col, a, wsum = _blend([_draw_source(virtual, sources[c], roi) for c in blend], p_k)
+    col, a, wsum = _blend([_draw_source(virtual, sources[c], roi, raster_scale) for c in blend], p_k)
     used_fill = []
     for c in fill:
         hole = wsum <= 0
-        if not hole.any():
-            break
-        lay = _draw_source(virtual, sources[c], roi)
+        if not _fills_a_hole(virtual, sources[c], hole, roi):
+            continue
+        lay = _draw_source(virtual, sources[c], roi, raster_scale)
         take = hole & np.isfinite(lay.depth)
         if take.any():
             used_fill.append(c)

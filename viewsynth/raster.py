@@ -45,9 +45,12 @@ def rasterize(px: np.ndarray, z: np.ndarray, triangles: np.ndarray, size_wh: tup
               attrs: np.ndarray | None = None, min_z: float = 1e-6) -> Raster:
     """Draw triangles with a z-buffer.
 
-    Vectorised over every (triangle, pixel of its bounding box) pair: per-triangle affine
-    barycentrics, the nearest candidate per pixel kept (``np.minimum.at`` on z). Triangles
-    with a vertex at ``z <= min_z`` are skipped (no near-plane clipping); both windings are drawn.
+    Vectorised in two passes. Coverage and depth: the triangles are grouped by the side of
+    their pixel bounding box, each group is one broadcast over a fixed S x S stencil of pixel
+    centres (barycentric and ``1/z`` planes, float32), the nearest candidate per pixel kept
+    with ``np.maximum.at`` on ``1/z``. Attributes: evaluated once per drawn pixel, from its
+    winning triangle's planes (so their cost does not grow with the candidates). Triangles with
+    a vertex at ``z <= min_z`` are skipped (no near-plane clipping); both windings are drawn.
 
     Args:
         px: (V, 2) vertex pixel coordinates in the target image.
@@ -70,96 +73,128 @@ def rasterize(px: np.ndarray, z: np.ndarray, triangles: np.ndarray, size_wh: tup
         if attrs.ndim != 2 or len(attrs) != len(px):
             raise ValueError(f"rasterize needs attrs (V, C) with V = {len(px)}, got {attrs.shape}")
     w, h = (int(v) for v in size_wh)
-    zbuf = np.full(h * w, np.inf)
+    izbuf = np.zeros(h * w, np.float32)  # 1/z of the nearest surface, 0 = none
     tbuf = np.full(h * w, -1, np.int64)
-    abuf = None if attrs is None else np.zeros((h * w, attrs.shape[1]))
-    if len(tri):
-        _draw(px, z, tri, w, h, attrs, min_z, zbuf, tbuf, abuf)
-    out_attrs = None if abuf is None else abuf.reshape(h, w, -1).astype(np.float32)
-    return Raster(zbuf.reshape(h, w).astype(np.float32), out_attrs, tbuf.reshape(h, w).astype(np.int32))
+    planes = _planes(px, z, tri, w, h, min_z)
+    out_attrs = None if attrs is None else np.zeros((h, w, attrs.shape[1]), np.float32)
+    if planes is not None:
+        candidates = _coverage(planes, w, izbuf)
+        for pix, t, iz in candidates:  # the winners, once every candidate has been z-tested
+            win = iz >= izbuf[pix]
+            tbuf[pix[win]] = t[win]
+        if attrs is not None:
+            _attributes(planes, tri, z, attrs, w, tbuf, out_attrs.reshape(h * w, -1))
+    hit = tbuf >= 0
+    depth = np.full(h * w, np.inf, np.float32)
+    depth[hit] = 1.0 / izbuf[hit]
+    ids = planes.ids if planes is not None else None
+    triangle = np.where(hit, ids[np.maximum(tbuf, 0)] if ids is not None else -1, -1)
+    return Raster(depth.reshape(h, w), out_attrs, triangle.reshape(h, w).astype(np.int32))
 
 
-def _draw(px, z, tri, w, h, attrs, min_z, zbuf, tbuf, abuf) -> None:
-    x, y = px[:, 0], px[:, 1]
-    tx, ty = x[tri], y[tri]  # (T, 3)
+@dataclass(frozen=True)
+class _Planes:
+    """Per drawn triangle (n of them, index i): its id in the input, pixel box and the affine
+    planes of its barycentrics l1, l2 and of 1/z over the pixel offsets from the box corner."""
+
+    ids: np.ndarray  # (n,) input triangle index
+    x_lo: np.ndarray  # (n,) int64 box corner
+    y_lo: np.ndarray
+    box_w: np.ndarray  # (n,) int64 box size
+    box_h: np.ndarray
+    l1: np.ndarray  # (n, 3) float64: value at the corner, d/dx, d/dy
+    l2: np.ndarray
+    iz: np.ndarray  # (n, 3) the vertices' 1/z
+
+
+def _planes(px, z, tri, w, h, min_z) -> _Planes | None:
+    tx, ty = px[:, 0][tri], px[:, 1][tri]  # (T, 3)
     area = (tx[:, 1] - tx[:, 0]) * (ty[:, 2] - ty[:, 0]) - (ty[:, 1] - ty[:, 0]) * (tx[:, 2] - tx[:, 0])
     with np.errstate(invalid="ignore"):
         x_lo = np.maximum(np.ceil(tx.min(axis=1)), 0)
         x_hi = np.minimum(np.floor(tx.max(axis=1)), w - 1)
         y_lo = np.maximum(np.ceil(ty.min(axis=1)), 0)
         y_hi = np.minimum(np.floor(ty.max(axis=1)), h - 1)
-        ok = (np.all(z[tri] > min_z, axis=1) & (np.abs(area) > 1e-12) & (x_hi >= x_lo) & (y_hi >= y_lo))
+        ok = (z[tri].min(axis=1) > min_z) & (np.abs(area) > 1e-12) & (x_hi >= x_lo) & (y_hi >= y_lo)
     ids = np.flatnonzero(ok)
     if len(ids) == 0:
-        return
-    side = np.maximum(x_hi - x_lo, y_hi - y_lo)[ids].astype(np.int64) + 1
-    # Triangles grouped by bounding-box side: each group is one broadcast over a fixed S x S
-    # stencil (no per-pair gathers), the candidates beyond a triangle's own box fail the test.
-    for lo_side, hi_side in _SIDE_CLASSES:
-        sel = ids[(side > lo_side) & (side <= hi_side)]
-        if len(sel) == 0:
-            continue
-        s = hi_side if hi_side < _BIG else int(side[np.searchsorted(ids, sel)].max())
-        per = max(1, _BATCH_PAIRS // (s * s))
-        for i in range(0, len(sel), per):
-            _draw_group(sel[i:i + per], s, x_lo, y_lo, x_hi, y_hi, tx, ty, area, z, tri, w, attrs,
-                        zbuf, tbuf, abuf)
+        return None
+    tx, ty, inv = tx[ids], ty[ids], 1.0 / area[ids]
+    x_lo, y_lo = x_lo[ids], y_lo[ids]
+    dx0, dy0 = x_lo - tx[:, 0], y_lo - ty[:, 0]
+    # l1 (vertex 1's weight) = ((y2 - y0)(x - x0) - (x2 - x0)(y - y0)) / area, l2 likewise
+    a1, b1 = (ty[:, 2] - ty[:, 0]) * inv, -(tx[:, 2] - tx[:, 0]) * inv
+    a2, b2 = -(ty[:, 1] - ty[:, 0]) * inv, (tx[:, 1] - tx[:, 0]) * inv
+    return _Planes(ids, x_lo.astype(np.int64), y_lo.astype(np.int64),
+                   (x_hi[ids] - x_lo + 1).astype(np.int64), (y_hi[ids] - y_lo + 1).astype(np.int64),
+                   np.stack([a1 * dx0 + b1 * dy0, a1, b1], 1), np.stack([a2 * dx0 + b2 * dy0, a2, b2], 1),
+                   1.0 / z[tri[ids]])
 
 
-_BIG = 1 << 30
-_SIDE_CLASSES = ((0, 2), (2, 3), (3, 4), (4, 6), (6, 8), (8, 12), (12, 16), (16, 24), (24, 32), (32, 64),
-                 (64, _BIG))
+_SIDES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)  # stencil sides; larger boxes go row by row
 
 
-def _draw_group(ids, s, x_lo, y_lo, x_hi, y_hi, tx, ty, area, z, tri, w, attrs, zbuf, tbuf, abuf) -> None:
-    off = np.arange(s, dtype=np.float64)
-    if s * s * len(ids) > 4 * _BATCH_PAIRS:  # one huge triangle: rows of its box one at a time
-        for t in ids:
-            _draw_rows(t, x_lo, y_lo, x_hi, y_hi, tx, ty, area, z, tri, w, attrs, zbuf, tbuf, abuf)
-        return
-    qx = (x_lo[ids][:, None, None] + off[None, None, :])  # (n, 1, s)
-    qy = (y_lo[ids][:, None, None] + off[None, :, None])  # (n, s, 1)
-    in_box = (qx <= x_hi[ids][:, None, None]) & (qy <= y_hi[ids][:, None, None])
-    _shade(ids, qx, qy, in_box, tx, ty, area, z, tri, w, attrs, zbuf, tbuf, abuf)
+def _coverage(pl: _Planes, w: int, izbuf: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Pass 1: every candidate's 1/z into ``izbuf`` (max); returns the candidates (pixel index,
+    triangle row in ``pl``, 1/z) of each group for pass 2."""
+    side = np.maximum(pl.box_w, pl.box_h)
+    cls = np.searchsorted(np.asarray(_SIDES), side)  # the smallest stencil that holds the box
+    out = []
+    for c in np.unique(cls):
+        rows = np.flatnonzero(cls == c)
+        if c < len(_SIDES):
+            s = _SIDES[c]
+            per = max(1, _BATCH_PAIRS // (s * s))
+            for i in range(0, len(rows), per):
+                out.append(_stencil(pl, rows[i:i + per], np.arange(s), np.arange(s), w, izbuf))
+        else:
+            for r in rows:  # a big triangle: its box in bands of rows
+                xs = np.arange(pl.box_w[r])
+                band = max(1, _BATCH_PAIRS // len(xs))
+                for y0 in range(0, int(pl.box_h[r]), band):
+                    ys = np.arange(y0, min(y0 + band, int(pl.box_h[r])))
+                    out.append(_stencil(pl, np.array([r]), xs, ys, w, izbuf))
+    return out
 
 
-def _draw_rows(t, x_lo, y_lo, x_hi, y_hi, tx, ty, area, z, tri, w, attrs, zbuf, tbuf, abuf) -> None:
-    ids = np.array([t])
-    xs = np.arange(x_lo[t], x_hi[t] + 1)
-    rows = max(1, _BATCH_PAIRS // len(xs))
-    for y0 in np.arange(y_lo[t], y_hi[t] + 1, rows):
-        ys = np.arange(y0, min(y0 + rows, y_hi[t] + 1))
-        qx, qy = xs[None, None, :], ys[None, :, None]
-        _shade(ids, qx, qy, np.ones((1, len(ys), len(xs)), bool), tx, ty, area, z, tri, w, attrs, zbuf, tbuf, abuf)
+def _stencil(pl: _Planes, rows: np.ndarray, xs: np.ndarray, ys: np.ndarray, w: int, izbuf: np.ndarray):
+    f32 = np.float32
+    ox = xs.astype(f32)[None, None, :]  # offsets from the box corner
+    oy = ys.astype(f32)[None, :, None]
+
+    def plane(p: np.ndarray) -> np.ndarray:
+        p = p[rows].astype(f32)
+        return p[:, 0, None, None] + p[:, 1, None, None] * ox + p[:, 2, None, None] * oy
+
+    l1, l2 = plane(pl.l1), plane(pl.l2)
+    eps = f32(-1e-6)
+    inside = (l1 >= eps) & (l2 >= eps) & (l1 + l2 <= 1 - eps)
+    inside &= (ox < pl.box_w[rows, None, None]) & (oy < pl.box_h[rows, None, None])
+    idx = np.flatnonzero(inside)
+    l1, l2 = l1.ravel()[idx], l2.ravel()[idx]
+    n_i, rem = np.divmod(idx, len(ys) * len(xs))
+    r_i, c_i = np.divmod(rem, len(xs))
+    t = rows[n_i]
+    iz = pl.iz[t].astype(f32)
+    inv_z = iz[:, 0] + (iz[:, 1] - iz[:, 0]) * l1 + (iz[:, 2] - iz[:, 0]) * l2
+    pix = (pl.y_lo[t] + ys[r_i]) * w + (pl.x_lo[t] + xs[c_i])
+    np.maximum.at(izbuf, pix, inv_z)
+    return pix, t, inv_z
 
 
-def _shade(ids, qx, qy, in_box, tx, ty, area, z, tri, w, attrs, zbuf, tbuf, abuf) -> None:
-    """Barycentric test, z-test and attribute write of the pixel centres (qx, qy) (broadcast to
-    (n, rows, cols)) against triangles ``ids`` (n,)."""
-    inv = (1.0 / area[ids])[:, None, None]
-    x0, y0 = tx[ids, 0][:, None, None], ty[ids, 0][:, None, None]
-    dx, dy = qx - x0, qy - y0
-    # Barycentric weights of vertices 1 and 2 as affine functions of the pixel centre.
-    l1 = ((ty[ids, 2] - ty[ids, 0])[:, None, None] * dx - (tx[ids, 2] - tx[ids, 0])[:, None, None] * dy) * inv
-    l2 = ((tx[ids, 1] - tx[ids, 0])[:, None, None] * dy - (ty[ids, 1] - ty[ids, 0])[:, None, None] * dx) * inv
-    eps = -1e-9
-    inside = in_box & (l1 >= eps) & (l2 >= eps) & (l1 + l2 <= 1.0 - eps)
-    n_i, r_i, c_i = np.nonzero(inside)
-    l1, l2 = l1[n_i, r_i, c_i], l2[n_i, r_i, c_i]
-    l0 = 1.0 - l1 - l2
-    qxb = np.broadcast_to(qx, inside.shape)[n_i, r_i, c_i]
-    qyb = np.broadcast_to(qy, inside.shape)[n_i, r_i, c_i]
-    pix = (qyb * w + qxb).astype(np.int64)
-    t = ids[n_i]
-    iz0, iz1, iz2 = (1.0 / z[tri[t, k]] for k in range(3))
-    inv_z = l0 * iz0 + l1 * iz1 + l2 * iz2
-    depth = 1.0 / inv_z
-    np.minimum.at(zbuf, pix, depth)
-    win = depth <= zbuf[pix]  # equal depths on a shared edge are the same surface point
-    pix, t = pix[win], t[win]
-    tbuf[pix] = t
-    if abuf is not None:
-        s = depth[win]
-        w0, w1, w2 = l0[win] * iz0[win] * s, l1[win] * iz1[win] * s, l2[win] * iz2[win] * s
-        abuf[pix] = (w0[:, None] * attrs[tri[t, 0]] + w1[:, None] * attrs[tri[t, 1]]
-                     + w2[:, None] * attrs[tri[t, 2]])
+def _attributes(pl: _Planes, tri: np.ndarray, z: np.ndarray, attrs: np.ndarray, w: int, tbuf: np.ndarray,
+                out: np.ndarray) -> None:
+    """Pass 2: perspective-correct attributes of each drawn pixel from its winning triangle."""
+    pix = np.flatnonzero(tbuf >= 0)
+    t = tbuf[pix]
+    ox = (pix % w - pl.x_lo[t]).astype(np.float64)
+    oy = (pix // w - pl.y_lo[t]).astype(np.float64)
+    l1 = pl.l1[t, 0] + pl.l1[t, 1] * ox + pl.l1[t, 2] * oy
+    l2 = pl.l2[t, 0] + pl.l2[t, 1] * ox + pl.l2[t, 2] * oy
+    iz = pl.iz[t]
+    w0, w1, w2 = (1 - l1 - l2) * iz[:, 0], l1 * iz[:, 1], l2 * iz[:, 2]
+    norm = 1.0 / (w0 + w1 + w2)
+    v = tri[pl.ids[t]]
+    for ch in range(attrs.shape[1]):
+        a = attrs[:, ch]
+        out[pix, ch] = (w0 * a[v[:, 0]] + w1 * a[v[:, 1]] + w2 * a[v[:, 2]]) * norm
