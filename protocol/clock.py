@@ -25,9 +25,9 @@ import numpy as np
 
 from protocol.constants import (
     CLOCK_BEST_FRACTION,
+    CLOCK_MIN_DRIFT_SPAN_NS,
     CLOCK_STEP_THRESHOLD_NS,
     CLOCK_WINDOW_SAMPLES,
-    NS_PER_S,
     TRIGGER_ALLOWANCE_NS,
     TRIGGER_RETRANSMIT_NS,
     TRIGGER_UNCERTAINTY_SIGMAS,
@@ -114,7 +114,7 @@ class ClockEstimator:
     """
 
     def __init__(self, window: int = CLOCK_WINDOW_SAMPLES, best_fraction: float = CLOCK_BEST_FRACTION,
-                 min_drift_span_ns: int = 2 * NS_PER_S, step_threshold_ns: int = CLOCK_STEP_THRESHOLD_NS):
+                 min_drift_span_ns: int = CLOCK_MIN_DRIFT_SPAN_NS, step_threshold_ns: int = CLOCK_STEP_THRESHOLD_NS):
         if window < 3:
             raise ValueError("window must hold at least 3 samples")
         if not 0 < best_fraction <= 1:

@@ -6,13 +6,14 @@ NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
 
 # Clock sync
-CLOCK_BURST_COUNT = 24                       # exchanges in one burst
+CLOCK_BURST_COUNT = 96                       # exchanges in a full burst (start, restart): the young window's min-RTT pick
 CLOCK_BURST_GAP_NS = 15 * NS_PER_MS          # pause between exchanges of a burst
 CLOCK_RESYNC_PERIOD_NS = 5 * NS_PER_S        # a burst this often
 CLOCK_QUERY_TIMEOUT_NS = 500 * NS_PER_MS     # an exchange not answered by then is lost
-CLOCK_WINDOW_SAMPLES = 96                    # samples the estimator keeps
+CLOCK_WINDOW_SAMPLES = 192                   # samples the estimator keeps
 CLOCK_BEST_FRACTION = 0.3                    # share of the window (smallest round trips) it fits
 CLOCK_STEP_THRESHOLD_NS = 50 * NS_PER_MS     # an offset jump this large is a clock step: restart the estimate
+CLOCK_MIN_DRIFT_SPAN_NS = 10 * NS_PER_S      # fit a drift only over samples spanning this long (shorter: weighted mean)
 
 CLOCK_WATCH_PERIOD_NS = 200 * NS_PER_MS      # a camera compares its wall clock with its monotonic clock this often
 CLOCK_WATCH_BRACKET_NS = 500_000             # a comparison whose monotonic readings are further apart is retried

@@ -258,7 +258,7 @@ def test_convention_local_from_host_inverts_host_from_local():
     clock = SkewedClock(offset_ns=-1_500_000_000, drift_ppm=-40.0, epoch_ns=0)
     est = ClockEstimator()
     true_ns = 10**12
-    for _ in range(60):
+    for _ in range(130):  # 13 s: beyond CLOCK_MIN_DRIFT_SPAN_NS, so the drift is fitted
         true_ns += 10**8
         est.add_exchange(*simulate_exchange(clock, true_ns, 300_000, 300_000))
     host_target_ns = true_ns + 3 * 10**9

@@ -17,7 +17,7 @@ from protocol.constants import CLOCK_BURST_COUNT, CLOCK_BURST_GAP_NS, CLOCK_QUER
 from protocol.errors import ProtocolError
 from protocol.messages import ClockReply, ClockReport, ClockRequest, decode, encode
 
-RESYNC_BURST_COUNT = max(4, CLOCK_BURST_COUNT // 3)  # a periodic burst on a window that holds samples
+RESYNC_BURST_COUNT = max(4, CLOCK_BURST_COUNT // 4)  # a periodic burst on a window that holds samples
 MIN_WINDOW_SAMPLES = 4                              # fewer (a fresh window, or one a step restarted): full burst
 
 
