@@ -110,6 +110,14 @@ class Host:
         reply.t2_ns = self.clock()
         query.reply(query.key_expr, encode(reply))
 
+    def _plan_capture_at_ns(self, now_ns: int, cams: list[str], settings: dict) -> int:
+        """The shot's instant from ``now_ns`` (host clock): the cameras' delays, one retransmission on
+        a lossy link, the allowance (``protocol.clock.plan_capture_at_ns``). Call with ``self.lock`` held."""
+        reports = [self.sync[c] for c in cams if c in self.sync]
+        allowance = int(settings.get("allowance_ms", self.allowance_ns / NS_PER_MS) * NS_PER_MS)
+        return plan_capture_at_ns(now_ns, [r.max_delay_ns for r in reports], [r.uncertainty_ns for r in reports],
+                                  allowance, retransmit_ns=trigger_retransmit_ns([r.lost for r in reports]))
+
     def on_sync_report(self, msg: ClockReport, key: str) -> None:
         with self.lock:
             self.sync[msg.cam] = msg
@@ -174,12 +182,8 @@ class Host:
             return None
         with self.lock:
             shot = new_shot_id(next(self.counter))
-            reports = [self.sync[c] for c in cams if c in self.sync]
-            allowance = int(settings.get("allowance_ms", self.allowance_ns / NS_PER_MS) * NS_PER_MS)
             now = self.clock()
-            capture_at = plan_capture_at_ns(now, [r.max_delay_ns for r in reports],
-                                            [r.uncertainty_ns for r in reports], allowance,
-                                            retransmit_ns=trigger_retransmit_ns([r.lost for r in reports]))
+            capture_at = self._plan_capture_at_ns(now, cams, settings)
             timeout_s = settings.get("frame_timeout_s")
             deadline_ns = int(float(timeout_s) * NS_PER_S) if isinstance(timeout_s, (int, float)) and timeout_s > 0 \
                 else self.deadline_ns
@@ -192,6 +196,14 @@ class Host:
         if rig_calib.exists():
             write_atomic(state.folder.calibration_json, rig_calib.read_bytes())
         self.recorder.write(state)
+        with self.lock:
+            # The folder and shot.json went to disk first (a host restart finds the shot); on a busy
+            # disk that ate into the lead: planned again from now, the instant only moves later.
+            replanned = self._plan_capture_at_ns(self.clock(), cams, settings)
+            if replanned > state.capture_at_ns:
+                state.deadline_ns += replanned - state.capture_at_ns
+                state.capture_at_ns = capture_at = replanned
+                self.recorder.changed(state)
         msg = Shoot(shot, capture_at, state.deadline_ns, cams, settings, request_id)  # only live cameras are asked
         self.node.publish(self.node.keys.shoot, msg)
         self.node.log.info("shot %s: %d cameras, capture in %.0f ms", shot, len(cams), (capture_at - now) / 1e6)
