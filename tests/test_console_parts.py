@@ -311,3 +311,35 @@ def test_the_console_login_is_checked_by_the_router(tmp_path):
         router.close()
         for sg, h in old.items():
             signal.signal(sg, h)
+
+
+@pytest.mark.unit
+def test_the_console_names_a_settings_answer_from_an_unknown_camera(tmp_path, monkeypatch):
+    from nodes.web import WebConfig
+    from nodes.web import console as console_mod
+    from nodes.web.gateway import Gateway
+
+    monkeypatch.setattr(console_mod, "UNKNOWN_GRACE_S", 0.05)
+    sent: list[dict] = []
+
+    class Page:  # what the console sends a connected console page
+        async def send(self, text: str) -> None:
+            sent.append(json.loads(text))
+
+    async def run():
+        gw = Gateway(WebConfig(data=str(tmp_path)), tmp_path, "gw")
+        gw.server.loop = asyncio.get_running_loop()
+        con = console_mod.Console(gw)
+        con.pages.add(Page())
+        con._on_alive("ff/rig/alive/camera/cam00", True)
+        con._on_settings(CameraSettingsReply("cam00", "r1", "lock", True, {"iso": 100.0}), "ff/rig/settings/cam00")
+        con._on_settings(CameraSettingsReply("ghost", "r1", "lock", True), "ff/rig/settings/ghost")
+        con._on_settings(CameraSettingsReply("cam00", "r1", "lock", True), "ff/rig/settings/other")
+        await asyncio.sleep(0.3)
+        return con
+
+    con = asyncio.run(run())
+    assert con.tiles["cam00"].settings.applied == {"iso": 100.0} and "ghost" not in con.tiles
+    texts = [m["message"] for m in sent if m["type"] == "console_notice"]
+    assert any("unknown camera 'ghost'" in t for t in texts) and any("on ff/rig/settings/other" in t for t in texts)
+    assert len(texts) == 2  # the known camera's answer is no notice
