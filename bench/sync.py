@@ -79,7 +79,9 @@ def read_shot(shot_dir: Path, quads: dict[str, np.ndarray]) -> dict:
         # The host's clock is the true clock here: the estimate's own error at the exposure.
         clock_error_ns[cam] = ev["host_from_local_ns"] - (sim["true_exposure_ns"] - sim["exposure_local_ns"])
         if ev["extra"].get("late_trigger"):
-            late.append(cam)
+            # How far after the instant (the camera's estimate of it) the trigger came, ms.
+            late.append((cam, (ev["extra"]["trigger_arrived_local_ns"] - ev["capture_at_ns"] + ev["host_from_local_ns"])
+                         / NS_PER_MS))
     return {"read_ms": read_ms, "true_ns": true_ns, "wake_ns": wake_ns, "clock_error_ns": clock_error_ns,
             "late": late, "unreadable": unreadable, "missing": info["missing"], "info": info}
 
@@ -135,6 +137,7 @@ def run(args: BenchSyncConfig, log) -> dict:
                 exact = {"single": [], "filtered": []}
                 clock_std = {"single": [], "filtered": []}
                 late_triggers = {"single": 0, "filtered": 0}
+                late_by_ms = {"single": [], "filtered": []}
                 exposures = {"single": [], "filtered": []}   # per shot: the true exposure instants, ns
                 wake_std, transfer_ms, unreadable, missing = [], [], 0, 0
                 for trial in range(args.trials):
@@ -154,6 +157,7 @@ def run(args: BenchSyncConfig, log) -> dict:
                         exact[method].append(float(np.std(list(r["true_ns"].values())) / NS_PER_MS))
                         clock_std[method].append(float(np.std(list(r["clock_error_ns"].values())) / NS_PER_MS))
                         late_triggers[method] += len(r["late"])
+                        late_by_ms[method] += [round(ms, 2) for _, ms in r["late"]]
                         exposures[method].append(list(r["true_ns"].values()))
                         wake_std.append(float(np.std(list(r["wake_ns"].values())) / NS_PER_MS))
                         if r["info"].get("capture_transfer_s"):
@@ -162,7 +166,7 @@ def run(args: BenchSyncConfig, log) -> dict:
                             transfer_ms.append(cap_to_store)
                         log(f"trial {trial + 1}/{args.trials} {method:8s}: std {methods[method][-1] if methods[method] else float('nan'):.3f} ms "
                             f"(exact {exact[method][-1]:.3f} ms, clock {clock_std[method][-1]:.3f} ms), "
-                            f"{len(r['read_ms'])} read" + (f", late trigger: {', '.join(r['late'])}" if r["late"] else ""))
+                            f"{len(r['read_ms'])} read" + (f", late trigger: {', '.join(f'{c} {ms:.1f} ms' for c, ms in r['late'])}" if r["late"] else ""))
                         time.sleep(0.3)
     def summary(values):
         return {"mean_std_ms": round(statistics.fmean(values), 4) if values else None,
@@ -178,7 +182,7 @@ def run(args: BenchSyncConfig, log) -> dict:
         "phase_align": bool(args.phase_align),
         "methods": {m: {**summary(methods[m]), "exact_mean_std_ms": round(statistics.fmean(exact[m]), 4),
                         "clock_error_mean_std_ms": round(statistics.fmean(clock_std[m]), 4),
-                        "late_triggers": late_triggers[m]}
+                        "late_triggers": late_triggers[m], "late_trigger_ms": late_by_ms[m]}
                     for m in methods},
         "late_triggers": sum(late_triggers.values()),
         **({"joint_travel": joint_travel(args, exposures)} if args.subject == "person" else {}),
