@@ -20,7 +20,13 @@ from pathlib import Path
 from bench.common import tool_options
 from nodes.errors import UserError
 from nodes.runtime import Node
-from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
+from nodes.runtime.procs import (
+    ProcessGroup,
+    free_port,
+    freezeframe_cmd,
+    port_listening,
+    wait_for,
+)
 from nodes.shoot import RigClient
 from pipeline.render import render_shot
 from pipeline.shotdir import ShotDir

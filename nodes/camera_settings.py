@@ -18,7 +18,13 @@ import time
 
 import cv2
 
-from protocol.messages import SETTINGS_FIELDS, CameraSettings, CameraSettingsReply, Preview, PreviewRequest
+from protocol.messages import (
+    SETTINGS_FIELDS,
+    CameraSettings,
+    CameraSettingsReply,
+    Preview,
+    PreviewRequest,
+)
 
 FILE_SOURCE_REASON = "a recorded source: its exposure and white balance are what was recorded"
 # OpenCV property per field, and the factor from our unit to the property's (V4L2: exposure in 100 us).
@@ -42,7 +48,10 @@ class RenderWithExposure:
 
 def attach_sim_exposure(source, seed: int, index: int, spread: float) -> None:
     """Give a ``SimSource`` its seeded auto exposure (``sim.exposure.auto_settings``) and a lock."""
-    from sim.exposure import SimExposure, auto_settings  # the simulator only for a simulated camera
+    from sim.exposure import (  # the simulator only for a simulated camera
+        SimExposure,
+        auto_settings,
+    )
 
     source.exposure = SimExposure(auto_settings(seed, index, spread))
     source.renderer = RenderWithExposure(source.renderer, source.exposure)

@@ -110,7 +110,8 @@ def write_truth_from_frames(shot_dir: str | os.PathLike, evidence: dict[str, dic
     cameras = {cam: rig[int(s["index"])] for cam, s in sims.items()}
     # Renamed cameras (--id) keep their own ids in the truth.
     cameras = {cam: type(c)(cam, c.image_size_wh, c.K, c.dist, c.R, c.t) for cam, c in cameras.items()}
-    write_truth(shot_dir, scene, cameras, {cam: int(s["true_exposure_ns"]) for cam, s in sims.items()})
+    write_truth(shot_dir, scene, cameras, {cam: int(s["true_exposure_ns"]) for cam, s in sims.items()},
+                exposures={cam: s.get("exposure") for cam, s in sims.items()})
     return sorted(cameras)
 
 

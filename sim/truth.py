@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.exposure import apply_settings
 from sim.person import load_person
 from sim.scene import SceneRenderer, SimScene
 from sim.stopwatch import shown_ms
@@ -81,7 +82,8 @@ def read_mesh_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_truth(shot_dir: str | os.PathLike, scene: SimScene, cameras: dict[str, CameraModel],
-                capture_true_ns: dict[str, int], renderers: dict[str, SceneRenderer] | None = None) -> None:
+                capture_true_ns: dict[str, int], renderers: dict[str, SceneRenderer] | None = None,
+                exposures: dict[str, dict] | None = None) -> None:
     """Write ``shot_dir/truth/`` for a simulated shot.
 
     Args:
@@ -91,6 +93,8 @@ def write_truth(shot_dir: str | os.PathLike, scene: SimScene, cameras: dict[str,
         capture_true_ns: the true capture instant of each camera (ns since the epoch, true clock);
             every camera of ``cameras`` must have one.
         renderers: already built renderers by camera id (reused; the others are built).
+        exposures: each camera's exposure and white balance (``sim.exposure``; a frame's
+            ``extra.sim.exposure``): its background view is what that camera records. None = the scene's own.
     """
     missing = sorted(set(cameras) - set(capture_true_ns))
     if missing:
@@ -108,7 +112,7 @@ def write_truth(shot_dir: str | os.PathLike, scene: SimScene, cameras: dict[str,
         r = renderers.get(name) or SceneRenderer(scene, cam)
         t = int(capture_true_ns[name])
         _write_png(truth / "masks" / f"{name}.png", r.subject_mask(t))
-        _write_png(truth / "background" / f"{name}.png", r.background(t))
+        _write_png(truth / "background" / f"{name}.png", apply_settings(r.background(t), (exposures or {}).get(name)))
         _write_npy(truth / "depth" / f"{name}.npy", r.depth(t))
         if scene.subject == "person":
             write_mesh_ply(truth / "mesh" / f"{name}.ply", r.subject_vertices(t), load_person().triangles)

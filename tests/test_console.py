@@ -186,7 +186,7 @@ def test_console_lists_every_camera_with_sync_figures(rig):
     t = tiles(b)
     assert sorted(t) == ["cam00", "cam01", "cam02", "web-1"]
     assert [t[c]["place"] for c in ["cam00", "cam01", "cam02", "web-1"]] == [1, 2, 3, 4]
-    for cam, tile in t.items():
+    for tile in t.values():
         assert tile["uncertainty_ms"] > 0 and tile["delay_ms"] >= 0, tile
         assert tile["last_seen_s"] < 10, tile
     assert t["web-1"]["browser"] and not t["cam00"]["browser"]

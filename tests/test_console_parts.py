@@ -36,7 +36,6 @@ from protocol.messages import (
     encode_json,
 )
 
-
 # -- unit: messages ------------------------------------------------------------------------
 
 @pytest.mark.unit
@@ -180,10 +179,11 @@ def _controls(node, source):
 
 @pytest.mark.zenoh
 def test_a_simulated_camera_locks_and_sends_thumbnails_only_while_leased(pair):
+    import threading
+
     from nodes.camera_settings import attach_sim_exposure
     from nodes.sources import SimSource
     from protocol.clock import SystemClock
-    import threading
 
     cam, op = pair
     source = SimSource(SystemClock(), 1, 3, 0, (96, 72), supersample=1)

@@ -12,7 +12,13 @@ from pathlib import Path
 from pipeline.shotdir import ShotDir, shots_root
 from protocol.errors import ProtocolError
 from protocol.ids import ID_RE
-from protocol.messages import MAX_LISTED_SHOTS, StoreListing, StoreListRequest, decode, encode
+from protocol.messages import (
+    MAX_LISTED_SHOTS,
+    StoreListing,
+    StoreListRequest,
+    decode,
+    encode,
+)
 
 MAX_FILES_LISTED = 512      # a shot's files beyond this are not listed (a shot of 100 cameras has ~500)
 

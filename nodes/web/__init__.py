@@ -28,9 +28,9 @@ from pathlib import Path
 from websockets.asyncio.server import serve
 
 from nodes.runtime import Node, NodeOptions, NodeStartError, default_node_id
-from nodes.web.gateway import Gateway
 from nodes.web.console import Console
 from nodes.web.console_pages import ConsolePages
+from nodes.web.gateway import Gateway
 from nodes.web.https import certificate_fingerprint, ensure_certificate, lan_address, qr_text
 from nodes.web.pages import Pages
 from protocol.ids import check_id

@@ -246,9 +246,8 @@ class Console:
 
     def _on_status(self, msg: Status) -> None:
         if msg.stage == "rerender":
-            level = "error" if msg.error else ("info" if msg.message.endswith(("started", "...")) else "info")
-            if msg.error or msg.done == msg.total:
-                self.broadcast(ConsoleNotice(level, f"shot {msg.shot}, re-render {msg.message}"))
+            if msg.error or msg.done == msg.total:  # the outcome of a re-render, not its progress
+                self.broadcast(ConsoleNotice("error" if msg.error else "info", f"shot {msg.shot}, re-render {msg.message}"))
             return
         cs.on_status(self.progress, msg)
 

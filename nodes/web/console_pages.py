@@ -70,7 +70,7 @@ class ConsolePages:
         con = self.console
         try:
             hello = decode_json(await asyncio.wait_for(ws.recv(), HELLO_TIMEOUT_S), ConsoleHello)
-        except (asyncio.TimeoutError, ConnectionClosed, ProtocolError) as exc:
+        except (TimeoutError, ConnectionClosed, ProtocolError) as exc:
             log.warning("console connection without a valid hello: %s", exc)
             await ws.close(4002, "expected console_hello")
             return

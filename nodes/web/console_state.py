@@ -11,7 +11,7 @@ import re
 from dataclasses import dataclass, field
 
 from protocol.constants import NS_PER_MS
-from protocol.messages import ClockReport, CameraSettingsReply, Shoot, ShotReady, Status
+from protocol.messages import CameraSettingsReply, ClockReport, Shoot, ShotReady, Status
 
 SHOT_STALE_S = 600.0        # a shot with no result this long after its trigger no longer counts as running
 TILE_STATES = ("syncing", "ready", "capturing", "uploading", "missing")
