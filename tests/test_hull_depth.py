@@ -294,3 +294,33 @@ def test_render_between_two_sources_matches_the_true_view():
     assert inside > 40.0, f"inside the silhouette {inside:.2f} dB"
     assert whole > 30.0, f"whole frame {whole:.2f} dB"
     assert out.coverage[ys, xs].all()
+
+
+def test_what_the_blended_sources_did_not_see_is_filled_from_the_next_one():
+    """The two nearest sources have depth on the left half of their images only; the third, 25
+    degrees away, has all of it and fills the right half (same error budget as above: exact
+    depth, a chord error under 0.05 px at this baseline, so > 40 dB inside). At a source's own
+    position, whose mesh covers all the view sees, no fill source is drawn at all."""
+    cams = ring(4, elevations_deg=(0.0,), azimuth0_deg=-10.0, step_deg=10.0)
+    cams["c3"] = ring(1, elevations_deg=(0.0,), azimuth0_deg=25.0)["c0"]
+    cams["c3"].name = "c3"
+    virtual = cams["c1"]
+    full, half = {}, {}
+    for c, cam in cams.items():
+        mask, depth, img = sphere_view(cam)
+        full[c] = prepare_depth_source(cam, img, depth, mask)
+        cut = depth.copy()
+        if c != "c3":
+            cut[:, SIZE_WH[0] // 2:] = 0
+        half[c] = prepare_depth_source(cam, img, cut, mask)
+    assert render_depth_view(virtual, full, n_blend=2, n_fill=1).filled == ()
+    del half["c1"]
+    mask, _, truth = sphere_view(virtual)
+    out = render_depth_view(virtual, half, n_blend=2, n_fill=1)
+    assert set(out.blended) == {"c0", "c2"} and out.filled == ("c3",)
+    xs, ys = interior_pixels(mask, margin_px=3, every=1)
+    right = xs > SIZE_WH[0] // 2 + 10
+    assert out.coverage[ys, xs].all()
+    assert psnr(out.rgb[ys[right], xs[right]], truth[ys[right], xs[right]]) > 40.0
+    assert psnr(render_depth_view(virtual, half, n_blend=2, n_fill=0).rgb[ys[right], xs[right]],
+                truth[ys[right], xs[right]]) < 15.0, "without the fill the right half is background"

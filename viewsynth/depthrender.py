@@ -265,27 +265,30 @@ def _roi(virtual: CameraModel, sources: list[DepthSource]) -> tuple[int, int, in
 _FILL_CELL_PX = 8  # the fill test's grid cell
 
 
-def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi: tuple[int, int, int, int]) -> bool:
-    """Whether some of the source's subject vertices land in a cell of ``hole`` (the ROI's
-    (h, w) bool, nothing drawn) that is mostly hole, on a grid of ``_FILL_CELL_PX``:
-    drawing a fill source costs as much as a blended one, and most frames need none."""
+def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi: tuple[int, int, int, int],
+                  min_vertices: int = 3) -> bool:
+    """Whether at least ``min_vertices`` of the source's subject vertices land on a pixel of
+    ``hole`` (the ROI's (h, w) bool, nothing drawn) in a mostly-empty cell of a
+    ``_FILL_CELL_PX`` grid (not a sliver along a drawn edge): drawing a fill source costs as
+    much as a blended one, and most frames need none."""
     x0, y0, x1, y1 = roi
     xi, yi = src.vertex_px[:, 0].astype(int), src.vertex_px[:, 1].astype(int)
     on = src.alpha[yi, xi] >= 0.5
     if not on.any():
         return False
     uv, z = virtual.project(src.vertices[on], distort=False)
-    gx = ((uv[:, 0] - x0) // _FILL_CELL_PX).astype(np.int64)
-    gy = ((uv[:, 1] - y0) // _FILL_CELL_PX).astype(np.int64)
     h, w = hole.shape
-    gh, gw = -(-h // _FILL_CELL_PX), -(-w // _FILL_CELL_PX)
-    ok = (z > 0) & (gx >= 0) & (gx < gw) & (gy >= 0) & (gy < gh)
-    if not ok.any():
+    ux, uy = np.round(uv[:, 0] - x0).astype(np.int64), np.round(uv[:, 1] - y0).astype(np.int64)
+    ok = (z > 0) & (ux >= 0) & (ux < w) & (uy >= 0) & (uy < h)
+    ux, uy = ux[ok], uy[ok]
+    ux, uy = ux[hole[uy, ux]], uy[hole[uy, ux]]
+    if len(ux) < min_vertices:
         return False
+    gh, gw = -(-h // _FILL_CELL_PX), -(-w // _FILL_CELL_PX)
     pad = np.ones((gh * _FILL_CELL_PX, gw * _FILL_CELL_PX), bool)
     pad[:h, :w] = hole
     cell_hole = pad.reshape(gh, _FILL_CELL_PX, gw, _FILL_CELL_PX).mean(axis=(1, 3)) >= 0.5
-    return bool(cell_hole[gy[ok], gx[ok]].any())
+    return int(cell_hole[uy // _FILL_CELL_PX, ux // _FILL_CELL_PX].sum()) >= min_vertices
 
 
 def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
