@@ -41,7 +41,7 @@ class CameraIssue:
     """A camera left out of the hull or of the depth maps.
 
     Attributes:
-        camera: camera id.
+        camera: camera id (``"*"`` for ``"outside_box"``: the whole hull, not one camera).
         reason: ``"empty_mask"``, ``"full_mask"``, ``"missing_mask"``, ``"inconsistent"``,
             ``"outside_box"`` or ``"no_depth"``.
         detail: a sentence with the measured figure.
