@@ -199,6 +199,14 @@ def test_empty_and_full_masks_are_reported_and_left_out(scene8):
     assert {(i.camera, i.reason) for i in hull.issues} >= {("c1", "empty_mask"), ("c2", "full_mask")}
 
 
+def test_a_subject_cut_by_the_given_box_is_reported(scene8):
+    cams, _, masks = scene8
+    cut = visual_hull(cams, masks, box=(CENTRE - 0.3, CENTRE + 0.3), voxels=32)
+    assert [(i.camera, i.reason) for i in cut.issues] == [("*", "outside_box")]
+    whole = visual_hull(cams, masks, box=(CENTRE - 0.7, CENTRE + 0.7), voxels=32)
+    assert whole.issues == ()
+
+
 def test_no_valid_depth_is_a_named_issue(scene8):
     cams, views, masks = scene8
     hull = visual_hull(cams, masks, voxels=48)
