@@ -1,9 +1,11 @@
 """Tier 3: the operator console (``/console``) in headless Chromium against a real rig.
 
-One rig for the module: the web gateway, a host, three simulated cameras (320x240, each with its
-seeded exposure offset, ``--sim-exposure-spread 1``), one browser camera (Chromium's fake device)
-and the workers (geometry with the rig's known calibration, one texture worker, a renderer making
-GIF and WebP too, 30 frames). The console lists the four cameras with their sync figures, locks
+One rig for the module, with the security set-up on (``freezeframe security init``: TLS, a
+password per user, the router's ACL): the web gateway, a host, three simulated cameras (320x240,
+each with its seeded exposure offset, ``--sim-exposure-spread 1``), one browser camera (Chromium's
+fake device) and the workers (geometry with the rig's known calibration, one texture worker, a
+renderer making GIF and WebP too, 30 frames). The console refuses a wrong operator password and
+takes the right one, lists the four cameras with their sync figures, locks
 their exposure (each camera answers what it applied; the browser's fake device cannot), shoots
 (a video that plays in the console), serves GIF, WebP, a re-render and the shot folder, and says
 clearly what went wrong for a shoot while a shot runs and a re-render of a shot without textures.
@@ -17,14 +19,16 @@ import json
 import shutil
 import ssl
 import time
+import urllib.error
 import urllib.request
 import zipfile
 from pathlib import Path
 
 import pytest
 
+from nodes.runtime import Node, NodeOptions
 from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
-from tests.conftest import tool_node
+from nodes.security import write_rig_security
 from tests.test_web import CHROMEDRIVER, CHROMIUM, _skip_reason, wait_port
 
 pytestmark = pytest.mark.process
@@ -130,24 +134,29 @@ def rig(tmp_path_factory):
     for old in SHOTS_DIR.glob("*.png"):
         old.unlink()
     write_rig_calibration(data)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    sec = write_rig_security(tmp / "security", "rig", [f"cam{i:02d}" for i in range(SIM_CAMERAS)], port=port)
+    endpoint = f"tls/localhost:{port}"
     web_port = free_port()
     url = f"https://127.0.0.1:{web_port}/"
     procs = ProcessGroup(tmp / "logs")
-    common = ["--connect", endpoint, "--data", str(data)]
-    procs.start("host", freezeframe_cmd("host", "--listen", endpoint, "--data", str(data), "--frame-timeout-s", "6"))
-    assert wait_port(int(endpoint.rsplit(":", 1)[1]), 20), procs.log_tail("host")
-    procs.start("web", freezeframe_cmd("web", *common, "--host", "127.0.0.1", "--port", str(web_port), "--no-qr",
+    worker = ["--zenoh-config", str(sec.role_configs["worker"]), "--connect", endpoint, "--data", str(data)]
+    procs.start("host", freezeframe_cmd("host", "--zenoh-config", str(sec.host_config), "--listen",
+                                        f"tls/127.0.0.1:{port}", "--data", str(data), "--frame-timeout-s", "6"))
+    assert wait_port(port, 20), procs.log_tail("host")
+    procs.start("web", freezeframe_cmd("web", "--zenoh-config", str(sec.role_configs["web"]), "--connect", endpoint,
+                                       "--data", str(data), "--host", "127.0.0.1", "--port", str(web_port), "--no-qr",
                                        "--resync-s", "2", "--width", "640", "--height", "480"))
     for i in range(SIM_CAMERAS):
-        procs.start(f"cam{i:02d}", freezeframe_cmd(
-            "camera", "--connect", endpoint, "--data", str(tmp / f"cam{i:02d}"), "--source", "sim", "--sim-index", str(i),
-            "--sim-cameras", str(SIM_CAMERAS), "--sim-size", "320", "240", "--resync-s", "2",
-            "--sim-exposure-spread", "1"))
-    procs.start("geometry", freezeframe_cmd("geometry", *common, "--id", "geometry"))
-    procs.start("texture", freezeframe_cmd("texture", *common, "--id", "texture-1", "--segmenter", "geometry",
+        cam = f"cam{i:02d}"
+        procs.start(cam, freezeframe_cmd(
+            "camera", "--zenoh-config", str(sec.camera_configs[cam]), "--connect", endpoint, "--id", cam,
+            "--data", str(tmp / cam), "--source", "sim", "--sim-index", str(i), "--sim-cameras", str(SIM_CAMERAS),
+            "--sim-size", "320", "240", "--resync-s", "2", "--sim-exposure-spread", "1"))
+    procs.start("geometry", freezeframe_cmd("geometry", *worker, "--id", "geometry"))
+    procs.start("texture", freezeframe_cmd("texture", *worker, "--id", "texture-1", "--segmenter", "geometry",
                                            "--geometry-wait-s", "120"))
-    procs.start("renderer", freezeframe_cmd("renderer", *common, "--id", "renderer", "--frames", "30", "--gif",
+    procs.start("renderer", freezeframe_cmd("renderer", *worker, "--id", "renderer", "--frames", "30", "--gif",
                                             "--webp"))
     driver = None
     try:
@@ -156,10 +165,13 @@ def rig(tmp_path_factory):
         b = Browser(driver, screens)
         b.open("camera", url)
         b.open("console", url + "console")
-        with tool_node(endpoint, data, "console-test") as node:
+        options = NodeOptions(connect=(endpoint,), zenoh_config=str(sec.role_configs["operator"]),
+                              node_id="console-test", data=str(data))
+        with Node(options, "tool") as node:
             ids = {"geometry": "geometry", "texture": "texture-1", "renderer": "renderer"}
             assert wait_for(lambda: all(ids[r] in node.alive(r) for r in ids), 60), procs.log_tail("renderer")
-            yield {"procs": procs, "browser": b, "data": data, "node": node, "url": url, "tmp": tmp}
+            yield {"procs": procs, "browser": b, "data": data, "node": node, "url": url, "tmp": tmp,
+                   "password": sec.users["operator"]}
     finally:
         if driver is not None:
             driver.quit()
@@ -173,6 +185,34 @@ def logs(rig, *names: str) -> str:
 
 
 # -- the tests --------------------------------------------------------------------------
+
+def test_the_console_asks_the_operator_password_and_refuses_a_wrong_one(rig):
+    b = rig["browser"]
+    assert wait_for(lambda: b.js("console", "return !!(window.ffc && ffc.welcome)"), 30), b.ffc()
+    assert b.js("console", "return [ffc.welcome.auth_needed, ffc.authed, document.getElementById('login').hidden, "
+                           "document.getElementById('controls').hidden]") == [True, False, False, True]
+    b.shot("login")
+
+    def log_in(password: str) -> None:
+        b.js("console", f"document.getElementById('password').value = {password!r}; "
+                        "document.getElementById('loginbutton').click()")
+
+    log_in("not-the-operator-password")
+    assert wait_for(lambda: b.js("console", "return !document.getElementById('loginerror').hidden"), 20)
+    text = b.js("console", "return document.getElementById('loginerror').textContent")
+    assert "wrong operator password" in text and not b.ffc()["authed"], text
+    b.shot("wrong-password")
+    log_in(rig["password"])
+    assert wait_for(lambda: b.ffc().get("authed"), 20), b.notices()
+    assert b.js("console", "return [document.getElementById('login').hidden, "
+                           "document.getElementById('controls').hidden]") == [True, False]
+    # the thumbnails and files need the login's token
+    with pytest.raises(urllib.error.HTTPError, match="403"):
+        fetch(rig["url"] + "console/thumb/cam00.jpg?t=forged")
+    # the phone page has no console controls
+    assert b.js("camera", "return ['shoot', 'lock', 'gallery'].map(id => document.getElementById(id))") == \
+        [None, None, None]
+
 
 def test_console_lists_every_camera_with_sync_figures(rig):
     b = rig["browser"]
