@@ -76,7 +76,10 @@
     } else if (!m.authed && m.message && !m.auth_needed) {
       notice("error", m.message);
     }
-    if (m.authed) send({ type: "console_gallery", limit: 20 });
+    if (m.authed) {
+      if (ffc.triedLogin) $("notice").hidden = true;   // the login's errors are over
+      send({ type: "console_gallery", limit: 20 });
+    }
   }
 
   function onNotice(m) {
