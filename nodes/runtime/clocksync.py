@@ -21,9 +21,9 @@ RESYNC_BURST_COUNT = max(4, CLOCK_BURST_COUNT // 4)  # a periodic burst on a win
 MIN_WINDOW_SAMPLES = 4                              # fewer (a fresh window, or one a step restarted): full burst
 
 
-def burst_count(samples_in_window: int) -> int:
-    """How many exchanges the next burst makes: a full burst for an empty or restarted window."""
-    return CLOCK_BURST_COUNT if samples_in_window < MIN_WINDOW_SAMPLES else RESYNC_BURST_COUNT
+def burst_count(samples_in_window: int, full: int = CLOCK_BURST_COUNT, resync: int = RESYNC_BURST_COUNT) -> int:
+    """How many exchanges the next burst makes: ``full`` for an empty or restarted window, else ``resync``."""
+    return full if samples_in_window < MIN_WINDOW_SAMPLES else resync
 
 
 class HostClockSync:

@@ -21,6 +21,10 @@ from protocol.messages import ClockReport, Frame, Shoot, WebSync, WebUploadBegin
 # A browser's exchanges jitter by milliseconds (event loop, timer coarsening): fit a drift only
 # over a window this long, where it is pinned; shorter windows take the weighted mean.
 BROWSER_DRIFT_SPAN_NS = 20 * NS_PER_S
+# A page's bursts stay short (a phone reconnecting mid-upload re-syncs before it sends): the node
+# cameras' 96 / 24 serve their young window's drift fit, which a browser does not make (20 s span).
+BROWSER_BURST_COUNT = 24
+BROWSER_RESYNC_BURST_COUNT = 8
 
 
 def browser_estimator() -> ClockEstimator:

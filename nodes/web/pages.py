@@ -18,7 +18,8 @@ from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
 
 from nodes.runtime.clocksync import burst_count
-from nodes.web.cams import Upload, WebCam, frame_from_upload, validate_jpeg
+from nodes.web.cams import (BROWSER_BURST_COUNT, BROWSER_RESYNC_BURST_COUNT, Upload, WebCam, frame_from_upload,
+                             validate_jpeg)
 from nodes.web.gateway import Gateway
 from protocol.constants import CLOCK_BURST_GAP_NS, NS_PER_MS
 from protocol.errors import ProtocolError
@@ -184,8 +185,8 @@ class Pages:
             await asyncio.sleep(BURST_CHECK_S)
             if self.gw.rig_up and c.camera_ok and c.ws is ws and time.monotonic() >= c.next_burst_mono:
                 c.next_burst_mono = time.monotonic() + self.gw.config.resync_s
-                await ws.send(encode_json(WebBurst(burst_count(len(c.estimator.samples)),
-                                                   CLOCK_BURST_GAP_NS / NS_PER_MS)))
+                count = burst_count(len(c.estimator.samples), BROWSER_BURST_COUNT, BROWSER_RESYNC_BURST_COUNT)
+                await ws.send(encode_json(WebBurst(count, CLOCK_BURST_GAP_NS / NS_PER_MS)))
 
     async def _dispatch(self, c: WebCam, ws: ServerConnection, msg, t_recv_ns: int | None) -> None:
         gw = self.gw
