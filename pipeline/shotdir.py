@@ -6,8 +6,9 @@
         shot.json  calibration.json  geometry.json  points.ply  bullet_time.mp4 (.gif)  report.json
         frames/<cam>.jpg  frames/<cam>.json          (timing evidence)
         textures/<cam>_fg.png (RGBA)  <cam>_bg.jpg  <cam>_mask.png
-        depth/<cam>.png (16-bit mm)  depth/<cam>_conf.png
-        clips/<cam>.mp4  clips/<cam>.json           (clip mode)
+        depth/<cam>.png (uint16 x depth_unit_m)  depth/<cam>_conf.png  depth/<cam>.json
+        clips/<cam>/<n>.jpg  clips/<cam>.json       (clip mode: frames, per-frame host times)
+        at/<T>/  bullet_time@<T>.mp4                (a render at another instant of the clips)
         truth/                                      (simulated shots)
 
 Every file is written to a temporary name and renamed (``write_atomic``). Nothing here talks to
@@ -17,6 +18,7 @@ Zenoh; the host, the workers, the offline commands and the benches all name file
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +31,9 @@ FRAMES, TEXTURES, DEPTH, CLIPS, TRUTH = "frames", "textures", "depth", "clips", 
 SHOT_JSON, CALIBRATION_JSON, REPORT_JSON = "shot.json", "calibration.json", "report.json"
 GEOMETRY_JSON, POINTS_PLY, VIDEO, VIDEO_GIF = "geometry.json", "points.ply", "bullet_time.mp4", "bullet_time.gif"
 VIDEO_WEBP, RENDERS, RENDER_JSON = "bullet_time.webp", "renders", "render.json"
+AT = "at"
+# An instant of the clips, seconds from the trigger (``+0.400``), or a time slice's two (``-0.400_+0.400``).
+INSTANT_LABEL_RE = re.compile(r"[+-]\d{1,3}\.\d{3}(_[+-]\d{1,3}\.\d{3})?")
 # A render's video files by kind: the mp4, its GIF and animated WebP, and the boomerang (forth and back) of each.
 VIDEO_FILES = {"mp4": VIDEO, "gif": VIDEO_GIF, "webp": VIDEO_WEBP, "boomerang_mp4": "bullet_time_boomerang.mp4",
                "boomerang_gif": "bullet_time_boomerang.gif", "boomerang_webp": "bullet_time_boomerang.webp"}
@@ -36,7 +41,7 @@ TEXTURE_KINDS = ("fg", "bg", "mask")
 TEXTURE_SUFFIX = {"fg": "_fg.png", "bg": "_bg.jpg", "mask": "_mask.png"}
 
 # What the host's store serves (``store/<shot>/**``): these top-level files, and files under these folders.
-STORE_ALLOWED_TOP = (FRAMES, TEXTURES, TRUTH, RENDERS)
+STORE_ALLOWED_TOP = (FRAMES, TEXTURES, DEPTH, TRUTH, RENDERS, CLIPS)
 STORE_ALLOWED_FILES = (SHOT_JSON, CALIBRATION_JSON, GEOMETRY_JSON, POINTS_PLY, REPORT_JSON, *VIDEO_FILES.values())
 
 
@@ -72,11 +77,23 @@ def safe_relpath(relpath: str) -> str:
     parts = relpath.split("/")
     if any(p in ("", ".", "..") or "\\" in p or "\x00" in p for p in parts):
         raise StoreError(f"unsafe store path {relpath!r}")
-    if len(parts) == 1 and parts[0] in STORE_ALLOWED_FILES:
+    if len(parts) == 1 and (parts[0] in STORE_ALLOWED_FILES or _is_instant_video(parts[0])):
         return relpath
     if parts[0] in STORE_ALLOWED_TOP and 2 <= len(parts) <= 3:
         return relpath
     raise StoreError(f"store path {relpath!r} is not part of a shot folder")
+
+
+def check_instant_label(label: str) -> str:
+    """``label`` if it names an instant of the clips (``INSTANT_LABEL_RE``), else StoreError."""
+    if not isinstance(label, str) or not INSTANT_LABEL_RE.fullmatch(label):
+        raise StoreError(f"invalid instant label {label!r}: seconds from the trigger as +0.400, or two as -0.400_+0.400")
+    return label
+
+
+def _is_instant_video(name: str) -> bool:
+    stem = name.removeprefix("bullet_time@").removesuffix(".mp4")
+    return name != stem and bool(INSTANT_LABEL_RE.fullmatch(stem))
 
 
 @dataclass(frozen=True)
@@ -193,18 +210,51 @@ class ShotDir:
         return self.geometry_json.is_file() and self.points_ply.is_file()
 
     def depth(self, cam: str) -> Path:
-        """16-bit depth in millimetres."""
+        """``depth/<cam>.png``: uint16 subject depth, metres = value x ``depth_unit_m`` of
+        ``depth_json``, 0 = none (``pipeline.depth``)."""
         return self.root / DEPTH / f"{cam}.png"
 
     def depth_conf(self, cam: str) -> Path:
+        """``depth/<cam>_conf.png``: uint8 confidence x ``conf_scale`` of ``depth_json``."""
         return self.root / DEPTH / f"{cam}_conf.png"
 
+    def depth_json(self, cam: str) -> Path:
+        """``depth/<cam>.json``: ``depth_unit_m``, ``conf_scale``, ``size_wh``, ``source``, ``k``."""
+        return self.root / DEPTH / f"{cam}.json"
+
     def clip(self, cam: str) -> Path:
+        """``clips/<cam>.mp4``: a clip a camera sent as H.264 (none does yet: JPEG frames, ``clip_frame``)."""
         return self.root / CLIPS / f"{cam}.mp4"
 
     def clip_json(self, cam: str) -> Path:
-        """Per-frame host times of ``clips/<cam>.mp4``."""
+        """``clips/<cam>.json``: the clip's frames with their host times and uncertainty (``pipeline.clips``)."""
         return self.root / CLIPS / f"{cam}.json"
+
+    def clip_frame(self, cam: str, n: int) -> Path:
+        """``clips/<cam>/<n>.jpg``: frame ``n`` (0 = earliest kept) of the camera's clip."""
+        return self.root / CLIPS / check_id(cam, "camera id") / f"{int(n):04d}.jpg"
+
+    def clip_cams(self) -> list[str]:
+        """The cameras with a ``clips/<cam>.json``, sorted."""
+        d = self.root / CLIPS
+        return sorted(p.stem for p in d.glob("*.json")) if d.is_dir() else []
+
+    def read_clip(self, cam: str, default=None):
+        return read_json(self.clip_json(cam), default)
+
+    def write_clip(self, cam: str, jpegs: list[bytes], record: dict) -> None:
+        """The clip's frames, then ``clips/<cam>.json`` (a reader that finds the JSON finds every frame)."""
+        for n, jpeg in enumerate(jpegs):
+            write_atomic(self.clip_frame(cam, n), jpeg)
+        write_json(self.clip_json(cam), record)
+
+    def at(self, label: str) -> ShotDir:
+        """``at/<label>/``: a shot folder of its own for the instant ``label`` (``pipeline.clips.instant_label``)."""
+        return ShotDir(self.root / AT / check_instant_label(label))
+
+    def at_video(self, label: str) -> Path:
+        """``bullet_time@<label>.mp4``: the video frozen at that instant (or a time slice's)."""
+        return self.root / f"bullet_time@{check_instant_label(label)}.mp4"
 
     @property
     def truth_dir(self) -> Path:

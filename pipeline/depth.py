@@ -1,0 +1,236 @@
+"""The depth stage: the subject's depth and confidence per camera from every camera's soft mask
+(issue 15; the algorithms are ``viewsynth.hull`` and ``viewsynth.planesweep``, docs/depth.md).
+
+It needs every mask, so it runs after the last one, where all textures are collected: in the
+renderer (``pipeline.render.render_shot`` with ``proxies="depth"`` calls ``shot_depth``), before
+the path. Its files are ``depth/<cam>.png`` (uint16, metres = value x ``depth_unit_m``, 0 =
+none), ``depth/<cam>_conf.png`` (uint8, confidence x 255) and ``depth/<cam>.json`` (the unit
+and the stage's facts), all through ``ShotDir``. Its time is ``stages_s.depth``.
+
+A camera left out (empty or full mask, inconsistent with the hull, no depth, the subject
+outside the box) is a warning naming it and the reason; the others go on.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.shotdir import ShotDir, read_json, write_json
+from viewsynth import imageio
+from viewsynth.camera import CameraModel, write_atomic
+from viewsynth.hull import CameraIssue, auto_k, visual_hull, hull_depths
+
+log = logging.getLogger("freezeframe.depth")
+
+HULL_VOXELS = 128  # along the subject box's longest side (1 % of the subject)
+SCREEN_VOXELS = 64  # the first, tolerant carve that finds the inconsistent cameras
+UNIT_PARALLAX_PX = 0.05  # one depth unit moves a point by at most this much in the nearest neighbour
+CONF_SCALE = 255  # depth/<cam>_conf.png = confidence x this
+REFINE_NEIGHBOURS = 2
+REFINE_COST_S = 6.0  # measured 2-10 s per source on this machine (docs/depth.md)
+
+
+class DepthError(ValueError):
+    """The depth stage has too few usable cameras (the renderer falls back to the cylinder)."""
+
+
+@dataclass
+class ShotDepth:
+    """The depth stage's result.
+
+    Attributes:
+        cameras: camera id -> the camera at its depth map's size.
+        depths: camera id -> (H, W) float32 camera z, metres (world units), 0 = none.
+        confs: camera id -> (H, W) float32 confidence 0..1.
+        unit_m: metres per unit of ``depth/<cam>.png``.
+        issues: the cameras left out, with the reason.
+        k: cameras a hull voxel may be outside of (the final carve).
+        refined: cameras whose depth was refined by photo-consistency.
+        timings_s: ``{"hull", "depth", "refine", "write"}`` seconds.
+    """
+
+    cameras: dict[str, CameraModel]
+    depths: dict[str, np.ndarray]
+    confs: dict[str, np.ndarray]
+    unit_m: float
+    issues: list[CameraIssue] = field(default_factory=list)
+    k: int = 0
+    refined: tuple[str, ...] = ()
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def total_s(self) -> float:
+        return float(sum(self.timings_s.values()))
+
+
+def depth_unit_m(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
+                 parallax_px: float = UNIT_PARALLAX_PX) -> float:
+    """Metres per uint16 unit for a shot: a depth step of one unit moves a point by at most
+    ``parallax_px`` in the nearest other camera (``f * B * dz / z^2``, B the baseline, z the
+    nearest depth), and the farthest depth still fits in 65535 units.
+
+    Args:
+        cameras: every camera of the shot (the baselines).
+        depths: camera id -> (H, W) depth, metres, 0 = none.
+
+    Returns:
+        The unit, rounded down to 3 significant digits.
+    """
+    zs = [d[d > 0] for d in depths.values() if (d > 0).any()]
+    if not zs:
+        raise DepthError("no depth map has a valid pixel")
+    units, z_max = [], max(float(z.max()) for z in zs)
+    centres = {c: cam.center for c, cam in cameras.items()}
+    for c, d in depths.items():
+        if not (d > 0).any():
+            continue
+        others = [np.linalg.norm(centres[c] - centres[o]) for o in centres if o != c]
+        baseline = min(others) if others else 1.0
+        z_min = float(d[d > 0].min())
+        f_px = float(cameras[c].K[0, 0])
+        units.append(parallax_px * z_min ** 2 / max(f_px * baseline, 1e-12))
+    unit = max(min(units), z_max / 65000.0)
+    exp = np.floor(np.log10(unit)) - 2
+    return float(np.floor(unit / 10 ** exp) * 10 ** exp)
+
+
+def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+                  images: dict[str, np.ndarray] | None = None, refine: bool = False,
+                  budget_s: float | None = None, voxels: int = HULL_VOXELS) -> ShotDepth:
+    """The hull and per-camera depth and confidence (pure: no files).
+
+    The hull is carved first with k = 1 (a voxel may be outside one camera's mask) at
+    ``SCREEN_VOXELS`` to find the cameras inconsistent with the others, then with k = 0 at
+    ``voxels`` without them (docs/depth.md: on clean masks k = 0 is 2.6 dB better). Under 4
+    cameras k = 0 from the start (``auto_k``).
+
+    Args:
+        cameras: camera id -> camera at its mask's size.
+        masks: camera id -> (H, W) uint8 soft mask (subject high).
+        images: camera id -> (H, W, 3) uint8 RGB, for ``refine``.
+        refine: refine each depth by a plane sweep with its ``REFINE_NEIGHBOURS`` nearest
+            cameras; skipped (with a log line) when ``budget_s`` is below its estimated cost.
+        budget_s: seconds the refinement may take (None: no limit).
+
+    Raises:
+        DepthError: fewer than 2 cameras usable for the hull, or none with depth.
+    """
+    t0 = time.perf_counter()
+    named = {c: cameras[c] for c in cameras if c in masks}
+    issues = [CameraIssue(c, "missing_mask", f"camera {c}: no mask") for c in cameras if c not in masks]
+    try:
+        if auto_k(len(named)) > 0:
+            screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1)
+            issues += list(screen.issues)
+            keep = {c: named[c] for c in screen.cameras}
+            hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False)
+        else:
+            hull = visual_hull(named, masks, voxels=voxels, k=0)
+        issues += [i for i in hull.issues if i not in issues]
+    except ValueError as exc:
+        raise DepthError(f"no visual hull: {exc}") from exc
+    t1 = time.perf_counter()
+    left_out = {i.camera for i in issues}
+    draw = [c for c in named if c not in left_out]
+    depths, confs, more = hull_depths(hull, named, masks, names=draw)
+    issues += more
+    if not depths:
+        raise DepthError("the hull reaches no camera's image: " + "; ".join(i.detail for i in issues))
+    t2 = time.perf_counter()
+    refined = []
+    if refine and images:
+        cost = REFINE_COST_S * len(depths)
+        if budget_s is not None and cost > budget_s:
+            log.info("depth refinement skipped: about %.0f s for %d cameras, over the %.0f s budget",
+                     cost, len(depths), budget_s)
+        else:
+            refined = _refine(named, depths, confs, images)
+    t3 = time.perf_counter()
+    unit = depth_unit_m(cameras, depths)
+    return ShotDepth(named, depths, confs, unit, issues, hull.k, tuple(refined),
+                     {"hull": t1 - t0, "depth": t2 - t1, "refine": t3 - t2})
+
+
+def _refine(cameras, depths, confs, images) -> list[str]:
+    from viewsynth.planesweep import refine_depth_photo
+
+    done = []
+    for c in depths:
+        if c not in images:
+            continue
+        others = sorted((o for o in cameras if o != c and o in images),
+                        key=lambda o: float(np.linalg.norm(cameras[o].center - cameras[c].center)))
+        nbrs = [(cameras[o], images[o]) for o in others[:REFINE_NEIGHBOURS]]
+        if not nbrs:
+            continue
+        d2, c2 = refine_depth_photo(depths[c], cameras[c], images[c], nbrs)
+        depths[c] = d2
+        confs[c] = np.maximum(confs[c] * 0.5, c2) * (d2 > 0)  # the hull's where the sweep kept nothing
+        done.append(c)
+    return done
+
+
+def write_depth(shot: ShotDir, result: ShotDepth) -> list[Path]:
+    """``depth/<cam>.png``, ``depth/<cam>_conf.png`` and ``depth/<cam>.json`` for every camera
+    with depth (the JSON last: a reader that finds it finds both images)."""
+    written = []
+    for c, d in result.depths.items():
+        q = np.clip(np.round(d.astype(np.float64) / result.unit_m), 0, 65535).astype(np.uint16)
+        q[d <= 0] = 0
+        write_atomic(shot.depth(c), imageio.encode_image(q, ".png"))
+        conf = np.clip(np.round(result.confs[c] * CONF_SCALE), 0, 255).astype(np.uint8)
+        write_atomic(shot.depth_conf(c), imageio.encode_image(conf, ".png"))
+        w, h = result.cameras[c].image_size_wh
+        write_json(shot.depth_json(c), {"depth_unit_m": result.unit_m, "conf_scale": CONF_SCALE,
+                                        "size_wh": [w, h], "source": "hull+photo" if c in result.refined else "hull",
+                                        "k": result.k, "hull_cameras": sorted(result.depths)})
+        written += [shot.depth(c), shot.depth_conf(c), shot.depth_json(c)]
+    return written
+
+
+def read_depth(shot: ShotDir, cameras: dict[str, CameraModel]) -> ShotDepth | None:
+    """The depth files of ``cameras`` (those with a ``depth/<cam>.json``), or None when none has."""
+    depths, confs, unit = {}, {}, None
+    for c in cameras:
+        meta = read_json(shot.depth_json(c))
+        if meta is None:
+            continue
+        q = imageio.read_image(shot.depth(c), cv2.IMREAD_UNCHANGED)
+        unit = float(meta["depth_unit_m"])
+        depths[c] = (q.astype(np.float64) * unit).astype(np.float32)
+        confs[c] = imageio.read_gray(shot.depth_conf(c)).astype(np.float32) / float(meta.get("conf_scale", CONF_SCALE))
+    if not depths:
+        return None
+    return ShotDepth({c: cameras[c] for c in depths}, depths, confs, unit)
+
+
+def shot_depth(shot_dir: str | Path, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+               images: dict[str, np.ndarray] | None = None, refine: bool = False,
+               budget_s: float | None = None, reuse: bool = True) -> ShotDepth:
+    """The stage on a shot folder: the depth files when every camera of ``masks`` has them
+    (``reuse``), else ``compute_depth`` and ``write_depth``; each camera left out is logged
+    as a warning naming it.
+
+    Raises:
+        DepthError: as ``compute_depth``.
+    """
+    shot = ShotDir(shot_dir)
+    t0 = time.perf_counter()
+    if reuse:
+        have = read_depth(shot, {c: cameras[c] for c in masks})
+        if have is not None and set(have.depths) == set(masks):
+            have.timings_s = {"read": time.perf_counter() - t0}
+            return have
+    result = compute_depth(cameras, masks, images, refine=refine, budget_s=budget_s)
+    for issue in result.issues:
+        log.warning("depth: camera %s left out (%s): %s", issue.camera, issue.reason, issue.detail)
+    t1 = time.perf_counter()
+    write_depth(shot, result)
+    result.timings_s["write"] = time.perf_counter() - t1
+    return result

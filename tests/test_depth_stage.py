@@ -1,0 +1,70 @@
+"""The depth stage (``pipeline.depth``) on a 8-camera analytic sphere (tests/test_hull_depth.py's
+scene): the files round-trip through ``ShotDir`` to within the chosen unit, the unit is under the
+parallax bound, a bad camera is named and left out while the others get depth, and the stage
+refuses a shot with no usable camera."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from pipeline.depth import DepthError, compute_depth, depth_unit_m, read_depth, shot_depth, UNIT_PARALLAX_PX
+from pipeline.shotdir import ShotDir, safe_relpath
+from tests.test_hull_depth import ring, sphere_view
+
+pytestmark = pytest.mark.unit
+
+
+@pytest.fixture(scope="module")
+def scene8():
+    cams = ring(8)
+    views = {c: sphere_view(cam) for c, cam in cams.items()}
+    return cams, {c: v[0] for c, v in views.items()}, {c: v[1] for c, v in views.items()}
+
+
+def test_depth_files_round_trip_within_the_unit_and_the_unit_is_below_the_parallax_bound(tmp_path, scene8):
+    cams, masks, true_depth = scene8
+    result = shot_depth(tmp_path, cams, masks)
+    assert set(result.depths) == set(cams) and result.issues == []
+    assert result.k == 0  # the final carve; k = 1 only screened
+    shot = ShotDir(tmp_path)
+    for c in cams:
+        assert safe_relpath(shot.depth(c).relative_to(tmp_path).as_posix()) in shot.store_files()
+    back = read_depth(shot, cams)
+    for c, d in result.depths.items():
+        ok = d > 0
+        assert np.array_equal(back.depths[c] > 0, ok)
+        assert np.abs(back.depths[c][ok] - d[ok]).max() <= 0.5 * result.unit_m + 1e-6  # float32 at 3 m: 2.4e-7
+        assert np.abs(back.confs[c] - result.confs[c]).max() <= 0.5 / 255 + 1e-6
+        # the hull holds the sphere: its depth is never behind the true surface (by a voxel)
+        both = ok & (true_depth[c] > 0)
+        assert np.median(true_depth[c][both] - d[both]) >= -0.01
+    # one unit moves a point by at most UNIT_PARALLAX_PX in the nearest camera (f B dz / z^2)
+    f, baseline = 500.0, min(np.linalg.norm(cams["c0"].center - cams[o].center) for o in cams if o != "c0")
+    z_min = min(float(d[d > 0].min()) for d in result.depths.values())
+    assert f * baseline * result.unit_m / z_min ** 2 <= UNIT_PARALLAX_PX * 1.001
+    assert result.unit_m == depth_unit_m(cams, result.depths)
+    again = shot_depth(tmp_path, cams, masks)  # the files are reused
+    assert set(again.timings_s) == {"read"}
+
+
+def test_a_camera_with_a_bad_mask_is_named_and_left_out_the_others_get_depth(tmp_path, scene8, caplog):
+    cams, masks, _ = scene8
+    bad = dict(masks)
+    bad["c2"] = np.zeros_like(masks["c2"])
+    bad["c4"] = np.roll(masks["c4"], 120, axis=1)  # a mask of something else: inconsistent with the hull
+    with caplog.at_level(logging.WARNING, logger="freezeframe.depth"):
+        result = shot_depth(tmp_path, cams, bad)
+    reasons = {i.camera: i.reason for i in result.issues}
+    assert reasons == {"c2": "empty_mask", "c4": "inconsistent"}
+    assert set(result.depths) == set(cams) - {"c2", "c4"}
+    assert "camera c2 left out (empty_mask)" in caplog.text and "camera c4 left out (inconsistent)" in caplog.text
+    assert not ShotDir(tmp_path).depth("c2").exists()
+
+
+def test_no_usable_camera_is_a_depth_error(scene8):
+    cams, masks, _ = scene8
+    with pytest.raises(DepthError, match="no visual hull"):
+        compute_depth(cams, {c: np.zeros_like(m) for c, m in masks.items()})
