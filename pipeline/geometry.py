@@ -244,7 +244,7 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
         points = np.vstack([points, extra_points])
         colors = np.vstack([colors, extra_colors])
     try:
-        geo = build_geometry(cams, points, colors, images={c: images[c] for c in cams}, seed=seed, source=source,
+        geo = _build_proxies(shot_dir.name, cams, points, colors, {c: images[c] for c in cams}, source, seed=seed,
                              dropped=dropped, reprojection_error_px=reproj, masks=masks)
     except ValueError as exc:
         raise GeometryError(f"cannot build the proxies for {shot_dir.name}: {exc}") from exc
@@ -254,6 +254,36 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
         geo.save(shot_dir)
         save_calibration(ShotDir(shot_dir).calibration_json, cams, units="m" if source != "sfm" else "arbitrary")
     return geo
+
+
+def _build_proxies(shot: str, cams: dict[str, CameraModel], points: np.ndarray, colors: np.ndarray,
+                   images: dict[str, np.ndarray], source: str, **kwargs) -> ShotGeometry:
+    """``build_geometry``, with two fallbacks when the split leaves too few foreground points.
+
+    A weakly textured subject (the simulated person seen by 4 cameras) gets one or two points
+    from structure from motion or ORB against hundreds on the wall. Then: SIFT matched along the
+    epipolar lines of the solved cameras joins the points (tens of points on the figure); if
+    still too few, the cylinder stands on the cameras' common aim. Each fallback logs a warning.
+    """
+    from viewsynth.proxies import ThinForeground, build_geometry
+    from viewsynth.triangulate import triangulate_known
+
+    try:
+        return build_geometry(cams, points, colors, images=images, source=source, **kwargs)
+    except ThinForeground as exc:
+        thin = exc
+    if source != "calibration":  # the calibration path already matched SIFT along the epipolar lines
+        tri = triangulate_known(images, cams, kind="sift")
+        log.warning("shot %s: only %d foreground points from %s; adding %d SIFT points matched along the "
+                    "epipolar lines of the solved cameras", shot, thin.n_foreground, source, len(tri.points))
+        points, colors = np.vstack([points, tri.points]), np.vstack([colors, tri.colors])
+        try:
+            return build_geometry(cams, points, colors, images=images, source=source, **kwargs)
+        except ThinForeground as exc:
+            thin = exc
+    log.warning("shot %s: only %d foreground points: the subject's cylinder stands on the cameras' common aim, "
+                "sized by their view (viewsynth.proxies.aim_cylinder)", shot, thin.n_foreground)
+    return build_geometry(cams, points, colors, images=images, source=source, aim_fallback=True, **kwargs)
 
 
 def _try_reuse(prev_dir: Path, images: dict[str, np.ndarray]):

@@ -7,8 +7,9 @@ import pytest
 
 from sim.scene import arc_rig, look_at_pose
 from viewsynth.camera import CameraModel
-from viewsynth.proxies import (build_geometry, fit_cylinder, kmeans, paper_plane, ransac_plane, rig_frame,
-                               rig_layout, rig_up, robust_inliers, split_foreground)
+from viewsynth.proxies import (ThinForeground, aim_cylinder, build_geometry, fit_cylinder, kmeans, look_at_point,
+                               paper_plane, ransac_plane, rig_frame, rig_layout, rig_up, robust_inliers,
+                               split_foreground)
 from viewsynth.scene import BACKGROUND, FOREGROUND, ShotGeometry
 
 pytestmark = pytest.mark.unit
@@ -170,3 +171,24 @@ def test_visual_hull_and_silhouette_split():
     lab = split_foreground(pts, R, rig_up(cams), np.zeros(3), layout, evidence=ev)
     assert (lab[: len(hull)] == FOREGROUND).mean() > 0.95
     assert (lab[len(hull):] == BACKGROUND).mean() > 0.9
+
+
+def test_thin_foreground_raises_or_stands_on_the_aim():
+    """A subject with 2 points against a wall of 1500: ThinForeground, or with aim_fallback a
+    cylinder on the rig's aim, as tall as 0.9 of the view there."""
+    cams = arc_rig(5, (800, 600))
+    pts, truth = synthetic_scene(n_fg=2, n_out=0)
+    with pytest.raises(ThinForeground) as err:
+        build_geometry(cams, pts)
+    assert err.value.n_foreground < 3
+    geo = build_geometry(cams, pts, aim_fallback=True)
+    aim = look_at_point(cams)
+    up = rig_up(cams, aim)
+    expect = aim_cylinder(cams, up, aim)
+    np.testing.assert_allclose(geo.cylinder.center, aim, atol=1e-9)
+    assert abs(abs(geo.cylinder.axis @ up) - 1) < 1e-9
+    cam = cams["cam02"]
+    view_m = 600 / cam.K[1, 1] * float((aim - cam.center) @ cam.R[2])
+    assert geo.cylinder.half_height == pytest.approx(expect.half_height)
+    assert 2 * geo.cylinder.half_height == pytest.approx(0.9 * view_m, rel=0.05)
+    assert geo.cylinder.radius == pytest.approx(0.15 * 2 * geo.cylinder.half_height)

@@ -201,3 +201,29 @@ def test_cameras_alike():
     assert cameras_alike({"a": (800, 600), "b": (800, 600)}, {"a": 640, "b": 641})
     assert not cameras_alike({"a": (800, 600), "b": (640, 480)}, {})
     assert not cameras_alike({"a": (800, 600), "b": (800, 600)}, {"a": 640, "b": 900})
+
+
+def test_person_seen_by_4_cameras_gets_a_cylinder_around_it(tmp_path, caplog):
+    """The walking person at 400x300 by 4 cameras: structure from motion triangulates 1 point on
+    the weakly textured figure against ~300 on the wall (the geometry stage stopped on it). The
+    SIFT points matched along the solved cameras' epipolar lines join (logged), and the cylinder
+    covers the figure's true silhouette in every camera."""
+    import logging
+
+    import cv2
+
+    from pipeline.geometry import process_shot
+    from sim.shot import DEFAULT_SHOT_TIME_NS
+    from viewsynth.proxies import cylinder_mask
+
+    d = tmp_path / "person4"
+    make_sim_shot(d, n_cameras=4, image_size_wh=(400, 300), subject="person",
+                  time_ns=DEFAULT_SHOT_TIME_NS + 700_000_000)
+    with caplog.at_level(logging.WARNING, logger="freezeframe.geometry"):
+        geo = process_shot(d, save=False)
+    assert any("foreground points" in r.getMessage() for r in caplog.records)
+    assert geo.source == "sfm" and len(geo.cameras) == 4
+    for cam_id, cam in geo.cameras.items():
+        truth = cv2.imread(str(d / "truth" / "masks" / f"{cam_id}.png"), cv2.IMREAD_GRAYSCALE) > 127
+        inside = cylinder_mask(geo.cylinder, cam, dilate_px=0) > 0
+        assert (truth & inside).sum() >= 0.9 * truth.sum(), cam_id

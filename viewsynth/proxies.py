@@ -26,6 +26,19 @@ from viewsynth.camera import CameraModel
 from viewsynth.scene import BACKGROUND, FOREGROUND, Cylinder, Plane, homography_dst_from_src
 
 RING_COVERAGE_DEG = 180.0
+# Fewer foreground points than this cannot place a cylinder (robust spreads need a few).
+MIN_FOREGROUND_POINTS = 3
+
+
+class ThinForeground(ValueError):
+    """The split left fewer than ``MIN_FOREGROUND_POINTS`` foreground points (a weakly textured
+    subject: the simulated person seen by 4 cameras gets 1 or 2 structure-from-motion points
+    against 300 on the wall)."""
+
+    def __init__(self, n_foreground: int, n_background: int):
+        super().__init__(f"k-means left {n_foreground} foreground and {n_background} background points; "
+                         f"need {MIN_FOREGROUND_POINTS} of each")
+        self.n_foreground, self.n_background = n_foreground, n_background
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -383,6 +396,35 @@ def fit_cylinder(points_fg: np.ndarray, up: np.ndarray, radius_pct: float = 90.0
     return Cylinder(base + 0.5 * (lo + hi) * up, up, max(r, 0.05 * scale), max(half, 0.05 * scale))
 
 
+def aim_cylinder(cameras: dict[str, CameraModel], up: np.ndarray, subject: np.ndarray,
+                 height_fraction: float = 0.9, radius_per_height: float = 0.15) -> Cylinder:
+    """A vertical cylinder on the rig's aim, for when the points say nothing of the subject.
+
+    A bullet-time rig aims at its subject and frames it: the axis goes through ``subject`` along
+    ``up``, the height is ``height_fraction`` of the median vertical extent of the cameras' views
+    at the aim's depth, the radius ``radius_per_height`` of that height (a standing person).
+
+    Args:
+        cameras: registered cameras (pinhole K, cam_from_world).
+        up: (3,) the rig's vertical.
+        subject: (3,) the aim point (``look_at_point``), world units.
+
+    Returns:
+        Cylinder in world units.
+    """
+    up = _unit(np.asarray(up, float))
+    subject = np.asarray(subject, float)
+    spans = []
+    for cam in cameras.values():
+        depth = float((subject - cam.center) @ cam.R[2])
+        if depth > 0:
+            spans.append(cam.image_size_wh[1] / float(cam.K[1, 1]) * depth)
+    if not spans:
+        raise ValueError("the rig's aim point is behind every camera: no cylinder can stand there")
+    height = height_fraction * float(np.median(spans))
+    return Cylinder(subject, up, radius_per_height * height, 0.5 * height)
+
+
 def robust_mean(points: np.ndarray, trim_pct: float = 10.0) -> np.ndarray:
     """(3,) mean of the points nearest the median (the farthest ``trim_pct`` % dropped)."""
     p = _check_points(points)
@@ -525,7 +567,7 @@ def score_plane(planes: Plane | dict[str, Plane], cameras: dict[str, CameraModel
 
 def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: np.ndarray | None = None,
                    images: dict[str, np.ndarray] | None = None, layout: str | None = None, seed: int = 0,
-                   masks: dict[str, np.ndarray] | None = None, **meta):
+                   masks: dict[str, np.ndarray] | None = None, aim_fallback: bool = False, **meta):
     """Rig frame, order, k-means split, cylinder and background planes -> ``ShotGeometry``.
 
     Args:
@@ -540,10 +582,13 @@ def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: 
         masks: camera id -> subject silhouette (H, W) at the camera's resolution, or None: with
             masks, the visual hull's surface joins the points and the split uses the
             silhouette evidence (``split_foreground``).
+        aim_fallback: when the split leaves too few foreground points, stand the cylinder on
+            the cameras' aim (``aim_cylinder``) instead of raising ``ThinForeground``.
         meta: passed to ShotGeometry (``source``, ``dropped``, ``reprojection_error_px``, ``stages_s``).
 
     Raises:
-        ValueError: too few cameras or points, or one of the clusters is empty.
+        ThinForeground: too few foreground points (without ``aim_fallback``).
+        ValueError: too few cameras, points or background points.
     """
     from viewsynth.scene import ShotGeometry
 
@@ -574,9 +619,11 @@ def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: 
         evidence = silhouette_evidence(pts, masks, cameras)
     labels = split_foreground(pts, R, up, subject, layout, seed=seed, evidence=evidence)
     F, B = pts[labels == FOREGROUND], pts[labels == BACKGROUND]
-    if len(F) < 3 or len(B) < 3:
-        raise ValueError(f"k-means left {len(F)} foreground and {len(B)} background points; need 3 of each")
-    cyl = fit_cylinder(F, up, toward=origin)
+    if len(B) < 3:
+        raise ValueError(f"k-means left {len(F)} foreground and {len(B)} background points; need 3 background")
+    if len(F) < MIN_FOREGROUND_POINTS and not aim_fallback:
+        raise ThinForeground(len(F), len(B))
+    cyl = fit_cylinder(F, up, toward=origin) if len(F) >= MIN_FOREGROUND_POINTS else aim_cylinder(cameras, up, subject)
     candidates = {"paper": paper_plane(B, R), "ransac": ransac_plane(B, origin, seed=seed)}
     planes = per_camera_planes(B, cameras, candidates["paper"]) if layout == "ring" else {}
     scores: dict[str, float] = {}
