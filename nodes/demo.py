@@ -79,6 +79,48 @@ class Progress:
             print(f"  [{msg.stage:9s}]{count} {msg.node}: {msg.message}{flag}", file=self.out, flush=True)
 
 
+def stage_failure(messages: list[Status], shot: str) -> str | None:
+    """The first failed stage of ``shot`` among status messages, or None.
+
+    The workers publish ``shot/<shot>/status`` with ``error=True`` and the reason when a job
+    fails (``nodes.runtime.worker.JobLoop.fail``); the shot then never gets a video.
+
+    Returns:
+        ``"<stage> stage failed on <node>: <message>"`` for the first such message, else None.
+    """
+    for msg in messages:
+        if msg.error and msg.shot == shot:
+            return f"{msg.stage} stage failed on {msg.node}: {msg.message}"
+    return None
+
+
+class FailureWatch:
+    """Keeps the rig's error status messages (subscribed to every shot's status)."""
+
+    def __init__(self):
+        self.errors: list[Status] = []
+        self.lock = threading.Lock()
+
+    def on_status(self, msg: Status, key: str) -> None:
+        if msg.error:
+            with self.lock:
+                self.errors.append(msg)
+
+    def failure(self, shot: str) -> str | None:
+        with self.lock:
+            return stage_failure(list(self.errors), shot)
+
+
+def wait_result_or_failure(rig: RigClient, watch: FailureWatch, shot: str, timeout_s: float, poll_s: float = 0.5):
+    """(the shot's Result or None, the first stage failure or None): returns as soon as either comes."""
+    until = time.monotonic() + timeout_s
+    while True:
+        result = rig.wait_result(shot, min(poll_s, max(0.0, until - time.monotonic())))
+        failure = watch.failure(shot)
+        if result is not None or failure is not None or time.monotonic() >= until:
+            return result, failure
+
+
 def node_rerun_args(mode: str, arg: str | None, rerun_dir: Path, name: str) -> list[str]:
     if mode == "off":
         return ["--rerun", "off"]
@@ -164,6 +206,8 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
             aimed = False  # the blueprint goes out once, aimed at the first shot's geometry
             if progress:
                 node.subscribe(node.keys.status_all, Progress().on_status, Status)
+            watch = FailureWatch()  # a failed stage ends the wait at once (no video will come)
+            node.subscribe(node.keys.status_all, watch.on_status, Status)
             rig = RigClient(node)
             log(f"  waiting for {args.cameras} cameras to start and synchronise their clocks ...")
             if not rig.wait_synced(args.cameras, args.start_timeout_s):
@@ -183,9 +227,10 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
                 ready = rig.wait_ready(shoot.shot, 60)
                 if ready is None:
                     raise UserError(f"shot {shoot.shot}: frames never became ready", 1)
-                result = rig.wait_result(shoot.shot, args.shot_timeout_s)
+                result, failure = wait_result_or_failure(rig, watch, shoot.shot, args.shot_timeout_s)
                 if result is None or not result.ok:
-                    why = result.error if result is not None else f"no video within {args.shot_timeout_s:.0f} s"
+                    why = (result.error if result is not None else
+                           failure or f"no video within {args.shot_timeout_s:.0f} s")
                     for role in ("geometry", "renderer", *(f"texture-{w}" for w in range(1, args.texture_workers + 1))):
                         if not procs.alive(role):
                             why += f"; the {role} worker died:\n{procs.log_tail(role)}"
