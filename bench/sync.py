@@ -43,7 +43,9 @@ class BenchSyncConfig(SubjectOptions):
     cameras: int = 8
     trials: int = 10
     profile: str = "wifi"
-    capture: str = "still"  # still | stream
+    capture: str = "still"  # still | stream | clip (bench.clipsync)
+    clip_before_s: float = 1.0
+    clip_after_s: float = 1.0
     fps: float = 30.0
     phase_align: bool = False
     port: int = 0  # router port; 0 = a free one

@@ -17,6 +17,7 @@ import numpy as np
 from nodes.runtime import Node, NodeOptions
 from nodes.runtime.clocksync import HostClockSync, burst_count
 from nodes.camera_settings import CameraControls, attach_sim_exposure
+from nodes.clip import ClipSender
 from nodes.sources import Captured, SourceError, open_source
 from protocol.clock import SystemClock, sleep_until, still_exposure_local_ns
 from protocol.constants import (
@@ -29,7 +30,8 @@ from protocol.constants import (
 )
 from protocol.errors import ProtocolError
 from protocol.ids import sanitize_id
-from protocol.messages import CameraSettings, Frame, FrameAck, Preview, PreviewRequest, Shoot, decode, encode
+from protocol.messages import (CameraSettings, ClipAck, Frame, FrameAck, Preview, PreviewRequest, Shoot, decode,
+                               encode)
 from viewsynth.camera import write_atomic
 from viewsynth.imageio import encode_image
 
@@ -39,7 +41,9 @@ class CameraConfig(NodeOptions):
     """``freezeframe camera`` (nodes/commands/rig.py has each option's help)."""
 
     source: str = "sim"                # sim | opencv:<index-or-url> | video:<file> | folder:<dir>
-    capture: str = "still"             # still | stream
+    capture: str = "still"             # still | stream | clip
+    clip_before_s: float = 1.0         # clip: seconds of stream kept before the trigger
+    clip_after_s: float = 1.0          # clip: and after it
     fps: float | None = None           # stream frame rate (sim default 30)
     phase_align: bool = False
     jpeg_quality: int = 92
@@ -87,6 +91,7 @@ class Camera:
         self.resync = threading.Event()          # set: run a full clock burst now
         self.host_seen = False
         self.controls = CameraControls(node, source, clock, encode_jpeg)  # exposure lock, leased thumbnails
+        self.clips = ClipSender(self, encode_jpeg)  # --capture clip: the window's frames, chunked
 
     # -- clock sync ---------------------------------------------------------------------
     def _net_sleep(self, reliable: bool = False) -> bool:
@@ -98,6 +103,11 @@ class Camera:
             return False
         time.sleep(d / 1e9)
         return True
+
+    def upload_sleep(self, nbytes: int) -> None:
+        """The simulated uplink: one reliable trip plus ``nbytes`` at the profile's rate."""
+        if self.net is not None:
+            time.sleep((self.net.reliable_delay_ns() + self.net.upload_ns(nbytes)) / 1e9)
 
     def report(self) -> None:
         report = self.sync.report(self.node.id)
@@ -163,6 +173,7 @@ class Camera:
                 shots = list(self.pending)
             for shot in shots:
                 threading.Thread(target=self.send, args=(shot,), daemon=True).start()
+            threading.Thread(target=self.clips.resend_all, daemon=True).start()
         self.host_seen = True
 
     # -- capture ------------------------------------------------------------------------
@@ -195,6 +206,13 @@ class Camera:
         mode = msg.settings.get("capture_mode", self.config.capture)
         source_mode = mode if mode == "stream" or self.source.can_still else "stream"
         phase_align = bool(msg.settings.get("phase_align", self.config.phase_align))
+        if mode == "clip":  # nodes.clip: the window around the instant, from the stream
+            self.source.prepare(target_local, phase_align)
+            try:
+                self.clips.capture(msg, method)
+            except SourceError as exc:
+                self.node.status(msg.shot, "capture", 0, 1, f"camera {self.node.id}: {exc}", True)
+            return
         late = False
         if source_mode == "still":
             # A still exposes once the camera knows the instant: a late trigger gives a late photo.
@@ -273,7 +291,7 @@ class Camera:
             self.last_sent_ns[shot] = time.monotonic_ns()
             attempt = frame.attempt
             frame.attempt += 1
-        self._net_sleep(reliable=True)
+        self.upload_sleep(len(frame.jpeg))
         frame_to_send = Frame(**{**frame.__dict__, "attempt": attempt})
         self.node.publish(self.node.keys.frame(shot, self.node.id), frame_to_send)
 
@@ -351,12 +369,14 @@ def main(config: CameraConfig) -> int:
             node.subscribe(node.keys.preview_request, cam.controls.on_preview_request, PreviewRequest)
             node.subscribe(node.keys.shoot, cam.on_shoot, Shoot)
             node.subscribe(node.keys.ack_all_for(node.id), cam.on_ack, FrameAck)
+            node.subscribe(node.keys.clip_ack_all_for(node.id), cam.clips.on_ack, ClipAck)
             node.watch_liveliness(node.keys.alive_all("host"), cam.on_host_alive)
             for shot in cam.load_outbox():
                 with cam.lock:
                     cam.last_sent_ns[shot] = 0  # due at once: the resend loop delivers it
             threads = [threading.Thread(target=cam.sync_loop, daemon=True),
                        threading.Thread(target=cam.resend_loop, daemon=True),
+                       threading.Thread(target=cam.clips.resend_loop, daemon=True),
                        threading.Thread(target=cam.resync_loop, daemon=True),
                        threading.Thread(target=cam.clock_watch_loop, daemon=True)]
             if config.sim_step_ms and hasattr(clock, "step"):

@@ -9,6 +9,7 @@ every process it started, also on Ctrl-C.
 from __future__ import annotations
 
 import datetime as dt
+import os
 import shutil
 import socket
 import subprocess
@@ -22,7 +23,7 @@ from nodes.errors import UserError
 from nodes.runtime import DEFAULT_PORT, Node, NodeOptions, parse_rerun_option
 from nodes.runtime.options import DEFAULT_DATA
 from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, wait_for
-from nodes.shoot import RigClient
+from nodes.shoot import RigClient, capture_settings
 from pipeline.options import SubjectOptions, segmenter_for_subject
 from pipeline.report import format_stages, write_report
 from pipeline.shotdir import ShotDir
@@ -49,6 +50,22 @@ class DemoConfig(SubjectOptions):
     start_timeout_s: float = 120.0
     shot_timeout_s: float = 300.0
     sim_exposure_spread: float = 1.0  # the cameras' seeded auto-exposure offsets (sim.exposure; 0 = none)
+    capture: str = "still"  # still | stream | clip (docs/clips.md)
+    clip_before_s: float = 1.0
+    clip_after_s: float = 1.0
+
+
+def shot_settings(args: DemoConfig) -> dict:
+    """The demo's shot settings: none for stills (the cameras' default); a clip's window, and a
+    deadline that leaves the simulated cameras time to render their clips (~0.15 s a frame, the
+    cameras sharing the machine's cores)."""
+    if args.capture == "still":
+        return {}
+    settings = capture_settings(args.capture, args.clip_before_s, args.clip_after_s)
+    if args.capture == "clip":
+        frames = (args.clip_before_s + args.clip_after_s) * 30
+        settings["frame_timeout_s"] = 8.0 + 0.3 * frames * args.cameras / max(1, os.cpu_count() or 1)
+    return settings
 
 
 def port_free(port: int) -> bool:
@@ -219,12 +236,12 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
                     raise UserError(f"the {role} worker exited at start:\n{procs.log_tail(role)}", 1)
             time.sleep(1.0)
             for k in range(args.shots):
-                rid = rig.request()
+                rid = rig.request(shot_settings(args))
                 shoot = rig.wait_shot(rid, 10)
                 if shoot is None:
                     raise UserError("the host did not schedule the shot; see " + str(run_dir / "logs" / "host.log"), 1)
                 log(f"shot {shoot.shot} ({k + 1}/{args.shots}): triggered {len(shoot.expected)} cameras")
-                ready = rig.wait_ready(shoot.shot, 60)
+                ready = rig.wait_ready(shoot.shot, 60 + max(0, shoot.deadline_ns - time.time_ns()) / 1e9)
                 if ready is None:
                     raise UserError(f"shot {shoot.shot}: frames never became ready", 1)
                 result, failure = wait_result_or_failure(rig, watch, shoot.shot, args.shot_timeout_s)

@@ -74,10 +74,17 @@ class RenderConfig(PathOptions):
     json: bool = False  # print the result as JSON
     rerun: tuple[str, ...] = ("off",)
     recording_id: str | None = None
+    at_s: float | None = None  # clip shots: render at this instant, seconds from the trigger (nodes.clip_render)
+    at_ns: int | None = None  # or at this host time
+    time_slice: tuple[float, float] | None = None  # or with the instant moving T0 -> T1 during the sweep
 
 
 def render_main(config: RenderConfig) -> int:
     """The offline renderer: ``bullet_time.mp4`` and ``report.json`` of one shot folder."""
+    if config.at_s is not None or config.at_ns is not None or config.time_slice is not None:
+        from nodes.clip_render import clip_render_main
+
+        return clip_render_main(config)
     shot_dir = Path(config.shot_dir)
     if not shot_dir.is_dir():
         raise UserError(f"{shot_dir} is not a folder")

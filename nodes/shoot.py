@@ -27,6 +27,18 @@ class ShootConfig(NodeOptions):
     timeout_s: float = 60.0
     wait_cameras: int = 0            # first wait until this many cameras are synchronised
     clock_method: str | None = None  # filtered | single (the benchmarks' baseline); None: the cameras' default
+    capture: str | None = None       # still | stream | clip; None: the cameras' own --capture
+    clip_before_s: float = 1.0       # clip: seconds before the trigger
+    clip_after_s: float = 1.0        # clip: seconds after it (the host's deadline grows by this)
+
+
+def capture_settings(capture: str | None, clip_before_s: float = 1.0, clip_after_s: float = 1.0) -> dict:
+    """The shot settings that ask every camera for ``capture`` (clip: with its window); {} for None."""
+    if capture is None:
+        return {}
+    if capture != "clip":
+        return {"capture_mode": capture}
+    return {"capture_mode": "clip", "clip_before_s": float(clip_before_s), "clip_after_s": float(clip_after_s)}
 
 
 class RigClient:
@@ -100,6 +112,7 @@ def main(config: ShootConfig) -> int:
                   f"within {config.timeout_s:.0f} s", file=sys.stderr, flush=True)
             return EXIT_FAILED
         settings = {"clock_method": config.clock_method} if config.clock_method else {}
+        settings.update(capture_settings(config.capture, config.clip_before_s, config.clip_after_s))
         request_id = rig.request(settings)
         shoot = rig.wait_shot(request_id, 5.0)
         if shoot is None and request_id in rig.refusals:

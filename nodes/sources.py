@@ -21,6 +21,7 @@ import numpy as np
 from protocol.clock import nearest_frame_ns, phase_shift_ns, sleep_until
 from viewsynth.imageio import ImageReadError, read_rgb, rgb_from_bgr
 
+FPS_SPREAD = 1e-3  # a simulated sensor's frame rate lies within +-0.1 % of --fps
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
 
@@ -51,6 +52,11 @@ class Source(ABC):
 
     def preview(self) -> np.ndarray | None:
         return None
+
+    def clip(self, start_local_ns: int, end_local_ns: int) -> list[Captured]:
+        """The stream's frames exposed in ``[start, end]`` (camera clock), earliest first, once
+        the window has closed (``--capture clip``)."""
+        raise SourceError(f"the {type(self).__name__} cannot record clips (sim and opencv sources can)")
 
     def close(self) -> None:
         pass
@@ -91,9 +97,12 @@ class SimSource(Source):
             self.renderer.render(clock.to_true_ns(clock.now_ns()))  # the first render's set-up (~0.3 s) too
         self.focal_px_guess = focal_guess_px(float(self.cam.K[0, 0]), seed, index)
         rng = np.random.default_rng(seed * 1000 + index)
-        self.frame_period_ns = int(1e9 / fps)
+        phase = rng.uniform(0, 1)
+        # Each sensor runs at its own rate (phones differ: 29.97 vs 30.00 fps), seeded within 0.1 %.
+        self.fps = fps * (1.0 + rng.uniform(-FPS_SPREAD, FPS_SPREAD))
+        self.frame_period_ns = int(1e9 / self.fps)
         # The sensor's free-running frame train: a random phase on the camera's clock.
-        self.phase_local_ns = clock.now_ns() + int(rng.uniform(0, self.frame_period_ns))
+        self.phase_local_ns = clock.now_ns() + int(phase * self.frame_period_ns)
 
     def _extra(self, exposure_local_ns: int, true_ns: int) -> dict:
         return {"sim": {"index": self.index, "n_cameras": self.n_cameras, "seed": self.seed,
@@ -118,6 +127,20 @@ class SimSource(Source):
 
     def preview(self) -> np.ndarray | None:
         return self.renderer.render(self.clock.to_true_ns(self.clock.now_ns()))
+
+    def clip(self, start_local_ns: int, end_local_ns: int) -> list[Captured]:
+        # The frames of the window on the sensor's train, rendered once it has closed (a real
+        # camera would have them in its ring buffer), each at its own true exposure instant.
+        k0 = -(-(start_local_ns - self.phase_local_ns) // self.frame_period_ns)
+        k1 = (end_local_ns - self.phase_local_ns) // self.frame_period_ns
+        exposures = [self.phase_local_ns + k * self.frame_period_ns for k in range(k0, k1 + 1)]
+        sleep_until(self.clock, end_local_ns)
+        out = []
+        for exposure in exposures:
+            true_ns = self.clock.to_true_ns(exposure)
+            extra = self._extra(exposure, true_ns)
+            out.append(Captured(self.renderer.render(true_ns), exposure, extra, self.focal_px_guess))
+        return out
 
 
 class OpenCVSource(Source):
@@ -168,6 +191,21 @@ class OpenCVSource(Source):
     def preview(self) -> np.ndarray | None:
         with self.lock:
             return rgb_from_bgr(self.ring[-1][1]) if self.ring else None
+
+    def clip(self, start_local_ns: int, end_local_ns: int) -> list[Captured]:
+        # The ring holds the last ``ring`` frames: a longer window keeps what is still in it.
+        sleep_until(self.clock, end_local_ns)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            with self.lock:
+                items = list(self.ring)
+            if items and items[-1][0] >= end_local_ns:
+                break
+            time.sleep(0.005)
+        frames = [Captured(rgb_from_bgr(f), s, {"ring": len(items)}) for s, f in items if start_local_ns <= s <= end_local_ns]
+        if not frames:
+            raise SourceError("the OpenCV source delivered no frame in the clip's window")
+        return frames
 
     def close(self) -> None:
         self.running = False

@@ -36,3 +36,12 @@ MAX_FRAME_BYTES = 24 * 1024 * 1024           # a JPEG of a 12 MP phone photo fit
 MAX_GEOMETRY_BYTES = 64 * 1024 * 1024
 MAX_TEXTURE_BYTES = 48 * 1024 * 1024
 MAX_IMAGE_SIDE_PX = 8192
+
+# Clips (--capture clip, docs/clips.md)
+CLIP_BEFORE_S = 1.0                          # default window before the trigger
+CLIP_AFTER_S = 1.0                           # default window after it
+MAX_CLIP_WINDOW_NS = 10 * NS_PER_S           # before + after at most this long
+MAX_CLIP_FRAMES = 1200                       # frames in one clip (10 s at 120 fps)
+MAX_CLIP_CHUNK_BYTES = 8 * 1024 * 1024       # one clip_chunk message (a few 800x600 JPEGs)
+MAX_CLIP_CHUNKS = 1024
+CLIP_SLACK_NS = 50 * NS_PER_MS               # a frame this far outside the window (its period, the clock's error) is kept

@@ -88,6 +88,21 @@ class Keys:
     def ack_all_for(self, cam: str) -> str:
         return f"{self.root}/shot/*/ack/{check_id(cam, 'camera id')}"
 
+    def clip(self, shot: str, cam: str) -> str:
+        """Camera -> host: one chunk of the camera's clip (``ClipChunk``, --capture clip)."""
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/clip/{check_id(cam, 'camera id')}"
+
+    @property
+    def clip_all(self) -> str:
+        return f"{self.root}/shot/*/clip/*"
+
+    def clip_ack(self, shot: str, cam: str) -> str:
+        """Host -> camera: a chunk of its clip held (``ClipAck``)."""
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/clip-ack/{check_id(cam, 'camera id')}"
+
+    def clip_ack_all_for(self, cam: str) -> str:
+        return f"{self.root}/shot/*/clip-ack/{check_id(cam, 'camera id')}"
+
     def ready(self, shot: str) -> str:
         return f"{self.root}/shot/{check_id(shot, 'shot id')}/ready"
 

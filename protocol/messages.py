@@ -20,6 +20,10 @@ import numpy as np
 
 from protocol.codec import pack, unpack
 from protocol.constants import (
+    MAX_CLIP_CHUNK_BYTES,
+    MAX_CLIP_CHUNKS,
+    MAX_CLIP_FRAMES,
+    MAX_CLIP_WINDOW_NS,
     MAX_FRAME_BYTES,
     MAX_GEOMETRY_BYTES,
     MAX_IMAGE_SIDE_PX,
@@ -196,6 +200,70 @@ class Preview:
     cam: str
     jpeg: bytes                             # a small thumbnail for aiming
     local_ns: int = 0
+
+
+# --- clips (--capture clip, docs/clips.md) -------------------------------------------------
+#
+# Around the trigger a camera keeps the frames of its stream in a window and sends them as
+# JPEG in chunks on ``shot/<s>/clip/<cam>``; the host acks each chunk on ``shot/<s>/clip-ack/<cam>``
+# (an un-acked chunk is sent again, as frames are). ``frame`` messages still carry stills.
+
+CAPTURE_MODES = ("still", "stream", "clip")
+
+
+@message("clip_chunk", MAX_CLIP_CHUNK_BYTES)
+class ClipChunk:
+    shot: str
+    cam: str
+    capture_at_ns: int                      # host clock: the shot's instant (the trigger)
+    window_start_ns: int                    # host clock: capture_at_ns - the before-window
+    window_end_ns: int                      # host clock: capture_at_ns + the after-window
+    chunk: int                              # this chunk's index, 0..n_chunks-1
+    n_chunks: int                           # chunks of the whole clip
+    n_frames: int                           # frames of the whole clip
+    first_index: int                        # the clip index (camera's order) of this chunk's first frame
+    jpegs: list[bytes]                      # the frames, JPEG
+    frame_host_ns: list[int]                # host clock per frame: its exposure, by the camera's estimate
+    uncertainty_ns: list[int]               # 1-sigma of each frame's host time (the clock estimate's)
+    image_size_wh: list[int]                # pixels, every frame
+    focal_px_guess: float = 0.0             # focal length guess in pixels, 0 = unknown
+    host_from_local_ns: int = 0             # the camera's offset estimate when the clip was cut
+    extra: list[dict] = field(default_factory=list)   # per frame source evidence (sim: true_exposure_ns), or empty
+    clip_extra: dict = field(default_factory=dict)    # the clip's evidence: source, frame period, settings
+    attempt: int = 1                        # 1 = first send, >1 = resend after no ack
+
+
+@message("clip_ack")
+class ClipAck:
+    shot: str
+    cam: str
+    chunk: int                              # the chunk answered
+    stored: bool                            # True: held by the host; the camera may drop it
+    reason: str = ""                        # why not ("" when stored)
+    retry: bool = False                     # not stored for now: send it again
+    complete: bool = False                  # the host holds the whole clip (the camera may drop every chunk)
+
+
+def _check_clip(msg: ClipChunk) -> None:
+    n = len(msg.jpegs)
+    if not 1 <= n <= MAX_CLIP_FRAMES:
+        raise ProtocolError(f"clip_chunk carries {n} frames, outside 1..{MAX_CLIP_FRAMES}")
+    if len(msg.frame_host_ns) != n or len(msg.uncertainty_ns) != n or (msg.extra and len(msg.extra) != n):
+        raise ProtocolError(f"clip_chunk: {n} frames but {len(msg.frame_host_ns)} times, "
+                            f"{len(msg.uncertainty_ns)} uncertainties, {len(msg.extra)} extras")
+    if not 1 <= msg.n_chunks <= MAX_CLIP_CHUNKS or not 0 <= msg.chunk < msg.n_chunks:
+        raise ProtocolError(f"clip_chunk {msg.chunk} of {msg.n_chunks}: outside 0..n_chunks-1 or over {MAX_CLIP_CHUNKS}")
+    if not 1 <= msg.n_frames <= MAX_CLIP_FRAMES or not 0 <= msg.first_index <= msg.n_frames - n:
+        raise ProtocolError(f"clip_chunk frames {msg.first_index}..{msg.first_index + n - 1} do not fit a clip of "
+                            f"{msg.n_frames} (at most {MAX_CLIP_FRAMES})")
+    if not msg.window_start_ns <= msg.capture_at_ns <= msg.window_end_ns \
+            or msg.window_end_ns - msg.window_start_ns > MAX_CLIP_WINDOW_NS:
+        raise ProtocolError("clip_chunk window must hold capture_at_ns and span at most "
+                            f"{MAX_CLIP_WINDOW_NS / 1e9:g} s")
+    if any(u < 0 for u in msg.uncertainty_ns) or not all(msg.jpegs):
+        raise ProtocolError("clip_chunk: an empty JPEG or a negative uncertainty")
+    if len(msg.image_size_wh) != 2 or not all(0 < v <= MAX_IMAGE_SIDE_PX for v in msg.image_size_wh):
+        raise ProtocolError(f"clip_chunk.image_size_wh {msg.image_size_wh} must be two sizes in 1..{MAX_IMAGE_SIDE_PX} px")
 
 
 # --- operator console: previews, camera settings, re-renders, the store's listing ----------
@@ -718,8 +786,10 @@ def _validate_semantics(msg) -> None:
             )
         if not msg.jpeg:
             raise ProtocolError("frame.jpeg is empty")
-        if msg.capture_mode not in ("still", "stream"):
-            raise ProtocolError(f"frame.capture_mode {msg.capture_mode!r} is not still or stream")
+        if msg.capture_mode not in CAPTURE_MODES:
+            raise ProtocolError(f"frame.capture_mode {msg.capture_mode!r} is not one of {CAPTURE_MODES}")
+    if isinstance(msg, ClipChunk):
+        _check_clip(msg)
     if isinstance(msg, Shoot):
         for cam in msg.expected:
             check_id(cam, "shoot.expected camera id")

@@ -22,6 +22,14 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _time_slice(text: str) -> tuple[float, float]:
+    try:
+        t0, t1 = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected T0:T1 in seconds from the trigger, such as -0.5:0.5, got {text!r}") from None
+    return t0, t1
+
+
 def add_path_args(p: argparse.ArgumentParser) -> None:
     """Options of the virtual camera path and the blending (shared by ``render`` and ``renderer``)."""
     g = p.add_argument_group("virtual camera path")
@@ -71,9 +79,16 @@ def register(sub, bench_sub) -> None:
     add_variant_args(p)
     p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the frames as PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    g = p.add_argument_group("clip shots (--capture clip; docs/clips.md)")
+    g.add_argument("--at", dest="at_s", type=float, default=None, metavar="SECONDS",
+                   help="render at this instant, seconds from the trigger (may be negative: --at=-0.4), into "
+                        "at/<T>/ and bullet_time@<T>.mp4")
+    g.add_argument("--at-ns", type=int, default=None, metavar="HOST_NS", help="render at this host time instead")
+    g.add_argument("--time-slice", type=_time_slice, default=None, metavar="T0:T1",
+                   help="the instant moves from T0 to T1 (seconds from the trigger) during the sweep")
     add_rerun_args(p)
     p.set_defaults(func=command("nodes.renderer", "RenderConfig", entry="render_main", errors=(
-        "pipeline.render:RenderInputError", "viewsynth.path:PathError", "viewsynth.render:RenderError",
+        "pipeline.render:RenderInputError", "pipeline.shotdir:StoreError", "viewsynth.path:PathError", "viewsynth.render:RenderError",
         "viewsynth.video:VideoError", "builtins:ValueError")))
 
     p = sub.add_parser("renderer", help="run the renderer node: render each shot once its geometry and textures are in")

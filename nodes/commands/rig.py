@@ -6,7 +6,7 @@ import argparse
 
 from nodes.commands import command
 from nodes.runtime.options import add_node_args
-from pipeline.options import SIM_SUBJECTS, SubjectOptions
+from pipeline.options import PROXIES, PROXIES_HELP, PROXY_ALIASES, SIM_SUBJECTS, SubjectOptions
 
 # Start-up errors of a node (unreachable router, unusable source): one line, exit 1.
 NODE_ERRORS = ("nodes.runtime.errors:NodeStartError", "nodes.sources:SourceError")
@@ -19,6 +19,14 @@ def add_subject_args(p: argparse.ArgumentParser) -> None:
                    help="person: a walking figure (default); cylinder: the paper's proxies, still (the paper-check scene)")
     g.add_argument("--motion-speed", type=float, default=SubjectOptions.motion_speed,
                    help="the person's walk speed factor (default 1.0)")
+
+
+def add_clip_args(p: argparse.ArgumentParser, capture_default: str | None = "still") -> None:
+    """``--capture`` with ``clip`` and the clip's window (docs/clips.md); ``capture_default`` None: the cameras' own."""
+    p.add_argument("--capture", choices=["still", "stream", "clip"], default=capture_default,
+                   help="still at the instant, the nearest stream frame, or a clip of the stream around it")
+    p.add_argument("--clip-before-s", type=float, default=1.0, help="clip: seconds kept before the trigger (default 1)")
+    p.add_argument("--clip-after-s", type=float, default=1.0, help="clip: seconds kept after the trigger (default 1)")
 
 
 def register(sub, bench_sub) -> None:
@@ -40,7 +48,7 @@ def register(sub, bench_sub) -> None:
     p = sub.add_parser("camera", help="run a camera: sync its clock, capture at the instant, upload")
     add_node_args(p)
     p.add_argument("--source", default="sim", help="sim | opencv:<index-or-url> | video:<file> | folder:<dir>")
-    p.add_argument("--capture", choices=["still", "stream"], default="still", help="still at the instant, or nearest stream frame")
+    add_clip_args(p)
     p.add_argument("--fps", type=float, default=None, help="stream frame rate (sim default 30)")
     p.add_argument("--phase-align", action="store_true", help="shift the stream's frame phase so a frame lands on the instant")
     p.add_argument("--jpeg-quality", type=int, default=92)
@@ -72,6 +80,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--timeout-s", type=float, default=60.0)
     p.add_argument("--wait-cameras", type=int, default=0, help="first wait until this many cameras are synchronised")
     p.add_argument("--clock-method", choices=["filtered", "single"], default=None, help=argparse.SUPPRESS)
+    add_clip_args(p, capture_default=None)
     p.set_defaults(func=command("nodes.shoot", "ShootConfig", errors=NODE_ERRORS))
 
     p = sub.add_parser("demo", help="a whole simulated rig on this machine, ending in a bullet-time video")
@@ -88,6 +97,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--shot-timeout-s", type=float, default=300.0)
     p.add_argument("--sim-exposure-spread", type=float, default=1.0,
                    help="the cameras' seeded auto exposure / white balance offsets (0 = none; see freezeframe camera)")
+    add_clip_args(p)
     add_subject_args(p)
     p.set_defaults(func=command("nodes.demo", "DemoConfig"))
 
@@ -101,9 +111,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--seg-model", default=None, help="an ONNX segmentation model (with --segmenter onnx)")
     p.add_argument("--max-width", type=int, default=800, help="downscale wider images to this width (0 = never)")
     p.add_argument("--duration-s", type=float, default=4.0)
-    p.add_argument("--proxies", choices=["auto", "geometry", "masks"], default="auto",
-                   help="render with the geometry's cylinder and planes, or a cylinder and room built from the masks "
-                        "(auto: masks for rigs around the subject, geometry for arcs)")
+    p.add_argument("--proxies", choices=[*PROXIES, *PROXY_ALIASES], default="depth", help=PROXIES_HELP)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--name", default=None, help="the shot id (default: the input folder's name + time)")
     p.add_argument("--data", default="./freezeframe-data")
@@ -122,7 +130,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--profile", default="wifi")
-    p.add_argument("--capture", choices=["still", "stream"], default="still")
+    add_clip_args(p)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--phase-align", action="store_true")
     p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")

@@ -2,7 +2,7 @@
 
 Publishes ``cmd/shoot``, ``shot/<s>/ack/<cam>``, ``shot/<s>/ready``, ``work/texture/<w>``,
 ``shot/<s>/status``; subscribes ``cmd/shoot-request``, ``shot/*/frame/*``, ``shot/*/texture/*``,
-``sync/*``, ``preview/*``; answers ``clock``, ``store/**`` and ``store-list`` (``console``); watches
+``sync/*``, ``preview/*``, ``shot/*/clip/*`` (``clips``); answers ``clock``, ``store/**`` and ``store-list`` (``console``); watches
 ``alive/**``.
 
 ``host.Host`` is the state machine, ``shots`` the per-shot state and its ``shot.json``,
@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from nodes.host.clips import ClipStore
 from nodes.host.console import on_store_list
 from nodes.host.host import Host, label_thumbnail
 from nodes.host.recovery import resume
@@ -51,6 +52,7 @@ def main(config: HostConfig) -> int:
         node.watch_liveliness(f"{keys.root}/alive/**", host.on_alive)
         node.subscribe(keys.shoot_request, host.on_shoot_request, ShootRequest)
         node.subscribe(keys.frame_all, host.on_frame, raw=True)
+        node.subscribe(keys.clip_all, ClipStore(host).on_clip, raw=True)
         node.subscribe(keys.texture_all, host.on_texture, TextureMsg)
         node.subscribe(keys.sync_all, host.on_sync_report, ClockReport)
         node.subscribe(keys.preview_all, host.on_preview, Preview)

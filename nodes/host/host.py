@@ -17,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
+from nodes.host.clips import clip_deadline_extra_ns
 from nodes.host.recovery import REANNOUNCE_FOR, reannounce_for
 from nodes.host.shots import ShotRecorder, ShotState, new_shot_id, shot_from_record, shot_record
 from nodes.host.work import TextureWork
@@ -187,6 +188,7 @@ class Host:
             timeout_s = settings.get("frame_timeout_s")
             deadline_ns = int(float(timeout_s) * NS_PER_S) if isinstance(timeout_s, (int, float)) and timeout_s > 0 \
                 else self.deadline_ns
+            deadline_ns += clip_deadline_extra_ns(settings)  # a clip's after-window comes first
             state = ShotState(shot, shot_path(self.node.data_dir, shot), capture_at, capture_at + deadline_ns,
                               cams + offline, request_id, triggered_ns=now, offline=offline, settings=settings)
             self.shots[shot] = state

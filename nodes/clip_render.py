@@ -1,0 +1,53 @@
+"""``freezeframe render SHOT --at SECONDS | --at-ns HOST_NS | --time-slice T0:T1``: a clip shot
+rendered at another instant, or with the instant moving during the sweep (``pipeline.instant``;
+docs/clips.md)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from nodes.errors import UserError
+from pipeline.clips import read_clips
+from pipeline.instant import render_at, render_time_slice, spread_summary
+from pipeline.options import SegmenterOptions, segmenter_for_subject
+from pipeline.shotdir import ShotDir, StoreError
+from pipeline.texture import make_segmenter_from
+
+
+def clip_segmenter(shot: ShotDir):
+    """The texture stage's segmenter for the shot: a simulated clip's subject decides (as the demo's
+    workers), else the default (the person model where installed, GrabCut from the geometry)."""
+    records = read_clips(shot)
+    sim = next(iter(records.values()), {}).get("frames", [{}])[0].get("extra", {}).get("sim", {}) if records else {}
+    kind = segmenter_for_subject(sim["subject"])[0] if sim.get("subject") else None
+    return make_segmenter_from(replace(SegmenterOptions(), segmenter=kind))
+
+
+def clip_render_main(config) -> int:
+    """``config``: ``nodes.renderer.RenderConfig`` with ``at_s``, ``at_ns`` or ``time_slice`` set."""
+    shot = ShotDir(Path(config.shot_dir))
+    if not shot.root.is_dir():
+        raise UserError(f"{shot.root} is not a folder")
+    segmenter = clip_segmenter(shot)
+    kwargs = config.render_kwargs()
+    try:
+        if config.time_slice is not None:
+            t0_s, t1_s = config.time_slice
+            res = render_time_slice(shot.root, segmenter, t0_s, t1_s, **kwargs)
+            summary = {"video": res["video"], "frames": res["frame_count"], "instants_s": res["instants_s"],
+                       "textured_frames": res["textured"], "per_frame_true_spread": spread_summary(
+                           res["per_frame_spread_ms"]), "stages_s": res["stages_s"]}
+        else:
+            res = render_at(shot.root, segmenter, at_s=config.at_s, at_ns=config.at_ns, **kwargs)
+            inst = res["instant"]
+            summary = {"video": res["video"], "frames": res["frame_count"], "at_s": round(inst["at_s"], 4),
+                       "folder": str(shot.at(inst["label"]).root), "true_spread_ms": inst["true_spread_ms"],
+                       "max_frame_error_ms": round(inst["max_error_ms"], 3), "geometry": res["geometry_source"],
+                       "stages_s": res["stages_s"]}
+    except StoreError as exc:
+        raise UserError(str(exc), 2) from None
+    print(json.dumps(summary, indent=2) if config.json else
+          "\n".join(f"{k}: {v}" for k, v in summary.items()), flush=True)
+    return 0
