@@ -28,8 +28,11 @@ import cv2
 import numpy as np
 
 from pipeline.render import (
+    DEPTH_ROOM_MAX_CAMERAS,
     RenderInputError,
     build_sources,
+    composite_subject,
+    depth_proxies,
     camera_for_image,
     colour_gains,
     cylinder_from_masks,
@@ -38,7 +41,7 @@ from pipeline.render import (
     with_texture_cameras,
 )
 from bench.common import finite_or_none
-from pipeline.options import SubjectOptions
+from pipeline.options import PROXY_ALIASES, SubjectOptions
 from pipeline.shotdir import ShotDir
 from viewsynth.camera import CameraModel
 from viewsynth.colormatch import match_colours
@@ -79,29 +82,11 @@ def _metrics(img: np.ndarray, ref: np.ndarray, fg_mask: np.ndarray | None) -> di
 SUBJECT_THRESHOLD = 128
 
 
-def flip_map(img: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """FLIP error map (NVIDIA's ``flip-evaluator``, LDR, its default 67 pixels per degree).
-
-    Args:
-        img, ref: (H, W, 3) uint8 RGB (sRGB), the test image and the reference.
-
-    Returns:
-        (H, W) float32 in [0, 1], 0 = no perceived difference.
-    """
-    import flip_evaluator
-
-    if img.shape != ref.shape:
-        raise ValueError(f"images differ in shape: {img.shape} vs {ref.shape}")
-    err, _, _ = flip_evaluator.evaluate(ref.astype(np.float32) / 255.0, img.astype(np.float32) / 255.0, "LDR",
-                                        applyMagma=False)
-    return np.asarray(err, np.float32).reshape(ref.shape[:2])
-
-
 def region_figures(img: np.ndarray, ref: np.ndarray, subject_mask: np.ndarray | None) -> dict:
     """PSNR, SSIM and FLIP of ``img`` against ``ref`` over the whole frame, the subject and the background.
 
-    A region's SSIM (FLIP) is the mean of the whole frame's SSIM (FLIP) map over it, so the
-    windows at a region's edge see its neighbourhood, as the eye does.
+    The figures of ``viewsynth.metrics.region_metrics``, rounded (PSNR to 3 digits, SSIM and
+    FLIP to 4), a non-finite one as None (valid JSON).
 
     Args:
         img, ref: (H, W, 3) uint8 RGB.
@@ -112,20 +97,16 @@ def region_figures(img: np.ndarray, ref: np.ndarray, subject_mask: np.ndarray | 
         ``{"whole": {"psnr_db", "ssim", "flip"}, "subject": {...}, "background": {...}}``
         (a region without pixels has ``None`` figures).
     """
-    from viewsynth.metrics import psnr, ssim
+    from viewsynth.metrics import region_metrics
 
-    fmap = flip_map(img, ref)
     regions = {"whole": None}
     if subject_mask is not None:
         fg = np.asarray(subject_mask) >= SUBJECT_THRESHOLD
         regions.update(subject=fg, background=~fg)
-    out = {}
-    for name, m in regions.items():
-        empty = m is not None and not m.any()
-        out[name] = {"psnr_db": None if empty else round(psnr(img, ref, m), 3),
-                     "ssim": None if empty else round(ssim(img, ref, m), 4),
-                     "flip": None if empty else round(float(fmap.mean() if m is None else fmap[m].mean()), 4)}
-    return finite_or_none(out)
+    digits = {"psnr_db": 3, "ssim": 4, "flip": 4}
+    figures = region_metrics(img, ref, regions)
+    return finite_or_none({name: {k: None if v is None else round(v, digits[k]) for k, v in f.items()}
+                           for name, f in figures.items()})
 
 
 def _regions(img: np.ndarray, base: np.ndarray, ref: np.ndarray, subject_mask: np.ndarray | None, mask_note: str) -> dict:
@@ -263,7 +244,7 @@ def _staged_shot(tmp: Path, images: dict[str, np.ndarray], cams: dict[str, Camer
 
 def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, np.ndarray], segmenter_kind: str,
                    calibration: dict[str, CameraModel] | None = None, mask_fn=None, fit_cylinder: bool = True,
-                   proxies: str = "geometry", colour_match: bool = False) -> dict:
+                   proxies: str = "depth", colour_match: bool = False) -> dict:
     """The pipeline's stages on a shot folder without the held-out camera, then that camera's view.
 
     ``pipeline.geometry.process_shot`` (structure from motion, or the known ``calibration``),
@@ -280,11 +261,14 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
         mask_fn: ``mask_fn(image) -> (H, W) uint8`` replaces the segmenter when the dataset
             documents its own silhouette recipe; the texture stage's own functions build the
             textures from it.
-        proxies: ``"geometry"`` or ``"masks"`` (``pipeline.render.render_shot``).
+        proxies: ``"depth"``, ``"cylinder"`` or ``"masks"`` (``pipeline.render.render_shot``):
+            with depth the subject is drawn from the sources' depth meshes
+            (``pipeline.render.depth_proxies``) over the backgrounds alone; the cylinder when
+            no camera has depth.
 
     Returns:
         ``{"image", "inpainted", "seen", "base", "nearest", "sources", "weights", "ranked",
-        "hold_cam", "geometry", "geometry_t", "room", "depth_radius", "stages_s"}``.
+        "hold_cam", "geometry", "geometry_t", "room", "depth_radius", "proxies", "depth", "stages_s"}``.
     """
     from pipeline.geometry import process_shot
     from pipeline.texture import NeighbourMasks, texture_camera
@@ -309,6 +293,7 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
     tex = load_textures(shot, geo.order)
     geo_t = with_texture_cameras(geo, tex)
     room, depth_radius = None, None
+    proxies = "depth" if proxies == "auto" else PROXY_ALIASES.get(proxies, proxies)
     if proxies == "masks":  # silhouettes: cylinder from the masks, floor-and-wall background
         masks_t = {c: t["mask"] for c, t in tex.items()}
         geo_t.cylinder = cylinder_from_masks(geo_t.cameras, masks_t, geo_t.up)
@@ -316,10 +301,19 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
         room = room_for(geo_t.cameras, geo_t.cylinder, masks_t)
     elif fit_cylinder:
         geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
+    if proxies == "depth" and geo_t.layout == "ring" and len(tex) < DEPTH_ROOM_MAX_CAMERAS:
+        room = room_for(geo_t.cameras, geo_t.cylinder, {c: t["mask"] for c, t in tex.items()})  # as render_shot
     gains = None
     if colour_match:
         gains, _ = colour_gains(geo_t, tex, geo_t.order, geo_t.layout == "ring")
     views = build_sources(geo_t, tex, gains)
+    depth_sources, depth_info = None, None
+    if proxies == "depth":
+        t0 = time.perf_counter()
+        depth_sources, depth_info = depth_proxies(shot, geo_t, {c: t["mask"] for c, t in tex.items()}, views)
+        timings["depth"] = round(time.perf_counter() - t0, 3)
+        if depth_sources is None:
+            proxies, room = "cylinder", None
     src_cams = {c: geo_t.cameras[c] for c in views}
     hold_cam = holdout_camera(geo)
     src_names, weights = _nearest_others({**src_cams, holdout: hold_cam}, holdout)
@@ -333,26 +327,34 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
         base = cv2.resize(base, (w, h), interpolation=cv2.INTER_AREA)
     t0 = time.perf_counter()
     # what no source camera saw shows the nearest photo as it is (the baseline's guess)
-    img, seen = render_filled(r, hold_cam, ranked, weights, hole_image=base)
+    fg = depth_sources is None
+    img, seen = render_filled(r, hold_cam, ranked, weights, hole_image=base, foreground=fg)
+    inpainted, _ = render_filled(r, hold_cam, ranked, weights, foreground=fg)
+    if depth_sources is not None:
+        from viewsynth.depthrender import render_depth_view
+
+        subject = render_depth_view(hold_cam, depth_sources, None)
+        img, inpainted = composite_subject(img, subject), composite_subject(inpainted, subject)
+        seen = seen | subject.coverage
     timings["render"] = round(time.perf_counter() - t0, 3)
-    inpainted, _ = render_filled(r, hold_cam, ranked, weights)
     return {"image": img, "inpainted": inpainted, "seen": seen, "base": base, "nearest": nearest,
             "sources": src_names, "weights": weights, "ranked": ranked, "hold_cam": hold_cam, "geometry": geo,
-            "geometry_t": geo_t, "room": room, "depth_radius": depth_radius, "stages_s": timings}
+            "geometry_t": geo_t, "room": room, "depth_radius": depth_radius, "proxies": proxies, "depth": depth_info,
+            "stages_s": timings}
 
 
 def _geometry_summary(v: dict, proxies: str) -> dict:
     geo, geo_t, room = v["geometry"], v["geometry_t"], v["room"]
     return {"layout": geo.layout, "source": geo.source, "points": int(len(geo.points)),
             "cylinder": geo.cylinder.to_dict(), "cylinder_rendered": geo_t.cylinder.to_dict(),
-            "per_camera_planes": len(geo.planes), "proxies": proxies,
+            "per_camera_planes": len(geo.planes), "proxies": v.get("proxies", proxies), "depth": v.get("depth"),
             "room": room.to_dict() if room is not None else None, "depth_radius": v["depth_radius"]}
 
 
 def quality_known_rig(kind: str, images: dict[str, np.ndarray], cams: dict[str, CameraModel], holdout: str,
                       segmenter_kind: str, colour_match: bool = False, save: Path | None = None,
                       dataset: str = "", fg_mask: np.ndarray | None = None, mask_fn=None,
-                      fit_cylinder: bool = True, proxies: str = "geometry", subject_mask: np.ndarray | None = None,
+                      fit_cylinder: bool = True, proxies: str = "depth", subject_mask: np.ndarray | None = None,
                       mask_note: str = "") -> dict:
     """Held-out view of a calibrated rig: geometry and textures by the project's own stages
     (``pipeline.geometry.process_shot`` with the known cameras, ``pipeline.texture.texture_camera``)
@@ -521,7 +523,7 @@ def withhold_camera(shot_dir: Path, holdout: str, eval_dir: Path) -> dict:
 def quality_sim_pipeline(work: Path, holdout: str = SIM_HOLDOUT, dataset: Path | None = None,
                          n_cameras: int = SIM_CAMERAS, subject: str = "person", motion_speed: float = 1.0,
                          image_size_wh: tuple[int, int] = (800, 600), colour_match: bool = False,
-                         save: Path | None = None) -> dict:
+                         save: Path | None = None, proxies: str = "depth") -> dict:
     """The simulated rig end to end: the real pipeline on N-1 stored JPEGs, the held-out view
     against the simulator's lossless render of that camera at its true exposure instant.
 
@@ -532,6 +534,7 @@ def quality_sim_pipeline(work: Path, holdout: str = SIM_HOLDOUT, dataset: Path |
             live simulated rig); None = a new ``make_sim_shot`` of ``n_cameras``, ``subject``,
             ``motion_speed`` at ``image_size_wh`` (its JPEG frames are what the cameras store).
         colour_match: match the sources' colours first; save: the ``--out`` folder or None.
+        proxies: as ``_pipeline_view``.
 
     Returns:
         the JSON result (docs/quality.md).
@@ -574,7 +577,7 @@ def quality_sim_pipeline(work: Path, holdout: str = SIM_HOLDOUT, dataset: Path |
         cam, aligned["alignment"] = holdout_in_sfm_frame(truth["cameras"], geo.cameras, holdout)
         return cam
 
-    v = _pipeline_view(shot, holdout, holdout_camera, photos, segmenter, colour_match=colour_match)
+    v = _pipeline_view(shot, holdout, holdout_camera, photos, segmenter, colour_match=colour_match, proxies=proxies)
     if ShotDir(shot).frame_jpg(holdout).exists():
         raise RenderInputError(f"the held-out photo {holdout} reappeared in {shot}")
     true_ns = truth["capture_ns"][holdout]
@@ -603,7 +606,7 @@ def quality_sim_pipeline(work: Path, holdout: str = SIM_HOLDOUT, dataset: Path |
         "withheld": {"photo": f"frames/{holdout}.jpg removed from the shot before any stage ran",
                      "stage_inputs": stage_inputs, "registered": sorted(v["geometry"].cameras)},
         "alignment": aligned["alignment"],
-        "geometry": _geometry_summary(v, "geometry"),
+        "geometry": _geometry_summary(v, proxies),
         "segmenter": segmenter, "segmenter_why": why,
         "colour_match": colour_match,
         "stages_s": {**v["stages_s"], "simulate": round(sim_s, 3), "reference": round(reference_s, 3)},
@@ -613,7 +616,7 @@ def quality_sim_pipeline(work: Path, holdout: str = SIM_HOLDOUT, dataset: Path |
 
 
 def bench_quality(dataset: str | Path | None, holdout: str | None, calib: str | None = None, frame: int = 0,
-                  colour_match: bool = False, save: str | Path | None = None, proxies: str = "auto",
+                  colour_match: bool = False, save: str | Path | None = None, proxies: str = "depth",
                   oracle: bool = False, subject: str = "person", motion_speed: float = 1.0,
                   cameras: int = SIM_CAMERAS) -> dict:
     """Dispatch on the dataset: none (the simulated rig), simulated shot, shot folder, Middlebury
@@ -631,10 +634,8 @@ def bench_quality(dataset: str | Path | None, holdout: str | None, calib: str | 
                 make_sim_shot(Path(td) / "shot", n_cameras=cameras, subject=subject, motion_speed=motion_speed)
                 return quality_oracle(Path(td) / "shot", holdout or SIM_HOLDOUT, colour_match, save)
             return quality_sim_pipeline(Path(td), holdout or SIM_HOLDOUT, None, cameras, subject, motion_speed,
-                                        colour_match=colour_match, save=save)
+                                        colour_match=colour_match, save=save, proxies=proxies)
     d = Path(dataset)
-    if proxies == "auto":  # four cameras 90 degrees apart triangulate too few points for the proxies
-        proxies = "masks" if (d / "videos").is_dir() else "geometry"
     if not d.is_dir():
         raise RenderInputError(f"{d} is not a folder")
     shot = ShotDir(d)
@@ -642,7 +643,8 @@ def bench_quality(dataset: str | Path | None, holdout: str | None, calib: str | 
         if oracle:
             return quality_oracle(d, holdout or SIM_HOLDOUT, colour_match, save)
         with tempfile.TemporaryDirectory(prefix="ff-bench-quality-") as td:
-            return quality_sim_pipeline(Path(td), holdout or SIM_HOLDOUT, d, colour_match=colour_match, save=save)
+            return quality_sim_pipeline(Path(td), holdout or SIM_HOLDOUT, d, colour_match=colour_match, save=save,
+                                        proxies=proxies)
     if oracle:
         raise RenderInputError(f"{d}: --oracle needs a simulated shot (with truth/)")
     if holdout is None:
@@ -654,7 +656,7 @@ def bench_quality(dataset: str | Path | None, holdout: str | None, calib: str | 
         recipe = middlebury_mask(images[holdout]) if holdout in images else None
         res = quality_known_rig("middlebury", images, cams, holdout, "README threshold recipe", colour_match, save,
                                 str(d), None if recipe is None else recipe > 127, mask_fn=middlebury_mask,
-                                subject_mask=recipe,
+                                subject_mask=recipe, proxies=proxies,
                                 mask_note="the held-out photo's silhouette by the dataset README's recipe")
         # no true mask ships with the set: fg_psnr_db stays null; the recipe's silhouette is an estimate
         res["fg_recipe"] = {"psnr_db": res.pop("fg_psnr_db"), "ssim": res.pop("fg_ssim", None),
@@ -721,7 +723,7 @@ class BenchQualityConfig(SubjectOptions):
     calib: str | None = None
     frame: int = 0  # video frame index (Pose2Sim videos)
     colour_match: bool = False
-    proxies: str = "auto"  # auto | geometry | masks
+    proxies: str = "depth"  # depth | cylinder (alias geometry) | masks | auto (= depth)
     oracle: bool = False  # simulated shots: the true proxies, masks, backgrounds and lossless sources
     cameras: int = SIM_CAMERAS  # the simulated rig's cameras (no --dataset)
     out: str | None = None  # write rendered.png, reference.png, baseline.png, subject_mask.png here (--save)

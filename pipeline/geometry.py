@@ -160,7 +160,6 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
     Raises:
         GeometryError, viewsynth.sfm.SfMError, CalibrationError: with what to do.
     """
-    from viewsynth.proxies import build_geometry
     from viewsynth.triangulate import order_pairs, triangulate_known
 
     shot_dir = Path(shot_dir)

@@ -177,7 +177,7 @@ def test_thin_foreground_raises_or_stands_on_the_aim():
     """A subject with 2 points against a wall of 1500: ThinForeground, or with aim_fallback a
     cylinder on the rig's aim, as tall as 0.9 of the view there."""
     cams = arc_rig(5, (800, 600))
-    pts, truth = synthetic_scene(n_fg=2, n_out=0)
+    pts, _ = synthetic_scene(n_fg=2, n_out=0)
     with pytest.raises(ThinForeground) as err:
         build_geometry(cams, pts)
     assert err.value.n_foreground < 3

@@ -1,4 +1,4 @@
-"""Image quality metrics (PSNR, SSIM) over a whole frame or a masked part of it."""
+"""Image quality metrics (PSNR, SSIM, FLIP) over a whole frame or a masked part of it."""
 
 from __future__ import annotations
 
@@ -66,3 +66,46 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, data_rang
     if not m.any():
         return float("nan")
     return float(smap[m].mean())
+
+
+def flip_map(img: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """FLIP error map (NVIDIA's ``flip-evaluator``, LDR, its default 67 pixels per degree).
+
+    Args:
+        img, ref: (H, W, 3) uint8 RGB (sRGB), the test image and the reference.
+
+    Returns:
+        (H, W) float32 in [0, 1], 0 = no perceived difference.
+    """
+    import flip_evaluator
+
+    _check_pair(img, ref)
+    err, _, _ = flip_evaluator.evaluate(ref.astype(np.float32) / 255.0, img.astype(np.float32) / 255.0, "LDR",
+                                        applyMagma=False)
+    return np.asarray(err, np.float32).reshape(ref.shape[:2])
+
+
+def region_metrics(img: np.ndarray, ref: np.ndarray, regions: dict[str, np.ndarray | None]) -> dict[str, dict]:
+    """PSNR, SSIM and FLIP of ``img`` against ``ref`` over named regions of the frame.
+
+    A region's SSIM (FLIP) is the mean of the whole frame's SSIM (FLIP) map over it, so the
+    windows at a region's edge see its neighbourhood, as the eye does.
+
+    Args:
+        img, ref: (H, W, 3) uint8 RGB.
+        regions: name -> (H, W) bool mask, or None for the whole frame.
+
+    Returns:
+        name -> ``{"psnr_db": dB, "ssim": [-1, 1], "flip": [0, 1]}`` as floats; a region without
+        pixels has ``None`` figures (PSNR of identical pixels is ``inf``).
+    """
+    fmap = flip_map(img, ref)
+    out = {}
+    for name, m in regions.items():
+        m = None if m is None else np.asarray(m, bool)
+        if m is not None and not m.any():
+            out[name] = {"psnr_db": None, "ssim": None, "flip": None}
+            continue
+        out[name] = {"psnr_db": psnr(img, ref, m), "ssim": ssim(img, ref, m),
+                     "flip": float(fmap.mean() if m is None else fmap[m].mean())}
+    return out
