@@ -370,6 +370,13 @@ def fit_cylinder(points_fg: np.ndarray, up: np.ndarray, radius_pct: float = 90.0
         raise ValueError(f"a cylinder needs at least 3 foreground points, got {len(p)}")
     up = _unit(np.asarray(up, float))
     p = p[robust_inliers(p, k=4.0)]
+    # Again on the horizontal distance alone: a tall subject's height inflates the 3D spread, so
+    # a few mismatches far in front of a thin (weakly textured) subject pass the 3D test.
+    flat0 = p - np.outer(p @ up, up)
+    d = np.linalg.norm(flat0 - np.median(flat0, axis=0), axis=1)
+    near = d <= np.median(d) + 4.0 * 1.4826 * np.median(np.abs(d - np.median(d))) + 1e-12
+    if near.sum() >= 3:
+        p = p[near]
     hgt = p @ up
     lo, hi = np.percentile(hgt, height_pct)
     flat = p - np.outer(hgt, up)
