@@ -26,6 +26,7 @@ class BenchPipelineConfig(SubjectOptions):
     cameras: int = 8
     profile: str = "lan"
     runs: int = 3  # repeat the whole measurement and report medians
+    proxies: str = "depth"  # the renderer's (pipeline.options.PROXIES)
     json: bool = False
 
 
@@ -47,12 +48,12 @@ def main(args: BenchPipelineConfig) -> int:
         with tempfile.TemporaryDirectory(prefix="ff-bench-pipeline-") as tmp:
             rig = DemoConfig(cameras=args.cameras, shots=2, profile=args.profile, rerun=("off",), data=tmp,
                              rig="bench", seed=0, texture_workers=2, start_timeout_s=180.0, shot_timeout_s=300.0,
-                             subject=args.subject, motion_speed=args.motion_speed,
+                             subject=args.subject, motion_speed=args.motion_speed, proxies=args.proxies,
                              sim_exposure_spread=0.0)  # a bench measures time, not the exposure lock
             reports, _ = run_rig(rig, log=log, sim_truth=False)  # truth/: evaluation material, not pipeline work
             cold.append(reports[0])
             warm.append(reports[1])
-    out = {"cameras": args.cameras, "profile": args.profile, "subject": args.subject, "motion_speed": args.motion_speed, "cold": _median_report(cold), "warm": _median_report(warm)}
+    out = {"cameras": args.cameras, "profile": args.profile, "proxies": args.proxies, "subject": args.subject, "motion_speed": args.motion_speed, "cold": _median_report(cold), "warm": _median_report(warm)}
     if args.json:
         print(json.dumps(out))
     else:

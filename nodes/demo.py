@@ -53,6 +53,7 @@ class DemoConfig(SubjectOptions):
     capture: str = "still"  # still | stream | clip (docs/clips.md)
     clip_before_s: float = 1.0
     clip_after_s: float = 1.0
+    proxies: str = "depth"  # the renderer's --proxies (bench pipeline; the demo has no flag for it)
 
 
 def shot_settings(args: DemoConfig) -> dict:
@@ -215,7 +216,7 @@ def run_rig(args: DemoConfig, log=print, progress: bool = False,
             procs.start(f"texture-{w}", freezeframe_cmd(
                 "texture", *client_common, "--id", f"texture-{w}", "--segmenter", segmenter, "--geometry-wait-s", "120",
                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, f"texture-{w}")))
-        procs.start("renderer", freezeframe_cmd("renderer", *client_common, "--id", "renderer",
+        procs.start("renderer", freezeframe_cmd("renderer", *client_common, "--id", "renderer", "--proxies", args.proxies,
                                                 *node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "renderer")))
         tool = NodeOptions(rig=args.rig, connect=(endpoint,), node_id="demo", data=str(data), recording_id=session,
                            rerun=tuple(node_rerun_args(rerun_mode, rerun_arg, rerun_dir, "demo")[1:]))

@@ -102,7 +102,7 @@ class ProcessConfig:
     seg_model: str | None = None
     max_width: int = 800  # downscale wider images to this width (0 = never)
     duration_s: float = 4.0
-    proxies: str = "auto"  # auto | geometry | masks
+    proxies: str = "depth"  # depth | cylinder (alias geometry) | masks | auto (= depth)
     fps: float = 30.0
     name: str | None = None  # the shot id; None = the input folder's name + time
     data: str = DEFAULT_DATA
@@ -112,7 +112,7 @@ class ProcessConfig:
 def main(args: ProcessConfig) -> int:
     from nodes.renderer import RerunRenderLog
     from pipeline.geometry import process_shot
-    from pipeline.render import render_shot
+    from pipeline.render import PROXY_ALIASES, render_shot
     from pipeline.texture import NeighbourMasks, texture_camera
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
@@ -153,17 +153,19 @@ def main(args: ProcessConfig) -> int:
     for cam in tqdm(geometry.order, desc="textures", unit="camera"):
         out = texture_camera(shot_dir, cam, geometry, segmenter, masks=masks)
         texture_seconds[cam] = out["stages_s"]
+    # Depth on a ring of few cameras (Pose2Sim, 90 degrees apart) draws over the room built from
+    # the masks: one background plane per camera leaves most of an in-between view empty.
     proxies = args.proxies
-    if proxies == "auto":
-        # Around the subject (90 degrees apart, as Pose2Sim) one background plane per camera leaves
-        # most of an in-between view empty; the room built from the masks fills it.
-        proxies = "masks" if geometry.layout == "ring" else "geometry"
     print(f"rendering with {proxies} proxies ({geometry.layout} rig)", flush=True)
     bar = tqdm(desc="rendering", unit="frame")
     result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, proxies=proxies,
                          observer=RerunRenderLog(rec) if rec is not None else None,
                          progress=lambda done, total: (setattr(bar, "total", total), bar.update(done - bar.n)))
     bar.close()
+    if result["proxies"] != PROXY_ALIASES.get(proxies, proxies) and proxies != "auto":
+        print(f"rendered with {result['proxies']} proxies instead: {result['depth'].get('error')}", flush=True)
+    for issue in (result.get("depth") or {}).get("issues", []):
+        print(f"depth: camera {issue['camera']} left out ({issue['reason']}): {issue['detail']}", flush=True)
     report = write_report(shot_dir, texture_seconds=texture_seconds, render=result,
                           total_s=time.perf_counter() - t_start)
     print(format_stages(report), flush=True)

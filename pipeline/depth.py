@@ -24,13 +24,14 @@ import numpy as np
 from pipeline.shotdir import ShotDir, read_json, write_json
 from viewsynth import imageio
 from viewsynth.camera import CameraModel, write_atomic
-from viewsynth.hull import CameraIssue, auto_k, visual_hull, hull_depths
+from viewsynth.hull import CameraIssue, auto_k, hull_confidence, hull_depth, silhouette_distance_px, visual_hull
 
 log = logging.getLogger("freezeframe.depth")
 
 HULL_VOXELS = 128  # along the subject box's longest side (1 % of the subject)
 SCREEN_VOXELS = 64  # the first, tolerant carve that finds the inconsistent cameras
 UNIT_PARALLAX_PX = 0.05  # one depth unit moves a point by at most this much in the nearest neighbour
+CONF_STRIDE_PX = 4  # the confidence's agreement term every 4 px (the render's mesh step)
 CONF_SCALE = 255  # depth/<cam>_conf.png = confidence x this
 REFINE_NEIGHBOURS = 2
 REFINE_COST_S = 6.0  # measured 2-10 s per source on this machine (docs/depth.md)
@@ -102,7 +103,8 @@ def depth_unit_m(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
 
 def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
                   images: dict[str, np.ndarray] | None = None, refine: bool = False,
-                  budget_s: float | None = None, voxels: int = HULL_VOXELS) -> ShotDepth:
+                  budget_s: float | None = None, voxels: int = HULL_VOXELS,
+                  draw_cameras: dict[str, CameraModel] | None = None) -> ShotDepth:
     """The hull and per-camera depth and confidence (pure: no files).
 
     The hull is carved first with k = 1 (a voxel may be outside one camera's mask) at
@@ -111,9 +113,12 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     cameras k = 0 from the start (``auto_k``).
 
     Args:
-        cameras: camera id -> camera at its mask's size.
+        cameras: camera id -> camera at its mask's size (with its lens distortion: the carve
+            honours it).
         masks: camera id -> (H, W) uint8 soft mask (subject high).
-        images: camera id -> (H, W, 3) uint8 RGB, for ``refine``.
+        images: camera id -> (H, W, 3) uint8 RGB of ``draw_cameras``, for ``refine``.
+        draw_cameras: the cameras the depth maps are drawn in (default ``cameras``); the
+            renderer passes the undistorted pinhole ones its textures were remapped to.
         refine: refine each depth by a plane sweep with its ``REFINE_NEIGHBOURS`` nearest
             cameras; skipped (with a log line) when ``budget_s`` is below its estimated cost.
         budget_s: seconds the refinement may take (None: no limit).
@@ -138,8 +143,17 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     t1 = time.perf_counter()
     left_out = {i.camera for i in issues}
     draw = [c for c in named if c not in left_out]
-    depths, confs, more = hull_depths(hull, named, masks, names=draw)
-    issues += more
+    pins = {c: (draw_cameras or named).get(c, named[c]) for c in draw}
+    voters = {c: named[c] for c in hull.cameras}
+    sdf = {c: silhouette_distance_px(masks[c]) for c in voters}
+    depths, confs = {}, {}
+    for c in draw:
+        d = hull_depth(hull, pins[c])
+        if not (d > 0).any():
+            issues.append(CameraIssue(c, "no_depth", f"camera {c}: the hull does not project into its image"))
+            continue
+        depths[c], confs[c] = d, hull_confidence(d, pins[c], voters, masks, sdf_px=sdf,
+                                                                stride_px=CONF_STRIDE_PX)
     if not depths:
         raise DepthError("the hull reaches no camera's image: " + "; ".join(i.detail for i in issues))
     t2 = time.perf_counter()
@@ -150,10 +164,10 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
             log.info("depth refinement skipped: about %.0f s for %d cameras, over the %.0f s budget",
                      cost, len(depths), budget_s)
         else:
-            refined = _refine(named, depths, confs, images)
+            refined = _refine(pins, depths, confs, images)
     t3 = time.perf_counter()
-    unit = depth_unit_m(cameras, depths)
-    return ShotDepth(named, depths, confs, unit, issues, hull.k, tuple(refined),
+    unit = depth_unit_m(pins, depths)
+    return ShotDepth(pins, depths, confs, unit, issues, hull.k, tuple(refined),
                      {"hull": t1 - t0, "depth": t2 - t1, "refine": t3 - t2})
 
 
@@ -212,7 +226,8 @@ def read_depth(shot: ShotDir, cameras: dict[str, CameraModel]) -> ShotDepth | No
 
 def shot_depth(shot_dir: str | Path, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
                images: dict[str, np.ndarray] | None = None, refine: bool = False,
-               budget_s: float | None = None, reuse: bool = True) -> ShotDepth:
+               budget_s: float | None = None, reuse: bool = True,
+               draw_cameras: dict[str, CameraModel] | None = None) -> ShotDepth:
     """The stage on a shot folder: the depth files when every camera of ``masks`` has them
     (``reuse``), else ``compute_depth`` and ``write_depth``; each camera left out is logged
     as a warning naming it.
@@ -223,11 +238,11 @@ def shot_depth(shot_dir: str | Path, cameras: dict[str, CameraModel], masks: dic
     shot = ShotDir(shot_dir)
     t0 = time.perf_counter()
     if reuse:
-        have = read_depth(shot, {c: cameras[c] for c in masks})
+        have = read_depth(shot, {c: (draw_cameras or cameras).get(c, cameras[c]) for c in masks})
         if have is not None and set(have.depths) == set(masks):
             have.timings_s = {"read": time.perf_counter() - t0}
             return have
-    result = compute_depth(cameras, masks, images, refine=refine, budget_s=budget_s)
+    result = compute_depth(cameras, masks, images, refine=refine, budget_s=budget_s, draw_cameras=draw_cameras)
     for issue in result.issues:
         log.warning("depth: camera %s left out (%s): %s", issue.camera, issue.reason, issue.detail)
     t1 = time.perf_counter()

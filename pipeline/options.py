@@ -14,6 +14,15 @@ GEOMETRY_WAIT_S = 5.0  # the texture worker waits this long per shot for the geo
 SIM_SUBJECTS = ("person", "cylinder")
 
 
+#: The render's subject proxies (``pipeline.render.render_shot``), and the earlier names they accept.
+PROXIES = ("depth", "cylinder", "masks", "auto")
+PROXY_ALIASES = {"geometry": "cylinder"}
+PROXIES_HELP = ("depth (default): the subject from every camera's depth (visual hull of the masks, docs/depth.md) "
+                "drawn as meshes over the background proxies; cylinder (alias geometry): the shot's cylinder and "
+                "planes (paper); masks: a cylinder from the silhouettes and a floor-and-wall background; "
+                "auto: depth, the cylinder where no camera has depth")
+
+
 @dataclass(frozen=True, kw_only=True)
 class SubjectOptions:
     """The simulated rig's subject (``--subject``, ``--motion-speed``) of the demo and the benches."""
@@ -88,7 +97,7 @@ class PathOptions:
     ring_path: str = "auto"  # auto | loop | arc
     blend: str = "two"  # two | nearest
     no_colour_match: bool = False
-    proxies: str = "geometry"  # geometry | masks
+    proxies: str = "depth"  # depth | cylinder (alias geometry) | masks | auto
     fg_depth: str = "cylinder"  # cylinder | points
     crf: int = 20  # x264 quality, lower is better
 

@@ -19,12 +19,14 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from pipeline.options import PROXIES, PROXY_ALIASES
 from pipeline.report import write_report
 from pipeline.shotdir import ShotDir
 from pipeline.variants import write_variants
 from viewsynth import imageio
 from viewsynth.camera import CameraModel
 from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
+from viewsynth.hull import CameraIssue
 from viewsynth.parallel import thread_map
 from viewsynth.path import VirtualPath, make_path
 from viewsynth.render import FramePlan, Renderer, SourceView, enclose_masks, plan_frame, prepare_source
@@ -35,6 +37,11 @@ log = logging.getLogger("freezeframe.renderer")
 
 PLAN_THREADS = 2
 PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
+DEPTH_LOOKAHEAD_FRAMES = 8  # with depth proxies a planned frame holds its subject image (H, W, 4 floats)
+DEPTH_STEP_PX = 4  # the depth meshes' grid (docs/depth.md: PSNR against CPU time per frame)
+DEPTH_BLEND, DEPTH_FILL = 2, 2  # sources blended per frame, then sources filling what they missed
+DEPTH_ROOM_MAX_CAMERAS = 6  # depth proxies on a ring of fewer cameras: the floor-and-wall background
+DEPTH_REFINE_BUDGET_S = 20.0  # the photo refinement is skipped when it would take longer
 
 
 class RenderObserver(Protocol):
@@ -112,20 +119,49 @@ def colour_gains(geometry: ShotGeometry, tex: dict[str, dict[str, np.ndarray]], 
                          {c: t["mask"] for c, t in tex.items()}, plane_for(geometry), closed=closed)
 
 
-def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead: int = PLAN_LOOKAHEAD_FRAMES):
+def plan_depth_frame(renderer: Renderer, depth_sources: dict, path: VirtualPath, k: int):
+    """Frame ``k`` with depth proxies: the background pass's plan and the subject drawn from the
+    sources' depth meshes over black (``viewsynth.depthrender.render_depth_view``)."""
+    from viewsynth.depthrender import render_depth_view
+
+    names = [path.order[int(i)] for i in path.sources[k]]
+    plan = renderer.plan(path.cameras[k], names, list(path.weights[k]), foreground=False)
+    return plan, render_depth_view(path.cameras[k], depth_sources, None, n_blend=DEPTH_BLEND, n_fill=DEPTH_FILL)
+
+
+def composite_subject(background: np.ndarray, subject) -> np.ndarray:
+    """The ``DepthRender`` (colour premultiplied by its alpha, over black) over the background."""
+    ys, xs = np.nonzero(subject.alpha > 0)
+    if len(ys) == 0:
+        return background
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    a = subject.alpha[y0:y1, x0:x1, None]
+    bg = background[y0:y1, x0:x1].astype(np.float32)
+    out = background.copy()
+    out[y0:y1, x0:x1] = np.clip(subject.rgb[y0:y1, x0:x1] + (1.0 - a) * bg + 0.5, 0, 255).astype(np.uint8)
+    return out
+
+
+def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead: int = PLAN_LOOKAHEAD_FRAMES,
+                depth_sources: dict | None = None):
     """Yield rendered frames in path order while the next ones are planned on other threads.
 
     Planning (numpy and OpenCV on whole arrays, which release the GIL) runs on
     ``PLAN_THREADS`` threads at most ``lookahead`` frames ahead of rendering, which bounds the
-    maps held in memory. ``timings["path"]`` accumulates planning seconds summed over those
-    threads, ``timings["rendering"]`` rendering seconds.
+    maps held in memory. With ``depth_sources`` (camera id -> ``DepthSource``) the planning
+    threads also draw the subject from the depth meshes and rendering is the background pass
+    with the subject over it. ``timings["path"]`` accumulates planning seconds summed over
+    those threads, ``timings["rendering"]`` rendering seconds.
     """
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
         lookahead = min(lookahead, 8)
+    if depth_sources:
+        lookahead = min(lookahead, DEPTH_LOOKAHEAD_FRAMES)
 
     def plan(k: int) -> tuple[FramePlan, float]:
         t0 = time.perf_counter()
-        return plan_frame(renderer, path, k), time.perf_counter() - t0
+        p = plan_depth_frame(renderer, depth_sources, path, k) if depth_sources else plan_frame(renderer, path, k)
+        return p, time.perf_counter() - t0
 
     with ThreadPoolExecutor(max_workers=PLAN_THREADS) as pool:
         pending: deque = deque()
@@ -137,7 +173,7 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
             p, plan_s = pending.popleft().result()
             timings["path"] = timings.get("path", 0.0) + plan_s
             t1 = time.perf_counter()
-            frame = renderer.render(p)
+            frame = composite_subject(renderer.render(p[0]), p[1]) if depth_sources else renderer.render(p)
             timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
             yield frame
 
@@ -158,8 +194,9 @@ def render_shot(
     colour_match: bool = True,
     blend: str = "two",
     fit_cylinder: bool = True,
-    proxies: str = "geometry",
+    proxies: str = "depth",
     fg_depth: str = "cylinder",
+    depth_refine: bool = False,
     gif: bool = False,
     webp: bool = False,
     boomerang: bool = False,
@@ -181,9 +218,15 @@ def render_shot(
         colour_match: per-channel gains across cameras before blending.
         blend: ``"two"`` nearest cameras (default) or ``"nearest"`` (the paper's one camera).
         fit_cylinder: grow the cylinder until it holds the subject masks (``enclose_masks``).
-        proxies: ``"geometry"`` (the shot's cylinder and planes) or ``"masks"`` (a cylinder from
-            the silhouettes, with a slim depth core, and a floor-and-wall background: rings of
-            few cameras far apart).
+        proxies: ``"depth"`` (default: the subject from every camera's depth, ``pipeline.depth``,
+            drawn as meshes over the background of the shot's planes, or of the room built from
+            the masks on a ring of fewer than ``DEPTH_ROOM_MAX_CAMERAS``; the cylinder when the
+            depth stage has no usable camera), ``"cylinder"`` (alias ``"geometry"``: the shot's
+            cylinder and planes), ``"masks"`` (a cylinder from the silhouettes, with a slim
+            depth core, and a floor-and-wall background: rings of few cameras far apart) or
+            ``"auto"`` (depth).
+        depth_refine: refine the depth by photo-consistency (``pipeline.depth.compute_depth``;
+            skipped over ``DEPTH_REFINE_BUDGET_S``).
         fg_depth: ``"cylinder"`` (paper) or ``"points"``: per frame, the plane of the foreground
             points both source cameras see, where they are flat enough (``subject_plane``).
         gif, webp, boomerang: also write ``bullet_time.gif`` / ``.webp`` / the boomerang (forth and
@@ -196,8 +239,9 @@ def render_shot(
             messages as they came in; the others are read from ``textures/``.
 
     Returns:
-        ``{"shot", "video", "frame_count", "fps", "size_wh", "cameras", "stages_s": {"path",
-        "rendering", "encoding"}, "fps_render", "gains", "switch_frames", "gif", "variants", "frames_dir"}``.
+        ``{"shot", "video", "frame_count", "fps", "size_wh", "cameras", "stages_s": {"depth", "path",
+        "rendering", "encoding"}, "fps_render", "proxies" (what was used), "depth" (the stage's
+        cameras, issues, unit), "gains", "switch_frames", "gif", "variants", "frames_dir"}``.
     """
     from viewsynth.video import H264Writer, write_frames
 
@@ -224,14 +268,19 @@ def render_shot(
     cylinder_in = geo.cylinder
     masks = {c: t["mask"] for c, t in tex.items()}
     room, depth_radius = None, None
+    proxies = PROXY_ALIASES.get(proxies, proxies)
+    if proxies not in PROXIES:
+        raise RenderInputError(f"proxies must be one of {', '.join(PROXIES)} (or 'geometry'), got {proxies!r}")
+    if proxies == "auto":
+        proxies = "depth"
     if proxies == "masks":
         geo.cylinder = cylinder_from_masks(geo.cameras, masks, geo.up)
         depth_radius = cylinder_from_masks(geo.cameras, masks, geo.up, pct=50.0).radius
         room = room_for(geo.cameras, geo.cylinder, masks)
-    elif proxies != "geometry":
-        raise RenderInputError(f"proxies must be 'geometry' or 'masks', got {proxies!r}")
     elif fit_cylinder:
         geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, masks)
+    if proxies == "depth" and geo.layout == "ring" and len(order) < DEPTH_ROOM_MAX_CAMERAS:
+        room = room_for(geo.cameras, geo.cylinder, masks)
     if fg_depth not in ("cylinder", "points"):
         raise RenderInputError(f"fg_depth must be 'cylinder' or 'points', got {fg_depth!r}")
     from viewsynth.scene import FOREGROUND
@@ -243,6 +292,14 @@ def render_shot(
     gains, gain_report = colour_gains(geo, tex, order, bool(closed) and geo.layout == "ring") if colour_match else ({}, {})
     sources = build_sources(geo, tex, gains if colour_match else None)
     t_prepare = time.perf_counter() - t0
+    depth_sources, depth_info, t_depth = None, None, 0.0
+    if proxies == "depth":
+        t0 = time.perf_counter()
+        depth_sources, depth_info = depth_proxies(shot_dir, geo, masks, sources, depth_refine)
+        t_depth = time.perf_counter() - t0
+        if depth_sources is None:
+            proxies = "cylinder"
+            room = None  # the cylinder path's background, as with --proxies cylinder
 
     t0 = time.perf_counter()
     path = make_path(geo, n_frames=n_frames, duration_s=duration_s, fps=fps, sigma=sigma, orientation=orientation,
@@ -260,7 +317,7 @@ def render_shot(
     lumas = []
     writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
     try:
-        for k, frame in enumerate(iter_frames(renderer, path, timings)):
+        for k, frame in enumerate(iter_frames(renderer, path, timings, depth_sources=depth_sources)):
             writer.write(frame)
             lumas.append(mean_luma(frame))
             if keep:
@@ -291,12 +348,12 @@ def render_shot(
         "blend": blend,
         "colour_match": colour_match,
         "cylinder": {"geometry": cylinder_in.to_dict(), "rendered": geo.cylinder.to_dict()},
-        "proxies": proxies, "fg_depth": fg_depth, "room": room.to_dict() if room is not None else None,
+        "proxies": proxies, "depth": depth_info, "fg_depth": fg_depth, "room": room.to_dict() if room is not None else None,
         "gains": {c: np.round(g, 4).tolist() for c, g in gains.items()},
         "gain_pairs": gain_report.get("pairs", []),
         "switch_frames": path.switch_frames().tolist(),
         "brightness_steps": brightness_jumps(np.array(lumas), path.switch_frames()),
-        "stages_s": {"path": round(timings["path"], 4), "rendering": round(timings.get("rendering", 0.0), 4),
+        "stages_s": {"depth": round(t_depth, 4), "path": round(timings["path"], 4), "rendering": round(timings.get("rendering", 0.0), 4),
                      "encoding": round(timings["encoding"], 4)},
         "prepare_s": round(t_prepare, 4),
         "fps_render": round(n / timings["rendering"], 1) if timings.get("rendering") else None,
@@ -307,6 +364,58 @@ def render_shot(
         "frames_written": len(frame_paths),
     }
     return result
+
+
+def depth_proxies(shot_dir: Path, geo: ShotGeometry, masks: dict[str, np.ndarray], sources: dict[str, SourceView],
+                  refine: bool = False) -> tuple[dict | None, dict]:
+    """The depth stage (``pipeline.depth.shot_depth``) and a ``DepthSource`` per camera with depth.
+
+    The hull is carved from the textures' masks with the shot's (distorted) cameras; the depth
+    maps are drawn in the sources' undistorted pinhole cameras, whose colour-matched textures
+    the meshes carry.
+
+    Returns:
+        (camera id -> ``DepthSource``, or None when no camera is usable: the caller falls back to
+        the cylinder, with a warning; ``{"cameras", "issues", "depth_unit_m", "refined",
+        "timings_s"}`` or ``{"error"}``).
+    """
+    from pipeline.depth import DepthError, shot_depth
+    from viewsynth.depthrender import prepare_depth_source
+
+    pins = {c: s.cam for c, s in sources.items()}
+    images = {c: unpremultiply(s.fg4) for c, s in sources.items()}
+    try:
+        sd = shot_depth(shot_dir, {c: geo.cameras[c] for c in sources}, masks, images=images, refine=refine,
+                        budget_s=DEPTH_REFINE_BUDGET_S, draw_cameras=pins)
+    except DepthError as exc:
+        log.warning("depth proxies unusable, rendering with the cylinder: %s", exc)
+        return None, {"error": str(exc)}
+    issues = [{"camera": i.camera, "reason": i.reason, "detail": i.detail} for i in sd.issues]
+
+    def prepare(c: str):
+        return prepare_depth_source(pins[c], images[c], sd.depths[c], sources[c].fg4[..., 3], sd.confs[c],
+                                    step_px=DEPTH_STEP_PX)
+
+    out = {}
+    for c, src in zip(sd.depths, thread_map(prepare, list(sd.depths))):
+        if isinstance(src, CameraIssue):
+            log.warning("depth: camera %s left out of the blend (%s): %s", c, src.reason, src.detail)
+            issues.append({"camera": c, "reason": src.reason, "detail": src.detail})
+        else:
+            out[c] = src
+    info = {"cameras": sorted(out), "issues": issues, "depth_unit_m": sd.unit_m, "refined": list(sd.refined),
+            "timings_s": {k: round(v, 4) for k, v in sd.timings_s.items()}}
+    if not out:
+        log.warning("depth proxies unusable (no camera with depth), rendering with the cylinder")
+        return None, {**info, "error": "no camera with depth"}
+    return out, info
+
+
+def unpremultiply(fg4: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 colour of a premultiplied RGBA texture (black where alpha is 0)."""
+    a = fg4[..., 3:4].astype(np.float32)
+    rgb = fg4[..., :3].astype(np.float32) * (255.0 / np.maximum(a, 1.0))
+    return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
 
 
 def with_texture_cameras(geometry: ShotGeometry, tex: dict) -> ShotGeometry:

@@ -11,7 +11,7 @@ from pathlib import Path
 from pipeline.shotdir import ShotDir, read_json
 
 STAGES = ("capture_transfer", "features", "matching", "mapping", "proxies", "segmentation", "inpainting",
-          "path", "rendering", "encoding")
+          "depth", "path", "rendering", "encoding")
 
 
 RENDER_KEYS = ("video", "frame_count", "fps", "size_wh", "fps_render")
@@ -24,7 +24,7 @@ def build_report(shot_dir: Path, texture_seconds: dict[str, dict] | None = None,
     Args:
         shot_dir: the shot folder (``shot.json``, ``geometry.json``, ``report.json`` as present).
         texture_seconds: per camera ``{"segmentation": s, "inpainting": s}`` (default: from shot.json).
-        render_stages: the renderer's ``{"path", "rendering", "encoding"}`` (default: ``render``'s,
+        render_stages: the renderer's ``{"depth", "path", "rendering", "encoding"}`` (default: ``render``'s,
             else from report.json).
         total_s: wall time trigger to video (default: sum of the stages).
         render: ``pipeline.render.render_shot``'s result: kept as ``render`` (video, frames, fps).
@@ -50,7 +50,7 @@ def build_report(shot_dir: Path, texture_seconds: dict[str, dict] | None = None,
     for k in ("segmentation", "inpainting"):
         stages[k] = float(sum(v.get(k, 0.0) for v in tex.values()))
     rs = render_stages if render_stages is not None else previous.get("stages_s", {})
-    for k in ("path", "rendering", "encoding"):
+    for k in ("depth", "path", "rendering", "encoding"):
         stages[k] = float(rs.get(k, 0.0))
     timing = shot.get("timing", {})
     residuals = [abs(v.get("residual_ns", 0)) / 1e6 for v in timing.values()]

@@ -335,13 +335,58 @@ def test_render_shot_writes_the_video_and_reports_timings(tmp_path, scene):
     assert video == tmp_path / "bullet_time.mp4" and video.exists()
     info = probe(video)
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p" and info["frames"] == 30
-    assert set(res["stages_s"]) == {"path", "rendering", "encoding"}
+    assert set(res["stages_s"]) == {"depth", "path", "rendering", "encoding"}
+    assert res["proxies"] == "depth" and res["depth"]["cameras"] == sorted(cams)
     assert res["gif"] and Path(res["gif"]).exists()
     first, last = read_frames(video, [0, 29])
     assert psnr(first, data["c00"][0]) > 28 and psnr(last, data["c04"][0]) > 28  # starts and ends on the real views
     rep = json.loads((tmp_path / "report.json").read_text())
     assert set(rep) >= DESIGN_REPORT_KEYS and set(rep["stages_s"]) >= {"path", "rendering", "encoding"}
     assert rep["render"]["frame_count"] == 30 and rep["stages_s"]["rendering"] == res["stages_s"]["rendering"]
+
+
+def test_depth_proxies_draw_the_subject_where_it_is_and_the_cylinder_takes_over_without_depth(tmp_path, scene, caplog):
+    """The scene's subject is the cylinder itself, so both proxies are exact: the depth path's
+    in-between view matches the ray-traced truth nearly as well as the cylinder's does (within
+    2 dB: five cameras within 40 degrees carve a hull deeper than the cylinder, and the mesh is
+    drawn at half resolution; measured 36.1 against 37.5 dB). With every mask empty the depth stage has no
+    camera: a warning, and the cylinder's video all the same."""
+    import logging
+
+    from pipeline.render import render_shot
+    from pipeline.shotdir import ShotDir
+    from viewsynth.path import make_path
+    from viewsynth.video import read_frames
+
+    cams, data = scene
+    geo = _shot_folder(tmp_path, cams, data)
+    k = 12  # between two cameras
+    truth = _raytrace(make_path(geo, n_frames=25, image_size_wh=(320, 240)).cameras[k])[0]
+    figures = {}
+    for proxies in ("depth", "geometry"):  # geometry: the alias of cylinder
+        res = render_shot(tmp_path, n_frames=25, proxies=proxies, colour_match=False)
+        assert res["proxies"] == ("depth" if proxies == "depth" else "cylinder")
+        figures[res["proxies"]] = psnr(read_frames(Path(res["video"]), [k])[0], truth)
+    assert all(ShotDir(tmp_path).depth_json(c).exists() for c in cams)
+    assert figures["depth"] > 33 and figures["depth"] > figures["cylinder"] - 2.0, figures
+
+    empty = tmp_path / "empty"
+    _shot_folder(empty, cams, {n: (img, np.zeros_like(mask), bg) for n, (img, mask, bg) in data.items()})
+    with caplog.at_level(logging.WARNING, logger="freezeframe.renderer"):
+        res = render_shot(empty, n_frames=10, proxies="depth")
+    assert res["proxies"] == "cylinder" and "no visual hull" in res["depth"]["error"]
+    assert "rendering with the cylinder" in caplog.text and Path(res["video"]).exists()
+
+
+def test_proxies_choice_reaches_the_render_from_the_cli(tmp_path, scene, capsys):
+    from nodes.cli import main
+
+    cams, data = scene
+    _shot_folder(tmp_path, cams, data)
+    assert main(["render", str(tmp_path), "--frames", "6", "--proxies", "cylinder", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["proxies"] == "cylinder"
+    assert main(["render", str(tmp_path), "--frames", "6", "--json"]) == 0  # the default
+    assert json.loads(capsys.readouterr().out)["proxies"] == "depth"
 
 
 def test_render_command_refuses_a_folder_without_geometry(tmp_path):

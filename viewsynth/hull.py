@@ -432,17 +432,26 @@ def backproject(depth: np.ndarray, cam: CameraModel) -> tuple[np.ndarray, np.nda
 
 
 def hull_confidence(depth: np.ndarray, cam: CameraModel, cameras: dict[str, CameraModel],
-                    masks: dict[str, np.ndarray], edge_px: float = 4.0, tolerance_px: float = 1.0) -> np.ndarray:
+                    masks: dict[str, np.ndarray], edge_px: float = 4.0, tolerance_px: float = 1.0,
+                    sdf_px: dict[str, np.ndarray] | None = None, stride_px: int = 1) -> np.ndarray:
     """(H, W) float32 confidence in [0, 1] of a hull depth map, 0 where there is no depth.
 
     The product of the fraction of the other cameras that see the pixel's surface point on
     their silhouette (among those that have it in their frame; 1 when none has) and the
     distance to the depth map's edge over ``edge_px`` (clipped to 1): near the silhouette's
-    edge the hull's surface is grazing and its depth least certain.
+    edge the hull's surface is grazing and its depth least certain. ``sdf_px``: the masks'
+    ``silhouette_distance_px`` by camera id, when the caller already has them (a shot's stage
+    computes each once, not once per camera drawn). ``stride_px`` > 1: the agreement is
+    computed every ``stride_px`` pixels and held (nearest) in between: projecting every pixel
+    into every camera is most of the stage's time, and the renderer samples the confidence
+    only at its mesh's vertices (``step_px`` apart).
     """
     h, w = depth.shape
     conf = np.zeros((h, w), np.float32)
-    pts, pix = backproject(depth, cam)
+    s = max(int(stride_px), 1)
+    sub = np.zeros_like(depth)
+    sub[::s, ::s] = depth[::s, ::s]
+    pts, pix = backproject(sub, cam)
     if len(pts) == 0:
         return conf
     inside = np.zeros(len(pts), np.float32)
@@ -453,11 +462,17 @@ def hull_confidence(depth: np.ndarray, cam: CameraModel, cameras: dict[str, Came
         uv, z = other.project(pts)
         ow, oh = other.image_size_wh
         ok = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= ow - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= oh - 0.5)
-        d = sample_bilinear(silhouette_distance_px(masks[c]), np.where(ok[:, None], uv, 0.0))
+        sdf = sdf_px[c] if sdf_px is not None and c in sdf_px else silhouette_distance_px(masks[c])
+        d = sample_bilinear(sdf, np.where(ok[:, None], uv, 0.0))
         seen += ok
         inside += ok & (d + tolerance_px >= 0)
     agree = np.where(seen > 0, inside / np.maximum(seen, 1), 1.0)
     edge = cv2.distanceTransform((depth > 0).astype(np.uint8), cv2.DIST_L2, 3)
+    if s > 1:
+        grid = np.ones(((h + s - 1) // s, (w + s - 1) // s), np.float32)  # 1 where no sample: the edge term rules
+        grid[pix[:, 1] // s, pix[:, 0] // s] = agree
+        full = np.repeat(np.repeat(grid, s, axis=0), s, axis=1)[:h, :w]
+        return np.where(depth > 0, full * np.clip(edge / edge_px, 0, 1), 0).astype(np.float32)
     conf[pix[:, 1], pix[:, 0]] = agree * np.clip(edge[pix[:, 1], pix[:, 0]] / edge_px, 0, 1)
     return conf
 

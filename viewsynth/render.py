@@ -667,8 +667,11 @@ class Renderer:
 
     # ----- planning
     def plan(self, virtual: CameraModel, source_names: list[str], weights: list[float],
-             keep_seen: bool = False) -> FramePlan:
-        """Precompute the maps of one virtual view rendered from ``source_names`` (nearest first)."""
+             keep_seen: bool = False, foreground: bool = True) -> FramePlan:
+        """Precompute the maps of one virtual view rendered from ``source_names`` (nearest first).
+
+        ``foreground`` False: the background pass alone (another renderer draws the subject
+        over it, ``pipeline.render``'s depth proxies)."""
         names, ws = list(source_names), [float(x) for x in weights]
         missing = [n for n in names if n not in self.sources]
         if missing:
@@ -709,7 +712,7 @@ class Renderer:
             mx, my, _ = _project_map(s.cam, X, ok)
             bg.append(("map",) + cv2.convertMaps(mx, my, cv2.CV_16SC2))
 
-        roi = cylinder_roi(virtual, self.cylinder)
+        roi = cylinder_roi(virtual, self.cylinder) if foreground else None
         plan = FramePlan(wh, names, ws, bg, roi)
         self._plan_bg_validity(plan, srcs, keep_seen)
         if roi is None:
@@ -817,7 +820,8 @@ class Renderer:
 
 
 def render_filled(renderer: Renderer, virtual: CameraModel, ranked: list[str], weights: list[float],
-                  inpaint_holes: bool = True, hole_image: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  inpaint_holes: bool = True, hole_image: np.ndarray | None = None,
+                  foreground: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Render from the two nearest sources, then fill what neither saw from the next sources in
     ``ranked`` (nearest first), and what no source saw from ``hole_image`` (e.g. the nearest
     photo as it is) or else by inpainting (Telea at 1/4 size).
@@ -825,16 +829,18 @@ def render_filled(renderer: Renderer, virtual: CameraModel, ranked: list[str], w
     For single views (a held-out camera), where the video's two-source frame would leave the
     background black wherever two cameras far apart do not overlap.
 
+    ``foreground`` False: the backgrounds alone (``Renderer.plan``).
+
     Returns:
         (H, W, 3) uint8 RGB and (H, W) bool: pixels some source saw.
     """
-    plan = renderer.plan(virtual, ranked[:2], weights[:2], keep_seen=True)
+    plan = renderer.plan(virtual, ranked[:2], weights[:2], keep_seen=True, foreground=foreground)
     img, aux = renderer.render(plan, aux=True)
     seen = (aux["bg_coverage"] == 255) | (aux["alpha"] > 0)
     for name in ranked[2:]:
         if seen.all():
             break
-        extra, ax = renderer.render(renderer.plan(virtual, [name], [1.0], keep_seen=True), aux=True)
+        extra, ax = renderer.render(renderer.plan(virtual, [name], [1.0], keep_seen=True, foreground=foreground), aux=True)
         take = ~seen & (ax["bg_coverage"] == 255)
         img[take] = extra[take]
         seen |= take

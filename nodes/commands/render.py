@@ -9,7 +9,7 @@ import argparse
 
 from nodes.commands import command
 from nodes.commands.rig import add_subject_args
-from pipeline.options import PathOptions
+from pipeline.options import PROXIES, PROXIES_HELP, PROXY_ALIASES, PathOptions
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -50,9 +50,7 @@ def add_path_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--blend", choices=["two", "nearest"], default=PathOptions.blend,
                    help="blend the two nearest cameras (default) or show the nearest only (paper)")
     g.add_argument("--no-colour-match", action="store_true", help="do not match colours across cameras")
-    g.add_argument("--proxies", choices=["geometry", "masks"], default=PathOptions.proxies,
-                   help="geometry: the shot's cylinder and planes (paper); masks: a cylinder from the silhouettes and "
-                        "a floor-and-wall background (rings of few cameras far apart)")
+    g.add_argument("--proxies", choices=[*PROXIES, *PROXY_ALIASES], default=PathOptions.proxies, help=PROXIES_HELP)
     g.add_argument("--fg-depth", choices=["cylinder", "points"], default=PathOptions.fg_depth,
                    help="foreground depth: the cylinder (paper) or, per frame, the plane of the foreground points "
                         "the two source cameras see where it is flat enough")
@@ -124,9 +122,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--calib", default=None, help="calibration file (calibration.json, *_par.txt, .qca.txt)")
     p.add_argument("--frame", type=int, default=0, help="video frame index (Pose2Sim videos)")
     p.add_argument("--colour-match", action="store_true", help="match the source cameras' colours first")
-    p.add_argument("--proxies", choices=["auto", "geometry", "masks"], default="auto",
-                   help="geometry: the geometry stage's cylinder and planes; masks: a cylinder from the silhouettes "
-                        "and a floor-and-wall background (auto: masks for the Pose2Sim videos)")
+    p.add_argument("--proxies", choices=[*PROXIES, *PROXY_ALIASES], default="depth", help=PROXIES_HELP)
     p.add_argument("--oracle", action="store_true",
                    help="simulated shots: render from the true proxies, masks, backgrounds and lossless sources "
                         "(the renderer alone; no geometry, segmentation or inpainting stage)")
