@@ -57,6 +57,14 @@ class RerunRenderLog:
     def frame(self, k: int, frame: np.ndarray, cam: CameraModel | None) -> None:
         viz.log_render_frame(self.rec, k, frame, cam, image_plane_distance=self.depth)
 
+    def depth_maps(self, depth, images: dict[str, np.ndarray]) -> None:
+        """The depth stage's maps (``world/cams/<cam>/depth``) and their fused cloud (``world/points/subject``)."""
+        from pipeline.depth import fused_points, quantised
+
+        for c, d in depth.depths.items():
+            viz.log_depth(self.rec, c, quantised(d, depth.unit_m), depth.unit_m)
+        viz.log_points(self.rec, "world/points/subject", *fused_points(depth, images))
+
 
 # --------------------------------------------------------------------------- freezeframe render
 

@@ -190,13 +190,34 @@ def _refine(cameras, depths, confs, images) -> list[str]:
     return done
 
 
+def fused_points(result: ShotDepth, images: dict[str, np.ndarray] | None = None,
+                 stride_px: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Every camera's depth back-projected into one cloud (for the viewer), every ``stride_px``.
+
+    Returns:
+        ((N, 3) float32 world points, (N, 3) uint8 RGB colours from ``images``, grey without).
+    """
+    from viewsynth.hull import backproject
+
+    pts, cols = [], []
+    for c, d in result.depths.items():
+        sub = np.zeros_like(d)
+        sub[::stride_px, ::stride_px] = d[::stride_px, ::stride_px]
+        X, pix = backproject(sub, result.cameras[c])
+        pts.append(X.astype(np.float32))
+        img = (images or {}).get(c)
+        cols.append(img[pix[:, 1], pix[:, 0]] if img is not None else np.full((len(X), 3), 180, np.uint8))
+    if not pts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+    return np.concatenate(pts), np.concatenate(cols)
+
+
 def write_depth(shot: ShotDir, result: ShotDepth) -> list[Path]:
     """``depth/<cam>.png``, ``depth/<cam>_conf.png`` and ``depth/<cam>.json`` for every camera
     with depth (the JSON last: a reader that finds it finds both images)."""
     written = []
     for c, d in result.depths.items():
-        q = np.clip(np.round(d.astype(np.float64) / result.unit_m), 0, 65535).astype(np.uint16)
-        q[d <= 0] = 0
+        q = quantised(d, result.unit_m)
         write_atomic(shot.depth(c), imageio.encode_image(q, ".png"))
         conf = np.clip(np.round(result.confs[c] * CONF_SCALE), 0, 255).astype(np.uint8)
         write_atomic(shot.depth_conf(c), imageio.encode_image(conf, ".png"))
@@ -206,6 +227,13 @@ def write_depth(shot: ShotDir, result: ShotDepth) -> list[Path]:
                                         "k": result.k, "hull_cameras": sorted(result.depths)})
         written += [shot.depth(c), shot.depth_conf(c), shot.depth_json(c)]
     return written
+
+
+def quantised(depth: np.ndarray, unit_m: float) -> np.ndarray:
+    """(H, W) uint16 depth in units of ``unit_m``, 0 = none (the file's content)."""
+    q = np.clip(np.round(depth.astype(np.float64) / unit_m), 0, 65535).astype(np.uint16)
+    q[depth <= 0] = 0
+    return q
 
 
 def read_depth(shot: ShotDir, cameras: dict[str, CameraModel]) -> ShotDepth | None:

@@ -45,11 +45,15 @@ DEPTH_REFINE_BUDGET_S = 20.0  # the photo refinement is skipped when it would ta
 
 
 class RenderObserver(Protocol):
-    """What watches a render (the nodes' Rerun logging): the path once, then every frame."""
+    """What watches a render (the nodes' Rerun logging): the depth (with depth proxies) and the
+    path once, then every frame."""
 
     def path(self, geometry: ShotGeometry, path: VirtualPath) -> None: ...
 
     def frame(self, k: int, frame: np.ndarray, cam: CameraModel | None) -> None: ...
+
+    def depth_maps(self, depth, images: dict[str, np.ndarray]) -> None:
+        """The depth stage's ``pipeline.depth.ShotDepth`` and the sources' colour images."""
 
 
 class RenderInputError(ValueError):
@@ -295,7 +299,7 @@ def render_shot(
     depth_sources, depth_info, t_depth = None, None, 0.0
     if proxies == "depth":
         t0 = time.perf_counter()
-        depth_sources, depth_info = depth_proxies(shot_dir, geo, masks, sources, depth_refine)
+        depth_sources, depth_info = depth_proxies(shot_dir, geo, masks, sources, depth_refine, observer)
         t_depth = time.perf_counter() - t0
         if depth_sources is None:
             proxies = "cylinder"
@@ -367,7 +371,7 @@ def render_shot(
 
 
 def depth_proxies(shot_dir: Path, geo: ShotGeometry, masks: dict[str, np.ndarray], sources: dict[str, SourceView],
-                  refine: bool = False) -> tuple[dict | None, dict]:
+                  refine: bool = False, observer: RenderObserver | None = None) -> tuple[dict | None, dict]:
     """The depth stage (``pipeline.depth.shot_depth``) and a ``DepthSource`` per camera with depth.
 
     The hull is carved from the textures' masks with the shot's (distorted) cameras; the depth
@@ -391,6 +395,8 @@ def depth_proxies(shot_dir: Path, geo: ShotGeometry, masks: dict[str, np.ndarray
         log.warning("depth proxies unusable, rendering with the cylinder: %s", exc)
         return None, {"error": str(exc)}
     issues = [{"camera": i.camera, "reason": i.reason, "detail": i.detail} for i in sd.issues]
+    if observer is not None:
+        observer.depth_maps(sd, images)
 
     def prepare(c: str):
         return prepare_depth_source(pins[c], images[c], sd.depths[c], sources[c].fg4[..., 3], sd.confs[c],

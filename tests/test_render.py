@@ -457,6 +457,24 @@ def test_rerun_logging_of_the_path_and_frames(tmp_path, scene):
     assert got.rows["/render/frame"] == 5 and got.image_shape("/render/frame") == data["c00"][0].shape
 
 
+def test_rerun_logging_of_the_depth_maps_and_the_fused_cloud(tmp_path, scene):
+    import rerun as rr
+
+    from nodes.renderer import RerunRenderLog
+    from pipeline.render import render_shot
+
+    cams, data = scene
+    _shot_folder(tmp_path, cams, data)
+    rec = rr.RecordingStream("freezeframe", recording_id="test-render-depth")
+    rec.save(str(tmp_path / "r.rrd"))
+    render_shot(tmp_path, n_frames=5, observer=RerunRenderLog(rec))
+    rec.flush()
+    del rec
+    got = RrdContents(tmp_path / "r.rrd")
+    assert {f"/world/cams/{c}/depth" for c in cams} | {"/world/points/subject", "/render/frame"} <= set(got.rows)
+    assert got.image_shape("/world/cams/c00/depth")[:2] == data["c00"][1].shape
+
+
 # --------------------------------------------------------------------------- benches on the simulator
 
 

@@ -5,7 +5,9 @@ None, so nodes call them unconditionally. Entity tree::
 
     world/cams/<cam>            Transform3D (cam_from_world) + Pinhole
     world/cams/<cam>/image      the photo      .../mask, .../background
+    world/cams/<cam>/depth      the subject's depth (DepthImage, pipeline.depth)
     world/points                points coloured by cluster
+    world/points/subject        every camera's depth fused into one cloud
     world/proxies/{cylinder,plane}
     world/virtual/<k>           virtual cameras
     render/frame                rendered frames (timeline ``frame``)
@@ -212,6 +214,29 @@ def log_geometry(rec, geo, images: dict[str, np.ndarray] | None = None, static: 
 
 
 # --- render ---
+
+def log_depth(rec, cam, depth_u16: np.ndarray, unit_m: float, static: bool = True) -> None:
+    """A camera's depth map as ``world/cams/<cam>/depth`` (``rr.DepthImage``, meter = 1 / unit),
+    at the size ``log_geometry`` gave that camera's pinhole (640 px on the long side at most)."""
+    if rec is None:
+        return
+    rr = _rr()
+    d = depth_u16
+    if max(d.shape[:2]) > 640:
+        import cv2
+
+        s = 640 / max(d.shape[:2])
+        d = cv2.resize(d, (round(d.shape[1] * s), round(d.shape[0] * s)), interpolation=cv2.INTER_NEAREST)
+    rec.log(f"world/cams/{cam}/depth", rr.DepthImage(d, meter=1.0 / float(unit_m)), static=static)
+
+
+def log_points(rec, path: str, points: np.ndarray, colors: np.ndarray | None = None, static: bool = True) -> None:
+    """A point cloud (world units) at ``path``, e.g. ``world/points/subject``."""
+    if rec is None:
+        return
+    rr = _rr()
+    rec.log(path, rr.Points3D(points, colors=colors, radii=rr.Radius.ui_points(1.5)), static=static)
+
 
 def log_virtual_path(rec, path, every: int = 1, real_images: dict[str, np.ndarray] | None = None,
                      image_plane_distance: float = 0.15) -> None:
