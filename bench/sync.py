@@ -197,6 +197,10 @@ def run(args: BenchSyncConfig, log) -> dict:
 
 def main(args: BenchSyncConfig) -> int:
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
+    if args.capture == "clip":  # the frames chosen for an instant (bench.clipsync)
+        from bench.clipsync import main_clip
+
+        return main_clip(args, log)
     out = run(args, log)
     if args.json:
         print(json.dumps(out))

@@ -118,6 +118,11 @@ class ClipSender:
                 for k in chunks:
                     self.last_sent_ns.pop((msg.shot, k), None)
                 self.pending.pop(msg.shot, None)
+            elif not msg.stored:
+                # Not stored for now (a full disk, a host fault): the host let the clip go, so
+                # every chunk is due again.
+                for k in chunks:
+                    self.last_sent_ns[(msg.shot, k)] = 0
             elif msg.stored:
                 # Held by the host (in memory until the clip is whole): no resend, but kept until
                 # the clip is complete, so a host restart gets it again (``resend_all``).

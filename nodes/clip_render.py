@@ -25,6 +25,14 @@ def clip_segmenter(shot: ShotDir):
     return make_segmenter_from(replace(SegmenterOptions(), segmenter=kind))
 
 
+def render_clip_instant(shot: ShotDir, kwargs: dict, at_s: float, progress=None) -> dict:
+    """A re-render request's ``at_s`` (``nodes.rerender``): ``render_at`` with the request's path
+    options; the video is ``bullet_time@<T>.mp4`` (no variants: they belong to ``renders/``)."""
+    render = {k: v for k, v in kwargs.items() if k not in ("render_id", "gif", "webp", "boomerang")}
+    res = render_at(shot.root, clip_segmenter(shot), at_s=at_s, progress=progress, **render)
+    return {**res, "variants": {}}
+
+
 def clip_render_main(config) -> int:
     """``config``: ``nodes.renderer.RenderConfig`` with ``at_s``, ``at_ns`` or ``time_slice`` set."""
     shot = ShotDir(Path(config.shot_dir))

@@ -65,7 +65,8 @@ def shot_settings(args: DemoConfig) -> dict:
     settings = capture_settings(args.capture, args.clip_before_s, args.clip_after_s)
     if args.capture == "clip":
         frames = (args.clip_before_s + args.clip_after_s) * 30
-        settings["frame_timeout_s"] = 8.0 + 0.3 * frames * args.cameras / max(1, os.cpu_count() or 1)
+        settings["frame_timeout_s"] = 8.0 + 0.6 * frames * args.cameras / max(1, os.cpu_count() or 1)
+        settings["phase_align"] = True  # the frames from the trigger's arrival on land on the instant's grid
     return settings
 
 

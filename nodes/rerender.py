@@ -66,7 +66,12 @@ def rerender(node, shot_dir: ShotDir, base_kwargs: dict, msg: RenderRequest) -> 
             say(done, total, f"frame {done}/{total}")
 
     try:
-        res = render_shot(shot_dir.root, progress=progress, **kwargs)
+        if msg.at_s is not None:  # a clip shot frozen at another instant (the console's scrubber)
+            from nodes.clip_render import render_clip_instant
+
+            res = render_clip_instant(shot_dir, kwargs, msg.at_s, progress)
+        else:
+            res = render_shot(shot_dir.root, progress=progress, **kwargs)
     except RenderInputError as exc:
         say(0, 0, f"cannot re-render shot {msg.shot}: {exc} (the textures are gone: the shot's own video is "
                   "unchanged; shoot again for a new one)", True)
@@ -75,7 +80,7 @@ def rerender(node, shot_dir: ShotDir, base_kwargs: dict, msg: RenderRequest) -> 
         say(0, 0, f"re-render of shot {msg.shot} failed: {type(exc).__name__}: {exc}", True)
         return None
     record = {"request": {k: getattr(msg, k) for k in ("requester", "request_id", "shot", "duration_s", "speed",
-                                                       "easing", "gif", "webp", "boomerang")},
+                                                       "easing", "gif", "webp", "boomerang", "at_s")},
               "frame_count": res["frame_count"], "fps": res["fps"], "variants": res["variants"],
               "video": res["video"], "stages_s": res["stages_s"]}
     write_atomic(shot_dir.render_json(rid), json.dumps(record, indent=2).encode())

@@ -103,6 +103,7 @@ class SimSource(Source):
         self.frame_period_ns = int(1e9 / self.fps)
         # The sensor's free-running frame train: a random phase on the camera's clock.
         self.phase_local_ns = clock.now_ns() + int(phase * self.frame_period_ns)
+        self.phase_before: tuple[int, int] | None = None  # (local ns of the last alignment, the phase before it)
 
     def _extra(self, exposure_local_ns: int, true_ns: int) -> dict:
         return {"sim": {"index": self.index, "n_cameras": self.n_cameras, "seed": self.seed,
@@ -112,7 +113,15 @@ class SimSource(Source):
 
     def prepare(self, target_local_ns: int, phase_align: bool) -> None:
         if phase_align:
+            # Frames exposed before now keep the old phase (a clip's early frames are in the ring already).
+            self.phase_before = (self.clock.now_ns(), self.phase_local_ns)
             self.phase_local_ns += phase_shift_ns(self.frame_period_ns, self.phase_local_ns, target_local_ns)
+
+    def _train(self, phase_local_ns: int, start_local_ns: int, end_local_ns: int) -> list[int]:
+        """Exposures of the frame train of ``phase_local_ns`` in ``[start, end]`` (camera clock)."""
+        k0 = -(-(start_local_ns - phase_local_ns) // self.frame_period_ns)
+        k1 = (end_local_ns - phase_local_ns) // self.frame_period_ns
+        return [phase_local_ns + k * self.frame_period_ns for k in range(k0, k1 + 1)]
 
     def capture(self, target_local_ns: int, mode: str) -> Captured:
         if mode == "still":
@@ -131,9 +140,11 @@ class SimSource(Source):
     def clip(self, start_local_ns: int, end_local_ns: int) -> list[Captured]:
         # The frames of the window on the sensor's train, rendered once it has closed (a real
         # camera would have them in its ring buffer), each at its own true exposure instant.
-        k0 = -(-(start_local_ns - self.phase_local_ns) // self.frame_period_ns)
-        k1 = (end_local_ns - self.phase_local_ns) // self.frame_period_ns
-        exposures = [self.phase_local_ns + k * self.frame_period_ns for k in range(k0, k1 + 1)]
+        shifted_at, old_phase = self.phase_before or (start_local_ns, self.phase_local_ns)
+        exposures = self._train(self.phase_local_ns, max(start_local_ns, shifted_at), end_local_ns)
+        if shifted_at > start_local_ns:  # the frames before a phase alignment ran on the old phase
+            exposures = [e for e in self._train(old_phase, start_local_ns, shifted_at) if e < shifted_at] \
+                + [e for e in exposures if e >= shifted_at]
         sleep_until(self.clock, end_local_ns)
         out = []
         for exposure in exposures:

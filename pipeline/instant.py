@@ -60,6 +60,12 @@ def render_at(shot_dir: str | Path, segmenter, at_s: float | None = None, at_ns:
     folder, instant = stage_instant(shot, at_ns=at_ns, at_s=at_s)
     trigger_geo = ShotGeometry.load(shot.root)
     geometry = process_shot(folder.root, calibration=dict(trigger_geo.cameras), previous=shot.root)
+    # The points are this instant's; the subject's cylinder starts from the trigger's (the reuse
+    # path's foreground split on a moving subject can miss it: a 1.3 m cylinder beside the person
+    # crops the whole frame and the person model then finds nobody); the renderer grows it to
+    # hold this instant's masks (enclose_masks).
+    geometry.cylinder = trigger_geo.cylinder
+    geometry.save(folder.root)
     t_geometry = time.perf_counter() - t0
     tex_s = _texture_all(folder, geometry, segmenter)
     result = render_shot(folder.root, output=shot.at_video(instant["label"]), **render)

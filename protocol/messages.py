@@ -322,6 +322,7 @@ class RenderRequest:
     gif: bool = True                        # also an animated GIF
     webp: bool = True                       # also an animated WebP
     boomerang: bool = False                 # also the forth-and-back variant of each
+    at_s: float | None = None               # clip shots: frozen at this instant, s from the trigger (at/<T>/, docs/clips.md)
 
 
 @message("store_list_request")
@@ -572,6 +573,7 @@ class ConsoleRender:
     gif: bool = True
     webp: bool = True
     boomerang: bool = False
+    at_s: float | None = None               # clip shots: render at this instant (the scrubber)
 
 
 @message("console_gallery")
@@ -812,6 +814,8 @@ def _validate_semantics(msg) -> None:
     if isinstance(msg, RenderRequest):
         check_id(msg.request_id, "render_request.request_id")
         _check_render_options("render_request", msg.duration_s, msg.speed, msg.easing)
+        if msg.at_s is not None and not abs(msg.at_s) * 1e9 <= MAX_CLIP_WINDOW_NS:
+            raise ProtocolError(f"render_request.at_s {msg.at_s:g} is outside the longest clip window")
     if isinstance(msg, StoreListRequest) and not 1 <= msg.limit <= MAX_LISTED_SHOTS:
         raise ProtocolError(f"store_list_request.limit {msg.limit} is outside 1..{MAX_LISTED_SHOTS}")
     if isinstance(msg, StoreListing):

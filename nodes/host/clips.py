@@ -67,6 +67,7 @@ class ClipStore:
         self.lock = threading.Lock()
         self.partial: dict[tuple[str, str], dict[int, ClipChunk]] = {}
         self.done: set[tuple[str, str]] = set()
+        self.storing: set[tuple[str, str]] = set()  # whole clips being checked and written now
 
     def on_clip(self, payload: bytes, key: str) -> None:
         parts = self.node.keys.parse(key)  # shot/<shot>/clip/<cam>
@@ -110,6 +111,8 @@ class ClipStore:
             self._ack(msg, False, refused)
             return
         with self.lock:
+            if clip in self.storing:
+                return  # a resend racing the whole clip's write: that write answers
             if delivered or clip in self.done:
                 whole = None
                 complete_again = True
@@ -126,6 +129,7 @@ class ClipStore:
                     whole = dict(chunks) if len(chunks) == msg.n_chunks else None
                     if whole is not None:
                         self.partial.pop(clip, None)
+                        self.storing.add(clip)
         if complete_again:
             self._ack(msg, True, complete=True)  # already stored: the camera may drop it
             return
@@ -137,7 +141,11 @@ class ClipStore:
         if whole is None:
             self._ack(msg, True)
             return
-        reason, retry = self._store(s, whole)
+        try:
+            reason, retry = self._store(s, whole)
+        finally:
+            with self.lock:
+                self.storing.discard(clip)
         if reason == "":
             with self.lock:
                 self.done.add(clip)

@@ -137,7 +137,7 @@ class ConsolePages:
         elif isinstance(msg, ConsoleShoot):
             self.send(ws, await con.shoot(msg.countdown_s))
         elif isinstance(msg, ConsoleRender):
-            options = {k: getattr(msg, k) for k in ("duration_s", "speed", "easing", "gif", "webp", "boomerang")}
+            options = {k: getattr(msg, k) for k in ("duration_s", "speed", "easing", "gif", "webp", "boomerang", "at_s")}
             self.send(ws, await con.render(msg.shot, **options))
         elif isinstance(msg, ConsoleGallery):
             listing = await con.listing(msg.limit)
