@@ -44,8 +44,9 @@ def collect_inputs(folder: Path, frame: int | None, time_s: float | None) -> dic
         for v in tqdm(videos, desc="reading videos", unit="video", leave=False):
             try:
                 img, index = read_video_frame(v, frame_index=frame, time_s=time_s)
-            except VideoError as exc:
-                raise UserError(str(exc)) from None
+            except VideoError as exc:  # one bad video among several: the others go on (MIN_CAMERAS)
+                bad.append(f"{v.name} ({exc})")
+                continue
             out[sanitize_id(v.stem, "cam")] = (img, {"source": f"video:{v.name}", "video_frame": index})
     else:
         for p in photos:
@@ -56,7 +57,7 @@ def collect_inputs(folder: Path, frame: int | None, time_s: float | None) -> dic
                 continue
             out[sanitize_id(p.stem, "cam")] = (img, {"source": f"file:{p.name}"})
     if bad:
-        print(f"freezeframe process: skipped unreadable images: {', '.join(bad)}", flush=True)
+        print(f"freezeframe process: skipped unreadable inputs: {', '.join(bad)}", flush=True)
     if len(out) < MIN_CAMERAS:
         raise UserError(f"{folder} holds {len(out)} usable photos or videos; bullet time needs at least "
                         f"{MIN_CAMERAS} views of the subject from different places")

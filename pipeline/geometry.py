@@ -33,6 +33,7 @@ from viewsynth.parallel import thread_map
 from viewsynth.scene import BACKGROUND, ShotGeometry
 
 log = logging.getLogger("freezeframe.geometry")
+MIN_SFM_IMAGES = 3  # freezeframe sfm goes on without unreadable photos while this many remain
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 # Cheap foreground evidence of a reused calibration: ORB, longer side at most this (measured on
@@ -337,6 +338,13 @@ def sfm_folder(images_dir: str | os.PathLike, out_dir: str | os.PathLike, focal_
 
     for c in files:
         check_id(c, "camera")
+    bad = imageio.unreadable_images(files)
+    for c, why in bad.items():  # one bad photo among several must not stop the others
+        log.warning("sfm: skipping %s: %s", files[c].name, why)
+    files = {c: p for c, p in files.items() if c not in bad}
+    if len(files) < MIN_SFM_IMAGES:
+        raise GeometryError(f"{images_dir}: {len(files)} readable images (skipped {', '.join(sorted(bad)) or 'none'}); "
+                            f"structure from motion needs at least {MIN_SFM_IMAGES}")
     focal = {c: focal_px for c in files} if focal_px > 0 else {}
     res = run_sfm(files, focal, SfMOptions(max_image_size=max_image_size, shared_camera=shared_camera,
                                            max_num_features=max_features))

@@ -36,6 +36,18 @@ def _imread(path: str | os.PathLike, flags: int, error: type[Exception]) -> np.n
     return img
 
 
+def unreadable_images(paths: dict[str, str | os.PathLike]) -> dict[str, str]:
+    """``{id: why}`` of the image files that are missing or do not decode (a 1/8-size grey
+    decode: a truncated or foreign file fails it, at a fraction of a full read)."""
+    bad = {}
+    for name, p in paths.items():
+        try:
+            _imread(p, cv2.IMREAD_REDUCED_GRAYSCALE_8, ImageReadError)
+        except ImageReadError as exc:
+            bad[name] = str(exc)
+    return bad
+
+
 def _swap_red_blue(image: np.ndarray) -> np.ndarray:
     """(H, W, 3) or (H, W, 4) with channels 0 and 2 swapped (a new array; grey passes through).
 
