@@ -184,6 +184,42 @@
     return f;
   }
 
+  // A clip shot's scrubber (docs/clips.md): one camera's stored clip frames over the window, and a
+  // button that queues a render frozen at the chosen instant (cmd/render-request with at_s).
+  function clipScrubber(s, file) {
+    const cams = s.files.filter((f) => /^clips\/[^/]+\.json$/.test(f)).map((f) => f.slice(6, -5));
+    if (!cams.length) return null;
+    const pick = el("select", {}, ...cams.map((c) => el("option", { value: c, textContent: c })));
+    const range = el("input", { type: "range", min: -1, max: 1, step: 0.001, value: 0 });
+    const label = el("span", { textContent: "+0.000 s" });
+    const img = el("img", { className: "clipframe", alt: "clip frame" });
+    const button = el("button", { type: "button", textContent: "render at this instant" });
+    let clip = null;
+    const show = () => {
+      const t = Number(range.value);
+      label.textContent = `${t >= 0 ? "+" : ""}${t.toFixed(3)} s`;
+      if (!clip) return;
+      // Times relative to the trigger: the ns values (about 1.8e18) are beyond a double's integers.
+      const rel = (f) => (f.frame_host_ns - clip.capture_at_ns) / 1e9;
+      let best = 0;
+      clip.frames.forEach((f, i) => { if (Math.abs(rel(f) - t) < Math.abs(rel(clip.frames[best]) - t)) best = i; });
+      img.src = file(`clips/${pick.value}/${String(best).padStart(4, "0")}.jpg`);
+      img.title = `frame ${best}: ${rel(clip.frames[best]).toFixed(3)} s from the trigger`;
+    };
+    const load = async () => {
+      clip = await (await fetch(file(`clips/${pick.value}.json`))).json();
+      range.min = (clip.window_start_ns - clip.capture_at_ns) / 1e9;
+      range.max = (clip.window_end_ns - clip.capture_at_ns) / 1e9;
+      show();
+    };
+    range.addEventListener("input", show);
+    pick.addEventListener("change", load);
+    button.addEventListener("click", () => send({ type: "console_render", shot: s.shot, at_s: Number(range.value),
+      duration_s: 4, speed: 1, easing: "none", gif: false, webp: false, boomerang: false }));
+    load();
+    return el("div", { className: "scrubber" }, el("div", {}, "clip ", pick, " ", range, " ", label, " ", button), img);
+  }
+
   function onGallery(m) {
     ffc.gallery = m.shots;
     const items = m.shots.map((s) => {
@@ -199,6 +235,10 @@
           }
         }
       }
+      for (const rel of s.files.filter((f) => /^bullet_time@[^/]+\.mp4$/.test(f))) {
+        links.append(el("a", { href: `${file(rel)}&download=1`, textContent: rel.slice(11, -4) + " (frozen there)",
+          className: "download", download: `${s.shot}-${rel}` }));
+      }
       links.append(el("a", { href: withToken(`/console/zip/${s.shot}.zip`), textContent: "shot folder (zip)", className: "download" }));
       const media = s.files.includes("bullet_time.mp4")
         ? el("video", { src: file("bullet_time.mp4"), controls: true, muted: true, loop: true, playsInline: true, preload: "metadata" })
@@ -211,7 +251,7 @@
           (s.missing.length ? `, missing ${s.missing.join(", ")}` : "")),
         el("div", { className: "dim", textContent: `sync spread ${spread === null ? "\u2013" : fmt(spread) + " ms"}; ` +
           `total ${fmt(s.report.total_s, 2)} s; ${stages || "no stage figures yet"}` }),
-        links, renderForm(s.shot));
+        links, renderForm(s.shot), ...[clipScrubber(s, file)].filter(Boolean));
       const row = el("div", { className: "shot" }, media, info);
       row.dataset.shot = s.shot;
       return row;
