@@ -28,7 +28,10 @@ def test_demo_ends_with_a_video_and_stops_every_process(tmp_path):
     out = subprocess.run(freezeframe_cmd("demo", "--cameras", "4", "--data", str(data), "--rerun", "off"),
                          capture_output=True, text=True, timeout=400)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    assert "segmenter: geometry" in out.stdout  # it says which segmenter it picked, and why
+    # it says which segmenter it picked, and why: the one the pipeline uses on the default subject here
+    from pipeline.options import segmenter_for_subject
+
+    assert f"segmenter: {segmenter_for_subject('person')[0]} (" in out.stdout
     shot_dir = next((data / "shots").iterdir())
     n, codec, pix = video_frames(shot_dir / "bullet_time.mp4")
     assert n >= 30 and codec == "h264" and pix == "yuv420p"
