@@ -24,7 +24,8 @@ import numpy as np
 from pipeline.shotdir import ShotDir, read_json, write_json
 from viewsynth import imageio
 from viewsynth.camera import CameraModel, write_atomic
-from viewsynth.hull import CameraIssue, auto_k, hull_confidence, hull_depth, silhouette_distance_px, visual_hull
+from viewsynth.hull import (CameraIssue, auto_k, hull_confidence, hull_consistency, hull_depth, silhouette_distance_px,
+                            visual_hull)
 
 log = logging.getLogger("freezeframe.depth")
 
@@ -108,8 +109,10 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     """The hull and per-camera depth and confidence (pure: no files).
 
     The hull is carved first with k = 1 (a voxel may be outside one camera's mask) at
-    ``SCREEN_VOXELS`` to find the cameras inconsistent with the others, then with k = 0 at
-    ``voxels`` without them (docs/depth.md: on clean masks k = 0 is 2.6 dB better). Under 4
+    ``SCREEN_VOXELS`` to find the cameras inconsistent with the others (most of the mask
+    outside that hull: a mask of something else, or shifted; not the hull's projection
+    outside the mask, which a fat k = 1 hull of few cameras gives good masks too), then with
+    k = 0 at ``voxels`` without them (docs/depth.md: on clean masks k = 0 is 2.6 dB better). Under 4
     cameras k = 0 from the start (``auto_k``).
 
     Args:
@@ -131,9 +134,11 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     issues = [CameraIssue(c, "missing_mask", f"camera {c}: no mask") for c in cameras if c not in masks]
     try:
         if auto_k(len(named)) > 0:
-            screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1)
-            issues += list(screen.issues)
-            keep = {c: named[c] for c in screen.cameras}
+            screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1, check_consistency=False)
+            usable = {c: named[c] for c in screen.cameras}
+            bad = hull_consistency(screen, usable, masks, check_miss=False)
+            issues += list(screen.issues) + bad
+            keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
             hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False)
         else:
             hull = visual_hull(named, masks, voxels=voxels, k=0)

@@ -399,16 +399,19 @@ def hull_depth(hull: Hull, cam: CameraModel) -> np.ndarray:
 
 
 def hull_consistency(hull: Hull, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
-                     max_fraction: float = INCONSISTENT_FRACTION) -> list[CameraIssue]:
+                     max_fraction: float = INCONSISTENT_FRACTION, check_miss: bool = True) -> list[CameraIssue]:
     """Cameras inconsistent with the hull: most of the mask falls outside the hull's projection,
-    or most of the hull's projection falls outside the mask (both > ``max_fraction``)."""
+    or (``check_miss``) most of the hull's projection falls outside the mask (both >
+    ``max_fraction``). A hull carved with k >= 1 is fat by construction where few cameras
+    see it: its projection may exceed a good mask by more than half, so only the first test
+    means something there."""
     bad = []
     for c, cam in cameras.items():
         sil = hull_depth(hull, cam) > 0
         on = mask_unit(masks[c]) >= 0.5
         out = float((on & ~sil).sum()) / max(int(on.sum()), 1)
         miss = float((sil & ~on).sum()) / max(int(sil.sum()), 1)
-        if out > max_fraction or miss > max_fraction:
+        if out > max_fraction or (check_miss and miss > max_fraction):
             bad.append(CameraIssue(c, "inconsistent", f"camera {c}: {out:.0%} of its mask is outside the hull "
                                    f"of the others, {miss:.0%} of the hull's projection outside its mask"))
     return bad
