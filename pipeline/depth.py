@@ -34,6 +34,7 @@ SCREEN_VOXELS = 64  # the first, tolerant carve that finds the inconsistent came
 UNIT_PARALLAX_PX = 0.05  # one depth unit moves a point by at most this much in the nearest neighbour
 CONF_STRIDE_PX = 4  # the confidence's agreement term every 4 px (the render's mesh step)
 CONF_SCALE = 255  # depth/<cam>_conf.png = confidence x this
+MIN_MASK_COVER = 0.75  # a k = 0 hull covering less of the median mask is carved again with k = 1
 REFINE_NEIGHBOURS = 2
 REFINE_COST_S = 6.0  # measured 2-10 s per source on this machine (docs/depth.md)
 
@@ -112,8 +113,10 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     ``SCREEN_VOXELS`` to find the cameras inconsistent with the others (most of the mask
     outside that hull: a mask of something else, or shifted; not the hull's projection
     outside the mask, which a fat k = 1 hull of few cameras gives good masks too), then with
-    k = 0 at ``voxels`` without them (docs/depth.md: on clean masks k = 0 is 2.6 dB better). Under 4
-    cameras k = 0 from the start (``auto_k``).
+    k = 0 at ``voxels`` without them (docs/depth.md: on clean masks k = 0 is 2.6 dB better), or
+    k = 1 when the k = 0 hull covers under ``MIN_MASK_COVER`` of the median mask (masks that
+    each lack a part of the subject: a weak segmenter). Under 4 cameras k = 0 from the start
+    (``auto_k``).
 
     Args:
         cameras: camera id -> camera at its mask's size (with its lens distortion: the carve
@@ -140,6 +143,13 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
             issues += list(screen.issues) + bad
             keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
             hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False)
+            if median_mask_cover(hull, keep, masks) < MIN_MASK_COVER:
+                # masks that each miss a part of the subject (a weak segmenter): the k = 0
+                # intersection keeps only what all agree on; k = 1 lets each one be outvoted
+                tolerant = visual_hull(keep, masks, voxels=voxels, k=1, check_consistency=False)
+                log.info("depth: k = 0 hull covers %.0f %% of the median mask, k = 1 %.0f %%: using k = 1",
+                         100 * median_mask_cover(hull, keep, masks), 100 * median_mask_cover(tolerant, keep, masks))
+                hull = tolerant
         else:
             hull = visual_hull(named, masks, voxels=voxels, k=0)
         issues += [i for i in hull.issues if i not in issues]
@@ -174,6 +184,15 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     unit = depth_unit_m(pins, depths)
     return ShotDepth(pins, depths, confs, unit, issues, hull.k, tuple(refined),
                      {"hull": t1 - t0, "depth": t2 - t1, "refine": t3 - t2})
+
+
+def median_mask_cover(hull, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray]) -> float:
+    """The median over cameras of the share of the mask (>= half) inside the hull's projection."""
+    cover = []
+    for c, cam in cameras.items():
+        on = masks[c] >= 128 if masks[c].dtype == np.uint8 else masks[c] >= 0.5
+        cover.append(float((on & (hull_depth(hull, cam) > 0)).sum()) / max(int(on.sum()), 1))
+    return float(np.median(cover)) if cover else 0.0
 
 
 def _refine(cameras, depths, confs, images) -> list[str]:
