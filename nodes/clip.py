@@ -13,7 +13,13 @@ import threading
 import time
 
 from nodes.sources import Captured
-from protocol.constants import CAMERA_RESEND_PERIOD_NS, CLIP_AFTER_S, CLIP_BEFORE_S, MAX_CLIP_CHUNK_BYTES, NS_PER_S
+from protocol.constants import (
+    CAMERA_RESEND_PERIOD_NS,
+    CLIP_AFTER_S,
+    CLIP_BEFORE_S,
+    MAX_CLIP_CHUNK_BYTES,
+    NS_PER_S,
+)
 from protocol.messages import ClipAck, ClipChunk, Shoot
 
 CHUNK_BUDGET_BYTES = MAX_CLIP_CHUNK_BYTES - 64 * 1024  # room for the chunk's other fields
@@ -70,7 +76,7 @@ class ClipSender:
         host_ns, unc_ns = [], []
         for f in frames:
             est = cam.sync.estimate(f.exposure_local_ns) if method == "filtered" else None
-            off = int(round(est.host_from_local_ns)) if est is not None else offset
+            off = round(est.host_from_local_ns) if est is not None else offset
             host_ns.append(int(f.exposure_local_ns + off))
             unc_ns.append(int(est.uncertainty_ns) if est is not None else int(cam.sync.local_from_host_ns(
                 msg.capture_at_ns, method)[2]))

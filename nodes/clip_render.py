@@ -5,24 +5,20 @@ docs/clips.md)."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 from nodes.errors import UserError
-from pipeline.clips import read_clips
 from pipeline.instant import render_at, render_time_slice, spread_summary
-from pipeline.options import SegmenterOptions, segmenter_for_subject
+from pipeline.options import SegmenterOptions
 from pipeline.shotdir import ShotDir, StoreError
 from pipeline.texture import make_segmenter_from
 
 
 def clip_segmenter(shot: ShotDir):
-    """The texture stage's segmenter for the shot: a simulated clip's subject decides (as the demo's
-    workers), else the default (the person model where installed, GrabCut from the geometry)."""
-    records = read_clips(shot)
-    sim = next(iter(records.values()), {}).get("frames", [{}])[0].get("extra", {}).get("sim", {}) if records else {}
-    kind = segmenter_for_subject(sim["subject"])[0] if sim.get("subject") else None
-    return make_segmenter_from(replace(SegmenterOptions(), segmenter=kind))
+    """The texture stage's segmenter for an instant's frames: ``auto`` (the person model where it
+    is installed, GrabCut from the geometry where it finds nobody: on the simulated walker the
+    selfie model alone left one camera of eight without a mask at -0.4 s)."""
+    return make_segmenter_from(SegmenterOptions())
 
 
 def render_clip_instant(shot: ShotDir, kwargs: dict, at_s: float, progress=None) -> dict:

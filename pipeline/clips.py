@@ -85,7 +85,7 @@ def check_clip(frame_host_ns, window_start_ns: int, window_end_ns: int, slack_ns
     if period > 0:
         for k in np.nonzero(steps > GAP_PERIODS * period)[0].tolist():
             gaps.append({"after_n": k, "gap_ms": round(float(steps[k]) / NS_PER_MS, 3),
-                         "missing_frames": int(round(steps[k] / period)) - 1})
+                         "missing_frames": round(steps[k] / period) - 1})
     if gaps:
         repairs.append(f"{len(gaps)} gap(s) kept: " + ", ".join(f"{g['gap_ms']:.0f} ms after frame {g['after_n']}"
                                                                  for g in gaps))
@@ -203,7 +203,7 @@ def stage_instant(shot: ShotDir, at_ns: int | None = None, at_s: float | None = 
         raise StoreError(f"{shot.root} has no clips (clips/<cam>.json): was it taken with --capture clip?")
     trigger_ns = next(iter(records.values()))["capture_at_ns"]
     if at_ns is None:
-        at_ns = trigger_ns + int(round((at_s or 0.0) * NS_PER_S))
+        at_ns = trigger_ns + round((at_s or 0.0) * NS_PER_S)
     at_s = (at_ns - trigger_ns) / NS_PER_S
     label = instant_label(at_s)
     chosen = nearest_clip_frames(records, at_ns)

@@ -5,26 +5,92 @@ folder: the trigger's ``geometry.json`` and ``textures/`` stay as they are), geo
 trigger's calibration (poses reused, ``process_shot(previous=)``), textures, and
 ``bullet_time@<T>.mp4``. ``render_time_slice``: the instant moves from T0 to T1 during the sweep;
 each rendered frame blends the textures of its two source cameras' frames nearest its own
-instant, on the trigger's geometry (the proxies of one instant: a walking subject's proxy is
-the trigger's, its textures move).
+instant, on the trigger's poses and background, with the subject's cylinder of that instant
+(``MovingSubject``: the silhouettes of what moved in the clips).
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.clips import (clip_times_ns, read_clips, slice_label, stage_frames, stage_instant,
-                            time_slice_instants_ns, time_slice_schedule)
-from pipeline.render import (RenderInputError, build_sources, colour_gains, load_textures, render_shot,
-                             with_texture_cameras)
+from pipeline.clips import (
+    clip_times_ns,
+    read_clips,
+    slice_label,
+    stage_frames,
+    stage_instant,
+    time_slice_instants_ns,
+    time_slice_schedule,
+)
+from pipeline.render import (
+    RenderInputError,
+    build_sources,
+    colour_gains,
+    load_textures,
+    render_shot,
+    with_texture_cameras,
+)
 from pipeline.shotdir import ShotDir, write_json
 from pipeline.texture import NeighbourMasks, texture_camera
 from protocol.clock import nearest_frame_ns
 from protocol.constants import NS_PER_MS, NS_PER_S
 from viewsynth.scene import ShotGeometry
+
+BACKGROUND_SAMPLES = 15      # clip frames whose median is a camera's background
+MOTION_THRESHOLD = 40        # a pixel differing from it by this much (max over RGB, 0..255) moved
+
+
+def motion_mask(frames: list[np.ndarray], image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W) 0/255: where ``image`` (RGB) differs from the median of ``frames`` (a static
+    camera's clip: the median is the background once the subject has moved on), cleaned, its
+    largest region."""
+    import cv2
+
+    background = np.median(np.stack(frames), axis=0).astype(np.int16)
+    moved = (np.abs(image.astype(np.int16) - background).max(axis=2) > MOTION_THRESHOLD).astype(np.uint8) * 255
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    moved = cv2.morphologyEx(cv2.morphologyEx(moved, cv2.MORPH_OPEN, k), cv2.MORPH_CLOSE, k, iterations=3)
+    # The largest moving region is the subject (a stopwatch's digits change too, elsewhere).
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(moved)
+    if count <= 1:
+        return moved
+    return np.where(labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])), 255, 0).astype(np.uint8)
+
+
+class MovingSubject:
+    """The subject's silhouettes and cylinder at any instant of a clip shot, from what moved.
+
+    Each camera's background is the median of ``BACKGROUND_SAMPLES`` of its clip frames (a static
+    camera; computed once); a frame's silhouette is ``motion_mask``; the cylinder at an instant
+    is ``pipeline.render.cylinder_from_masks`` of the silhouettes of the frames nearest it.
+    """
+
+    def __init__(self, shot: ShotDir, records: dict[str, dict]):
+        self.shot, self.records = shot, records
+        self._backgrounds: dict[str, list[np.ndarray]] = {}
+
+    def mask(self, cam: str, n: int) -> np.ndarray:
+        from viewsynth.imageio import read_rgb
+
+        if cam not in self._backgrounds:
+            count = len(self.records[cam]["frames"])
+            picks = sorted(set(np.linspace(0, count - 1, min(BACKGROUND_SAMPLES, count)).round().astype(int).tolist()))
+            self._backgrounds[cam] = [read_rgb(self.shot.clip_frame(cam, k)) for k in picks]
+        return motion_mask(self._backgrounds[cam], read_rgb(self.shot.clip_frame(cam, n)))
+
+    def cylinder(self, geometry: ShotGeometry, chosen: dict[str, int], fallback):
+        """The cylinder of the frames ``{cam: n}``; ``fallback`` when their silhouettes do not fix it."""
+        from pipeline.render import cylinder_from_masks
+
+        masks = {c: self.mask(c, n) for c, n in chosen.items() if c in geometry.cameras}
+        try:
+            return cylinder_from_masks(geometry.cameras, masks, geometry.up)
+        except RenderInputError:
+            return fallback
 
 
 def _texture_all(folder: ShotDir, geometry: ShotGeometry, segmenter) -> dict:
@@ -60,11 +126,12 @@ def render_at(shot_dir: str | Path, segmenter, at_s: float | None = None, at_ns:
     folder, instant = stage_instant(shot, at_ns=at_ns, at_s=at_s)
     trigger_geo = ShotGeometry.load(shot.root)
     geometry = process_shot(folder.root, calibration=dict(trigger_geo.cameras), previous=shot.root)
-    # The points are this instant's; the subject's cylinder starts from the trigger's (the reuse
-    # path's foreground split on a moving subject can miss it: a 1.3 m cylinder beside the person
-    # crops the whole frame and the person model then finds nobody); the renderer grows it to
-    # hold this instant's masks (enclose_masks).
-    geometry.cylinder = trigger_geo.cylinder
+    # The points are this instant's; the subject's cylinder comes from the silhouettes of what moved
+    # (the reuse path's foreground split on a walking figure can miss it: a 1.3 m cylinder beside
+    # the person crops the whole frame and the person model then finds nobody; the trigger's
+    # cylinder is where the figure was, not where it is).
+    geometry.cylinder = MovingSubject(shot, read_clips(shot)).cylinder(
+        geometry, {c: s["n"] for c, s in instant["frames"].items()}, trigger_geo.cylinder)
     geometry.save(folder.root)
     t_geometry = time.perf_counter() - t0
     tex_s = _texture_all(folder, geometry, segmenter)
@@ -124,6 +191,15 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
     times = {c: clip_times_ns(records[c]) for c in order}
     views: dict[tuple[str, int], object] = {}
     tex_s = 0.0
+    subject = MovingSubject(shot, records)
+    cylinders: dict[int, object] = {}  # rendered frame's instant -> the subject's cylinder then
+
+    def cylinder_at(t_ns: int):
+        if t_ns not in cylinders:
+            chosen = {c: nearest_frame_ns(times[c], t_ns)[0] for c in order}
+            cylinders[t_ns] = enclose_masks(subject.cylinder(geo, chosen, geo.cylinder), geo.cameras,
+                                            {c: subject.mask(c, n) for c, n in chosen.items()})
+        return cylinders[t_ns]
 
     def view(cam: str, n: int):
         nonlocal tex_s
@@ -134,7 +210,9 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
             chosen = {c: nearest_frame_ns(times[c], t_n)[0] for c in order}
             stage_frames(shot, folder, records, chosen, {"shot": f"{shot.shot}@{label}", "parent": shot.shot})
             t0 = time.perf_counter()
-            texture_camera(folder.root, cam, geometry, segmenter)
+            seg_geo = copy.copy(geometry)
+            seg_geo.cylinder = cylinder_at(t_n)  # the segmenter's crop: where the subject is then
+            texture_camera(folder.root, cam, seg_geo, segmenter)
             tex_s += time.perf_counter() - t0
             tex = load_textures(folder.root, [cam])
             views[(cam, n)] = build_sources(geo, tex, gains)[cam]
@@ -148,6 +226,7 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
     try:
         for k, chosen in enumerate(schedule):
             renderer.sources = {**renderer.sources, **{c: view(c, n) for c, n in chosen.items()}}
+            renderer.cylinder = cylinder_at(int(instants[k]))  # the subject's proxy at this frame's instant
             t0 = time.perf_counter()
             writer.write(renderer.render(plan_frame(renderer, path, k)))
             t_render += time.perf_counter() - t0

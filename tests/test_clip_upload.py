@@ -72,7 +72,7 @@ def fake_chunk(shot: str, capture_at_ns: int, times: list[int], cam: str = "cam0
 
 
 def test_a_camera_clip_is_stored_acked_and_gives_the_trigger_frame(tmp_path):
-    with host_and_camera(tmp_path) as (host, cam, cnode):
+    with host_and_camera(tmp_path) as (host, cam, _):
         s, msg = shoot_clip(host)
         assert s.deadline_ns - s.capture_at_ns == 10 * NS_PER_S + int(WINDOW_S * NS_PER_S)  # + the after-window
         cam.capture_for(msg, cam.clock.now_ns())

@@ -8,8 +8,16 @@ import pytest
 
 from nodes.clip import clip_window_s, split_chunks
 from nodes.host.clips import assemble, clip_deadline_extra_ns
-from pipeline.clips import (ClipRejected, check_clip, instant_label, nearest_clip_frames, slice_label,
-                            stage_instant, time_slice_instants_ns, time_slice_schedule)
+from pipeline.clips import (
+    ClipRejected,
+    check_clip,
+    instant_label,
+    nearest_clip_frames,
+    slice_label,
+    stage_instant,
+    time_slice_instants_ns,
+    time_slice_schedule,
+)
 from pipeline.shotdir import ShotDir, StoreError, safe_relpath
 from protocol.constants import NS_PER_MS, NS_PER_S
 from protocol.errors import ProtocolError
@@ -122,19 +130,19 @@ def test_stage_instant_takes_the_nearest_frames_and_reports_the_true_spread(tmp_
 
 def chunk(k: int, n_chunks: int, first: int, n: int, total: int, **kw) -> ClipChunk:
     times = [T - 100 * NS_PER_MS + (first + j) * P for j in range(n)]
-    base = dict(shot="s1", cam="cam00", capture_at_ns=T, window_start_ns=T - 200 * NS_PER_MS,
-                window_end_ns=T + 200 * NS_PER_MS, chunk=k, n_chunks=n_chunks, n_frames=total, first_index=first,
-                jpegs=[b"j%d" % (first + j) for j in range(n)], frame_host_ns=times, uncertainty_ns=[100] * n,
-                image_size_wh=[320, 240])
+    base = {"shot": "s1", "cam": "cam00", "capture_at_ns": T, "window_start_ns": T - 200 * NS_PER_MS,
+                "window_end_ns": T + 200 * NS_PER_MS, "chunk": k, "n_chunks": n_chunks, "n_frames": total, "first_index": first,
+                "jpegs": [b"j%d" % (first + j) for j in range(n)], "frame_host_ns": times, "uncertainty_ns": [100] * n,
+                "image_size_wh": [320, 240]}
     return ClipChunk(**{**base, **kw})
 
 
 def test_clip_chunk_round_trip_and_validation():
     c = chunk(0, 2, 0, 3, 6)
     assert decode(encode(c), ClipChunk).frame_host_ns == c.frame_host_ns
-    for bad in (dict(uncertainty_ns=[100, -1, 100]), dict(chunk=2), dict(first_index=4),
-                dict(frame_host_ns=[T]), dict(window_end_ns=T - 1), dict(window_end_ns=T + 11 * NS_PER_S),
-                dict(jpegs=[b"", b"x", b"y"])):
+    for bad in ({"uncertainty_ns": [100, -1, 100]}, {"chunk": 2}, {"first_index": 4},
+                {"frame_host_ns": [T]}, {"window_end_ns": T - 1}, {"window_end_ns": T + 11 * NS_PER_S},
+                {"jpegs": [b"", b"x", b"y"]}):
         with pytest.raises(ProtocolError):
             decode(encode(chunk(0, 2, 0, 3, 6, **bad)), ClipChunk)
 
@@ -160,3 +168,20 @@ def test_uplink_rates_of_the_profiles():
     assert NetworkModel("wifi").upload_ns(60 * 110_000) == pytest.approx(2.64e9, rel=1e-6)
     assert NetworkModel("lan").upload_ns(1_000_000) == 80 * NS_PER_MS
     assert NetworkModel("none").upload_ns(10**9) == 0
+
+
+def test_motion_mask_finds_the_moving_subject_not_the_small_changes():
+    from pipeline.instant import motion_mask
+
+    rng = np.random.default_rng(0)
+    background = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    frames = []
+    for x in range(0, 140, 10):  # a 20x40 block walking across
+        f = background.copy()
+        f[40:80, x:x + 20] = 250
+        f[5:9, 150:156] = rng.integers(0, 255, (4, 6, 3))  # a stopwatch's digits change every frame
+        frames.append(f)
+    mask = motion_mask(frames, frames[7])
+    ys, xs = np.nonzero(mask)
+    assert (ys.min(), ys.max(), xs.min(), xs.max()) == (40, 79, 70, 89)
+    assert mask[5:9, 150:156].max() == 0
