@@ -21,7 +21,7 @@ import numpy as np
 from bench.common import tool_options
 from nodes.demo import sim_camera_args
 from nodes.runtime import Node
-from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd
+from nodes.runtime.procs import ProcessGroup, free_port, freezeframe_cmd, port_listening, wait_for
 from nodes.shoot import RigClient, capture_settings
 from pipeline.clips import nearest_clip_frames, read_clips, true_exposure_spread_ms
 from pipeline.shotdir import ShotDir
@@ -53,11 +53,14 @@ def run_clip(args, log) -> dict:
     """``args``: ``bench.sync.BenchSyncConfig`` with ``capture == "clip"``."""
     port = args.port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    per_shot, sizes, upload_ms = [], [], []
+    per_shot, sizes, upload_ms, window_end_ms = [], [], [], []
     with tempfile.TemporaryDirectory(prefix="ff-bench-clipsync-") as tmp:
         data = Path(tmp) / "data"
         with ProcessGroup(Path(tmp) / "logs") as procs:
             procs.start("host", freezeframe_cmd("host", "--listen", endpoint, "--data", str(data)))
+            # The clients give up on a router they cannot reach in 3 s: a loaded machine starts the host slower.
+            if not wait_for(lambda: port_listening(endpoint), 120):
+                raise RuntimeError("the host did not listen within 120 s:\n" + procs.log_tail("host"))
             for i in range(args.cameras):
                 cmd = freezeframe_cmd("camera", "--connect", endpoint, "--source", "sim", "--sim-index", str(i),
                                       "--sim-cameras", str(args.cameras), "--sim-profile", args.profile,
@@ -85,7 +88,9 @@ def run_clip(args, log) -> dict:
                     for cam, rec in read_clips(shot).items():
                         sizes.append(rec["clip_extra"]["bytes"])
                         stored = info["timing"][cam]["received_host_ns"]
-                        upload_ms.append((stored - rec["window_end_ns"]) / NS_PER_MS)
+                        window_end_ms.append((stored - rec["window_end_ns"]) / NS_PER_MS)
+                        if rec["clip_extra"].get("cut_host_ns"):  # upload began -> whole clip stored
+                            upload_ms.append((stored - rec["clip_extra"]["cut_host_ns"]) / NS_PER_MS)
                     log(f"trial {trial + 1}/{args.trials}: spread of the chosen frames' true exposures "
                         + ", ".join(f"{r['at_s']:+.2f} s {r['true_spread_ms']:.2f} ms" for r in rows))
     spreads = [r["true_spread_ms"] for rows in per_shot for r in rows]
@@ -95,7 +100,9 @@ def run_clip(args, log) -> dict:
             "true_spread_ms": {"mean": round(statistics.fmean(spreads), 3), "max": round(max(spreads), 3)},
             "per_instant": per_shot,
             "clip_mb_per_camera_mean": round(statistics.fmean(sizes) / 1e6, 2),
-            "window_end_to_stored_ms_median": round(statistics.median(upload_ms), 1)}
+            "window_end_to_stored_ms_median": round(statistics.median(window_end_ms), 1),
+            "upload_to_stored_ms": {"median": round(statistics.median(upload_ms), 1), "max": round(max(upload_ms), 1)}
+            if upload_ms else None}
 
 
 def main_clip(args, log) -> int:
@@ -111,6 +118,7 @@ def main_clip(args, log) -> int:
           f"phase alignment {'on' if out['phase_align'] else 'off'}, {out['trials']} shot(s) x {INSTANTS} instants")
     print(f"spread across cameras of the frames chosen for an instant (true exposures): mean {s['mean']:.3f} ms, "
           f"max {s['max']:.3f} ms")
-    print(f"clip per camera {out['clip_mb_per_camera_mean']} MB; window end to stored (median) "
-          f"{out['window_end_to_stored_ms_median']} ms")
+    print(f"clip per camera {out['clip_mb_per_camera_mean']} MB; window end to stored (median, the simulated "
+          f"cameras render after the window) {out['window_end_to_stored_ms_median']} ms; upload to stored "
+          f"{out['upload_to_stored_ms']}")
     return 0

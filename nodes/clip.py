@@ -83,7 +83,8 @@ class ClipSender:
         clip_extra = {"source": cfg.source, "clock_method": method, "n_frames": len(frames),
                       "frame_period_ns": int(getattr(cam.source, "frame_period_ns", 0)),
                       "before_s": before_s, "after_s": after_s, "render_s": round(render_s, 3),
-                      "encode_s": round(encode_s, 3), "bytes": sum(map(len, jpegs))}
+                      "encode_s": round(encode_s, 3), "bytes": sum(map(len, jpegs)),
+                      "cut_host_ns": cam.sync.host_now_ns() or 0}  # when the upload began (host clock)
         ranges = split_chunks([len(j) for j in jpegs])
         chunks = {k: ClipChunk(
             shot=msg.shot, cam=self.node.id, capture_at_ns=msg.capture_at_ns, window_start_ns=start_host,

@@ -185,3 +185,14 @@ def test_motion_mask_finds_the_moving_subject_not_the_small_changes():
     ys, xs = np.nonzero(mask)
     assert (ys.min(), ys.max(), xs.min(), xs.max()) == (40, 79, 70, 89)
     assert mask[5:9, 150:156].max() == 0
+
+
+def test_render_requests_carry_an_instant():
+    from protocol.messages import ConsoleRender, RenderRequest, decode_json
+
+    msg = decode(encode(RenderRequest("console", "r1", "s1", at_s=-0.4)), RenderRequest)
+    assert msg.at_s == -0.4 and decode(encode(RenderRequest("console", "r1", "s1")), RenderRequest).at_s is None
+    with pytest.raises(ProtocolError, match="at_s"):
+        decode(encode(RenderRequest("console", "r1", "s1", at_s=60.0)), RenderRequest)
+    page = decode_json('{"v": 1, "type": "console_render", "shot": "s1", "at_s": 0.25}', ConsoleRender)
+    assert page.at_s == 0.25
