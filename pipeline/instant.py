@@ -44,13 +44,17 @@ BACKGROUND_SAMPLES = 15      # clip frames whose median is a camera's background
 MOTION_THRESHOLD = 40        # a pixel differing from it by this much (max over RGB, 0..255) moved
 
 
-def motion_mask(frames: list[np.ndarray], image: np.ndarray) -> np.ndarray:
-    """uint8 (H, W) 0/255: where ``image`` (RGB) differs from the median of ``frames`` (a static
-    camera's clip: the median is the background once the subject has moved on), cleaned, its
-    largest region."""
+def clip_background(frames: list[np.ndarray]) -> np.ndarray:
+    """int16 (H, W, 3): the median of a static camera's clip frames (the background once the subject has moved on)."""
+    return np.median(np.stack(frames), axis=0).astype(np.int16)
+
+
+def motion_mask(frames: list[np.ndarray] | np.ndarray, image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W) 0/255: where ``image`` (RGB) differs from the background (``clip_background``
+    of ``frames``, or that array itself), cleaned, its largest region."""
     import cv2
 
-    background = np.median(np.stack(frames), axis=0).astype(np.int16)
+    background = frames if isinstance(frames, np.ndarray) else clip_background(frames)
     moved = (np.abs(image.astype(np.int16) - background).max(axis=2) > MOTION_THRESHOLD).astype(np.uint8) * 255
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
     moved = cv2.morphologyEx(cv2.morphologyEx(moved, cv2.MORPH_OPEN, k), cv2.MORPH_CLOSE, k, iterations=3)
@@ -71,7 +75,9 @@ class MovingSubject:
 
     def __init__(self, shot: ShotDir, records: dict[str, dict]):
         self.shot, self.records = shot, records
-        self._backgrounds: dict[str, list[np.ndarray]] = {}
+        self._backgrounds: dict[str, np.ndarray] = {}
+        self._masks: dict[tuple[str, int], np.ndarray] = {}
+        self._cylinders: dict[tuple, object] = {}
 
     def mask(self, cam: str, n: int) -> np.ndarray:
         from viewsynth.imageio import read_rgb
@@ -79,18 +85,23 @@ class MovingSubject:
         if cam not in self._backgrounds:
             count = len(self.records[cam]["frames"])
             picks = sorted(set(np.linspace(0, count - 1, min(BACKGROUND_SAMPLES, count)).round().astype(int).tolist()))
-            self._backgrounds[cam] = [read_rgb(self.shot.clip_frame(cam, k)) for k in picks]
-        return motion_mask(self._backgrounds[cam], read_rgb(self.shot.clip_frame(cam, n)))
+            self._backgrounds[cam] = clip_background([read_rgb(self.shot.clip_frame(cam, k)) for k in picks])
+        if (cam, n) not in self._masks:
+            self._masks[(cam, n)] = motion_mask(self._backgrounds[cam], read_rgb(self.shot.clip_frame(cam, n)))
+        return self._masks[(cam, n)]
 
     def cylinder(self, geometry: ShotGeometry, chosen: dict[str, int], fallback):
         """The cylinder of the frames ``{cam: n}``; ``fallback`` when their silhouettes do not fix it."""
         from pipeline.render import cylinder_from_masks
 
-        masks = {c: self.mask(c, n) for c, n in chosen.items() if c in geometry.cameras}
-        try:
-            return cylinder_from_masks(geometry.cameras, masks, geometry.up)
-        except RenderInputError:
-            return fallback
+        key = tuple(sorted(chosen.items()))
+        if key not in self._cylinders:
+            masks = {c: self.mask(c, n) for c, n in chosen.items() if c in geometry.cameras}
+            try:
+                self._cylinders[key] = cylinder_from_masks(geometry.cameras, masks, geometry.up)
+            except RenderInputError:
+                self._cylinders[key] = fallback
+        return self._cylinders[key]
 
 
 def _texture_all(folder: ShotDir, geometry: ShotGeometry, segmenter) -> dict:
@@ -192,14 +203,10 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
     views: dict[tuple[str, int], object] = {}
     tex_s = 0.0
     subject = MovingSubject(shot, records)
-    cylinders: dict[int, object] = {}  # rendered frame's instant -> the subject's cylinder then
 
     def cylinder_at(t_ns: int):
-        if t_ns not in cylinders:
-            chosen = {c: nearest_frame_ns(times[c], t_ns)[0] for c in order}
-            cylinders[t_ns] = enclose_masks(subject.cylinder(geo, chosen, geo.cylinder), geo.cameras,
-                                            {c: subject.mask(c, n) for c, n in chosen.items()})
-        return cylinders[t_ns]
+        """The subject's cylinder of every camera's frame nearest ``t_ns`` (cached by those frames)."""
+        return subject.cylinder(geo, {c: nearest_frame_ns(times[c], t_ns)[0] for c in order}, geo.cylinder)
 
     def view(cam: str, n: int):
         nonlocal tex_s
