@@ -248,7 +248,8 @@ def write_depth(shot: ShotDir, result: ShotDepth) -> list[Path]:
         w, h = result.cameras[c].image_size_wh
         write_json(shot.depth_json(c), {"depth_unit_m": result.unit_m, "conf_scale": CONF_SCALE,
                                         "size_wh": [w, h], "source": "hull+photo" if c in result.refined else "hull",
-                                        "k": result.k, "hull_cameras": sorted(result.depths)})
+                                        "k": result.k, "hull_cameras": sorted(result.depths),
+                                        "left_out": {i.camera: i.reason for i in result.issues}})
         written += [shot.depth(c), shot.depth_conf(c), shot.depth_json(c)]
     return written
 
@@ -262,26 +263,28 @@ def quantised(depth: np.ndarray, unit_m: float) -> np.ndarray:
 
 def read_depth(shot: ShotDir, cameras: dict[str, CameraModel]) -> ShotDepth | None:
     """The depth files of ``cameras`` (those with a ``depth/<cam>.json``), or None when none has."""
-    depths, confs, unit = {}, {}, None
+    depths, confs, unit, left_out = {}, {}, None, {}
     for c in cameras:
         meta = read_json(shot.depth_json(c))
         if meta is None:
             continue
+        left_out.update(meta.get("left_out", {}))
         q = imageio.read_image(shot.depth(c), cv2.IMREAD_UNCHANGED)
         unit = float(meta["depth_unit_m"])
         depths[c] = (q.astype(np.float64) * unit).astype(np.float32)
         confs[c] = imageio.read_gray(shot.depth_conf(c)).astype(np.float32) / float(meta.get("conf_scale", CONF_SCALE))
     if not depths:
         return None
-    return ShotDepth({c: cameras[c] for c in depths}, depths, confs, unit)
+    issues = [CameraIssue(c, r, f"camera {c}: left out ({r}) when the depth files were written") for c, r in left_out.items()]
+    return ShotDepth({c: cameras[c] for c in depths}, depths, confs, unit, issues)
 
 
 def shot_depth(shot_dir: str | Path, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
                images: dict[str, np.ndarray] | None = None, refine: bool = False,
                budget_s: float | None = None, reuse: bool = True,
                draw_cameras: dict[str, CameraModel] | None = None) -> ShotDepth:
-    """The stage on a shot folder: the depth files when every camera of ``masks`` has them
-    (``reuse``), else ``compute_depth`` and ``write_depth``; each camera left out is logged
+    """The stage on a shot folder: the depth files when every camera of ``masks`` has them or
+    was left out when they were written (``reuse``), else ``compute_depth`` and ``write_depth``; each camera left out is logged
     as a warning naming it.
 
     Raises:
@@ -291,7 +294,7 @@ def shot_depth(shot_dir: str | Path, cameras: dict[str, CameraModel], masks: dic
     t0 = time.perf_counter()
     if reuse:
         have = read_depth(shot, {c: (draw_cameras or cameras).get(c, cameras[c]) for c in masks})
-        if have is not None and set(have.depths) == set(masks):
+        if have is not None and set(have.depths) | {i.camera for i in have.issues} >= set(masks):
             have.timings_s = {"read": time.perf_counter() - t0}
             return have
     result = compute_depth(cameras, masks, images, refine=refine, budget_s=budget_s, draw_cameras=draw_cameras)

@@ -62,6 +62,8 @@ def test_a_camera_with_a_bad_mask_is_named_and_left_out_the_others_get_depth(tmp
     assert set(result.depths) == set(cams) - {"c2", "c4"}
     assert "camera c2 left out (empty_mask)" in caplog.text and "camera c4 left out (inconsistent)" in caplog.text
     assert not ShotDir(tmp_path).depth("c2").exists()
+    again = shot_depth(tmp_path, cams, bad)  # reused: the cameras left out are recorded with the files
+    assert set(again.timings_s) == {"read"} and {i.camera for i in again.issues} == {"c2", "c4"}
 
 
 def test_no_usable_camera_is_a_depth_error(scene8):
