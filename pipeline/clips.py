@@ -14,6 +14,7 @@ Times are host-clock nanoseconds; ``at_ns`` of an instant is host time, ``at_s``
 
 from __future__ import annotations
 
+import os
 import shutil
 from dataclasses import dataclass, field
 
@@ -178,13 +179,22 @@ def read_clips(shot: ShotDir) -> dict[str, dict]:
     return out
 
 
+def _link_or_copy(src, dst) -> None:
+    """``dst`` as a hard link of ``src`` (a time slice stages each clip frame in many folders), else a copy."""
+    dst.unlink(missing_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
+
+
 def stage_frames(shot: ShotDir, dest: ShotDir, records: dict[str, dict], chosen: dict[str, int],
                  info: dict) -> None:
     """Lay out ``dest`` as a shot folder of the chosen clip frames (``{cam: n}``): frames, their
     evidence, the shot's calibration, ``shot.json`` = ``info``."""
     for cam, n in chosen.items():
         dest.frames_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(shot.clip_frame(cam, n), dest.frame_jpg(cam))
+        _link_or_copy(shot.clip_frame(cam, n), dest.frame_jpg(cam))
         write_json(dest.frame_json(cam), clip_frame_evidence(records[cam], n))
     if shot.calibration_json.is_file():
         shutil.copyfile(shot.calibration_json, dest.calibration_json)
