@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 from nodes.host.clips import ClipStore
 from nodes.host.console import on_store_list
-from nodes.host.host import Host, label_thumbnail
+from nodes.host.host import Host
+from nodes.host.previews import label_thumbnail
 from nodes.host.recovery import resume
 from nodes.host.shots import ShotState
 from nodes.runtime import Node, NodeOptions, listen_endpoints
