@@ -10,7 +10,7 @@ walking person by default, ``--subject cylinder`` for the paper-check scene):
   person);
 - mask IoU (mask >= 0.5 against truth mask >= 128) of each of them. The headline
   (``headline``) is the segmenter the pipeline uses on that subject
-  (``pipeline.options.segmenter_for_subject``: the selfie model, cropped by the geometry, on
+  (``pipeline.options.segmenter_for_subject``: auto (the selfie model cropped by the geometry, GrabCut where it finds nobody) on
   the person when it is installed; GrabCut on the cylinder). The bench also runs the selfie
   model on the Pose2Sim frames (a real person) and on ``skimage.data.astronaut()``;
 - inpainting time per image and PSNR inside the hole against the simulator's true background
@@ -203,7 +203,8 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     }
     result["iou"] = {k: round(float(np.mean(v)), 4) for k, v in ious.items()}
     kind, why = segmenter_for_subject(subject)
-    head = "selfie_crop" if kind == "selfie" else "geometry_grabcut"  # the texture stage crops to the geometry
+    # the texture stage crops to the geometry
+    head = {"selfie": "selfie_crop", "auto": "auto"}.get(kind, "geometry_grabcut")
     result["headline"] = {"segmenter": kind, "measured_as": head, "why": why, "iou": result["iou"][head],
                           "ms_per_image": result["segmentation"][head]["ms_per_image"]}
     result["iou_note"] = ("mean over the cameras, mask >= 0.5 vs truth >= 128, on the simulated " + subject

@@ -48,7 +48,9 @@ def segmenter_for_subject(subject: str) -> tuple[str, str]:
     from viewsynth.segment import default_model_path
 
     if default_model_path("selfie").exists():
-        return "selfie", "the person model (installed), because the subject is a walking person"
+        # auto: the selfie model first, GrabCut from the geometry where it finds nobody (the model
+        # misses the small, flat-textured figure in most views of the sim arc: bench texture)
+        return "auto", "the person model (installed), GrabCut where it finds nobody, because the subject is a walking person"
     return "geometry", ("GrabCut seeded by the projected point cloud: the subject is a person but the person model "
                         "is not installed (`freezeframe models install`)")
 

@@ -625,6 +625,18 @@ def build_geometry(cameras: dict[str, CameraModel], points: np.ndarray, colors: 
             cols = np.vstack([cols, np.full((len(hull), 3), 255, np.uint8)])
         evidence = silhouette_evidence(pts, masks, cameras)
     labels = split_foreground(pts, R, up, subject, layout, seed=seed, evidence=evidence)
+    n_fg, n_bg = int(np.sum(labels == FOREGROUND)), int(np.sum(labels == BACKGROUND))
+    if n_bg < 3 <= n_fg and len(pts) >= 20:
+        # A background of one or two stray points is an outlier, not the scene's back layer: split the
+        # rest again (a thin foreground is ThinForeground's, below).
+        rest = labels == FOREGROUND
+        pts, cols = pts[rest], cols[rest]
+        evidence = evidence[rest] if evidence is not None else None
+        labels = split_foreground(pts, R, up, subject, layout, seed=seed, evidence=evidence)
+        if np.sum(labels == BACKGROUND) < 3:
+            # Still no second layer: the points are the background (a subject with too little texture
+            # to triangulate), and the subject's points are too few (ThinForeground, or the aim).
+            labels = np.full(len(pts), BACKGROUND, labels.dtype)
     F, B = pts[labels == FOREGROUND], pts[labels == BACKGROUND]
     if len(B) < 3:
         raise ValueError(f"k-means left {len(F)} foreground and {len(B)} background points; need 3 background")
