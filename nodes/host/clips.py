@@ -18,13 +18,12 @@ import threading
 import cv2
 import numpy as np
 
+from nodes.host.shots import decode_camera_upload
 from pipeline.clips import ClipRejected, check_clip
 from pipeline.shotdir import StoreError, check_free_space
 from protocol.clock import nearest_frame_ns
 from protocol.constants import NS_PER_S
-from protocol.errors import ProtocolError
-from protocol.ids import check_id
-from protocol.messages import ClipAck, ClipChunk, Frame, decode
+from protocol.messages import ClipAck, ClipChunk, Frame
 
 
 def clip_deadline_extra_ns(settings: dict) -> int:
@@ -70,15 +69,8 @@ class ClipStore:
         self.storing: set[tuple[str, str]] = set()  # whole clips being checked and written now
 
     def on_clip(self, payload: bytes, key: str) -> None:
-        parts = self.node.keys.parse(key)  # shot/<shot>/clip/<cam>
-        try:
-            key_shot, key_cam = check_id(parts[1], "shot id"), check_id(parts[3], "camera id")
-            msg = decode(payload, ClipChunk)
-            if (msg.shot, msg.cam) != (key_shot, key_cam):
-                raise ProtocolError(f"clip for {msg.shot}/{msg.cam} published on the key of {key_shot}/{key_cam}")
-        except ProtocolError as exc:
-            self.node.counters["bad_messages"] += 1
-            self.node.log.warning("bad clip chunk on %s: %s", key, exc)
+        msg = decode_camera_upload(self.node, payload, key, ClipChunk, "clip chunk")  # shot/<shot>/clip/<cam>
+        if msg is None:
             return
         self.host.frame_pool.submit(self._take_and_ack, msg)
 

@@ -20,7 +20,14 @@ import numpy as np
 from nodes.host.clips import clip_deadline_extra_ns
 from nodes.host.previews import label_thumbnail
 from nodes.host.recovery import REANNOUNCE_FOR, reannounce_for
-from nodes.host.shots import ShotRecorder, ShotState, new_shot_id, shot_from_record, shot_record
+from nodes.host.shots import (
+    ShotRecorder,
+    ShotState,
+    decode_camera_upload,
+    new_shot_id,
+    shot_from_record,
+    shot_record,
+)
 from nodes.host.work import TextureWork
 from nodes.runtime import Node, viz
 from pipeline.shotdir import ShotDir, StoreError, check_free_space, prune_shots, read_json, shot_path
@@ -217,15 +224,8 @@ class Host:
 
     # -- frames -------------------------------------------------------------------------
     def on_frame(self, payload: bytes, key: str) -> None:
-        parts = self.node.keys.parse(key)  # shot/<shot>/frame/<cam>
-        try:
-            key_shot, key_cam = check_id(parts[1], "shot id"), check_id(parts[3], "camera id")
-            msg = decode(payload, Frame)
-            if (msg.shot, msg.cam) != (key_shot, key_cam):
-                raise ProtocolError(f"frame for {msg.shot}/{msg.cam} published on the key of {key_shot}/{key_cam}")
-        except ProtocolError as exc:
-            self.node.counters["bad_messages"] += 1
-            self.node.log.warning("bad frame on %s: %s", key, exc)
+        msg = decode_camera_upload(self.node, payload, key, Frame, "frame")  # shot/<shot>/frame/<cam>
+        if msg is None:
             return
         self.frame_pool.submit(self._store_and_ack, msg)
 

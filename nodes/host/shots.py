@@ -18,7 +18,9 @@ from typing import Callable
 
 from pipeline.shotdir import ShotDir
 from protocol.constants import NS_PER_MS, NS_PER_S
-from protocol.messages import ClockReport
+from protocol.errors import ProtocolError
+from protocol.ids import check_id
+from protocol.messages import ClockReport, decode
 
 RECORD_COALESCE_S = 0.05  # changes within this long after the first go into one write
 
@@ -168,3 +170,21 @@ class ShotRecorder:
             self._closed = True
             self._cond.notify()
         self._thread.join(timeout_s)
+
+
+def decode_camera_upload(node, payload: bytes, key: str, cls: type, what: str):
+    """A camera's upload on ``shot/<shot>/<what>/<cam>`` decoded as ``cls``, or None (logged, counted).
+
+    The message must name the shot and camera of its key: a camera may publish only its own.
+    """
+    parts = node.keys.parse(key)
+    try:
+        key_shot, key_cam = check_id(parts[1], "shot id"), check_id(parts[3], "camera id")
+        msg = decode(payload, cls)
+        if (msg.shot, msg.cam) != (key_shot, key_cam):
+            raise ProtocolError(f"{what} for {msg.shot}/{msg.cam} published on the key of {key_shot}/{key_cam}")
+    except ProtocolError as exc:
+        node.counters["bad_messages"] += 1
+        node.log.warning("bad %s on %s: %s", what, key, exc)
+        return None
+    return msg
