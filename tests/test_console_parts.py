@@ -241,10 +241,15 @@ def test_a_camera_that_cannot_lock_says_so_per_field(pair, tmp_path):
                                                                      "wb_kelvin": FILE_SOURCE_REASON}
 
 
+class _HostOf:
+    """What ``on_store_list`` reads of the host: its node (the real Host needs a whole rig)."""
+
+    def __init__(self, node):
+        self.node = node
+
+
 @pytest.mark.zenoh
 def test_the_host_lists_its_store_newest_first(pair):
-    from types import SimpleNamespace
-
     from nodes.host.console import on_store_list
     from pipeline.shotdir import ShotDir
 
@@ -257,7 +262,7 @@ def test_the_host_lists_its_store_newest_first(pair):
             "cam00": {"frame_host_ns": 1_000_000}, "cam01": {"frame_host_ns": 3_500_000}}})
         if video:
             d.video.write_bytes(b"mp4")
-    host_node.queryable(host_node.keys.store_list, lambda q: on_store_list(SimpleNamespace(node=host_node), q))
+    host_node.queryable(host_node.keys.store_list, lambda q: on_store_list(_HostOf(host_node), q))
     time.sleep(0.3)
     replies = list(op.session.get(op.keys.store_list, payload=encode(StoreListRequest("op", 10)), timeout=5))
     listing = decode(replies[0].ok.payload.to_bytes(), StoreListing)
