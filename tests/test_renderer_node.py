@@ -68,8 +68,9 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
             assert results, "no result from the renderer"
             res = results[0]
             assert res.ok and res.frame_count == 12 and res.node == "rend"
-            assert set(res.stages_s) == {"path", "rendering", "encoding"}
+            assert set(res.stages_s) == {"depth", "path", "rendering", "encoding"}  # depth: the default proxies
             assert Path(res.video_path) == tmp_path / "rdata" / "shots" / "s1" / "bullet_time.mp4"
+            assert sorted(p.name for p in (tmp_path / "rdata" / "shots" / "s1" / "depth").glob("*_conf.png"))
             assert probe(res.video_path)["frames"] == 12
             assert any(s.stage == "render" and s.done == s.total == 12 for s in statuses)
             # the renderer alone (no demo, no process) leaves the whole DESIGN.md report
