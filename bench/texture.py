@@ -15,14 +15,17 @@ walking person by default, ``--subject cylinder`` for the paper-check scene):
   model on the Pose2Sim frames (a real person) and on ``skimage.data.astronaut()``;
 - inpainting time per image and PSNR inside the hole against the simulator's true background
   for Telea, Navier-Stokes, the quarter-size pyramid and the multi-view fill. The hole is the
-  truth mask dilated by 4 px for every method (the same pixels, so the methods compare), the
-  multi-view fill reads the 4 nearest cameras with their true subject masks.
+  pipeline segmenter's mask dilated by 4 px for every method (the same pixels, so the methods
+  compare), the multi-view fill reads the 4 nearest cameras with their masks from that segmenter.
 
-The geometry is the simulator's truth (true cameras and proxies, foreground points sampled on
-the posed person's mesh or the true cylinder, background points on the plane): it measures the
-texture stage, not the geometry worker.
-``--geometry-worker`` also runs ``pipeline.geometry.process_shot`` with the known cameras and
-reports the GrabCut / auto IoU with its output.
+The geometry the segmenters and the multi-view fill use is the pipeline's own:
+``pipeline.geometry.process_shot`` on the stored JPEGs (structure from motion from the frames'
+focal guesses, no calibration), as the texture stage gets it from the geometry worker. The truth
+serves only to score (true masks, true backgrounds). ``--oracle`` gives the texture stage the
+answer instead: the simulator's true cameras and proxies (foreground points on the posed
+person's mesh or the true cylinder, background points on the plane), the true masks as holes and
+as the multi-view sources' masks. ``--geometry-worker`` also runs ``process_shot`` with the known
+cameras and reports the GrabCut / auto IoU with its output.
 """
 
 from __future__ import annotations
@@ -142,7 +145,8 @@ def pose2sim_frames(frame_index: int = 30) -> dict[str, np.ndarray]:
 
 
 def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None = None, segmenter=None,
-        geometry_worker: bool = False, subject: str = "person", motion_speed: float = 1.0) -> dict:
+        geometry_worker: bool = False, subject: str = "person", motion_speed: float = 1.0,
+        oracle: bool = False) -> dict:
     from sim.shot import make_sim_shot
     from sim.truth import load_truth
 
@@ -156,7 +160,8 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
     result: dict = {"machine": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
                                 "load_average_1min": round(os.getloadavg()[0], 2)},
                     "sim": {"cameras": cameras, "image_size_wh": [800, 600], "seed": seed, "subject": subject,
-                            "motion_speed": motion_speed}}
+                            "motion_speed": motion_speed},
+                    "mode": "oracle: true geometry and masks" if oracle else "pipeline: SfM geometry, segmented masks"}
     with tempfile.TemporaryDirectory(prefix="ff-bench-texture-") as tmp:
         shot = Path(tmp) / "sim"
         make_sim_shot(shot, n_cameras=cameras, image_size_wh=(800, 600), seed=seed, subject=subject,
@@ -171,8 +176,20 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
             t0 = time.perf_counter()
             worker_geometry = process_shot(shot, calibration=truth["cameras"], save=False)
             result["geometry_worker_s"] = round(time.perf_counter() - t0, 2)
-    geometry = truth_geometry(truth, seed=seed)
-    names = list(truth["cameras"])
+        if oracle:
+            geometry = truth_geometry(truth, seed=seed)
+        else:
+            from pipeline.geometry import process_shot
+
+            t0 = time.perf_counter()
+            geometry = process_shot(shot, save=False)
+            result["geometry_s"] = round(time.perf_counter() - t0, 2)
+    names = [c for c in truth["cameras"] if c in geometry.cameras]  # SfM may leave a camera out
+    result["cameras_in_geometry"] = len(names)
+    kind, why = segmenter_for_subject(subject)
+    # the texture stage crops to the geometry
+    head = {"selfie": "selfie_crop", "auto": "auto"}.get(kind, "geometry_grabcut")
+    pipeline_masks: dict[str, np.ndarray] = {}
 
     # --- segmentation: time and IoU -----------------------------------------------------
     seg_ms = {"selfie_whole_frame": [], "selfie_crop": [], "geometry_grabcut": [], "auto": []}
@@ -188,6 +205,8 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
             seg_ms[key].append(dt * 1000)
             seg_min_ms[key].append(_timed.last_min * 1000)
             ious[key].append(iou(r.mask, tm))
+            if key == head:
+                pipeline_masks[cam] = r.mask
             if cam == names[len(names) // 2]:
                 _save(out, f"sim_{cam}_{key}.png", _overlay(img, r.mask, r.box))
     if worker_geometry is not None:
@@ -202,9 +221,6 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
            for k, v in seg_ms.items()},
     }
     result["iou"] = {k: round(float(np.mean(v)), 4) for k, v in ious.items()}
-    kind, why = segmenter_for_subject(subject)
-    # the texture stage crops to the geometry
-    head = {"selfie": "selfie_crop", "auto": "auto"}.get(kind, "geometry_grabcut")
     result["headline"] = {"segmenter": kind, "measured_as": head, "why": why, "iou": result["iou"][head],
                           "ms_per_image": result["segmentation"][head]["ms_per_image"]}
     result["iou_note"] = ("mean over the cameras, mask >= 0.5 vs truth >= 128, on the simulated " + subject
@@ -214,20 +230,21 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
 
     # --- inpainting ---------------------------------------------------------------------
     inp: dict = {}
+    masks = truth["masks"] if oracle else pipeline_masks
     for method in ("telea", "ns", "pyramid", "multiview"):
         ms, db, filled = [], [], []
         for cam in names:
-            img, tm, bg = images[cam], truth["masks"][cam], truth["backgrounds"][cam]
-            hole = hole_from_mask(tm, 4, threshold=0.02)
+            img, bg = images[cam], truth["backgrounds"][cam]
+            hole = hole_from_mask(masks[cam], 4, threshold=0.02)
             sources = []
             if method == "multiview":
-                c0 = truth["cameras"][cam].center
+                c0 = geometry.cameras[cam].center
                 near = sorted((n for n in names if n != cam),
-                              key=lambda n: float(np.linalg.norm(truth["cameras"][n].center - c0)))[:4]
-                sources = [SourceView(images[n], truth["masks"][n], truth["cameras"][n]) for n in near]
+                              key=lambda n: float(np.linalg.norm(geometry.cameras[n].center - c0)))[:4]
+                sources = [SourceView(images[n], masks[n], geometry.cameras[n]) for n in near]
             (filled_img, info), dt = _timed(
-                lambda: inpaint_background(img, hole, method, camera=truth["cameras"][cam], sources=sources,
-                                           plane=truth["plane"]), repeats)
+                lambda: inpaint_background(img, hole, method, camera=geometry.cameras[cam], sources=sources,
+                                           plane=geometry.plane), repeats)
             ms.append(dt * 1000)
             db.append(psnr(filled_img, bg, hole > 0))
             filled.append(info.get("multiview_filled_fraction", 0.0))
@@ -237,7 +254,8 @@ def run(cameras: int = 8, seed: int = 0, repeats: int = 3, out_dir: str | None =
         if method == "multiview":
             inp[method]["filled_from_views_fraction"] = round(float(np.mean(filled)), 4)
             inp[method]["neighbours"] = 4
-    inp["note"] = "hole = truth mask dilated 4 px; PSNR over the hole against truth/background; mean over cameras"
+    inp["note"] = (("hole = truth mask" if oracle else f"hole = the {kind} segmenter's mask")
+                   + " dilated 4 px; PSNR over the hole against truth/background; mean over cameras")
     inp["multiview_minus_telea_db"] = round(inp["multiview"]["hole_psnr_db"] - inp["telea"]["hole_psnr_db"], 2)
     result["inpaint"] = inp
 
@@ -294,6 +312,7 @@ class BenchTextureConfig(SegmenterOptions, SubjectOptions):
     repeats: int = 5  # timed runs per image (after one warm-up)
     out: str | None = None  # write mask overlays and inpainted backgrounds here (PNG)
     geometry_worker: bool = False  # also segment with the geometry stage's output (~15 s more)
+    oracle: bool = False  # give the texture stage the true geometry and masks (the renderer's --oracle kin)
     json: bool = False  # print one JSON object
 
 
@@ -304,7 +323,8 @@ def main(args: BenchTextureConfig) -> int:
     kind = args.segmenter if args.segmenter in ("selfie", "onnx") else ("onnx" if args.seg_model else None)
     seg = make_segmenter_from(dataclasses.replace(args, segmenter=kind)) if kind else None
     res = run(cameras=args.cameras, seed=args.seed, repeats=args.repeats, out_dir=args.out, segmenter=seg,
-              geometry_worker=args.geometry_worker, subject=args.subject, motion_speed=args.motion_speed)
+              geometry_worker=args.geometry_worker, subject=args.subject, motion_speed=args.motion_speed,
+              oracle=args.oracle)
     if args.json:
         print(json.dumps(res))
         return 0

@@ -72,6 +72,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--out", help="write mask overlays and inpainted backgrounds here (PNG)")
     p.add_argument("--geometry-worker", action="store_true",
                    help="also segment with the geometry worker's output (known cameras; ~15 s more)")
+    p.add_argument("--oracle", action="store_true",
+                   help="give the texture stage the answer: the true geometry and the true masks as holes "
+                        "(default: the pipeline's own SfM geometry and segmented masks)")
     add_subject_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=command("bench.texture", "BenchTextureConfig", errors=("viewsynth.segment:ModelError",)))
