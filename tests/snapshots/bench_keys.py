@@ -6,6 +6,18 @@
 Benchmarks are not part of the test suite (they measure; they take minutes); this file pins what
 their JSON holds so a refactor can be checked against a short run of each (docs/ARCHITECTURE.md).
 Keys of maps keyed by camera or scene ids are collapsed to ``*``.
+
+The record (2026-12-17, at the commit before the layout change) came from these runs, each with
+``--json``; rerun them with ``--subject cylinder`` (the scene of that record) to check:
+
+    freezeframe bench pipeline --runs 1 --cameras 4
+    freezeframe bench soak --shots 3 --cameras 3
+    freezeframe bench sync --trials 2 --cameras 4
+    freezeframe bench geometry --sets sim,dino_sparse_ring --warm-repeat 1 --cameras 4
+    freezeframe bench texture --repeats 1 --cameras 4
+    freezeframe bench render --frames 10 --cameras 4
+    freezeframe bench stereo --data-dir ../shared/data
+    freezeframe bench quality --dataset ../shared/data/multiview/dinoSparseRing --holdout dinoSR0008
 """
 
 from __future__ import annotations
