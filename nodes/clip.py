@@ -3,8 +3,9 @@ stream, each frame stamped in host time with its uncertainty, sent as JPEG in ch
 
 Publishes ``shot/<s>/clip/<cam>`` (``ClipChunk``); subscribes ``shot/*/clip-ack/<cam>``
 (``ClipAck``). A chunk is kept until the host acks it and sent again every
-``CAMERA_RESEND_PERIOD_NS`` (as frames are); clips are held in memory only (a camera restart
-loses an un-acked clip, unlike a still: 2 s of 800x600 is ~8 MB).
+``CAMERA_RESEND_PERIOD_NS`` (as frames are). Each chunk is also in the camera's outbox
+(``DATA/outbox/<cam>/<shot>.<k>.clip``, beside the stills' ``<shot>.frame``) until the whole clip
+is acked ``complete`` (or refused for good), so a camera restarted before that sends it again.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import threading
 import time
 
 from nodes.sources import Captured
+from protocol.errors import ProtocolError
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
     CLIP_AFTER_S,
@@ -20,7 +22,8 @@ from protocol.constants import (
     MAX_CLIP_CHUNK_BYTES,
     NS_PER_S,
 )
-from protocol.messages import ClipAck, ClipChunk, Shoot
+from protocol.messages import ClipAck, ClipChunk, Shoot, decode, encode
+from viewsynth.camera import write_atomic
 
 CHUNK_BUDGET_BYTES = MAX_CLIP_CHUNK_BYTES - 64 * 1024  # room for the chunk's other fields
 
@@ -95,10 +98,59 @@ class ClipSender:
             for k, (a, b) in enumerate(ranges)}
         with self.lock:
             self.pending[msg.shot] = chunks
+        self.spool(chunks.values())
         self.node.log.info("shot %s: clip of %d frames (%.1f MB, %d chunks) cut in %.1f s, encoded in %.1f s",
                            msg.shot, len(frames), clip_extra["bytes"] / 1e6, len(ranges), render_s, encode_s)
+        if cfg.sim_upload_delay_s > 0:
+            time.sleep(cfg.sim_upload_delay_s)  # a slow uplink (simulation): the clip waits in the outbox
         for k in chunks:
             self.send(msg.shot, k)
+
+    # -- outbox ----------------------------------------------------------------------------
+    def _outbox_path(self, shot: str, k: int):
+        return self.camera.outbox / f"{shot}.{k}.clip"
+
+    def spool(self, chunks) -> None:
+        """Each chunk to the outbox (before its first upload: a restart resends it)."""
+        for c in chunks:
+            try:
+                write_atomic(self._outbox_path(c.shot, c.chunk), encode(c))
+            except (OSError, ProtocolError) as exc:
+                self.node.log.warning("shot %s: clip chunk %d kept in memory only (outbox: %s)", c.shot, c.chunk, exc)
+
+    def unspool(self, shot: str) -> None:
+        """The shot's chunks out of the outbox (the clip is acked complete, or refused for good)."""
+        for path in self.camera.outbox.glob(f"{shot}.*.clip") if self.camera.outbox.is_dir() else []:
+            try:
+                path.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as exc:
+                self.node.log.warning("shot %s: outbox entry %s not removed: %s", shot, path.name, exc)
+
+    def load_outbox(self) -> list[str]:
+        """Clips an earlier run of this camera cut and the host never acked complete; each chunk is
+        due at once (the resend loop sends it)."""
+        outbox = self.camera.outbox
+        loaded: dict[str, dict[int, ClipChunk]] = {}
+        for path in sorted(outbox.glob("*.clip")) if outbox.is_dir() else []:
+            try:
+                chunk = decode(path.read_bytes(), ClipChunk)
+            except (OSError, ProtocolError) as exc:
+                self.node.log.warning("outbox entry %s dropped: %s", path.name, exc)
+                path.unlink(missing_ok=True)
+                continue
+            if chunk.cam == self.node.id:
+                loaded.setdefault(chunk.shot, {})[chunk.chunk] = chunk
+        with self.lock:
+            for shot, chunks in loaded.items():
+                self.pending[shot] = chunks
+                for k in chunks:
+                    self.last_sent_ns[(shot, k)] = 0
+        if loaded:
+            self.node.log.info("outbox: %d clip(s) of an earlier run to deliver: %s", len(loaded),
+                               ", ".join(f"{s} ({len(c)} chunks)" for s, c in loaded.items()))
+        return list(loaded)
 
     # -- upload ----------------------------------------------------------------------------
     def send(self, shot: str, k: int) -> None:
@@ -115,6 +167,7 @@ class ClipSender:
     def on_ack(self, msg: ClipAck, key: str) -> None:
         if msg.cam != self.node.id:
             return
+        drop = False
         with self.lock:
             chunks = self.pending.get(msg.shot)
             if chunks is None:
@@ -125,6 +178,7 @@ class ClipSender:
                 for k in chunks:
                     self.last_sent_ns.pop((msg.shot, k), None)
                 self.pending.pop(msg.shot, None)
+                drop = True
             elif not msg.stored:
                 # Not stored for now (a full disk, a host fault): the host let the clip go, so
                 # every chunk is due again.
@@ -134,6 +188,8 @@ class ClipSender:
                 # Held by the host (in memory until the clip is whole): no resend, but kept until
                 # the clip is complete, so a host restart gets it again (``resend_all``).
                 self.last_sent_ns.pop((msg.shot, msg.chunk), None)
+        if drop:
+            self.unspool(msg.shot)
 
     def resend_all(self) -> None:
         """Every chunk not yet part of a complete clip (the host is back)."""
