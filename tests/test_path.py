@@ -182,3 +182,47 @@ def test_arc_cameras_out_of_order_are_refused():
     geo.order = [geo.order[1], geo.order[0]] + geo.order[2:]
     with pytest.raises(PathError, match="left to right"):
         make_path(geo, n_frames=10)
+
+
+def test_subject_orientation_passes_through_the_real_cameras_and_keeps_the_subject_in_view():
+    # a 4-camera ring, 90 degrees apart, each camera aimed 0.3 m off the subject (as real cameras
+    # are): the Gaussian average between two such cameras looks past the subject
+    geo = _rig(4, ring=True, jitter=0.3, seed=3)
+    subject = np.array([0.0, 0.0, 0.0])
+    m = 30  # frames per span: frame k * m is at a real camera
+    for orientation in ("gaussian", "subject"):
+        path = make_path(geo, n_frames=4 * m + 1, orientation=orientation, target=subject, full_loop=True)
+        for i, c in enumerate(path.order):
+            real = geo.cameras[c]
+            assert rotation_angle_deg(path.cameras[i * m].R, real.R) < 1e-6, (orientation, c)
+        off = []
+        for v in path.cameras:
+            uv, _ = v.project(subject[None])
+            off.append(np.linalg.norm(uv[0] - np.array(v.image_size_wh) / 2))
+        if orientation == "subject":
+            # the subject stays within the real cameras' own offsets from the image centre
+            real_off = [np.linalg.norm(geo.cameras[c].project(subject[None])[0][0] - np.array([400, 300])) for c in path.order]
+            assert max(off) <= max(real_off) + 1.0
+    # the check above is not vacuous: the paper's average looks farther off between these cameras
+    gauss = make_path(geo, n_frames=4 * m + 1, orientation="gaussian", full_loop=True)
+    g_off = max(np.linalg.norm(v.project(subject[None])[0][0] - np.array([400, 300])) for v in gauss.cameras)
+    assert g_off > max(off) + 5.0
+
+
+def test_dwell_pace_is_slow_at_the_cameras_and_keeps_the_knots():
+    from viewsynth.path import DWELL_STRENGTH, dwell_coordinate
+
+    knots = np.array([0.0, 1.0, 3.0])
+    u = np.linspace(0.0, 3.0, 3001)
+    q = dwell_coordinate(u, knots)
+    assert np.allclose(dwell_coordinate(knots, knots), knots)
+    assert np.all(np.diff(q) >= 0)
+    speed = np.gradient(q, u)
+    at_knot = speed[np.argmin(np.abs(u - 1.0)) + 1]
+    half_way = speed[np.argmin(np.abs(u - 2.0))]
+    assert at_knot == pytest.approx(1 - DWELL_STRENGTH, abs=0.01)
+    assert half_way == pytest.approx(1 + DWELL_STRENGTH, abs=0.01)
+    assert np.allclose(dwell_coordinate(u[::-1], knots[::-1]), q[::-1])
+    geo = _rig(4, ring=True)
+    with pytest.raises(PathError, match="pace"):
+        make_path(geo, n_frames=10, pace="fast")

@@ -150,6 +150,27 @@ def test_selfie_finds_the_pose2sim_person(models_dir):
     assert ys.max() - ys.min() > 2 * (xs.max() - xs.min()) * 0.8  # taller than wide
 
 
+def test_a_crop_that_cuts_the_subject_is_grown_on_that_side():
+    from viewsynth.segment import cut_sides, grow_cut_box
+
+    mask = np.zeros((400, 300), np.float32)
+    mask[50:300, 100:160] = 1.0  # a tall subject whose top is above the crop
+    box = (60, 120, 220, 360)
+    assert cut_sides(mask, box) == ["top"]
+    grown = grow_cut_box(mask, box, (300, 400))
+    assert grown[1] < 120 and grown[3] >= 360 and grown[0] <= 60 and grown[2] >= 220
+    assert cut_sides(mask, grown) == []  # 0.35 of 240 px takes the top up to 36 px, past the subject's 50
+    assert grow_cut_box(mask, grown, (300, 400)) is None
+    # a side on the image's own edge cuts nothing: the subject leaves the frame there
+    leaving = np.zeros_like(mask)
+    leaving[0:300, 100:160] = 1.0
+    assert cut_sides(leaving, (60, 0, 220, 360)) == []
+    # a few stray pixels on an edge (under 2 % of it) are not the subject going on
+    stray = np.zeros_like(mask)
+    stray[120, 100:102] = 1.0
+    assert cut_sides(stray, box) == []
+
+
 # --- any ONNX model through its options ----------------------------------------------------
 
 def _tiny_model(path, layout: str):

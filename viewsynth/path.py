@@ -14,6 +14,15 @@ default ``exact=True`` the small residual between that average and the real rota
 real camera is interpolated along the path and applied, so a virtual camera placed at a real
 camera's position reproduces that camera exactly. ``orientation="look-at"`` aims every virtual
 camera at the foreground centre instead, with the image's y axis down the world's ``up``.
+``orientation="subject"`` aims at ``target`` (the subject's centre) with the same residual
+correction as ``exact``: it passes through the real rotations and, between cameras far apart
+(a Gaussian average of rotations 90 degrees apart looks past the subject), keeps the subject
+where the neighbouring cameras have it.
+
+Pace: ``"uniform"`` in the path coordinate, or ``"dwell"``: within each span between two real
+cameras the coordinate goes ``t - DWELL_STRENGTH sin(2 pi t) / (2 pi)``, slow (0.15x) at the
+real cameras, where the views are photographs, and fast (1.85x) half-way, where no camera
+supports the view (a wide rig).
 
 Intrinsics: the real cameras' intrinsics, normalised by their image sizes, blended with the
 same two-nearest-camera weights the renderer uses, and scaled to the output size.
@@ -35,7 +44,9 @@ from viewsynth.camera import CameraModel
 from viewsynth.scene import ShotGeometry
 
 EASINGS = ("none", "smoothstep", "sine")
-ORIENTATIONS = ("gaussian", "look-at")
+ORIENTATIONS = ("gaussian", "look-at", "subject")
+PACES = ("uniform", "dwell")
+DWELL_STRENGTH = 0.85  # speed 1 - 0.85 at a real camera, 1 + 0.85 half-way between two
 
 
 class PathError(ValueError):
@@ -151,6 +162,27 @@ def path_parameter(n_frames: int, loop: bool = False, easing: str = "none") -> n
     return _ease(u, easing)
 
 
+def dwell_coordinate(coord: np.ndarray, knots: np.ndarray, strength: float = DWELL_STRENGTH) -> np.ndarray:
+    """The path coordinate re-paced to dwell at the real cameras.
+
+    Args:
+        coord: (N,) path coordinates (rig x or azimuth, radians), uniform in time.
+        knots: (M,) the real cameras' coordinates, in either order.
+        strength: 0 (uniform) .. <1; the speed is ``1 - strength`` at a knot and ``1 + strength``
+            half-way between two.
+
+    Returns:
+        (N,) coordinates with the same ends and knots, ``t - strength sin(2 pi t) / (2 pi)``
+        within each span (t in [0, 1] from one knot to the next).
+    """
+    ks = np.sort(np.asarray(knots, float))
+    j = np.clip(np.searchsorted(ks, coord, side="right") - 1, 0, len(ks) - 2)
+    span = ks[j + 1] - ks[j]
+    t = np.clip((coord - ks[j]) / np.where(span == 0, 1.0, span), 0.0, 1.0)
+    t = t - strength * np.sin(2.0 * np.pi * t) / (2.0 * np.pi)
+    return ks[j] + t * span
+
+
 def _blend_sources(center: np.ndarray, real_centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d = np.linalg.norm(real_centers - center[None], axis=1)
     if len(d) == 1:
@@ -199,6 +231,8 @@ def make_path(
     cameras: list[str] | None = None,
     full_loop: bool | None = None,
     exact: bool = True,
+    target: np.ndarray | None = None,
+    pace: str = "uniform",
 ) -> VirtualPath:
     """Build the virtual camera path.
 
@@ -216,12 +250,16 @@ def make_path(
         full_loop: on a ring, go all the way round (back to the first camera); default True
             when ``cameras`` is not given and the ring has at least 3 cameras.
         exact: correct the Gaussian average so the path passes through the real rotations.
+        target: (3,) world point ``"subject"`` aims at; default the cylinder's centre.
+        pace: ``"uniform"`` or ``"dwell"`` (slow at the real cameras, fast between them).
 
     Returns:
         The ``VirtualPath``.
     """
     if orientation not in ORIENTATIONS:
         raise PathError(f"unknown orientation {orientation!r}; choose one of {', '.join(ORIENTATIONS)}")
+    if pace not in PACES:
+        raise PathError(f"unknown pace {pace!r}; choose one of {', '.join(PACES)}")
     if n_frames is None:
         if duration_s is None:
             raise PathError("give the number of frames or a duration")
@@ -303,15 +341,23 @@ def make_path(
     if not sigma > 0:
         raise PathError(f"sigma must be positive, got {sigma}")
 
+    if pace == "dwell":
+        coord = dwell_coordinate(np.asarray(coord, float), np.asarray(knots, float))
     centers = position(np.asarray(coord, float))
+    aim = geometry.cylinder.center if target is None else np.asarray(target, float)
     if orientation == "look-at":
-        target = geometry.cylinder.center
-        rots = np.array([look_at_rotation(c, target, geometry.up) for c in centers])
+        rots = np.array([look_at_rotation(c, aim, geometry.up) for c in centers])
     else:
-        rots = np.array([gaussian_rotation(c, C, Rs, sigma) for c in centers])
-        if exact:
+        if orientation == "subject":
+            def base(c: np.ndarray) -> np.ndarray:
+                return look_at_rotation(c, aim, geometry.up)
+        else:
+            def base(c: np.ndarray) -> np.ndarray:
+                return gaussian_rotation(c, C, Rs, sigma)
+        rots = np.array([base(c) for c in centers])
+        if exact or orientation == "subject":
             # Residual E_i = R_i G_i^T at each real camera, interpolated along the path coordinate.
-            G = np.array([gaussian_rotation(C[i], C, Rs, sigma) for i in range(len(C))])
+            G = np.array([base(C[i]) for i in range(len(C))])
             rv = Rotation.from_matrix(Rs @ np.transpose(G, (0, 2, 1))).as_rotvec()
             kq, kr = np.asarray(knots, float), rv
             if full_loop:
@@ -343,5 +389,5 @@ def make_path(
     return VirtualPath(
         cameras=vcams, order=order, sources=np.array(sources, dtype=int), weights=np.array(weights),
         s=u, sigma=sigma, layout=layout, closed=bool(full_loop), orientation=orientation,
-        options={"loop": loop, "easing": easing, "exact": exact, "n_frames": n_frames},
+        options={"loop": loop, "easing": easing, "exact": exact, "n_frames": n_frames, "pace": pace},
     )

@@ -218,6 +218,53 @@ def drop_small_components(mask: np.ndarray, min_fraction: float, threshold: floa
     return out
 
 
+CROP_GROW_ROUNDS = 2  # Pose2Sim: the head and a raised hand were outside the points' box in 2 of 4 views
+CROP_CUT_FRACTION = 0.02  # of a crop side's length on the subject: the subject goes on past the crop
+CROP_GROW = 0.35  # of the box's size, added on each side that cuts the subject
+
+
+def cut_sides(mask: np.ndarray, box: tuple[int, int, int, int], threshold: float = 0.5,
+              min_fraction: float = CROP_CUT_FRACTION) -> list[str]:
+    """The sides of the crop ``box`` (x0, y0, x1, y1, pixels) that cut through the subject.
+
+    A side cuts it when it lies inside the image and over ``min_fraction`` of its length is on
+    ``mask >= threshold`` (H, W): the subject goes on past the crop, where the model did not look.
+
+    Returns:
+        a subset of ``["left", "top", "right", "bottom"]``.
+    """
+    h, w = mask.shape[:2]
+    x0, y0, x1, y1 = box
+    cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if cx1 <= cx0 or cy1 <= cy0:
+        return []
+    inner = mask[cy0:cy1, cx0:cx1] >= threshold
+    edges = {"left": (x0 > 0, inner[:, 0]), "top": (y0 > 0, inner[0, :]),
+             "right": (x1 < w, inner[:, -1]), "bottom": (y1 < h, inner[-1, :])}
+    return [side for side, (inside, line) in edges.items() if inside and line.mean() > min_fraction]
+
+
+def grow_cut_box(mask: np.ndarray, box: tuple[int, int, int, int], image_size_wh: tuple[int, int],
+                 aspect_wh: float | None = None, grow: float = CROP_GROW) -> tuple[int, int, int, int] | None:
+    """``box`` grown by ``grow`` of its size past each side that cuts the subject (``cut_sides``),
+    widened to ``aspect_wh`` and kept inside the image; None when no side cuts it or the box
+    cannot grow (it already spans the image there)."""
+    sides = cut_sides(mask, box)
+    if not sides:
+        return None
+    w, h = image_size_wh
+    x0, y0, x1, y1 = box
+    dx, dy = grow * (x1 - x0), grow * (y1 - y0)
+    x0 -= dx if "left" in sides else 0
+    y0 -= dy if "top" in sides else 0
+    x1 += dx if "right" in sides else 0
+    y1 += dy if "bottom" in sides else 0
+    gx0, gy0, gx1, gy1 = _grow_box((max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)), 0.0, aspect_wh)
+    (gx0, gx1), (gy0, gy1) = _fit_span(gx0, gx1, w), _fit_span(gy0, gy1, h)
+    grown = (gx0, gy0, gx1, gy1)
+    return None if grown == tuple(box) else grown
+
+
 def mask_box(mask: np.ndarray, threshold: float = 0.5) -> tuple[int, int, int, int] | None:
     """Bounding box of ``mask >= threshold``, or None when empty."""
     ys, xs = np.nonzero(mask >= threshold)
@@ -396,6 +443,12 @@ class OnnxSegmenter:
         if self.spec.crop and geometry is not None:
             box = subject_box(geometry, cam, (w, h), aspect_wh=self.aspect_wh)
         mask = drop_small_components(paste(self.predict(crop(image, box)), box, (w, h)), self.spec.min_component_fraction)
+        for _ in range(CROP_GROW_ROUNDS):  # the geometry's box cut the subject (a raised arm, the head): grow it
+            grown = grow_cut_box(mask, box, (w, h), self.aspect_wh)
+            if grown is None:
+                break
+            box = grown
+            mask = drop_small_components(paste(self.predict(crop(image, box)), box, (w, h)), self.spec.min_component_fraction)
         if self.spec.refine and box == (0, 0, w, h):
             found = mask_box(mask)
             if found is not None:
