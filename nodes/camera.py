@@ -374,7 +374,7 @@ def main(config: CameraConfig) -> int:
             for shot in cam.load_outbox():
                 with cam.lock:
                     cam.last_sent_ns[shot] = 0  # due at once: the resend loop delivers it
-            cam.clips.load_outbox()  # clips too (each chunk due at once)
+            cam.clips.load_outbox(node.id)  # clips too (each chunk due at once)
             threads = [threading.Thread(target=cam.sync_loop, daemon=True),
                        threading.Thread(target=cam.resend_loop, daemon=True),
                        threading.Thread(target=cam.clips.resend_loop, daemon=True),
