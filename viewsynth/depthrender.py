@@ -191,6 +191,28 @@ def view_angles_rad(virtual: CameraModel, sources: dict[str, DepthSource], at: n
     return out
 
 
+def rank_sources(virtual: CameraModel, sources: dict[str, DepthSource], n_blend: int = 2, n_fill: int = 2,
+                 at: np.ndarray | None = None) -> tuple[list[str], list[str], float]:
+    """Which sources a frame blends and which fill (every engine's one choice).
+
+    Args:
+        virtual: the virtual camera.
+        sources: camera id -> ``DepthSource``.
+        n_blend, n_fill, at: see ``render_depth_view``.
+
+    Returns:
+        (the ``n_blend`` nearest by angle at ``at``, the next ``n_fill``, the ULR threshold
+        ``p_k`` in radians).
+    """
+    centre = np.mean([s.centroid for s in sources.values()], axis=0) if at is None else np.asarray(at, float)
+    angles = view_angles_rad(virtual, sources, centre)
+    ranked = sorted(sources, key=angles.get)
+    blend, fill = ranked[:n_blend], ranked[n_blend:n_blend + n_fill]
+    # The ULR threshold: the next source's angle, so a source's weight reaches 0 as it leaves the set.
+    p_k = angles[ranked[n_blend]] if len(ranked) > n_blend else max(angles[blend[-1]] * 1.5, np.deg2rad(5.0))
+    return blend, fill, float(max(p_k, np.deg2rad(1.0)))
+
+
 @dataclass(frozen=True)
 class _Layer:
     depth: np.ndarray  # (h, w) float32, inf = none
@@ -342,13 +364,7 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
         raise ValueError(f"background is {bg.shape}, the virtual camera is ({h}, {w}, 3)")
     if not sources:
         raise ValueError("render_depth_view needs at least one source")
-    centre = np.mean([s.centroid for s in sources.values()], axis=0) if at is None else np.asarray(at, float)
-    angles = view_angles_rad(virtual, sources, centre)
-    ranked = sorted(sources, key=angles.get)
-    blend, fill = ranked[:n_blend], ranked[n_blend:n_blend + n_fill]
-    # The ULR threshold: the next source's angle, so a source's weight reaches 0 as it leaves the set.
-    p_k = angles[ranked[n_blend]] if len(ranked) > n_blend else max(angles[blend[-1]] * 1.5, np.deg2rad(5.0))
-    p_k = max(p_k, np.deg2rad(1.0))
+    blend, fill, p_k = rank_sources(virtual, sources, n_blend, n_fill, at)
     rgb = bg.copy()
     alpha = np.zeros((h, w), np.float32)
     coverage = np.zeros((h, w), bool)

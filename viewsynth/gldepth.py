@@ -1,0 +1,540 @@
+"""OpenGL rendering of a virtual view from the sources' depth meshes (issue 15, "Rendering").
+
+The algorithm of ``viewsynth.depthrender.render_depth_view``, drawn by OpenGL (moderngl over an
+EGL context: Mesa's llvmpipe on a machine without a GPU, the GPU where there is one). The same
+inputs (``DepthSource``), the same choice of sources (``rank_sources``, ``_roi``,
+``_fills_a_hole`` of the CPU module: one place), the same ``DepthRender``.
+
+Per shot (``GlDepthRenderer(sources)``): each source's mesh (world vertices relative to its
+centroid, source pixel, confidence) and triangles are uploaded once, its photo (RGB8) and alpha
+(R32F) as textures.
+Per frame (``GlDepthRenderer.render``):
+1. each blended source's mesh is drawn with a depth test at ``raster_scale`` of the ROI into its
+   own slot of a float atlas: source pixel, ULR penalty and confidence (RGBA32F), virtual depth and
+   a hit flag (RG32F), all interpolated perspective-correctly (clip w = camera z);
+2. one full-resolution pass over the ROI does per pixel what ``_draw_source`` and ``_blend`` do:
+   the normalised bilinear upsampling of every layer as ``cv2.resize`` (clamped edges, a pixel
+   drawn where the hit weight >= 0.5), the photo and alpha sampled as ``cv2.remap`` (coordinates
+   on a 1/32 px grid, border 0, colour rounded to 8 bits), the front-surface test, the ULR
+   weights, the normalisation, the fill layers where nothing was blended, the background;
+3. read back: RGB8 with the coverage as alpha, and the R32F alpha. A fill candidate is decided by
+   ``_fills_a_hole`` on the coverage read back after the previous step (one more RGB8 read per
+   fill candidate drawn; none in most frames).
+
+The depth buffer maps the drawn source's bounding sphere onto [-1, 1] (``z_ndc = a + b / z``):
+24 bits over that range are well under a micrometre at a few metres.
+
+A GL context is current on one thread: ``GlDepthWorker`` owns a renderer on its own thread.
+The engine is chosen by ``choose_engine`` ("auto": GL when a context can be created, probed once
+per process; ``FREEZEFRAME_GL=0`` makes the probe fail, e.g. to force the CPU path).
+
+Convention: as ``viewsynth.depthrender`` (RGB uint8, pinhole, pixel centres at integers). The
+framebuffer's row 0 is the image's row 0 (no flip anywhere: textures and read-backs share it).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+
+from viewsynth.camera import CameraModel
+from viewsynth.depthrender import (_OFF_IMAGE, RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE, DepthRender,
+                                   DepthSource, _fills_a_hole, _roi, rank_sources)
+
+log = logging.getLogger("freezeframe.gldepth")
+
+GL_ENV = "FREEZEFRAME_GL"  # "0": no GL (the probe fails, "auto" is the CPU path)
+ENGINES = ("auto", "gl", "cpu")
+MAX_LAYERS = 8  # blended + filling sources per frame (the composite shader's arrays)
+_BIG = 1e30  # "no surface" depth in the shaders (the CPU's inf)
+
+
+class GlUnavailable(RuntimeError):
+    """No OpenGL context can be created here (the reason is the message)."""
+
+
+def create_context():
+    """A standalone OpenGL 4.3+ context over EGL (headless), current on the calling thread."""
+    import moderngl
+
+    return moderngl.create_standalone_context(backend="egl", require=430)
+
+
+_probe_lock = threading.Lock()
+_probed: dict[str, tuple[bool, str]] = {}
+
+
+def gl_probe() -> tuple[bool, str]:
+    """(whether a GL context can be created, why / the GL renderer's name), probed once per process
+    and per value of ``FREEZEFRAME_GL``."""
+    env = os.environ.get(GL_ENV, "")
+    with _probe_lock:
+        if env not in _probed:
+            _probed[env] = _probe(env)
+        return _probed[env]
+
+
+def _probe(env: str) -> tuple[bool, str]:
+    if env == "0":
+        return False, f"{GL_ENV}=0"
+    try:
+        import moderngl  # noqa: F401
+    except ImportError as exc:
+        return False, f"moderngl is not installed ({exc})"
+    try:
+        ctx = create_context()
+    except Exception as exc:  # noqa: BLE001 - every backend failure means "no GL here"
+        return False, f"no OpenGL context over EGL ({type(exc).__name__}: {exc})"
+    try:
+        return True, f"{ctx.info['GL_RENDERER']}, GL {ctx.version_code}"
+    finally:
+        ctx.release()
+
+
+_logged: set[tuple[str, str]] = set()
+
+
+def choose_engine(engine: str = "auto") -> tuple[str, str]:
+    """The subject's drawing engine.
+
+    Args:
+        engine: ``"auto"`` (GL when a context can be created, else the CPU), ``"gl"`` or ``"cpu"``.
+
+    Returns:
+        (``"gl"`` or ``"cpu"``, why), logged once per process for each distinct answer.
+
+    Raises:
+        ValueError: an unknown engine. GlUnavailable: ``"gl"`` asked where there is no GL.
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if engine == "cpu":
+        used, why = "cpu", "asked for"
+    else:
+        ok, why = gl_probe()
+        if not ok and engine == "gl":
+            raise GlUnavailable(f"the GL engine was asked for but {why}")
+        used = "gl" if ok else "cpu"
+        why = f"OpenGL: {why}" if ok else f"no OpenGL: {why}"
+    if (used, why) not in _logged:
+        _logged.add((used, why))
+        log.info("subject drawing engine: %s (%s, engine=%s)", used, why, engine)
+    return used, why
+
+
+_MESH_VS = """
+#version 430
+uniform mat3 KR;        // K R of the virtual camera
+uniform vec3 p0;        // K (R origin + t): the source's origin projected
+uniform vec2 roi0;      // the ROI's corner, virtual pixels
+uniform vec2 scale;     // low-res / ROI size per axis
+uniform vec2 low_size;  // the layer's size, pixels
+uniform vec2 depth_ab;  // z_ndc = a + b / z
+uniform vec3 to_virtual;  // virtual centre - origin
+uniform vec3 to_source;   // source centre - origin
+uniform float res_penalty;
+in vec3 in_pos;   // world point - origin
+in vec2 in_px;    // source pixel
+in float in_conf;
+out vec4 v_attr;  // source pixel, penalty, confidence
+out float v_z;
+void main() {
+    vec3 p = KR * in_pos + p0;
+    float z = p.z;
+    vec2 uv = p.xy / z - roi0;
+    vec2 win = (uv + 0.5) * scale;  // pixel centres at integers at both scales (cv2.resize's)
+    vec2 ndc = win / low_size * 2.0 - 1.0;
+    gl_Position = vec4(ndc * z, depth_ab.x * z + depth_ab.y, z);
+    vec3 tv = to_virtual - in_pos;
+    vec3 ts = to_source - in_pos;
+    float angle = atan(length(cross(tv, ts)), dot(tv, ts));  // accurate near 0, unlike acos
+    float pen = angle + res_penalty * max(length(ts) / length(tv) - 1.0, 0.0);
+    v_attr = vec4(in_px, pen, in_conf);
+    v_z = z;
+}
+"""
+
+_MESH_FS = """
+#version 430
+in vec4 v_attr;
+in float v_z;
+layout(location = 0) out vec4 o_attr;
+layout(location = 1) out vec2 o_zhit;
+void main() {
+    o_attr = v_attr;
+    o_zhit = vec2(v_z, 1.0);
+}
+"""
+
+_QUAD_VS = """
+#version 430
+in vec2 in_xy;
+void main() { gl_Position = vec4(in_xy, 0.0, 1.0); }
+"""
+
+# compiled per (blended, layers) count: constant loop bounds unroll, and llvmpipe then indexes
+# samplers and per-layer values statically (dynamic indexing made the pass 5x slower)
+_COMPOSITE_FS = f"""
+#version 430
+#define BIG {_BIG:.1e}
+uniform sampler2D attr_tex;   // the atlas: layer i at x offset i * slot_w
+uniform sampler2D zhit_tex;
+uniform sampler2D photos[NL];
+uniform sampler2D alphas[NL];
+uniform sampler2D bg_tex;
+uniform int has_bg;
+uniform int slot_w;
+uniform ivec2 low_size;
+uniform vec2 scale;
+uniform ivec2 roi0;
+uniform float p_k;
+uniform float eps;
+uniform float tol;
+uniform float off_image;
+layout(location = 0) out vec4 o_rgb;  // RGB8 + coverage
+layout(location = 1) out float o_alpha;
+
+vec4 fetch_low(sampler2D t, int layer, int x, int y) {{
+    return texelFetch(t, ivec2(x + layer * slot_w, y), 0);
+}}
+
+// cv2.remap INTER_LINEAR, BORDER_CONSTANT 0: the coordinate on its 1/32 px grid
+void remap_weights(vec2 m, out ivec2 i0, out vec2 f) {{
+    vec2 q = roundEven(m * 32.0);
+    vec2 fl = floor(q / 32.0);
+    i0 = ivec2(fl);
+    f = (q - fl * 32.0) / 32.0;
+}}
+
+vec4 tap(sampler2D t, ivec2 p, ivec2 size) {{
+    if (p.x < 0 || p.y < 0 || p.x >= size.x || p.y >= size.y) return vec4(0.0);
+    return texelFetch(t, p, 0);
+}}
+
+vec4 remap(sampler2D t, vec2 m) {{
+    ivec2 size = textureSize(t, 0);
+    ivec2 i0; vec2 f;
+    remap_weights(m, i0, f);
+    vec4 a = tap(t, i0, size), b = tap(t, i0 + ivec2(1, 0), size);
+    vec4 c = tap(t, i0 + ivec2(0, 1), size), d = tap(t, i0 + ivec2(1, 1), size);
+    return mix(mix(a, b, f.x), mix(c, d, f.x), f.y);
+}}
+
+// cv2.resize INTER_LINEAR's source position and weight on one axis (edges clamped)
+void resize_axis(float dst, float s, int n, out int i0, out int i1, out float fr) {{
+    float fx = (dst + 0.5) * s - 0.5;
+    int sx = int(floor(fx));
+    fr = fx - float(sx);
+    if (sx < 0) {{ sx = 0; fr = 0.0; }}
+    if (sx >= n - 1) {{ sx = n - 1; fr = 0.0; }}
+    i0 = sx;
+    i1 = min(sx + 1, n - 1);
+}}
+
+void main() {{
+    ivec2 pix = ivec2(gl_FragCoord.xy);  // ROI pixel (row 0 = the image's row 0)
+    int xa, xb, ya, yb; float fx, fy;
+    resize_axis(float(pix.x), scale.x, low_size.x, xa, xb, fx);
+    resize_axis(float(pix.y), scale.y, low_size.y, ya, yb, fy);
+    float wq[4] = float[4]((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy);
+    ivec2 q[4] = ivec2[4](ivec2(xa, ya), ivec2(xb, ya), ivec2(xa, yb), ivec2(xb, yb));
+    float depth[NL]; vec3 colour[NL]; float alpha[NL]; float pen[NL]; float conf[NL];
+    for (int i = 0; i < NL; ++i) {{
+        vec4 num = vec4(0.0); float num_z = 0.0; float den = 0.0;
+        for (int k = 0; k < 4; ++k) {{
+            vec2 zh = fetch_low(zhit_tex, i, q[k].x, q[k].y).xy;
+            num += wq[k] * fetch_low(attr_tex, i, q[k].x, q[k].y) * zh.y;
+            num_z += wq[k] * zh.x * zh.y;
+            den += wq[k] * zh.y;
+        }}
+        bool hit = den >= 0.5;
+        vec4 a = num / max(den, 1e-6);
+        depth[i] = hit ? num_z / max(den, 1e-6) : BIG;
+        vec2 m = hit ? a.xy : vec2(off_image);
+        colour[i] = floor(remap(photos[i], m).rgb * 255.0 + 0.5);  // cv2.remap of uint8 rounds
+        alpha[i] = remap(alphas[i], m).r;
+        pen[i] = a.z;
+        conf[i] = a.w;
+    }}
+    // the front surface: the nearest that some blended source sees as subject
+    float front = BIG;
+    for (int i = 0; i < NB; ++i) if (alpha[i] >= 0.5) front = min(front, depth[i]);
+    bool none = front >= BIG;
+    vec3 acc_c = vec3(0.0); float acc_a = 0.0; float acc_w = 0.0;
+    for (int i = 0; i < NB; ++i) {{
+        float p = pen[i];
+        float w = max(1.0 - p / p_k, 0.0) / (p + eps) * conf[i];
+        bool same = depth[i] <= front * tol && depth[i] * tol >= front;
+        if (!(depth[i] < BIG && (same || none))) w = 0.0;
+        acc_c += w * alpha[i] * colour[i];
+        acc_a += w * alpha[i];
+        acc_w += w;
+    }}
+    float inv = acc_w > 0.0 ? 1.0 / acc_w : 0.0;
+    vec3 col = acc_c * inv;
+    float av = acc_a * inv;
+    for (int i = NB; i < NL; ++i) {{  // what none blended: the fill sources in order
+        if (acc_w <= 0.0 && depth[i] < BIG) {{
+            col = colour[i] * alpha[i];
+            av = alpha[i];
+            acc_w = 1.0;
+        }}
+    }}
+    vec3 bg = has_bg != 0 ? floor(texelFetch(bg_tex, pix + roi0, 0).rgb * 255.0 + 0.5) : vec3(0.0);
+    vec3 outc = clamp(floor(col + (1.0 - av) * bg + 0.5), 0.0, 255.0);
+    o_rgb = vec4(outc / 255.0, acc_w > 0.0 ? 1.0 : 0.0);
+    o_alpha = av;
+}}
+"""
+
+
+def _set(prog, name: str, value) -> None:
+    """A uniform's value, unless the compiler dropped it (e.g. a layer offset with one layer)."""
+    u = prog.get(name, None)
+    if u is not None:
+        u.value = value
+
+
+class _GpuSource:
+    """A ``DepthSource`` on the GPU: its mesh, photo and alpha."""
+
+    def __init__(self, ctx, prog, src: DepthSource):
+        v = np.asarray(src.vertices, np.float64)
+        self.origin = v.mean(axis=0)
+        self.radius = float(np.linalg.norm(v - self.origin, axis=1).max())
+        data = np.c_[v - self.origin, src.vertex_px, src.vertex_conf].astype(np.float32)
+        self.vbo = ctx.buffer(np.ascontiguousarray(data).tobytes())
+        self.ibo = ctx.buffer(np.ascontiguousarray(src.triangles, np.uint32).tobytes())
+        self.vao = ctx.vertex_array(prog, [(self.vbo, "3f 2f 1f", "in_pos", "in_px", "in_conf")], self.ibo)
+        h, w = src.alpha.shape
+        self.photo = ctx.texture((w, h), 3, np.ascontiguousarray(src.image, np.uint8).tobytes(), alignment=1)
+        self.alpha = ctx.texture((w, h), 1, np.ascontiguousarray(src.alpha, np.float32).tobytes(), dtype="f4")
+        self.cam = src.cam
+
+    def release(self) -> None:
+        for o in (self.vao, self.vbo, self.ibo, self.photo, self.alpha):
+            o.release()
+
+
+class GlDepthRenderer:
+    """``render_depth_view`` with OpenGL, for one shot's sources (uploaded once).
+
+    The context is created on the calling thread and must be used there only (``GlDepthWorker``
+    owns one on its own thread).
+
+    Args:
+        sources: camera id -> ``DepthSource``.
+        ctx: a moderngl context current on this thread; default a new standalone EGL one (released
+            by ``release``).
+    """
+
+    def __init__(self, sources: dict[str, DepthSource], ctx=None):
+        if not sources:
+            raise ValueError("GlDepthRenderer needs at least one source")
+        self._own_ctx = ctx is None
+        self.ctx = create_context() if ctx is None else ctx
+        self.sources = sources
+        self._mesh = self.ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS)
+        quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
+        self._quad_vbo = self.ctx.buffer(quad.tobytes())
+        self._comps: dict[tuple[int, int], tuple] = {}  # (blended, layers) -> (program, quad VAO)
+        self._gpu = {c: _GpuSource(self.ctx, self._mesh, s) for c, s in sources.items()}
+        self._targets_wh: tuple[int, int, int] | None = None
+        self._objects: list = []
+        self._mesh["res_penalty"].value = float(RESOLUTION_PENALTY)
+        self._bg = None
+
+    def _targets(self, w: int, h: int, raster_scale: float) -> None:
+        """The atlas of low-res layers and the full-resolution output, sized for (w, h) frames."""
+        s = min(raster_scale, 1.0)
+        key = (w, h, int(np.ceil(w * s)) + 1)
+        if self._targets_wh == key:
+            return
+        for o in self._objects:
+            o.release()
+        self._slot_w = key[2]
+        slot_h = int(np.ceil(h * s)) + 1
+        aw = self._slot_w * MAX_LAYERS
+        ctx = self.ctx
+        self._attr = ctx.texture((aw, slot_h), 4, dtype="f4")
+        self._zhit = ctx.texture((aw, slot_h), 2, dtype="f4")
+        self._depth = ctx.depth_renderbuffer((aw, slot_h))
+        self._low_fbo = ctx.framebuffer([self._attr, self._zhit], self._depth)
+        self._rgb = ctx.texture((w, h), 4, dtype="f1")
+        self._alpha = ctx.texture((w, h), 1, dtype="f4")
+        self._out_fbo = ctx.framebuffer([self._rgb, self._alpha])
+        self._objects = [self._low_fbo, self._depth, self._attr, self._zhit, self._out_fbo, self._rgb, self._alpha]
+        self._targets_wh = key
+
+    def _draw_layer(self, virtual: CameraModel, name: str, slot: int, roi, low_wh) -> None:
+        """Source ``name``'s mesh into atlas slot ``slot`` (step 1)."""
+        g = self._gpu[name]
+        x0, y0, _, _ = roi
+        ws, hs = low_wh
+        w, h = roi[2] - roi[0], roi[3] - roi[1]
+        KR = virtual.K @ virtual.R
+        p0 = KR @ g.origin + virtual.K @ virtual.t
+        zc = float((virtual.R @ g.origin + virtual.t)[2])
+        zlo = zc - 1.01 * g.radius - 1e-6
+        zhi = zc + 1.01 * g.radius + 1e-6
+        zlo = max(zlo, 1e-3 * zhi)
+        b = 2.0 / (1.0 / zhi - 1.0 / zlo)
+        a = 1.0 - b / zhi
+        m = self._mesh
+        m["KR"].write(np.ascontiguousarray(KR.T, np.float32).tobytes())  # GLSL matrices are column-major
+        m["p0"].value = tuple(float(v) for v in p0)
+        m["roi0"].value = (float(x0), float(y0))
+        m["scale"].value = (ws / w, hs / h)
+        m["low_size"].value = (float(ws), float(hs))
+        m["depth_ab"].value = (a, b)
+        m["to_virtual"].value = tuple(float(v) for v in virtual.center - g.origin)
+        m["to_source"].value = tuple(float(v) for v in g.cam.center - g.origin)
+        box = (slot * self._slot_w, 0, ws, hs)
+        self._low_fbo.use()
+        self._low_fbo.viewport = box
+        self._low_fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=box)
+        self.ctx.enable(self.ctx.DEPTH_TEST)
+        self.ctx.depth_func = "<"
+        g.vao.render(self.ctx.TRIANGLES)
+
+    def _composite_program(self, n_blend: int, n_layers: int):
+        key = (n_blend, n_layers)
+        if key not in self._comps:
+            src = _COMPOSITE_FS.replace("#version 430\n", f"#version 430\n#define NB {n_blend}\n#define NL {n_layers}\n", 1)
+            c = self.ctx.program(vertex_shader=_QUAD_VS, fragment_shader=src)
+            for name, unit in {"attr_tex": 0, "zhit_tex": 1, "bg_tex": 2}.items():
+                c[name].value = unit
+            for name, first in (("photos", 3), ("alphas", 3 + MAX_LAYERS)):
+                units = list(range(first, first + n_layers))
+                c[name].value = units if n_layers > 1 else units[0]  # moderngl: an array of 1 is a scalar
+            _set(c, "eps", float(ULR_EPS_RAD))
+            _set(c, "tol", 1.0 + VISIBILITY_TOLERANCE)
+            _set(c, "off_image", float(_OFF_IMAGE))
+            self._comps[key] = (c, self.ctx.vertex_array(c, [(self._quad_vbo, "2f", "in_xy")]))
+        return self._comps[key]
+
+    def _composite(self, names: list[str], n_blend: int, roi, low_wh, p_k: float, has_bg: bool) -> np.ndarray:
+        """Step 2 over the ROI; returns the (h, w, 4) uint8 read-back (RGB, coverage 255/0)."""
+        x0, y0, x1, y1 = roi
+        w, h = x1 - x0, y1 - y0
+        c, quad = self._composite_program(n_blend, len(names))
+        _set(c, "slot_w", self._slot_w)
+        _set(c, "low_size", tuple(int(v) for v in low_wh))
+        _set(c, "scale", (low_wh[0] / w, low_wh[1] / h))
+        _set(c, "roi0", (x0, y0))
+        _set(c, "p_k", p_k)
+        _set(c, "has_bg", int(has_bg))
+        self._attr.use(0)
+        self._zhit.use(1)
+        if has_bg:
+            self._bg.use(2)
+        for i, name in enumerate(names):
+            self._gpu[name].photo.use(3 + i)
+            self._gpu[name].alpha.use(3 + MAX_LAYERS + i)
+        self._out_fbo.use()
+        self._out_fbo.viewport = (0, 0, w, h)
+        self.ctx.disable(self.ctx.DEPTH_TEST)
+        quad.render(self.ctx.TRIANGLE_STRIP)
+        raw = self._out_fbo.read(viewport=(0, 0, w, h), components=4, dtype="f1", attachment=0)
+        return np.frombuffer(raw, np.uint8).reshape(h, w, 4)
+
+    def render(self, virtual: CameraModel, background: np.ndarray | None = None, n_blend: int = 2,
+               n_fill: int = 2, at: np.ndarray | None = None, raster_scale: float = 0.5) -> DepthRender:
+        """As ``viewsynth.depthrender.render_depth_view`` (same arguments, same result), drawn by GL."""
+        w, h = virtual.image_size_wh
+        if background is not None and np.asarray(background).shape != (h, w, 3):
+            raise ValueError(f"background is {np.asarray(background).shape}, the virtual camera is ({h}, {w}, 3)")
+        if n_blend + n_fill > MAX_LAYERS:
+            raise ValueError(f"the GL engine blends and fills at most {MAX_LAYERS} sources, got {n_blend} + {n_fill}")
+        sources = self.sources
+        blend, fill, p_k = rank_sources(virtual, sources, n_blend, n_fill, at)
+        rgb = np.zeros((h, w, 3), np.uint8) if background is None else np.array(background, np.uint8)
+        alpha = np.zeros((h, w), np.float32)
+        coverage = np.zeros((h, w), bool)
+        roi = _roi(virtual, [sources[c] for c in blend + fill])
+        if roi is None:
+            return DepthRender(rgb, alpha, coverage, tuple(blend), ())
+        x0, y0, x1, y1 = roi
+        rw, rh = x1 - x0, y1 - y0
+        # the CPU path's low-res size (raster_scale >= 1: full resolution, the upsampling is exact)
+        s = min(raster_scale, 1.0)
+        low_wh = (max(1, round(rw * s)), max(1, round(rh * s))) if s < 1.0 else (rw, rh)
+        self._targets(w, h, raster_scale)
+        has_bg = background is not None
+        if has_bg:
+            if self._bg is None or self._bg.size != (w, h):
+                if self._bg is not None:
+                    self._bg.release()
+                self._bg = self.ctx.texture((w, h), 3, alignment=1)
+            self._bg.write(np.ascontiguousarray(rgb).tobytes())
+        for i, c in enumerate(blend):
+            self._draw_layer(virtual, c, i, roi, low_wh)
+        layers = list(blend)
+        out = self._composite(layers, len(blend), roi, low_wh, p_k, has_bg)
+        used_fill = []
+        for c in fill:
+            if not _fills_a_hole(virtual, sources[c], out[:, :, 3] == 0, roi):
+                continue
+            self._draw_layer(virtual, c, len(layers), roi, low_wh)
+            filled = self._composite(layers + [c], len(blend), roi, low_wh, p_k, has_bg)
+            # a fill changes only the pixels it takes: none taken (the CPU's take.any()) leaves
+            # the output as it was, and its slot is drawn over by the next candidate
+            if (filled[:, :, 3] != out[:, :, 3]).any():
+                layers.append(c)
+                used_fill.append(c)
+                out = filled
+        a_raw = self._out_fbo.read(viewport=(0, 0, rw, rh), components=1, dtype="f4", attachment=1)
+        rgb[y0:y1, x0:x1] = out[:, :, :3]
+        alpha[y0:y1, x0:x1] = np.frombuffer(a_raw, np.float32).reshape(rh, rw)
+        coverage[y0:y1, x0:x1] = out[:, :, 3] > 0
+        return DepthRender(rgb, alpha, coverage, tuple(blend), tuple(used_fill))
+
+    def release(self) -> None:
+        """Free the GPU objects (and the context when this renderer created it)."""
+        for g in self._gpu.values():
+            g.release()
+        progs = [o for pair in self._comps.values() for o in pair]
+        for o in [*self._objects, *progs, self._quad_vbo, self._mesh] + ([self._bg] if self._bg else []):
+            o.release()
+        self._objects = []
+        if self._own_ctx:
+            self.ctx.release()
+
+
+class GlDepthWorker:
+    """A ``GlDepthRenderer`` on a thread of its own (its context is current there only): the
+    renderer is built by the first task, every ``render`` runs there in submission order.
+
+    Args:
+        sources: camera id -> ``DepthSource`` (uploaded once, on the GL thread).
+    """
+
+    def __init__(self, sources: dict[str, DepthSource]):
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gl-depth")
+        self.busy_s = 0.0  # seconds the GL thread spent (context creation and upload included)
+        self._gl: Future = self._pool.submit(self._timed, GlDepthRenderer, sources)
+
+    def _timed(self, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.busy_s += time.perf_counter() - t0  # one thread: no race
+
+    def render(self, virtual: CameraModel, **kwargs) -> Future:
+        """A future of ``GlDepthRenderer.render(virtual, **kwargs)``'s ``DepthRender``."""
+        return self._pool.submit(lambda: self._timed(self._gl.result().render, virtual, **kwargs))
+
+    def close(self) -> None:
+        """Release the renderer on its thread and stop the thread."""
+        def release() -> None:
+            if self._gl.exception() is None:
+                self._gl.result().release()
+
+        self._pool.submit(release).result()
+        self._pool.shutdown()
