@@ -34,6 +34,8 @@ from viewsynth.camera import CameraModel
 from viewsynth.scene import Cylinder, Plane, homography_dst_from_src
 
 INVALID_COORD = -16.0  # map value outside every image: BORDER_CONSTANT gives 0 there
+BG_MAP_STEP_PX = 8  # the background's ray maps: exact on this grid, bilinear between (``coarse_maps``)
+BG_MAP_TOL_PX = 1.0 / 32.0  # largest interpolation error kept: one step of the fixed-point maps remap uses
 
 
 class RenderError(ValueError):
@@ -125,9 +127,15 @@ def pixel_rays(cam: CameraModel, roi: tuple[int, int, int, int] | None = None) -
     w, h = cam.image_size_wh
     x0, y0, x1, y1 = roi if roi is not None else (0, 0, w, h)
     xs, ys = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+    return pixel_dirs(cam, xs, ys)
+
+
+def pixel_dirs(cam: CameraModel, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """World directions (..., 3) (not normalised) of the rays through pixels ``(xs, ys)`` (...,)
+    float64, any shape; lens distortion honoured (``cv2.undistortPoints``)."""
     if np.any(cam.dist != 0):
         pts = np.stack([xs.ravel(), ys.ravel()], axis=1).reshape(-1, 1, 2)
-        n = cv2.undistortPoints(pts, cam.K, cam.dist).reshape(y1 - y0, x1 - x0, 2)
+        n = cv2.undistortPoints(pts, cam.K, cam.dist).reshape(xs.shape + (2,))
         nx, ny = n[..., 0], n[..., 1]
     else:
         Ki = np.linalg.inv(cam.K)
@@ -456,6 +464,79 @@ def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np
     return mx, my, inside
 
 
+_CROSS_3X3 = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+
+
+def _second_difference(f: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """(K, h, w) ``|f(x+1) - 2 f(x) + f(x-1)| + |f(y+1) - 2 f(y) + f(y-1)|`` on a node grid
+    (K, h, w), each term 0 where its three nodes do not share one valid label; the edge nodes
+    take their neighbour's."""
+    def term(f0, f1, f2, l0, l1, l2):
+        return np.where((l0 == l1) & (l2 == l1) & (l1 > 0), np.abs(f2 - 2 * f1 + f0), np.float32(0))
+
+    dx = term(f[:, :, :-2], f[:, :, 1:-1], f[:, :, 2:], label[:, :, :-2], label[:, :, 1:-1], label[:, :, 2:])
+    dy = term(f[:, :-2], f[:, 1:-1], f[:, 2:], label[:, :-2], label[:, 1:-1], label[:, 2:])
+    return np.pad(dx, ((0, 0), (0, 0), (1, 1)), mode="edge") + np.pad(dy, ((0, 0), (1, 1), (0, 0)), mode="edge")
+
+
+def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
+                tol_px: float = BG_MAP_TOL_PX) -> np.ndarray:
+    """Remap maps of a mapping that is smooth between creases, from a coarse grid.
+
+    The grid's nodes are the pixel corners ``(j * step_px - 0.5, i * step_px - 0.5)``, so the
+    frame's edges are nodes. A cell (``step_px`` square) is interpolated bilinearly from its
+    four nodes (``cv2.resize`` INTER_LINEAR: exactly bilinear in float32, its half-pixel centres
+    matching these nodes) when, for every map, its nodes share one label, none of its four edge
+    neighbours has mixed labels (the tip of a region may lie between nodes), and the bilinear
+    bound ``step^2 / 8 (max |f_xx| + max |f_yy|)``, with the second derivatives read off the
+    nodes' second differences, is under ``tol_px``; the other cells' pixels are computed exactly.
+
+    Args:
+        exact: ``(xs, ys) -> (mx, my, label)``: for pixel coordinates (S) float64 of any shape
+            S, the maps (K, *S) float32 into K images (``INVALID_COORD`` where invalid) and
+            (K, *S) uint8 labels: 0 = invalid, else the smooth piece (e.g. floor or wall).
+        size_wh: (W, H) of the maps.
+        step_px: the grid's spacing, even.
+        tol_px: the largest interpolation error accepted, pixels of the maps' values.
+
+    Returns:
+        (K, H, W, 2) float32 maps (x, y), for ``cv2.convertMaps`` or ``cv2.remap``.
+    """
+    w, h = size_wh
+    s = int(step_px)
+    if s < 2 or s % 2:
+        raise RenderError(f"step_px must be even and >= 2, got {step_px}")
+    gcw, gch = -(-w // s), -(-h // s)  # cells
+    gx, gy = np.meshgrid(np.arange(gcw + 1) * float(s) - 0.5, np.arange(gch + 1) * float(s) - 0.5)
+    mx, my, lab = exact(gx, gy)
+    n_maps = len(lab)
+    # cells whose nodes disagree, and their edge neighbours (a region's tip inside a cell leaves
+    # it through an edge)
+    c = lab[:, :-1, :-1]
+    mixed = np.any((c != lab[:, 1:, :-1]) | (c != lab[:, :-1, 1:]) | (c != lab[:, 1:, 1:]), axis=0)
+    exact_cell = cv2.dilate(mixed.view(np.uint8), _CROSS_3X3).view(bool)
+    # the bilinear bound, the second derivatives from the nodes' second differences
+    est = np.maximum(_second_difference(mx, lab), _second_difference(my, lab)).max(axis=0) * np.float32(1.0 / 8.0)
+    est_cell = np.maximum(np.maximum(est[:-1, :-1], est[1:, :-1]), np.maximum(est[:-1, 1:], est[1:, 1:]))
+    exact_cell |= est_cell > tol_px
+    # upsample: node j sits at resize's source pixel j when the output is shifted by s / 2
+    out = np.empty((n_maps, h, w, 2), np.float32)
+    o = s // 2
+    for k in range(n_maps):
+        up = cv2.resize(np.dstack([mx[k], my[k]]), ((gcw + 1) * s, (gch + 1) * s), interpolation=cv2.INTER_LINEAR)
+        out[k] = up[o:o + h, o:o + w]
+    cy, cx = np.nonzero(exact_cell)
+    if len(cy):
+        oy, ox = np.divmod(np.arange(s * s), s)
+        ys, xs = (cy[:, None] * s + oy).ravel(), (cx[:, None] * s + ox).ravel()
+        keep = (ys < h) & (xs < w)
+        ys, xs = ys[keep], xs[keep]
+        ex, ey, _ = exact(xs.astype(np.float64), ys.astype(np.float64))
+        out[:, ys, xs, 0] = ex
+        out[:, ys, xs, 1] = ey
+    return out
+
+
 def _first_source_weight_u8(w0: float, first: tuple[np.ndarray, np.ndarray],
                             second: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """(h, w) uint8 per-pixel weight (255 = all) of the first of two sources with frame weights
@@ -566,8 +647,9 @@ class Room:
         return {"floor": self.floor.to_dict(), "center": np.asarray(self.center).tolist(), "radius": float(self.radius)}
 
 
-def intersect_room(origin: np.ndarray, dirs: np.ndarray, room: Room) -> tuple[np.ndarray, np.ndarray]:
-    """Points (..., 3) where rays from ``origin`` (inside the room) meet it, and a validity mask."""
+def intersect_room(origin: np.ndarray, dirs: np.ndarray, room: Room) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (..., 3) where rays from ``origin`` (inside the room) meet it, a validity mask
+    (...,) bool, and (...,) bool: the point is on the floor (else on the wall)."""
     up = room.floor.normal
     o = np.asarray(origin, float)
     h0 = float((o - room.floor.point) @ up)  # height of the origin above the floor
@@ -583,13 +665,49 @@ def intersect_room(origin: np.ndarray, dirs: np.ndarray, room: Room) -> tuple[np
     disc = np.maximum(B * B - 4.0 * A * C, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         lam_wall = np.where(A > 1e-18, (-B + np.sqrt(disc)) / (2.0 * A), np.inf)  # the far root: we are inside
-    lam = np.minimum(lam_floor, lam_wall)
+    on_floor = lam_floor <= lam_wall
+    lam = np.where(on_floor, lam_floor, lam_wall)
     ok = np.isfinite(lam) & (lam > 0)
     X = o + np.where(ok, lam, 0.0)[..., None] * dirs
-    return X, ok
+    return X, ok, on_floor
 
 
 # --------------------------------------------------------------------------- plans
+
+
+def background_ray_maps(virtual: CameraModel, cams: list[CameraModel], planes: list[Plane], room: Room | None,
+                        xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The background's ray maps: where virtual pixels land in each source camera, through the
+    room, or else through each source's plane; the ``exact`` of ``coarse_maps``.
+
+    Args:
+        virtual: the virtual camera (lens distortion honoured).
+        cams: K pinhole source cameras; planes: their K background planes (unused with a room).
+        room: the floor-and-wall proxy, or None.
+        xs, ys: (S) float64 virtual pixel coordinates, any shape.
+
+    Returns:
+        mx, my (K, *S) float32 source pixel coordinates (``INVALID_COORD`` where the ray misses
+        the proxy or lands outside the source) and (K, *S) uint8 labels: 0 there, else the
+        smooth piece (room: 1 floor, 2 wall; plane: 1).
+    """
+    rays = pixel_dirs(virtual, xs, ys)
+    shape = (len(cams),) + xs.shape
+    mx, my, label = np.empty(shape, np.float32), np.empty(shape, np.float32), np.zeros(shape, np.uint8)
+    if room is not None:
+        X, ok, on_floor = intersect_room(virtual.center, rays, room)
+        piece = np.where(on_floor, 1, 2).astype(np.uint8)
+    for k, (cam, plane) in enumerate(zip(cams, planes)):
+        if room is None:
+            n, p0 = plane.normal, plane.point
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lam = ((p0 - virtual.center) @ n) / (rays @ n)
+            ok = np.isfinite(lam) & (lam > 0)
+            X = virtual.center + np.where(ok, lam, 0.0)[..., None] * rays
+            piece = np.uint8(1)
+        mx[k], my[k], inside = _project_map(cam, X, ok)
+        label[k] = np.where(inside, piece, np.uint8(0))
+    return mx, my, label
 
 
 @dataclass
@@ -686,31 +804,20 @@ class Renderer:
         wh = virtual.image_size_wh
         distorted = bool(np.any(virtual.dist != 0))
 
-        bg: list[tuple] = []
         by_rays = distorted or self.room is not None
-        full_rays = pixel_rays(virtual) if by_rays else None
-        room_hit = intersect_room(virtual.center, full_rays, self.room) if self.room is not None else None
-        for s in srcs:
-            if not by_rays:
+        if by_rays:
+            cams, planes = [x.cam for x in srcs], [x.plane for x in srcs]
+            maps = coarse_maps(lambda xs, ys: background_ray_maps(virtual, cams, planes, self.room, xs, ys), wh)
+            bg = [("map",) + cv2.convertMaps(m, None, cv2.CV_16SC2) for m in maps]
+        else:
+            bg = []
+            for s in srcs:
                 # H_src_from_virtual, not rescaled: ``_covers`` reads the sign of its depth ratio
                 try:
                     H = homography_dst_from_src(s.cam, virtual, s.plane)
                 except ValueError as exc:
                     raise RenderError(f"background plane: {exc}") from exc
                 bg.append(("H", H))
-                continue
-            if room_hit is not None:
-                mx, my, _ = _project_map(s.cam, room_hit[0], room_hit[1])
-                bg.append(("map",) + cv2.convertMaps(mx, my, cv2.CV_16SC2))
-                continue
-            n, p0 = s.plane.normal, s.plane.point
-            denom = full_rays @ n
-            with np.errstate(divide="ignore", invalid="ignore"):
-                lam = ((p0 - virtual.center) @ n) / denom
-            ok = np.isfinite(lam) & (lam > 0)
-            X = virtual.center + np.where(ok, lam, 0.0)[..., None] * full_rays
-            mx, my, _ = _project_map(s.cam, X, ok)
-            bg.append(("map",) + cv2.convertMaps(mx, my, cv2.CV_16SC2))
 
         roi = cylinder_roi(virtual, self.cylinder) if foreground else None
         plan = FramePlan(wh, names, ws, bg, roi)
@@ -721,9 +828,7 @@ class Renderer:
         plane = None
         if self.points_fg is not None:
             plane = subject_plane(self.points_fg, [s.cam for s in srcs], self.cylinder, self.plane_max_thickness)
-        if full_rays is not None:
-            rays = full_rays[y0:y1, x0:x1]
-        elif plane is not None or self.depth_radius is not None:
+        if by_rays or plane is not None or self.depth_radius is not None:
             rays = pixel_rays(virtual, roi)
         else:
             rays = None
