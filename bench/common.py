@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 
 from nodes.runtime import NodeOptions
@@ -47,3 +52,53 @@ def shot_evidence(shot_dir: Path) -> tuple[dict, dict[str, dict]] | None:
         if ev is not None:
             evidence[cam] = ev
     return info, evidence
+
+
+
+def _vm_hwm_kib(pid: int) -> int | None:
+    """The high-water mark of a live process's resident set (``VmHWM``, KiB; Linux), or None."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def run_measured(cmd: list[str], cwd: str | Path | None = None, poll_s: float = 0.05) -> dict:
+    """Run ``cmd`` as a child process to its end, and what that child alone used.
+
+    The peak memory is the child's own address space's high-water mark (``VmHWM``), read every
+    ``poll_s`` while it runs: its ``ru_maxrss`` (``wait4``, ``getrusage``) would not do, as Linux
+    carries the parent's resident size at the fork over the ``exec`` into it.
+
+    Returns:
+        ``{"returncode", "stdout", "stderr" (text), "wall_s", "cpu_s" (user + system, ``wait4``),
+        "peak_rss_mb" (MiB; None where ``/proc`` has no ``VmHWM``)}``.
+    """
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, stdout=out, stderr=err, cwd=cwd)
+        peak_kib = None
+        try:
+            while True:
+                hwm = _vm_hwm_kib(p.pid)  # before the reap: a zombie has no address space left
+                if hwm is not None:
+                    peak_kib = max(peak_kib or 0, hwm)
+                pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+                if pid:
+                    break
+                time.sleep(poll_s)
+        except BaseException:  # interrupted: the child does not outlive the bench
+            p.kill()
+            p.wait()
+            raise
+        wall_s = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait again
+        out.seek(0)
+        err.seek(0)
+        return {"returncode": p.returncode, "stdout": out.read().decode(errors="replace"),
+                "stderr": err.read().decode(errors="replace"), "wall_s": wall_s,
+                "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mb": peak_kib / 1024 if peak_kib is not None else None}

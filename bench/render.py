@@ -1,17 +1,23 @@
-"""``freezeframe bench render``: renderer speed on the simulated rig (frames per second without
-encoding, encode time) and the colour-match check (brightness steps at camera switches)."""
+"""``freezeframe bench render``: renderer speed on the simulated rig or a shot folder (``--shot``:
+frames per second without encoding, encode time), the render stage's peak memory (``peak_rss_mb``:
+``freezeframe render`` in a child process of its own, so the figure is that case's alone) and the
+colour-match check (brightness steps at camera switches)."""
 
 from __future__ import annotations
 
 import json
 import os
+import resource
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from bench.common import run_measured
+from nodes.runtime.procs import freezeframe_cmd
 from pipeline.options import SubjectOptions
 from pipeline.render import RenderInputError, build_sources, colour_gains, iter_frames, load_textures
 from pipeline.shotdir import ShotDir
@@ -58,20 +64,59 @@ def _luma_run(renderer: Renderer, path: VirtualPath) -> tuple[np.ndarray, list[n
     return np.array(lum), keep
 
 
+def render_peak_rss(shot: Path, output: Path, n_frames: int, proxies: str = "depth") -> dict:
+    """The render stage as ``freezeframe render`` runs it (depth stage, planning threads, encoder),
+    in a child process of its own, and that child's peak resident memory (``bench.common.run_measured``).
+
+    Returns:
+        ``{"peak_rss_mb", "process", "proxies", "wall_s", "cpu_s", "fps_render", "stages_s",
+        "size_wh", "frame_count"}``.
+
+    Raises:
+        RuntimeError: the render failed (its last output lines in the message).
+    """
+    cmd = freezeframe_cmd("render", str(shot), "--output", str(output), "--frames", str(n_frames), "--proxies", proxies,
+                          "--json")
+    run = run_measured(cmd)
+    if run["returncode"] != 0:
+        raise RuntimeError(f"freezeframe render {shot} failed ({run['returncode']}): {run['stderr'][-2000:]}")
+    res = json.loads(run["stdout"])
+    peak = run["peak_rss_mb"]
+    return {"peak_rss_mb": round(peak, 1) if peak is not None else None,
+            "process": f"child: freezeframe render SHOT --frames {n_frames} --proxies {proxies}",
+            "proxies": res.get("proxies", proxies), "wall_s": round(run["wall_s"], 2), "cpu_s": round(run["cpu_s"], 2),
+            "fps_render": res.get("fps_render"), "stages_s": res.get("stages_s"), "size_wh": res.get("size_wh"),
+            "frame_count": res.get("frame_count")}
+
+
+def _common_size_wh(tex: dict[str, dict[str, np.ndarray]]) -> tuple[int, int]:
+    """The textures' most common (W, H), as ``freezeframe render`` sizes its frames."""
+    sizes = Counter(t["bg"].shape[1::-1] for t in tex.values())
+    return tuple(int(v) for v in sizes.most_common(1)[0][0])
+
+
 def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, threads: int = 1,
                  exposure_spread: float = 0.15, out: str | Path | None = None, subject: str = "person",
-                 motion_speed: float = 1.0) -> dict:
-    """Renderer speed on the simulated rig and the colour-match check.
+                 motion_speed: float = 1.0, shot_dir: str | Path | None = None, rss_proxies: str = "depth") -> dict:
+    """Renderer speed on the simulated rig (or a shot folder), its peak memory and the colour-match check.
+
+    Args:
+        size_wh, n_cameras, subject, motion_speed: the simulated rig's shot (true geometry and textures).
+        shot_dir: a shot folder instead (``geometry.json``, ``textures/``: e.g. ``freezeframe process``'s):
+            copied first (the render writes into it), frames of its textures' size, and the colour
+            check on its own exposures (no gains applied: ``applied_gains`` and
+            ``residual_gain_error`` are None).
+        rss_proxies: the proxies of the child render that ``peak_rss_mb`` measures.
 
     Returns:
         ``{"fps", "encode_ms_per_frame", "plan_ms_per_frame", "size_wh", "frames", "threads",
-        "colour_match": {...brightness steps per variant...}, "video", ...}``.
+        "peak_rss_mb" (the child render's), "peak_rss" (its details), "bench_peak_rss_mb" (this
+        process, simulator included), "colour_match": {...brightness steps per variant...},
+        "video", "shot", ...}``.
     """
     import shutil
     import tempfile
 
-    from sim.shot import make_sim_shot
-    from sim.truth import load_truth
     from viewsynth.video import H264Writer
 
     prev_threads = cv2.getNumThreads()
@@ -83,16 +128,26 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             root = Path(td)
         else:
             root = Path(out)
-        shot = root / "sim_shot"
         t0 = time.perf_counter()
-        make_sim_shot(shot, n_cameras=n_cameras, image_size_wh=tuple(size_wh), seed=0, subject=subject,
-                      motion_speed=motion_speed)
+        if shot_dir is None:
+            from sim.shot import make_sim_shot
+            from sim.truth import load_truth
+
+            shot = root / "sim_shot"
+            make_sim_shot(shot, n_cameras=n_cameras, image_size_wh=tuple(size_wh), seed=0, subject=subject,
+                          motion_speed=motion_speed)
+            truth = load_truth(shot)
+            geo = geometry_from_truth(truth)
+            geo.save(shot)
+            write_truth_textures(shot, truth)
+        else:
+            shot, truth = root / "shot", None
+            shutil.copytree(shot_dir, shot, dirs_exist_ok=True)
+            geo = ShotGeometry.load(shot)
         sim_s = time.perf_counter() - t0
-        truth = load_truth(shot)
-        geo = geometry_from_truth(truth)
-        geo.save(shot)
-        write_truth_textures(shot, truth)
         tex = load_textures(shot, geo.order)
+        if shot_dir is not None:
+            size_wh = _common_size_wh(tex)
 
         # --- speed: plan once, then render all frames (no encoding), then encode them
         views = build_sources(geo, tex, colour_gains(geo, tex, geo.order, False)[0])
@@ -120,13 +175,19 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
                 w.write(f)
         encode_s = w.encode_s
         del frames
+        # --- memory: the render stage alone, in a child process (before the colour check rewrites textures/)
+        rss = render_peak_rss(shot, root / f"render_{rss_proxies}.mp4", n_frames, rss_proxies)
 
         # --- colour match: cameras with different exposures (phones meter each shot differently)
-        rng = np.random.default_rng(7)
-        cam_gain = {c: np.full(3, 1.0 + rng.uniform(-exposure_spread, exposure_spread)) * rng.uniform(0.97, 1.03, 3)
-                    for c in geo.order}
-        write_truth_textures(shot, truth, cam_gain)
-        tex_g = load_textures(shot, geo.order)
+        cam_gain = None
+        if truth is not None:
+            rng = np.random.default_rng(7)
+            cam_gain = {c: np.full(3, 1.0 + rng.uniform(-exposure_spread, exposure_spread)) * rng.uniform(0.97, 1.03, 3)
+                        for c in geo.order}
+            write_truth_textures(shot, truth, cam_gain)
+            tex_g = load_textures(shot, geo.order)
+        else:  # a real shot: its cameras' own exposures
+            tex_g = tex
         fitted, _ = colour_gains(geo, tex_g, geo.order, False)
         variants = {}
         for name, blend, match in (("nearest_no_match", "nearest", False), ("two_no_match", "two", False),
@@ -135,8 +196,10 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             lum, _ = _luma_run(Renderer(v, geo.cylinder, blend=blend), path)
             variants[name] = {k: round(x, 3) for k, x in brightness_jumps(lum, path.switch_frames()).items()}
         # how well the fitted gains undo the applied exposures (up to a common factor)
-        ratio = np.array([fitted[c] * cam_gain[c] for c in geo.order])
-        spread = float(np.max(np.abs(ratio / np.exp(np.log(ratio).mean(axis=0)) - 1.0)))
+        spread = None
+        if cam_gain is not None:
+            ratio = np.array([fitted[c] * cam_gain[c] for c in geo.order])
+            spread = round(float(np.max(np.abs(ratio / np.exp(np.log(ratio).mean(axis=0)) - 1.0))), 4)
         res = {
             "fps": round(len(path) / render_s, 1),
             "encode_ms_per_frame": round(1000 * encode_s / len(path), 2),
@@ -147,13 +210,17 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
             "plan_ms_per_frame": round(1000 * plan_s / len(path), 2),
             "plan_mb": round(plan_mb, 1),
-            "size_wh": list(size_wh), "frames": len(path), "cameras": n_cameras, "threads": int(threads),
+            "size_wh": list(size_wh), "frames": len(path), "cameras": len(geo.order), "threads": int(threads),
+            # MiB: the child render's peak (the figure of this case); this process's includes the simulator
+            "peak_rss_mb": rss["peak_rss_mb"], "peak_rss": rss,
+            "bench_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),  # KiB on Linux
+            "shot": str(shot_dir) if shot_dir is not None else None,
             "encoder": "libx264 yuv420p crf 20 preset superfast (PyAV)",
             "sim_shot_s": round(sim_s, 2),
             "colour_match": {
-                "exposure_spread": exposure_spread,
-                "applied_gains": {c: np.round(g, 4).tolist() for c, g in cam_gain.items()},
-                "residual_gain_error": round(spread, 4),
+                "exposure_spread": exposure_spread if cam_gain is not None else None,
+                "applied_gains": {c: np.round(g, 4).tolist() for c, g in cam_gain.items()} if cam_gain is not None else None,
+                "residual_gain_error": spread,
                 "switch_frames": path.switch_frames().tolist(),
                 "brightness_steps": variants,
             },
@@ -176,18 +243,22 @@ class BenchRenderConfig(SubjectOptions):
     threads: int = 1  # OpenCV threads (1: one core)
     exposure_spread: float = 0.15  # per-camera exposure gains drawn in 1 +- this
     out: str | None = None  # keep the simulated shot and videos here
+    shot: str | None = None  # a shot folder instead of the simulated rig (frames of its textures' size)
     json: bool = False
 
 
 def main(args: BenchRenderConfig) -> int:
     res = bench_render(tuple(args.size), args.cameras, args.frames, args.threads, args.exposure_spread, args.out,
-                       args.subject, args.motion_speed)
+                       args.subject, args.motion_speed, shot_dir=args.shot)
     if args.json:
         print(json.dumps(res, indent=2))
     else:
         st = res["colour_match"]["brightness_steps"]
         print(f"render {res['size_wh'][0]}x{res['size_wh'][1]}: {res['fps']} fps on {res['threads']} thread(s) ({res['fps_cpu']} per CPU second) "
               f"(planning {res['plan_ms_per_frame']} ms/frame once per path), encoding {res['encode_ms_per_frame']} ms/frame")
+        rss = res["peak_rss"]
+        print(f"peak memory of the render stage ({rss['process']}): {res['peak_rss_mb']} MiB; "
+              f"{rss['fps_render']} fps, {rss['wall_s']} s wall")
         for k, v in st.items():
             print(f"  {k:18s} brightness step at switches: mean {v['switch_mean']:.2f}, max {v['switch_max']:.2f}; "
                   f"largest step anywhere {v['overall_max']:.2f} (luma 0..255)")

@@ -106,6 +106,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--exposure-spread", type=float, default=0.15,
                    help="for the colour-match check: per-camera exposure gains drawn in 1 +- this (default 0.15)")
     p.add_argument("--out", default=None, help="keep the simulated shot and videos in this folder")
+    p.add_argument("--shot", default=None, metavar="DIR",
+                   help="a shot folder (geometry.json, textures/; e.g. freezeframe process's) instead of the "
+                        "simulated rig: copied, frames of its textures' size, the colour check on its own exposures")
     add_subject_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=command("bench.render", "BenchRenderConfig"))

@@ -122,7 +122,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--profile", default="lan")
     p.add_argument("--runs", type=int, default=3, help="repeat the whole measurement and report medians (default 3)")
-    p.add_argument("--proxies", choices=[*PROXIES, *PROXY_ALIASES], default="depth", help=PROXIES_HELP)
+    p.add_argument("--proxies", nargs="+", choices=[*PROXIES, *PROXY_ALIASES], default=["depth", "cylinder"],
+                   help="one rig per value in each run, compared in the same run (default: depth cylinder); "
+                        "the first value's shots are cold/warm. " + PROXIES_HELP)
     add_subject_args(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=command("bench.pipeline", "BenchPipelineConfig"))
