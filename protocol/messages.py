@@ -20,6 +20,8 @@ import numpy as np
 
 from protocol.codec import pack, unpack
 from protocol.constants import (
+    CLIP_AFTER_S,
+    CLIP_BEFORE_S,
     MAX_CLIP_CHUNK_BYTES,
     MAX_CLIP_CHUNKS,
     MAX_CLIP_FRAMES,
@@ -353,7 +355,9 @@ class StoreListing:
 WEB_PROTOCOL_VERSION = 1                     # the page's protocol; a page of another version is refused
 WEB_UPLOAD_CHUNK_BYTES = 256 * 1024          # the page sends the photo in binary messages of at most this
 WEB_MAX_UPLOAD_BYTES = MAX_FRAME_BYTES - 256 * 1024   # room left for the Frame's other fields
-WEB_CAPTURE_MODES = ("auto", "still", "stream")
+WEB_CAPTURE_MODES = ("auto", "still", "stream", "clip")
+WEB_MAX_CLIP_BYTES = 64 * 1024 * 1024        # a page's clip upload (and the ring of frames it keeps) at most this
+WEB_STAMP_SOURCES = ("captureTime", "expectedDisplayTime", "performance.now")   # how a clip frame was stamped
 WEB_UPLOAD_STATES = ("go", "received", "stored", "refused")
 
 
@@ -379,6 +383,7 @@ class WebWelcome:
     max_width: int = 0                      # downscale wider photos to this (0 = never)
     chunk_bytes: int = WEB_UPLOAD_CHUNK_BYTES
     max_upload_bytes: int = WEB_MAX_UPLOAD_BYTES
+    max_clip_bytes: int = WEB_MAX_CLIP_BYTES   # a clip upload at most this (the page bounds its ring of frames by it)
 
 
 @message("web_rig")
@@ -437,9 +442,11 @@ class WebShoot:
     capture_at_us: int                      # host clock: the instant
     deadline_us: int                        # host clock: later frames are missing
     host_from_local_us: int                 # the offset to apply at the instant (drift included)
-    capture: str = "auto"                   # auto, still or stream for this shot
+    capture: str = "auto"                   # auto, still, stream or clip for this shot
     jpeg_quality: int = 92
     max_width: int = 0                      # 0 = keep the size
+    clip_before_s: float = CLIP_BEFORE_S    # clip: the window is capture_at - before .. capture_at + after
+    clip_after_s: float = CLIP_AFTER_S
 
 
 @message("web_upload_begin")
@@ -456,6 +463,28 @@ class WebUploadBegin:
     host_from_local_us: int = 0             # the offset the page applied
     attempt: int = 1                        # >1: sent again after a reconnect or a refusal
     evidence: dict = field(default_factory=dict)   # the page's raw timing (frame times, takePhoto window, ...)
+
+
+@message("web_clip_begin")
+class WebClipBegin:
+    """A clip (``capture: clip``): the frames of the window, JPEG, as binary messages after this one."""
+
+    shot: str
+    size_bytes: int                         # the JPEGs' total length; the binary messages that follow add up to it
+    image_size_wh: list[int]                # pixels of every frame
+    capture_at_us: int                      # host clock: the shot's instant
+    host_from_local_us: int                 # the offset the page applied to place the window
+    clip_before_s: float                    # the window the page cut: capture_at - before .. capture_at + after
+    clip_after_s: float
+    frame_local_us: list[int]               # browser clock per frame: its stamp (stamp_source says which)
+    frame_bytes: list[int]                  # per frame: its JPEG's length, in order (the binary messages concatenate them)
+    stamp_source: list[str]                 # per frame: one of WEB_STAMP_SOURCES (captureTime and expectedDisplayTime
+                                            #   from requestVideoFrameCallback; performance.now: the grab, no callback)
+    stamp_uncertainty_us: list[int]         # per frame: 1-sigma of the stamp itself, on top of the clock's (0: captureTime)
+    presented_frames: list[int] = field(default_factory=list)   # per frame: the callback's presentedFrames (or the
+                                            #   grab's count without it); empty = not known
+    attempt: int = 1                        # >1: sent again after a reconnect
+    evidence: dict = field(default_factory=dict)   # the ring's record (frames skipped, evicted, encode times, ...)
 
 
 @message("web_upload_state")
@@ -597,7 +626,7 @@ CONSOLE_GATEWAY_MESSAGES = (ConsoleWelcome, ConsoleState, ConsoleGalleryList, Co
 
 
 WEB_PAGE_MESSAGES = (WebHello, WebCamera, WebClockRequest, WebClockDone, WebUploadBegin, WebPageEvent,
-                     WebPreviewBegin, WebSettingsReply)
+                     WebPreviewBegin, WebSettingsReply, WebClipBegin)
 WEB_GATEWAY_MESSAGES = (WebWelcome, WebRig, WebBurst, WebClockReply, WebSync, WebShoot, WebUploadState, WebResult,
                         WebError, WebPreviewRequest, WebCameraSettings)
 JSON_MESSAGES = WEB_PAGE_MESSAGES + WEB_GATEWAY_MESSAGES + CONSOLE_PAGE_MESSAGES + CONSOLE_GATEWAY_MESSAGES
@@ -613,6 +642,8 @@ def _check_web(msg) -> None:
             raise ProtocolError(f"web_upload_begin.capture_mode {msg.capture_mode!r} is not still or stream")
         if msg.size_bytes <= 0:
             raise ProtocolError("web_upload_begin.size_bytes must be positive")
+    if isinstance(msg, WebClipBegin):
+        _check_web_clip(msg)
     if isinstance(msg, (WebWelcome, WebShoot)) and msg.capture not in WEB_CAPTURE_MODES:
         raise ProtocolError(f"{msg.TYPE}.capture {msg.capture!r} is not one of {WEB_CAPTURE_MODES}")
     if isinstance(msg, WebUploadState) and msg.state not in WEB_UPLOAD_STATES:
@@ -640,6 +671,27 @@ def _check_web(msg) -> None:
         _check_render_options("console_render", msg.duration_s, msg.speed, msg.easing)
     if isinstance(msg, (WebCameraSettings, WebSettingsReply)):
         _check_settings(msg)
+
+
+def _check_web_clip(msg: WebClipBegin) -> None:
+    n = len(msg.frame_local_us)
+    if not 1 <= n <= MAX_CLIP_FRAMES:
+        raise ProtocolError(f"web_clip_begin carries {n} frames, outside 1..{MAX_CLIP_FRAMES}")
+    lists = {"frame_bytes": msg.frame_bytes, "stamp_source": msg.stamp_source,
+             "stamp_uncertainty_us": msg.stamp_uncertainty_us, "presented_frames": msg.presented_frames or [0] * n}
+    for name, values in lists.items():
+        if len(values) != n:
+            raise ProtocolError(f"web_clip_begin: {n} frames but {len(values)} {name}")
+    if any(b <= 0 for b in msg.frame_bytes) or sum(msg.frame_bytes) != msg.size_bytes:
+        raise ProtocolError(f"web_clip_begin.frame_bytes must be positive and add up to size_bytes {msg.size_bytes}")
+    if any(s not in WEB_STAMP_SOURCES for s in msg.stamp_source) or any(u < 0 for u in msg.stamp_uncertainty_us):
+        raise ProtocolError(f"web_clip_begin: a stamp_source not in {WEB_STAMP_SOURCES} or a negative uncertainty")
+    if len(msg.image_size_wh) != 2 or not all(0 < v <= MAX_IMAGE_SIDE_PX for v in msg.image_size_wh):
+        raise ProtocolError(f"web_clip_begin.image_size_wh {msg.image_size_wh} must be two sizes in 1..{MAX_IMAGE_SIDE_PX} px")
+    if not (msg.clip_before_s >= 0 and msg.clip_after_s >= 0
+            and (msg.clip_before_s + msg.clip_after_s) * 1e9 <= MAX_CLIP_WINDOW_NS):
+        raise ProtocolError(f"web_clip_begin window -{msg.clip_before_s:g} .. +{msg.clip_after_s:g} s must span at most "
+                            f"{MAX_CLIP_WINDOW_NS / 1e9:g} s")
 
 
 def encode_json(msg) -> str:

@@ -24,7 +24,7 @@
     welcome: null, rigUp: false, rigText: "", sync: null, camera: null, cameraError: "", activity: null,
     pending: {}, uploading: null, fatal: null, lost: 0, uploads: 0, reconnects: 0, everConnected: false,
     history: [], results: [], debug: Object.assign({}, TEST.debug || {}),
-    previews: 0, lock: {}, settingsReplies: [],
+    previews: 0, lock: {}, settingsReplies: [], uploadTimes: {},
   };
 
   const localUs = () => Math.round((performance.timeOrigin + performance.now()) * 1000);
@@ -346,6 +346,7 @@
     try { await v.play(); } catch (e) { /* autoplay of a muted stream: allowed */ }
     ff.imageCapture = "ImageCapture" in window ? new window.ImageCapture(track) : null;
     startFrameClock(v);
+    if (ff.welcome && ff.welcome.capture === "clip") startRing(v);
     const s = track.getSettings();
     ff.camera = { size: [s.width || v.videoWidth, s.height || v.videoHeight], label: track.label || "" };
     $("nocam").hidden = true;
@@ -367,6 +368,7 @@
       frames.push(f);
       if (frames.length > 16) frames.shift();
       if (grab) grab(f, v);
+      if (ring.on) ringGrab(v, now, md);
       v.requestVideoFrameCallback(cb);
     };
     v.requestVideoFrameCallback(cb);
@@ -462,7 +464,8 @@
     el.hidden = false;
     const tick = () => {
       const left = (targetUs - localUs()) / 1e6;
-      el.textContent = left > 0 ? `${left.toFixed(1)} s` : "now";
+      const text = left > 0 ? `${left.toFixed(1)} s` : "now";
+      if (el.textContent !== text) el.textContent = text;   // a layout and paint only when it changes
       if (left <= 0) clearInterval(countdownTimer);
     };
     tick();
@@ -471,6 +474,7 @@
 
   async function onShoot(m) {
     if (!ff.camera) { pageEvent("error", "no-camera", `trigger of shot ${m.shot} arrived but the page has no camera`); return; }
+    if (m.capture === "clip") { onClipShoot(m); return; }
     const wanted = captureOverride || m.capture;
     const mode = wanted === "stream" || !ff.imageCapture ? "stream" : "still";
     const targetUs = m.capture_at_us - m.host_from_local_us;
@@ -532,6 +536,163 @@
     beginUpload(m.shot);
   }
 
+  // -- clips (capture: clip, docs/clips.md) ------------------------------------------------
+  // A ring of the stream's recent frames as JPEG blobs, each stamped on the page's clock; on a clip
+  // trigger the page waits for the after-window and sends the window's frames (web_clip_begin, then
+  // the JPEGs back to back as binary messages). The ring runs once the gateway says capture "clip"
+  // or a clip shot came (encoding every frame costs a phone's CPU: a page of a still rig does not).
+  const RING_SPAN_US = 2000000;    // kept this long: the default 1 s before-window and a trigger's lead
+  const RING_MAX_FRAMES = 600;
+  const RING_IN_FLIGHT = 3;        // JPEG encodes at once; a frame that comes meanwhile is skipped (counted)
+  const ring = { on: false, frames: [], bytes: 0, inFlight: 0, grabs: 0, skipped: 0, evicted: 0, failed: 0,
+    encodeMs: [], spanUs: RING_SPAN_US, holds: new Map(), canvas: null, startedUs: 0, timer: null };
+  ff.ring = ring;
+  const hasFrameCallback = "requestVideoFrameCallback" in HTMLVideoElement.prototype;
+  const toLocalUs = (perfMs) => Math.round((performance.timeOrigin + perfMs) * 1000);
+
+  function startRing(v) {
+    if (ring.on) return;
+    ring.on = true;
+    ring.startedUs = localUs();
+    event(`recording a ring of video frames for clips${hasFrameCallback ? "" : " (no requestVideoFrameCallback: " +
+      "frames stamped at the grab)"}`);
+    if (!hasFrameCallback) {   // grab at the stream's rate: a frame may repeat or be missed, stamped at the grab
+      const fps = (ff.stream && ff.stream.getVideoTracks()[0].getSettings().frameRate) || 30;
+      ring.timer = setInterval(() => ringGrab(v, performance.now(), null), 1000 / fps);
+    }
+  }
+
+  function ringPeriodUs() {
+    const f = ring.frames;
+    const d = [];
+    for (let i = Math.max(1, f.length - 16); i < f.length; i += 1) d.push(f[i].local_us - f[i - 1].local_us);
+    d.sort((a, b) => a - b);
+    return d.length ? Math.max(1000, d[Math.floor(d.length / 2)]) : 33333;
+  }
+
+  function clipStamp(now, md, periodUs) {
+    // The frame's capture on the page's clock: the camera's own time where the browser gives it;
+    // else when it will be shown (captured before that: a frame period's uncertainty); else the grab.
+    if (md && typeof md.captureTime === "number") return { us: toLocalUs(md.captureTime), source: "captureTime", unc: 0 };
+    if (md) return { us: toLocalUs(md.expectedDisplayTime), source: "expectedDisplayTime", unc: periodUs };
+    return { us: toLocalUs(now), source: "performance.now", unc: periodUs };
+  }
+
+  function ringGrab(v, now, md) {
+    if (!v.videoWidth) return;
+    ring.grabs += 1;
+    if (ring.inFlight >= RING_IN_FLIGHT) { ring.skipped += 1; return; }
+    const st = clipStamp(now, md, ringPeriodUs());
+    const n = md ? md.presentedFrames : ring.grabs;
+    const c = ring.canvas || (ring.canvas = document.createElement("canvas"));
+    const w = v.videoWidth; const h = v.videoHeight;   // the stream's size
+    if (c.width !== w || c.height !== h) { c.width = w; c.height = h; }
+    const t0 = performance.now();
+    c.getContext("2d").drawImage(v, 0, 0);
+    ring.inFlight += 1;
+    const quality = Math.min(1, Math.max(0.01, ((ff.welcome && ff.welcome.jpeg_quality) || 92) / 100));
+    c.toBlob((blob) => {   // the canvas is copied at the call: the next grab may draw meanwhile
+      ring.inFlight -= 1;
+      ring.encodeMs.push(performance.now() - t0);
+      if (ring.encodeMs.length > 64) ring.encodeMs.shift();
+      if (!blob) { ring.failed += 1; return; }
+      const f = { local_us: st.us, source: st.source, unc_us: st.unc, n, blob, w, h };
+      ring.frames.push(f);
+      ring.bytes += blob.size;
+      const k = ring.frames.length;
+      if (k > 1 && ring.frames[k - 2].local_us > f.local_us) ring.frames.sort((a, b) => a.local_us - b.local_us);
+      ringEvict();
+    }, "image/jpeg", quality);
+  }
+
+  function ringEvict() {
+    const capBytes = (ff.welcome && ff.welcome.max_clip_bytes) || 64 * 1024 * 1024;
+    const holdUs = Math.min(Infinity, ...ring.holds.values());   // the earliest window of a clip being cut
+    const oldestUs = Math.min(localUs() - ring.spanUs, holdUs);
+    const f = ring.frames;
+    while (f.length && (ring.bytes > capBytes || f.length > RING_MAX_FRAMES || f[0].local_us < oldestUs)) {
+      const old = f.shift();
+      ring.bytes -= old.blob.size;
+      if (old.local_us >= holdUs) ring.evicted += 1;   // a frame of a window, dropped for memory
+    }
+  }
+
+  async function captureClip(m, targetUs) {
+    const arrivedUs = localUs();
+    startRing($("preview"));   // not recording yet: the clip starts at the trigger's arrival
+    const beforeUs = Math.round(m.clip_before_s * 1e6);
+    const startUs = targetUs - beforeUs;
+    const endUs = targetUs + Math.round(m.clip_after_s * 1e6);
+    ring.spanUs = Math.max(ring.spanUs, beforeUs + RING_SPAN_US / 2);   // later shots keep a longer ring
+    const oldestUs = ring.frames.length ? ring.frames[0].local_us : null;
+    const counts = { skipped: ring.skipped, evicted: ring.evicted, grabs: ring.grabs };
+    const hold = {};
+    ring.holds.set(hold, startUs);
+    try {
+      for (;;) {   // the after-window, a frame period or two for its last frame, then the encodes in flight
+        const leftMs = (endUs + 2 * ringPeriodUs() - localUs()) / 1000;
+        if (leftMs <= 0) break;
+        await sleep(Math.min(250, Math.max(5, leftMs)));
+      }
+      const until = performance.now() + 2000;
+      while (ring.inFlight && performance.now() < until) await sleep(10);
+    } finally {
+      ring.holds.delete(hold);
+    }
+    const inWindow = ring.frames.filter((f) => f.local_us >= startUs && f.local_us <= endUs);
+    if (!inWindow.length) throw new Error("no video frame in the clip's window");
+    const ref = inWindow.reduce((a, b) => (Math.abs(b.local_us - targetUs) < Math.abs(a.local_us - targetUs) ? b : a));
+    const picked = inWindow.filter((f) => f.w === ref.w && f.h === ref.h);   // the size changed (rotation): one size
+    const enc = [...ring.encodeMs].sort((a, b) => a - b);
+    return { picked, ref, evidence: {
+      stamp: hasFrameCallback ? "requestVideoFrameCallback" : "performance.now() at the grab: this browser has no " +
+        "requestVideoFrameCallback (a frame may repeat or be missed; its capture was up to a frame period before)",
+      window_start_local_us: startUs, window_end_local_us: endUs, trigger_arrived_local_us: arrivedUs,
+      ring_started_local_us: ring.startedUs, ring_oldest_at_trigger_local_us: oldestUs,
+      frames_in_window: inWindow.length, frames_of_another_size: inWindow.length - picked.length,
+      grabs: ring.grabs - counts.grabs, skipped_busy: ring.skipped - counts.skipped,
+      evicted_for_memory: ring.evicted - counts.evicted, encode_ms_median: enc.length ? enc[enc.length >> 1] : null,
+      frame_period_us: ringPeriodUs(), ring_frames: ring.frames.length, ring_bytes: ring.bytes } };
+  }
+
+  async function onClipShoot(m) {
+    const targetUs = m.capture_at_us - m.host_from_local_us;
+    $("shot").textContent = `${m.shot} (clip, ${m.clip_before_s} s before and ${m.clip_after_s} s after)`;
+    $("result").hidden = true;
+    activity("armed", "recording the clip", "warn", `shot ${m.shot}: hold still`);
+    countdown(targetUs);
+    let r;
+    try {
+      r = await captureClip(m, targetUs);
+    } catch (e) {
+      $("countdown").hidden = true;
+      const text = `clip of shot ${m.shot} failed: ${e.message}`;
+      activity("failed", "capture failed", "err", text);
+      pageEvent("error", "capture-failed", text);
+      return;
+    }
+    $("countdown").hidden = true;
+    const p = r.picked;
+    const blob = new Blob(p.map((f) => f.blob), { type: "application/octet-stream" });
+    const photo = $("photo");
+    photo.src = URL.createObjectURL(r.ref.blob);
+    photo.hidden = false;
+    ff.pending[m.shot] = {
+      kind: "clip", blob, attempts: 0, inFlight: false,
+      begin: { shot: m.shot, image_size_wh: [r.ref.w, r.ref.h], capture_at_us: m.capture_at_us,
+        host_from_local_us: m.host_from_local_us, clip_before_s: m.clip_before_s, clip_after_s: m.clip_after_s,
+        frame_local_us: p.map((f) => f.local_us), frame_bytes: p.map((f) => f.blob.size),
+        stamp_source: p.map((f) => f.source), stamp_uncertainty_us: p.map((f) => f.unc_us),
+        presented_frames: p.map((f) => f.n),
+        evidence: { ...r.evidence, jpeg_quality: (ff.welcome && ff.welcome.jpeg_quality) || 92,
+          requested_jpeg_quality: m.jpeg_quality, wall_minus_perf_us: wallMinusPerfUs(), page_version: ff.version,
+          cross_origin_isolated: !!window.crossOriginIsolated } },
+    };
+    activity("captured", "clip recorded", "ok", `shot ${m.shot}: ${p.length} frames ${r.ref.w}\u00d7${r.ref.h}, ` +
+      `${(blob.size / 2 ** 20).toFixed(1)} MiB`);
+    beginUpload(m.shot);
+  }
+
   // -- upload ----------------------------------------------------------------------------
   function beginUpload(shot) {
     const p = ff.pending[shot];
@@ -539,7 +700,9 @@
     p.attempts += 1;
     p.inFlight = true;
     ff.uploading = { shot, sent: 0 };
-    send({ type: "web_upload_begin", ...p.begin, size_bytes: p.blob.size, attempt: p.attempts });
+    send({ type: p.kind === "clip" ? "web_clip_begin" : "web_upload_begin", ...p.begin, size_bytes: p.blob.size,
+      attempt: p.attempts });
+    ff.uploadTimes[shot] = { begin_ms: performance.now() };
     activity("uploading", "uploading\u2026", "busy", `shot ${shot}: ${(p.blob.size / 1024).toFixed(0)} KiB` +
       (p.attempts > 1 ? ` (attempt ${p.attempts})` : ""));
   }
@@ -565,6 +728,7 @@
   function onUploadState(m) {
     const p = ff.pending[m.shot];
     if (m.state === "go") { sendChunks(m.shot); return; }
+    if (ff.uploadTimes[m.shot]) ff.uploadTimes[m.shot][`${m.state}_ms`] = performance.now();
     if (m.state === "received") {
       activity("received", "uploaded to the gateway", "busy", `shot ${m.shot}: on its way to the host`);
       return;

@@ -23,9 +23,11 @@ def register(sub, bench_sub) -> None:
     g = p.add_argument_group("browser cameras")
     g.add_argument("--width", type=int, default=1920, help="ideal capture width asked of the phone (px)")
     g.add_argument("--height", type=int, default=1080, help="ideal capture height asked of the phone (px)")
-    g.add_argument("--capture", choices=["auto", "still", "stream"], default="auto",
+    g.add_argument("--capture", choices=["auto", "still", "stream", "clip"], default="auto",
                    help="auto: ImageCapture.takePhoto where the browser has it, else the video frame nearest the "
-                        "instant; still; stream (a page may override with ?capture=...)")
+                        "instant; still; stream (a page may override these with ?capture=...); clip: the pages keep "
+                        "a ring of their video frames and send the window around each trigger (a shot's own "
+                        "capture_mode wins, as for camera nodes; docs/clips.md)")
     g.add_argument("--jpeg-quality", type=int, default=92)
     g.add_argument("--max-width", type=int, default=0, help="downscale wider photos to this width (0 = never)")
     g.add_argument("--max-upload-mb", type=float, default=16.0, help="refuse larger photo uploads (MiB)")

@@ -54,7 +54,7 @@ class WebConfig(NodeOptions):
     no_qr: bool = False
     width: int = 1920                # ideal capture size asked of the phone (px)
     height: int = 1080
-    capture: str = "auto"            # auto | still | stream
+    capture: str = "auto"            # auto | still | stream | clip
     jpeg_quality: int = 92
     max_width: int = 0               # px; 0 = never downscale
     max_upload_mb: float = 16.0      # MiB

@@ -16,7 +16,7 @@ import numpy as np
 from protocol.clock import ClockEstimate, ClockEstimator
 from protocol.constants import MAX_IMAGE_SIDE_PX, NS_PER_S
 from protocol.errors import ProtocolError
-from protocol.messages import ClockReport, Frame, Shoot, WebSync, WebUploadBegin
+from protocol.messages import ClockReport, Frame, Shoot, WebClipBegin, WebSync, WebUploadBegin
 
 # A browser's exchanges jitter by milliseconds (event loop, timer coarsening): fit a drift only
 # over a window this long, where it is pinned; shorter windows take the weighted mean.
@@ -33,8 +33,9 @@ def browser_estimator() -> ClockEstimator:
 
 @dataclass
 class Upload:
-    begin: WebUploadBegin
+    begin: WebUploadBegin | WebClipBegin            # a photo, or a clip's frames (nodes.web.clipupload)
     buf: bytearray = field(default_factory=bytearray)
+    begin_host_ns: int = 0                          # host clock: when the begin arrived (0 = not synced)
 
 
 @dataclass

@@ -18,14 +18,17 @@ from pathlib import Path
 
 from websockets.exceptions import ConnectionClosed
 
+from nodes.clip import clip_window_s
 from nodes.runtime import Node
 from nodes.runtime.clocksync import HostClockSync
 from nodes.web.camctl import BrowserControls
 from nodes.web.cams import WebCam, browser_sync
+from nodes.web.clipupload import WebClips
 from nodes.web.https import LoopThread
 from protocol.clock import SystemClock
 from protocol.constants import CAMERA_RESEND_PERIOD_NS, NS_PER_MS
 from protocol.messages import (
+    WEB_CAPTURE_MODES,
     WEB_MAX_UPLOAD_BYTES,
     Frame,
     FrameAck,
@@ -70,6 +73,7 @@ class Gateway:
         self._tokens: dict[str, object] = {}   # cam -> liveliness token; the rig thread's alone
         self._resend: asyncio.Task | None = None
         self.controls = BrowserControls(self)      # the console's previews and settings for the browser cameras
+        self.clips = WebClips(self)                # the browser cameras' clips, until the host holds them
 
     # -- threads and the loop -----------------------------------------------------------
     def _soon(self, fn, *args) -> None:
@@ -137,6 +141,7 @@ class Gateway:
         node.subscribe(f"{keys.root}/shot/*/ack/*", lambda m, k: self._soon(self.on_ack, m), FrameAck)
         node.subscribe(keys.result_all, lambda m, k: self._soon(self.on_result, m), Result)
         self.controls.attach(node)
+        self.clips.attach(node)
         sync = HostClockSync(node, self.clock)
         asyncio.run_coroutine_threadsafe(self._attached(node, sync), self.server.loop).result(10)
         threading.Thread(target=sync.run, args=(self.config.resync_s, lambda: self._soon(self.update_rig_state)),
@@ -159,6 +164,7 @@ class Gateway:
             self.undeclare(c)
         if self._resend is not None:
             self._resend.cancel()
+        self.clips.detach()
         self.node = None
         self.sync = None
         self.hosts.clear()
@@ -169,6 +175,8 @@ class Gateway:
         host = key.rsplit("/", 1)[-1]
         (self.hosts.add if alive else self.hosts.discard)(host)
         log.info("host %s %s", host, "is up" if alive else "left")
+        if alive:
+            self.clips.host_back()
         self.update_rig_state()
 
     # -- liveliness of the browser cameras (tokens live on the rig thread) -------------------
@@ -202,12 +210,13 @@ class Gateway:
         # the offset at the instant (drift included), found on the browser's clock
         offset_ns = c.estimator.local_from_host_ns(msg.capture_at_ns)[1].host_from_local_ns
         capture = msg.settings.get("capture_mode", self.config.capture)
-        if capture not in ("auto", "still", "stream"):
+        if capture not in WEB_CAPTURE_MODES:
             capture = self.config.capture
         self.send(c.ws, WebShoot(msg.shot, msg.capture_at_ns // 1000, msg.deadline_ns // 1000,
                                  int(round(offset_ns / 1000)), capture,
                                  int(msg.settings.get("jpeg_quality", self.config.jpeg_quality)),
-                                 int(msg.settings.get("max_width", self.config.max_width))))
+                                 int(msg.settings.get("max_width", self.config.max_width)),
+                                 *clip_window_s(msg.settings)))
 
     def on_shoot(self, msg: Shoot) -> None:
         concerned = [c for c in self.cams.values() if (c.cam in msg.expected if msg.expected else c.ws is not None)]

@@ -25,11 +25,13 @@ from protocol.constants import CLOCK_BURST_GAP_NS, NS_PER_MS
 from protocol.errors import ProtocolError
 from protocol.messages import (
     SCHEMA_VERSION,
+    WEB_MAX_CLIP_BYTES,
     WEB_PAGE_MESSAGES,
     WEB_PROTOCOL_VERSION,
     WEB_UPLOAD_CHUNK_BYTES,
     WebBurst,
     WebCamera,
+    WebClipBegin,
     WebClockDone,
     WebClockReply,
     WebClockRequest,
@@ -136,12 +138,11 @@ class Pages:
             burst_task.cancel()
             self._closed(c, ws)
 
-    @staticmethod
-    def _upload_state(c: WebCam, shot: str) -> WebUploadState | None:
+    def _upload_state(self, c: WebCam, shot: str) -> WebUploadState | None:
         """What the gateway knows of a photo the page still holds (None: nothing)."""
         if shot in c.stored:
             return WebUploadState(shot, "stored", "stored at the host")
-        if shot in c.pending:
+        if shot in c.pending or self.gw.clips.holds(c, shot):
             return WebUploadState(shot, "received", "at the gateway, waiting for the host")
         if shot in c.refused:
             return WebUploadState(shot, "refused", f"the host refused the photo: {c.refused[shot]}")
@@ -231,20 +232,22 @@ class Pages:
         elif isinstance(msg, WebPageEvent):
             level = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}[msg.level]
             log.log(level, "%s page says (%s): %s", c.cam, msg.code, msg.message)
-        elif isinstance(msg, WebUploadBegin):
+        elif isinstance(msg, (WebUploadBegin, WebClipBegin)):
             await ws.send(encode_json(self._upload_begin(c, msg)))
         elif isinstance(msg, WebPreviewBegin):
             gw.controls.preview_begin(c, msg)
         elif isinstance(msg, WebSettingsReply):
             gw.controls.settings_reply(c, msg)
 
-    def _upload_begin(self, c: WebCam, msg: WebUploadBegin) -> WebUploadState:
-        limit = self.gw.max_upload_bytes
-        if msg.shot in c.stored or msg.shot in c.pending:
+    def _upload_begin(self, c: WebCam, msg: WebUploadBegin | WebClipBegin) -> WebUploadState:
+        clip = isinstance(msg, WebClipBegin)
+        limit = WEB_MAX_CLIP_BYTES if clip else self.gw.max_upload_bytes
+        if msg.shot in c.stored or msg.shot in c.pending or self.gw.clips.holds(c, msg.shot):
             return self._upload_state(c, msg.shot)
         if msg.size_bytes > limit:
-            text = (f"the photo is {msg.size_bytes / 2**20:.1f} MiB, over the gateway's limit of "
-                    f"{limit / 2**20:.1f} MiB: lower the resolution or raise --max-upload-mb")
+            text = (f"the {'clip' if clip else 'photo'} is {msg.size_bytes / 2**20:.1f} MiB, over the gateway's limit "
+                    f"of {limit / 2**20:.1f} MiB: lower the resolution or "
+                    f"{'shorten the window' if clip else 'raise --max-upload-mb'}")
             log.error("shot %s: upload from %s refused: %s", msg.shot, c.cam, text)
             c.refused[msg.shot] = text
             return WebUploadState(msg.shot, "refused", text)
@@ -252,7 +255,7 @@ class Pages:
             text = f"an upload of shot {c.upload.begin.shot} is still in progress"
             log.error("shot %s: upload from %s refused: %s", msg.shot, c.cam, text)
             return WebUploadState(msg.shot, "refused", text)
-        c.upload = Upload(msg)
+        c.upload = Upload(msg, begin_host_ns=self.gw.host_now_ns() or 0)
         return WebUploadState(msg.shot, "go", "", 0)
 
     async def _on_chunk(self, c: WebCam, ws: ServerConnection, data: bytes) -> None:
@@ -274,6 +277,9 @@ class Pages:
             await ws.send(encode_json(WebUploadState(up.begin.shot, "refused", text, got)))
             return
         jpeg = bytes(up.buf)
+        if isinstance(up.begin, WebClipBegin):
+            await self.gw.clips.received(c, ws, up, jpeg)
+            return
         try:
             size_wh = await asyncio.to_thread(validate_jpeg, jpeg, up.begin.image_size_wh)  # a full decode
             gateway = self.gw.sync.latest() if self.gw.sync is not None else None
