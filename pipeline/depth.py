@@ -36,7 +36,8 @@ CONF_STRIDE_PX = 4  # the confidence's agreement term every 4 px (the render's m
 CONF_SCALE = 255  # depth/<cam>_conf.png = confidence x this
 MIN_MASK_COVER = 0.75  # a k = 0 hull covering less of the median mask is carved again with k = 1
 REFINE_NEIGHBOURS = 2
-REFINE_COST_S = 6.0  # measured 2-10 s per source on this machine (docs/depth.md)
+REFINE_CPU_S_PER_MPX = 10.0  # sweep CPU seconds per megapixel of a depth map's box (26 offsets, 2 neighbours; 0.87 s for 300x300 here)
+REFINE_MAX_DEG = 30.0  # a neighbour farther than this (at the subject) sees another side: no NCC match
 
 
 class DepthError(ValueError):
@@ -126,7 +127,9 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
         draw_cameras: the cameras the depth maps are drawn in (default ``cameras``); the
             renderer passes the undistorted pinhole ones its textures were remapped to.
         refine: refine each depth by a plane sweep with its ``REFINE_NEIGHBOURS`` nearest
-            cameras; skipped (with a log line) when ``budget_s`` is below its estimated cost.
+            cameras within ``REFINE_MAX_DEG`` at the subject (a camera without one is not
+            refined); skipped (with a log line) when ``budget_s`` is below its estimated wall
+            time (``REFINE_CPU_S_PER_MPX`` x the depth boxes' megapixels, over the threads).
         budget_s: seconds the refinement may take (None: no limit).
 
     Raises:
@@ -174,12 +177,15 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     t2 = time.perf_counter()
     refined = []
     if refine and images:
-        cost = REFINE_COST_S * len(depths)
-        if budget_s is not None and cost > budget_s:
+        plan = refine_plan(pins, depths, images)
+        cost = REFINE_CPU_S_PER_MPX * sum(box_mpx(depths[c]) for c in plan) / max(1, min(len(plan), cpu_threads()))
+        if not plan:
+            log.info("depth refinement skipped: no camera has a neighbour within %.0f deg", REFINE_MAX_DEG)
+        elif budget_s is not None and cost > budget_s:
             log.info("depth refinement skipped: about %.0f s for %d cameras, over the %.0f s budget",
-                     cost, len(depths), budget_s)
+                     cost, len(plan), budget_s)
         else:
-            refined = _refine(pins, depths, confs, images)
+            refined = _refine(pins, depths, confs, images, plan)
     t3 = time.perf_counter()
     unit = depth_unit_m(pins, depths)
     return ShotDepth(pins, depths, confs, unit, issues, hull.k, tuple(refined),
@@ -195,23 +201,56 @@ def median_mask_cover(hull, cameras: dict[str, CameraModel], masks: dict[str, np
     return float(np.median(cover)) if cover else 0.0
 
 
-def _refine(cameras, depths, confs, images) -> list[str]:
+def box_mpx(depth: np.ndarray) -> float:
+    """Megapixels of the bounding box of a depth map's valid pixels (what the sweep works on)."""
+    ys, xs = np.nonzero(depth > 0)
+    return 0.0 if len(xs) == 0 else float((xs.max() - xs.min() + 1) * (ys.max() - ys.min() + 1)) / 1e6
+
+
+def cpu_threads() -> int:
+    import os
+
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
+def refine_plan(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
+                images: dict[str, np.ndarray]) -> dict[str, list[str]]:
+    """camera id -> its ``REFINE_NEIGHBOURS`` nearest cameras by angle at its subject (the
+    depth's centroid pixel at its median depth), within ``REFINE_MAX_DEG``; a camera with none
+    is left out."""
+    plan = {}
+    for c, d in depths.items():
+        ys, xs = np.nonzero(d > 0)
+        if c not in images or len(xs) == 0:
+            continue
+        cam = cameras[c]
+        ray = np.linalg.inv(cam.K) @ np.array([xs.mean(), ys.mean(), 1.0]) * float(np.median(d[ys, xs]))
+        at = cam.R.T @ (ray - cam.t)
+        to_c = cam.center - at
+        ang = {}
+        for o in cameras:
+            if o != c and o in images:
+                v = cameras[o].center - at
+                ang[o] = float(np.degrees(np.arctan2(np.linalg.norm(np.cross(to_c, v)), to_c @ v)))
+        near = [o for o in sorted(ang, key=ang.get) if ang[o] <= REFINE_MAX_DEG][:REFINE_NEIGHBOURS]
+        if near:
+            plan[c] = near
+    return plan
+
+
+def _refine(cameras, depths, confs, images, plan: dict[str, list[str]]) -> list[str]:
+    from viewsynth.parallel import thread_map
     from viewsynth.planesweep import refine_depth_photo
 
-    done = []
-    for c in depths:
-        if c not in images:
-            continue
-        others = sorted((o for o in cameras if o != c and o in images),
-                        key=lambda o: float(np.linalg.norm(cameras[o].center - cameras[c].center)))
-        nbrs = [(cameras[o], images[o]) for o in others[:REFINE_NEIGHBOURS]]
-        if not nbrs:
-            continue
-        d2, c2 = refine_depth_photo(depths[c], cameras[c], images[c], nbrs)
+    names = list(plan)
+
+    def one(c: str):
+        return refine_depth_photo(depths[c], cameras[c], images[c], [(cameras[o], images[o]) for o in plan[c]])
+
+    for c, (d2, c2) in zip(names, thread_map(one, names)):
         depths[c] = d2
         confs[c] = np.maximum(confs[c] * 0.5, c2) * (d2 > 0)  # the hull's where the sweep kept nothing
-        done.append(c)
-    return done
+    return names
 
 
 def fused_points(result: ShotDepth, images: dict[str, np.ndarray] | None = None,

@@ -70,3 +70,23 @@ def test_no_usable_camera_is_a_depth_error(scene8):
     cams, masks, _ = scene8
     with pytest.raises(DepthError, match="no visual hull"):
         compute_depth(cams, {c: np.zeros_like(m) for c, m in masks.items()})
+
+
+def test_refinement_pairs_cameras_with_near_neighbours_only(scene8):
+    from pipeline.depth import REFINE_MAX_DEG, refine_plan
+
+    cams, masks, true_depth = scene8  # 8 cameras 45 degrees apart in azimuth (elevations +-20)
+    images = {c: np.zeros((*m.shape, 3), np.uint8) for c, m in masks.items()}
+    assert refine_plan(cams, true_depth, images) == {}  # every neighbour is over 30 degrees away
+    close = ring(6, step_deg=12.0)  # 12 degrees apart in azimuth, 40 in elevation between neighbours
+    close_depth = {c: sphere_view(cam)[1] for c, cam in close.items()}
+    flat = ring(6, elevations_deg=(0.0,), step_deg=12.0)
+    flat_depth = {c: sphere_view(cam)[1] for c, cam in flat.items()}
+    plan = refine_plan(flat, flat_depth, {c: images["c0"] for c in flat})
+    assert plan["c0"] == ["c1", "c2"] and plan["c3"] in (["c2", "c4"], ["c4", "c2"])
+    assert all(len(v) == 2 for v in plan.values())
+    # with 40 degrees of elevation between neighbours, only the cameras of the same elevation
+    # (24 degrees away) are within REFINE_MAX_DEG
+    assert REFINE_MAX_DEG < 40.0
+    plan = refine_plan(close, close_depth, {c: images["c0"] for c in close})
+    assert plan["c0"] == ["c2", "c4"][: len(plan["c0"])] and "c1" not in plan["c0"]

@@ -41,3 +41,28 @@ def test_region_metrics_are_the_maps_over_each_region():
     assert out["right"]["flip"] == pytest.approx(float(fmap[:, 40:].mean()))
     assert out["left"]["flip"] < out["right"]["flip"]  # the left's FLIP only sees the edge's neighbourhood
     assert out["none"] == {"psnr_db": None, "ssim": None, "flip": None}
+
+
+def test_subject_parts_counts_a_double_and_ignores_specks():
+    from viewsynth.metrics import subject_parts
+
+    a = np.zeros((100, 100), np.float32)
+    a[10:60, 10:30] = 1.0
+    one = subject_parts(a)
+    assert one == {"area_px": 1000, "parts": 1, "largest_share": 1.0}
+    a[70:72, 80:82] = 1.0  # a 4 px speck: under 1 % of the area
+    assert subject_parts(a)["parts"] == 1
+    a[10:60, 60:80] = 0.8  # the subject drawn a second time beside itself
+    two = subject_parts(a)
+    assert two["parts"] == 2 and two["largest_share"] == pytest.approx(1000 / 2004, abs=1e-3)
+    assert subject_parts((a * 255).astype(np.uint8))["parts"] == 2
+    assert subject_parts(np.zeros((5, 5)))["parts"] == 0
+
+
+def test_expected_subject_area_scales_with_focal_and_distance():
+    from viewsynth.metrics import expected_subject_area_px
+
+    # the same subject seen at half the distance covers 4x the pixels; twice the focal too
+    assert expected_subject_area_px(1000, 2.0, [100.0], [1000], [4.0], [1.0]) == pytest.approx(400.0)
+    assert expected_subject_area_px(2000, 2.0, [100.0], [1000], [2.0], [1.0]) == pytest.approx(400.0)
+    assert expected_subject_area_px(1000, 2.0, [100.0, 300.0], [1000, 1000], [2.0, 2.0], [0.75, 0.25]) == pytest.approx(150.0)

@@ -109,3 +109,54 @@ def region_metrics(img: np.ndarray, ref: np.ndarray, regions: dict[str, np.ndarr
         out[name] = {"psnr_db": psnr(img, ref, m), "ssim": ssim(img, ref, m),
                      "flip": float(fmap.mean() if m is None else fmap[m].mean())}
     return out
+
+
+def subject_parts(alpha: np.ndarray, threshold: float = 0.5, min_share: float = 0.01) -> dict:
+    """The rendered subject's connected parts (8-connected, ``alpha >= threshold``).
+
+    A subject drawn twice (two sources that disagree) is two large parts; a speck under
+    ``min_share`` of the subject's area is not counted as a part.
+
+    Args:
+        alpha: (H, W) float 0..1 (or uint8 0..255) subject alpha of a rendered frame.
+        threshold: on the subject at or above this (in 0..1).
+        min_share: a part smaller than this share of the total area is a speck.
+
+    Returns:
+        ``{"area_px", "parts", "largest_share"}``: the area in pixels, the number of parts of at
+        least ``min_share``, the largest part's share of the area (1.0 for one region; 0 parts
+        and share 0.0 for an empty frame).
+    """
+    import cv2
+
+    a = np.asarray(alpha)
+    on = (a >= (threshold * 255 if a.dtype == np.uint8 else threshold)).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(on, connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
+    total = int(areas.sum())
+    if total == 0:
+        return {"area_px": 0, "parts": 0, "largest_share": 0.0}
+    return {"area_px": total, "parts": int((areas >= min_share * total).sum()),
+            "largest_share": round(float(areas.max() / total), 4)}
+
+
+def expected_subject_area_px(virtual_f_px: float, virtual_dist: float, areas_px: list[float], f_px: list[float],
+                             dists: list[float], weights: list[float]) -> float:
+    """The subject's area in a virtual view, interpolated from the nearest cameras' masks.
+
+    A silhouette's area scales with (focal / distance)^2, so each camera's mask area is brought
+    to the virtual camera's focal length and distance to the subject, then the path's weights
+    interpolate them.
+
+    Args:
+        virtual_f_px: the virtual camera's focal length (pixels); virtual_dist: its distance to
+            the subject's centre (world units).
+        areas_px: (N,) the cameras' mask areas (pixels); f_px: (N,) their focal lengths;
+            dists: (N,) their distances to the subject's centre; weights: (N,) summing to 1.
+
+    Returns:
+        the expected area in virtual pixels.
+    """
+    s = [a * (virtual_f_px / f) ** 2 * (d / virtual_dist) ** 2 for a, f, d in zip(areas_px, f_px, dists)]
+    w = np.asarray(weights, float)
+    return float(np.dot(w / w.sum(), s))
