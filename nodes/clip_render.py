@@ -41,6 +41,8 @@ def clip_render_main(config) -> int:
             t0_s, t1_s = config.time_slice
             res = render_time_slice(shot.root, segmenter, t0_s, t1_s, **kwargs)
             summary = {"video": res["video"], "frames": res["frame_count"], "instants_s": res["instants_s"],
+                       "key_instants_s": [k["at_s"] for k in res["keys"]],
+                       "proxies": sorted({k["proxies"] for k in res["keys"]}),
                        "textured_frames": res["textured"], "per_frame_true_spread": spread_summary(
                            res["per_frame_spread_ms"]), "stages_s": res["stages_s"]}
         else:
@@ -48,6 +50,7 @@ def clip_render_main(config) -> int:
             inst = res["instant"]
             summary = {"video": res["video"], "frames": res["frame_count"], "at_s": round(inst["at_s"], 4),
                        "folder": str(shot.at(inst["label"]).root), "true_spread_ms": inst["true_spread_ms"],
+                       "nearest_true_spread_ms": inst["nearest_true_spread_ms"], "blended": inst["blended"],
                        "max_frame_error_ms": round(inst["max_error_ms"], 3), "geometry": res["geometry_source"],
                        "stages_s": res["stages_s"]}
     except StoreError as exc:

@@ -21,10 +21,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.shotdir import ShotDir, StoreError, check_instant_label, write_json
+from viewsynth.camera import write_atomic
+from viewsynth.imageio import encode_image, read_rgb
 from protocol.clock import nearest_frame_ns
 from protocol.constants import CLIP_SLACK_NS, NS_PER_MS, NS_PER_S
 
 GAP_PERIODS = 1.5  # a step between frames over this many frame periods is a gap
+BLEND_BEYOND_PERIODS = 0.25  # an instant farther than this from both frames around it takes their blend
+BLEND_JPEG_QUALITY = 95      # a blended frame's JPEG (a clip frame is 92: one more lossy step, kept small)
 
 
 class ClipRejected(ValueError):
@@ -112,9 +116,58 @@ def nearest_clip_frames(records: dict[str, dict], at_ns: int) -> dict[str, dict]
     return out
 
 
+def blend_weights(times_ns: np.ndarray, at_ns: int,
+                  beyond_periods: float = BLEND_BEYOND_PERIODS) -> tuple[tuple[int, float], tuple[int, float]] | None:
+    """The two frames around an instant and their weights by time distance, when it is farther
+    than ``beyond_periods`` of their step from both; None when one is that near, the instant is
+    outside the clip, or the step is a gap (over ``GAP_PERIODS`` times the clip's median step).
+
+    Args:
+        times_ns: (N,) int64 host times in ``n`` order, increasing.
+        at_ns: the instant, host clock.
+
+    Returns:
+        ((n0, w0), (n1, w1)) with n1 = n0 + 1, w0 + w1 = 1, w1 = (at - t0) / (t1 - t0).
+    """
+    t = np.asarray(times_ns, dtype=np.int64)
+    n0 = int(np.searchsorted(t, at_ns, side="right")) - 1
+    if n0 < 0 or n0 + 1 >= len(t):
+        return None
+    step = int(t[n0 + 1] - t[n0])
+    if step <= 0 or step > GAP_PERIODS * float(np.median(np.diff(t))):
+        return None
+    if min(at_ns - int(t[n0]), int(t[n0 + 1]) - at_ns) <= beyond_periods * step:
+        return None
+    w1 = (at_ns - int(t[n0])) / step
+    return (n0, 1.0 - w1), (n0 + 1, w1)
+
+
+def instant_clip_frames(records: dict[str, dict], at_ns: int, blend: bool = True) -> dict[str, dict]:
+    """``nearest_clip_frames``, and per camera whose two frames around the instant are both farther
+    than a quarter of their step from it (``blend_weights``) ``"blend": [{"n", "weight"}] x 2``:
+    those frames mixed by time distance stand for the instant (on the simulated walker that is
+    nearer the truth than the nearest frame, docs/clips.md)."""
+    out = nearest_clip_frames(records, at_ns)
+    for cam, rec in records.items() if blend else ():
+        pair = blend_weights(clip_times_ns(rec), at_ns)
+        if pair is not None:
+            out[cam]["blend"] = [{"n": n, "weight": round(w, 6)} for n, w in pair]
+    return out
+
+
+def _true_ns(record: dict, chosen: dict) -> int | None:
+    """A chosen frame's true exposure (simulated clips), the weighted one of a blend; None elsewhere."""
+    parts = chosen.get("blend") or [{"n": chosen["n"], "weight": 1.0}]
+    true = [record["frames"][p["n"]].get("extra", {}).get("sim", {}).get("true_exposure_ns") for p in parts]
+    if any(v is None for v in true):
+        return None
+    return true[0] + round(sum(p["weight"] * (v - true[0]) for p, v in zip(parts, true)))  # ints: ns since the epoch
+
+
 def true_exposure_spread_ms(records: dict[str, dict], chosen: dict[str, dict]) -> float | None:
-    """Simulated clips: the spread (max - min) of the chosen frames' true exposure times, ms; None elsewhere."""
-    true = [records[c]["frames"][s["n"]].get("extra", {}).get("sim", {}).get("true_exposure_ns") for c, s in chosen.items()]
+    """Simulated clips: the spread (max - min) of the chosen frames' true exposure times (a blend's
+    weighted by its weights), ms; None elsewhere."""
+    true = [_true_ns(records[c], s) for c, s in chosen.items()]
     if not true or any(v is None for v in true):
         return None
     return (max(true) - min(true)) / NS_PER_MS
@@ -136,6 +189,29 @@ def time_slice_instants_ns(t0_ns: int, t1_ns: int, n_frames: int) -> np.ndarray:
     if n_frames == 1:
         return np.array([t0_ns], dtype=np.int64)
     return np.round(np.linspace(t0_ns, t1_ns, n_frames)).astype(np.int64)
+
+
+def time_slice_keys(instants_ns: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
+    """The key instants of a time slice and which one each rendered frame takes.
+
+    The rendered frames are cut into ``n_keys`` runs of consecutive frames, as equal as they
+    divide; a run's key instant is the instant of its middle frame.
+
+    Args:
+        instants_ns: (L,) int64, each rendered frame's instant (``time_slice_instants_ns``).
+        n_keys: key instants wanted (at most L are made).
+
+    Returns:
+        ((K,) int64 key instants, (L,) int index of each frame's key instant, non-decreasing).
+    """
+    instants_ns = np.asarray(instants_ns, dtype=np.int64)
+    n = len(instants_ns)
+    if n < 1 or n_keys < 1:
+        raise ValueError(f"a time slice needs a frame and a key instant, got {n} frames and {n_keys} keys")
+    k = min(int(n_keys), n)
+    frame_key = (np.arange(n) * k) // n
+    middles = [int(np.nonzero(frame_key == j)[0].mean().round()) for j in range(k)]
+    return instants_ns[middles], frame_key
 
 
 def time_slice_schedule(sources: np.ndarray, order: list[str], records: dict[str, dict],
@@ -188,25 +264,46 @@ def _link_or_copy(src, dst) -> None:
         shutil.copyfile(src, dst)
 
 
+def blend_frames(shot: ShotDir, cam: str, parts: list[dict]) -> bytes:
+    """JPEG (quality ``BLEND_JPEG_QUALITY``) of the camera's clip frames ``[{"n", "weight"}]`` mixed by their weights."""
+    acc = sum(p["weight"] * read_rgb(shot.clip_frame(cam, p["n"]), error=StoreError).astype(np.float32) for p in parts)
+    return encode_image(np.clip(acc + 0.5, 0, 255).astype(np.uint8), ".jpg", BLEND_JPEG_QUALITY)
+
+
 def stage_frames(shot: ShotDir, dest: ShotDir, records: dict[str, dict], chosen: dict[str, int],
-                 info: dict) -> None:
-    """Lay out ``dest`` as a shot folder of the chosen clip frames (``{cam: n}``): frames, their
-    evidence, the shot's calibration, ``shot.json`` = ``info``."""
+                 info: dict, blends: dict[str, list[dict]] | None = None) -> None:
+    """Lay out ``dest`` as a shot folder of the chosen clip frames (``{cam: n}``; a camera of
+    ``blends`` gets the blend of its ``[{"n", "weight"}]`` instead): frames, their evidence (a
+    blend's host time its weighted one, ``blend`` naming its parts), the shot's calibration,
+    ``shot.json`` = ``info``."""
     for cam, n in chosen.items():
         dest.frames_dir.mkdir(parents=True, exist_ok=True)
-        _link_or_copy(shot.clip_frame(cam, n), dest.frame_jpg(cam))
-        write_json(dest.frame_json(cam), clip_frame_evidence(records[cam], n))
+        evidence = clip_frame_evidence(records[cam], n)
+        parts = (blends or {}).get(cam)
+        if parts:
+            write_atomic(dest.frame_jpg(cam), blend_frames(shot, cam, parts))
+            t0 = records[cam]["frames"][parts[0]["n"]]["frame_host_ns"]
+            t = t0 + round(sum(p["weight"] * (records[cam]["frames"][p["n"]]["frame_host_ns"] - t0) for p in parts))
+            evidence.update(frame_host_ns=t, residual_ns=t - records[cam]["capture_at_ns"], blend=parts)
+        else:
+            _link_or_copy(shot.clip_frame(cam, n), dest.frame_jpg(cam))
+        write_json(dest.frame_json(cam), evidence)
     if shot.calibration_json.is_file():
         shutil.copyfile(shot.calibration_json, dest.calibration_json)
     dest.write_shot(info)
 
 
-def stage_instant(shot: ShotDir, at_ns: int | None = None, at_s: float | None = None) -> tuple[ShotDir, dict]:
-    """``at/<T>/`` of ``shot``: per camera the clip frame nearest the instant, as a shot folder.
+def stage_instant(shot: ShotDir, at_ns: int | None = None, at_s: float | None = None,
+                  dest: ShotDir | None = None, blend: bool = True) -> tuple[ShotDir, dict]:
+    """``at/<T>/`` of ``shot`` (or ``dest``): per camera the clip frame nearest the instant, or
+    the blend of the two around it (``instant_clip_frames``; ``blend`` False: always the nearest),
+    as a shot folder.
 
     Give ``at_s`` (seconds from the trigger) or ``at_ns`` (host clock). Raises StoreError when the
-    shot has no clips. Returns the folder and ``{"label", "at_ns", "at_s", "frames": nearest_clip_frames,
-    "true_spread_ms", "max_error_ms"}`` (also in its ``shot.json`` under ``instant``).
+    shot has no clips. Returns the folder and ``{"label", "at_ns", "at_s", "frames":
+    instant_clip_frames, "blended" (cameras), "true_spread_ms", "nearest_true_spread_ms",
+    "max_error_ms"}`` (also in its ``shot.json`` under ``instant``); a blend's true exposure
+    is its weighted one, ``max_error_ms`` is of the nearest frames.
     """
     records = read_clips(shot)
     if not records:
@@ -216,13 +313,17 @@ def stage_instant(shot: ShotDir, at_ns: int | None = None, at_s: float | None = 
         at_ns = trigger_ns + round((at_s or 0.0) * NS_PER_S)
     at_s = (at_ns - trigger_ns) / NS_PER_S
     label = instant_label(at_s)
-    chosen = nearest_clip_frames(records, at_ns)
+    chosen = instant_clip_frames(records, at_ns, blend)
+    nearest = {c: {k: v for k, v in s.items() if k != "blend"} for c, s in chosen.items()}
     instant = {"label": label, "at_ns": int(at_ns), "at_s": at_s, "frames": chosen,
+               "blended": sorted(c for c, s in chosen.items() if "blend" in s),
                "true_spread_ms": true_exposure_spread_ms(records, chosen),
+               "nearest_true_spread_ms": true_exposure_spread_ms(records, nearest),
                "max_error_ms": max(abs(s["error_ns"]) for s in chosen.values()) / NS_PER_MS}
-    dest = shot.at(label)
+    dest = dest or shot.at(label)
     base = shot.read_shot({}) or {}
     stage_frames(shot, dest, records, {c: s["n"] for c, s in chosen.items()},
                  {"shot": f"{shot.shot}@{label}", "parent": shot.shot, "status": "ready", "delivered": sorted(chosen),
-                  "expected": sorted(chosen), "missing": [], "trigger": base.get("trigger", {}), "instant": instant})
+                  "expected": sorted(chosen), "missing": [], "trigger": base.get("trigger", {}), "instant": instant},
+                 blends={c: s["blend"] for c, s in chosen.items() if "blend" in s})
     return dest, instant

@@ -13,34 +13,41 @@ from __future__ import annotations
 
 import copy
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.clips import (
-    clip_times_ns,
+    instant_label,
     read_clips,
     slice_label,
-    stage_frames,
     stage_instant,
     time_slice_instants_ns,
-    time_slice_schedule,
+    time_slice_keys,
 )
+from pipeline.options import PROXY_ALIASES
 from pipeline.render import (
+    DEPTH_ROOM_MAX_CAMERAS,
     RenderInputError,
     build_sources,
+    camera_for_image,
     colour_gains,
+    composite_subject,
+    depth_proxies,
     load_textures,
+    plan_depth_frame,
     render_shot,
+    room_for,
     with_texture_cameras,
 )
 from pipeline.shotdir import ShotDir, write_json
 from pipeline.texture import NeighbourMasks, texture_camera
-from protocol.clock import nearest_frame_ns
 from protocol.constants import NS_PER_MS, NS_PER_S
 from viewsynth.scene import ShotGeometry
 
 BACKGROUND_SAMPLES = 15      # clip frames whose median is a camera's background
+SLICE_HULL_VOXELS = 64       # a time slice's hull per key instant (render --at: 128; docs/clips.md: 2.5x faster)
 MOTION_THRESHOLD = 40        # a pixel differing from it by this much (max over RGB, 0..255) moved
 
 
@@ -154,23 +161,81 @@ def render_at(shot_dir: str | Path, segmenter, at_s: float | None = None, at_ns:
     return result
 
 
+@dataclass
+class InstantScene:
+    """What one instant of a clip shot renders from: its textures' cameras, sources with the
+    instant's own colour gains, and its subject proxy (depth sources, or the cylinder)."""
+
+    geometry: ShotGeometry                  # the instant's geometry, cameras at the textures' sizes
+    sources: dict[str, object]              # camera id -> viewsynth.render.SourceView
+    depth_sources: dict[str, object] | None  # camera id -> DepthSource, None = the cylinder
+    proxies: str                            # "depth" or "cylinder": what is drawn
+    depth_info: dict | None
+    gains: dict[str, np.ndarray]
+
+
+def instant_scene(folder: ShotDir, geometry: ShotGeometry, order: list[str], proxies: str = "depth",
+                  closed: bool = False, colour_match: bool = True, fit_cylinder: bool = True,
+                  depth_refine: bool = False, hull_voxels: int | None = None) -> InstantScene:
+    """An instant folder's textures made into what ``viewsynth.render.Renderer`` draws, with
+    ``pipeline.render``'s own steps (``with_texture_cameras``, ``enclose_masks``, ``colour_gains``
+    of these textures, ``build_sources``, ``depth_proxies``; the cylinder when depth has no usable
+    camera). ``proxies``: ``depth`` (alias ``auto``) or ``cylinder`` (alias ``geometry``).
+    ``hull_voxels``: carve the depth stage's hull at this many voxels (its files written first, so
+    ``depth_proxies`` reads them) instead of ``pipeline.depth.HULL_VOXELS``."""
+    from pipeline.depth import DepthError, compute_depth, read_depth, write_depth
+    from viewsynth.render import enclose_masks
+
+    proxies = {"auto": "depth", **PROXY_ALIASES}.get(proxies, proxies)
+    if proxies not in ("depth", "cylinder"):
+        raise RenderInputError(f"a time slice renders with proxies depth or cylinder, got {proxies!r}")
+    tex = load_textures(folder.root, order)
+    missing = [c for c in order if c not in tex]
+    if missing:
+        raise RenderInputError(f"{folder.root}: no textures for {', '.join(missing)}")
+    geo = with_texture_cameras(geometry, tex)
+    masks = {c: t["mask"] for c, t in tex.items()}
+    if fit_cylinder:
+        geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, masks)
+    gains = colour_gains(geo, tex, order, closed)[0] if colour_match else {}
+    sources = build_sources(geo, tex, gains if colour_match else None)
+    depth_sources, depth_info = None, None
+    if proxies == "depth":
+        pins = {c: src.cam for c, src in sources.items()}
+        if hull_voxels and read_depth(folder, pins) is None:
+            try:
+                write_depth(folder, compute_depth({c: geo.cameras[c] for c in sources}, masks, voxels=hull_voxels,
+                                                  draw_cameras=pins))
+            except DepthError:
+                pass  # depth_proxies carves again, fails the same way and says so (the cylinder then)
+        depth_sources, depth_info = depth_proxies(folder.root, geo, masks, sources, depth_refine)
+        proxies = "depth" if depth_sources is not None else "cylinder"
+    return InstantScene(geo, sources, depth_sources, proxies, depth_info, gains)
+
+
 def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float, fps: float = 30.0,
                       duration_s: float = 4.0, n_frames: int | None = None, size_wh=None, orientation="gaussian",
                       sigma=None, easing="none", cameras=None, full_loop=None, colour_match=True, blend="two",
-                      crf: int = 20, **ignored) -> dict:
+                      proxies: str = "depth", fit_cylinder: bool = True, depth_refine: bool = False, crf: int = 20,
+                      key_instants: int | None = None, progress=None, **ignored) -> dict:
     """A sweep during which the instant moves from ``t0_s`` to ``t1_s`` (seconds from the trigger).
 
-    Each clip frame a rendered frame needs is textured once, in a folder of the frames nearest its
-    own instant (``at/<T0_T1>/src/<cam>-<n>/``: the neighbours its inpainting borrows from are of
-    the same moment); colour gains come from the trigger's textures (one set: no flicker).
+    The instant moves in ``key_instants`` steps (default one per camera of the path): each key
+    instant is staged as ``render --at`` stages one (``at/<T0_T1>/key/<T>/``: every camera's clip
+    frame nearest it, the subject's cylinder from the clips' silhouettes, every camera textured),
+    and the frames of its segment of the sweep render from it with the shot's proxies (``depth``
+    by default: the depth stage needs every camera's mask of one instant, 15-60 s a key on this
+    machine, so not one per rendered frame; docs/clips.md) and the colour gains of its own
+    textures. The trigger's geometry gives the poses and the background planes.
 
     Returns:
-        ``{"video", "frame_count", "fps", "instants_s" (first, last), "schedule" (per frame {cam: n}),
-        "per_frame_spread_ms" (true exposure spread of each frame's sources, simulated clips),
-        "textured", "stages_s"}``.
+        ``{"video", "frame_count", "fps", "instants_s" (first, last), "keys" (per key instant its
+        ``at_s``, first frame, frames' true spread, proxies), "schedule" (per frame {cam: n} of its
+        sources), "per_frame_spread_ms" (true exposure spread of each frame's sources, simulated
+        clips), "textured", "stages_s"}``.
     """
     from viewsynth.path import make_path
-    from viewsynth.render import Renderer, enclose_masks, plan_frame
+    from viewsynth.render import Renderer, plan_frame
     from viewsynth.video import H264Writer
 
     shot = ShotDir(shot_dir)
@@ -180,74 +245,82 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
     t_start = time.perf_counter()
     geometry = ShotGeometry.load(shot.root)
     order = [c for c in (cameras or geometry.order) if c in records and c in geometry.cameras]
-    trigger_tex = load_textures(shot.root, order)
-    order = [c for c in order if c in trigger_tex]
     if len(order) < 2:
-        raise RenderInputError(f"{shot.root}: textures and clips for {len(order)} cameras; a time slice needs 2")
+        raise RenderInputError(f"{shot.root}: clips for {len(order)} cameras of the geometry; a time slice needs 2")
+    closed = full_loop if full_loop is not None else (geometry.layout == "ring" and not cameras and len(order) >= 3)
+    closed = bool(closed) and geometry.layout == "ring"
     if size_wh is None:
-        size_wh = trigger_tex[order[0]]["bg"].shape[1::-1]
-    geo = with_texture_cameras(geometry, trigger_tex)
-    geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, {c: t["mask"] for c, t in trigger_tex.items()})
-    closed = full_loop if full_loop is not None else (geo.layout == "ring" and not cameras and len(order) >= 3)
-    path = make_path(geo, n_frames=n_frames, duration_s=duration_s, fps=fps, sigma=sigma, orientation=orientation,
-                     easing=easing, image_size_wh=tuple(size_wh), cameras=order,
-                     full_loop=bool(closed) and geo.layout == "ring")
+        size_wh = tuple(records[order[0]]["image_size_wh"])
+    sized = copy.copy(geometry)
+    sized.cameras = {**geometry.cameras, **{c: camera_for_image(geometry.cameras[c], tuple(size_wh)) for c in order}}
+    path = make_path(sized, n_frames=n_frames, duration_s=duration_s, fps=fps, sigma=sigma, orientation=orientation,
+                     easing=easing, image_size_wh=tuple(size_wh), cameras=order, full_loop=closed)
     trigger_ns = next(iter(records.values()))["capture_at_ns"]
     instants = time_slice_instants_ns(trigger_ns + int(t0_s * NS_PER_S), trigger_ns + int(t1_s * NS_PER_S), len(path))
-    schedule = time_slice_schedule(path.sources, path.order, records, instants)
-    gains = colour_gains(geo, trigger_tex, order, bool(closed) and geo.layout == "ring")[0] if colour_match else None
-
+    keys_ns, frame_key = time_slice_keys(instants, key_instants or len(order))
     label = slice_label(t0_s, t1_s)
     base = shot.at(label)
-    times = {c: clip_times_ns(records[c]) for c in order}
-    views: dict[tuple[str, int], object] = {}
-    tex_s = 0.0
     subject = MovingSubject(shot, records)
-
-    def cylinder_at(t_ns: int):
-        """The subject's cylinder of every camera's frame nearest ``t_ns`` (cached by those frames)."""
-        return subject.cylinder(geo, {c: nearest_frame_ns(times[c], t_ns)[0] for c in order}, geo.cylinder)
-
-    def view(cam: str, n: int):
-        nonlocal tex_s
-        if (cam, n) not in views:
-            # The frames of every camera nearest this frame's instant: the inpainting's neighbours agree.
-            t_n = int(times[cam][n])
-            folder = ShotDir(base.root / "src" / f"{cam}-{n:04d}")
-            chosen = {c: nearest_frame_ns(times[c], t_n)[0] for c in order}
-            stage_frames(shot, folder, records, chosen, {"shot": f"{shot.shot}@{label}", "parent": shot.shot})
-            t0 = time.perf_counter()
-            seg_geo = copy.copy(geometry)
-            seg_geo.cylinder = cylinder_at(t_n)  # the segmenter's crop: where the subject is then
-            texture_camera(folder.root, cam, seg_geo, segmenter)
-            tex_s += time.perf_counter() - t0
-            tex = load_textures(folder.root, [cam])
-            views[(cam, n)] = build_sources(geo, tex, gains)[cam]
-        return views[(cam, n)]
-
-    renderer = Renderer({c: view(c, s) for c, s in schedule[0].items()}, geo.cylinder, blend=blend)
+    room = None
     out_path = shot.at_video(label)
     writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
-    spreads = []
-    t_render = 0.0
+    schedule, spreads, keys = [], [], []
+    seconds = {"geometry": 0.0, "segmentation": 0.0, "inpainting": 0.0, "depth": 0.0, "path": 0.0, "rendering": 0.0}
+    renderer = None
     try:
-        for k, chosen in enumerate(schedule):
-            renderer.sources = {**renderer.sources, **{c: view(c, n) for c, n in chosen.items()}}
-            renderer.cylinder = cylinder_at(int(instants[k]))  # the subject's proxy at this frame's instant
+        for j, key_ns in enumerate(keys_ns.tolist()):
+            frames_j = np.nonzero(frame_key == j)[0]
+            if not len(frames_j):
+                continue
             t0 = time.perf_counter()
-            writer.write(renderer.render(plan_frame(renderer, path, k)))
-            t_render += time.perf_counter() - t0
-            true = [records[c]["frames"][n].get("extra", {}).get("sim", {}).get("true_exposure_ns")
-                    for c, n in chosen.items()]
-            spreads.append(None if None in true else (max(true) - min(true)) / NS_PER_MS)
+            key_label = instant_label((key_ns - trigger_ns) / NS_PER_S)
+            folder, instant = stage_instant(shot, at_ns=key_ns, dest=ShotDir(base.root / "key" / key_label))
+            chosen = {c: instant["frames"][c]["n"] for c in order}
+            geo_j = copy.copy(geometry)
+            geo_j.cylinder = subject.cylinder(geometry, chosen, geometry.cylinder)  # where the subject is then
+            geo_j.save(folder.root)
+            seconds["geometry"] += time.perf_counter() - t0
+            for k, v in _texture_all(folder, geo_j, segmenter).items():
+                seconds[k] += v
+            t0 = time.perf_counter()
+            scene = instant_scene(folder, geo_j, order, proxies, closed, colour_match, fit_cylinder, depth_refine,
+                                  hull_voxels=SLICE_HULL_VOXELS)
+            seconds["depth"] += time.perf_counter() - t0
+            if scene.depth_sources is not None and room is None and geometry.layout == "ring" \
+                    and len(order) < DEPTH_ROOM_MAX_CAMERAS:
+                room = room_for(scene.geometry.cameras, scene.geometry.cylinder, None)
+            if renderer is None:
+                renderer = Renderer(scene.sources, scene.geometry.cylinder, blend=blend, room=room)
+            renderer.sources, renderer.cylinder = scene.sources, scene.geometry.cylinder
+            keys.append({"at_s": round(instant["at_s"], 4), "label": key_label, "first_frame": int(frames_j[0]),
+                         "true_spread_ms": instant["true_spread_ms"], "proxies": scene.proxies,
+                         "max_error_ms": round(instant["max_error_ms"], 3)})
+            for k in frames_j.tolist():
+                t0 = time.perf_counter()
+                if scene.depth_sources is not None:
+                    plan, drawn = plan_depth_frame(renderer, scene.depth_sources, path, k)
+                else:
+                    plan, drawn = plan_frame(renderer, path, k), None
+                t1 = time.perf_counter()
+                frame = renderer.render(plan)
+                writer.write(composite_subject(frame, drawn) if drawn is not None else frame)
+                seconds["path"] += t1 - t0
+                seconds["rendering"] += time.perf_counter() - t1
+                used = {path.order[int(i)]: chosen[path.order[int(i)]] for i in dict.fromkeys(path.sources[k].tolist())}
+                schedule.append(used)
+                true = [records[c]["frames"][n].get("extra", {}).get("sim", {}).get("true_exposure_ns")
+                        for c, n in used.items()]
+                spreads.append(None if None in true else (max(true) - min(true)) / NS_PER_MS)
+                if progress is not None:
+                    progress(k + 1, len(path))
         writer.close()
     except BaseException:
         writer.abort()
         raise
     result = {"video": str(out_path), "frame_count": len(path), "fps": fps, "instants_s": [t0_s, t1_s],
-              "schedule": schedule, "per_frame_spread_ms": spreads, "textured": len(views),
-              "stages_s": {"texturing": round(tex_s, 3), "rendering": round(t_render, 3),
-                           "encoding": round(writer.encode_s, 3), "total": round(time.perf_counter() - t_start, 3)}}
+              "keys": keys, "schedule": schedule, "per_frame_spread_ms": spreads, "textured": len(keys) * len(order),
+              "stages_s": {**{k: round(v, 3) for k, v in seconds.items()}, "encoding": round(writer.encode_s, 3),
+                           "total": round(time.perf_counter() - t_start, 3)}}
     write_json(base.root / "render.json", result)
     return result
 

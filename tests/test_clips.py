@@ -10,12 +10,14 @@ from nodes.clip import clip_window_s, split_chunks
 from nodes.host.clips import assemble, clip_deadline_extra_ns
 from pipeline.clips import (
     ClipRejected,
+    blend_weights,
     check_clip,
     instant_label,
     nearest_clip_frames,
     slice_label,
     stage_instant,
     time_slice_instants_ns,
+    time_slice_keys,
     time_slice_schedule,
 )
 from pipeline.shotdir import ShotDir, StoreError, safe_relpath
@@ -23,6 +25,7 @@ from protocol.constants import NS_PER_MS, NS_PER_S
 from protocol.errors import ProtocolError
 from protocol.messages import ClipChunk, decode, encode
 from sim.network import NetworkModel
+from viewsynth.imageio import encode_image, read_rgb
 
 pytestmark = pytest.mark.unit
 
@@ -126,6 +129,51 @@ def test_stage_instant_takes_the_nearest_frames_and_reports_the_true_spread(tmp_
     assert not (tmp_path / "s1" / "geometry.json").exists()
     with pytest.raises(StoreError, match="no clips"):
         stage_instant(ShotDir(tmp_path / "empty"), at_s=0.0)
+
+
+def test_an_instant_far_from_both_frames_takes_their_blend_by_time_distance():
+    t = np.array(train(60))
+    (n0, w0), (n1, w1) = blend_weights(t, int(t[20]) + round(0.4 * P))
+    assert (n0, n1) == (20, 21) and w1 == pytest.approx(0.4, abs=1e-6) and w0 + w1 == pytest.approx(1.0)
+    assert blend_weights(t, int(t[20]) + round(0.2 * P)) is None  # within a quarter period: the nearest frame
+    assert blend_weights(t, int(t[20]) + round(0.8 * P)) is None
+    assert blend_weights(t, int(t[0]) - P // 2) is None and blend_weights(t, int(t[-1]) + P // 2) is None
+    gap = np.delete(t, [21, 22])  # a gap: nearest frame, its error reported
+    assert blend_weights(gap, int(t[21])) is None
+
+
+def test_stage_instant_blends_the_two_frames_around_the_instant(tmp_path):
+    shot = ShotDir(tmp_path / "s1")
+    grey = [encode_image(np.full((24, 32, 3), 10 * n, np.uint8), ".png") for n in range(20)]  # lossless frames
+    ta, tb = train(20, T - 10 * P), train(20, T - 10 * P + P // 2)
+    shot.write_clip("a", grey, record("a", ta))
+    shot.write_clip("b", grey, record("b", tb, true_offset_ns=3 * NS_PER_MS))
+    shot.write_shot({"shot": "s1", "trigger": {"capture_at_ns": T}})
+    at_ns = tb[10] + int(0.3 * P)  # b: 0.3 of a period past its frame 10; a: 0.2 before its frame 11
+    folder, inst = stage_instant(shot, at_ns=at_ns)
+    assert inst["blended"] == ["b"] and "blend" not in inst["frames"]["a"]
+    parts = inst["frames"]["b"]["blend"]
+    assert [q["n"] for q in parts] == [10, 11] and parts[1]["weight"] == pytest.approx(0.3, abs=1e-4)
+    img = read_rgb(folder.frame_jpg("b"))
+    assert abs(float(img.mean()) - (0.7 * 100 + 0.3 * 110)) < 1.5  # the mix (JPEG q95 of a flat image)
+    ev = folder.read_frame_evidence("b")
+    assert ev["blend"] == parts and abs(ev["frame_host_ns"] - at_ns) <= 1
+    # the true spread takes the blend's weighted exposure: b's is at the instant + 3 ms, a's its frame 11
+    assert inst["true_spread_ms"] == pytest.approx(abs(at_ns + 3 * NS_PER_MS - ta[11]) / NS_PER_MS, abs=1e-3)
+    assert inst["nearest_true_spread_ms"] == pytest.approx(abs(tb[10] + 3 * NS_PER_MS - ta[11]) / NS_PER_MS)
+    _, inst_nearest = stage_instant(shot, at_ns=at_ns, blend=False)
+    assert inst_nearest["blended"] == [] and folder.frame_jpg("b").read_bytes() == grey[10]
+
+
+def test_time_slice_key_instants_cut_the_sweep_into_equal_runs():
+    inst = np.arange(120, dtype=np.int64) * 1000
+    keys, frame_key = time_slice_keys(inst, 8)
+    assert np.bincount(frame_key).tolist() == [15] * 8 and np.all(np.diff(frame_key) >= 0)
+    assert keys.tolist() == [inst[15 * j + 7] for j in range(8)]
+    keys, frame_key = time_slice_keys(inst[:3], 8)  # never more keys than frames
+    assert keys.tolist() == inst[:3].tolist() and frame_key.tolist() == [0, 1, 2]
+    with pytest.raises(ValueError):
+        time_slice_keys(inst, 0)
 
 
 def chunk(k: int, n_chunks: int, first: int, n: int, total: int, **kw) -> ClipChunk:
