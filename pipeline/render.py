@@ -42,6 +42,8 @@ DEPTH_STEP_PX = 4  # the depth meshes' grid (docs/depth.md: PSNR against CPU tim
 DEPTH_BLEND, DEPTH_FILL = 2, 2  # sources blended per frame, then sources filling what they missed
 DEPTH_ROOM_MAX_CAMERAS = 6  # depth proxies on a ring of fewer cameras: the floor-and-wall background
 DEPTH_REFINE_BUDGET_S = 20.0  # the photo refinement is skipped when it would take longer
+WIDE_RIG_DEG = 40.0  # neighbours farther apart (median, at the subject) than this: the wide-rig path
+WIDE_RIG_DEPTH_BLEND = (1, 1)  # on a wide rig: one source paints the subject (two disagree: a double), one fills
 
 
 class RenderObserver(Protocol):
@@ -123,14 +125,31 @@ def colour_gains(geometry: ShotGeometry, tex: dict[str, dict[str, np.ndarray]], 
                          {c: t["mask"] for c, t in tex.items()}, plane_for(geometry), closed=closed)
 
 
-def plan_depth_frame(renderer: Renderer, depth_sources: dict, path: VirtualPath, k: int):
+def plan_depth_frame(renderer: Renderer, depth_sources: dict, path: VirtualPath, k: int,
+                     depth_blend: tuple[int, int] = (DEPTH_BLEND, DEPTH_FILL), gl=None):
     """Frame ``k`` with depth proxies: the background pass's plan and the subject drawn from the
-    sources' depth meshes over black (``viewsynth.depthrender.render_depth_view``)."""
+    sources' depth meshes over black (``viewsynth.depthrender.render_depth_view``), blending
+    ``depth_blend[0]`` sources and filling from ``depth_blend[1]`` more.
+
+    With ``gl`` (a ``viewsynth.gldepth.GlDepthWorker``) the subject is drawn on the GL thread,
+    asked for before the background is planned: the second item is then a future of it."""
     from viewsynth.depthrender import render_depth_view
 
+    cam, (n_blend, n_fill) = path.cameras[k], depth_blend
+    subject = gl.render(cam, n_blend=n_blend, n_fill=n_fill) if gl is not None else None
     names = [path.order[int(i)] for i in path.sources[k]]
-    plan = renderer.plan(path.cameras[k], names, list(path.weights[k]), foreground=False)
-    return plan, render_depth_view(path.cameras[k], depth_sources, None, n_blend=DEPTH_BLEND, n_fill=DEPTH_FILL)
+    plan = renderer.plan(cam, names, list(path.weights[k]), foreground=False)
+    return plan, subject if gl is not None else render_depth_view(cam, depth_sources, None, n_blend=n_blend, n_fill=n_fill)
+
+
+def neighbour_angles_deg(cameras: dict[str, CameraModel], order: list[str], at: np.ndarray, closed: bool) -> np.ndarray:
+    """(N-1,) or, ``closed``, (N,) angles in degrees at the point ``at`` (3,) between adjacent
+    cameras of ``order``."""
+    C = np.array([cameras[c].center for c in order]) - np.asarray(at, float)[None]
+    d = C / np.linalg.norm(C, axis=1, keepdims=True)
+    nxt = np.roll(d, -1, axis=0)[: len(d) if closed else len(d) - 1]
+    a = d[: len(nxt)]
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, nxt), axis=1), np.sum(a * nxt, axis=1)))
 
 
 def composite_subject(background: np.ndarray, subject) -> np.ndarray:
@@ -147,39 +166,54 @@ def composite_subject(background: np.ndarray, subject) -> np.ndarray:
 
 
 def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead: int = PLAN_LOOKAHEAD_FRAMES,
-                depth_sources: dict | None = None):
+                depth_sources: dict | None = None, depth_blend: tuple[int, int] = (DEPTH_BLEND, DEPTH_FILL),
+                engine: str = "cpu"):
     """Yield rendered frames in path order while the next ones are planned on other threads.
 
     Planning (numpy and OpenCV on whole arrays, which release the GIL) runs on
     ``PLAN_THREADS`` threads at most ``lookahead`` frames ahead of rendering, which bounds the
-    maps held in memory. With ``depth_sources`` (camera id -> ``DepthSource``) the planning
-    threads also draw the subject from the depth meshes and rendering is the background pass
-    with the subject over it. ``timings["path"]`` accumulates planning seconds summed over
-    those threads, ``timings["rendering"]`` rendering seconds.
+    maps held in memory. With ``depth_sources`` (camera id -> ``DepthSource``) the subject is
+    drawn from the depth meshes, by the planning threads (``engine="cpu"``) or by OpenGL on one
+    thread of its own that owns the context (``"gl"``: ``viewsynth.gldepth.GlDepthWorker``), and
+    rendering is the background pass with the subject over it. ``timings["path"]`` accumulates
+    planning seconds summed over those threads (the GL thread's included), ``timings["rendering"]``
+    rendering seconds.
     """
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
         lookahead = min(lookahead, 8)
     if depth_sources:
         lookahead = min(lookahead, DEPTH_LOOKAHEAD_FRAMES)
+    gl = None
+    if depth_sources and engine == "gl":
+        from viewsynth.gldepth import GlDepthWorker
+
+        gl = GlDepthWorker(depth_sources)
 
     def plan(k: int) -> tuple[FramePlan, float]:
         t0 = time.perf_counter()
-        p = plan_depth_frame(renderer, depth_sources, path, k) if depth_sources else plan_frame(renderer, path, k)
+        p = (plan_depth_frame(renderer, depth_sources, path, k, depth_blend, gl) if depth_sources
+             else plan_frame(renderer, path, k))
         return p, time.perf_counter() - t0
 
-    with ThreadPoolExecutor(max_workers=PLAN_THREADS) as pool:
-        pending: deque = deque()
-        submitted = 0
-        for k in range(len(path)):
-            while submitted < len(path) and submitted < k + lookahead:
-                pending.append(pool.submit(plan, submitted))
-                submitted += 1
-            p, plan_s = pending.popleft().result()
-            timings["path"] = timings.get("path", 0.0) + plan_s
-            t1 = time.perf_counter()
-            frame = composite_subject(renderer.render(p[0]), p[1]) if depth_sources else renderer.render(p)
-            timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
-            yield frame
+    try:
+        with ThreadPoolExecutor(max_workers=PLAN_THREADS) as pool:
+            pending: deque = deque()
+            submitted = 0
+            for k in range(len(path)):
+                while submitted < len(path) and submitted < k + lookahead:
+                    pending.append(pool.submit(plan, submitted))
+                    submitted += 1
+                p, plan_s = pending.popleft().result()
+                timings["path"] = timings.get("path", 0.0) + plan_s
+                subject = p[1].result() if gl is not None else (p[1] if depth_sources else None)
+                t1 = time.perf_counter()
+                frame = composite_subject(renderer.render(p[0]), subject) if depth_sources else renderer.render(p)
+                timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
+                yield frame
+    finally:
+        if gl is not None:
+            gl.close()
+            timings["path"] = timings.get("path", 0.0) + gl.busy_s
 
 
 def render_shot(
@@ -198,9 +232,11 @@ def render_shot(
     colour_match: bool = True,
     blend: str = "two",
     fit_cylinder: bool = True,
+    wide_rig: str = "auto",
     proxies: str = "depth",
     fg_depth: str = "cylinder",
     depth_refine: bool = False,
+    engine: str = "auto",
     gif: bool = False,
     webp: bool = False,
     boomerang: bool = False,
@@ -222,6 +258,12 @@ def render_shot(
         colour_match: per-channel gains across cameras before blending.
         blend: ``"two"`` nearest cameras (default) or ``"nearest"`` (the paper's one camera).
         fit_cylinder: grow the cylinder until it holds the subject masks (``enclose_masks``).
+        wide_rig: ``"auto"``: when adjacent cameras are more than ``WIDE_RIG_DEG`` apart at the
+            subject (median), the path aims at the subject (orientation ``"subject"`` unless
+            ``"look-at"`` was asked), dwells at the real cameras (pace ``"dwell"``), the background
+            comes from the nearest camera and the subject from one source (``WIDE_RIG_DEPTH_BLEND``):
+            two views 90 degrees apart disagree and their blend shows the subject twice;
+            ``"off"``: never.
         proxies: ``"depth"`` (default: the subject from every camera's depth, ``pipeline.depth``,
             drawn as meshes over the background of the shot's planes, or of the room built from
             the masks on a ring of fewer than ``DEPTH_ROOM_MAX_CAMERAS``; the cylinder when the
@@ -231,6 +273,10 @@ def render_shot(
             ``"auto"`` (depth).
         depth_refine: refine the depth by photo-consistency (``pipeline.depth.compute_depth``;
             skipped over ``DEPTH_REFINE_BUDGET_S``).
+        engine: what draws the depth proxies' subject: ``"auto"`` (OpenGL when a context can be
+            created, else the CPU; ``viewsynth.gldepth.choose_engine``, ``FREEZEFRAME_GL=0`` forces
+            the CPU), ``"gl"`` (an error without GL) or ``"cpu"``; the same image within
+            rounding (docs/depth.md). The other proxies are drawn on the CPU.
         fg_depth: ``"cylinder"`` (paper) or ``"points"``: per frame, the plane of the foreground
             points both source cameras see, where they are flat enough (``subject_plane``).
         gif, webp, boomerang: also write ``bullet_time.gif`` / ``.webp`` / the boomerang (forth and
@@ -244,7 +290,8 @@ def render_shot(
 
     Returns:
         ``{"shot", "video", "frame_count", "fps", "size_wh", "cameras", "stages_s": {"depth", "path",
-        "rendering", "encoding"}, "fps_render", "proxies" (what was used), "depth" (the stage's
+        "rendering", "encoding"}, "fps_render", "proxies" (what was used), "engine" ("gl" or "cpu":
+        what drew the subject), "depth" (the stage's
         cameras, issues, unit), "gains", "switch_frames", "gif", "variants", "frames_dir"}``.
     """
     from viewsynth.video import H264Writer, write_frames
@@ -304,11 +351,25 @@ def render_shot(
         if depth_sources is None:
             proxies = "cylinder"
             room = None  # the cylinder path's background, as with --proxies cylinder
+    engine_used = subject_engine(engine, depth_sources is not None)
 
+    if wide_rig not in ("auto", "off"):
+        raise RenderInputError(f"wide_rig must be 'auto' or 'off', got {wide_rig!r}")
+    subject_at = (np.mean([d.centroid for d in depth_sources.values()], axis=0) if depth_sources
+                  else np.asarray(geo.cylinder.center, float))
+    closed_ring = bool(closed) and geo.layout == "ring"
+    spans_deg = neighbour_angles_deg(geo.cameras, order, subject_at, closed_ring)
+    wide = wide_rig == "auto" and len(spans_deg) > 0 and float(np.median(spans_deg)) > WIDE_RIG_DEG
+    pace, depth_blend = "uniform", (DEPTH_BLEND, DEPTH_FILL)
+    if wide:
+        orientation = "look-at" if orientation == "look-at" else "subject"
+        pace, blend, depth_blend = "dwell", "nearest", WIDE_RIG_DEPTH_BLEND
+        log.info("wide rig (median %.0f deg between neighbours): aim at the subject, dwell at the cameras, "
+                 "one source at a time", float(np.median(spans_deg)))
     t0 = time.perf_counter()
     path = make_path(geo, n_frames=n_frames, duration_s=duration_s, fps=fps, sigma=sigma, orientation=orientation,
                      loop=loop, easing=easing, image_size_wh=size_wh, cameras=order,
-                     full_loop=bool(closed) and geo.layout == "ring")
+                     full_loop=closed_ring, target=subject_at, pace=pace)
     timings = {"path": time.perf_counter() - t0}
     renderer = Renderer(sources, geo.cylinder, blend=blend, room=room, depth_radius=depth_radius, points_fg=pts_fg)
     if observer is not None:
@@ -321,7 +382,8 @@ def render_shot(
     lumas = []
     writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
     try:
-        for k, frame in enumerate(iter_frames(renderer, path, timings, depth_sources=depth_sources)):
+        for k, frame in enumerate(iter_frames(renderer, path, timings, depth_sources=depth_sources, depth_blend=depth_blend,
+                                                  engine=engine_used)):
             writer.write(frame)
             lumas.append(mean_luma(frame))
             if keep:
@@ -350,9 +412,12 @@ def render_shot(
         "closed_loop": path.closed,
         "sigma": path.sigma,
         "blend": blend,
+        "orientation": path.orientation,
+        "wide_rig": {"wide": bool(wide), "median_neighbour_deg": round(float(np.median(spans_deg)), 1) if len(spans_deg) else None,
+                     "threshold_deg": WIDE_RIG_DEG, "pace": pace, "depth_blend": list(depth_blend)},
         "colour_match": colour_match,
         "cylinder": {"geometry": cylinder_in.to_dict(), "rendered": geo.cylinder.to_dict()},
-        "proxies": proxies, "depth": depth_info, "fg_depth": fg_depth, "room": room.to_dict() if room is not None else None,
+        "proxies": proxies, "engine": engine_used, "depth": depth_info, "fg_depth": fg_depth, "room": room.to_dict() if room is not None else None,
         "gains": {c: np.round(g, 4).tolist() for c, g in gains.items()},
         "gain_pairs": gain_report.get("pairs", []),
         "switch_frames": path.switch_frames().tolist(),
@@ -368,6 +433,25 @@ def render_shot(
         "frames_written": len(frame_paths),
     }
     return result
+
+
+def subject_engine(engine: str, depth: bool) -> str:
+    """``"gl"`` or ``"cpu"``: what draws the subject for ``render_shot(engine=...)`` (the CPU
+    without depth proxies, which have no GL engine).
+
+    Raises:
+        RenderInputError: an unknown engine, or ``"gl"`` where no GL context can be created.
+    """
+    from viewsynth.gldepth import ENGINES, GlUnavailable, choose_engine
+
+    if engine not in ENGINES:
+        raise RenderInputError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if not depth:
+        return "cpu"
+    try:
+        return choose_engine(engine)[0]
+    except GlUnavailable as exc:
+        raise RenderInputError(str(exc)) from exc
 
 
 def depth_proxies(shot_dir: Path, geo: ShotGeometry, masks: dict[str, np.ndarray], sources: dict[str, SourceView],
