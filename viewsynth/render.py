@@ -141,8 +141,8 @@ def pixel_dirs(cam: CameraModel, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
         Ki = np.linalg.inv(cam.K)
         nx = Ki[0, 0] * xs + Ki[0, 1] * ys + Ki[0, 2]
         ny = Ki[1, 1] * ys + Ki[1, 2]
-    d = np.stack([nx, ny, np.ones_like(nx)], axis=-1)
-    return d @ cam.R  # rows: R^T d
+    R = cam.R  # R^T (nx, ny, 1), by components: numpy's (N, 3) @ (3, 3) goes to a threaded BLAS
+    return np.stack([R[0, j] * nx + R[1, j] * ny + R[2, j] for j in range(3)], axis=-1)  # (many times slower)
 
 
 def intersect_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -450,13 +450,13 @@ def cylinder_roi(cam: CameraModel, cyl: Cylinder, margin_px: int = 2) -> tuple[i
 
 def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Source pixel coordinates (float32 maps) of world points X (h, w, 3); invalid -> outside."""
-    Xc = X @ src.R.T + src.t
-    z = Xc[..., 2]
+    R, t = src.R, src.t  # by components, as in ``pixel_dirs``
+    x, y, z = (R[i, 0] * X[..., 0] + R[i, 1] * X[..., 1] + R[i, 2] * X[..., 2] + t[i] for i in range(3))
     ok = valid & (z > 1e-9)
-    zs = np.where(ok, z, 1.0)
+    zi = 1.0 / np.where(ok, z, 1.0)
     K = src.K
-    u = K[0, 0] * Xc[..., 0] / zs + K[0, 1] * Xc[..., 1] / zs + K[0, 2]
-    v = K[1, 1] * Xc[..., 1] / zs + K[1, 2]
+    u = (K[0, 0] * x + K[0, 1] * y) * zi + K[0, 2]
+    v = K[1, 1] * y * zi + K[1, 2]
     w, h = src.image_size_wh
     inside = ok & (u > -1) & (u < w) & (v > -1) & (v < h)
     mx = np.where(inside, u, INVALID_COORD).astype(np.float32)
