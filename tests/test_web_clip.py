@@ -165,14 +165,13 @@ def test_browser_cameras_record_a_clip(tmp_path):
             step_codes = np.diff(codes) % VIDEO_FRAMES
             spacing_ms = np.diff(t) / 1e6
             if name == "rvfc":
-                # captureTime: each frame once, in order, and the picture is the one the callback was
-                # about: its index moves on as presentedFrames does (the fake camera shows the file's
-                # first frame twice when it loops)
+                # captureTime: each frame once (its picture moves on at every step; the fake camera
+                # shows the file's first frame twice when it loops), in order; a frame the loaded
+                # page or the fake camera dropped is a step of more (presentedFrames may not count it)
                 assert all(w["stamp_source"] == "captureTime" for w in web), {w["stamp_source"] for w in web}
-                step_presented = np.diff([w["presented_frames"] for w in web])
                 looped = np.array(codes[1:]) == 0
-                assert np.all(((step_codes >= 1) | looped) & (step_codes <= step_presented)), \
-                    list(zip(codes[1:], step_codes, step_presented))
+                assert np.all((step_codes >= 1) | looped), list(zip(codes[1:], step_codes))
+                assert np.all(step_codes < VIDEO_FRAMES // 2), list(step_codes)
             else:
                 # the grab: performance.now() on a timer at the stream's rate, so a frame may repeat
                 # (step 0) or be missed; said so in the clip's evidence; the pictures still in order

@@ -660,7 +660,6 @@
     $("shot").textContent = `${m.shot} (clip, ${m.clip_before_s} s before and ${m.clip_after_s} s after)`;
     $("result").hidden = true;
     activity("armed", "recording the clip", "warn", `shot ${m.shot}: hold still`);
-    countdown(targetUs);
     let r;
     try {
       r = await captureClip(m, targetUs);
