@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from pipeline.render import (
+    DEPTH_REFINE,
     DEPTH_ROOM_MAX_CAMERAS,
     RenderInputError,
     build_sources,
@@ -38,6 +39,7 @@ from pipeline.render import (
     cylinder_from_masks,
     load_textures,
     room_for,
+    wide_rig_policy,
     with_texture_cameras,
 )
 from bench.common import finite_or_none
@@ -310,7 +312,8 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
     depth_sources, depth_info = None, None
     if proxies == "depth":
         t0 = time.perf_counter()
-        depth_sources, depth_info = depth_proxies(shot, geo_t, {c: t["mask"] for c, t in tex.items()}, views)
+        depth_sources, depth_info = depth_proxies(shot, geo_t, {c: t["mask"] for c, t in tex.items()}, views,
+                                                  refine=DEPTH_REFINE)
         timings["depth"] = round(time.perf_counter() - t0, 3)
         if depth_sources is None:
             proxies, room = "cylinder", None
@@ -333,7 +336,11 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
     if depth_sources is not None:
         from viewsynth.depthrender import render_depth_view
 
-        subject = render_depth_view(hold_cam, depth_sources, None)
+        # the renderer's choice for this rig (its sources; the held-out camera is not one)
+        at = np.mean([d.centroid for d in depth_sources.values()], axis=0)
+        policy = wide_rig_policy(src_cams, [c for c in geo_t.order if c in src_cams], at, geo_t.layout == "ring")
+        n_blend, n_fill = policy["depth_blend"]
+        subject = render_depth_view(hold_cam, depth_sources, None, n_blend=n_blend, n_fill=n_fill)
         img, inpainted = composite_subject(img, subject), composite_subject(inpainted, subject)
         seen = seen | subject.coverage
     timings["render"] = round(time.perf_counter() - t0, 3)

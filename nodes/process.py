@@ -167,8 +167,20 @@ def main(args: ProcessConfig) -> int:
         print(f"rendered with {result['proxies']} proxies instead: {result['depth'].get('error')}", flush=True)
     for issue in (result.get("depth") or {}).get("issues", []):
         print(f"depth: camera {issue['camera']} left out ({issue['reason']}): {issue['detail']}", flush=True)
+    if result.get("subject_check"):
+        print(subject_check_line(result["subject_check"]), flush=True)
     report = write_report(shot_dir, texture_seconds=texture_seconds, render=result,
                           total_s=time.perf_counter() - t_start)
     print(format_stages(report), flush=True)
     print(f"video: {result['video']}", flush=True)
     return 0
+
+
+def subject_check_line(check: dict) -> str:
+    """One line on the render's ``subject_check``: parts per frame and the area against the cameras'."""
+    worst = check["worst_frame"] or {}
+    lo, hi = check["bounds"]
+    return (f"subject: {check['frames'] - len(check['frames_not_one_part'])}/{check['frames']} frames one region "
+            f"(at most {check['max_parts']}); area {check['min_area_ratio']}-{check['max_area_ratio']}x the "
+            f"cameras' ({len(check['frames_outside_bounds'])} frames outside {lo}-{hi}x; worst frame "
+            f"{worst.get('frame')}: {worst.get('area_ratio')}x, {worst.get('parts')} parts)")

@@ -44,6 +44,7 @@ DEPTH_ROOM_MAX_CAMERAS = 6  # depth proxies on a ring of fewer cameras: the floo
 DEPTH_REFINE_BUDGET_S = 20.0  # the photo refinement is skipped when it would take longer
 WIDE_RIG_DEG = 40.0  # neighbours farther apart (median, at the subject) than this: the wide-rig path
 WIDE_RIG_DEPTH_BLEND = (1, 1)  # on a wide rig: one source paints the subject (two disagree: a double), one fills
+DEPTH_REFINE = True  # the depth stage's photo refinement, within DEPTH_REFINE_BUDGET_S (docs/depth.md)
 
 
 class RenderObserver(Protocol):
@@ -152,6 +153,68 @@ def neighbour_angles_deg(cameras: dict[str, CameraModel], order: list[str], at: 
     return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, nxt), axis=1), np.sum(a * nxt, axis=1)))
 
 
+def wide_rig_policy(cameras: dict[str, CameraModel], order: list[str], subject_at: np.ndarray, closed: bool,
+                    mode: str = "auto") -> dict:
+    """Whether the rig is wide (its neighbours' median angle at ``subject_at`` over
+    ``WIDE_RIG_DEG``; ``mode`` ``"off"``: never) and the depth sources to blend and fill with.
+
+    Returns:
+        ``{"wide", "median_neighbour_deg", "threshold_deg", "depth_blend": (n_blend, n_fill)}``.
+    """
+    if mode not in ("auto", "off"):
+        raise RenderInputError(f"wide_rig must be 'auto' or 'off', got {mode!r}")
+    spans = neighbour_angles_deg(cameras, order, subject_at, closed)
+    median = float(np.median(spans)) if len(spans) else None
+    wide = mode == "auto" and median is not None and median > WIDE_RIG_DEG
+    return {"wide": bool(wide), "median_neighbour_deg": None if median is None else round(median, 1),
+            "threshold_deg": WIDE_RIG_DEG, "depth_blend": WIDE_RIG_DEPTH_BLEND if wide else (DEPTH_BLEND, DEPTH_FILL)}
+
+
+SUBJECT_AREA_BOUNDS = (0.8, 1.25)  # a frame's subject area over the one interpolated from its two nearest cameras
+
+
+def subject_checker(path: VirtualPath, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+                    subject_at: np.ndarray, out: list[dict]):
+    """``on_subject(k, DepthRender)`` for ``iter_frames`` that appends frame ``k``'s check to
+    ``out``: the subject layer's parts (``viewsynth.metrics.subject_parts``) and its area over
+    the area interpolated from the path's two nearest cameras' masks
+    (``expected_subject_area_px``, with the path's weights)."""
+    from viewsynth.metrics import expected_subject_area_px, subject_parts
+
+    area = {c: float((m >= 128).sum()) for c, m in masks.items()}
+    at = np.asarray(subject_at, float)
+
+    def check(k: int, subject) -> None:
+        v = path.cameras[k]
+        names = [path.order[int(i)] for i in path.sources[k]]
+        parts = subject_parts(subject.alpha)
+        expect = expected_subject_area_px(float(v.K[0, 0]), float(np.linalg.norm(v.center - at)),
+                                          [area[c] for c in names], [float(cameras[c].K[0, 0]) for c in names],
+                                          [float(np.linalg.norm(cameras[c].center - at)) for c in names],
+                                          list(path.weights[k]))
+        out.append({"frame": k, **parts, "expected_area_px": round(expect, 1),
+                    "area_ratio": round(parts["area_px"] / expect, 4) if expect > 0 else None})
+
+    return check
+
+
+def summarise_subject_checks(checks: list[dict]) -> dict | None:
+    """The worst frames of ``subject_checker``'s list: ``{"frames", "max_parts", "frames_not_one_part",
+    "min_area_ratio", "max_area_ratio", "worst_frame", "frames_outside_bounds", "bounds"}``, None without checks."""
+    if not checks:
+        return None
+    lo, hi = SUBJECT_AREA_BOUNDS
+    ratios = [c for c in checks if c["area_ratio"] is not None]
+    worst = max(ratios, key=lambda c: max(c["area_ratio"] / hi, lo / max(c["area_ratio"], 1e-9)), default=None)
+    return {"frames": len(checks), "max_parts": max(c["parts"] for c in checks),
+            "frames_not_one_part": [c["frame"] for c in checks if c["parts"] != 1],
+            "min_area_ratio": min((c["area_ratio"] for c in ratios), default=None),
+            "max_area_ratio": max((c["area_ratio"] for c in ratios), default=None),
+            "worst_frame": worst,
+            "frames_outside_bounds": [c["frame"] for c in ratios if not lo <= c["area_ratio"] <= hi],
+            "bounds": list(SUBJECT_AREA_BOUNDS)}
+
+
 def composite_subject(background: np.ndarray, subject) -> np.ndarray:
     """The ``DepthRender`` (colour premultiplied by its alpha, over black) over the background."""
     ys, xs = np.nonzero(subject.alpha > 0)
@@ -167,7 +230,7 @@ def composite_subject(background: np.ndarray, subject) -> np.ndarray:
 
 def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead: int = PLAN_LOOKAHEAD_FRAMES,
                 depth_sources: dict | None = None, depth_blend: tuple[int, int] = (DEPTH_BLEND, DEPTH_FILL),
-                engine: str = "cpu"):
+                engine: str = "cpu", on_subject=None):
     """Yield rendered frames in path order while the next ones are planned on other threads.
 
     Planning (numpy and OpenCV on whole arrays, which release the GIL) runs on
@@ -177,7 +240,7 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
     thread of its own that owns the context (``"gl"``: ``viewsynth.gldepth.GlDepthWorker``), and
     rendering is the background pass with the subject over it. ``timings["path"]`` accumulates
     planning seconds summed over those threads (the GL thread's included), ``timings["rendering"]``
-    rendering seconds.
+    rendering seconds. ``on_subject(k, DepthRender)``, if given, sees each frame's subject layer.
     """
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
         lookahead = min(lookahead, 8)
@@ -206,6 +269,8 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                 p, plan_s = pending.popleft().result()
                 timings["path"] = timings.get("path", 0.0) + plan_s
                 subject = p[1].result() if gl is not None else (p[1] if depth_sources else None)
+                if on_subject is not None and subject is not None:
+                    on_subject(k, subject)
                 t1 = time.perf_counter()
                 frame = composite_subject(renderer.render(p[0]), subject) if depth_sources else renderer.render(p)
                 timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
@@ -235,7 +300,7 @@ def render_shot(
     wide_rig: str = "auto",
     proxies: str = "depth",
     fg_depth: str = "cylinder",
-    depth_refine: bool = False,
+    depth_refine: bool = DEPTH_REFINE,
     engine: str = "auto",
     gif: bool = False,
     webp: bool = False,
@@ -353,19 +418,16 @@ def render_shot(
             room = None  # the cylinder path's background, as with --proxies cylinder
     engine_used = subject_engine(engine, depth_sources is not None)
 
-    if wide_rig not in ("auto", "off"):
-        raise RenderInputError(f"wide_rig must be 'auto' or 'off', got {wide_rig!r}")
     subject_at = (np.mean([d.centroid for d in depth_sources.values()], axis=0) if depth_sources
                   else np.asarray(geo.cylinder.center, float))
     closed_ring = bool(closed) and geo.layout == "ring"
-    spans_deg = neighbour_angles_deg(geo.cameras, order, subject_at, closed_ring)
-    wide = wide_rig == "auto" and len(spans_deg) > 0 and float(np.median(spans_deg)) > WIDE_RIG_DEG
-    pace, depth_blend = "uniform", (DEPTH_BLEND, DEPTH_FILL)
-    if wide:
+    policy = wide_rig_policy(geo.cameras, order, subject_at, closed_ring, wide_rig)
+    pace, depth_blend = "uniform", policy["depth_blend"]
+    if policy["wide"]:
         orientation = "look-at" if orientation == "look-at" else "subject"
-        pace, blend, depth_blend = "dwell", "nearest", WIDE_RIG_DEPTH_BLEND
+        pace, blend = "dwell", "nearest"
         log.info("wide rig (median %.0f deg between neighbours): aim at the subject, dwell at the cameras, "
-                 "one source at a time", float(np.median(spans_deg)))
+                 "one source at a time", policy["median_neighbour_deg"])
     t0 = time.perf_counter()
     path = make_path(geo, n_frames=n_frames, duration_s=duration_s, fps=fps, sigma=sigma, orientation=orientation,
                      loop=loop, easing=easing, image_size_wh=size_wh, cameras=order,
@@ -381,9 +443,11 @@ def render_shot(
     kept: list[np.ndarray] = []
     lumas = []
     writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
+    checks: list[dict] = []
+    on_subject = (subject_checker(path, geo.cameras, masks, subject_at, checks) if depth_sources else None)
     try:
         for k, frame in enumerate(iter_frames(renderer, path, timings, depth_sources=depth_sources, depth_blend=depth_blend,
-                                                  engine=engine_used)):
+                                                  engine=engine_used, on_subject=on_subject)):
             writer.write(frame)
             lumas.append(mean_luma(frame))
             if keep:
@@ -413,11 +477,11 @@ def render_shot(
         "sigma": path.sigma,
         "blend": blend,
         "orientation": path.orientation,
-        "wide_rig": {"wide": bool(wide), "median_neighbour_deg": round(float(np.median(spans_deg)), 1) if len(spans_deg) else None,
-                     "threshold_deg": WIDE_RIG_DEG, "pace": pace, "depth_blend": list(depth_blend)},
+        "wide_rig": {**policy, "depth_blend": list(depth_blend), "pace": pace},
         "colour_match": colour_match,
         "cylinder": {"geometry": cylinder_in.to_dict(), "rendered": geo.cylinder.to_dict()},
         "proxies": proxies, "engine": engine_used, "depth": depth_info, "fg_depth": fg_depth, "room": room.to_dict() if room is not None else None,
+        "subject_check": summarise_subject_checks(checks),
         "gains": {c: np.round(g, 4).tolist() for c, g in gains.items()},
         "gain_pairs": gain_report.get("pairs", []),
         "switch_frames": path.switch_frames().tolist(),

@@ -367,6 +367,12 @@ def test_depth_proxies_draw_the_subject_where_it_is_and_the_cylinder_takes_over_
         res = render_shot(tmp_path, n_frames=25, proxies=proxies, colour_match=False)
         assert res["proxies"] == ("depth" if proxies == "depth" else "cylinder")
         figures[res["proxies"]] = psnr(read_frames(Path(res["video"]), [k])[0], truth)
+        if res["proxies"] == "depth":
+            # the subject once in every frame, as large as the cameras' masks say
+            check = res["subject_check"]
+            assert check["frames"] == 25 and check["max_parts"] == 1 and check["frames_outside_bounds"] == [], check
+        else:
+            assert res["subject_check"] is None
     assert all(ShotDir(tmp_path).depth_json(c).exists() for c in cams)
     assert figures["depth"] > 33 and figures["depth"] > figures["cylinder"] - 2.0, figures
 
