@@ -43,7 +43,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from viewsynth.camera import CameraModel
-from viewsynth.depthrender import (_OFF_IMAGE, RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE, DepthRender,
+from viewsynth.depthrender import (RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE, DepthRender,
                                    DepthSource, _fills_a_hole, _roi, rank_sources)
 
 log = logging.getLogger("freezeframe.gldepth")
@@ -178,88 +178,48 @@ void main() { gl_Position = vec4(in_xy, 0.0, 1.0); }
 """
 
 # compiled per (blended, layers) count: constant loop bounds unroll, and llvmpipe then indexes
-# samplers and per-layer values statically (dynamic indexing made the pass 5x slower)
+# samplers and per-layer values statically (dynamic indexing made the pass 5x slower). Texture
+# fetches are its cost (about 5 ns a pixel each on llvmpipe): one filtered fetch per layer's
+# attributes, depth and photo, the hardware's bilinear weights standing in for cv2's.
 _COMPOSITE_FS = f"""
 #version 430
 #define BIG {_BIG:.1e}
-uniform sampler2D attr_tex;   // the atlas: layer i at x offset i * slot_w
-uniform sampler2D zhit_tex;
-uniform sampler2D photos[NL];
-uniform sampler2D alphas[NL];
+uniform sampler2D attr_tex[NL];  // per layer: source pixel, penalty, confidence (0 where not drawn)
+uniform sampler2D zhit_tex[NL];  // per layer: depth, hit (0, 0 where not drawn)
+uniform sampler2D photos[NL];    // per layer: the source's photo, alpha in A (border 0)
 uniform sampler2D bg_tex;
 uniform int has_bg;
-uniform int slot_w;
-uniform ivec2 low_size;
+uniform vec2 low_size;
 uniform vec2 scale;
 uniform ivec2 roi0;
 uniform float p_k;
 uniform float eps;
 uniform float tol;
-uniform float off_image;
 layout(location = 0) out vec4 o_rgb;  // RGB8 + coverage
 layout(location = 1) out float o_alpha;
 
-vec4 fetch_low(sampler2D t, int layer, int x, int y) {{
-    return texelFetch(t, ivec2(x + layer * slot_w, y), 0);
-}}
-
-// cv2.remap INTER_LINEAR, BORDER_CONSTANT 0: the coordinate on its 1/32 px grid
-void remap_weights(vec2 m, out ivec2 i0, out vec2 f) {{
-    vec2 q = roundEven(m * 32.0);
-    vec2 fl = floor(q / 32.0);
-    i0 = ivec2(fl);
-    f = (q - fl * 32.0) / 32.0;
-}}
-
-vec4 tap(sampler2D t, ivec2 p, ivec2 size) {{
-    if (p.x < 0 || p.y < 0 || p.x >= size.x || p.y >= size.y) return vec4(0.0);
-    return texelFetch(t, p, 0);
-}}
-
-vec4 remap(sampler2D t, vec2 m) {{
-    ivec2 size = textureSize(t, 0);
-    ivec2 i0; vec2 f;
-    remap_weights(m, i0, f);
-    vec4 a = tap(t, i0, size), b = tap(t, i0 + ivec2(1, 0), size);
-    vec4 c = tap(t, i0 + ivec2(0, 1), size), d = tap(t, i0 + ivec2(1, 1), size);
-    return mix(mix(a, b, f.x), mix(c, d, f.x), f.y);
-}}
-
-// cv2.resize INTER_LINEAR's source position and weight on one axis (edges clamped)
-void resize_axis(float dst, float s, int n, out int i0, out int i1, out float fr) {{
-    float fx = (dst + 0.5) * s - 0.5;
-    int sx = int(floor(fx));
-    fr = fx - float(sx);
-    if (sx < 0) {{ sx = 0; fr = 0.0; }}
-    if (sx >= n - 1) {{ sx = n - 1; fr = 0.0; }}
-    i0 = sx;
-    i1 = min(sx + 1, n - 1);
-}}
-
 void main() {{
     ivec2 pix = ivec2(gl_FragCoord.xy);  // ROI pixel (row 0 = the image's row 0)
-    int xa, xb, ya, yb; float fx, fy;
-    resize_axis(float(pix.x), scale.x, low_size.x, xa, xb, fx);
-    resize_axis(float(pix.y), scale.y, low_size.y, ya, yb, fy);
-    float wq[4] = float[4]((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy);
-    ivec2 q[4] = ivec2[4](ivec2(xa, ya), ivec2(xb, ya), ivec2(xa, yb), ivec2(xb, yb));
+    // cv2.resize INTER_LINEAR: source position (x + 0.5) s - 0.5, clamped to the edge texels'
+    // centres (its replicated border); the layers hold attribute x hit, so the filtered values are
+    // the normalised upsampling's numerators and the hit weight its denominator
+    vec2 low = clamp((vec2(pix) + 0.5) * scale - 0.5, vec2(0.0), low_size - 1.0) + 0.5;
     float depth[NL]; vec3 colour[NL]; float alpha[NL]; float pen[NL]; float conf[NL];
     for (int i = 0; i < NL; ++i) {{
-        vec4 num = vec4(0.0); float num_z = 0.0; float den = 0.0;
-        for (int k = 0; k < 4; ++k) {{
-            vec2 zh = fetch_low(zhit_tex, i, q[k].x, q[k].y).xy;
-            num += wq[k] * fetch_low(attr_tex, i, q[k].x, q[k].y) * zh.y;
-            num_z += wq[k] * zh.x * zh.y;
-            den += wq[k] * zh.y;
+        vec2 zh = texture(zhit_tex[i], low / vec2(textureSize(zhit_tex[i], 0))).xy;
+        // drawn where the hit weight >= 0.5; elsewhere no surface, colour and alpha 0
+        depth[i] = BIG; colour[i] = vec3(0.0); alpha[i] = 0.0; pen[i] = 0.0; conf[i] = 0.0;
+        if (zh.y >= 0.5) {{
+            vec4 a = texture(attr_tex[i], low / vec2(textureSize(attr_tex[i], 0))) / zh.y;
+            depth[i] = zh.x / zh.y;
+            // cv2.remap INTER_LINEAR, BORDER_CONSTANT 0: the coordinate on its 1/32 px grid
+            vec2 m = roundEven(a.xy * 32.0) / 32.0;
+            vec4 ph = texture(photos[i], (m + 0.5) / vec2(textureSize(photos[i], 0)));
+            colour[i] = floor(ph.rgb * 255.0 + 0.5);  // cv2.remap of uint8 rounds
+            alpha[i] = ph.a;
+            pen[i] = a.z;
+            conf[i] = a.w;
         }}
-        bool hit = den >= 0.5;
-        vec4 a = num / max(den, 1e-6);
-        depth[i] = hit ? num_z / max(den, 1e-6) : BIG;
-        vec2 m = hit ? a.xy : vec2(off_image);
-        colour[i] = floor(remap(photos[i], m).rgb * 255.0 + 0.5);  // cv2.remap of uint8 rounds
-        alpha[i] = remap(alphas[i], m).r;
-        pen[i] = a.z;
-        conf[i] = a.w;
     }}
     // the front surface: the nearest that some blended source sees as subject
     float front = BIG;
@@ -292,6 +252,9 @@ void main() {{
 }}
 """
 
+# texture units of the composite pass
+_UNIT_BG, _UNIT_ATTR, _UNIT_ZHIT, _UNIT_PHOTO = 0, 1, 1 + MAX_LAYERS, 1 + 2 * MAX_LAYERS
+
 
 def _set(prog, name: str, value) -> None:
     """A uniform's value, unless the compiler dropped it (e.g. a layer offset with one layer)."""
@@ -301,7 +264,8 @@ def _set(prog, name: str, value) -> None:
 
 
 class _GpuSource:
-    """A ``DepthSource`` on the GPU: its mesh, photo and alpha."""
+    """A ``DepthSource`` on the GPU: its mesh, and its photo with the alpha in A (RGBA8: exact for
+    the 8-bit masks the pipeline passes; a float alpha is rounded to 1/255)."""
 
     def __init__(self, ctx, prog, src: DepthSource):
         v = np.asarray(src.vertices, np.float64)
@@ -312,12 +276,12 @@ class _GpuSource:
         self.ibo = ctx.buffer(np.ascontiguousarray(src.triangles, np.uint32).tobytes())
         self.vao = ctx.vertex_array(prog, [(self.vbo, "3f 2f 1f", "in_pos", "in_px", "in_conf")], self.ibo)
         h, w = src.alpha.shape
-        self.photo = ctx.texture((w, h), 3, np.ascontiguousarray(src.image, np.uint8).tobytes(), alignment=1)
-        self.alpha = ctx.texture((w, h), 1, np.ascontiguousarray(src.alpha, np.float32).tobytes(), dtype="f4")
+        a8 = np.clip(np.rint(src.alpha * 255.0), 0, 255).astype(np.uint8)
+        self.photo = ctx.texture((w, h), 4, np.ascontiguousarray(np.dstack([src.image, a8])).tobytes())
         self.cam = src.cam
 
     def release(self) -> None:
-        for o in (self.vao, self.vbo, self.ibo, self.photo, self.alpha):
+        for o in (self.vao, self.vbo, self.ibo, self.photo):
             o.release()
 
 
@@ -348,31 +312,36 @@ class GlDepthRenderer:
         self._objects: list = []
         self._mesh["res_penalty"].value = float(RESOLUTION_PENALTY)
         self._bg = None
+        linear = (self.ctx.LINEAR, self.ctx.LINEAR)
+        # the layers: bilinear, edges clamped by the shader; the photos: bilinear, border 0 (cv2's)
+        self._low_sampler = self.ctx.sampler(repeat_x=False, repeat_y=False, filter=linear)
+        self._photo_sampler = self.ctx.sampler(repeat_x=False, repeat_y=False, filter=linear,
+                                               border_color=(0.0, 0.0, 0.0, 0.0))
 
     def _targets(self, w: int, h: int, raster_scale: float) -> None:
-        """The atlas of low-res layers and the full-resolution output, sized for (w, h) frames."""
+        """The low-res layers (one texture pair each: normalised coordinates over a texture a layer
+        wide keep the filter's weights exact to 1e-5) and the full-resolution output, sized for
+        (w, h) frames."""
         s = min(raster_scale, 1.0)
         key = (w, h, int(np.ceil(w * s)) + 1)
         if self._targets_wh == key:
             return
         for o in self._objects:
             o.release()
-        self._slot_w = key[2]
-        slot_h = int(np.ceil(h * s)) + 1
-        aw = self._slot_w * MAX_LAYERS
+        low = (key[2], int(np.ceil(h * s)) + 1)
         ctx = self.ctx
-        self._attr = ctx.texture((aw, slot_h), 4, dtype="f4")
-        self._zhit = ctx.texture((aw, slot_h), 2, dtype="f4")
-        self._depth = ctx.depth_renderbuffer((aw, slot_h))
-        self._low_fbo = ctx.framebuffer([self._attr, self._zhit], self._depth)
+        self._depth = ctx.depth_renderbuffer(low)
+        self._attr = [ctx.texture(low, 4, dtype="f4") for _ in range(MAX_LAYERS)]
+        self._zhit = [ctx.texture(low, 2, dtype="f4") for _ in range(MAX_LAYERS)]
+        self._low_fbos = [ctx.framebuffer([a, z], self._depth) for a, z in zip(self._attr, self._zhit)]
         self._rgb = ctx.texture((w, h), 4, dtype="f1")
         self._alpha = ctx.texture((w, h), 1, dtype="f4")
         self._out_fbo = ctx.framebuffer([self._rgb, self._alpha])
-        self._objects = [self._low_fbo, self._depth, self._attr, self._zhit, self._out_fbo, self._rgb, self._alpha]
+        self._objects = [*self._low_fbos, self._depth, *self._attr, *self._zhit, self._out_fbo, self._rgb, self._alpha]
         self._targets_wh = key
 
     def _draw_layer(self, virtual: CameraModel, name: str, slot: int, roi, low_wh) -> None:
-        """Source ``name``'s mesh into atlas slot ``slot`` (step 1)."""
+        """Source ``name``'s mesh into layer ``slot`` (step 1)."""
         g = self._gpu[name]
         x0, y0, _, _ = roi
         ws, hs = low_wh
@@ -394,10 +363,10 @@ class GlDepthRenderer:
         m["depth_ab"].value = (a, b)
         m["to_virtual"].value = tuple(float(v) for v in virtual.center - g.origin)
         m["to_source"].value = tuple(float(v) for v in g.cam.center - g.origin)
-        box = (slot * self._slot_w, 0, ws, hs)
-        self._low_fbo.use()
-        self._low_fbo.viewport = box
-        self._low_fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=box)
+        fbo = self._low_fbos[slot]
+        fbo.use()
+        fbo.viewport = (0, 0, ws, hs)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)  # all of it: the filter reads past the viewport's edge
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.depth_func = "<"
         g.vao.render(self.ctx.TRIANGLES)
@@ -407,14 +376,12 @@ class GlDepthRenderer:
         if key not in self._comps:
             src = _COMPOSITE_FS.replace("#version 430\n", f"#version 430\n#define NB {n_blend}\n#define NL {n_layers}\n", 1)
             c = self.ctx.program(vertex_shader=_QUAD_VS, fragment_shader=src)
-            for name, unit in {"attr_tex": 0, "zhit_tex": 1, "bg_tex": 2}.items():
-                c[name].value = unit
-            for name, first in (("photos", 3), ("alphas", 3 + MAX_LAYERS)):
+            _set(c, "bg_tex", _UNIT_BG)
+            for name, first in (("attr_tex", _UNIT_ATTR), ("zhit_tex", _UNIT_ZHIT), ("photos", _UNIT_PHOTO)):
                 units = list(range(first, first + n_layers))
                 c[name].value = units if n_layers > 1 else units[0]  # moderngl: an array of 1 is a scalar
             _set(c, "eps", float(ULR_EPS_RAD))
             _set(c, "tol", 1.0 + VISIBILITY_TOLERANCE)
-            _set(c, "off_image", float(_OFF_IMAGE))
             self._comps[key] = (c, self.ctx.vertex_array(c, [(self._quad_vbo, "2f", "in_xy")]))
         return self._comps[key]
 
@@ -423,19 +390,19 @@ class GlDepthRenderer:
         x0, y0, x1, y1 = roi
         w, h = x1 - x0, y1 - y0
         c, quad = self._composite_program(n_blend, len(names))
-        _set(c, "slot_w", self._slot_w)
-        _set(c, "low_size", tuple(int(v) for v in low_wh))
+        _set(c, "low_size", tuple(float(v) for v in low_wh))
         _set(c, "scale", (low_wh[0] / w, low_wh[1] / h))
         _set(c, "roi0", (x0, y0))
         _set(c, "p_k", p_k)
         _set(c, "has_bg", int(has_bg))
-        self._attr.use(0)
-        self._zhit.use(1)
         if has_bg:
-            self._bg.use(2)
+            self._bg.use(_UNIT_BG)
         for i, name in enumerate(names):
-            self._gpu[name].photo.use(3 + i)
-            self._gpu[name].alpha.use(3 + MAX_LAYERS + i)
+            for tex, sampler, unit in ((self._attr[i], self._low_sampler, _UNIT_ATTR + i),
+                                       (self._zhit[i], self._low_sampler, _UNIT_ZHIT + i),
+                                       (self._gpu[name].photo, self._photo_sampler, _UNIT_PHOTO + i)):
+                tex.use(unit)
+                sampler.use(unit)
         self._out_fbo.use()
         self._out_fbo.viewport = (0, 0, w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
@@ -498,7 +465,7 @@ class GlDepthRenderer:
         """Free the GPU objects (and the context when this renderer created it)."""
         for g in self._gpu.values():
             g.release()
-        progs = [o for pair in self._comps.values() for o in pair]
+        progs = [o for pair in self._comps.values() for o in pair] + [self._low_sampler, self._photo_sampler]
         for o in [*self._objects, *progs, self._quad_vbo, self._mesh] + ([self._bg] if self._bg else []):
             o.release()
         self._objects = []
