@@ -2,7 +2,8 @@
 process (Zenoh over loopback), headless Chromium with two camera pages on the fake camera that plays
 test_web's code video (each frame carries its index), one page with requestVideoFrameCallback and
 one without (its fallback: performance.now() at the grab). One clip shot; the host stores each
-page's clips/<cam>/<n>.jpg + clips/<cam>.json and frames/<cam>.jpg.
+page's clips/<cam>/<n>.jpg + clips/<cam>.json and frames/<cam>.jpg. Tier 1 beside it: the
+gateway's pure steps from a page's clip upload to the rig's ClipChunk, and the message's checks.
 """
 
 from __future__ import annotations
@@ -23,16 +24,33 @@ from nodes.runtime import Node
 from nodes.runtime.procs import free_port, wait_for
 from nodes.shoot import capture_settings
 from nodes.web import WebConfig, tls_context
+from nodes.web.cams import WebCam
+from nodes.web.clipupload import check_frames, chunks_from_clip, split_frames
 from nodes.web.gateway import Gateway
 from nodes.web.https import http_response
 from nodes.web.pages import Pages
 from pipeline.clips import read_clips
+from protocol.clock import ClockEstimate
 from protocol.constants import NS_PER_S
-from protocol.messages import WEB_UPLOAD_CHUNK_BYTES, ClockReport, ShootRequest
-from tests.test_web import VIDEO_FRAMES, VIDEO_WH, _skip_reason, chrome, read_code, write_code_video
+from protocol.errors import ProtocolError
+from protocol.messages import (
+    WEB_UPLOAD_CHUNK_BYTES,
+    ClockReport,
+    Shoot,
+    ShootRequest,
+    WebClipBegin,
+    decode_json,
+    encode_json,
+)
+from tests.test_web import (
+    VIDEO_FRAMES,
+    VIDEO_WH,
+    _skip_reason,
+    chrome,
+    read_code,
+    write_code_video,
+)
 from tests.test_web import Pages as BrowserPages
-
-pytestmark = pytest.mark.process   # the browser is a process of its own; host and gateway run here
 
 RIG = "webclip"
 BEFORE_S = AFTER_S = 1.0              # the default window
@@ -98,6 +116,7 @@ def browser(video: Path):
         driver.quit()
 
 
+@pytest.mark.process   # the browser is a process of its own; host and gateway run here
 def test_browser_cameras_record_a_clip(tmp_path):
     reason = _skip_reason()
     if reason:
@@ -199,3 +218,52 @@ def test_browser_cameras_record_a_clip(tmp_path):
             (Path(target) / "clip_figures.json").write_text(json.dumps(figures, indent=1))
         assert statistics.median(f["spacing_ms_median"] for f in figures.values()) == pytest.approx(
             FAKE_PERIOD_NS / 1e6, rel=0.1)
+
+
+@pytest.mark.unit
+def test_convention_a_clip_frame_is_its_stamp_plus_the_browser_estimate_at_it():
+    """host = browser local + host_from_local, each frame at its own stamp; its uncertainty the
+    browser's, the gateway's and the stamp's in quadrature; the shot's window; chunked as a camera's."""
+    host_from_local_ns, rtt_ns = 5 * NS_PER_S + 123_456, 400_000
+    c = WebCam("web-1", "token", user_agent="test")
+    for k in range(8):                     # symmetric exchanges: the estimate is the true offset
+        t0 = 1_000 * NS_PER_S + k * 15_000_000
+        t1 = t0 + rtt_ns // 2 + host_from_local_ns
+        c.estimator.add_exchange(t0, t1, t1, t0 + rtt_ns)
+    capture_local_us = 1_001 * 1_000_000
+    capture_at_ns = capture_local_us * 1000 + host_from_local_ns
+    shoot = Shoot("s1", capture_at_ns, capture_at_ns + 9 * NS_PER_S, ["web-1"],
+                  capture_settings("clip", 0.5, 0.25))
+    locals_us = [capture_local_us - 33_333, capture_local_us, capture_local_us + 33_334]
+    jpegs = [b"\xff\xd8\xff" + bytes([i]) * 10 for i in range(3)]
+    begin = WebClipBegin("s1", sum(map(len, jpegs)), [64, 48], capture_at_ns // 1000, host_from_local_ns // 1000,
+                         1.0, 1.0, locals_us, [len(j) for j in jpegs], ["captureTime", "captureTime", "performance.now"],
+                         [0, 0, 33_333], [7, 8, 9], evidence={"stamp": "requestVideoFrameCallback"})
+    assert split_frames(b"".join(jpegs), begin.frame_bytes) == jpegs
+    gateway = ClockEstimate(host_from_local_ns=0.0, uncertainty_ns=300_000.0, asymmetry_bound_ns=0.0,
+                            host_from_local_drift_ppm=0.0, drift_uncertainty_ppm=0.0, delay_ns=0.0, max_delay_ns=0.0,
+                            samples=8, used=8)
+    chunks = chunks_from_clip(c, begin, jpegs, shoot, gateway, "gw", 11, 22)
+    assert list(chunks) == [0]
+    ch = chunks[0]
+    est = c.estimator.estimate(capture_local_us * 1000)
+    assert ch.frame_host_ns == [us * 1000 + host_from_local_ns for us in locals_us]
+    assert ch.uncertainty_ns[0] == int(np.hypot(est.uncertainty_ns, 300_000))
+    assert ch.uncertainty_ns[2] == int(np.sqrt(est.uncertainty_ns ** 2 + 300_000 ** 2 + 33_333_000 ** 2))
+    # the shot's window (0.5 s / 0.25 s), not the page's 1 s / 1 s
+    assert (ch.window_start_ns, ch.window_end_ns) == (capture_at_ns - NS_PER_S // 2, capture_at_ns + NS_PER_S // 4)
+    assert ch.host_from_local_ns == host_from_local_ns and ch.cam == "web-1" and ch.n_frames == 3
+    assert ch.extra[2]["web"]["stamp_source"] == "performance.now" and ch.extra[1]["web"]["presented_frames"] == 8
+    assert ch.clip_extra["frame_period_ns"] == 33_333_500 and ch.clip_extra["cut_host_ns"] == 11  # median step
+    with pytest.raises(ProtocolError, match="clip frame 0: the JPEG does not decode"):
+        check_frames(jpegs, [64, 48])
+    # the page's message is checked as every message
+    text = encode_json(begin)
+    assert decode_json(text, WebClipBegin) == begin
+    for bad, why in ((text.replace('"frame_bytes":[13,13,13]', '"frame_bytes":[13,13,12]'), "add up to size_bytes"),
+                     (text.replace('"performance.now"', '"Date.now"'), "stamp_source"),
+                     (text.replace('"stamp_uncertainty_us":[0,0,33333]', '"stamp_uncertainty_us":[0,0]'),
+                      "3 frames but 2 stamp_uncertainty_us"),
+                     (text.replace('"clip_before_s":1.0', '"clip_before_s":9.5'), "must span at most")):
+        with pytest.raises(ProtocolError, match=why):
+            decode_json(bad, WebClipBegin)

@@ -2,18 +2,20 @@
 
 Serves the camera page (``web/``) and a WebSocket over HTTPS; for every connected browser it acts
 as a camera node on the Zenoh side, id ``web-<n>``: liveliness ``alive/camera/web-<n>``,
-``sync/web-<n>``, frames on ``shot/<s>/frame/web-<n>``, resent until ``shot/<s>/ack/web-<n>``.
+``sync/web-<n>``, frames on ``shot/<s>/frame/web-<n>``, resent until ``shot/<s>/ack/web-<n>``,
+clips on ``shot/<s>/clip/web-<n>`` until ``shot/<s>/clip-ack/web-<n>`` says complete (``clipupload``).
 Its own clock is synced to the host with ``HostClockSync`` (nodes/runtime/clocksync.py); it
 stamps the browser's clock exchanges with that host time, so the browser's estimate (the same
 ``ClockEstimator``, run here) comes out as host_from_browser directly. Queries ``clock``,
-``store/<s>/bullet_time.mp4``; subscribes ``cmd/shoot``, ``shot/*/ack/*``, ``shot/*/result``;
+``store/<s>/bullet_time.mp4``; subscribes ``cmd/shoot``, ``shot/*/ack/*``, ``shot/*/clip-ack/*``, ``shot/*/result``;
 watches ``alive/host/*``; forwards ``cmd/preview-request`` and ``cmd/camera-settings`` to the pages
 (``camctl``). ``/console`` is the operator's console (``console``, ``console_state``,
 ``console_pages``: a second session as the ``operator`` user). docs/web.md has the exchange, the
 states and the decisions.
 
 ``https``: certificate, static page, the loop's thread; ``gateway``: the rig side;
-``pages``: the page side; ``cams``: a browser camera's state and the pure steps on it.
+``pages``: the page side; ``cams``: a browser camera's state and the pure steps on it;
+``clipupload``: a page's clip to the rig's ``ClipChunk`` messages.
 """
 
 from __future__ import annotations

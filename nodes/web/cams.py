@@ -16,7 +16,14 @@ import numpy as np
 from protocol.clock import ClockEstimate, ClockEstimator
 from protocol.constants import MAX_IMAGE_SIDE_PX, NS_PER_S
 from protocol.errors import ProtocolError
-from protocol.messages import ClockReport, Frame, Shoot, WebClipBegin, WebSync, WebUploadBegin
+from protocol.messages import (
+    ClockReport,
+    Frame,
+    Shoot,
+    WebClipBegin,
+    WebSync,
+    WebUploadBegin,
+)
 
 # A browser's exchanges jitter by milliseconds (event loop, timer coarsening): fit a drift only
 # over a window this long, where it is pinned; shorter windows take the weighted mean.

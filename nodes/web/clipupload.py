@@ -16,6 +16,7 @@ thread, the Zenoh calls on the rig thread (the outbox's resend loop on its own).
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import math
 import statistics
@@ -26,7 +27,16 @@ from nodes.web.cams import Upload, WebCam, validate_jpeg
 from protocol.clock import ClockEstimate
 from protocol.constants import NS_PER_S
 from protocol.errors import ProtocolError
-from protocol.messages import ClipAck, ClipChunk, Shoot, WebClipBegin, WebUploadState, decode, encode, encode_json
+from protocol.messages import (
+    ClipAck,
+    ClipChunk,
+    Shoot,
+    WebClipBegin,
+    WebUploadState,
+    decode,
+    encode,
+    encode_json,
+)
 
 log = logging.getLogger("web")
 
@@ -70,7 +80,7 @@ def chunks_from_clip(c: WebCam, b: WebClipBegin, jpegs: list[bytes], shoot: Shoo
     for i, local_us in enumerate(b.frame_local_us):
         est = c.estimator.estimate(local_us * 1000)
         stamp_unc_ns = b.stamp_uncertainty_us[i] * 1000
-        host_ns.append(local_us * 1000 + int(round(est.host_from_local_ns)))
+        host_ns.append(local_us * 1000 + round(est.host_from_local_ns))
         unc_ns.append(int(math.sqrt(est.uncertainty_ns ** 2 + g_unc ** 2 + stamp_unc_ns ** 2)))
         web = {"frame_local_us": local_us, "stamp_source": b.stamp_source[i], "stamp_uncertainty_ns": stamp_unc_ns,
                "browser_uncertainty_ns": int(est.uncertainty_ns)}
@@ -78,7 +88,7 @@ def chunks_from_clip(c: WebCam, b: WebClipBegin, jpegs: list[bytes], shoot: Shoo
             web["presented_frames"] = b.presented_frames[i]
         extra.append({"web": web, "camera_settings": dict(c.camera_settings)})
     stamps = sorted(b.frame_local_us)
-    steps_us = [t1 - t0 for t0, t1 in zip(stamps, stamps[1:]) if t1 > t0]
+    steps_us = [t1 - t0 for t0, t1 in itertools.pairwise(stamps) if t1 > t0]
     at_instant = c.estimator.estimate((b.capture_at_us - b.host_from_local_us) * 1000)
     clip_extra = {"source": f"web {c.user_agent[:200]}", "clock_method": "browser", "n_frames": len(jpegs),
                   "frame_period_ns": int(statistics.median(steps_us) * 1000) if steps_us else 0,
@@ -87,7 +97,7 @@ def chunks_from_clip(c: WebCam, b: WebClipBegin, jpegs: list[bytes], shoot: Shoo
                   "received_host_ns": received_host_ns, "gateway": gateway_id,
                   "gateway_uncertainty_ns": int(g_unc), "page_attempt": b.attempt, "page": b.evidence}
     return clip_chunks(b.shot, c.cam, capture_at_ns, window_ns, jpegs, host_ns, unc_ns, list(b.image_size_wh), 0.0,
-                       int(round(at_instant.host_from_local_ns)), extra, clip_extra)
+                       round(at_instant.host_from_local_ns), extra, clip_extra)
 
 
 def check_chunks(chunks: dict[int, ClipChunk]) -> None:
