@@ -7,8 +7,8 @@ clips on ``shot/<s>/clip/web-<n>`` until ``shot/<s>/clip-ack/web-<n>`` says comp
 Its own clock is synced to the host with ``HostClockSync`` (nodes/runtime/clocksync.py); it
 stamps the browser's clock exchanges with that host time, so the browser's estimate (the same
 ``ClockEstimator``, run here) comes out as host_from_browser directly. Queries ``clock``,
-``store/<s>/bullet_time.mp4``; subscribes ``cmd/shoot``, ``shot/*/ack/*``, ``shot/*/clip-ack/*``, ``shot/*/result``;
-watches ``alive/host/*``; forwards ``cmd/preview-request`` and ``cmd/camera-settings`` to the pages
+``store/<s>/bullet_time.mp4``; subscribes ``cmd/shoot``, ``shot/*/ack/*``, ``shot/*/clip-ack/*``,
+``shot/*/result``; watches ``alive/host/*``; forwards ``cmd/preview-request`` and ``cmd/camera-settings`` to the pages
 (``camctl``). ``/console`` is the operator's console (``console``, ``console_state``,
 ``console_pages``: a second session as the ``operator`` user). docs/web.md has the exchange, the
 states and the decisions.
