@@ -197,12 +197,15 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
     ry, rx = ry * 2, rx * 2
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * subject_dilate_px + 1,) * 2) if subject_dilate_px > 0 else None
 
+    # Points and rotations by components: numpy's (N, 3) @ (3, 3) goes to a threaded BLAS,
+    # several times slower in wall time on a loaded machine.
     def plane_points(xs, ys):
-        rays = np.stack([xs, ys, np.ones_like(xs)], -1).astype(np.float64) @ K_inv.T
-        denom = rays @ n_d
+        xs, ys = xs.astype(np.float64), ys.astype(np.float64)
+        rays = [K_inv[j, 0] * xs + K_inv[j, 1] * ys + K_inv[j, 2] for j in range(3)]
+        denom = rays[0] * n_d[0] + rays[1] * n_d[1] + rays[2] * n_d[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.where(np.abs(denom) > 1e-12, d_d / denom, -1.0)
-        return rays * depth[:, None], depth > 0
+        return [r * depth for r in rays], depth > 0
 
     Xh, front_h = plane_points(hx, hy)
     Xg, front_g = plane_points(gx, gy)
@@ -224,10 +227,11 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
         t_rel = cam_s.t - R_rel @ cam_d.t
 
         def lookup(X, front):
-            Xs = X @ R_rel.T + t_rel
-            z = Xs[:, 2]
+            x, y, z = (R_rel[i, 0] * X[0] + R_rel[i, 1] * X[1] + R_rel[i, 2] * X[2] + t_rel[i] for i in range(3))
+            K = cam_s.K
             with np.errstate(divide="ignore", invalid="ignore"):
-                uv = (Xs[:, :2] / z[:, None]) @ cam_s.K[:2, :2].T + cam_s.K[:2, 2]
+                x, y = x / z, y / z
+                uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 0] * x + K[1, 1] * y + K[1, 2]], axis=1)
             ok = front & (z > 0) & np.all(np.isfinite(uv), axis=1)
             ok &= (uv[:, 0] >= 0.5) & (uv[:, 0] <= sw - 1.5) & (uv[:, 1] >= 0.5) & (uv[:, 1] <= sh - 1.5)
             iu = np.clip(np.rint(uv[:, 0]), 0, sw - 1).astype(int)
@@ -235,7 +239,6 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
             ok &= sm[iv, iu] == 0
             return ok, _sample(src.image, np.where(ok[:, None], uv, -1.0))
 
-        ok_h, col_h = lookup(Xh, front_h & todo)
         g = np.ones(3)
         if gain:
             ok_g, col_g = lookup(Xg, front_g)
@@ -252,6 +255,7 @@ def fill_from_views(image: np.ndarray, hole: np.ndarray, camera: CameraModel, so
                 if err > max_ring_error:
                     report.rejected.append(cam_s.name)
                     continue
+        ok_h, col_h = lookup(Xh, front_h & todo)
         vals = col_h[ok_h].astype(np.float32)
         if not np.allclose(g, 1.0, atol=2e-3):
             vals = vals * g.astype(np.float32)
