@@ -9,7 +9,6 @@ import json
 import os
 import resource
 import time
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -89,12 +88,6 @@ def render_peak_rss(shot: Path, output: Path, n_frames: int, proxies: str = "dep
             "frame_count": res.get("frame_count")}
 
 
-def _common_size_wh(tex: dict[str, dict[str, np.ndarray]]) -> tuple[int, int]:
-    """The textures' most common (W, H), as ``freezeframe render`` sizes its frames."""
-    sizes = Counter(t["bg"].shape[1::-1] for t in tex.values())
-    return tuple(int(v) for v in sizes.most_common(1)[0][0])
-
-
 def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, threads: int = 1,
                  exposure_spread: float = 0.15, out: str | Path | None = None, subject: str = "person",
                  motion_speed: float = 1.0, shot_dir: str | Path | None = None, rss_proxies: str = "depth") -> dict:
@@ -103,7 +96,8 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
     Args:
         size_wh, n_cameras, subject, motion_speed: the simulated rig's shot (true geometry and textures).
         shot_dir: a shot folder instead (``geometry.json``, ``textures/``: e.g. ``freezeframe process``'s):
-            copied first (the render writes into it), frames of its textures' size, and the colour
+            copied first (the render writes into it), frames of the render stage's size (its
+            textures' most common), and the colour
             check on its own exposures (no gains applied: ``applied_gains`` and
             ``residual_gain_error`` are None).
         rss_proxies: the proxies of the child render that ``peak_rss_mb`` measures.
@@ -145,9 +139,11 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             shutil.copytree(shot_dir, shot, dirs_exist_ok=True)
             geo = ShotGeometry.load(shot)
         sim_s = time.perf_counter() - t0
-        tex = load_textures(shot, geo.order)
+        # --- memory: the render stage alone, in a child process (before the colour check rewrites textures/)
+        rss = render_peak_rss(shot, root / f"render_{rss_proxies}.mp4", n_frames, rss_proxies)
         if shot_dir is not None:
-            size_wh = _common_size_wh(tex)
+            size_wh = tuple(rss["size_wh"])  # the frames of the render stage: the textures' most common size
+        tex = load_textures(shot, geo.order)
 
         # --- speed: plan once, then render all frames (no encoding), then encode them
         views = build_sources(geo, tex, colour_gains(geo, tex, geo.order, False)[0])
@@ -175,8 +171,6 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
                 w.write(f)
         encode_s = w.encode_s
         del frames
-        # --- memory: the render stage alone, in a child process (before the colour check rewrites textures/)
-        rss = render_peak_rss(shot, root / f"render_{rss_proxies}.mp4", n_frames, rss_proxies)
 
         # --- colour match: cameras with different exposures (phones meter each shot differently)
         cam_gain = None
