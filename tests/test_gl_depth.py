@@ -27,9 +27,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.test_hull_depth import SIZE_WH, interior_pixels, ring, scene8, sphere_view  # noqa: F401 (a fixture)
+from tests import test_hull_depth
+from tests.test_hull_depth import SIZE_WH, interior_pixels, ring, sphere_view
 from viewsynth.depthrender import prepare_depth_source, render_depth_view
-from viewsynth.gldepth import GL_ENV, GlDepthRenderer, GlDepthWorker, GlUnavailable, choose_engine, gl_probe
+from viewsynth.gldepth import (
+    GL_ENV,
+    GlDepthRenderer,
+    GlDepthWorker,
+    GlUnavailable,
+    choose_engine,
+    gl_probe,
+)
 from viewsynth.metrics import psnr
 
 pytestmark = pytest.mark.unit
@@ -69,6 +77,9 @@ def gl():
     for r in made:
         r.release()
     ctx.release()
+
+
+scene8 = test_hull_depth.scene8  # its fixture: the exact views of 8 ring cameras
 
 
 @pytest.fixture(scope="module")

@@ -177,56 +177,76 @@ in vec2 in_xy;
 void main() { gl_Position = vec4(in_xy, 0.0, 1.0); }
 """
 
-# compiled per (blended, layers) count: constant loop bounds unroll, and llvmpipe then indexes
-# samplers and per-layer values statically (dynamic indexing made the pass 5x slower). Texture
-# fetches are its cost (about 5 ns a pixel each on llvmpipe): one filtered fetch per layer's
-# attributes, depth and photo, the hardware's bilinear weights standing in for cv2's.
-_COMPOSITE_FS = f"""
+# The per-pixel passes over the ROI, compiled per layer count: constant loop bounds unroll, and
+# llvmpipe then indexes samplers and per-layer values statically (dynamic indexing made a pass 5x
+# slower). Texture fetches are their cost (about 5 ns a pixel each on llvmpipe, and a branch saves
+# none): one filtered fetch per layer's depth, attributes and photo, the hardware's bilinear
+# weights standing in for cv2's.
+_PASS_HEAD = f"""
 #version 430
 #define BIG {_BIG:.1e}
-uniform sampler2D attr_tex[NL];  // per layer: source pixel, penalty, confidence (0 where not drawn)
-uniform sampler2D zhit_tex[NL];  // per layer: depth, hit (0, 0 where not drawn)
-uniform sampler2D photos[NL];    // per layer: the source's photo, alpha in A (border 0)
-uniform sampler2D bg_tex;
-uniform int has_bg;
 uniform vec2 low_size;
 uniform vec2 scale;
 uniform ivec2 roi0;
+uniform sampler2D bg_tex;
+uniform int has_bg;
+
+// cv2.resize INTER_LINEAR's source position (x + 0.5) s - 0.5 for ROI pixel pix, clamped to the
+// edge texels' centres (its replicated border), as a texture coordinate of the layer
+vec2 low_coord(ivec2 pix, sampler2D t) {{
+    vec2 low = clamp((vec2(pix) + 0.5) * scale - 0.5, vec2(0.0), low_size - 1.0) + 0.5;
+    return low / vec2(textureSize(t, 0));
+}}
+
+// A layer at ROI pixel pix, as _draw_source: the layers hold attribute x hit (0 where not drawn),
+// so the filtered values are the normalised upsampling's numerators and the hit weight its
+// denominator; drawn where that weight >= 0.5 (elsewhere no surface, colour and alpha 0); the
+// photo sampled as cv2.remap INTER_LINEAR with BORDER_CONSTANT 0, the coordinate on its 1/32 px grid
+void sample_layer(ivec2 pix, sampler2D zt, sampler2D at, sampler2D ph, out float depth, out vec3 colour,
+                  out float alpha, out float pen, out float conf) {{
+    vec2 zh = texture(zt, low_coord(pix, zt)).xy;
+    depth = BIG; colour = vec3(0.0); alpha = 0.0; pen = 0.0; conf = 0.0;
+    if (zh.y >= 0.5) {{
+        vec4 a = texture(at, low_coord(pix, at)) / zh.y;
+        depth = zh.x / zh.y;
+        vec2 m = roundEven(a.xy * 32.0) / 32.0;
+        vec4 c = texture(ph, (m + 0.5) / vec2(textureSize(ph, 0)));
+        colour = floor(c.rgb * 255.0 + 0.5);  // cv2.remap of uint8 rounds
+        alpha = c.a;
+        pen = a.z;
+        conf = a.w;
+    }}
+}}
+
+// the premultiplied colour over the background, rounded to 8 bits as the CPU path
+vec4 over_background(ivec2 pix, vec3 col, float av, bool covered) {{
+    vec3 bg = has_bg != 0 ? floor(texelFetch(bg_tex, pix + roi0, 0).rgb * 255.0 + 0.5) : vec3(0.0);
+    return vec4(clamp(floor(col + (1.0 - av) * bg + 0.5), 0.0, 255.0) / 255.0, covered ? 1.0 : 0.0);
+}}
+"""
+
+# the blend (_blend): NL blended layers, front-surface test, ULR weights, normalisation
+_BLEND_FS = _PASS_HEAD + """
+uniform sampler2D attr_tex[NL];
+uniform sampler2D zhit_tex[NL];
+uniform sampler2D photos[NL];
 uniform float p_k;
 uniform float eps;
 uniform float tol;
 layout(location = 0) out vec4 o_rgb;  // RGB8 + coverage
 layout(location = 1) out float o_alpha;
 
-void main() {{
+void main() {
     ivec2 pix = ivec2(gl_FragCoord.xy);  // ROI pixel (row 0 = the image's row 0)
-    // cv2.resize INTER_LINEAR: source position (x + 0.5) s - 0.5, clamped to the edge texels'
-    // centres (its replicated border); the layers hold attribute x hit, so the filtered values are
-    // the normalised upsampling's numerators and the hit weight its denominator
-    vec2 low = clamp((vec2(pix) + 0.5) * scale - 0.5, vec2(0.0), low_size - 1.0) + 0.5;
     float depth[NL]; vec3 colour[NL]; float alpha[NL]; float pen[NL]; float conf[NL];
-    for (int i = 0; i < NL; ++i) {{
-        vec2 zh = texture(zhit_tex[i], low / vec2(textureSize(zhit_tex[i], 0))).xy;
-        // drawn where the hit weight >= 0.5; elsewhere no surface, colour and alpha 0
-        depth[i] = BIG; colour[i] = vec3(0.0); alpha[i] = 0.0; pen[i] = 0.0; conf[i] = 0.0;
-        if (zh.y >= 0.5) {{
-            vec4 a = texture(attr_tex[i], low / vec2(textureSize(attr_tex[i], 0))) / zh.y;
-            depth[i] = zh.x / zh.y;
-            // cv2.remap INTER_LINEAR, BORDER_CONSTANT 0: the coordinate on its 1/32 px grid
-            vec2 m = roundEven(a.xy * 32.0) / 32.0;
-            vec4 ph = texture(photos[i], (m + 0.5) / vec2(textureSize(photos[i], 0)));
-            colour[i] = floor(ph.rgb * 255.0 + 0.5);  // cv2.remap of uint8 rounds
-            alpha[i] = ph.a;
-            pen[i] = a.z;
-            conf[i] = a.w;
-        }}
-    }}
-    // the front surface: the nearest that some blended source sees as subject
+    for (int i = 0; i < NL; ++i)
+        sample_layer(pix, zhit_tex[i], attr_tex[i], photos[i], depth[i], colour[i], alpha[i], pen[i], conf[i]);
+    // the front surface: the nearest that some source sees as subject
     float front = BIG;
-    for (int i = 0; i < NB; ++i) if (alpha[i] >= 0.5) front = min(front, depth[i]);
+    for (int i = 0; i < NL; ++i) if (alpha[i] >= 0.5) front = min(front, depth[i]);
     bool none = front >= BIG;
     vec3 acc_c = vec3(0.0); float acc_a = 0.0; float acc_w = 0.0;
-    for (int i = 0; i < NB; ++i) {{
+    for (int i = 0; i < NL; ++i) {
         float p = pen[i];
         float w = max(1.0 - p / p_k, 0.0) / (p + eps) * conf[i];
         bool same = depth[i] <= front * tol && depth[i] * tol >= front;
@@ -234,26 +254,54 @@ void main() {{
         acc_c += w * alpha[i] * colour[i];
         acc_a += w * alpha[i];
         acc_w += w;
-    }}
+    }
     float inv = acc_w > 0.0 ? 1.0 / acc_w : 0.0;
-    vec3 col = acc_c * inv;
-    float av = acc_a * inv;
-    for (int i = NB; i < NL; ++i) {{  // what none blended: the fill sources in order
-        if (acc_w <= 0.0 && depth[i] < BIG) {{
-            col = colour[i] * alpha[i];
-            av = alpha[i];
-            acc_w = 1.0;
-        }}
-    }}
-    vec3 bg = has_bg != 0 ? floor(texelFetch(bg_tex, pix + roi0, 0).rgb * 255.0 + 0.5) : vec3(0.0);
-    vec3 outc = clamp(floor(col + (1.0 - av) * bg + 0.5), 0.0, 255.0);
-    o_rgb = vec4(outc / 255.0, acc_w > 0.0 ? 1.0 : 0.0);
-    o_alpha = av;
-}}
+    o_rgb = over_background(pix, acc_c * inv, acc_a * inv, acc_w > 0.0);
+    o_alpha = acc_a * inv;
+}
 """
 
-# texture units of the composite pass
+# one fill candidate's coverage (where its layer is drawn), to decide whether it takes a pixel
+_HIT_FS = _PASS_HEAD + """
+uniform sampler2D zhit_tex[1];
+layout(location = 0) out float o_hit;
+void main() {
+    ivec2 pix = ivec2(gl_FragCoord.xy);
+    o_hit = texture(zhit_tex[0], low_coord(pix, zhit_tex[0])).y >= 0.5 ? 1.0 : 0.0;
+}
+"""
+
+# the fills (render_depth_view's loop): where the blend covered nothing, the first of NL fill
+# layers drawn there
+_FILL_FS = _PASS_HEAD + """
+uniform sampler2D attr_tex[NL];
+uniform sampler2D zhit_tex[NL];
+uniform sampler2D photos[NL];
+uniform sampler2D prev_rgb;
+uniform sampler2D prev_alpha;
+layout(location = 0) out vec4 o_rgb;
+layout(location = 1) out float o_alpha;
+
+void main() {
+    ivec2 pix = ivec2(gl_FragCoord.xy);
+    o_rgb = texelFetch(prev_rgb, pix, 0);
+    o_alpha = texelFetch(prev_alpha, pix, 0).r;
+    bool taken = o_rgb.a > 0.5;
+    for (int i = 0; i < NL; ++i) {
+        float depth, alpha, pen, conf; vec3 colour;
+        sample_layer(pix, zhit_tex[i], attr_tex[i], photos[i], depth, colour, alpha, pen, conf);
+        if (!taken && depth < BIG) {
+            o_rgb = over_background(pix, colour * alpha, alpha, true);
+            o_alpha = alpha;
+            taken = true;
+        }
+    }
+}
+"""
+
+# texture units of the passes
 _UNIT_BG, _UNIT_ATTR, _UNIT_ZHIT, _UNIT_PHOTO = 0, 1, 1 + MAX_LAYERS, 1 + 2 * MAX_LAYERS
+_UNIT_PREV_RGB, _UNIT_PREV_ALPHA = 1 + 3 * MAX_LAYERS, 2 + 3 * MAX_LAYERS
 
 
 def _set(prog, name: str, value) -> None:
@@ -306,7 +354,7 @@ class GlDepthRenderer:
         self._mesh = self.ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS)
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
         self._quad_vbo = self.ctx.buffer(quad.tobytes())
-        self._comps: dict[tuple[int, int], tuple] = {}  # (blended, layers) -> (program, quad VAO)
+        self._progs: dict[tuple[str, int], tuple] = {}  # (pass, layers) -> (program, quad VAO)
         self._gpu = {c: _GpuSource(self.ctx, self._mesh, s) for c, s in sources.items()}
         self._targets_wh: tuple[int, int, int] | None = None
         self._objects: list = []
@@ -334,10 +382,13 @@ class GlDepthRenderer:
         self._attr = [ctx.texture(low, 4, dtype="f4") for _ in range(MAX_LAYERS)]
         self._zhit = [ctx.texture(low, 2, dtype="f4") for _ in range(MAX_LAYERS)]
         self._low_fbos = [ctx.framebuffer([a, z], self._depth) for a, z in zip(self._attr, self._zhit)]
-        self._rgb = ctx.texture((w, h), 4, dtype="f1")
-        self._alpha = ctx.texture((w, h), 1, dtype="f4")
-        self._out_fbo = ctx.framebuffer([self._rgb, self._alpha])
-        self._objects = [*self._low_fbos, self._depth, *self._attr, *self._zhit, self._out_fbo, self._rgb, self._alpha]
+        # the blend's output, the fills' (reading the blend's), a fill candidate's coverage
+        self._out_tex = [(ctx.texture((w, h), 4, dtype="f1"), ctx.texture((w, h), 1, dtype="f4")) for _ in range(2)]
+        self._out_fbos = [ctx.framebuffer(list(pair)) for pair in self._out_tex]
+        self._hit_tex = ctx.texture((w, h), 1, dtype="f1")
+        self._hit_fbo = ctx.framebuffer([self._hit_tex])
+        self._objects = [*self._low_fbos, self._depth, *self._attr, *self._zhit, *self._out_fbos,
+                         *[t for pair in self._out_tex for t in pair], self._hit_fbo, self._hit_tex]
         self._targets_wh = key
 
     def _draw_layer(self, virtual: CameraModel, name: str, slot: int, roi, low_wh) -> None:
@@ -371,25 +422,30 @@ class GlDepthRenderer:
         self.ctx.depth_func = "<"
         g.vao.render(self.ctx.TRIANGLES)
 
-    def _composite_program(self, n_blend: int, n_layers: int):
-        key = (n_blend, n_layers)
-        if key not in self._comps:
-            src = _COMPOSITE_FS.replace("#version 430\n", f"#version 430\n#define NB {n_blend}\n#define NL {n_layers}\n", 1)
-            c = self.ctx.program(vertex_shader=_QUAD_VS, fragment_shader=src)
-            _set(c, "bg_tex", _UNIT_BG)
+    def _program(self, kind: str, n_layers: int):
+        """The ``kind`` pass ("blend", "hit", "fill") over ``n_layers`` layers, compiled once."""
+        key = (kind, n_layers)
+        if key not in self._progs:
+            fs = {"blend": _BLEND_FS, "hit": _HIT_FS, "fill": _FILL_FS}[kind]
+            c = self.ctx.program(vertex_shader=_QUAD_VS,
+                                 fragment_shader=fs.replace("#version 430\n", f"#version 430\n#define NL {n_layers}\n", 1))
+            for name, unit in (("bg_tex", _UNIT_BG), ("prev_rgb", _UNIT_PREV_RGB), ("prev_alpha", _UNIT_PREV_ALPHA)):
+                _set(c, name, unit)
             for name, first in (("attr_tex", _UNIT_ATTR), ("zhit_tex", _UNIT_ZHIT), ("photos", _UNIT_PHOTO)):
                 units = list(range(first, first + n_layers))
-                c[name].value = units if n_layers > 1 else units[0]  # moderngl: an array of 1 is a scalar
+                _set(c, name, units if n_layers > 1 else units[0])  # moderngl: an array of 1 is a scalar
             _set(c, "eps", float(ULR_EPS_RAD))
             _set(c, "tol", 1.0 + VISIBILITY_TOLERANCE)
-            self._comps[key] = (c, self.ctx.vertex_array(c, [(self._quad_vbo, "2f", "in_xy")]))
-        return self._comps[key]
+            self._progs[key] = (c, self.ctx.vertex_array(c, [(self._quad_vbo, "2f", "in_xy")]))
+        return self._progs[key]
 
-    def _composite(self, names: list[str], n_blend: int, roi, low_wh, p_k: float, has_bg: bool) -> np.ndarray:
-        """Step 2 over the ROI; returns the (h, w, 4) uint8 read-back (RGB, coverage 255/0)."""
+    def _pass(self, kind: str, layers: list[tuple[int, str]], fbo, roi, low_wh, p_k: float = 0.0,
+              has_bg: bool = False, components: int = 4) -> np.ndarray:
+        """One pass over the ROI on ``layers`` ((slot, source) pairs) into ``fbo``; returns its
+        first attachment read back as (h, w, components) uint8."""
         x0, y0, x1, y1 = roi
         w, h = x1 - x0, y1 - y0
-        c, quad = self._composite_program(n_blend, len(names))
+        c, quad = self._program(kind, len(layers))
         _set(c, "low_size", tuple(float(v) for v in low_wh))
         _set(c, "scale", (low_wh[0] / w, low_wh[1] / h))
         _set(c, "roi0", (x0, y0))
@@ -397,18 +453,18 @@ class GlDepthRenderer:
         _set(c, "has_bg", int(has_bg))
         if has_bg:
             self._bg.use(_UNIT_BG)
-        for i, name in enumerate(names):
-            for tex, sampler, unit in ((self._attr[i], self._low_sampler, _UNIT_ATTR + i),
-                                       (self._zhit[i], self._low_sampler, _UNIT_ZHIT + i),
-                                       (self._gpu[name].photo, self._photo_sampler, _UNIT_PHOTO + i)):
+        for j, (slot, name) in enumerate(layers):
+            for tex, sampler, unit in ((self._attr[slot], self._low_sampler, _UNIT_ATTR + j),
+                                       (self._zhit[slot], self._low_sampler, _UNIT_ZHIT + j),
+                                       (self._gpu[name].photo, self._photo_sampler, _UNIT_PHOTO + j)):
                 tex.use(unit)
                 sampler.use(unit)
-        self._out_fbo.use()
-        self._out_fbo.viewport = (0, 0, w, h)
+        fbo.use()
+        fbo.viewport = (0, 0, w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
         quad.render(self.ctx.TRIANGLE_STRIP)
-        raw = self._out_fbo.read(viewport=(0, 0, w, h), components=4, dtype="f1", attachment=0)
-        return np.frombuffer(raw, np.uint8).reshape(h, w, 4)
+        raw = fbo.read(viewport=(0, 0, w, h), components=components, dtype="f1", attachment=0)
+        return np.frombuffer(raw, np.uint8).reshape(h, w, components)
 
     def render(self, virtual: CameraModel, background: np.ndarray | None = None, n_blend: int = 2,
                n_fill: int = 2, at: np.ndarray | None = None, raster_scale: float = 0.5) -> DepthRender:
@@ -441,31 +497,36 @@ class GlDepthRenderer:
             self._bg.write(np.ascontiguousarray(rgb).tobytes())
         for i, c in enumerate(blend):
             self._draw_layer(virtual, c, i, roi, low_wh)
-        layers = list(blend)
-        out = self._composite(layers, len(blend), roi, low_wh, p_k, has_bg)
-        used_fill = []
+        out = self._pass("blend", list(enumerate(blend)), self._out_fbos[0], roi, low_wh, p_k, has_bg)
+        final = self._out_fbos[0]
+        hole = out[:, :, 3] == 0
+        taken: list[tuple[int, str]] = []
         for c in fill:
-            if not _fills_a_hole(virtual, sources[c], out[:, :, 3] == 0, roi):
+            if not _fills_a_hole(virtual, sources[c], hole, roi):
                 continue
-            self._draw_layer(virtual, c, len(layers), roi, low_wh)
-            filled = self._composite(layers + [c], len(blend), roi, low_wh, p_k, has_bg)
-            # a fill changes only the pixels it takes: none taken (the CPU's take.any()) leaves
-            # the output as it was, and its slot is drawn over by the next candidate
-            if (filled[:, :, 3] != out[:, :, 3]).any():
-                layers.append(c)
-                used_fill.append(c)
-                out = filled
-        a_raw = self._out_fbo.read(viewport=(0, 0, rw, rh), components=1, dtype="f4", attachment=1)
+            slot = len(blend) + len(taken)
+            self._draw_layer(virtual, c, slot, roi, low_wh)
+            hit = self._pass("hit", [(slot, c)], self._hit_fbo, roi, low_wh, components=1)[:, :, 0] > 0
+            if (hole & hit).any():  # the CPU's take.any(); a candidate taking nothing frees its slot
+                taken.append((slot, c))
+                hole &= ~hit
+        if taken:
+            prev_rgb, prev_alpha = self._out_tex[0]
+            prev_rgb.use(_UNIT_PREV_RGB)
+            prev_alpha.use(_UNIT_PREV_ALPHA)
+            final = self._out_fbos[1]
+            out = self._pass("fill", taken, final, roi, low_wh, has_bg=has_bg)
+        a_raw = final.read(viewport=(0, 0, rw, rh), components=1, dtype="f4", attachment=1)
         rgb[y0:y1, x0:x1] = out[:, :, :3]
         alpha[y0:y1, x0:x1] = np.frombuffer(a_raw, np.float32).reshape(rh, rw)
         coverage[y0:y1, x0:x1] = out[:, :, 3] > 0
-        return DepthRender(rgb, alpha, coverage, tuple(blend), tuple(used_fill))
+        return DepthRender(rgb, alpha, coverage, tuple(blend), tuple(c for _, c in taken))
 
     def release(self) -> None:
         """Free the GPU objects (and the context when this renderer created it)."""
         for g in self._gpu.values():
             g.release()
-        progs = [o for pair in self._comps.values() for o in pair] + [self._low_sampler, self._photo_sampler]
+        progs = [o for pair in self._progs.values() for o in pair] + [self._low_sampler, self._photo_sampler]
         for o in [*self._objects, *progs, self._quad_vbo, self._mesh] + ([self._bg] if self._bg else []):
             o.release()
         self._objects = []
