@@ -321,6 +321,11 @@ def stage_instant(shot: ShotDir, at_ns: int | None = None, at_s: float | None = 
                "nearest_true_spread_ms": true_exposure_spread_ms(records, nearest),
                "max_error_ms": max(abs(s["error_ns"]) for s in chosen.values()) / NS_PER_MS}
     dest = dest or shot.at(label)
+    # Depth files of an earlier staging are of its masks (pipeline.depth reuses what it finds):
+    # the frames may differ now (blend rules, new clips), so they go; the stage carves again.
+    for cam in chosen:
+        for path in (dest.depth(cam), dest.depth_conf(cam), dest.depth_json(cam)):
+            path.unlink(missing_ok=True)
     base = shot.read_shot({}) or {}
     stage_frames(shot, dest, records, {c: s["n"] for c, s in chosen.items()},
                  {"shot": f"{shot.shot}@{label}", "parent": shot.shot, "status": "ready", "delivered": sorted(chosen),

@@ -1,12 +1,14 @@
 """Renders at another instant of a clip shot (docs/clips.md; no Zenoh).
 
-``render_at``: per camera the clip frame nearest the instant, staged as ``at/<T>/`` (its own shot
-folder: the trigger's ``geometry.json`` and ``textures/`` stay as they are), geometry with the
-trigger's calibration (poses reused, ``process_shot(previous=)``), textures, and
-``bullet_time@<T>.mp4``. ``render_time_slice``: the instant moves from T0 to T1 during the sweep;
-each rendered frame blends the textures of its two source cameras' frames nearest its own
-instant, on the trigger's poses and background, with the subject's cylinder of that instant
-(``MovingSubject``: the silhouettes of what moved in the clips).
+``render_at``: per camera the clip frame nearest the instant, or the blend of the two around it
+when both are over a quarter period away (``pipeline.clips.instant_clip_frames``), staged as
+``at/<T>/`` (its own shot folder: the trigger's ``geometry.json`` and ``textures/`` stay as they
+are), geometry with the trigger's calibration (poses reused, ``process_shot(previous=)``),
+textures, and ``bullet_time@<T>.mp4``. ``render_time_slice``: the instant moves from T0 to T1
+during the sweep, in steps of key instants, each staged and textured like ``render_at``'s and
+drawn with the shot's proxies (``instant_scene``: depth by default) and its own colour gains, on
+the trigger's poses and background; the subject's cylinder of an instant comes from the
+silhouettes of what moved in the clips (``MovingSubject``).
 """
 
 from __future__ import annotations

@@ -161,8 +161,11 @@ def test_stage_instant_blends_the_two_frames_around_the_instant(tmp_path):
     # the true spread takes the blend's weighted exposure: b's is at the instant + 3 ms, a's its frame 11
     assert inst["true_spread_ms"] == pytest.approx(abs(at_ns + 3 * NS_PER_MS - ta[11]) / NS_PER_MS, abs=1e-3)
     assert inst["nearest_true_spread_ms"] == pytest.approx(abs(tb[10] + 3 * NS_PER_MS - ta[11]) / NS_PER_MS)
+    folder.depth_json("b").parent.mkdir(exist_ok=True)
+    folder.depth_json("b").write_text("{}")  # the depth stage's files of this staging
     _, inst_nearest = stage_instant(shot, at_ns=at_ns, blend=False)
     assert inst_nearest["blended"] == [] and folder.frame_jpg("b").read_bytes() == grey[10]
+    assert not folder.depth_json("b").exists()  # of other masks: carved again, not reused
 
 
 def test_time_slice_key_instants_cut_the_sweep_into_equal_runs():
