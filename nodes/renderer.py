@@ -85,6 +85,7 @@ class RenderConfig(PathOptions):
     at_s: float | None = None  # clip shots: render at this instant, seconds from the trigger (nodes.clip_render)
     at_ns: int | None = None  # or at this host time
     time_slice: tuple[float, float] | None = None  # or with the instant moving T0 -> T1 during the sweep
+    engine: str = "auto"  # what draws the depth proxies' subject: auto | gl | cpu (viewsynth.gldepth)
 
 
 def render_main(config: RenderConfig) -> int:
@@ -99,7 +100,7 @@ def render_main(config: RenderConfig) -> int:
     rec = open_rerun(config, "render")
     try:
         res = render_and_report(shot_dir, gif=config.gif, webp=config.webp, boomerang=config.boomerang,
-                                frames_dir=config.save_frames, output=config.output,
+                                frames_dir=config.save_frames, output=config.output, engine=config.engine,
                                 observer=RerunRenderLog(rec) if rec is not None else None, **config.render_kwargs())
     finally:
         if rec is not None:

@@ -188,7 +188,7 @@ def test_auto_falls_back_to_the_cpu_without_gl(monkeypatch):
         choose_engine("vulkan")
 
 
-def test_render_shot_with_either_engine_gives_the_same_video_frames(tmp_path, monkeypatch):
+def test_render_shot_with_either_engine_gives_the_same_video_frames(tmp_path, monkeypatch, capsys):
     """The ray-traced shot of tests/test_render.py rendered with depth proxies by each engine: the
     frames agree within the bound above (the same subject; the background pass is the same code),
     ``"engine"`` says which drew the subject, and auto without GL is the CPU."""
@@ -216,3 +216,14 @@ def test_render_shot_with_either_engine_gives_the_same_video_frames(tmp_path, mo
     with pytest.raises(RenderInputError, match="GL engine was asked for"):
         render_shot(tmp_path, n_frames=3, colour_match=False, engine="gl")
     assert render_shot(tmp_path, n_frames=3, proxies="cylinder", colour_match=False, engine="gl")["engine"] == "cpu"
+    # the CLI's choice reaches the render, its choices are the engine's
+    import json
+
+    from nodes.cli import main
+    from nodes.commands.render import ENGINES as CLI_ENGINES
+    from viewsynth.gldepth import ENGINES
+
+    assert CLI_ENGINES == ENGINES
+    monkeypatch.delenv(GL_ENV)
+    assert main(["render", str(tmp_path), "--frames", "3", "--engine", "cpu", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["engine"] == "cpu"

@@ -12,6 +12,9 @@ from nodes.commands.rig import add_subject_args
 from pipeline.options import PROXIES, PROXIES_HELP, PROXY_ALIASES, PathOptions
 
 
+ENGINES = ("auto", "gl", "cpu")  # viewsynth.gldepth.ENGINES (not imported here: it loads OpenCV)
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -77,6 +80,9 @@ def register(sub, bench_sub) -> None:
     add_variant_args(p)
     p.add_argument("--save-frames", default=None, metavar="DIR", help="also write the frames as PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--engine", choices=ENGINES, default="auto",
+                   help="what draws the depth proxies' subject: auto (OpenGL when a context can be created, "
+                        "else the CPU; FREEZEFRAME_GL=0 forces the CPU), gl or cpu (the same image; docs/depth.md)")
     g = p.add_argument_group("clip shots (--capture clip; docs/clips.md)")
     g.add_argument("--at", dest="at_s", type=float, default=None, metavar="SECONDS",
                    help="render at this instant, seconds from the trigger (may be negative: --at=-0.4), into "
