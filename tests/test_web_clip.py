@@ -12,6 +12,7 @@ import contextlib
 import json
 import os
 import statistics
+import time
 from pathlib import Path
 
 import numpy as np
@@ -138,9 +139,11 @@ def test_browser_cameras_record_a_clip(tmp_path):
         # a full ring (its 2 s) on both pages before the trigger
         assert wait_for(lambda: all(pages.js(n, "return freezeframe.ring.frames.length") >= 50 for n in cams), 20), \
             {n: pages.js(n, "return [freezeframe.ring.frames.length, freezeframe.ring.skipped]") for n in cams}
+        # no look at the pages from here until the clips are in: selenium switching windows stalls
+        # the other page's frames, so the before-window is recorded untouched first
+        time.sleep(BEFORE_S + 0.5)
         s = host.shoot(request_id="clip1", settings=capture_settings("clip", BEFORE_S, AFTER_S))
         assert s is not None and sorted(s.expected) == sorted(cams.values())
-        # no look at the pages until the clips are in: selenium switching windows stalls the other's frames
         assert wait_for(lambda: set(cams.values()) <= set(s.delivered), 40), (s.delivered, s.rejected)
         for name in cams:
             assert pages.wait_state(name, "uploaded", 10), pages.ff(name)
