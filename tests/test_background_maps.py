@@ -28,10 +28,12 @@ def _camera(name, C, target, size=SIZE, f=1.2, dist=None):
     w, h = size
     K = np.array([[f * w, 0, w / 2 - 0.5], [0, f * w, h / 2 - 0.5], [0, 0, 1]])
     R = look_at_rotation(np.asarray(C, float), np.asarray(target, float), UP)
-    return CameraModel(name, size, K, np.zeros(5) if dist is None else np.asarray(dist, float), R, -R @ np.asarray(C, float))
+    d = np.zeros(5) if dist is None else np.asarray(dist, float)
+    return CameraModel(name, size, K, d, R, -R @ np.asarray(C, float))
 
 
 def _full(virtual):
+    """(h, w) float64 x and y of every pixel of ``virtual``."""
     w, h = virtual.image_size_wh
     return np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
 
@@ -45,7 +47,7 @@ def _cell_max(a, s):
     return p.reshape(gh, s, gw, s).max(axis=(1, 3))
 
 
-def _check_against_exact(exact, wh, step=BG_MAP_STEP_PX):
+def _check_against_exact(exact, virtual, step=BG_MAP_STEP_PX):
     """Coarse vs exact maps: the validity is the same, cells with a crease are exact and the others
     are within their bilinear bound; returns (max error px, fraction of pixels computed exactly,
     number of crease cells)."""
@@ -55,8 +57,9 @@ def _check_against_exact(exact, wh, step=BG_MAP_STEP_PX):
         calls.append(xs.size)
         return exact(xs, ys)
 
+    wh = virtual.image_size_wh
     coarse = coarse_maps(counted, wh, step)
-    mx, my, lab = exact(*_full_wh(wh))
+    mx, my, lab = exact(*_full(virtual))
     worst, creases = 0.0, 0
     for k in range(len(lab)):
         valid = lab[k] > 0
@@ -68,26 +71,23 @@ def _check_against_exact(exact, wh, step=BG_MAP_STEP_PX):
         hi = cv2.dilate(lab_i, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
         crease = _cell_max((lo != hi).astype(float), step) > 0
         creases += int(crease.sum())
-        # second derivatives where the three pixels share a label
+        # 1 px second differences; a cell without a crease has one label over it and the pixel
+        # around it, so there they are the map's own
+        def per_pixel(cells):
+            return cells.repeat(step, 0).repeat(step, 1)[:valid.shape[0], :valid.shape[1]]
+
         d2 = np.zeros(valid.shape)
         for f in (mx[k].astype(np.float64), my[k].astype(np.float64)):
-            fx = np.abs(f[:, 2:] - 2 * f[:, 1:-1] + f[:, :-2])
-            fy = np.abs(f[2:] - 2 * f[1:-1] + f[:-2])
             d2x, d2y = np.zeros_like(f), np.zeros_like(f)
-            d2x[:, 1:-1], d2y[1:-1] = fx, fy
-            d2 = np.maximum(d2, _cell_max(d2x, step).repeat(step, 0).repeat(step, 1)[:f.shape[0], :f.shape[1]]
-                            + _cell_max(d2y, step).repeat(step, 0).repeat(step, 1)[:f.shape[0], :f.shape[1]])
-        bound = step**2 / 8.0 * d2 + 1e-4  # float32 rounding of the maps
-        exact_cells = crease.repeat(step, 0).repeat(step, 1)[:valid.shape[0], :valid.shape[1]]
+            d2x[:, 1:-1] = np.abs(f[:, 2:] - 2 * f[:, 1:-1] + f[:, :-2])
+            d2y[1:-1] = np.abs(f[2:] - 2 * f[1:-1] + f[:-2])
+            d2 = np.maximum(d2, per_pixel(_cell_max(d2x, step)) + per_pixel(_cell_max(d2y, step)))
+        bound = step**2 / 8.0 * d2 + 1e-4  # + float32 rounding of the maps
+        exact_cells = per_pixel(crease)
         assert err[exact_cells].max(initial=0) <= 1e-4, "a cell with a crease was interpolated"
-        assert np.all(err[~exact_cells] <= bound[~exact_cells] * 1.05), "an interpolated cell exceeds its bilinear bound"
+        assert np.all(err[~exact_cells] <= bound[~exact_cells] * 1.05), "an interpolated cell is off by more than its bound"
         worst = max(worst, float(err.max()))
     return worst, (sum(calls) - calls[0]) / (wh[0] * wh[1]), creases
-
-
-def _full_wh(wh):
-    w, h = wh
-    return np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
 
 
 ROOM = Room(Plane([0.0, 0.0, 0.0], UP), np.array([0.0, 0.0, 1.0]), 3.0)
@@ -106,7 +106,7 @@ def test_room_coarse_maps_are_exact_at_the_creases_and_within_the_bilinear_bound
     mx, my, lab = background_ray_maps(virtual, [source], [None], ROOM, *_full(virtual))
     assert {0, 1, 2} <= set(np.unique(lab)), "the view must hold floor, wall and a part outside the source"
     worst, frac, creases = _check_against_exact(
-        lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), virtual.image_size_wh)
+        lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), virtual)
     assert creases > 20
     assert worst <= 2 * BG_MAP_TOL_PX  # the node estimate of the bound holds the tolerance to its own accuracy
     assert frac < 0.3, f"{frac:.0%} of the pixels computed exactly: the grid saves little"
@@ -136,7 +136,7 @@ def test_tilted_plane_through_a_distorted_camera_with_its_horizon_in_view():
     _, _, lab = background_ray_maps(virtual, [source], [plane], None, xs, ys)
     assert 0.2 < (lab[0] > 0).mean() < 0.9
     worst, frac, creases = _check_against_exact(
-        lambda a, b: background_ray_maps(virtual, [source], [plane], None, a, b), virtual.image_size_wh)
+        lambda a, b: background_ray_maps(virtual, [source], [plane], None, a, b), virtual)
     assert creases > 20
     assert worst <= 2 * BG_MAP_TOL_PX
     assert frac < 0.3
@@ -149,7 +149,7 @@ def test_plan_background_maps_are_the_exact_maps_to_the_fixed_point_step(proxy):
     virtual, source = _room_views()
     plane = Plane([-2.5, 0.0, 0.0], [1.0, 0.0, 0.0])
     if proxy == "plane":
-        virtual = CameraModel("v", virtual.image_size_wh, virtual.K, np.array([-0.05, 0.12, 0, 0, 0]), virtual.R, virtual.t)
+        virtual = CameraModel("v", SIZE, virtual.K, np.array([-0.05, 0.12, 0, 0, 0]), virtual.R, virtual.t)
     w, h = SIZE
     rgb = np.full((h, w, 3), 128, np.uint8)
     src = prepare_source(source, rgb, np.zeros((h, w), np.uint8), rgb, plane)

@@ -141,8 +141,10 @@ def pixel_dirs(cam: CameraModel, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
         Ki = np.linalg.inv(cam.K)
         nx = Ki[0, 0] * xs + Ki[0, 1] * ys + Ki[0, 2]
         ny = Ki[1, 1] * ys + Ki[1, 2]
-    R = cam.R  # R^T (nx, ny, 1), by components: numpy's (N, 3) @ (3, 3) goes to a threaded BLAS
-    return np.stack([R[0, j] * nx + R[1, j] * ny + R[2, j] for j in range(3)], axis=-1)  # (many times slower)
+    # R^T (nx, ny, 1) by components: numpy's (N, 3) @ (3, 3) goes to a threaded BLAS gemm, many
+    # times slower in wall time on a loaded machine
+    R = cam.R
+    return np.stack([R[0, j] * nx + R[1, j] * ny + R[2, j] for j in range(3)], axis=-1)
 
 
 def intersect_cylinder(origin: np.ndarray, dirs: np.ndarray, cyl: Cylinder) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
