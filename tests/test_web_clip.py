@@ -1,8 +1,9 @@
 """Browser cameras record clips (docs/clips.md "Browser cameras"): a host and the web gateway in this
 process (Zenoh over loopback), headless Chromium with two camera pages on the fake camera that plays
 test_web's code video (each frame carries its index), one page with requestVideoFrameCallback and
-one without (its fallback: performance.now() at the grab). One clip shot; the host stores each
-page's clips/<cam>/<n>.jpg + clips/<cam>.json and frames/<cam>.jpg. Tier 1 beside it: the
+one without (its fallback: performance.now() at the grab). One clip shot, the first send of the
+second page's chunks lost on the way (the gateway sends them again); the host stores each page's
+clips/<cam>/<n>.jpg + clips/<cam>.json and frames/<cam>.jpg. Tier 1 beside it: the
 gateway's pure steps from a page's clip upload to the rig's ClipChunk, and the message's checks.
 """
 
@@ -36,10 +37,12 @@ from protocol.constants import NS_PER_S
 from protocol.errors import ProtocolError
 from protocol.messages import (
     WEB_UPLOAD_CHUNK_BYTES,
+    ClipChunk,
     ClockReport,
     Shoot,
     ShootRequest,
     WebClipBegin,
+    decode,
     decode_json,
     encode_json,
 )
@@ -59,26 +62,43 @@ FAKE_PERIOD_NS = NS_PER_S // 30       # the code video's rate (F30:1)
 NO_FRAME_CALLBACK = "delete HTMLVideoElement.prototype.requestVideoFrameCallback;"
 
 
+class LossyLink:
+    """The host's clip subscription, losing the first send of every chunk of the cameras in ``lose``
+    (the gateway must send them again); ``seen``: (cam, chunk, attempt) of each chunk that came."""
+
+    def __init__(self, store: ClipStore):
+        self.store, self.lose, self.seen = store, set(), []
+
+    def on_clip(self, payload: bytes, key: str) -> None:
+        msg = decode(payload, ClipChunk)
+        self.seen.append((msg.cam, msg.chunk, msg.attempt))
+        if msg.cam in self.lose and msg.attempt == 1:
+            return
+        self.store.on_clip(payload, key)
+
+
 @contextlib.contextmanager
 def host_node(endpoint: str, data: Path):
-    """A host on a router session with what the clip path needs: clock, presence, sync, frames, clips."""
+    """A host on a router session with what the clip path needs: clock, presence, sync, frames, clips
+    (through a ``LossyLink``). Yields (host, link)."""
     cfg = HostConfig(rig=RIG, mode="router", listen=(endpoint,), node_id="host", data=str(data),
                      frame_timeout_s=20.0, min_free_mb=0.0)
     with Node(cfg, "host", "host") as node:
         host = Host(node, cfg)
+        link = LossyLink(ClipStore(host))
         try:
-            yield _wire_host(node, host)
+            yield _wire_host(node, host, link), link
         finally:
             host.close()
 
 
-def _wire_host(node: Node, host: Host) -> Host:
+def _wire_host(node: Node, host: Host, link: LossyLink) -> Host:
     keys = node.keys
     node.queryable(keys.clock, host.on_clock_query)
     node.watch_liveliness(f"{keys.root}/alive/**", host.on_alive)
     node.subscribe(keys.shoot_request, host.on_shoot_request, ShootRequest)
     node.subscribe(keys.frame_all, host.on_frame, raw=True)
-    node.subscribe(keys.clip_all, ClipStore(host).on_clip, raw=True)
+    node.subscribe(keys.clip_all, link.on_clip, raw=True)
     node.subscribe(keys.sync_all, host.on_sync_report, ClockReport)
     node.announce()  # alive/host/host: the gateway tells its pages the rig is up
     return host
@@ -127,7 +147,7 @@ def test_browser_cameras_record_a_clip(tmp_path):
     write_code_video(video)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     port = free_port()
-    with host_node(endpoint, data) as host, gateway_node(endpoint, tmp_path / "gw", port), browser(video) as driver:
+    with host_node(endpoint, data) as (host, link), gateway_node(endpoint, tmp_path / "gw", port), browser(video) as driver:
         pages = BrowserPages(driver, tmp_path)
         pages.open("rvfc", f"https://127.0.0.1:{port}/")
         pages.open("grab", f"https://127.0.0.1:{port}/", before_load=NO_FRAME_CALLBACK)
@@ -135,6 +155,7 @@ def test_browser_cameras_record_a_clip(tmp_path):
         for name in ("rvfc", "grab"):
             assert pages.wait_state(name, "synchronised", 60), pages.ff(name)
             cams[name] = pages.ff(name)["cam"]
+        link.lose.add(cams["grab"])  # its clip's first send is lost: the gateway's resend (1 s) delivers it
         assert wait_for(lambda: all(c in host.sync for c in cams.values()), 20), (host.cameras, host.sync)
         # a full ring (its 2 s) on both pages before the trigger
         assert wait_for(lambda: all(pages.js(n, "return freezeframe.ring.frames.length") >= 50 for n in cams), 20), \
@@ -150,6 +171,10 @@ def test_browser_cameras_record_a_clip(tmp_path):
             assert "recording the clip" in pages.ff(name)["history"], pages.ff(name)
         pages.shot("rvfc", "clip-uploaded")
 
+        # the lost first sends: each chunk of that clip came again (attempt 2) and the clip is whole
+        lost = {(k, a) for c, k, a in link.seen if c == cams["grab"]}
+        assert {a for _, a in lost} >= {1, 2} and {k for k, a in lost if a == 1} == {k for k, a in lost if a == 2}, lost
+        assert all(a == 1 for c, _, a in link.seen if c == cams["rvfc"]), link.seen
         clips = read_clips(s.folder)
         figures = {}
         for name, cam in cams.items():
@@ -210,7 +235,7 @@ def test_browser_cameras_record_a_clip(tmp_path):
                 "gaps": len(rec["gaps"]), "skipped_busy": page["skipped_busy"],
                 "presented_steps": sorted(set(np.diff([w.get("presented_frames", 0) for w in web]).tolist())), "encode_ms_median": page["encode_ms_median"],
                 "page_to_gateway_s": (times["received_ms"] - times["begin_ms"]) / 1e3,
-                "gateway_to_stored_s": (times["stored_ms"] - times["received_ms"]) / 1e3,
+                "gateway_to_stored_s": (times["stored_ms"] - times["received_ms"]) / 1e3,  # grab: + a resend
                 "window_end_to_gateway_s": (rec["clip_extra"]["received_host_ns"] - s.capture_at_ns
                                             - int(AFTER_S * NS_PER_S)) / 1e9,
             }
