@@ -1,13 +1,15 @@
-"""``freezeframe models install``: fetch, verify, convert and cache the segmentation model.
+"""``freezeframe models install``: fetch, verify, convert and cache the segmentation models.
 
-The only person-segmentation network found in a registry package is MediaPipe's selfie
-segmenter, shipped inside the ``mediapipe==0.10.21`` wheels (Apache-2.0). The installer
-downloads that one wheel without its dependencies (``pip download --no-deps``, pinned to one
-version, Python version and platform, so it works from any host), reads the two ``.tflite``
-files out of it as a zip (mediapipe is never installed or imported), checks their sha256,
-converts them to ONNX (``viewsynth.tflite_onnx``), checks the ONNX against the independent
-numpy interpreter of the TFLite graph (``viewsynth.tflite_reference``) on fixed inputs, and
-writes both files into the model cache with a ``manifest.json``.
+The person-segmentation networks found in a registry package are MediaPipe's, shipped inside
+the ``mediapipe==0.10.21`` wheels (Apache-2.0): the selfie segmenter (two variants) and the
+BlazePose GHUM "full" landmark model, whose third output is a full-body segmentation mask.
+The installer downloads that one wheel without its dependencies (``pip download --no-deps``,
+pinned to one version, Python version and platform, so it works from any host), reads the
+``.tflite`` files out of it as a zip (mediapipe is never installed or imported), checks their
+sha256, converts them to ONNX (``viewsynth.tflite_onnx``; of the pose model only the mask and
+the pose-presence flag are kept), checks the ONNX against the independent numpy interpreter of
+the TFLite graph (``viewsynth.tflite_reference``) on fixed inputs, and writes the files into
+the model cache with a ``manifest.json``.
 
 Cache folder: ``$FREEZEFRAME_MODELS`` if set, else ``$XDG_CACHE_HOME/freezeframe/models``,
 else ``~/.cache/freezeframe/models`` (``viewsynth.segment.models_dir``).
@@ -47,6 +49,8 @@ TFLITE_SOURCES = {
                "9ee168ec7c8f2a16c56fe8e1cfbc514974cbbb7e434051b455635f1bd1462f5c"),
     "selfie_landscape": ("mediapipe/modules/selfie_segmentation/selfie_segmentation_landscape.tflite", 250_145,
                          "a77d03f4659b9f6b6c1f5106947bf40e99d7655094b6527f214ea7d451106edd"),
+    "pose": ("mediapipe/modules/pose_landmark/pose_landmark_full.tflite", 6_440_512,
+             "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f"),
 }
 LICENSE_IN_WHEEL = f"mediapipe-{MEDIAPIPE_VERSION}.dist-info/LICENSE"
 
@@ -54,6 +58,37 @@ LICENSE_IN_WHEEL = f"mediapipe-{MEDIAPIPE_VERSION}.dist-info/LICENSE"
 VERIFY_ATOL = 1e-4
 # ... and its logits (pre-sigmoid, up to ~800 in magnitude) within this relative error.
 VERIFY_LOGIT_RTOL = 1e-5
+# The pose model's mask logits reach ~1700 and the graph is ill-conditioned there: changing the
+# input by 1e-7 relative (float32 rounding) moves the float64 reference's logits by 3e-5 of their
+# largest magnitude, and onnxruntime rounds to float32 in each of its ~130 layers; measured
+# 1.3e-4 (noise) and 9.5e-5 (photo). A layout, padding or weight-order mistake gives O(1).
+POSE_LOGIT_RTOL = 1e-3
+
+
+@dataclass(frozen=True)
+class Conversion:
+    """What of a TFLite model is converted, and how its outputs are checked.
+
+    Attributes:
+        outputs: the TFLite graph outputs kept, in this order (None = all); the first is the mask.
+        logit_outputs: kept outputs that are logits, checked relative to their largest magnitude
+            (``logit_rtol``); the others are checked absolutely (``VERIFY_ATOL``). A model whose
+            output is a final LOGISTIC also has the logits fed to it checked (an extra output of
+            the converted copy used for the check only).
+    """
+
+    outputs: tuple[str, ...] | None = None
+    logit_outputs: tuple[str, ...] = ()
+    logit_rtol: float = VERIFY_LOGIT_RTOL
+
+
+# BlazePose full: Identity_2 is the (1, 256, 256, 1) segmentation logits, Identity_1 the (1, 1)
+# pose-presence probability; the landmarks (Identity, Identity_3, Identity_4) are left out.
+CONVERSIONS = {
+    "selfie": Conversion(),
+    "selfie_landscape": Conversion(),
+    "pose": Conversion(outputs=("Identity_2", "Identity_1"), logit_outputs=("Identity_2",), logit_rtol=POSE_LOGIT_RTOL),
+}
 
 
 class InstallError(RuntimeError):
@@ -90,7 +125,7 @@ def download_wheel(dest: Path, pip: list[str] | None = None) -> Path:
 
 
 def extract_tflite(wheel: Path) -> tuple[dict[str, bytes], bytes]:
-    """Read the selfie models (sha256-checked) and the licence out of the wheel."""
+    """Read the models of ``TFLITE_SOURCES`` (sha256-checked) and the licence out of the wheel."""
     try:
         zf = zipfile.ZipFile(wheel)
     except zipfile.BadZipFile as exc:
@@ -143,14 +178,19 @@ def logits_tensor(tflite_bytes: bytes) -> str | None:
     return None
 
 
-def verify_onnx(onnx_bytes: bytes, tflite_bytes: bytes, logits_name: str | None = None) -> tuple[float, float]:
+def verify_onnx(onnx_bytes: bytes, tflite_bytes: bytes, logits_names: tuple[str, ...] = (),
+                logit_rtol: float = VERIFY_LOGIT_RTOL) -> tuple[float, float]:
     """Run the ONNX model (onnxruntime) and the numpy TFLite reference on the check inputs.
 
+    Every ONNX output is compared with the reference's tensor of the same name: the ones in
+    ``logits_names`` relative to their largest magnitude, the others absolutely.
+
     Returns:
-        (max absolute output difference, max relative logit difference; 0 when no logits).
+        (max absolute difference of the other outputs, max relative logit difference; 0 when
+        there are none of that kind).
 
     Raises:
-        InstallError: a difference is above ``VERIFY_ATOL`` / ``VERIFY_LOGIT_RTOL``.
+        InstallError: a difference is above ``VERIFY_ATOL`` / ``logit_rtol``.
     """
     import onnxruntime as ort
 
@@ -159,25 +199,27 @@ def verify_onnx(onnx_bytes: bytes, tflite_bytes: bytes, logits_name: str | None 
     ref = TFLiteReference(tflite_bytes)
     sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
     in_name = sess.get_inputs()[0].name
-    out_names = [o.name for o in sess.get_outputs()]
+    out_names = tuple(o.name for o in sess.get_outputs())
+    n_graph = len(ref.g.OutputsAsNumpy())
     max_abs, max_rel = 0.0, 0.0
     for x in check_inputs(ref.input_shapes[0]):
-        want = ref.run(x, tensors=(logits_name,) if logits_name else ())
+        want = ref.run(x, tensors=out_names)[n_graph:]
         got = sess.run(None, {in_name: x})
-        max_abs = max(max_abs, float(np.abs(want[0] - got[0]).max()))
-        if logits_name:
-            li = out_names.index(logits_name)
-            rel = float(np.abs(want[1] - got[li]).max() / max(np.abs(want[1]).max(), 1e-6))
-            max_rel = max(max_rel, rel)
-    if not (max_abs <= VERIFY_ATOL and max_rel <= VERIFY_LOGIT_RTOL):
+        for name, w, g in zip(out_names, want, got):
+            diff = float(np.abs(w - g).max())
+            if name in logits_names:
+                max_rel = max(max_rel, diff / max(float(np.abs(w).max()), 1e-6))
+            else:
+                max_abs = max(max_abs, diff)
+    if not (max_abs <= VERIFY_ATOL and max_rel <= logit_rtol):
         raise InstallError(f"the converted model disagrees with the numpy reference: max |diff| {max_abs:.3g} "
-                           f"(limit {VERIFY_ATOL}), logits relative {max_rel:.3g} (limit {VERIFY_LOGIT_RTOL})")
+                           f"(limit {VERIFY_ATOL}), logits relative {max_rel:.3g} (limit {logit_rtol})")
     return max_abs, max_rel
 
 
 def install(dest: str | os.PathLike | None = None, wheel: str | os.PathLike | None = None,
             force: bool = False) -> InstallResult:
-    """Fetch, verify, convert, check and cache the selfie segmentation models.
+    """Fetch, verify, convert, check and cache the segmentation models (``TFLITE_SOURCES``).
 
     Args:
         dest: cache folder (default ``viewsynth.segment.models_dir()``).
@@ -207,13 +249,17 @@ def install(dest: str | os.PathLike | None = None, wheel: str | os.PathLike | No
     files, diffs, rels, onnx_sha = {}, {}, {}, {}
     for key, data in tflites.items():
         log.info("converting %s (%d bytes) to ONNX", key, len(data))
-        # Convert once with the logits exposed (for the check) and once without (the cached model).
-        logits = logits_tensor(data)
-        checked, _ = convert_tflite(data, extra_outputs=(logits,) if logits else ())
-        diffs[key], rels[key] = verify_onnx(checked.SerializeToString(), data, logits_name=logits)
+        conv = CONVERSIONS[key]
+        # Convert once with the logits before a final sigmoid exposed (for the check) and once
+        # without (the cached model).
+        logits = logits_tensor(data) if conv.outputs is None else None
+        extra = (logits,) if logits else ()
+        checked, _ = convert_tflite(data, extra_outputs=extra, outputs=conv.outputs)
+        diffs[key], rels[key] = verify_onnx(checked.SerializeToString(), data, logits_names=conv.logit_outputs + extra,
+                                            logit_rtol=conv.logit_rtol)
         log.info("%s: ONNX agrees with the numpy reference, max |diff| %.2e, logits relative %.2e",
                  key, diffs[key], rels[key])
-        model, report = convert_tflite(data)
+        model = convert_tflite(data, outputs=conv.outputs)[0] if extra else checked
         blob = model.SerializeToString()
         write_atomic(dest / (key + ".tflite"), data)
         write_atomic(dest / MODEL_FILES[key], blob)
@@ -228,6 +274,7 @@ def install(dest: str | os.PathLike | None = None, wheel: str | os.PathLike | No
         "max_abs_diff": diffs,
         "max_logit_rel_diff": rels,
         "verify_atol": VERIFY_ATOL,
+        "verify_logit_rtol": {k: CONVERSIONS[k].logit_rtol for k in TFLITE_SOURCES},
         "converter": "viewsynth.tflite_onnx",
         "reference": "viewsynth.tflite_reference (numpy, float64)",
     }
@@ -252,8 +299,8 @@ def main(config: ModelsInstallConfig) -> int:
     except ImportError as exc:
         raise InstallError(f"{exc}; install the server extra: pip install 'freezeframe[server]'") from None
     for name, path in res.files.items():
-        diff = res.max_abs_diff.get(name)
-        extra = f" (max |ONNX - reference| {diff:.1e})" if diff is not None else ""
+        diff, rel = res.max_abs_diff.get(name), res.max_logit_rel_diff.get(name)
+        extra = f" (max |ONNX - reference| {diff:.1e}, logits relative {rel:.1e})" if diff is not None else ""
         print(f"{name}: {path}{extra}")
     print(f"models in {res.models_dir} ({res.seconds:.1f} s)")
     return 0

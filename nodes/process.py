@@ -78,11 +78,12 @@ def stage_shot(shot: ShotDir, inputs: dict[str, tuple[np.ndarray, dict]], max_wi
 
 
 def pick_segmenter(kind: str | None, model: str | None):
-    from viewsynth.segment import ModelError, default_model_path, make_segmenter
+    from viewsynth.segment import ModelError, installed_person_model, make_segmenter
 
     if kind is None:
-        kind = "onnx" if model else ("selfie" if default_model_path("selfie").exists() else "geometry")
-        why = {"selfie": "the person model (installed)", "onnx": "your ONNX model",
+        kind = "onnx" if model else (installed_person_model() or "geometry")
+        why = {"pose": "the full-body person model (installed)", "selfie": "the person model (installed)",
+               "onnx": "your ONNX model",
                "geometry": "GrabCut seeded by the point cloud (no person model installed: run `freezeframe models install`)"}
         print(f"segmenter: {kind}: {why[kind]}", flush=True)
     try:

@@ -34,25 +34,24 @@ class SubjectOptions:
 def segmenter_for_subject(subject: str) -> tuple[str, str]:
     """The segmenter the pipeline uses on a simulated subject, and why (for the output).
 
-    A person: the selfie model when it is installed (as ``freezeframe process``), else GrabCut
-    seeded from the geometry; the cylinder is no person: GrabCut from the geometry.
+    GrabCut seeded from the geometry for both. The cylinder is no person. The walking person is
+    a flat-shaded cartoon figure, not a photo of a person, and the person models do worse on it
+    than GrabCut (``python -m bench.segmenters`` on the 7-camera sim shot, IoU with the true
+    masks, docs/texture.md "Pose against selfie"): GrabCut 0.88, the pose model 0.55 (0.00 in
+    two views), selfie 0.44, auto over the pose model 0.80, auto over selfie 0.88 (GrabCut in all
+    7 views). Real people (``freezeframe process``, the texture worker's ``auto``) get the pose
+    model, which holds the Pose2Sim person's head, cap and hands.
 
     Returns:
-        (kind, reason): kind ``"selfie"`` or ``"geometry"`` (``viewsynth.segment.make_segmenter``).
+        (kind, reason): kind ``"geometry"`` (``viewsynth.segment.make_segmenter``).
     """
     if subject not in SIM_SUBJECTS:
         raise ValueError(f"unknown simulated subject {subject!r} (one of {', '.join(SIM_SUBJECTS)})")
     if subject == "cylinder":
         return "geometry", ("GrabCut seeded by the projected point cloud, because the subject is a textured "
                             "cylinder, not a person")
-    from viewsynth.segment import default_model_path
-
-    if default_model_path("selfie").exists():
-        # auto: the selfie model first, GrabCut from the geometry where it finds nobody (the model
-        # misses the small, flat-textured figure in most views of the sim arc: bench texture)
-        return "auto", "the person model (installed), GrabCut where it finds nobody, because the subject is a walking person"
-    return "geometry", ("GrabCut seeded by the projected point cloud: the subject is a person but the person model "
-                        "is not installed (`freezeframe models install`)")
+    return "geometry", ("GrabCut seeded by the projected point cloud: the simulated person is a cartoon figure, on "
+                        "which it measures better than the person models (docs/texture.md)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,7 +22,16 @@ from pipeline.shotdir import ShotDir
 from viewsynth import imageio
 from viewsynth.inpaint import METHODS, SourceView, hole_from_mask, inpaint_background
 from viewsynth.scene import ShotGeometry
-from viewsynth.segment import SELFIE_SPEC, AutoSegmenter, OnnxSpec, cylinder_outline, make_segmenter, segment_image
+from viewsynth.segment import (
+    POSE_SPEC,
+    SELFIE_SPEC,
+    AutoSegmenter,
+    OnnxSpec,
+    cylinder_outline,
+    installed_person_model,
+    make_segmenter,
+    segment_image,
+)
 from viewsynth.textures import encode_textures, make_textures
 
 log = logging.getLogger("freezeframe.texture")
@@ -176,7 +185,7 @@ def texture_camera(shot_dir: str | Path, cam: str, geometry_or_None: ShotGeometr
 
 def make_segmenter_from(args: SegmenterOptions):
     """Build the segmenter the options describe (raises ModelError / ValueError)."""
-    kind = args.segmenter or "auto"  # auto: the person model (--seg-model or selfie), GrabCut where it finds none
+    kind = args.segmenter or "auto"  # auto: the person model (--seg-model, pose or selfie), GrabCut where it finds none
     size = None
     if args.seg_input_size:
         try:
@@ -184,16 +193,17 @@ def make_segmenter_from(args: SegmenterOptions):
             size = (w, h)
         except ValueError:
             raise ValueError(f"--seg-input-size {args.seg_input_size!r}: expected WxH, e.g. 512x512") from None
-    if kind == "selfie":
-        spec = OnnxSpec(**{**SELFIE_SPEC.__dict__, "crop": not args.seg_no_crop, "refine": args.seg_refine})
-        return make_segmenter("selfie", args.seg_model, spec, threads=args.seg_threads)
+    if kind in ("selfie", "pose"):
+        base = SELFIE_SPEC if kind == "selfie" else POSE_SPEC
+        spec = OnnxSpec(**{**base.__dict__, "crop": not args.seg_no_crop, "refine": args.seg_refine or base.refine})
+        return make_segmenter(kind, args.seg_model, spec, threads=args.seg_threads)
     if kind == "onnx":
         spec = OnnxSpec(input_size_wh=size, layout=args.seg_layout, input_range=args.seg_range,
                         mean=tuple(args.seg_mean), std=tuple(args.seg_std), bgr=args.seg_bgr, output=args.seg_output,
                         channel=args.seg_channel, crop=not args.seg_no_crop, refine=args.seg_refine)
         return make_segmenter("onnx", args.seg_model, spec, threads=args.seg_threads)
     if kind == "auto":
-        person_kind = "onnx" if args.seg_model else "selfie"
+        person_kind = "onnx" if args.seg_model else (installed_person_model() or "selfie")
         person = make_segmenter_from(dataclasses.replace(args, segmenter=person_kind))
         return AutoSegmenter(person, make_segmenter("geometry"))
     return make_segmenter("geometry")

@@ -150,6 +150,58 @@ def test_selfie_finds_the_pose2sim_person(models_dir):
     assert ys.max() - ys.min() > 2 * (xs.max() - xs.min()) * 0.8  # taller than wide
 
 
+def _cyan_cap(img):
+    """The Pose2Sim subject's cyan swimming cap: the largest saturated-cyan part of the frame."""
+    import cv2
+
+    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
+    cyan = ((hsv[..., 0] >= 85) & (hsv[..., 0] <= 100) & (hsv[..., 1] >= 150) & (hsv[..., 2] >= 80)).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cv2.morphologyEx(cyan, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)))
+    assert n > 1, "no cyan cap in the frame"
+    return lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+@pytest.mark.skipif(not POSE2SIM.is_dir(), reason=f"{POSE2SIM} is absent (shared data)")
+def test_pose_model_keeps_the_pose2sim_head_the_selfie_model_cuts_off(models_dir):
+    # Frame 30, no geometry (both models with their second pass around the first mask): in
+    # cam02-04 the head with its cyan cap is at the top of the body, and in cam04 a raised fist
+    # is above it. The cap (about 60-90 px across in these 1088x1920 frames) must lie in the
+    # pose mask (measured: all of it in the 3 views; the selfie model: none of it), and in cam04
+    # the pose mask must reach higher than the selfie mask by more than a head (1/8 of the
+    # body's height; measured 174 px against a bound of 100).
+    from viewsynth.segment import OnnxSpec
+
+    selfie_spec = OnnxSpec(input_size_wh=(256, 256), layout="nhwc", output="prob", refine=True)
+    selfie = make_segmenter("selfie", models_dir / "selfie_segmentation.onnx", selfie_spec)
+    pose = make_segmenter("pose", models_dir / "pose_segmentation.onnx")
+    assert pose.spec.refine and pose.spec.output == "logit"
+    for cam in ("cam02", "cam03", "cam04"):
+        img, _ = read_video_frame(POSE2SIM / f"{cam}.mp4", 30)
+        cap = _cyan_cap(img)
+        m_pose, m_selfie = segment_image(img, pose).mask >= 0.5, segment_image(img, selfie).mask >= 0.5
+        assert m_pose[cap].mean() > 0.9, cam
+        assert m_selfie[cap].mean() < 0.5, cam  # what the pose model is for
+        assert 0.02 < m_pose.mean() < 0.15, cam  # one person, not the room
+        if cam == "cam04":
+            ys_pose, ys_selfie = np.nonzero(m_pose.any(axis=1))[0], np.nonzero(m_selfie.any(axis=1))[0]
+            head_px = (ys_pose.max() - ys_pose.min()) / 8
+            assert ys_selfie.min() - ys_pose.min() > head_px
+
+
+def test_auto_prefers_the_installed_pose_model(models_dir, monkeypatch):
+    from viewsynth.segment import installed_person_model
+
+    monkeypatch.setenv("FREEZEFRAME_MODELS", str(models_dir))
+    assert installed_person_model() == "pose"
+    assert make_segmenter("auto").person.name == "pose"
+    assert make_segmenter("auto", models_dir / "selfie_segmentation.onnx").person.name == "selfie"  # a given file
+    (models_dir.parent / "selfie_only").mkdir(exist_ok=True)
+    (models_dir.parent / "selfie_only" / "selfie_segmentation.onnx").write_bytes(
+        (models_dir / "selfie_segmentation.onnx").read_bytes())
+    monkeypatch.setenv("FREEZEFRAME_MODELS", str(models_dir.parent / "selfie_only"))
+    assert installed_person_model() == "selfie" and make_segmenter("auto").person.name == "selfie"
+
+
 def test_a_crop_that_cuts_the_subject_is_grown_on_that_side():
     from viewsynth.segment import cut_sides, grow_cut_box
 

@@ -18,6 +18,7 @@ from viewsynth.tflite_reference import (  # noqa: F401  (re-exported for the tes
     average_pool,
     conv2d,
     depthwise_conv2d,
+    pad,
     resize_bilinear,
     transpose_conv_bias,
 )

@@ -7,11 +7,15 @@ Backends (``make_segmenter``):
                   the projection of the geometry's foreground (or the whole frame without
                   geometry, optionally refined by a second pass around the first mask) and the
                   mask is pasted back at full size.
+    ``pose``      the segmentation output of MediaPipe's BlazePose GHUM full landmark model
+                  (installed with the selfie models; 256x256 square ROI of one person, NHWC RGB
+                  in 0..1, logits), with the same crop, grown crops and paste: a full-body mask.
     ``onnx``      any ONNX model (MODNet, PP-HumanSeg, ...) described by an ``OnnxSpec``:
                   input size, layout, normalisation, output kind.
     ``geometry``  model-free: GrabCut seeded from the projected foreground and background
                   points and the cylinder proxy, for subjects that are not people.
-    ``auto``      the person model, and GrabCut from the geometry where it finds no person.
+    ``auto``      the person model (pose if installed, else selfie: ``installed_person_model``),
+                  and GrabCut from the geometry where it finds no person.
 
 Convention:
     Images are RGB ``uint8 (H, W, 3)``. Masks are float32 ``(H, W)`` in 0..1, 1 = subject.
@@ -32,7 +36,8 @@ import numpy as np
 from viewsynth.imageio import bgr_from_rgb
 from viewsynth.scene import FOREGROUND, ShotGeometry
 
-MODEL_FILES = {"selfie": "selfie_segmentation.onnx", "selfie_landscape": "selfie_segmentation_landscape.onnx"}
+MODEL_FILES = {"selfie": "selfie_segmentation.onnx", "selfie_landscape": "selfie_segmentation_landscape.onnx",
+               "pose": "pose_segmentation.onnx"}
 INSTALL_HINT = "run `freezeframe models install`"
 
 
@@ -52,6 +57,17 @@ def models_dir() -> Path:
 
 def default_model_path(name: str = "selfie") -> Path:
     return models_dir() / MODEL_FILES[name]
+
+
+#: The person models in order of preference. Measured (docs/texture.md, "Pose against selfie"):
+#: on Pose2Sim the pose model's mask holds the head, cap and raised hands the selfie model cuts
+#: off, and on the simulated figure its IoU is 0.55 against the selfie model's 0.44.
+PERSON_MODELS = ("pose", "selfie")
+
+
+def installed_person_model() -> str | None:
+    """The best person model installed in ``models_dir()`` (``PERSON_MODELS``), or None."""
+    return next((k for k in PERSON_MODELS if default_model_path(k).is_file()), None)
 
 
 # --- results -------------------------------------------------------------------------------
@@ -342,6 +358,13 @@ class OnnxSpec:
 
 
 SELFIE_SPEC = OnnxSpec(input_size_wh=(256, 256), layout="nhwc", input_range=1.0, output="prob")
+#: BlazePose GHUM full's segmentation output (``freezeframe models install`` keeps it as the
+#: first output): the ROI is one person, upright, in a square (MediaPipe's: the body's enclosing
+#: circle x 1.25; ours: ``subject_box``, square), RGB in 0..1, (1, 256, 256, 1) logits. Without
+#: a localising geometry a second pass runs around the first mask (``refine``): the whole
+#: portrait frame squeezed into the square is no ROI (Pose2Sim frame 30: the cap in 1 of 4
+#: views from the whole frame, in 3 of 4 with the second pass).
+POSE_SPEC = OnnxSpec(input_size_wh=(256, 256), layout="nhwc", input_range=1.0, output="logit", refine=True)
 
 
 def load_onnx_session(path: str | os.PathLike, threads: int = 0):
@@ -434,7 +457,7 @@ class OnnxSegmenter:
         if y.ndim != 2:
             raise ModelError(f"{self.path}: output of shape {y.shape} is not a mask")
         if s.output == "logit":
-            y = 1.0 / (1.0 + np.exp(-y))
+            y = 1.0 / (1.0 + np.exp(-np.clip(y, -80.0, 80.0)))  # the pose model's logits reach +-1700
         return np.clip(y, 0.0, 1.0).astype(np.float32)
 
     def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
@@ -604,17 +627,21 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
     """Build a segmenter backend.
 
     Args:
-        kind: ``selfie``, ``onnx``, ``geometry`` or ``auto`` (the person model, GrabCut from the
-            geometry where it finds no person).
-        model_path: the ONNX file (``selfie``: default the installed model; ``onnx``: required).
+        kind: ``selfie``, ``pose``, ``onnx``, ``geometry`` or ``auto`` (the person model: the
+            ``onnx`` one when ``model_path`` and ``spec`` are given, a selfie model at
+            ``model_path`` without ``spec``, else the installed pose model, else selfie; GrabCut
+            from the geometry where it finds no person).
+        model_path: the ONNX file (``selfie``/``pose``: default the installed model; ``onnx``:
+            required).
         spec: the ``OnnxSpec`` of an ``onnx`` model.
 
     Raises:
         ModelError: the model is missing or unreadable (the message says how to install it).
     """
-    if kind == "selfie":
-        return OnnxSegmenter(model_path or default_model_path("selfie"), SELFIE_SPEC if spec is None else spec,
-                             name="selfie", threads=threads)
+    if kind in ("selfie", "pose"):
+        default_spec = SELFIE_SPEC if kind == "selfie" else POSE_SPEC
+        return OnnxSegmenter(model_path or default_model_path(kind), default_spec if spec is None else spec,
+                             name=kind, threads=threads)
     if kind == "onnx":
         if model_path is None:
             raise ModelError("the onnx segmenter needs a model file (--seg-model PATH)")
@@ -622,9 +649,13 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
     if kind == "geometry":
         return GrabCutSegmenter(**grabcut_options)
     if kind == "auto":
-        person = make_segmenter("onnx" if (model_path and spec) else "selfie", model_path, spec, threads)
+        if model_path:  # a given file is an onnx model with its spec, else a selfie model (as before pose)
+            person_kind = "onnx" if spec else "selfie"
+        else:
+            person_kind = installed_person_model() or "selfie"
+        person = make_segmenter(person_kind, model_path, spec, threads)
         return AutoSegmenter(person, GrabCutSegmenter(**grabcut_options))
-    raise ValueError(f"unknown segmenter {kind!r}; choose selfie, onnx, geometry or auto")
+    raise ValueError(f"unknown segmenter {kind!r}; choose selfie, pose, onnx, geometry or auto")
 
 
 def segment_image(image: np.ndarray, segmenter, geometry: ShotGeometry | None = None, cam: str | None = None,

@@ -1,4 +1,4 @@
-"""Convert a float TFLite image model (the MediaPipe selfie segmenter) to ONNX.
+"""Convert a float TFLite image model (MediaPipe's selfie segmenter, BlazePose's landmark model) to ONNX.
 
 tf2onnx and tflite2onnx cannot convert MediaPipe's custom ``Convolution2DTransposeBias``
 operator, so this is a small converter of our own: it reads the flatbuffer with the
@@ -15,8 +15,9 @@ Convention:
 
 Supported operators: CONV_2D, DEPTHWISE_CONV_2D, AVERAGE_POOL_2D, MAX_POOL_2D, MEAN,
 ADD, MUL, SUB, RELU, RELU6, LOGISTIC, HARD_SWISH, RESIZE_BILINEAR, DEQUANTIZE (float16),
-CONCATENATION (channel axis) and the custom ``Convolution2DTransposeBias``. Anything else
-raises ``ConversionError`` naming the operator.
+CONCATENATION (channel axis), PAD (zeros), RESHAPE and the custom
+``Convolution2DTransposeBias``. Anything else raises ``ConversionError`` naming the operator.
+A RESHAPE of a rank-4 tensor reorders it to NHWC first, since TFLite's element order is NHWC.
 """
 
 from __future__ import annotations
@@ -71,8 +72,9 @@ def _same_pads(in_size: int, k: int, stride: int, dilation: int) -> tuple[int, i
 
 
 class _Converter:
-    def __init__(self, buf: bytes, extra_outputs: tuple[str, ...] = ()):
+    def __init__(self, buf: bytes, extra_outputs: tuple[str, ...] = (), outputs: tuple[str, ...] | None = None):
         self.extra_outputs = tuple(extra_outputs)
+        self.outputs = None if outputs is None else tuple(outputs)
         import onnx  # noqa: F401  (fail early with ImportError if missing)
         import tflite
 
@@ -263,6 +265,27 @@ class _Converter:
         y = self.node("Concat", [self.value(i) for i in ins], self.tensor_name(out_i), axis=axis)
         return self.activation(y, o.FusedActivationFunction(), self.tensor_name(out_i))
 
+    def op_pad(self, op, ins, out_i):
+        pads = np.asarray(self.const(ins[1]), np.int64).reshape(-1, 2)  # (rank, 2) before/after, TFLite layout
+        if (pads < 0).any():
+            raise ConversionError(f"PAD with negative padding {pads.tolist()} is not supported")
+        if len(pads) == 4:
+            pads = pads[[0, 3, 1, 2]]  # NHWC -> NCHW axes
+        onnx_pads = self.add_init("pads", np.concatenate([pads[:, 0], pads[:, 1]]))  # ONNX: all begins, then all ends
+        return self.node("Pad", [self.value(ins[0]), onnx_pads], self.tensor_name(out_i), mode="constant")
+
+    def op_reshape(self, op, ins, out_i):
+        # TFLite reshapes the NHWC element order: a rank-4 input goes back to NHWC first, and a
+        # rank-4 result comes back to NCHW. The declared output shape is the target (no -1 left).
+        x = self.value(ins[0])
+        if len(self.shape(ins[0])) == 4:
+            x = self.node("Transpose", [x], self.tensor_name(out_i) + "_nhwc", perm=[0, 2, 3, 1])
+        out_shape = self.shape(out_i)
+        y = self.node("Reshape", [x, self.add_init("shape", np.array(out_shape, np.int64))], self.tensor_name(out_i))
+        if len(out_shape) == 4:
+            y = self.node("Transpose", [y], self.tensor_name(out_i) + "_nchw", perm=[0, 3, 1, 2])
+        return y
+
     def op_transpose_conv_bias(self, op, ins, out_i):
         raw = op.CustomOptionsAsNumpy().tobytes() if op.CustomOptionsLength() else b""
         if len(raw) < 12:
@@ -315,7 +338,32 @@ class _Converter:
                 name = "CUSTOM:" + (oc.CustomCode() or b"").decode()
             codes.append(name)
 
+        by_name = {self.tensor_name(i): i for i in range(g.TensorsLength())}
+        tflite_outs = [int(i) for i in g.OutputsAsNumpy()]
+        if self.outputs is None:
+            kept = tflite_outs
+        else:
+            unknown = [n for n in self.outputs if by_name.get(n) not in tflite_outs]
+            if unknown or not self.outputs:
+                raise ConversionError(f"outputs {unknown or '()'} are not among the graph's outputs "
+                                      f"{[self.tensor_name(i) for i in tflite_outs]}")
+            kept = [by_name[n] for n in self.outputs]
+        unknown = [n for n in self.extra_outputs if n not in by_name]
+        if unknown:
+            raise ConversionError(f"extra outputs {unknown} are not tensors of the graph")
+        out_ids = kept + [by_name[n] for n in self.extra_outputs]
+        # Only the operators the kept outputs depend on are converted (a backward pass over the
+        # topologically ordered operator list).
+        needed, wanted = set(), set(out_ids)
+        for k in reversed(range(g.OperatorsLength())):
+            op = g.Operators(k)
+            if wanted.intersection(int(v) for v in op.OutputsAsNumpy()):
+                needed.add(k)
+                wanted.update(int(v) for v in op.InputsAsNumpy() if v >= 0)
+
         for k in range(g.OperatorsLength()):
+            if k not in needed:
+                continue
             op = g.Operators(k)
             kind = codes[op.OpcodeIndex()]
             self.op_counts[kind] = self.op_counts.get(kind, 0) + 1
@@ -358,17 +406,19 @@ class _Converter:
                 y = self.op_resize(op, ins, out)
             elif kind == "CONCATENATION":
                 y = self.op_concat(op, ins, out)
+            elif kind == "PAD":
+                y = self.op_pad(op, ins, out)
+            elif kind == "RESHAPE":
+                y = self.op_reshape(op, ins, out)
             elif kind == "CUSTOM:Convolution2DTransposeBias":
                 y = self.op_transpose_conv_bias(op, ins, out)
             else:
                 raise ConversionError(f"operator {kind} (operator #{k}) is not supported by viewsynth.tflite_onnx")
             self.names[out] = y
 
-        by_name = {self.tensor_name(i): i for i in range(g.TensorsLength())}
-        missing = [n for n in self.extra_outputs if n not in by_name or by_name[n] not in self.names]
+        missing = [n for n in self.extra_outputs if by_name[n] not in self.names]
         if missing:
             raise ConversionError(f"extra outputs {missing} are not computed tensors of the graph")
-        out_ids = [int(i) for i in g.OutputsAsNumpy()] + [by_name[n] for n in self.extra_outputs]
         for i in out_ids:
             shp = self.shape(i)
             name = self.tensor_name(i)
@@ -393,18 +443,21 @@ class _Converter:
         report = ConversionReport(
             op_counts=dict(self.op_counts),
             input_shapes=[self.shape(i) for i in g.InputsAsNumpy()],
-            output_shapes=[self.shape(i) for i in g.OutputsAsNumpy()],
+            output_shapes=[self.shape(i) for i in kept],
         )
         return model, report
 
 
-def convert_tflite(tflite_bytes: bytes, extra_outputs: tuple[str, ...] = ()):
+def convert_tflite(tflite_bytes: bytes, extra_outputs: tuple[str, ...] = (), outputs: tuple[str, ...] | None = None):
     """Convert a float TFLite model to an ONNX ``ModelProto``.
 
     Args:
         tflite_bytes: the ``.tflite`` flatbuffer.
         extra_outputs: names of intermediate TFLite tensors to expose as extra graph outputs
             (in TFLite layout), for checking the conversion layer by layer.
+        outputs: names of the TFLite graph outputs to keep, in this order (default: all, in the
+            graph's order); operators that feed none of the kept and extra outputs are left out
+            (the pose model's landmark heads when only its mask is wanted).
 
     Returns:
         (onnx.ModelProto, ConversionReport). Inputs and outputs keep TFLite's names, shapes
@@ -413,4 +466,4 @@ def convert_tflite(tflite_bytes: bytes, extra_outputs: tuple[str, ...] = ()):
     Raises:
         ConversionError: unsupported operator, quantised integer weights, or a shape mismatch.
     """
-    return _Converter(bytes(tflite_bytes), extra_outputs).convert()
+    return _Converter(bytes(tflite_bytes), extra_outputs, outputs).convert()

@@ -54,14 +54,30 @@ def _act(y: np.ndarray, act: int) -> np.ndarray:
     raise ReferenceError(f"fused activation {act}")
 
 
+def _taps(x: np.ndarray, kh: int, kw: int, sh: int, sw: int, dh: int, dw: int, padding: int):
+    """The kernel taps of a convolution over an NHWC array: for each (i, j) of the (kh, kw)
+    kernel, the (N, Ho, Wo, C) input values that tap multiplies (zero padding; 0 = SAME,
+    1 = VALID, schema enum). A sum over taps, one plain array product each: numpy's stacked
+    matmul and einsum over window views are 100x slower on these shapes."""
+    if padding == 0:
+        ph = _pad_same(x.shape[1], kh, sh, dh)
+        pw = _pad_same(x.shape[2], kw, sw, dw)
+        x = np.pad(x, ((0, 0), ph, pw, (0, 0)))
+    ho = (x.shape[1] - (kh - 1) * dh - 1) // sh + 1
+    wo = (x.shape[2] - (kw - 1) * dw - 1) // sw + 1
+    for i in range(kh):
+        for j in range(kw):
+            yield i, j, x[:, i * dh: i * dh + (ho - 1) * sh + 1: sh, j * dw: j * dw + (wo - 1) * sw + 1: sw, :]
+
+
 def conv2d(x, w, b, stride_hw, dilation_hw, padding, act=0):
     """NHWC convolution; w is (O, kh, kw, I)."""
-    O, kh, kw, _ = w.shape
-    if kh == kw == 1 and stride_hw == (1, 1):
-        y = x @ w[:, 0, 0, :].T
-    else:
-        win = _windows(x, kh, kw, *stride_hw, *dilation_hw, padding)
-        y = np.tensordot(win, w, axes=([3, 4, 5], [3, 1, 2]))
+    O, kh, kw, cin = w.shape
+    y = None
+    for i, j, tap in _taps(x, kh, kw, *stride_hw, *dilation_hw, padding):
+        part = np.ascontiguousarray(tap).reshape(-1, cin) @ np.ascontiguousarray(w[:, i, j, :].T)
+        y = part if y is None else y + part
+    y = y.reshape(tap.shape[:3] + (O,))
     if b is not None:
         y = y + b
     return _act(y.astype(np.float64), act)
@@ -72,8 +88,10 @@ def depthwise_conv2d(x, w, b, stride_hw, dilation_hw, padding, multiplier, act=0
     _, kh, kw, cm = w.shape
     if multiplier != 1:
         x = np.repeat(x, multiplier, axis=3)
-    win = _windows(x, kh, kw, *stride_hw, *dilation_hw, padding)  # (N, Ho, Wo, C, kh, kw)
-    y = np.einsum("nhwcij,ijc->nhwc", win, w[0], optimize=True)
+    y = None
+    for i, j, tap in _taps(x, kh, kw, *stride_hw, *dilation_hw, padding):
+        part = tap * w[0, i, j, :]
+        y = part if y is None else y + part
     if b is not None:
         y = y + b
     return _act(y.astype(np.float64), act)
@@ -111,6 +129,19 @@ def resize_bilinear(x, size_hw, align_corners: bool, half_pixel: bool):
     top = x[:, y0][:, :, x0] * (1 - fx)[None, None, :, None] + x[:, y0][:, :, x1] * fx[None, None, :, None]
     bot = x[:, y1][:, :, x0] * (1 - fx)[None, None, :, None] + x[:, y1][:, :, x1] * fx[None, None, :, None]
     return (top * (1 - fy)[None, :, None, None] + bot * fy[None, :, None, None]).astype(np.float64)
+
+
+def pad(x, pads):
+    """TFLite PAD: zeros around ``x``; pads is (rank, 2) [before, after] per axis, in TFLite layout."""
+    pads = np.asarray(pads, dtype=np.int64).reshape(x.ndim, 2)
+    if (pads < 0).any():
+        raise ReferenceError(f"PAD with negative padding {pads.tolist()}")
+    return np.pad(x, [tuple(int(v) for v in row) for row in pads], mode="constant", constant_values=0.0)
+
+
+def reshape(x, shape):
+    """TFLite RESHAPE: the same elements in row-major (NHWC) order under a new shape (one -1 allowed)."""
+    return x.reshape(tuple(int(v) for v in shape))
 
 
 def transpose_conv_bias(x, w, b, stride_hw, padding_c_enum):
@@ -247,6 +278,15 @@ class TFLiteReference:
             elif kind == "CONCATENATION":
                 o = self._opts(op, t.ConcatenationOptions)
                 y = _act(np.concatenate([get(i) for i in ins], axis=o.Axis()), o.FusedActivationFunction())
+            elif kind == "PAD":
+                y = pad(get(ins[0]), get(ins[1]))
+            elif kind == "RESHAPE":
+                # The new shape is the second input when there is one, else the options' new_shape.
+                if len(ins) > 1 and ins[1] >= 0:
+                    shape = get(ins[1])
+                else:
+                    shape = self._opts(op, t.ReshapeOptions).NewShapeAsNumpy()
+                y = reshape(get(ins[0]), shape)
             elif kind == "CUSTOM:Convolution2DTransposeBias":
                 padding, sw, sh = struct.unpack("<iii", op.CustomOptionsAsNumpy().tobytes()[:12])
                 y = transpose_conv_bias(get(ins[0]), get(ins[1]), get(ins[2]),
