@@ -16,6 +16,7 @@ import statistics
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from websockets.asyncio.server import serve
@@ -285,6 +286,10 @@ def test_convention_a_clip_frame_is_its_stamp_plus_the_browser_estimate_at_it():
     assert ch.clip_extra["frame_period_ns"] == 33_333_500 and ch.clip_extra["cut_host_ns"] == 11  # median step
     with pytest.raises(ProtocolError, match="clip frame 0: the JPEG does not decode"):
         check_frames(jpegs, [64, 48])
+    real = [cv2.imencode(".jpg", np.full((h, w, 3), 90, np.uint8))[1].tobytes() for w, h in ((64, 48), (64, 48), (72, 48))]
+    check_frames(real[:2], [64, 48])
+    with pytest.raises(ProtocolError, match="clip frame 2: about 72x48 px, not 64x48"):
+        check_frames(real, [64, 48])
     # the page's message is checked as every message
     text = encode_json(begin)
     assert decode_json(text, WebClipBegin) == begin

@@ -22,6 +22,9 @@ import math
 import statistics
 import threading
 
+import cv2
+import numpy as np
+
 from nodes.clip import ClipOutbox, clip_chunks, clip_window_s
 from nodes.web.cams import Upload, WebCam, validate_jpeg
 from protocol.clock import ClockEstimate
@@ -51,12 +54,24 @@ def split_frames(data: bytes, frame_bytes: list[int]) -> list[bytes]:
 
 
 def check_frames(jpegs: list[bytes], size_wh: list[int]) -> None:
-    """Every frame a JPEG of ``size_wh`` (w, h) px; raises ProtocolError naming the first that is not."""
-    for i, jpeg in enumerate(jpegs):
-        try:
-            validate_jpeg(jpeg, size_wh)
-        except ProtocolError as exc:
-            raise ProtocolError(f"clip frame {i}: {exc}") from None
+    """Every frame a JPEG of ``size_wh`` (w, h) px; raises ProtocolError naming the first that is not.
+
+    The first frame is checked as a photo is (``validate_jpeg``), the others decoded at 1/8 scale
+    (a truncated file still fails; a quarter of a full decode: 60 full decodes held a clip at the
+    loaded gateway for 0.2-0.8 s) and their size compared at that scale (libjpeg rounds up).
+    """
+    try:
+        validate_jpeg(jpegs[0], size_wh)
+    except ProtocolError as exc:
+        raise ProtocolError(f"clip frame 0: {exc}") from None
+    w, h = size_wh
+    for i, jpeg in enumerate(jpegs[1:], 1):
+        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8) \
+            if jpeg[:3] == b"\xff\xd8\xff" else None
+        if img is None:
+            raise ProtocolError(f"clip frame {i}: not a JPEG, or it does not decode")
+        if img.shape != (-(-h // 8), -(-w // 8)):
+            raise ProtocolError(f"clip frame {i}: about {img.shape[1] * 8}x{img.shape[0] * 8} px, not {w}x{h}")
 
 
 def chunks_from_clip(c: WebCam, b: WebClipBegin, jpegs: list[bytes], shoot: Shoot | None,
@@ -131,12 +146,13 @@ class WebClips:
     async def received(self, c: WebCam, ws, up: Upload, data: bytes) -> None:
         """(Loop) A page's whole clip upload: checked, then to the host; the page hears received or refused."""
         gw, b = self.gw, up.begin
+        received_host_ns = gw.host_now_ns() or 0  # its last byte, before the checks
         try:
             jpegs = split_frames(data, b.frame_bytes)
             await asyncio.to_thread(check_frames, jpegs, b.image_size_wh)  # a full decode of each frame
             gateway = gw.sync.latest() if gw.sync is not None else None
             chunks = chunks_from_clip(c, b, jpegs, c.shoots.get(b.shot), gateway, gw.node_id, up.begin_host_ns,
-                                      gw.host_now_ns() or 0)
+                                      received_host_ns)
             await asyncio.to_thread(check_chunks, chunks)
         except ProtocolError as exc:
             log.error("shot %s: clip upload from %s refused: %s", b.shot, c.cam, exc)
@@ -146,9 +162,10 @@ class WebClips:
         self.held.add((b.shot, c.cam))
         first = chunks[0]
         times = [t for ch in chunks.values() for t in ch.frame_host_ns]
-        log.info("shot %s: clip of %s received (%d frames, %.1f MB, %d chunks, %+.0f..%+.0f ms around the instant)",
-                 b.shot, c.cam, len(jpegs), len(data) / 1e6, len(chunks), (min(times) - first.capture_at_ns) / 1e6,
-                 (max(times) - first.capture_at_ns) / 1e6)
+        log.info("shot %s: clip of %s received (%d frames, %.1f MB, %d chunks, %+.0f..%+.0f ms around the instant; "
+                 "checked in %.0f ms)", b.shot, c.cam, len(jpegs), len(data) / 1e6, len(chunks),
+                 (min(times) - first.capture_at_ns) / 1e6, (max(times) - first.capture_at_ns) / 1e6,
+                 ((gw.host_now_ns() or 0) - received_host_ns) / 1e6)
         await ws.send(encode_json(WebUploadState(b.shot, "received", "at the gateway, sent to the host", len(data))))
         gw._rig_call(self.outbox.add, chunks)
 
