@@ -214,27 +214,6 @@ def time_slice_keys(instants_ns: np.ndarray, n_keys: int) -> tuple[np.ndarray, n
     return instants_ns[middles], frame_key
 
 
-def time_slice_schedule(sources: np.ndarray, order: list[str], records: dict[str, dict],
-                        instants_ns: np.ndarray) -> list[dict[str, int]]:
-    """Which clip frame each rendered frame takes from each of its source cameras.
-
-    Args:
-        sources: (L, 2) int, the path's nearest and second-nearest camera (indices into ``order``).
-        order: the path's cameras.
-        records: clip records by camera.
-        instants_ns: (L,) the instants of the rendered frames (``time_slice_instants_ns``).
-
-    Returns:
-        per rendered frame ``{cam: n}`` for its source cameras.
-    """
-    times = {c: clip_times_ns(r) for c, r in records.items()}
-    out = []
-    for k, pair in enumerate(np.asarray(sources)):
-        out.append({order[j]: nearest_frame_ns(times[order[j]], int(instants_ns[k]))[0]
-                    for j in dict.fromkeys(pair.tolist())})
-    return out
-
-
 def clip_frame_evidence(record: dict, n: int) -> dict:
     """``frames/<cam>.json`` for frame ``n`` of a clip (the keys the host keeps for a still, ``capture_mode`` clip)."""
     f = record["frames"][n]

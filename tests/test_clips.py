@@ -18,7 +18,6 @@ from pipeline.clips import (
     stage_instant,
     time_slice_instants_ns,
     time_slice_keys,
-    time_slice_schedule,
 )
 from pipeline.shotdir import ShotDir, StoreError, safe_relpath
 from protocol.constants import NS_PER_MS, NS_PER_S
@@ -91,14 +90,9 @@ def test_nearest_frame_per_camera():
     assert got["b"]["n"] == 30 and abs(got["b"]["error_ns"]) <= P // 2
 
 
-def test_time_slice_instants_and_schedule():
+def test_time_slice_instants():
     inst = time_slice_instants_ns(T - 400 * NS_PER_MS, T + 400 * NS_PER_MS, 5)
     assert inst.tolist() == [T - 400 * NS_PER_MS, T - 200 * NS_PER_MS, T, T + 200 * NS_PER_MS, T + 400 * NS_PER_MS]
-    recs = {"a": record("a", train(60)), "b": record("b", train(60))}
-    sources = np.array([[0, 1], [0, 1], [1, 0], [1, 1], [1, 0]])
-    sched = time_slice_schedule(sources, ["a", "b"], recs, inst)
-    assert sched[0] == {"a": 18, "b": 18} and sched[2] == {"b": 30, "a": 30} and sched[3] == {"b": 36}
-    assert sched[4]["a"] == 42
 
 
 def test_instant_labels_are_file_names():
