@@ -52,35 +52,37 @@ def _median_report(reports: list[dict]) -> dict:
     }
 
 
-def encode_floor_s(video: str | Path, crf: int = PathOptions.crf) -> tuple[float, int]:
-    """Wall seconds to encode a video's own frames again, alone, as the renderer encodes them
+def encode_floor_s(video: str | Path, crf: int = PathOptions.crf) -> tuple[float, float, int]:
+    """Seconds to encode a video's own frames again, alone, as the renderer encodes them
     (``viewsynth.video.H264Writer`` on its own thread, x264 superfast, ``crf``, the video's rate).
     The frames are decoded first, untimed.
 
     Returns:
-        (seconds from opening the writer to the closed file, frames encoded).
+        (wall seconds from opening the writer to the closed file, CPU seconds of this process
+        meanwhile: less sensitive to the machine's load, frames encoded).
     """
     from viewsynth.video import H264Writer, probe, read_frames
 
     fps = probe(video)["fps"] or PathOptions.fps
     frames = read_frames(video)
     with tempfile.TemporaryDirectory(prefix="ff-bench-floor-") as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with H264Writer(Path(tmp) / "floor.mp4", fps=fps, crf=crf, background=True) as w:
             for f in frames:
                 w.write(f)
-        return time.perf_counter() - t0, len(frames)
+        return time.perf_counter() - t0, time.process_time() - c0, len(frames)
 
 
 def _ratio(a: float, b: float) -> float | None:
     return round(a / b, 3) if b > 0 else None
 
 
-def _summary(cold: list[dict], warm: list[dict], floors: list[float]) -> dict:
+def _summary(cold: list[dict], warm: list[dict], floors: list[float], floors_cpu: list[float]) -> dict:
     """One proxies value's medians: its cold and warm shots, the floor and the warm shot over it."""
     c, w = _median_report(cold), _median_report(warm)
     floor = round(statistics.median(floors), 3)
     return {"cold": c, "warm": w, "floor_encode_s": floor, "floor_encode_s_runs": [round(f, 3) for f in floors],
+            "floor_encode_cpu_s": round(statistics.median(floors_cpu), 3),
             "warm_over_floor": _ratio(w["total_s"], floor),
             "warm_over_floor_runs": [_ratio(r["total_s"], f) for r, f in zip(warm, floors)]}
 
@@ -96,7 +98,7 @@ def main(args: BenchPipelineConfig) -> int:
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     proxies = list(dict.fromkeys(PROXY_ALIASES.get(p, p) for p in args.proxies))  # each once, in the order given
     load_before = os.getloadavg()[0]
-    shots = {p: {"cold": [], "warm": [], "floor": []} for p in proxies}
+    shots = {p: {"cold": [], "warm": [], "floor": [], "floor_cpu": []} for p in proxies}
     for run in range(args.runs):
         for p in rig_order(proxies, run):
             log(f"bench pipeline: run {run + 1}/{args.runs}, proxies {p}")
@@ -106,16 +108,18 @@ def main(args: BenchPipelineConfig) -> int:
                                  subject=args.subject, motion_speed=args.motion_speed, proxies=p,
                                  sim_exposure_spread=0.0)  # a bench measures time, not the exposure lock
                 reports, _ = run_rig(rig, log=log, sim_truth=False)  # truth/: evaluation material, not pipeline work
-                floor_s, n = encode_floor_s(reports[1]["video"])  # the rig has stopped: the encoder alone
-                log(f"  floor: the warm shot's {n} frames encoded alone in {floor_s:.3f} s")
+                floor_s, floor_cpu_s, n = encode_floor_s(reports[1]["video"])  # the rig has stopped: the encoder alone
+                log(f"  floor: the warm shot's {n} frames encoded alone in {floor_s:.3f} s ({floor_cpu_s:.3f} CPU s)")
             shots[p]["cold"].append(reports[0])
             shots[p]["warm"].append(reports[1])
             shots[p]["floor"].append(floor_s)
-    by = {p: _summary(s["cold"], s["warm"], s["floor"]) for p, s in shots.items()}
+            shots[p]["floor_cpu"].append(floor_cpu_s)
+    by = {p: _summary(s["cold"], s["warm"], s["floor"], s["floor_cpu"]) for p, s in shots.items()}
     first = by[proxies[0]]
     out = {"cameras": args.cameras, "profile": args.profile, "proxies": proxies[0], "subject": args.subject,
            "motion_speed": args.motion_speed, "cold": first["cold"], "warm": first["warm"],
-           "floor_encode_s": first["floor_encode_s"], "warm_over_floor": first["warm_over_floor"],
+           "floor_encode_s": first["floor_encode_s"], "floor_encode_cpu_s": first["floor_encode_cpu_s"],
+           "warm_over_floor": first["warm_over_floor"],
            "by_proxies": by,
            # the issue's check: the depth warm shot within 1.5x of the cylinder's, same run
            "warm_depth_over_cylinder": (_ratio(by["depth"]["warm"]["total_s"], by["cylinder"]["warm"]["total_s"])
@@ -134,7 +138,8 @@ def main(args: BenchPipelineConfig) -> int:
         print(f"{'total (wall)':18s}" + "".join(f" {by[p]['cold']['total_s']:14.3f} {by[p]['warm']['total_s']:14.3f}"
                                                  for p in proxies))
         for p in proxies:
-            print(f"{p}: floor (the warm shot's frames encoded alone) {by[p]['floor_encode_s']:.3f} s; "
+            print(f"{p}: floor (the warm shot's frames encoded alone) {by[p]['floor_encode_s']:.3f} s "
+                  f"({by[p]['floor_encode_cpu_s']:.3f} CPU s); "
                   f"warm / floor {by[p]['warm_over_floor']}")
         if out["warm_depth_over_cylinder"] is not None:
             print(f"warm depth / warm cylinder: {out['warm_depth_over_cylinder']}")

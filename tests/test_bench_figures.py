@@ -31,8 +31,8 @@ def test_the_floor_encodes_the_video_s_own_frames_again(tmp_path):
     with H264Writer(tmp_path / "v.mp4", fps=30) as w:
         for _ in range(12):
             w.write(rng.integers(0, 255, (120, 160, 3), np.uint8))
-    seconds, frames = encode_floor_s(tmp_path / "v.mp4")
-    assert frames == 12 and seconds > 0
+    seconds, cpu_s, frames = encode_floor_s(tmp_path / "v.mp4")
+    assert frames == 12 and seconds > 0 and cpu_s > 0
 
 
 def test_each_proxies_value_goes_first_in_turn():
