@@ -20,8 +20,9 @@ Written files (keys and passwords 0600):
 Client configs embed the CA certificate (``root_ca_certificate_base64``) so one file is all a
 camera needs. What each role may do (router side; anything not listed is denied):
 
-    camera <id>  put   shot/*/frame/<id>, sync/<id>, preview/<id>, settings/<id>, shot/*/status
-                 sub   cmd/shoot, cmd/camera-settings, cmd/preview-request, shot/*/ack/<id>, alive/host/*
+    camera <id>  put   shot/*/frame/<id>, shot/*/clip/<id>, sync/<id>, preview/<id>, settings/<id>, shot/*/status
+                 sub   cmd/shoot, cmd/camera-settings, cmd/preview-request, shot/*/ack/<id>, shot/*/clip-ack/<id>,
+                       alive/host/*
                  query clock   token alive/camera/<id>
     web          the same for every camera id web-* (Zenoh spells it ``web-$*``), tokens alive/web/* and
                  alive/camera/web-*; also sub shot/*/ack/* (delivered: web-* only), shot/*/result and
@@ -164,13 +165,13 @@ def _role_rules(prefix: str, keys: Keys, cam_pattern: str, tokens: list[str]) ->
     """Allow rules of a camera-like node publishing as ``cam_pattern`` (an id or ``web-*``)."""
     r = keys.root
     console_cmds = [keys.camera_settings, keys.preview_request]  # the console's requests to every camera
+    acks = [f"{r}/shot/*/ack/{cam_pattern}", f"{r}/shot/*/clip-ack/{cam_pattern}"]  # of its frames and clips
     return [
         _rule(f"{prefix}-put", ["put"], ["ingress"],
-              [f"{r}/shot/*/frame/{cam_pattern}", f"{r}/sync/{cam_pattern}", f"{r}/preview/{cam_pattern}",
-               f"{r}/settings/{cam_pattern}", f"{r}/shot/*/status"]),
-        _rule(f"{prefix}-sub", ["declare_subscriber"], ["ingress"],
-              [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}", *console_cmds]),
-        _rule(f"{prefix}-recv", ["put"], ["egress"], [f"{r}/cmd/shoot", f"{r}/shot/*/ack/{cam_pattern}", *console_cmds]),
+              [f"{r}/shot/*/frame/{cam_pattern}", f"{r}/shot/*/clip/{cam_pattern}", f"{r}/sync/{cam_pattern}",
+               f"{r}/preview/{cam_pattern}", f"{r}/settings/{cam_pattern}", f"{r}/shot/*/status"]),
+        _rule(f"{prefix}-sub", ["declare_subscriber"], ["ingress"], [f"{r}/cmd/shoot", *acks, *console_cmds]),
+        _rule(f"{prefix}-recv", ["put"], ["egress"], [f"{r}/cmd/shoot", *acks, *console_cmds]),
         _rule(f"{prefix}-clock", ["query"], ["ingress"], [f"{r}/clock"]),
         _rule(f"{prefix}-clock-reply", ["reply"], ["egress"], [f"{r}/clock"]),
         _rule(f"{prefix}-token", ["liveliness_token"], ["ingress"], tokens),

@@ -93,10 +93,16 @@ def test_acl_block_is_default_deny_and_per_camera():
     assert "ff/lab/shot/*/frame/cam00" in by_id["cam-cam00-put"]["key_exprs"]
     assert not any("cam01" in k for k in by_id["cam-cam00-put"]["key_exprs"])
     assert "ff/lab/shot/*/frame/web-$*" in by_id["web-put"]["key_exprs"]
-    # nobody may subscribe to frames: they go to the host alone
+    # clips (--capture clip) as frames: a camera puts its own and hears its own acks
+    assert "ff/lab/shot/*/clip/cam00" in by_id["cam-cam00-put"]["key_exprs"]
+    assert "ff/lab/shot/*/clip-ack/cam00" in by_id["cam-cam00-sub"]["key_exprs"]
+    assert "ff/lab/shot/*/clip-ack/cam00" in by_id["cam-cam00-recv"]["key_exprs"]
+    assert "ff/lab/shot/*/clip/web-$*" in by_id["web-put"]["key_exprs"]
+    assert not any("cam01" in k for k in by_id["cam-cam00-sub"]["key_exprs"])
+    # nobody may subscribe to frames or clips: they go to the host alone
     for rule in acl["rules"]:
         if "declare_subscriber" in rule["messages"] and "ingress" in rule["flows"]:
-            assert not any("/frame/" in k for k in rule["key_exprs"]), rule["id"]
+            assert not any("/frame/" in k or "/clip/" in k for k in rule["key_exprs"]), rule["id"]
     users = {u for s in acl["subjects"] for u in s["usernames"]}
     assert users == {"cam00", "cam01", "web", "worker", "operator"}
 
