@@ -232,7 +232,8 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
 
     Returns:
         ``{"video", "frame_count", "fps", "instants_s" (first, last), "keys" (per key instant its
-        ``at_s``, first frame, frames' true spread, proxies), "schedule" (per frame {cam: n} of its
+        ``at_s``, label, first frame, frames' true spread, largest frame error, blended cameras,
+        proxies drawn, colour gains), "schedule" (per frame {cam: n} of its
         sources), "per_frame_spread_ms" (true exposure spread of each frame's sources, simulated
         clips), "textured", "stages_s"}``.
     """
@@ -296,7 +297,8 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
             renderer.sources, renderer.cylinder = scene.sources, scene.geometry.cylinder
             keys.append({"at_s": round(instant["at_s"], 4), "label": key_label, "first_frame": int(frames_j[0]),
                          "true_spread_ms": instant["true_spread_ms"], "proxies": scene.proxies,
-                         "max_error_ms": round(instant["max_error_ms"], 3)})
+                         "max_error_ms": round(instant["max_error_ms"], 3), "blended": instant["blended"],
+                         "gains": {c: np.round(g, 4).tolist() for c, g in scene.gains.items()}})
             for k in frames_j.tolist():
                 t0 = time.perf_counter()
                 if scene.depth_sources is not None:
