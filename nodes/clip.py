@@ -14,7 +14,6 @@ import threading
 import time
 
 from nodes.sources import Captured
-from protocol.errors import ProtocolError
 from protocol.constants import (
     CAMERA_RESEND_PERIOD_NS,
     CLIP_AFTER_S,
@@ -22,6 +21,7 @@ from protocol.constants import (
     MAX_CLIP_CHUNK_BYTES,
     NS_PER_S,
 )
+from protocol.errors import ProtocolError
 from protocol.messages import ClipAck, ClipChunk, Shoot, decode, encode
 from viewsynth.camera import write_atomic
 

@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.shotdir import ShotDir, StoreError, check_instant_label, write_json
-from viewsynth.camera import write_atomic
-from viewsynth.imageio import encode_image, read_rgb
 from protocol.clock import nearest_frame_ns
 from protocol.constants import CLIP_SLACK_NS, NS_PER_MS, NS_PER_S
+from viewsynth.camera import write_atomic
+from viewsynth.imageio import encode_image, read_rgb
 
 GAP_PERIODS = 1.5  # a step between frames over this many frame periods is a gap
 BLEND_BEYOND_PERIODS = 0.25  # an instant farther than this from both frames around it takes their blend
