@@ -96,7 +96,8 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
     Args:
         size_wh, n_cameras, subject, motion_speed: the simulated rig's shot (true geometry and textures).
         shot_dir: a shot folder instead (``geometry.json``, ``textures/``: e.g. ``freezeframe process``'s):
-            copied first (the render writes into it), frames of the render stage's size (its
+            copied first (the render writes into it; its ``depth/`` left out, so that the render
+            stage computes the depth as on a new shot), frames of the render stage's size (its
             textures' most common), and the colour
             check on its own exposures (no gains applied: ``applied_gains`` and
             ``residual_gain_error`` are None).
@@ -136,7 +137,10 @@ def bench_render(size_wh=(800, 600), n_cameras: int = 8, n_frames: int = 120, th
             write_truth_textures(shot, truth)
         else:
             shot, truth = root / "shot", None
-            shutil.copytree(shot_dir, shot, dirs_exist_ok=True)
+            src, depth_dir = Path(shot_dir), ShotDir(shot_dir).depth("_").parent
+            # without its depth files: the render stage computes them, as on a new shot (the figure is the whole stage's)
+            shutil.copytree(src, shot, dirs_exist_ok=True,
+                            ignore=lambda d, names: [depth_dir.name] if Path(d) == src and depth_dir.name in names else [])
             geo = ShotGeometry.load(shot)
         sim_s = time.perf_counter() - t0
         # --- memory: the render stage alone, in a child process (before the colour check rewrites textures/)
