@@ -1,8 +1,9 @@
-"""The time slice end to end on files (docs/clips.md): a simulated 3-camera clip shot of the
-walking figure at 320x240 (true geometry), rendered with the instant moving over 0.2 s in two
-key instants. Each key instant is staged and textured in its own folder and drawn with the depth
-proxies and its own colour gains; the video has every frame; the frames' sources come from their
-own key instant."""
+"""Clip shots rendered at other instants, end to end on files (docs/clips.md), on a simulated
+3-camera clip shot of the walking figure at 320x240 (true geometry). The time slice, the instant
+moving over 0.2 s in two key instants: each key instant staged and textured in its own folder and
+drawn with the depth proxies and its own colour gains; the video has every frame; the frames'
+sources come from their own key instant. A render request at an instant (the renderer node's
+path): a camera half a period off its frames blended."""
 
 from __future__ import annotations
 
@@ -75,3 +76,29 @@ def test_a_time_slice_renders_each_key_instant_with_its_own_depth_and_gains(tmp_
     assert set(res["stages_s"]) >= {"segmentation", "depth", "rendering", "encoding"}
     frame = cap.read()[1]
     assert frame is not None and frame.shape == (240, 320, 3) and float(frame.std()) > 10
+
+
+def test_a_render_request_at_an_instant_renders_the_clip_frames_of_that_instant(tmp_path):
+    """The renderer node's path for the console's "render at this instant" (``nodes.rerender`` ->
+    ``render_clip_instant`` -> ``render_at``): an instant half a period off two cameras' frames is
+    blended there, the video written beside the shot's, the instant's folder a shot of its own."""
+    from nodes.clip_render import render_clip_instant
+    from nodes.rerender import rerender_kwargs
+    from pipeline.options import PathOptions
+    from protocol.messages import RenderRequest
+
+    shot = clip_shot(tmp_path / "at")
+    at_s = (PERIOD_NS // 2) / NS_PER_S  # cam00 half a period from its frames; cam01 1/6, cam02 1/6 of one
+    msg = RenderRequest("console", "r1", shot.shot, duration_s=0.2, at_s=at_s)
+    done = []
+    res = render_clip_instant(shot, rerender_kwargs(PathOptions().render_kwargs(), msg), at_s,
+                              lambda k, n: done.append((k, n)))
+    inst = res["instant"]
+    assert res["video"] == str(shot.at_video(inst["label"])) and res["variants"] == {}
+    assert int(cv2.VideoCapture(res["video"]).get(cv2.CAP_PROP_FRAME_COUNT)) == res["frame_count"] == 6
+    assert done[-1] == (6, 6)
+    assert inst["blended"] == ["cam00"] and [p["n"] for p in inst["frames"]["cam00"]["blend"]] == [5, 6]
+    folder = shot.at(inst["label"])
+    assert folder.read_frame_evidence("cam00")["blend"] == inst["frames"]["cam00"]["blend"]
+    assert inst["true_spread_ms"] < inst["nearest_true_spread_ms"]  # the blend's time is the instant's
+    assert not (shot.root / "textures").exists()  # the trigger's folder is not written
