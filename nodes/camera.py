@@ -2,7 +2,8 @@
 
 Queries ``clock``; publishes ``sync/<cam>``, ``shot/<s>/frame/<cam>``, ``preview/<cam>``;
 subscribes ``cmd/shoot`` and ``shot/*/ack/<cam>``. Keeps every frame until the host
-acknowledges it (resent every second and after a reconnect).
+acknowledges it (resent every second and after a reconnect), in memory and in its outbox on disk,
+as ``nodes.clip`` keeps a clip's chunks: a restarted camera sends them again.
 """
 
 from __future__ import annotations
