@@ -81,7 +81,7 @@ class Segmentation:
             mask for GrabCut).
         alpha: float32 (H, W) feathered alpha in 0..1 for blending (``feather``).
         box: (x0, y0, x1, y1) crop the model saw (the whole frame when not cropped).
-        backend: ``selfie``, ``onnx`` or ``geometry``.
+        backend: ``selfie``, ``pose``, ``onnx`` or ``geometry``.
         seconds: wall time including pre- and post-processing.
     """
 
