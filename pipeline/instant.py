@@ -30,6 +30,8 @@ from pipeline.clips import (
 )
 from pipeline.options import PROXY_ALIASES
 from pipeline.render import (
+    DEPTH_REFINE,
+    DEPTH_REFINE_BUDGET_S,
     DEPTH_ROOM_MAX_CAMERAS,
     RenderInputError,
     build_sources,
@@ -41,6 +43,7 @@ from pipeline.render import (
     plan_depth_frame,
     render_shot,
     room_for,
+    unpremultiply,
     with_texture_cameras,
 )
 from pipeline.shotdir import ShotDir, write_json
@@ -178,7 +181,7 @@ class InstantScene:
 
 def instant_scene(folder: ShotDir, geometry: ShotGeometry, order: list[str], proxies: str = "depth",
                   closed: bool = False, colour_match: bool = True, fit_cylinder: bool = True,
-                  depth_refine: bool = False, hull_voxels: int | None = None) -> InstantScene:
+                  depth_refine: bool = DEPTH_REFINE, hull_voxels: int | None = None) -> InstantScene:
     """An instant folder's textures made into what ``viewsynth.render.Renderer`` draws, with
     ``pipeline.render``'s own steps (``with_texture_cameras``, ``enclose_masks``, ``colour_gains``
     of these textures, ``build_sources``, ``depth_proxies``; the cylinder when depth has no usable
@@ -205,9 +208,11 @@ def instant_scene(folder: ShotDir, geometry: ShotGeometry, order: list[str], pro
     if proxies == "depth":
         pins = {c: src.cam for c, src in sources.items()}
         if hull_voxels and read_depth(folder, pins) is None:
+            images = {c: unpremultiply(src.fg4) for c, src in sources.items()}  # as depth_proxies gives them
             try:
-                write_depth(folder, compute_depth({c: geo.cameras[c] for c in sources}, masks, voxels=hull_voxels,
-                                                  draw_cameras=pins))
+                write_depth(folder, compute_depth({c: geo.cameras[c] for c in sources}, masks, images=images,
+                                                  refine=depth_refine, budget_s=DEPTH_REFINE_BUDGET_S,
+                                                  voxels=hull_voxels, draw_cameras=pins))
             except DepthError:
                 pass  # depth_proxies carves again, fails the same way and says so (the cylinder then)
         depth_sources, depth_info = depth_proxies(folder.root, geo, masks, sources, depth_refine)
@@ -218,7 +223,7 @@ def instant_scene(folder: ShotDir, geometry: ShotGeometry, order: list[str], pro
 def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float, fps: float = 30.0,
                       duration_s: float = 4.0, n_frames: int | None = None, size_wh=None, orientation="gaussian",
                       sigma=None, easing="none", cameras=None, full_loop=None, colour_match=True, blend="two",
-                      proxies: str = "depth", fit_cylinder: bool = True, depth_refine: bool = False, crf: int = 20,
+                      proxies: str = "depth", fit_cylinder: bool = True, depth_refine: bool = DEPTH_REFINE, crf: int = 20,
                       key_instants: int | None = None, progress=None, **ignored) -> dict:
     """A sweep during which the instant moves from ``t0_s`` to ``t1_s`` (seconds from the trigger).
 
