@@ -93,8 +93,10 @@ class CameraModel:
             (N, 2) pixel coordinates and (N,) depths along the optical axis (same units as t).
         """
         X = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
-        Xc = X @ self.R.T + self.t
-        z = Xc[:, 2]
+        # by components: numpy's (N, 3) @ (3, 3) goes to a threaded BLAS gemm, several times
+        # slower in wall time on a loaded machine
+        R, t, K = self.R, self.t, self.K
+        xc, yc, z = (R[i, 0] * X[:, 0] + R[i, 1] * X[:, 1] + R[i, 2] * X[:, 2] + t[i] for i in range(3))
         if distort and np.any(self.dist):
             import cv2
 
@@ -102,7 +104,8 @@ class CameraModel:
             uv, _ = cv2.projectPoints(X, rvec, self.t, self.K, self.dist)
             return uv.reshape(-1, 2), z
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = (Xc[:, :2] / z[:, None]) @ self.K[:2, :2].T + self.K[:2, 2]
+            x, y = xc / z, yc / z
+            uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 0] * x + K[1, 1] * y + K[1, 2]], axis=1)
         return uv, z
 
     def scaled(self, sx: float, sy: float | None = None) -> "CameraModel":
