@@ -593,12 +593,7 @@ def enclose_masks(cyl: Cylinder, cameras: dict[str, CameraModel], masks: dict[st
         ys, xs = np.nonzero(m[::step_px, ::step_px] > 127)
         if len(xs) < 20:
             continue
-        pts = np.stack([xs * step_px, ys * step_px], axis=1).astype(np.float64)
-        if np.any(cam.dist != 0):
-            nrm = cv2.undistortPoints(pts.reshape(-1, 1, 2), cam.K, cam.dist).reshape(-1, 2)
-        else:
-            nrm = (pts - cam.K[:2, 2]) / np.diag(cam.K)[:2]
-        d = np.hstack([nrm, np.ones((len(nrm), 1))]) @ cam.R
+        d = pixel_dirs(cam, (xs * step_px).astype(np.float64), (ys * step_px).astype(np.float64))
         w = cam.center - c
         d_par = d @ a
         d_perp = d - d_par[:, None] * a
