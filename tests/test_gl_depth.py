@@ -16,7 +16,8 @@ has a slope up to 1 per pixel: 1/32 of alpha, so the premultiplied colour differ
 where its hit weight >= 0.5, the front surface the nearest with alpha >= 0.5, a low-res pixel
 centre on a triangle's edge: CPU inclusive, GL top-left) may fall either way where the engines'
 inputs straddle it, and the pixel then differs by anything: those lie on the same edge curves, and
-the inputs differ by under 5e-4 px (measured: the source-pixel coordinates, median 2e-5), a 1/32
+the inputs differ by under 5e-4 px (measured: the drawn layers' source-pixel coordinates, median
+2e-5), a 1/32
 px grid step crossed at most 32 x 5e-4 = 1.6 % of the time, so at most ``FLIP_SHARE`` = 2 % of
 the edge pixels (measured 0-6 of 522). The whole frame's mean squared error is then at most
 1 + 522 x 9^2 / 120 000 + 11 x 255^2 / 120 000 = 7.3: PSNR >= 39.5 dB (measured 43-67).

@@ -6,20 +6,21 @@ inputs (``DepthSource``), the same choice of sources (``rank_sources``, ``_roi``
 ``_fills_a_hole`` of the CPU module: one place), the same ``DepthRender``.
 
 Per shot (``GlDepthRenderer(sources)``): each source's mesh (world vertices relative to its
-centroid, source pixel, confidence) and triangles are uploaded once, its photo (RGB8) and alpha
-(R32F) as textures.
+centroid, source pixel, confidence) and triangles are uploaded once, its photo as RGBA8 with the
+alpha in A.
 Per frame (``GlDepthRenderer.render``):
 1. each blended source's mesh is drawn with a depth test at ``raster_scale`` of the ROI into its
-   own slot of a float atlas: source pixel, ULR penalty and confidence (RGBA32F), virtual depth and
-   a hit flag (RG32F), all interpolated perspective-correctly (clip w = camera z);
-2. one full-resolution pass over the ROI does per pixel what ``_draw_source`` and ``_blend`` do:
-   the normalised bilinear upsampling of every layer as ``cv2.resize`` (clamped edges, a pixel
-   drawn where the hit weight >= 0.5), the photo and alpha sampled as ``cv2.remap`` (coordinates
-   on a 1/32 px grid, border 0, colour rounded to 8 bits), the front-surface test, the ULR
-   weights, the normalisation, the fill layers where nothing was blended, the background;
-3. read back: RGB8 with the coverage as alpha, and the R32F alpha. A fill candidate is decided by
-   ``_fills_a_hole`` on the coverage read back after the previous step (one more RGB8 read per
-   fill candidate drawn; none in most frames).
+   own float targets: source pixel, ULR penalty and confidence (RGBA32F), virtual depth and a hit
+   flag (RG32F), all interpolated perspective-correctly (clip w = camera z);
+2. the blend pass over the ROI at full resolution does per pixel what ``_draw_source`` and
+   ``_blend`` do: the normalised bilinear upsampling of every layer as ``cv2.resize`` (clamped
+   edges, drawn where the hit weight >= 0.5), the photo and alpha sampled as ``cv2.remap``
+   (coordinates on a 1/32 px grid, border 0, colour rounded to 8 bits), the front-surface test,
+   the ULR weights, the normalisation, the background; its RGB8 + coverage is read back;
+3. the fills: a candidate passing ``_fills_a_hole`` on that coverage is drawn, a one-fetch pass
+   reads back where it is drawn (whether it takes a pixel: the CPU's ``take.any()``), and one
+   fill pass over the blend's output puts the first taken fill where nothing was blended;
+4. the R32F alpha is read back.
 
 The depth buffer maps the drawn source's bounding sphere onto [-1, 1] (``z_ndc = a + b / z``):
 24 bits over that range are well under a micrometre at a few metres.
