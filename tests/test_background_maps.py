@@ -73,8 +73,8 @@ def _check_against_exact(exact, virtual, step=BG_MAP_STEP_PX):
         creases += int(crease.sum())
         # 1 px second differences; a cell without a crease has one label over it and the pixel
         # around it, so there they are the map's own
-        def per_pixel(cells):
-            return cells.repeat(step, 0).repeat(step, 1)[:valid.shape[0], :valid.shape[1]]
+        def per_pixel(cells, shape=valid.shape):
+            return cells.repeat(step, 0).repeat(step, 1)[:shape[0], :shape[1]]
 
         d2 = np.zeros(valid.shape)
         for f in (mx[k].astype(np.float64), my[k].astype(np.float64)):
@@ -103,7 +103,7 @@ def _room_views():
 
 def test_room_coarse_maps_are_exact_at_the_creases_and_within_the_bilinear_bound_elsewhere():
     virtual, source = _room_views()
-    mx, my, lab = background_ray_maps(virtual, [source], [None], ROOM, *_full(virtual))
+    _, _, lab = background_ray_maps(virtual, [source], [None], ROOM, *_full(virtual))
     assert {0, 1, 2} <= set(np.unique(lab)), "the view must hold floor, wall and a part outside the source"
     worst, frac, creases = _check_against_exact(
         lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), virtual)

@@ -821,7 +821,6 @@ class Renderer:
         self._plan_bg_validity(plan, srcs, keep_seen)
         if roi is None:
             return plan
-        x0, y0, x1, y1 = roi
         plane = None
         if self.points_fg is not None:
             plane = subject_plane(self.points_fg, [s.cam for s in srcs], self.cylinder, self.plane_max_thickness)
