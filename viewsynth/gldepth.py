@@ -357,7 +357,7 @@ class GlDepthRenderer:
         self._quad_vbo = self.ctx.buffer(quad.tobytes())
         self._progs: dict[tuple[str, int], tuple] = {}  # (pass, layers) -> (program, quad VAO)
         self._gpu = {c: _GpuSource(self.ctx, self._mesh, s) for c, s in sources.items()}
-        self._targets_wh: tuple[int, int, int] | None = None
+        self._targets_wh: tuple[int, int, int, int] | None = None
         self._objects: list = []
         self._mesh["res_penalty"].value = float(RESOLUTION_PENALTY)
         self._bg = None
@@ -367,21 +367,21 @@ class GlDepthRenderer:
         self._photo_sampler = self.ctx.sampler(repeat_x=False, repeat_y=False, filter=linear,
                                                border_color=(0.0, 0.0, 0.0, 0.0))
 
-    def _targets(self, w: int, h: int, raster_scale: float) -> None:
+    def _targets(self, w: int, h: int, raster_scale: float, n_layers: int) -> None:
         """The low-res layers (one texture pair each: normalised coordinates over a texture a layer
         wide keep the filter's weights exact to 1e-5) and the full-resolution output, sized for
-        (w, h) frames."""
+        (w, h) frames, ``n_layers`` of them at least (a 4-layer frame at 800x1422 holds 27 MB)."""
         s = min(raster_scale, 1.0)
-        key = (w, h, int(np.ceil(w * s)) + 1)
-        if self._targets_wh == key:
+        key = (w, h, int(np.ceil(w * s)) + 1, n_layers)
+        if self._targets_wh is not None and self._targets_wh[:3] == key[:3] and self._targets_wh[3] >= n_layers:
             return
         for o in self._objects:
             o.release()
         low = (key[2], int(np.ceil(h * s)) + 1)
         ctx = self.ctx
         self._depth = ctx.depth_renderbuffer(low)
-        self._attr = [ctx.texture(low, 4, dtype="f4") for _ in range(MAX_LAYERS)]
-        self._zhit = [ctx.texture(low, 2, dtype="f4") for _ in range(MAX_LAYERS)]
+        self._attr = [ctx.texture(low, 4, dtype="f4") for _ in range(n_layers)]
+        self._zhit = [ctx.texture(low, 2, dtype="f4") for _ in range(n_layers)]
         self._low_fbos = [ctx.framebuffer([a, z], self._depth) for a, z in zip(self._attr, self._zhit)]
         # the blend's output, the fills' (reading the blend's), a fill candidate's coverage
         self._out_tex = [(ctx.texture((w, h), 4, dtype="f1"), ctx.texture((w, h), 1, dtype="f4")) for _ in range(2)]
@@ -488,7 +488,7 @@ class GlDepthRenderer:
         # the CPU path's low-res size (raster_scale >= 1: full resolution, the upsampling is exact)
         s = min(raster_scale, 1.0)
         low_wh = (max(1, round(rw * s)), max(1, round(rh * s))) if s < 1.0 else (rw, rh)
-        self._targets(w, h, raster_scale)
+        self._targets(w, h, raster_scale, max(1, n_blend + n_fill))
         has_bg = background is not None
         if has_bg:
             if self._bg is None or self._bg.size != (w, h):
