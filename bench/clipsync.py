@@ -3,8 +3,9 @@
 Starts a host and N simulated cameras (each streaming at its own seeded rate near ``--fps``,
 with a random phase, or phase-aligned to the trigger with ``--phase-align``), takes ``--trials``
 clip shots (``filtered`` clock method) and, in each, picks per camera the clip frame nearest
-each of 10 instants spread over the window (``pipeline.clips.nearest_clip_frames``, as
-``render --at`` does). Reported per instant: the spread (max - min) across cameras of the
+each of 10 instants spread over the window (``pipeline.clips.nearest_clip_frames``; ``render
+--at`` takes these too, except where both frames around the instant are over a quarter period
+from it: it blends them, ``instant_clip_frames``). Reported per instant: the spread (max - min) across cameras of the
 chosen frames' true exposure times (the simulator's truth), ms; its mean and max over the
 instants and shots; and the chosen frames' distance from the instant.
 """
