@@ -334,13 +334,14 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
     img, seen = render_filled(r, hold_cam, ranked, weights, hole_image=base, foreground=fg)
     inpainted, _ = render_filled(r, hold_cam, ranked, weights, foreground=fg)
     if depth_sources is not None:
-        from viewsynth.depthrender import render_depth_view
+        from viewsynth.depthrender import close_tears, render_depth_view
 
         # the renderer's choice for this rig (its sources; the held-out camera is not one)
         at = np.mean([d.centroid for d in depth_sources.values()], axis=0)
         policy = wide_rig_policy(src_cams, [c for c in geo_t.order if c in src_cams], at, geo_t.layout == "ring")
         n_blend, n_fill = policy["depth_blend"]
-        subject = render_depth_view(hold_cam, depth_sources, None, n_blend=n_blend, n_fill=n_fill)
+        subject = close_tears(hold_cam, render_depth_view(hold_cam, depth_sources, None, n_blend=n_blend, n_fill=n_fill),
+                              depth_sources)
         img, inpainted = composite_subject(img, subject), composite_subject(inpainted, subject)
         seen = seen | subject.coverage
     timings["render"] = round(time.perf_counter() - t0, 3)

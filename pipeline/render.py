@@ -242,6 +242,8 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
     planning seconds summed over those threads (the GL thread's included), ``timings["rendering"]``
     rendering seconds. ``on_subject(k, DepthRender)``, if given, sees each frame's subject layer.
     """
+    from viewsynth.depthrender import close_tears
+
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
         lookahead = min(lookahead, 8)
     if depth_sources:
@@ -269,9 +271,11 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                 p, plan_s = pending.popleft().result()
                 timings["path"] = timings.get("path", 0.0) + plan_s
                 subject = p[1].result() if gl is not None else (p[1] if depth_sources else None)
+                t1 = time.perf_counter()
+                if subject is not None:  # on the render thread: one place for either engine
+                    subject = close_tears(path.cameras[k], subject, depth_sources)
                 if on_subject is not None and subject is not None:
                     on_subject(k, subject)
-                t1 = time.perf_counter()
                 frame = composite_subject(renderer.render(p[0]), subject) if depth_sources else renderer.render(p)
                 timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
                 yield frame

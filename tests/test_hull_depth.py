@@ -332,3 +332,37 @@ def test_what_the_blended_sources_did_not_see_is_filled_from_the_next_one():
     assert psnr(out.rgb[ys[right], xs[right]], truth[ys[right], xs[right]]) > 40.0
     assert psnr(render_depth_view(virtual, half, n_blend=2, n_fill=0).rgb[ys[right], xs[right]],
                 truth[ys[right], xs[right]]) < 15.0, "without the fill the right half is background"
+
+
+def test_close_tears_fills_a_split_gap_inside_the_subject_and_not_the_space_beside_it():
+    """Two slabs at different depths seen by a source straight on; a virtual camera to the side
+    sees a gap open between them where the source never looked (its mesh is split there). The
+    gap is filled; the space to the left of the subject is not."""
+    from viewsynth.depthrender import DepthRender, close_tears, prepare_depth_source
+
+    cams = ring(8)
+    src = cams["c0"]
+    w, h = src.image_size_wh
+    depth = np.zeros((h, w), np.float32)
+    z0 = float(np.linalg.norm(src.center - CENTRE))
+    depth[h // 4: 3 * h // 4, w // 3: w // 2] = z0 - 0.5  # near slab (a jump over max_slope x 4 px x z / f = 0.14)
+    depth[h // 4: 3 * h // 4, w // 2: 2 * w // 3] = z0  # far slab, touching it in the source
+    image = np.full((h, w, 3), 200, np.uint8)
+    ds = prepare_depth_source(src, image, depth, step_px=4)
+    assert len(ds.split_triangles) > 0  # the seam between the slabs
+    # a rendered frame of the subject with a narrow vertical gap and empty space around it
+    virtual = src
+    alpha = (depth > 0).astype(np.float32)
+    gap_x = slice(w // 2 - 2, w // 2 + 2)
+    alpha[:, gap_x] = 0.0
+    rgb = (image * alpha[..., None]).astype(np.uint8)
+    render = DepthRender(rgb, alpha, alpha > 0, ("c0",), ())
+    fixed = close_tears(virtual, render, {"c0": ds})
+    rows = slice(h // 4 + 8, 3 * h // 4 - 8)
+    assert (fixed.alpha[rows, gap_x] == 1.0).mean() > 0.9
+    assert np.abs(fixed.rgb[rows, gap_x].astype(int) - 200).max() <= 2
+    assert (fixed.alpha[:, : w // 3 - 4] == 0).all() and (fixed.alpha[: h // 4 - 4] == 0).all()
+    # without split triangles under it, the same gap is a real one and stays
+    plain = prepare_depth_source(src, image, np.where(depth > 0, z0, 0).astype(np.float32), step_px=4)
+    assert len(plain.split_triangles) == 0
+    assert (close_tears(virtual, render, {"c0": plain}).alpha[rows, gap_x] == 0).all()

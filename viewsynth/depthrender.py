@@ -27,7 +27,7 @@ Convention:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -54,6 +54,8 @@ class DepthSource:
         vertex_px: (V, 2) float32 their source pixel (x, y).
         vertex_conf: (V,) float32 confidence 0..1.
         triangles: (T, 3) vertex indices.
+        split_triangles: (S, 3) the grid cells dropped at depth jumps (``depth_mesh``): where
+            they land in a virtual view and nothing else does is a tear (``close_tears``).
     """
 
     cam: CameraModel
@@ -63,6 +65,7 @@ class DepthSource:
     vertex_px: np.ndarray
     vertex_conf: np.ndarray
     triangles: np.ndarray
+    split_triangles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
     @property
     def centroid(self) -> np.ndarray:
@@ -104,8 +107,8 @@ def fill_nearest(depth: np.ndarray, radius_px: float) -> np.ndarray:
     return out
 
 
-def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4,
-               max_slope: float = 6.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4, max_slope: float = 6.0,
+               with_split: bool = False) -> tuple[np.ndarray, ...]:
     """A depth map as a grid mesh, split where the depth jumps.
 
     Args:
@@ -116,7 +119,8 @@ def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4,
             pixel span at that depth (``step_px * z / f``): steeper than ~80 degrees to the ray.
 
     Returns:
-        ((V, 3) world vertices, (V, 2) float32 pixel (x, y) of each, (T, 3) triangles).
+        ((V, 3) world vertices, (V, 2) float32 pixel (x, y) of each, (T, 3) triangles), and
+        with ``with_split`` the (S, 3) triangles dropped at depth jumps.
     """
     h, w = depth.shape
     if (w, h) != tuple(cam.image_size_wh):
@@ -135,10 +139,14 @@ def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4,
     a, b, c, d = node[:-1, :-1], node[:-1, 1:], node[1:, :-1], node[1:, 1:]
     tris = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([b, d, c], -1).reshape(-1, 3)])
     tris = tris[np.all(tris >= 0, axis=1)]
+    split = tris[:0]
     if len(tris):
         tz = zv[tris]
         f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
-        tris = tris[(tz.max(axis=1) - tz.min(axis=1)) <= max_slope * step_px * tz.min(axis=1) / f]
+        smooth = (tz.max(axis=1) - tz.min(axis=1)) <= max_slope * step_px * tz.min(axis=1) / f
+        tris, split = tris[smooth], tris[~smooth]
+    if with_split:
+        return verts, px.astype(np.float32), tris, split
     return verts, px.astype(np.float32), tris
 
 
@@ -168,7 +176,7 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
         return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map has no valid pixel")
     a = (depth > 0).astype(np.float32) if alpha is None else mask_unit(alpha)
     grown = fill_nearest(depth, 1.5 * step_px)  # the mesh reaches past the edge; alpha cuts it
-    verts, px, tris = depth_mesh(grown, cam, step_px, max_slope)
+    verts, px, tris, split = depth_mesh(grown, cam, step_px, max_slope, with_split=True)
     if len(tris) == 0:
         return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map gives no triangle")
     cf = np.ones(depth.shape, np.float32) if conf is None else np.asarray(conf, np.float32)
@@ -177,7 +185,75 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
     ramp = np.clip((edge + 1.0) / (2.0 * step_px if edge_px is None else edge_px), 0, 1)
     xi, yi = px[:, 0].astype(int), px[:, 1].astype(int)
     c = np.maximum(cf[yi, xi] * ramp[yi, xi], 1e-3)
-    return DepthSource(cam, np.ascontiguousarray(image), a, verts, px, c, tris)
+    return DepthSource(cam, np.ascontiguousarray(image), a, verts, px, c, tris, split)
+
+
+TEAR_INPAINT_RADIUS_PX = 3
+TEAR_MAX_SHARE = 0.03  # a tear is at most this share of the subject's height across (wider: a real gap)
+
+
+def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
+                scale: float = 0.5, max_share: float = TEAR_MAX_SHARE) -> DepthRender:
+    """Fill the tears of a rendered subject: where a drawn source's mesh was split at a depth
+    jump (an arm before the body) and the virtual view looks into the gap the source never saw.
+
+    The blended and filling sources' ``split_triangles`` are drawn into the virtual camera (at
+    ``scale`` of its resolution, coverage only). A tear is where they land, the subject's alpha
+    is under 0.5, and the subject closes over the pixel (a morphological closing of the
+    subject's silhouette with a disc ``max_share`` of the subject's height across): a narrow
+    gap inside the subject, not the space beside it. There the colour is inpainted from the
+    subject around it (``cv2.inpaint``, Telea) and the alpha set to 1. A frame without tears is
+    returned as it is.
+
+    Args:
+        virtual: the virtual camera of ``render`` (pinhole).
+        render: ``render_depth_view``'s (or the GL engine's) result: colour over black.
+        sources: camera id -> ``DepthSource`` (those named in ``render.blended``/``filled`` are used).
+        scale: the split triangles' raster scale.
+        max_share: the widest tear, as a share of the subject's height in the frame.
+
+    Returns:
+        the ``DepthRender`` with the tears filled (``coverage`` includes them).
+    """
+    w, h = virtual.image_size_wh
+    on = render.alpha >= 0.5
+    if not on.any():
+        return render
+    ys, xs = np.nonzero(on)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    width = max(3, int(round(max_share * (y1 - y0))) | 1)
+    pad = width
+    y0, y1, x0, x1 = max(0, y0 - pad), min(h, y1 + pad), max(0, x0 - pad), min(w, x1 + pad)
+    on_roi = on[y0:y1, x0:x1]
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (width, width))
+    between = (cv2.morphologyEx(on_roi.astype(np.uint8), cv2.MORPH_CLOSE, disc) > 0) & ~on_roi
+    if not between.any():
+        return render
+    rw, rh = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
+    split_cov = np.zeros((rh, rw), bool)
+    for name in (*render.blended, *render.filled):
+        src = sources.get(name)
+        if src is None or len(src.split_triangles) == 0:
+            continue
+        used, tris = np.unique(src.split_triangles, return_inverse=True)
+        uv, z = virtual.project(src.vertices[used], distort=False)
+        r = rasterize((uv - np.array([x0, y0])) * scale, z, tris.reshape(-1, 3), (rw, rh))
+        split_cov |= r.depth > 0
+    if not split_cov.any():
+        return render
+    cov = cv2.resize(split_cov.astype(np.uint8), (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST) > 0
+    gap = between & cv2.dilate(cov.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    if not gap.any():
+        return render
+    a = render.alpha[y0:y1, x0:x1]
+    colour = render.rgb[y0:y1, x0:x1].astype(np.float32) / np.maximum(a, 1e-3)[..., None]
+    colour = np.clip(colour + 0.5, 0, 255).astype(np.uint8)
+    filled = cv2.inpaint(colour, gap.astype(np.uint8), TEAR_INPAINT_RADIUS_PX, cv2.INPAINT_TELEA)
+    rgb, alpha, coverage = render.rgb.copy(), render.alpha.copy(), render.coverage.copy()
+    rgb[y0:y1, x0:x1][gap] = filled[gap]
+    alpha[y0:y1, x0:x1][gap] = 1.0
+    coverage[y0:y1, x0:x1] |= gap
+    return DepthRender(rgb, alpha, coverage, render.blended, render.filled)
 
 
 def view_angles_rad(virtual: CameraModel, sources: dict[str, DepthSource], at: np.ndarray) -> dict[str, float]:
