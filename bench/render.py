@@ -68,7 +68,7 @@ def render_peak_rss(shot: Path, output: Path, n_frames: int, proxies: str = "dep
     in a child process of its own, and that child's peak resident memory (``bench.common.run_measured``).
 
     Returns:
-        ``{"peak_rss_mb", "process", "proxies", "wall_s", "cpu_s", "fps_render", "stages_s",
+        ``{"peak_rss_mb", "process", "proxies", "engine", "wall_s", "cpu_s", "fps_render", "stages_s",
         "size_wh", "frame_count"}``.
 
     Raises:
@@ -83,7 +83,7 @@ def render_peak_rss(shot: Path, output: Path, n_frames: int, proxies: str = "dep
     peak = run["peak_rss_mb"]
     return {"peak_rss_mb": round(peak, 1) if peak is not None else None,
             "process": f"child: freezeframe render SHOT --frames {n_frames} --proxies {proxies}",
-            "proxies": res.get("proxies", proxies), "wall_s": round(run["wall_s"], 2), "cpu_s": round(run["cpu_s"], 2),
+            "proxies": res.get("proxies", proxies), "engine": res.get("engine"), "wall_s": round(run["wall_s"], 2), "cpu_s": round(run["cpu_s"], 2),
             "fps_render": res.get("fps_render"), "stages_s": res.get("stages_s"), "size_wh": res.get("size_wh"),
             "frame_count": res.get("frame_count")}
 
