@@ -72,10 +72,24 @@ def _check_image(name: str, img: np.ndarray, wh: tuple[int, int], channels: int 
         raise RenderError(f"{name}: expected {want}, got {img.shape} {img.dtype}")
 
 
+GAIN_KNEE = 224  # a gain under 1 rolls off from here so that the sensor's clipped 255 stays 255
+
+
 def apply_gain(rgb: np.ndarray, gain: np.ndarray) -> np.ndarray:
-    """Multiply each channel of an RGB uint8 image by ``gain`` (3,), saturating (a LUT)."""
+    """Multiply each channel of an RGB uint8 image by ``gain`` (3,), saturating (a LUT).
+
+    A channel whose gain is under 1 is scaled up to ``GAIN_KNEE`` and then ramps linearly to
+    255 at 255: a clipped white (its true value unknown, at or over 255) stays white instead of
+    turning the gains' tint (a white figure pink in the sim's views), and values below the knee
+    are scaled as before.
+    """
     g = np.asarray(gain, dtype=np.float64).reshape(3)
-    lut = np.clip(np.arange(256)[:, None] * g[None, :] + 0.5, 0, 255).astype(np.uint8)
+    v = np.arange(256, dtype=np.float64)[:, None]
+    scaled = v * g[None, :]
+    knee = GAIN_KNEE * g[None, :]
+    roll = knee + (v - GAIN_KNEE) * (255.0 - knee) / (255.0 - GAIN_KNEE)
+    out = np.where((g[None, :] < 1.0) & (v > GAIN_KNEE), roll, scaled)
+    lut = np.clip(out + 0.5, 0, 255).astype(np.uint8)
     return cv2.LUT(rgb, lut.reshape(256, 1, 3))
 
 
