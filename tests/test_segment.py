@@ -188,18 +188,18 @@ def test_pose_model_keeps_the_pose2sim_head_the_selfie_model_cuts_off(models_dir
             assert ys_selfie.min() - ys_pose.min() > head_px
 
 
-def test_auto_prefers_the_installed_pose_model(models_dir, monkeypatch):
+def test_auto_prefers_the_selfie_model_and_takes_pose_where_it_alone_is_installed(models_dir, monkeypatch):
     from viewsynth.segment import installed_person_model
 
     monkeypatch.setenv("FREEZEFRAME_MODELS", str(models_dir))
-    assert installed_person_model() == "pose"
-    assert make_segmenter("auto").person.name == "pose"
-    assert make_segmenter("auto", models_dir / "selfie_segmentation.onnx").person.name == "selfie"  # a given file
-    (models_dir.parent / "selfie_only").mkdir(exist_ok=True)
-    (models_dir.parent / "selfie_only" / "selfie_segmentation.onnx").write_bytes(
-        (models_dir / "selfie_segmentation.onnx").read_bytes())
-    monkeypatch.setenv("FREEZEFRAME_MODELS", str(models_dir.parent / "selfie_only"))
-    assert installed_person_model() == "selfie" and make_segmenter("auto").person.name == "selfie"
+    assert installed_person_model() == "selfie"  # PERSON_MODELS: selfie first (measured end to end)
+    assert make_segmenter("auto").person.name == "selfie"
+    assert make_segmenter("pose").name == "pose"
+    (models_dir.parent / "pose_only").mkdir(exist_ok=True)
+    (models_dir.parent / "pose_only" / "pose_segmentation.onnx").write_bytes(
+        (models_dir / "pose_segmentation.onnx").read_bytes())
+    monkeypatch.setenv("FREEZEFRAME_MODELS", str(models_dir.parent / "pose_only"))
+    assert installed_person_model() == "pose" and make_segmenter("auto").person.name == "pose"
 
 
 def test_a_crop_that_cuts_the_subject_is_grown_on_that_side():

@@ -62,7 +62,10 @@ def default_model_path(name: str = "selfie") -> Path:
 #: The person models in order of preference. Measured (docs/texture.md, "Pose against selfie"):
 #: on Pose2Sim the pose model's mask holds the head, cap and raised hands the selfie model cuts
 #: off, and on the simulated figure its IoU is 0.55 against the selfie model's 0.44.
-PERSON_MODELS = ("pose", "selfie")
+# selfie first: on Pose2Sim end to end (issue 15) the pose masks gave 47/120 frames one region
+# (worst area 0.56x) against the selfie masks' 67/120 (0.66x), and a double figure in 4 of 8
+# frames looked at; the pose model stays a choice (--segmenter pose), docs/texture.md
+PERSON_MODELS = ("selfie", "pose")
 
 
 def installed_person_model() -> str | None:

@@ -106,8 +106,9 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--calib", help="a rig calibration: calibration.json, Middlebury *_par.txt or Qualisys .qca.txt")
     p.add_argument("--frame", type=int, default=None, help="videos: the frame index to use (default 0)")
     p.add_argument("--time", dest="time_s", type=float, default=None, help="videos: the time in seconds to use")
-    p.add_argument("--segmenter", choices=["selfie", "geometry", "onnx"], default=None,
-                   help="default: selfie (people) when the model is installed, else geometry")
+    p.add_argument("--segmenter", choices=["selfie", "pose", "geometry", "onnx"], default=None,
+                   help="default: selfie (people) when the model is installed, else geometry; pose: the "
+                        "full-body model (`freezeframe models install`)")
     p.add_argument("--seg-model", default=None, help="an ONNX segmentation model (with --segmenter onnx)")
     p.add_argument("--max-width", type=int, default=800, help="downscale wider images to this width (0 = never)")
     p.add_argument("--duration-s", type=float, default=4.0)
