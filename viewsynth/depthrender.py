@@ -217,10 +217,10 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     """
     w, h = virtual.image_size_wh
     on = render.alpha >= 0.5
-    if not on.any():
+    bx, by, bw, bh = cv2.boundingRect(on.view(np.uint8))
+    if bw == 0 or bh == 0:
         return render
-    ys, xs = np.nonzero(on)
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    y0, y1, x0, x1 = by, by + bh, bx, bx + bw
     width = max(3, int(round(max_share * (y1 - y0))) | 1)
     pad = width
     y0, y1, x0, x1 = max(0, y0 - pad), min(h, y1 + pad), max(0, x0 - pad), min(w, x1 + pad)
@@ -229,30 +229,38 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     between = (cv2.morphologyEx(on_roi.astype(np.uint8), cv2.MORPH_CLOSE, disc) > 0) & ~on_roi
     if not between.any():
         return render
-    rw, rh = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
-    split_cov = np.zeros((rh, rw), bool)
+    cov = np.zeros((y1 - y0, x1 - x0), np.uint8)
     for name in (*render.blended, *render.filled):
         src = sources.get(name)
         if src is None or len(src.split_triangles) == 0:
             continue
         used, tris = np.unique(src.split_triangles, return_inverse=True)
         uv, z = virtual.project(src.vertices[used], distort=False)
-        r = rasterize((uv - np.array([x0, y0])) * scale, z, tris.reshape(-1, 3), (rw, rh))
-        split_cov |= r.depth > 0
-    if not split_cov.any():
+        tris = tris.reshape(-1, 3)
+        tris = tris[np.all(z[tris] > 0, axis=1)]  # in front of the camera (no clipping)
+        if len(tris):  # coverage only: every triangle filled at 1/16 px (cv2's fixed point)
+            pts = np.round((uv[tris] - np.array([x0, y0])) * 16).astype(np.int32)
+            cv2.fillPoly(cov, list(pts), 1, lineType=cv2.LINE_8, shift=4)
+    if not cov.any():
         return render
-    cov = cv2.resize(split_cov.astype(np.uint8), (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST) > 0
-    gap = between & cv2.dilate(cov.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    gap = between & cv2.dilate(cov, np.ones((3, 3), np.uint8)).astype(bool)
     if not gap.any():
         return render
-    a = render.alpha[y0:y1, x0:x1]
-    colour = render.rgb[y0:y1, x0:x1].astype(np.float32) / np.maximum(a, 1e-3)[..., None]
+    # the colour only around the tears (the inpainting looks TEAR_INPAINT_RADIUS_PX around them)
+    gx, gy, gw, gh = cv2.boundingRect(gap.view(np.uint8))
+    m = TEAR_INPAINT_RADIUS_PX + 2
+    gx0, gy0 = max(0, gx - m), max(0, gy - m)
+    gx1, gy1 = min(x1 - x0, gx + gw + m), min(y1 - y0, gy + gh + m)
+    Y0, Y1, X0, X1 = y0 + gy0, y0 + gy1, x0 + gx0, x0 + gx1
+    g = gap[gy0:gy1, gx0:gx1]
+    a = render.alpha[Y0:Y1, X0:X1]
+    colour = render.rgb[Y0:Y1, X0:X1].astype(np.float32) / np.maximum(a, 1e-3)[..., None]
     colour = np.clip(colour + 0.5, 0, 255).astype(np.uint8)
-    filled = cv2.inpaint(colour, gap.astype(np.uint8), TEAR_INPAINT_RADIUS_PX, cv2.INPAINT_TELEA)
+    filled = cv2.inpaint(colour, g.view(np.uint8), TEAR_INPAINT_RADIUS_PX, cv2.INPAINT_TELEA)
     rgb, alpha, coverage = render.rgb.copy(), render.alpha.copy(), render.coverage.copy()
-    rgb[y0:y1, x0:x1][gap] = filled[gap]
-    alpha[y0:y1, x0:x1][gap] = 1.0
-    coverage[y0:y1, x0:x1] |= gap
+    rgb[Y0:Y1, X0:X1][g] = filled[g]
+    alpha[Y0:Y1, X0:X1][g] = 1.0
+    coverage[Y0:Y1, X0:X1] |= g
     return DepthRender(rgb, alpha, coverage, render.blended, render.filled)
 
 
