@@ -2,7 +2,8 @@
 
 Background pass: the inpainted background texture of a real camera mapped into the virtual view
 through the plane proxy (a homography, ``cv2.warpPerspective``; a ray map and ``cv2.remap``
-when the virtual camera has lens distortion). Foreground pass: the virtual camera's rays are
+through the floor-and-wall room or when the virtual camera has lens distortion, computed on a
+coarse grid and exact only near its creases, ``coarse_maps``). Foreground pass: the virtual camera's rays are
 intersected with the cylinder proxy (the surface nearest the virtual camera), the hits are
 projected into the real camera, and its foreground texture and mask (the alpha matte) are
 sampled there (``cv2.remap``, bilinear). The foreground is alpha-blended over the background.
