@@ -312,7 +312,7 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
     depth_sources, depth_info = None, None
     if proxies == "depth":
         t0 = time.perf_counter()
-        depth_sources, depth_info = depth_proxies(shot, geo_t, {c: t["mask"] for c, t in tex.items()}, views,
+        depth_sources, depth_info = depth_proxies(shot, views,
                                                   refine=DEPTH_REFINE)
         timings["depth"] = round(time.perf_counter() - t0, 3)
         if depth_sources is None:

@@ -11,7 +11,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+
+# Before numpy loads OpenBLAS: its threads make the small (N, 3) @ (3, 3) products of the
+# pipeline slower, not faster, on a shared machine (70 k points: 43 -> 7.9 ms wall, 2 cores).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # Area modules, each with ``register(sub, bench_sub)``.
 COMMAND_MODULES = [

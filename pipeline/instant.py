@@ -215,7 +215,7 @@ def instant_scene(folder: ShotDir, geometry: ShotGeometry, order: list[str], pro
                                                   voxels=hull_voxels, draw_cameras=pins))
             except DepthError:
                 pass  # depth_proxies carves again, fails the same way and says so (the cylinder then)
-        depth_sources, depth_info = depth_proxies(folder.root, geo, masks, sources, depth_refine)
+        depth_sources, depth_info = depth_proxies(folder.root, sources, depth_refine)
         proxies = "depth" if depth_sources is not None else "cylinder"
     return InstantScene(geo, sources, depth_sources, proxies, depth_info, gains)
 

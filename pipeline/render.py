@@ -415,7 +415,7 @@ def render_shot(
     depth_sources, depth_info, t_depth = None, None, 0.0
     if proxies == "depth":
         t0 = time.perf_counter()
-        depth_sources, depth_info = depth_proxies(shot_dir, geo, masks, sources, depth_refine, observer)
+        depth_sources, depth_info = depth_proxies(shot_dir, sources, depth_refine, observer)
         t_depth = time.perf_counter() - t0
         if depth_sources is None:
             proxies = "cylinder"
@@ -522,13 +522,13 @@ def subject_engine(engine: str, depth: bool) -> str:
         raise RenderInputError(str(exc)) from exc
 
 
-def depth_proxies(shot_dir: Path, geo: ShotGeometry, masks: dict[str, np.ndarray], sources: dict[str, SourceView],
+def depth_proxies(shot_dir: Path, sources: dict[str, SourceView],
                   refine: bool = False, observer: RenderObserver | None = None) -> tuple[dict | None, dict]:
     """The depth stage (``pipeline.depth.shot_depth``) and a ``DepthSource`` per camera with depth.
 
-    The hull is carved from the textures' masks with the shot's (distorted) cameras; the depth
-    maps are drawn in the sources' undistorted pinhole cameras, whose colour-matched textures
-    the meshes carry.
+    The hull is carved from the sources' masks (the textures' alpha remapped into their
+    undistorted pinhole cameras) in those cameras, and the depth maps are drawn there: the
+    meshes carry the sources' colour-matched textures.
 
     Returns:
         (camera id -> ``DepthSource``, or None when no camera is usable: the caller falls back to
@@ -541,8 +541,11 @@ def depth_proxies(shot_dir: Path, geo: ShotGeometry, masks: dict[str, np.ndarray
     pins = {c: s.cam for c, s in sources.items()}
     images = {c: unpremultiply(s.fg4) for c, s in sources.items()}
     try:
-        sd = shot_depth(shot_dir, {c: geo.cameras[c] for c in sources}, masks, images=images, refine=refine,
-                        budget_s=DEPTH_REFINE_BUDGET_S, draw_cameras=pins)
+        # carved in the sources' undistorted pinhole cameras, with their remapped masks: the
+        # carve's projection is then separable (a lens model sent every voxel through
+        # cv2.projectPoints: 16 of 31 s on Pose2Sim)
+        sd = shot_depth(shot_dir, pins, {c: s.fg4[..., 3] for c, s in sources.items()}, images=images,
+                        refine=refine, budget_s=DEPTH_REFINE_BUDGET_S, draw_cameras=pins)
     except DepthError as exc:
         log.warning("depth proxies unusable, rendering with the cylinder: %s", exc)
         return None, {"error": str(exc)}
