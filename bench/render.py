@@ -18,7 +18,13 @@ import numpy as np
 from bench.common import run_measured
 from nodes.runtime.procs import freezeframe_cmd
 from pipeline.options import SubjectOptions
-from pipeline.render import RenderInputError, build_sources, colour_gains, iter_frames, load_textures
+from pipeline.render import (
+    RenderInputError,
+    build_sources,
+    colour_gains,
+    iter_frames,
+    load_textures,
+)
 from pipeline.shotdir import ShotDir
 from viewsynth.colormatch import brightness_jumps, mean_luma
 from viewsynth.imageio import read_rgb

@@ -16,8 +16,8 @@ pytestmark = pytest.mark.process
 
 def test_a_child_s_peak_memory_is_its_own_not_the_parent_s():
     held = np.ones(300 * 2**20 // 8)  # this process holds 300 MiB when it starts the child
-    run = run_measured([sys.executable, "-c", "import numpy as np, time; a = np.ones(100 * 2**20 // 8); time.sleep(0.3); "
-                                              "print('done'); raise SystemExit(3)"])
+    child = "import numpy as np, time; a = np.ones(100 * 2**20 // 8); time.sleep(0.3); print('done'); raise SystemExit(3)"
+    run = run_measured([sys.executable, "-c", child])
     assert run["returncode"] == 3 and run["stdout"].strip() == "done"
     # numpy and the 100 MiB array, not the parent's 300 MiB carried over the fork
     assert 100 <= run["peak_rss_mb"] < 100 + held.nbytes / 2**20 / 2
