@@ -133,14 +133,16 @@ def plan_depth_frame(renderer: Renderer, depth_sources: dict, path: VirtualPath,
     ``depth_blend[0]`` sources and filling from ``depth_blend[1]`` more.
 
     With ``gl`` (a ``viewsynth.gldepth.GlDepthWorker``) the subject is drawn on the GL thread,
-    asked for before the background is planned: the second item is then a future of it."""
-    from viewsynth.depthrender import render_depth_view
+    asked for before the background is planned. Either way its tears are closed here, on the
+    planning thread (``viewsynth.depthrender.close_tears``)."""
+    from viewsynth.depthrender import close_tears, render_depth_view
 
     cam, (n_blend, n_fill) = path.cameras[k], depth_blend
-    subject = gl.render(cam, n_blend=n_blend, n_fill=n_fill) if gl is not None else None
+    drawing = gl.render(cam, n_blend=n_blend, n_fill=n_fill) if gl is not None else None
     names = [path.order[int(i)] for i in path.sources[k]]
     plan = renderer.plan(cam, names, list(path.weights[k]), foreground=False)
-    return plan, subject if gl is not None else render_depth_view(cam, depth_sources, None, n_blend=n_blend, n_fill=n_fill)
+    subject = drawing.result() if gl is not None else render_depth_view(cam, depth_sources, None, n_blend=n_blend, n_fill=n_fill)
+    return plan, close_tears(cam, subject, depth_sources)
 
 
 def neighbour_angles_deg(cameras: dict[str, CameraModel], order: list[str], at: np.ndarray, closed: bool) -> np.ndarray:
@@ -242,8 +244,6 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
     planning seconds summed over those threads (the GL thread's included), ``timings["rendering"]``
     rendering seconds. ``on_subject(k, DepthRender)``, if given, sees each frame's subject layer.
     """
-    from viewsynth.depthrender import close_tears
-
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
         lookahead = min(lookahead, 8)
     if depth_sources:
@@ -270,10 +270,8 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                     submitted += 1
                 p, plan_s = pending.popleft().result()
                 timings["path"] = timings.get("path", 0.0) + plan_s
-                subject = p[1].result() if gl is not None else (p[1] if depth_sources else None)
+                subject = p[1] if depth_sources else None
                 t1 = time.perf_counter()
-                if subject is not None:  # on the render thread: one place for either engine
-                    subject = close_tears(path.cameras[k], subject, depth_sources)
                 if on_subject is not None and subject is not None:
                     on_subject(k, subject)
                 frame = composite_subject(renderer.render(p[0]), subject) if depth_sources else renderer.render(p)
