@@ -39,7 +39,7 @@ def clip_render_main(config) -> int:
     try:
         if config.time_slice is not None:
             t0_s, t1_s = config.time_slice
-            res = render_time_slice(shot.root, segmenter, t0_s, t1_s, **kwargs)
+            res = render_time_slice(shot.root, segmenter, t0_s, t1_s, key_instants=config.slice_keys, **kwargs)
             summary = {"video": res["video"], "frames": res["frame_count"], "instants_s": res["instants_s"],
                        "key_instants_s": [k["at_s"] for k in res["keys"]],
                        "proxies": sorted({k["proxies"] for k in res["keys"]}),

@@ -85,6 +85,7 @@ class RenderConfig(PathOptions):
     at_s: float | None = None  # clip shots: render at this instant, seconds from the trigger (nodes.clip_render)
     at_ns: int | None = None  # or at this host time
     time_slice: tuple[float, float] | None = None  # or with the instant moving T0 -> T1 during the sweep
+    slice_keys: int | None = None  # the time slice's key instants (None: one per camera of the path)
     engine: str = "auto"  # what draws the depth proxies' subject: auto | gl | cpu (viewsynth.gldepth)
 
 

@@ -90,6 +90,9 @@ def register(sub, bench_sub) -> None:
     g.add_argument("--at-ns", type=int, default=None, metavar="HOST_NS", help="render at this host time instead")
     g.add_argument("--time-slice", type=_time_slice, default=None, metavar="T0:T1",
                    help="the instant moves from T0 to T1 (seconds from the trigger) during the sweep")
+    g.add_argument("--slice-keys", type=int, default=None, metavar="N",
+                   help="the time slice's key instants, each staged, textured and given depth (default: one per "
+                        "camera of the path; the frame count: every frame its own instant, a hull and textures each)")
     add_rerun_args(p)
     p.set_defaults(func=command("nodes.renderer", "RenderConfig", entry="render_main", errors=(
         "pipeline.render:RenderInputError", "pipeline.shotdir:StoreError", "viewsynth.path:PathError", "viewsynth.render:RenderError",
