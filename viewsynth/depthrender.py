@@ -423,6 +423,22 @@ def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np
     return acc_c * inv[:, :, None], acc_a * inv, acc_w
 
 
+def start_frame(virtual: CameraModel, sources: dict[str, DepthSource], background: np.ndarray | None,
+                n_blend: int, n_fill: int, at: np.ndarray | None):
+    """Every engine's start of a frame: the sources to blend and fill (``rank_sources``), the
+    region they can reach (``_roi``) and the empty result (the background, no alpha).
+
+    Returns:
+        (blend, fill, p_k, roi or None, ``DepthRender`` with a copy of ``background`` (black when
+        None), zero alpha and coverage: the frame itself when ``roi`` is None).
+    """
+    w, h = virtual.image_size_wh
+    blend, fill, p_k = rank_sources(virtual, sources, n_blend, n_fill, at)
+    rgb = np.zeros((h, w, 3), np.uint8) if background is None else np.array(background, np.uint8)
+    empty = DepthRender(rgb, np.zeros((h, w), np.float32), np.zeros((h, w), bool), tuple(blend), ())
+    return blend, fill, p_k, _roi(virtual, [sources[c] for c in blend + fill]), empty
+
+
 def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], background: np.ndarray | None = None,
                       n_blend: int = 2, n_fill: int = 2, at: np.ndarray | None = None,
                       raster_scale: float = 0.5) -> DepthRender:
@@ -448,13 +464,10 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
         raise ValueError(f"background is {bg.shape}, the virtual camera is ({h}, {w}, 3)")
     if not sources:
         raise ValueError("render_depth_view needs at least one source")
-    blend, fill, p_k = rank_sources(virtual, sources, n_blend, n_fill, at)
-    rgb = bg.copy()
-    alpha = np.zeros((h, w), np.float32)
-    coverage = np.zeros((h, w), bool)
-    roi = _roi(virtual, [sources[c] for c in blend + fill])
+    blend, fill, p_k, roi, empty = start_frame(virtual, sources, bg, n_blend, n_fill, at)
     if roi is None:
-        return DepthRender(rgb, alpha, coverage, tuple(blend), ())
+        return empty
+    rgb, alpha, coverage = empty.rgb, empty.alpha, empty.coverage
     x0, y0, x1, y1 = roi
     col, a, wsum = _blend([_draw_source(virtual, sources[c], roi, raster_scale) for c in blend], p_k)
     used_fill = []

@@ -45,7 +45,7 @@ import numpy as np
 
 from viewsynth.camera import CameraModel
 from viewsynth.depthrender import (RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE, DepthRender,
-                                   DepthSource, _fills_a_hole, _roi, rank_sources)
+                                   DepthSource, _fills_a_hole, start_frame)
 
 log = logging.getLogger("freezeframe.gldepth")
 
@@ -476,13 +476,10 @@ class GlDepthRenderer:
         if n_blend + n_fill > MAX_LAYERS:
             raise ValueError(f"the GL engine blends and fills at most {MAX_LAYERS} sources, got {n_blend} + {n_fill}")
         sources = self.sources
-        blend, fill, p_k = rank_sources(virtual, sources, n_blend, n_fill, at)
-        rgb = np.zeros((h, w, 3), np.uint8) if background is None else np.array(background, np.uint8)
-        alpha = np.zeros((h, w), np.float32)
-        coverage = np.zeros((h, w), bool)
-        roi = _roi(virtual, [sources[c] for c in blend + fill])
+        blend, fill, p_k, roi, empty = start_frame(virtual, sources, background, n_blend, n_fill, at)
         if roi is None:
-            return DepthRender(rgb, alpha, coverage, tuple(blend), ())
+            return empty
+        rgb, alpha, coverage = empty.rgb, empty.alpha, empty.coverage
         x0, y0, x1, y1 = roi
         rw, rh = x1 - x0, y1 - y0
         # the CPU path's low-res size (raster_scale >= 1: full resolution, the upsampling is exact)
