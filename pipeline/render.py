@@ -219,10 +219,10 @@ def summarise_subject_checks(checks: list[dict]) -> dict | None:
 
 def composite_subject(background: np.ndarray, subject) -> np.ndarray:
     """The ``DepthRender`` (colour premultiplied by its alpha, over black) over the background."""
-    ys, xs = np.nonzero(subject.alpha > 0)
-    if len(ys) == 0:
+    x0, y0, bw, bh = cv2.boundingRect((subject.alpha > 0).view(np.uint8))
+    if bw == 0 or bh == 0:
         return background
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    y1, x1 = y0 + bh, x0 + bw
     a = subject.alpha[y0:y1, x0:x1, None]
     bg = background[y0:y1, x0:x1].astype(np.float32)
     out = background.copy()

@@ -131,7 +131,10 @@ def subject_parts(alpha: np.ndarray, threshold: float = 0.5, min_share: float = 
 
     a = np.asarray(alpha)
     on = (a >= (threshold * 255 if a.dtype == np.uint8 else threshold)).astype(np.uint8)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(on, connectivity=8)
+    x, y, w, h = cv2.boundingRect(on)  # the labelling on the subject's box only
+    if w == 0 or h == 0:
+        return {"area_px": 0, "parts": 0, "largest_share": 0.0}
+    n, _, stats, _ = cv2.connectedComponentsWithStats(on[y:y + h, x:x + w], connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
     total = int(areas.sum())
     if total == 0:
