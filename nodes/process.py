@@ -82,7 +82,8 @@ def pick_segmenter(kind: str | None, model: str | None):
 
     if kind is None:
         kind = "onnx" if model else (installed_person_model() or "geometry")
-        why = {"pose": "the full-body person model (installed)", "selfie": "the person model (installed)",
+        why = {"person": "the selfie model with the full-body model's parts that touch it (both installed)",
+               "pose": "the full-body person model (installed)", "selfie": "the person model (installed)",
                "onnx": "your ONNX model",
                "geometry": "GrabCut seeded by the point cloud (no person model installed: run `freezeframe models install`)"}
         print(f"segmenter: {kind}: {why[kind]}", flush=True)

@@ -23,10 +23,12 @@ from viewsynth import imageio
 from viewsynth.inpaint import METHODS, SourceView, hole_from_mask, inpaint_background
 from viewsynth.scene import ShotGeometry
 from viewsynth.segment import (
+    PERSON_PARTS,
     POSE_SPEC,
     SELFIE_SPEC,
     AutoSegmenter,
     OnnxSpec,
+    PersonSegmenter,
     cylinder_outline,
     installed_person_model,
     make_segmenter,
@@ -197,6 +199,9 @@ def make_segmenter_from(args: SegmenterOptions):
         base = SELFIE_SPEC if kind == "selfie" else POSE_SPEC
         spec = OnnxSpec(**{**base.__dict__, "crop": not args.seg_no_crop, "refine": args.seg_refine or base.refine})
         return make_segmenter(kind, args.seg_model, spec, threads=args.seg_threads)
+    if kind == "person":  # the selfie mask with the pose mask's touching parts (viewsynth.segment.PersonSegmenter)
+        return PersonSegmenter(*(make_segmenter_from(dataclasses.replace(args, segmenter=k, seg_model=None))
+                                 for k in PERSON_PARTS["person"]))
     if kind == "onnx":
         spec = OnnxSpec(input_size_wh=size, layout=args.seg_layout, input_range=args.seg_range,
                         mean=tuple(args.seg_mean), std=tuple(args.seg_std), bgr=args.seg_bgr, output=args.seg_output,

@@ -310,3 +310,22 @@ def test_auto_falls_back_to_grabcut_where_the_person_model_sees_no_one(models_di
     m = r.mask >= 0.5
     assert (m & t).sum() / (m | t).sum() > 0.8
     assert segment_image(img, seg).backend == "selfie"  # without geometry there is nothing to fall back to
+
+
+def test_join_touching_parts_takes_a_cut_off_head_not_a_patch_far_away():
+    from viewsynth.segment import join_touching_parts
+
+    body = np.zeros((200, 100), np.float32)
+    body[60:190, 30:70] = 1.0
+    other = np.zeros_like(body)
+    other[30:61, 40:60] = 0.9  # the head, touching the body's top
+    other[5:15, 80:95] = 1.0  # background far from the person
+    other[60:190, 30:70] = 1.0  # the body again
+    joined = join_touching_parts(body, other)
+    assert (joined[30:60, 40:60] == np.float32(0.9)).all()
+    assert (joined[5:15, 80:95] == 0).all()
+    # a touching part as large as the body is not a missing limb
+    big = other.copy()
+    big[60:190, 70:100] = 1.0
+    assert (join_touching_parts(body, big)[60:190, 75:100] == 0).all()
+    assert (join_touching_parts(np.zeros_like(body), other) == 0).all()

@@ -65,12 +65,64 @@ def default_model_path(name: str = "selfie") -> Path:
 # selfie first: on Pose2Sim end to end (issue 15) the pose masks gave 47/120 frames one region
 # (worst area 0.56x) against the selfie masks' 67/120 (0.66x), and a double figure in 4 of 8
 # frames looked at; the pose model stays a choice (--segmenter pose), docs/texture.md
-PERSON_MODELS = ("selfie", "pose")
+# `person` (the selfie mask with the pose mask's touching parts: the cap and raised arms in) was
+# worse still end to end: 32/120 frames one region, worst 0.48x, doubles in 3 of 8 frames: four
+# cameras 90 degrees apart carve phantom volumes where thin raised arms' cones cross
+PERSON_MODELS = ("selfie", "person", "pose")
+#: ``person``: the selfie mask with the pose mask's parts that touch it (``join_touching_parts``)
+PERSON_PARTS = {"person": ("selfie", "pose")}
 
 
 def installed_person_model() -> str | None:
     """The best person model installed in ``models_dir()`` (``PERSON_MODELS``), or None."""
-    return next((k for k in PERSON_MODELS if default_model_path(k).is_file()), None)
+    def installed(kind: str) -> bool:
+        return all(default_model_path(k).is_file() for k in PERSON_PARTS.get(kind, (kind,)))
+
+    return next((k for k in PERSON_MODELS if installed(k)), None)
+
+
+def join_touching_parts(primary: np.ndarray, secondary: np.ndarray, max_share: float = 0.5,
+                        touch_px: int = 2, threshold: float = 0.5) -> np.ndarray:
+    """``primary`` (H, W) float 0..1 with the parts of ``secondary`` it lacks that touch it.
+
+    A part is a connected region of ``secondary >= threshold`` outside ``primary >= threshold``;
+    it is taken (its ``secondary`` values) when it comes within ``touch_px`` of the primary mask
+    and is under ``max_share`` of its area: a head or a raised arm one model cut off, not a
+    patch of background the other took far from the person.
+
+    Returns:
+        (H, W) float32 mask.
+    """
+    on = primary >= threshold
+    extra = ((secondary >= threshold) & ~on).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(extra, connectivity=8)
+    out = primary.astype(np.float32).copy()
+    if n <= 1 or not on.any():
+        return out
+    near = cv2.dilate(on.astype(np.uint8), np.ones((2 * touch_px + 1, 2 * touch_px + 1), np.uint8)) > 0
+    touching = np.unique(lab[near & (extra > 0)])
+    small = np.nonzero(stats[:, cv2.CC_STAT_AREA] < max_share * on.sum())[0]
+    keep = np.intersect1d(touching[touching > 0], small)
+    if len(keep):
+        take = np.isin(lab, keep)
+        out[take] = np.maximum(out[take], secondary[take])
+    return out
+
+
+class PersonSegmenter:
+    """The selfie model's mask with the pose model's parts that touch it (``join_touching_parts``):
+    on Pose2Sim the pose model has the cyan cap and the raised arms the selfie model cuts off, and
+    the selfie model the tighter body (docs/texture.md)."""
+
+    name = "person"
+
+    def __init__(self, primary: "OnnxSegmenter", secondary: "OnnxSegmenter"):
+        self.primary, self.secondary = primary, secondary
+
+    def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
+        mask, box = self.primary.segment(image, geometry, cam)
+        other, _ = self.secondary.segment(image, geometry, cam)
+        return join_touching_parts(mask, other), box
 
 
 # --- results -------------------------------------------------------------------------------
@@ -641,6 +693,8 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
     Raises:
         ModelError: the model is missing or unreadable (the message says how to install it).
     """
+    if kind == "person":
+        return PersonSegmenter(*(make_segmenter(k, None, None, threads) for k in PERSON_PARTS["person"]))
     if kind in ("selfie", "pose"):
         default_spec = SELFIE_SPEC if kind == "selfie" else POSE_SPEC
         return OnnxSegmenter(model_path or default_model_path(kind), default_spec if spec is None else spec,
@@ -658,7 +712,7 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
             person_kind = installed_person_model() or "selfie"
         person = make_segmenter(person_kind, model_path, spec, threads)
         return AutoSegmenter(person, GrabCutSegmenter(**grabcut_options))
-    raise ValueError(f"unknown segmenter {kind!r}; choose selfie, pose, onnx, geometry or auto")
+    raise ValueError(f"unknown segmenter {kind!r}; choose person, selfie, pose, onnx, geometry or auto")
 
 
 def segment_image(image: np.ndarray, segmenter, geometry: ShotGeometry | None = None, cam: str | None = None,

@@ -106,7 +106,7 @@ def register(sub, bench_sub) -> None:
     p.add_argument("--calib", help="a rig calibration: calibration.json, Middlebury *_par.txt or Qualisys .qca.txt")
     p.add_argument("--frame", type=int, default=None, help="videos: the frame index to use (default 0)")
     p.add_argument("--time", dest="time_s", type=float, default=None, help="videos: the time in seconds to use")
-    p.add_argument("--segmenter", choices=["selfie", "pose", "geometry", "onnx"], default=None,
+    p.add_argument("--segmenter", choices=["person", "selfie", "pose", "geometry", "onnx"], default=None,
                    help="default: selfie (people) when the model is installed, else geometry; pose: the "
                         "full-body model (`freezeframe models install`)")
     p.add_argument("--seg-model", default=None, help="an ONNX segmentation model (with --segmenter onnx)")

@@ -12,7 +12,7 @@ from pipeline.options import GEOMETRY_WAIT_S, INPAINT_METHODS, SegmenterOptions,
 
 def add_segmenter_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("segmentation")
-    g.add_argument("--segmenter", choices=["selfie", "pose", "onnx", "geometry", "auto"], default=None,
+    g.add_argument("--segmenter", choices=["person", "selfie", "pose", "onnx", "geometry", "auto"], default=None,
                    help="auto (default: the person model -- --seg-model or the selfie model of `freezeframe models "
                         "install` -- and GrabCut from the geometry where it finds no person), selfie, onnx "
                         "(--seg-model), or geometry (GrabCut seeded from the geometry, for subjects that are not people)")
