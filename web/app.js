@@ -102,6 +102,14 @@
     send({ type: "web_page_event", level, code, message: message.slice(0, 4000) });
   }
 
+  // A photo's or a clip's capture failed: say so on the page and to the gateway's log.
+  function captureFailed(what, shot, e) {
+    $("countdown").hidden = true;
+    const text = `${what} of shot ${shot} failed: ${e.message}`;
+    activity("failed", "capture failed", "err", text);
+    pageEvent("error", "capture-failed", text);
+  }
+
   function connect() {
     clearTimeout(reconnectTimer);
     reconnectTimer = null;
@@ -496,10 +504,7 @@
         r = await captureStream(targetUs);
       }
     } catch (e) {
-      $("countdown").hidden = true;
-      const text = `capture of shot ${m.shot} failed: ${e.message}`;
-      activity("failed", "capture failed", "err", text);
-      pageEvent("error", "capture-failed", text);
+      captureFailed("capture", m.shot, e);
       return;
     }
     $("countdown").hidden = true;
@@ -664,10 +669,7 @@
     try {
       r = await captureClip(m, targetUs);
     } catch (e) {
-      $("countdown").hidden = true;
-      const text = `clip of shot ${m.shot} failed: ${e.message}`;
-      activity("failed", "capture failed", "err", text);
-      pageEvent("error", "capture-failed", text);
+      captureFailed("clip", m.shot, e);
       return;
     }
     $("countdown").hidden = true;
