@@ -392,6 +392,9 @@ def main(config: CameraConfig) -> int:
                 t.start()
             print(f"freezeframe camera {node.id}: source {config.source}, capture {config.capture}", flush=True)
             node.wait()
+            end = time.monotonic() + 3.0  # let the loops leave their C calls (a render, an encode) before exit
+            for t in threads:
+                t.join(max(0.0, end - time.monotonic()))
     finally:
         source.close()
     return 0
