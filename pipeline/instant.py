@@ -271,11 +271,10 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
     subject = MovingSubject(shot, records)
     room = None
     out_path = shot.at_video(label)
-    writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
     schedule, spreads, keys = [], [], []
     seconds = {"geometry": 0.0, "segmentation": 0.0, "inpainting": 0.0, "depth": 0.0, "path": 0.0, "rendering": 0.0}
     renderer = None
-    try:
+    with H264Writer(out_path, fps=fps, crf=crf, background=True) as writer:  # aborts on an error
         for j, key_ns in enumerate(keys_ns.tolist()):
             frames_j = np.nonzero(frame_key == j)[0]
             if not len(frames_j):
@@ -322,10 +321,6 @@ def render_time_slice(shot_dir: str | Path, segmenter, t0_s: float, t1_s: float,
                 spreads.append(None if None in true else (max(true) - min(true)) / NS_PER_MS)
                 if progress is not None:
                     progress(k + 1, len(path))
-        writer.close()
-    except BaseException:
-        writer.abort()
-        raise
     result = {"video": str(out_path), "frame_count": len(path), "fps": fps, "instants_s": [t0_s, t1_s],
               "keys": keys, "schedule": schedule, "per_frame_spread_ms": spreads, "textured": len(keys) * len(order),
               "stages_s": {**{k: round(v, 3) for k, v in seconds.items()}, "encoding": round(writer.encode_s, 3),

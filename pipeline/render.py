@@ -444,10 +444,9 @@ def render_shot(
     keep = gif or webp or boomerang or frames_dir is not None
     kept: list[np.ndarray] = []
     lumas = []
-    writer = H264Writer(out_path, fps=fps, crf=crf, background=True)
     checks: list[dict] = []
     on_subject = (subject_checker(path, geo.cameras, masks, subject_at, checks) if depth_sources else None)
-    try:
+    with H264Writer(out_path, fps=fps, crf=crf, background=True) as writer:  # aborts on an error
         for k, frame in enumerate(iter_frames(renderer, path, timings, depth_sources=depth_sources, depth_blend=depth_blend,
                                                   engine=engine_used, on_subject=on_subject)):
             writer.write(frame)
@@ -458,10 +457,6 @@ def render_shot(
                 observer.frame(k, frame, path.cameras[k])
             if progress is not None:
                 progress(k + 1, len(path))
-        writer.close()
-    except BaseException:
-        writer.abort()
-        raise
     timings["encoding"] = writer.encode_s
     variants = write_variants(videos, kept, fps, gif, webp, boomerang, crf) if gif or webp or boomerang else {}
     frame_paths = write_frames(frames_dir, kept) if frames_dir is not None else []
