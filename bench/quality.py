@@ -576,7 +576,9 @@ def quality_sim_pipeline(work: Path, holdout: str = SIM_HOLDOUT, dataset: Path |
     params = params if isinstance(params, dict) else info.get("sim")
     if not params:
         raise RenderInputError(f"{dataset}: neither shot.json nor {holdout}'s frame names the simulated world")
-    segmenter, why = segmenter_for_subject(truth["subject"])
+    # the rig's own description of its subject (shot.json / the frame's extra.sim), not truth/;
+    # simulated shots from before the person have no "subject": the cylinder
+    segmenter, why = segmenter_for_subject(params.get("subject", "cylinder"))
     stage_inputs = sorted(frame_files(shot))
     photos = {c: read_rgb(p, error=RenderInputError) for c, p in frame_files(shot).items()}
     aligned = {}

@@ -86,7 +86,7 @@ def test_refinement_pairs_cameras_with_near_neighbours_only(scene8):
     assert plan["c0"] == ["c1", "c2"] and plan["c3"] in (["c2", "c4"], ["c4", "c2"])
     assert all(len(v) == 2 for v in plan.values())
     # with 40 degrees of elevation between neighbours, only the cameras of the same elevation
-    # (24 degrees away) are within REFINE_MAX_DEG
-    assert REFINE_MAX_DEG < 40.0
+    # 24 degrees away are within REFINE_MAX_DEG; the next of that elevation, 48 degrees away, is not
+    assert 24.0 < REFINE_MAX_DEG < 40.0
     plan = refine_plan(close, close_depth, {c: images["c0"] for c in close})
-    assert plan["c0"] == ["c2", "c4"][: len(plan["c0"])] and "c1" not in plan["c0"]
+    assert plan == {"c0": ["c2"], "c1": ["c3"], "c2": ["c0", "c4"], "c3": ["c1", "c5"], "c4": ["c2"], "c5": ["c3"]}
