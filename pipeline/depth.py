@@ -23,7 +23,7 @@ import numpy as np
 
 from pipeline.shotdir import ShotDir, read_json, write_json
 from viewsynth import imageio
-from viewsynth.camera import CameraModel, write_atomic
+from viewsynth.camera import CameraModel, vector_angle_deg, write_atomic
 from viewsynth.hull import (CameraIssue, auto_k, hull_confidence, hull_consistency, hull_depth, silhouette_distance_px,
                             visual_hull)
 
@@ -226,12 +226,8 @@ def refine_plan(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
         cam = cameras[c]
         ray = np.linalg.inv(cam.K) @ np.array([xs.mean(), ys.mean(), 1.0]) * float(np.median(d[ys, xs]))
         at = cam.R.T @ (ray - cam.t)
-        to_c = cam.center - at
-        ang = {}
-        for o in cameras:
-            if o != c and o in images:
-                v = cameras[o].center - at
-                ang[o] = float(np.degrees(np.arctan2(np.linalg.norm(np.cross(to_c, v)), to_c @ v)))
+        ang = {o: vector_angle_deg(cam.center - at, cameras[o].center - at)
+               for o in cameras if o != c and o in images}
         near = [o for o in sorted(ang, key=ang.get) if ang[o] <= REFINE_MAX_DEG][:REFINE_NEIGHBOURS]
         if near:
             plan[c] = near

@@ -24,7 +24,7 @@ from pipeline.report import write_report
 from pipeline.shotdir import ShotDir
 from pipeline.variants import write_variants
 from viewsynth import imageio
-from viewsynth.camera import CameraModel
+from viewsynth.camera import CameraModel, vector_angle_deg
 from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
 from viewsynth.hull import CameraIssue
 from viewsynth.parallel import thread_map
@@ -148,11 +148,9 @@ def plan_depth_frame(renderer: Renderer, depth_sources: dict, path: VirtualPath,
 def neighbour_angles_deg(cameras: dict[str, CameraModel], order: list[str], at: np.ndarray, closed: bool) -> np.ndarray:
     """(N-1,) or, ``closed``, (N,) angles in degrees at the point ``at`` (3,) between adjacent
     cameras of ``order``."""
-    C = np.array([cameras[c].center for c in order]) - np.asarray(at, float)[None]
-    d = C / np.linalg.norm(C, axis=1, keepdims=True)
+    d = np.array([cameras[c].center for c in order]) - np.asarray(at, float)[None]
     nxt = np.roll(d, -1, axis=0)[: len(d) if closed else len(d) - 1]
-    a = d[: len(nxt)]
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, nxt), axis=1), np.sum(a * nxt, axis=1)))
+    return np.atleast_1d(vector_angle_deg(d[: len(nxt)], nxt))
 
 
 def wide_rig_policy(cameras: dict[str, CameraModel], order: list[str], subject_at: np.ndarray, closed: bool,
