@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from viewsynth.camera import CameraModel
+from viewsynth.camera import CameraModel, vector_angle_deg
 from viewsynth.hull import CameraIssue, mask_unit
 from viewsynth.raster import rasterize
 
@@ -267,12 +267,7 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
 def view_angles_rad(virtual: CameraModel, sources: dict[str, DepthSource], at: np.ndarray) -> dict[str, float]:
     """Angle at the point ``at`` (3,) between the virtual camera's ray and each source's ray."""
     v = virtual.center - at
-    v = v / np.linalg.norm(v)
-    out = {}
-    for name, s in sources.items():
-        d = s.cam.center - at
-        out[name] = float(np.arccos(np.clip(np.dot(v, d / np.linalg.norm(d)), -1.0, 1.0)))
-    return out
+    return {name: float(np.radians(vector_angle_deg(v, s.cam.center - at))) for name, s in sources.items()}
 
 
 def rank_sources(virtual: CameraModel, sources: dict[str, DepthSource], n_blend: int = 2, n_fill: int = 2,
