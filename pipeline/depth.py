@@ -24,6 +24,7 @@ import numpy as np
 from pipeline.shotdir import ShotDir, read_json, write_json
 from viewsynth import imageio
 from viewsynth.camera import CameraModel, vector_angle_deg, write_atomic
+from viewsynth.parallel import default_threads
 from viewsynth.hull import (CameraIssue, auto_k, hull_confidence, hull_consistency, hull_depth, silhouette_distance_px,
                             visual_hull)
 
@@ -178,7 +179,7 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     refined = []
     if refine and images:
         plan = refine_plan(pins, depths, images)
-        cost = REFINE_CPU_S_PER_MPX * sum(box_mpx(depths[c]) for c in plan) / max(1, min(len(plan), cpu_threads()))
+        cost = REFINE_CPU_S_PER_MPX * sum(box_mpx(depths[c]) for c in plan) / max(1, min(len(plan), default_threads()))
         if not plan:
             log.info("depth refinement skipped: no camera has a neighbour within %.0f deg", REFINE_MAX_DEG)
         elif budget_s is not None and cost > budget_s:
@@ -205,12 +206,6 @@ def box_mpx(depth: np.ndarray) -> float:
     """Megapixels of the bounding box of a depth map's valid pixels (what the sweep works on)."""
     ys, xs = np.nonzero(depth > 0)
     return 0.0 if len(xs) == 0 else float((xs.max() - xs.min() + 1) * (ys.max() - ys.min() + 1)) / 1e6
-
-
-def cpu_threads() -> int:
-    import os
-
-    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 
 def refine_plan(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
