@@ -300,11 +300,12 @@ def _pipeline_view(shot: Path, holdout: str, holdout_camera, photos: dict[str, n
         masks_t = {c: t["mask"] for c, t in tex.items()}
         geo_t.cylinder = cylinder_from_masks(geo_t.cameras, masks_t, geo_t.up)
         depth_radius = cylinder_from_masks(geo_t.cameras, masks_t, geo_t.up, pct=50.0).radius  # the body
-        room = room_for(geo_t.cameras, geo_t.cylinder, masks_t)
+        room = room_for(geo_t.cameras, geo_t.cylinder, masks_t, points=geo_t.points)
     elif fit_cylinder:
         geo_t.cylinder = enclose_masks(geo_t.cylinder, geo_t.cameras, {c: t["mask"] for c, t in tex.items()})
     if proxies == "depth" and geo_t.layout == "ring" and len(tex) < DEPTH_ROOM_MAX_CAMERAS:
-        room = room_for(geo_t.cameras, geo_t.cylinder, {c: t["mask"] for c, t in tex.items()})  # as render_shot
+        room = room_for(geo_t.cameras, geo_t.cylinder, {c: t["mask"] for c, t in tex.items()},
+                        points=geo_t.points)  # as render_shot
     gains = None
     if colour_match:
         gains, _ = colour_gains(geo_t, tex, geo_t.order, geo_t.layout == "ring")

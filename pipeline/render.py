@@ -45,6 +45,7 @@ DEPTH_REFINE_BUDGET_S = 20.0  # the photo refinement is skipped when it would ta
 WIDE_RIG_DEG = 40.0  # neighbours farther apart (median, at the subject) than this: the wide-rig path
 WIDE_RIG_DEPTH_BLEND = (1, 1)  # on a wide rig: one source paints the subject (two disagree: a double), one fills
 DEPTH_REFINE = True  # the depth stage's photo refinement, within DEPTH_REFINE_BUDGET_S (docs/depth.md)
+ROOM_FROM_POINTS = True  # the room's floor and wall planes fitted to the shot's points where they support them
 
 
 class RenderObserver(Protocol):
@@ -392,11 +393,11 @@ def render_shot(
     if proxies == "masks":
         geo.cylinder = cylinder_from_masks(geo.cameras, masks, geo.up)
         depth_radius = cylinder_from_masks(geo.cameras, masks, geo.up, pct=50.0).radius
-        room = room_for(geo.cameras, geo.cylinder, masks)
+        room = room_for(geo.cameras, geo.cylinder, masks, points=geo.points)
     elif fit_cylinder:
         geo.cylinder = enclose_masks(geo.cylinder, geo.cameras, masks)
     if proxies == "depth" and geo.layout == "ring" and len(order) < DEPTH_ROOM_MAX_CAMERAS:
-        room = room_for(geo.cameras, geo.cylinder, masks)
+        room = room_for(geo.cameras, geo.cylinder, masks, points=geo.points)
     if fg_depth not in ("cylinder", "points"):
         raise RenderInputError(f"fg_depth must be 'cylinder' or 'points', got {fg_depth!r}")
     from viewsynth.scene import FOREGROUND
@@ -608,14 +609,20 @@ def cylinder_from_masks(cams: dict[str, CameraModel], masks: dict[str, np.ndarra
     return enclose_masks(seed, cams, masks, pct=pct, max_growth=200.0)
 
 
-def room_for(cams: dict[str, CameraModel], cyl, masks: dict[str, np.ndarray] | None = None, margin: float = 1.05):
+def room_for(cams: dict[str, CameraModel], cyl, masks: dict[str, np.ndarray] | None = None, margin: float = 1.05,
+             points: np.ndarray | None = None):
     """A floor-and-wall background for a ring: the floor under the subject's feet, the wall
-    ``margin`` times the farthest camera's distance from the subject's axis.
+    ``margin`` times the farthest camera's distance from the subject's axis, and, with
+    ``points`` (the shot's 3-D points) and ``ROOM_FROM_POINTS``, the floor and wall planes they
+    support (``viewsynth.roomfit.fit_room_planes``; docs/depth.md, "Background planes from
+    points").
 
     The floor's height is the median, over cameras, of the height at which the ray through the
     lowest mask pixel passes closest to the subject's axis (the feet stand on the floor); the
-    cylinder's bottom without masks."""
+    cylinder's bottom without masks. A fitted floor replaces it; fitted walls come before the
+    cylinder wall. What the points do not support is logged with the reason."""
     from viewsynth.render import Room
+    from viewsynth.roomfit import fit_room_planes
     from viewsynth.scene import Plane
 
     a = cyl.axis
@@ -635,9 +642,19 @@ def room_for(cams: dict[str, CameraModel], cyl, masks: dict[str, np.ndarray] | N
         heights.append(float((w + lam * d) @ a))
     h_floor = float(np.median(heights)) if heights else -cyl.half_height
     floor = Plane(cyl.center + h_floor * a, a)
-    rel = np.array([c.center for c in cams.values()]) - cyl.center
+    centres = np.array([c.center for c in cams.values()])
+    rel = centres - cyl.center
     dist = np.linalg.norm(rel - (rel @ a)[:, None] * a, axis=1)
-    return Room(floor, cyl.center.copy(), margin * float(dist.max()))
+    walls = []
+    if points is not None and ROOM_FROM_POINTS:
+        fit = fit_room_planes(points, a, cyl, centres)
+        if fit.floor is not None:
+            floor = fit.floor
+        walls = list(fit.walls)
+        log.info("room from %d points: %s, %d wall plane(s) %s%s", fit.points_used,
+                 f"floor fitted ({fit.floor_inliers} inliers)" if fit.floor is not None else "floor from the feet",
+                 len(walls), list(fit.wall_inliers), "; " + "; ".join(fit.reasons) if fit.reasons else "")
+    return Room(floor, cyl.center.copy(), margin * float(dist.max()), walls)
 
 
 def render_and_report(shot_dir: str | Path, total_s: float | None = None, **render) -> dict:

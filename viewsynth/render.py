@@ -637,31 +637,52 @@ def enclose_masks(cyl: Cylinder, cameras: dict[str, CameraModel], masks: dict[st
     return Cylinder(c + 0.5 * (lo + hi) * a, a, r, 0.5 * (hi - lo))
 
 
+ROOM_FLOOR, ROOM_CYLINDER, ROOM_WALL0 = 1, 2, 3  # ``intersect_room``'s pieces: wall plane k is ROOM_WALL0 + k
+
+
 @dataclass
 class Room:
-    """Background proxy for a rig that surrounds the subject: a floor and a vertical wall.
+    """Background proxy for a rig that surrounds the subject: a floor, wall planes and a
+    vertical cylinder wall.
 
-    The wall is a cylinder of ``radius`` around the vertical axis through ``center``, outside
-    every camera; a ray sees the floor where it meets the floor inside the wall, else the wall
-    (above the floor). Where no single plane faces all cameras of a ring, this one surface does.
+    The cylinder wall has ``radius`` around the vertical axis through ``center``, outside every
+    camera. A ray sees the floor where it meets the floor before any wall; else the nearest wall
+    plane it meets in front (``walls``, fitted to the shot's points by
+    ``viewsynth.roomfit.fit_room_planes``); else the cylinder wall (above the floor). Where no
+    single plane faces all cameras of a ring, the cylinder does.
 
     Attributes:
         floor: the floor plane (normal = ``up``).
-        center: (3,) a point on the wall's axis.
-        radius: the wall's radius, world units.
+        center: (3,) a point on the cylinder wall's axis.
+        radius: the cylinder wall's radius, world units.
+        walls: vertical wall planes, normals into the room (a point X is inside a wall when
+            ``(X - point) . normal > 0``); empty: the cylinder alone.
     """
 
     floor: Plane
     center: np.ndarray
     radius: float
+    walls: list[Plane] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return {"floor": self.floor.to_dict(), "center": np.asarray(self.center).tolist(), "radius": float(self.radius)}
+        return {"floor": self.floor.to_dict(), "center": np.asarray(self.center).tolist(), "radius": float(self.radius),
+                "walls": [w.to_dict() for w in self.walls]}
 
 
 def intersect_room(origin: np.ndarray, dirs: np.ndarray, room: Room) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points (..., 3) where rays from ``origin`` (inside the room) meet it, a validity mask
-    (...,) bool, and (...,) bool: the point is on the floor (else on the wall)."""
+    """Where rays from ``origin`` (inside the room) meet it.
+
+    Args:
+        origin: (3,) the rays' origin, world coordinates, inside the cylinder wall. A wall
+            plane the origin stands behind is not seen from it.
+        dirs: (..., 3) ray directions (any length).
+        room: the room.
+
+    Returns:
+        X (..., 3) world points; ok (...,) bool, the ray meets the room in front of the
+        origin; piece (...,) uint8, the surface met: ``ROOM_FLOOR``, ``ROOM_CYLINDER`` or
+        ``ROOM_WALL0 + k`` for ``room.walls[k]`` (meaningful where ok).
+    """
     up = room.floor.normal
     o = np.asarray(origin, float)
     h0 = float((o - room.floor.point) @ up)  # height of the origin above the floor
@@ -676,12 +697,27 @@ def intersect_room(origin: np.ndarray, dirs: np.ndarray, room: Room) -> tuple[np
     C = float(w_perp @ w_perp) - room.radius**2  # < 0 inside the wall
     disc = np.maximum(B * B - 4.0 * A * C, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        lam_wall = np.where(A > 1e-18, (-B + np.sqrt(disc)) / (2.0 * A), np.inf)  # the far root: we are inside
-    on_floor = lam_floor <= lam_wall
-    lam = np.where(on_floor, lam_floor, lam_wall)
+        lam_side = np.where(A > 1e-18, (-B + np.sqrt(disc)) / (2.0 * A), np.inf)  # the far root: we are inside
+    piece = np.full(lam_side.shape, ROOM_CYLINDER, np.uint8)
+    lam_plane = np.full(lam_side.shape, np.inf)
+    for k, wall in enumerate(room.walls):
+        h = float((o - wall.point) @ wall.normal)
+        if h <= 0:
+            continue
+        d_n = dirs @ wall.normal
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam_k = np.where(d_n < -1e-12, -h / d_n, np.inf)
+        nearer = lam_k < lam_plane
+        lam_plane = np.where(nearer, lam_k, lam_plane)
+        piece[nearer] = ROOM_WALL0 + k
+    # the nearest wall plane in front, else the cylinder: a plane wall reaches past the cylinder
+    lam_side = np.where(np.isfinite(lam_plane), lam_plane, lam_side)
+    on_floor = lam_floor <= lam_side
+    lam = np.where(on_floor, lam_floor, lam_side)
+    piece[on_floor] = ROOM_FLOOR
     ok = np.isfinite(lam) & (lam > 0)
     X = o + np.where(ok, lam, 0.0)[..., None] * dirs
-    return X, ok, on_floor
+    return X, ok, piece
 
 
 # --------------------------------------------------------------------------- plans
@@ -701,14 +737,13 @@ def background_ray_maps(virtual: CameraModel, cams: list[CameraModel], planes: l
     Returns:
         mx, my (K, *S) float32 source pixel coordinates (``INVALID_COORD`` where the ray misses
         the proxy or lands outside the source) and (K, *S) uint8 labels: 0 there, else the
-        smooth piece (room: 1 floor, 2 wall; plane: 1).
+        smooth piece (room: ``intersect_room``'s piece, each wall plane its own; plane: 1).
     """
     rays = pixel_dirs(virtual, xs, ys)
     shape = (len(cams),) + xs.shape
     mx, my, label = np.empty(shape, np.float32), np.empty(shape, np.float32), np.zeros(shape, np.uint8)
     if room is not None:
-        X, ok, on_floor = intersect_room(virtual.center, rays, room)
-        piece = np.where(on_floor, 1, 2).astype(np.uint8)
+        X, ok, piece = intersect_room(virtual.center, rays, room)
     for k, (cam, plane) in enumerate(zip(cams, planes)):
         if room is None:
             n, p0 = plane.normal, plane.point
