@@ -356,8 +356,10 @@ def test_close_tears_fills_a_split_gap_inside_the_subject_and_not_the_space_besi
     gap_x = slice(w // 2 - 2, w // 2 + 2)
     alpha[:, gap_x] = 0.0
     rgb = (image * alpha[..., None]).astype(np.uint8)
-    render = DepthRender(rgb, alpha, alpha > 0, ("c0",), ())
-    fixed = close_tears(virtual, render, {"c0": ds})
+    def render():  # close_tears fills a frame's arrays in place
+        return DepthRender(rgb.copy(), alpha.copy(), alpha > 0, ("c0",), ())
+
+    fixed = close_tears(virtual, render(), {"c0": ds})
     rows = slice(h // 4 + 8, 3 * h // 4 - 8)
     assert (fixed.alpha[rows, gap_x] == 1.0).mean() > 0.9
     assert np.abs(fixed.rgb[rows, gap_x].astype(int) - 200).max() <= 2
@@ -365,4 +367,4 @@ def test_close_tears_fills_a_split_gap_inside_the_subject_and_not_the_space_besi
     # without split triangles under it, the same gap is a real one and stays
     plain = prepare_depth_source(src, image, np.where(depth > 0, z0, 0).astype(np.float32), step_px=4)
     assert len(plain.split_triangles) == 0
-    assert (close_tears(virtual, render, {"c0": plain}).alpha[rows, gap_x] == 0).all()
+    assert (close_tears(virtual, render(), {"c0": plain}).alpha[rows, gap_x] == 0).all()

@@ -28,6 +28,7 @@ Convention:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -67,10 +68,17 @@ class DepthSource:
     triangles: np.ndarray
     split_triangles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
-    @property
+    @cached_property
     def centroid(self) -> np.ndarray:
         """(3,) mean of the mesh's vertices."""
         return self.vertices.mean(axis=0)
+
+    @cached_property
+    def split_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """``split_triangles`` as their own small mesh: (U, 3) world points and (S, 3) indices
+        into them (projected every frame by ``close_tears``, so the vertices are picked once)."""
+        used, tris = np.unique(self.split_triangles, return_inverse=True)
+        return self.vertices[used], tris.reshape(-1, 3)
 
 
 @dataclass(frozen=True)
@@ -188,7 +196,6 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
     return DepthSource(cam, np.ascontiguousarray(image), a, verts, px, c, tris, split)
 
 
-TEAR_INPAINT_RADIUS_PX = 3
 TEAR_MAX_SHARE = 0.03  # a tear is at most this share of the subject's height across (wider: a real gap)
 
 
@@ -200,16 +207,18 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     The blended and filling sources' ``split_triangles`` are drawn into the virtual camera (at
     ``scale`` of its resolution, coverage only). A tear is where they land, the subject's alpha
     is under 0.5, and the subject closes over the pixel (a morphological closing of the
-    subject's silhouette with a disc ``max_share`` of the subject's height across): a narrow
-    gap inside the subject, not the space beside it. There the colour is inpainted from the
-    subject around it (``cv2.inpaint``, Telea) and the alpha set to 1. A frame without tears is
-    returned as it is.
+    subject's silhouette with a disc ``max_share`` of the subject's height across, at ``scale``):
+    a narrow gap inside the subject, not the space beside it. There the colour is the subject's
+    around it, averaged by a normalised Gaussian (its alpha-weighted blur over the blur of its
+    alpha, sigma a quarter of the widest tear), and the alpha is set to 1. A frame without tears
+    is returned as it is.
 
     Args:
         virtual: the virtual camera of ``render`` (pinhole).
-        render: ``render_depth_view``'s (or the GL engine's) result: colour over black.
+        render: ``render_depth_view``'s (or the GL engine's) result: colour over black. Its
+            arrays are filled in place (each frame's render is its own).
         sources: camera id -> ``DepthSource`` (those named in ``render.blended``/``filled`` are used).
-        scale: the split triangles' raster scale.
+        scale: the raster scale of the split triangles and of the closing.
         max_share: the widest tear, as a share of the subject's height in the frame.
 
     Returns:
@@ -220,48 +229,67 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     bx, by, bw, bh = cv2.boundingRect(on.view(np.uint8))
     if bw == 0 or bh == 0:
         return render
-    y0, y1, x0, x1 = by, by + bh, bx, bx + bw
-    width = max(3, int(round(max_share * (y1 - y0))) | 1)
-    pad = width
-    y0, y1, x0, x1 = max(0, y0 - pad), min(h, y1 + pad), max(0, x0 - pad), min(w, x1 + pad)
+    width = max(3, int(round(max_share * bh)) | 1)
+    y0, y1, x0, x1 = max(0, by - width), min(h, by + bh + width), max(0, bx - width), min(w, bx + bw + width)
     on_roi = on[y0:y1, x0:x1]
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (width, width))
-    between = (cv2.morphologyEx(on_roi.astype(np.uint8), cv2.MORPH_CLOSE, disc) > 0) & ~on_roi
+    s = float(min(max(scale, 0.05), 1.0))
+    sw, sh = max(1, round((x1 - x0) * s)), max(1, round((y1 - y0) * s))
+    on_u8 = on_roi.view(np.uint8) * np.uint8(255)
+    # a low-res pixel is on only where all of it is: a narrow gap must not vanish at this scale
+    small = ((cv2.resize(on_u8, (sw, sh), interpolation=cv2.INTER_AREA) if s < 1 else on_u8) >= 250).view(np.uint8)
+    sw_disc = (int(np.ceil(width * s)) + 2) | 1  # + a pixel each side lost to the strict threshold
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (sw_disc, sw_disc))
+    between = cv2.morphologyEx(small, cv2.MORPH_CLOSE, disc) & (1 - small)
     if not between.any():
         return render
-    cov = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cov = np.zeros((sh, sw), np.uint8)
     for name in (*render.blended, *render.filled):
         src = sources.get(name)
         if src is None or len(src.split_triangles) == 0:
             continue
-        used, tris = np.unique(src.split_triangles, return_inverse=True)
-        uv, z = virtual.project(src.vertices[used], distort=False)
-        tris = tris.reshape(-1, 3)
+        verts, tris = src.split_mesh
+        uv, z = virtual.project(verts, distort=False)
         tris = tris[np.all(z[tris] > 0, axis=1)]  # in front of the camera (no clipping)
         if len(tris):  # coverage only: every triangle filled at 1/16 px (cv2's fixed point)
-            pts = np.round((uv[tris] - np.array([x0, y0])) * 16).astype(np.int32)
+            pts = np.round((uv[tris] - np.array([x0, y0])) * (16 * s)).astype(np.int32)
             cv2.fillPoly(cov, list(pts), 1, lineType=cv2.LINE_8, shift=4)
     if not cov.any():
         return render
-    gap = between & cv2.dilate(cov, np.ones((3, 3), np.uint8)).astype(bool)
-    if not gap.any():
+    gap_small = between & cv2.dilate(cov, np.ones((3, 3), np.uint8))
+    if not gap_small.any():
         return render
-    # the colour only around the tears (the inpainting looks TEAR_INPAINT_RADIUS_PX around them)
-    gx, gy, gw, gh = cv2.boundingRect(gap.view(np.uint8))
-    m = TEAR_INPAINT_RADIUS_PX + 2
-    gx0, gy0 = max(0, gx - m), max(0, gy - m)
-    gx1, gy1 = min(x1 - x0, gx + gw + m), min(y1 - y0, gy + gh + m)
-    Y0, Y1, X0, X1 = y0 + gy0, y0 + gy1, x0 + gx0, x0 + gx1
-    g = gap[gy0:gy1, gx0:gx1]
-    a = render.alpha[Y0:Y1, X0:X1]
-    colour = render.rgb[Y0:Y1, X0:X1].astype(np.float32) / np.maximum(a, 1e-3)[..., None]
-    colour = np.clip(colour + 0.5, 0, 255).astype(np.uint8)
-    filled = cv2.inpaint(colour, g.view(np.uint8), TEAR_INPAINT_RADIUS_PX, cv2.INPAINT_TELEA)
-    rgb, alpha, coverage = render.rgb.copy(), render.alpha.copy(), render.coverage.copy()
-    rgb[Y0:Y1, X0:X1][g] = filled[g]
-    alpha[Y0:Y1, X0:X1][g] = 1.0
-    coverage[Y0:Y1, X0:X1] |= g
-    return DepthRender(rgb, alpha, coverage, render.blended, render.filled)
+    # the colour at the low scale, around the tears only: a normalised Gaussian of sigma a
+    # quarter of the widest tear reaches about half of it from each side
+    sigma = max(1.0, width * s / 4.0)
+    m = int(np.ceil(3 * sigma))
+    gx, gy, gw, gh = cv2.boundingRect(gap_small)
+    lx0, ly0, lx1, ly1 = max(0, gx - m), max(0, gy - m), min(sw, gx + gw + m), min(sh, gy + gh + m)
+    fx = (x1 - x0) / sw  # full-resolution pixels per low-res pixel
+    fy = (y1 - y0) / sh
+    X0, Y0 = x0 + int(lx0 * fx), y0 + int(ly0 * fy)
+    X1, Y1 = min(x1, x0 + int(np.ceil(lx1 * fx))), min(y1, y0 + int(np.ceil(ly1 * fy)))
+    lw, lh = lx1 - lx0, ly1 - ly0
+    keep = (1 - gap_small[ly0:ly1, lx0:lx1]).astype(np.float32)
+    a_low = cv2.resize(render.alpha[Y0:Y1, X0:X1], (lw, lh), interpolation=cv2.INTER_AREA) * keep
+    c_low = cv2.resize(render.rgb[Y0:Y1, X0:X1].astype(np.float32), (lw, lh), interpolation=cv2.INTER_AREA) * keep[..., None]
+    wsum = cv2.GaussianBlur(a_low, (0, 0), sigma)
+    colour = cv2.GaussianBlur(c_low, (0, 0), sigma) / np.maximum(wsum, 1e-6)[..., None]  # colour is premultiplied
+    # the tears at full resolution: the low-res ones, where the subject is not drawn, and with
+    # some subject around them
+    low = gap_small[ly0:ly1, lx0:lx1].view(bool) & (wsum > 1e-3)
+    g = cv2.resize(low.view(np.uint8), (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST).view(bool)
+    g &= render.alpha[Y0:Y1, X0:X1] < 0.5
+    if not g.any():
+        return render
+    ys, xs = np.nonzero(g)
+    ly = np.minimum(((ys + (Y0 - y0) + 0.5) / fy).astype(int) - ly0, lh - 1)
+    lx = np.minimum(((xs + (X0 - x0) + 0.5) / fx).astype(int) - lx0, lw - 1)
+    rgb = render.rgb[Y0:Y1, X0:X1]
+    fill = colour[ly, lx] + (0.0 if np.issubdtype(rgb.dtype, np.floating) else 0.5)
+    rgb[ys, xs] = np.clip(fill, 0, 255).astype(rgb.dtype)
+    render.alpha[Y0:Y1, X0:X1][ys, xs] = 1.0
+    render.coverage[Y0:Y1, X0:X1][ys, xs] = True
+    return render
 
 
 def view_angles_rad(virtual: CameraModel, sources: dict[str, DepthSource], at: np.ndarray) -> dict[str, float]:
