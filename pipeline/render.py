@@ -37,6 +37,7 @@ log = logging.getLogger("freezeframe.renderer")
 
 PLAN_THREADS = 2
 PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
+GL_WORKERS = 2  # GL contexts on threads of their own: a frame waits on llvmpipe far longer than it computes
 DEPTH_LOOKAHEAD_FRAMES = 8  # with depth proxies a planned frame holds its subject image (H, W, 4 floats)
 DEPTH_STEP_PX = 4  # the depth meshes' grid (docs/depth.md: PSNR against CPU time per frame)
 DEPTH_BLEND, DEPTH_FILL = 2, 2  # sources blended per frame, then sources filling what they missed
@@ -247,14 +248,15 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
         lookahead = min(lookahead, 8)
     if depth_sources:
         lookahead = min(lookahead, DEPTH_LOOKAHEAD_FRAMES)
-    gl = None
+    gls = []
     if depth_sources and engine == "gl":
         from viewsynth.gldepth import GlDepthWorker
 
-        gl = GlDepthWorker(depth_sources)
+        gls = [GlDepthWorker(depth_sources) for _ in range(GL_WORKERS)]
 
     def plan(k: int) -> tuple[FramePlan, float]:
         t0 = time.perf_counter()
+        gl = gls[k % len(gls)] if gls else None
         p = (plan_depth_frame(renderer, depth_sources, path, k, depth_blend, gl) if depth_sources
              else plan_frame(renderer, path, k))
         return p, time.perf_counter() - t0
@@ -277,7 +279,7 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                 timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
                 yield frame
     finally:
-        if gl is not None:
+        for gl in gls:
             gl.close()
             timings["path"] = timings.get("path", 0.0) + gl.busy_s
 
@@ -645,16 +647,16 @@ def room_for(cams: dict[str, CameraModel], cyl, masks: dict[str, np.ndarray] | N
     centres = np.array([c.center for c in cams.values()])
     rel = centres - cyl.center
     dist = np.linalg.norm(rel - (rel @ a)[:, None] * a, axis=1)
-    walls = []
+    walls, reasons = [], []
     if points is not None and ROOM_FROM_POINTS:
         fit = fit_room_planes(points, a, cyl, centres)
         if fit.floor is not None:
             floor = fit.floor
-        walls = list(fit.walls)
+        walls, reasons = list(fit.walls), list(fit.reasons)
         log.info("room from %d points: %s, %d wall plane(s) %s%s", fit.points_used,
                  f"floor fitted ({fit.floor_inliers} inliers)" if fit.floor is not None else "floor from the feet",
                  len(walls), list(fit.wall_inliers), "; " + "; ".join(fit.reasons) if fit.reasons else "")
-    return Room(floor, cyl.center.copy(), margin * float(dist.max()), walls)
+    return Room(floor, cyl.center.copy(), margin * float(dist.max()), walls, reasons)
 
 
 def render_and_report(shot_dir: str | Path, total_s: float | None = None, **render) -> dict:

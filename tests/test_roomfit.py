@@ -157,3 +157,28 @@ def test_each_wall_plane_is_its_own_piece_in_the_coarse_maps():
         lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), virtual)
     assert creases > 20
     assert worst <= 2 * BG_MAP_TOL_PX
+
+
+# --------------------------------------------------------------------------- the renderer's room
+
+def _ring_cameras():
+    return {f"c{i}": _camera(f"c{i}", C, SUBJECT.center) for i, C in enumerate(CAMERAS)}
+
+
+def test_room_for_takes_the_planes_the_points_support_and_keeps_the_cylinder_otherwise(monkeypatch):
+    import pipeline.render as pr
+
+    cams = _ring_cameras()
+    # the subject's cylinder ends 20 cm above the floor: the fitted floor replaces its bottom
+    lifted = Cylinder(SUBJECT.center + 0.2 * UP, UP, SUBJECT.radius, SUBJECT.half_height)
+    room = pr.room_for(cams, lifted, None, points=_box_points(np.random.default_rng(5)))
+    assert len(room.walls) == 4 and room.reasons == []
+    assert abs(float(room.floor.point @ UP)) < TOL_M
+    assert room.radius == pytest.approx(1.05 * RING_M)
+    # too few points: the floor at the cylinder's bottom (no masks), no wall plane, the reasons kept
+    room = pr.room_for(cams, SUBJECT, None, points=_box_points(np.random.default_rng(5))[::120])
+    assert room.walls == [] and len(room.reasons) == 2
+    np.testing.assert_allclose(room.floor.point, SUBJECT.center - SUBJECT.half_height * UP)
+    monkeypatch.setattr(pr, "ROOM_FROM_POINTS", False)
+    room = pr.room_for(cams, SUBJECT, None, points=_box_points(np.random.default_rng(5)))
+    assert room.walls == [] and room.reasons == []

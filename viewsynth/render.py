@@ -657,16 +657,19 @@ class Room:
         radius: the cylinder wall's radius, world units.
         walls: vertical wall planes, normals into the room (a point X is inside a wall when
             ``(X - point) . normal > 0``); empty: the cylinder alone.
+        reasons: why the shot's points gave no floor or no (further) wall plane
+            (``viewsynth.roomfit.RoomPlanes.reasons``; empty when no fit was asked for).
     """
 
     floor: Plane
     center: np.ndarray
     radius: float
     walls: list[Plane] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {"floor": self.floor.to_dict(), "center": np.asarray(self.center).tolist(), "radius": float(self.radius),
-                "walls": [w.to_dict() for w in self.walls]}
+                "walls": [w.to_dict() for w in self.walls], "reasons": list(self.reasons)}
 
 
 def intersect_room(origin: np.ndarray, dirs: np.ndarray, room: Room) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
