@@ -37,7 +37,6 @@ log = logging.getLogger("freezeframe.renderer")
 
 PLAN_THREADS = 2
 PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
-GL_WORKERS = 2  # GL contexts on threads of their own: a frame waits on llvmpipe far longer than it computes
 DEPTH_LOOKAHEAD_FRAMES = 8  # with depth proxies a planned frame holds its subject image (H, W, 4 floats)
 DEPTH_STEP_PX = 4  # the depth meshes' grid (docs/depth.md: PSNR against CPU time per frame)
 DEPTH_BLEND, DEPTH_FILL = 2, 2  # sources blended per frame, then sources filling what they missed
@@ -248,15 +247,14 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
         lookahead = min(lookahead, 8)
     if depth_sources:
         lookahead = min(lookahead, DEPTH_LOOKAHEAD_FRAMES)
-    gls = []
+    gl = None
     if depth_sources and engine == "gl":
         from viewsynth.gldepth import GlDepthWorker
 
-        gls = [GlDepthWorker(depth_sources) for _ in range(GL_WORKERS)]
+        gl = GlDepthWorker(depth_sources)
 
     def plan(k: int) -> tuple[FramePlan, float]:
         t0 = time.perf_counter()
-        gl = gls[k % len(gls)] if gls else None
         p = (plan_depth_frame(renderer, depth_sources, path, k, depth_blend, gl) if depth_sources
              else plan_frame(renderer, path, k))
         return p, time.perf_counter() - t0
@@ -279,7 +277,7 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                 timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
                 yield frame
     finally:
-        for gl in gls:
+        if gl is not None:
             gl.close()
             timings["path"] = timings.get("path", 0.0) + gl.busy_s
 
