@@ -37,6 +37,7 @@ log = logging.getLogger("freezeframe.renderer")
 
 PLAN_THREADS = 2
 PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
+GL_WORKERS = 2  # GL contexts on threads of their own: a frame waits on llvmpipe far longer than it computes
 DEPTH_LOOKAHEAD_FRAMES = 8  # with depth proxies a planned frame holds its subject image (H, W, 4 floats)
 DEPTH_STEP_PX = 4  # the depth meshes' grid (docs/depth.md: PSNR against CPU time per frame)
 DEPTH_BLEND, DEPTH_FILL = 2, 2  # sources blended per frame, then sources filling what they missed
@@ -237,8 +238,9 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
     Planning (numpy and OpenCV on whole arrays, which release the GIL) runs on
     ``PLAN_THREADS`` threads at most ``lookahead`` frames ahead of rendering, which bounds the
     maps held in memory. With ``depth_sources`` (camera id -> ``DepthSource``) the subject is
-    drawn from the depth meshes, by the planning threads (``engine="cpu"``) or by OpenGL on one
-    thread of its own that owns the context (``"gl"``: ``viewsynth.gldepth.GlDepthWorker``), and
+    drawn from the depth meshes, by the planning threads (``engine="cpu"``) or by OpenGL on
+    ``GL_WORKERS`` threads, each owning a context and taking every other frame (``"gl"``:
+    ``viewsynth.gldepth.GlDepthWorker``), and
     rendering is the background pass with the subject over it. ``timings["path"]`` accumulates
     planning seconds summed over those threads (the GL thread's included), ``timings["rendering"]``
     rendering seconds. ``on_subject(k, DepthRender)``, if given, sees each frame's subject layer.
@@ -247,14 +249,15 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
         lookahead = min(lookahead, 8)
     if depth_sources:
         lookahead = min(lookahead, DEPTH_LOOKAHEAD_FRAMES)
-    gl = None
+    gls = []
     if depth_sources and engine == "gl":
         from viewsynth.gldepth import GlDepthWorker
 
-        gl = GlDepthWorker(depth_sources)
+        gls = [GlDepthWorker(depth_sources) for _ in range(GL_WORKERS)]
 
     def plan(k: int) -> tuple[FramePlan, float]:
         t0 = time.perf_counter()
+        gl = gls[k % len(gls)] if gls else None
         p = (plan_depth_frame(renderer, depth_sources, path, k, depth_blend, gl) if depth_sources
              else plan_frame(renderer, path, k))
         return p, time.perf_counter() - t0
@@ -277,7 +280,7 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                 timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
                 yield frame
     finally:
-        if gl is not None:
+        for gl in gls:
             gl.close()
             timings["path"] = timings.get("path", 0.0) + gl.busy_s
 
