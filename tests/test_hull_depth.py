@@ -11,8 +11,8 @@ import pytest
 from sim.scene import look_at_pose
 from viewsynth.camera import CameraModel
 from viewsynth.depthrender import depth_mesh, prepare_depth_source, render_depth_view
-from viewsynth.hull import (CameraIssue, VoxelGrid, hull_depth, hull_depths, screen_masks, subject_box,
-                            visual_hull)
+from viewsynth.hull import (CameraIssue, VoxelGrid, carve, hull_depth, hull_depths, phantom_parts, screen_masks,
+                            subject_box, visual_hull)
 from viewsynth.metrics import psnr
 from viewsynth.planesweep import refine_depth_photo
 from viewsynth.raster import rasterize
@@ -205,6 +205,67 @@ def test_a_subject_cut_by_the_given_box_is_reported(scene8):
     assert [(i.camera, i.reason) for i in cut.issues] == [("*", "outside_box")]
     whole = visual_hull(cams, masks, box=(CENTRE - 0.7, CENTRE + 0.7), voxels=32)
     assert whole.issues == ()
+
+
+def balls_mask(cam: CameraModel, balls: list[tuple[np.ndarray, float]]) -> np.ndarray:
+    """(H, W) uint8 0/255 exact silhouette of a union of balls (centre, radius)."""
+    w, h = cam.image_size_wh
+    ys, xs = np.mgrid[0:h, 0:w]
+    d = pixel_rays(cam, xs.ravel(), ys.ravel())
+    hit = np.zeros(len(d), bool)
+    for centre, r in balls:
+        oc = cam.center - centre
+        a, b, c = (d * d).sum(1), 2 * d @ oc, oc @ oc - r**2
+        hit |= b * b - 4 * a * c >= 0
+    return (hit * 255).reshape(h, w).astype(np.uint8)
+
+
+def test_four_cameras_a_far_crossing_of_cones_is_dropped_and_the_box_fits_the_subject():
+    """Four cameras 90 degrees apart (Pose2Sim's rig): a second blob in every mask, consistent
+    with a point 1.4 m from the subject, survives the carve as a separate part. It is dropped
+    (farther than PHANTOM_GAP_VOXELS from the largest part) and the box, and so the voxel, is
+    sized to the subject; without that the box holds both and the voxel is 4x coarser."""
+    cams = ring(4, elevations_deg=(10.0, -10.0))
+    stray = CENTRE + np.array([1.0, 0.1, 1.0])
+    masks = {c: balls_mask(cam, [(CENTRE, RADIUS_M), (stray, 0.12)]) for c, cam in cams.items()}
+    lo, hi = subject_box(cams, masks, k=0)
+    assert np.all(lo < CENTRE - RADIUS_M) and np.all(hi > CENTRE + RADIUS_M)
+    assert np.all(hi - lo < 4 * RADIUS_M), "the box is sized to the subject (6.6 m with the stray)"
+    assert np.any(hi < stray), "the stray crossing is outside the box"
+    hull = visual_hull(cams, masks, voxels=64, k=0, check_consistency=False)
+    assert hull.grid.voxel_m < 4 * RADIUS_M / 63
+    # one part, and the sphere's own silhouette is all covered
+    from scipy import ndimage
+
+    assert ndimage.label(hull.occupancy, structure=np.ones((3, 3, 3)))[1] == 1
+    alone = {c: balls_mask(cam, [(CENTRE, RADIUS_M)]) for c, cam in cams.items()}
+    for c, cam in cams.items():
+        on = alone[c] > 0
+        assert ((hull_depth(hull, cam) > 0) & on).sum() > 0.97 * on.sum()
+
+
+def test_a_part_every_camera_sees_against_the_rest_is_a_phantom_and_a_needed_part_is_kept():
+    """The voxels of a sphere's 4-camera hull with parts split off: its corners outside the sphere
+    (which each camera sees inside the sphere's silhouette, i.e. only against the body: the
+    phantoms of few cameras) and a hand beside it (which the cameras at its side see on the outer
+    silhouette). With no distance limit, the corners are phantoms and the hand is kept."""
+    cams = ring(4, elevations_deg=(10.0, -10.0))
+    hand = CENTRE + np.array([0.75, 0.0, 0.0])
+    masks = {c: balls_mask(cam, [(CENTRE, RADIUS_M), (hand, 0.12)]) for c, cam in cams.items()}
+    grid = VoxelGrid.around(CENTRE - 1.0, CENTRE + 1.0, 81)
+    occ = carve(grid, cams, masks, k=0) > 0
+    r = np.linalg.norm(grid.centres().reshape(*grid.shape, 3) - CENTRE, axis=-1)
+    occ &= ~((r > RADIUS_M + 0.03) & (r < RADIUS_M + 0.09))  # corners and hand split off the body
+    from scipy import ndimage
+
+    lab, n = ndimage.label(occ, structure=np.ones((3, 3, 3)))
+    assert n >= 3, "the corners and the hand are parts of their own"
+    at_hand = lab[tuple(np.round((hand - grid.origin) / grid.voxel_m).astype(int))]
+    ghost, n_ghost = phantom_parts(occ, grid, cams, masks, gap_voxels=1000)
+    assert n_ghost == n - 2, "every corner is a phantom, the body and the hand are not"
+    assert not ghost[lab == at_hand].any() and not ghost[r < RADIUS_M].any()
+    corners = occ & (r > RADIUS_M + 0.09) & (lab != at_hand)
+    assert corners.any() and ghost[corners].all()
 
 
 def test_no_valid_depth_is_a_named_issue(scene8):

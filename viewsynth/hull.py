@@ -33,6 +33,9 @@ from viewsynth.raster import rasterize
 MIN_MASK_FRACTION = 1e-3  # below: an empty mask
 MAX_MASK_FRACTION = 0.98  # above: a mask that covers the frame (segmentation failed)
 INCONSISTENT_FRACTION = 0.5  # "most of its mask projects outside the hull"
+BOX_GAP_VOXELS = 1  # subject_box: coarse parts farther from the largest are stray cone crossings
+PHANTOM_GAP_VOXELS = 3  # a hull part farther than this from the largest is a stray crossing of cones
+PHANTOM_MIN_OWN_SHARE = 0.2  # a nearer part is kept when a camera sees this much of it on the outer silhouette
 _REMAP_ROW = 1024  # cv2.remap maps must stay under 32767 columns
 
 
@@ -253,14 +256,16 @@ def auto_k(n_cameras: int) -> int:
 
 
 def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], voxels: int = 40,
-                pad: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+                pad: float = 0.1, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The subject's bounding box from the masks' back-projected rays.
 
     The median of the closest points of pairs of rays through the masks' centroids is the centre;
     a cube around it sized from the masks' extents (4x the second largest half-extent seen by a
-    camera at that depth, so that one bad mask does not set it) is carved coarsely with
-    ``auto_k`` (one bad mask tolerated from 4 cameras on, whatever the final carve's k); the box
-    of the surviving voxels, padded by ``pad`` of its size and one coarse voxel, is returned.
+    camera at that depth, so that one bad mask does not set it) is carved coarsely with ``k``
+    (default ``auto_k``: one bad mask tolerated from 4 cameras on); the box of the largest part
+    of the surviving voxels (``main_part``: with 4 cameras 90 degrees apart, stray crossings of
+    the cones 1-2 m from the subject survive, and a k = 1 carve joins them to it), padded by
+    ``pad`` of its size and one coarse voxel, is returned.
 
     Returns:
         (lo (3,), hi (3,)) world corners.
@@ -301,14 +306,88 @@ def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], v
     half = 4.0 * sorted(halves)[-2 if len(halves) > 2 else -1]
     grid = VoxelGrid.around(centre - half, centre + half, voxels)
     use = {r[0]: cameras[r[0]] for r in rays}
-    inside = carve(grid, use, masks, auto_k(len(use))) > 0
+    inside = carve(grid, use, masks, auto_k(len(use)) if k is None else int(k)) > 0
+    if not inside.any() and k is not None and int(k) < auto_k(len(use)):  # one bad mask empties a k = 0 carve
+        inside = carve(grid, use, masks, auto_k(len(use))) > 0
     if not inside.any():
         raise ValueError("subject_box: the masks' cones do not intersect (calibration or masks wrong)")
-    idx = np.argwhere(inside)
+    # the subject's own volume: with few cameras, stray cone crossings far from it survive
+    # (Pose2Sim: 1.4 m away, a box 4x the person's and 28 mm voxels)
+    idx = np.argwhere(main_part(inside, BOX_GAP_VOXELS))
     lo = grid.origin + grid.voxel_m * (idx.min(axis=0) - 1)
     hi = grid.origin + grid.voxel_m * (idx.max(axis=0) + 1)
     margin = pad * (hi - lo) + grid.voxel_m
     return lo - margin, hi + margin
+
+
+def main_part(occupancy: np.ndarray, gap_voxels: int) -> np.ndarray:
+    """(nx, ny, nz) bool: the largest 26-connected part of ``occupancy`` with every part that
+    comes within ``gap_voxels`` of it (a limb cut off by a coarse grid stays)."""
+    from scipy import ndimage
+
+    grown = ndimage.binary_dilation(occupancy, np.ones((3, 3, 3), bool), iterations=gap_voxels) if gap_voxels else occupancy
+    lab, n = ndimage.label(grown, structure=np.ones((3, 3, 3), bool))
+    if n <= 1:
+        return occupancy
+    counts = np.bincount(lab[occupancy], minlength=n + 1)
+    return occupancy & (lab == int(np.argmax(counts[1:])) + 1)
+
+
+def phantom_parts(occupancy: np.ndarray, grid: VoxelGrid, cameras: dict[str, CameraModel],
+                  masks: dict[str, np.ndarray], gap_voxels: int = PHANTOM_GAP_VOXELS,
+                  min_own_share: float = PHANTOM_MIN_OWN_SHARE) -> tuple[np.ndarray, int]:
+    """The hull's phantom volumes: parts no camera needs.
+
+    With few cameras far apart, the cones of two thin limbs cross where there is nothing (four
+    cameras 90 degrees apart are two directions twice over). A 26-connected part of the hull other
+    than the largest is a phantom when it lies farther than ``gap_voxels`` from the largest (a
+    crossing of cones far from the subject), or when no camera sees it as part of the outer
+    silhouette: in every camera, under ``min_own_share`` of its footprint (cells of the voxel's
+    size in pixels) is on the mask and outside the footprint of the other parts, i.e. each camera
+    sees it only against another part of the subject and the silhouettes need it nowhere.
+
+    Args:
+        occupancy: (nx, ny, nz) bool, the hull's voxels.
+        grid: its grid; cameras, masks: the carving cameras and their (H, W) masks.
+
+    Returns:
+        ((nx, ny, nz) bool voxels of the phantoms, the number of phantom parts).
+    """
+    from scipy import ndimage
+
+    lab, n = ndimage.label(occupancy, structure=np.ones((3, 3, 3), bool))
+    if n <= 1:
+        return np.zeros_like(occupancy), 0
+    sizes = np.bincount(lab.ravel())[1:]
+    near = main_part(occupancy, gap_voxels)
+    candidates = [p for p in np.unique(lab[near]) if p and p != int(np.argmax(sizes)) + 1]
+    phantoms = [p for p in range(1, n + 1) if p != int(np.argmax(sizes)) + 1 and p not in candidates]
+    idx = np.argwhere(occupancy)
+    labels = lab[occupancy]
+    pts = grid.origin + grid.voxel_m * idx
+    own = {p: 0.0 for p in candidates}
+    for c, cam in cameras.items():
+        if not candidates:
+            break
+        uv, z = cam.project(pts)
+        w, h = cam.image_size_wh
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        if not ok.any():
+            continue
+        cell_px = max(1.0, float(grid.voxel_m * cam.K[0, 0] / np.median(z[ok])))
+        cx, cy = (uv[ok] // cell_px).astype(np.int64).T
+        cell = cy * (int(w // cell_px) + 2) + cx
+        lab_ok = labels[ok]
+        on = mask_unit(masks[c])[np.minimum(uv[ok, 1].astype(int), h - 1), np.minimum(uv[ok, 0].astype(int), w - 1)] >= 0.5
+        for p in candidates:
+            mine = lab_ok == p
+            if not mine.any():
+                continue
+            cells = np.unique(cell[mine])
+            alone = ~np.isin(cells, cell[~mine]) & np.isin(cells, cell[mine & on])
+            own[p] = max(own[p], float(alone.mean()))
+    phantoms += [p for p in candidates if own[p] < min_own_share]
+    return np.isin(lab, phantoms), len(phantoms)
 
 
 def _closest_point(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray) -> np.ndarray | None:
@@ -373,14 +452,19 @@ def visual_hull(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     return _carve_hull(cameras, masks, keep, sdf, box, voxels, k, tolerance_px, tuple(issues) + tuple(bad))
 
 
-def _carve_hull(cameras, masks, names, sdf, box, voxels, k, tolerance_px, issues) -> Hull:
+def _carve_hull(cameras, masks, names, sdf, box, voxels, k, tolerance_px, issues, drop_phantoms=True) -> Hull:
     use = {c: cameras[c] for c in names}
     k = auto_k(len(use)) if k is None else int(k)
-    lo, hi = subject_box(use, masks) if box is None else box
+    lo, hi = subject_box(use, masks, k=k) if box is None else box
     grid = VoxelGrid.around(lo, hi, voxels)
     clip_m = 3.0 * grid.voxel_m  # the field is only needed near the surface
     field = carve(grid, use, masks, k, tolerance_px, clip_m, sdf_px=sdf)
     occ = field > 0
+    if drop_phantoms:
+        ghost, n_ghost = phantom_parts(occ, grid, use, masks)
+        if n_ghost:
+            field = np.where(ghost, np.float32(-clip_m), field)
+            occ = field > 0
     if box is not None and (occ[[0, -1]].any() or occ[:, [0, -1]].any() or occ[:, :, [0, -1]].any()):
         issues = issues + (CameraIssue("*", "outside_box", "the subject reaches the given box's faces: "
                                        "the hull is cut there"),)
