@@ -79,7 +79,10 @@ def proxy_mask(geometry, cam: str, size_wh: tuple[int, int], grow: float = 0.25)
     cv2.fillPoly(m, [np.round(outline * k).astype(np.int32)], 255)
     width = float(np.ptp(outline[:, 0]) * k[0])
     r = max(3, int(round(grow * width)))
-    return cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    # grown by a disc of radius r: the distance to the outline (a 2r+1 elliptic kernel took ~2 s
+    # a camera at 800x1422, the distance transform ~10 ms)
+    dist = cv2.distanceTransform(255 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(dist <= r, np.uint8(255), np.uint8(0))
 
 
 class NeighbourMasks:
