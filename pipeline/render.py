@@ -218,16 +218,19 @@ def summarise_subject_checks(checks: list[dict]) -> dict | None:
 
 
 def composite_subject(background: np.ndarray, subject) -> np.ndarray:
-    """The ``DepthRender`` (colour premultiplied by its alpha, over black) over the background."""
+    """The ``DepthRender`` (colour premultiplied by its alpha, over black) over the background
+    (in place: the background is this frame's own)."""
     x0, y0, bw, bh = cv2.boundingRect((subject.alpha > 0).view(np.uint8))
     if bw == 0 or bh == 0:
         return background
     y1, x1 = y0 + bh, x0 + bw
-    a = subject.alpha[y0:y1, x0:x1, None]
-    bg = background[y0:y1, x0:x1].astype(np.float32)
-    out = background.copy()
-    out[y0:y1, x0:x1] = np.clip(subject.rgb[y0:y1, x0:x1] + (1.0 - a) * bg + 0.5, 0, 255).astype(np.uint8)
-    return out
+    keep = cv2.merge([1.0 - subject.alpha[y0:y1, x0:x1]] * 3)  # (1 - alpha) per channel
+    roi = background[y0:y1, x0:x1]
+    # OpenCV's saturating arithmetic rounds as the float expression + 0.5 did
+    under = cv2.multiply(roi, keep, dtype=cv2.CV_32F)
+    roi[...] = cv2.add(under, subject.rgb[y0:y1, x0:x1], dtype=cv2.CV_8U) if subject.rgb.dtype == np.uint8 \
+        else cv2.add(under, subject.rgb[y0:y1, x0:x1].astype(np.float32), dtype=cv2.CV_8U)
+    return background
 
 
 def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead: int = PLAN_LOOKAHEAD_FRAMES,
@@ -243,7 +246,8 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
     ``viewsynth.gldepth.GlDepthWorker``), and
     rendering is the background pass with the subject over it. ``timings["path"]`` accumulates
     planning seconds summed over those threads (the GL thread's included), ``timings["rendering"]``
-    rendering seconds. ``on_subject(k, DepthRender)``, if given, sees each frame's subject layer.
+    rendering seconds. ``on_subject(k, DepthRender)``, if given, sees each frame's subject layer
+    on the planning thread that made it (frames in any order; planning time).
     """
     if renderer.room is not None:  # full-frame ray maps per frame: plan few at a time
         lookahead = min(lookahead, 8)
@@ -260,6 +264,8 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
         gl = gls[k % len(gls)] if gls else None
         p = (plan_depth_frame(renderer, depth_sources, path, k, depth_blend, gl) if depth_sources
              else plan_frame(renderer, path, k))
+        if on_subject is not None and depth_sources:  # a check of the subject layer, not rendering
+            on_subject(k, p[1])
         return p, time.perf_counter() - t0
 
     try:
@@ -274,8 +280,6 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                 timings["path"] = timings.get("path", 0.0) + plan_s
                 subject = p[1] if depth_sources else None
                 t1 = time.perf_counter()
-                if on_subject is not None and subject is not None:
-                    on_subject(k, subject)
                 frame = composite_subject(renderer.render(p[0]), subject) if depth_sources else renderer.render(p)
                 timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
                 yield frame
