@@ -37,13 +37,14 @@ def _box(a: np.ndarray, window_px: int) -> np.ndarray:
     return cv2.boxFilter(a, cv2.CV_32F, (window_px, window_px), borderType=cv2.BORDER_REFLECT)
 
 
-def ncc_map(a: np.ndarray, b: np.ndarray, window_px: int, valid: np.ndarray | None = None) -> np.ndarray:
+def ncc_map(a: np.ndarray, b: np.ndarray, window_px: int, valid: np.ndarray | None = None,
+            a_stats: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(H, W) float32 normalised cross-correlation of two (H, W) float32 images over a
     ``window_px`` square window centred on each pixel, in [-1, 1] (0 where either window is flat
-    or, with ``valid`` (H, W) bool, where under half of the window is valid in ``b``)."""
-    mu_a, mu_b = _box(a, window_px), _box(b, window_px)
-    var_a = _box(a * a, window_px) - mu_a * mu_a
-    var_b = _box(b * b, window_px) - mu_b * mu_b
+    or, with ``valid`` (H, W) bool, where under half of the window is valid in ``b``).
+    ``a_stats``: ``window_stats(a, window_px)``, when ``a`` is compared with many images."""
+    mu_a, var_a = window_stats(a, window_px) if a_stats is None else a_stats
+    mu_b, var_b = window_stats(b, window_px)
     cov = _box(a * b, window_px) - mu_a * mu_b
     den = np.sqrt(np.maximum(var_a, 0) * np.maximum(var_b, 0))
     flat = np.float32(MIN_TEXTURE_STD**2)
@@ -54,18 +55,31 @@ def ncc_map(a: np.ndarray, b: np.ndarray, window_px: int, valid: np.ndarray | No
         return np.where(ok, cov / np.maximum(den, 1e-6), 0).astype(np.float32)
 
 
-def _warp_to(cam: CameraModel, xs: np.ndarray, ys: np.ndarray, z: np.ndarray, other: CameraModel,
-             other_grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The neighbour's grey image at the camera's pixels (xs, ys) put at depth z (all (h, w));
-    returns the warped image and where it landed inside the neighbour's frame."""
+def window_stats(a: np.ndarray, window_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 mean and variance of ``a`` over a ``window_px`` square around each pixel."""
+    mu = _box(a, window_px)
+    return mu, _box(a * a, window_px) - mu * mu
+
+
+def _ray_terms(cam: CameraModel, xs: np.ndarray, ys: np.ndarray, other: CameraModel) -> tuple[list, list]:
+    """The neighbour's homogeneous coordinates of the camera's pixels (xs, ys) (h, w) at depth z
+    are ``q_i = A_i z + b_i`` (affine in z): (A_0, A_1, A_2) (h, w) arrays and (b_0, b_1, b_2)."""
     Kinv = np.linalg.inv(cam.K)
     # world -> other: R_o (R^T (x_c - t)) + t_o = M x_c + b
     M = other.R @ cam.R.T
     b = other.t - M @ cam.t
     rx = Kinv[0, 0] * xs + Kinv[0, 1] * ys + Kinv[0, 2]
     ry = Kinv[1, 1] * ys + Kinv[1, 2]
-    X, Y = rx * z, ry * z
-    q = [M[i, 0] * X + M[i, 1] * Y + M[i, 2] * z + np.float32(b[i]) for i in range(3)]
+    return ([(M[i, 0] * rx + M[i, 1] * ry + M[i, 2]).astype(np.float32) for i in range(3)],
+            [np.float32(b[i]) for i in range(3)])
+
+
+def _warp_to(terms: tuple[list, list], z: np.ndarray, other: CameraModel,
+             other_grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The neighbour's grey image at the camera's pixels put at depth z (h, w) (``_ray_terms``
+    of those pixels); returns the warped image and where it landed inside the neighbour's frame."""
+    A, b = terms
+    q = [A[i] * z + b[i] for i in range(3)]
     with np.errstate(divide="ignore", invalid="ignore"):
         iz = np.float32(1.0) / q[2]
         u = (other.K[0, 0] * q[0] + other.K[0, 1] * q[1]) * iz + np.float32(other.K[0, 2])
@@ -127,17 +141,19 @@ def refine_depth_photo(depth: np.ndarray, cam: CameraModel, image: np.ndarray,
     v = valid[y0:y1, x0:x1]
     gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
     ref = _grey(image)[y0:y1, x0:x1]
-    greys = [(c, _grey(im)) for c, im in neighbours]
-    keep_n = max(1, len(greys) - 1)  # the best n-1 of n neighbours: one may not see the point
+    greys = [(c, _grey(im), _ray_terms(cam, gx, gy, c)) for c, im in neighbours]
+    ref_stats = window_stats(ref, window_px)
     scores = np.empty((len(offsets), *d.shape), np.float32)
     for i, off in enumerate(offsets):
         z = np.where(v, d + off, 0).astype(np.float32)
-        per = []
-        for other, g in greys:
-            warped, inside = _warp_to(cam, gx, gy, z, other, g)
-            per.append(ncc_map(ref, warped, window_px, inside & v))
-        per = np.sort(np.stack(per), axis=0)[::-1][:keep_n]
-        scores[i] = per.mean(axis=0)
+        total, worst = None, None
+        for other, g, terms in greys:
+            warped, inside = _warp_to(terms, z, other, g)
+            ncc = ncc_map(ref, warped, window_px, inside & v, a_stats=ref_stats)
+            total = ncc if total is None else total + ncc
+            worst = ncc if worst is None else np.minimum(worst, ncc)
+        # the mean of the best n-1 of n neighbours (one may not see the point); of the one, alone
+        scores[i] = (total - worst) / np.float32(len(greys) - 1) if len(greys) > 1 else total
     best = np.argmax(scores, axis=0)
     s_best = np.take_along_axis(scores, best[None], 0)[0]
     # sub-step: a parabola through the best score and its two neighbours
