@@ -37,7 +37,7 @@ CONF_STRIDE_PX = 4  # the confidence's agreement term every 4 px (the render's m
 CONF_SCALE = 255  # depth/<cam>_conf.png = confidence x this
 MIN_MASK_COVER = 0.75  # a k = 0 hull covering less of the median mask is carved again with k = 1
 REFINE_NEIGHBOURS = 2
-REFINE_CPU_S_PER_MPX = 10.0  # sweep CPU seconds per megapixel of a depth map's box (26 offsets, 2 neighbours; 0.87 s for 300x300 here)
+REFINE_CPU_S_PER_MPX = 5.0  # sweep CPU seconds per megapixel of a depth map's box (26 offsets, 2 neighbours; 4.3 s/Mpx measured on the test sphere, ec8033a)
 REFINE_MAX_DEG = 30.0  # a neighbour farther than this (at the subject) sees another side: no NCC match
 
 
