@@ -157,6 +157,7 @@ def test_each_wall_plane_is_its_own_piece_in_the_coarse_maps():
         lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), virtual)
     assert creases > 20
     assert worst <= 2 * BG_MAP_TOL_PX
+    assert frac < 0.3, f"{frac:.0%} of the pixels computed exactly: the grid saves little"
 
 
 # --------------------------------------------------------------------------- the renderer's room
