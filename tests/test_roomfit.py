@@ -13,11 +13,16 @@ degree): the stated tolerance of 1 cm and 1 degree is 10x that, for the inlier t
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
+import pipeline.render as pr
 from tests.test_background_maps import BG_MAP_TOL_PX, _camera, _check_against_exact, _full
-from viewsynth.render import ROOM_CYLINDER, ROOM_FLOOR, ROOM_WALL0, Room, background_ray_maps, intersect_room
+from viewsynth.camera import CameraModel
+from viewsynth.path import look_at_rotation
+from viewsynth.render import (ROOM_CYLINDER, ROOM_FLOOR, ROOM_WALL0, Room, background_ray_maps, intersect_room,
+                              pixel_rays)
 from viewsynth.roomfit import fit_room_planes
 from viewsynth.scene import Cylinder, Plane
 
@@ -167,8 +172,6 @@ def _ring_cameras():
 
 
 def test_room_for_takes_the_planes_the_points_support_and_keeps_the_cylinder_otherwise(monkeypatch):
-    import pipeline.render as pr
-
     cams = _ring_cameras()
     # the subject's cylinder ends 20 cm above the floor: the fitted floor replaces its bottom
     lifted = Cylinder(SUBJECT.center + 0.2 * UP, UP, SUBJECT.radius, SUBJECT.half_height)
@@ -183,3 +186,55 @@ def test_room_for_takes_the_planes_the_points_support_and_keeps_the_cylinder_oth
     monkeypatch.setattr(pr, "ROOM_FROM_POINTS", False)
     room = pr.room_for(cams, SUBJECT, None, points=_box_points(np.random.default_rng(5)))
     assert room.walls == [] and room.reasons == []
+
+
+def _box_colour(X):
+    x, y, z = X[..., 0], X[..., 1], X[..., 2]
+    return np.stack([128 + 70 * np.sin(2.1 * x + 0.9 * z) * np.cos(1.7 * y - 1.1 * z),
+                     120 + 60 * np.cos(1.3 * x + 0.8 * y + 1.7 * z), 110 + 50 * np.sin(2.9 * y - x + 1.3 * z)], -1)
+
+
+def _trace_box(cam):
+    """(H, W, 3) uint8: the box room (floor and four walls, no ceiling) seen by ``cam``."""
+    d, o = pixel_rays(cam), cam.center
+    lam = np.full(d.shape[:-1], np.inf)
+    for p in TRUE_WALLS + [Plane([0.0, 0.0, 0.0], UP)]:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lp = ((p.point - o) @ p.normal) / (d @ p.normal)
+        lam = np.where((lp > 0) & (lp < lam), lp, lam)
+    return np.clip(np.rint(_box_colour(o + lam[..., None] * d)), 0, 255).astype(np.uint8)
+
+
+def _ring_camera(name, az_deg, size=(320, 240)):
+    a, c = np.radians(az_deg), SUBJECT.center
+    C = np.array([c[0] + RING_M * np.cos(a), c[1] + RING_M * np.sin(a), CAM_Z_M])
+    w, h = size
+    K = np.array([[0.6 * w, 0, w / 2 - 0.5], [0, 0.6 * w, h / 2 - 0.5], [0, 0, 1]])
+    R = look_at_rotation(C, c, UP)
+    return CameraModel(name, size, K, np.zeros(5), R, -R @ C)
+
+
+def test_the_fitted_room_carries_a_photo_to_a_view_45_degrees_away_as_the_true_planes_do():
+    # the photo of the camera at 10 degrees brought through the room to a view at 55 degrees and
+    # compared with the ray-traced view where the room covers it. Through the true planes the
+    # error is the resampling of the texture alone (measured 33.4 dB); the fitted planes are
+    # within a few mm of them, well under a tenth of a pixel at 3-5 m with f = 192 px, so within
+    # 0.5 dB; the cylinder wall puts the walls up to a metre off (measured 20.8 dB).
+    cams = {f"c{i}": _ring_camera(f"c{i}", a) for i, a in enumerate([10, 100, 190, 280])}
+    virtual, src = _ring_camera("v", 55), cams["c0"]
+    photo, truth = _trace_box(src), _trace_box(virtual).astype(np.float64)
+    cylinder = pr.room_for(cams, SUBJECT, None)
+    fitted = pr.room_for(cams, SUBJECT, None, points=_box_points(np.random.default_rng(5)))
+    exact = Room(Plane([0.0, 0.0, 0.0], UP), SUBJECT.center, cylinder.radius, TRUE_WALLS)
+
+    def psnr(room):
+        mx, my, lab = background_ray_maps(virtual, [src], [None], room, *_full(virtual))
+        ok = lab[0] > 0
+        assert ok.mean() > 0.6  # the two views share most of the room
+        out = cv2.remap(photo, mx[0], my[0], cv2.INTER_LINEAR).astype(np.float64)
+        return 10 * np.log10(255.0**2 / np.mean((out - truth)[ok] ** 2))
+
+    p_exact, p_fitted, p_cylinder = psnr(exact), psnr(fitted), psnr(cylinder)
+    assert len(fitted.walls) == 4 and cylinder.walls == []
+    assert p_fitted > p_exact - 0.5 and p_exact > 30.0
+    assert p_fitted > p_cylinder + 10.0, (p_fitted, p_cylinder)
