@@ -28,6 +28,7 @@ MIN_INLIERS = 15
 MIN_INLIER_SHARE = 0.05  # ... and at least this share of the points left
 MIN_SPAN_THRESHOLDS = 8.0  # a plane's inliers spread over at least this many thresholds (not one blob)
 FLOOR_MAX_OFFSET = 0.35  # the floor within this share of the subject's height of its cylinder's bottom
+FLOOR_MAX_NORMAL_ERROR_DEG = 0.5  # a fitted floor normal less certain than this: the rig's up instead
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,15 @@ def _refit(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return m, Vt[2]
 
 
+def _normal_error_deg(q: np.ndarray) -> float:
+    """The standard error, degrees, of the least-squares normal of (N, 3) centred points: the
+    residuals' rms over sqrt(N) times the spread along the weaker in-plane direction."""
+    if len(q) < 4:
+        return 90.0
+    s = np.linalg.svd(q, compute_uv=False)
+    return float(np.degrees(np.arctan2(s[2], s[1] * np.sqrt(len(q)))))
+
+
 def _span(x: np.ndarray) -> float:
     """The 5-95 percentile range of (N,) values."""
     return float(np.percentile(x, 95) - np.percentile(x, 5)) if len(x) else 0.0
@@ -144,6 +154,8 @@ def _fit_floor(p: np.ndarray, up: np.ndarray, subject: Cylinder, thr: float, min
     nn = nn * np.sign(nn @ up) if nn @ up != 0 else up
     if nn @ up < cos_tilt:  # the inliers lie on a line: keep the sample's normal
         nn = n[best]
+    if _normal_error_deg(p[inl] - m) > FLOOR_MAX_NORMAL_ERROR_DEG:  # a few points: the rig's up knows better
+        nn, m = up, m - ((m - a[best]) @ up) * up + float(np.median((p[inl] - a[best]) @ up)) * up
     inl = np.abs((p - m) @ nn) <= thr
     if inl.sum() < min_in:
         return None, none, f"floor: best horizontal plane has {int(inl.sum())} inliers within {thr:.3g}, need {min_in}"
@@ -214,7 +226,8 @@ def fit_room_planes(points: np.ndarray, up: np.ndarray, subject: Cylinder, camer
     (the subject must not become a wall; the floor under its feet goes with it). The floor:
     RANSAC over 3-point samples with a normal within ``max_tilt_deg`` of ``up`` (and ``up``
     through each point), among the points within ``FLOOR_MAX_OFFSET`` of the subject's height
-    of its cylinder's bottom (the subject stands on the floor); every camera must be above it.
+    of its cylinder's bottom (the subject stands on the floor); every camera must be above it; a
+    fitted normal less certain than ``FLOOR_MAX_NORMAL_ERROR_DEG`` gives way to ``up``.
     Then, on the points not on the floor, walls one at a time: RANSAC over 2-point samples of
     the horizontal projection (a wall is vertical), among the lines that leave the cameras'
     ring (``ring_samples``) on the subject's side by more than the threshold; its inliers taken
