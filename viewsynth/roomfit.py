@@ -29,6 +29,7 @@ MIN_INLIER_SHARE = 0.05  # ... and at least this share of the points left
 MIN_SPAN_THRESHOLDS = 8.0  # a plane's inliers spread over at least this many thresholds (not one blob)
 FLOOR_MAX_OFFSET = 0.35  # the floor within this share of the subject's height of its cylinder's bottom
 FLOOR_MAX_NORMAL_ERROR_DEG = 0.5  # a fitted floor normal less certain than this: the rig's up instead
+MAX_SCORED_POINTS = 4000  # RANSAC scores its samples on at most this many points (memory: samples x points)
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,11 @@ def _normal_error_deg(q: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(s[2], s[1] * np.sqrt(len(q)))))
 
 
+def _scored(p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """At most ``MAX_SCORED_POINTS`` of (N, D) points, drawn at random, to score samples on."""
+    return p if len(p) <= MAX_SCORED_POINTS else p[rng.choice(len(p), MAX_SCORED_POINTS, replace=False)]
+
+
 def _span(x: np.ndarray) -> float:
     """The 5-95 percentile range of (N,) values."""
     return float(np.percentile(x, 95) - np.percentile(x, 5)) if len(x) else 0.0
@@ -146,10 +152,10 @@ def _fit_floor(p: np.ndarray, up: np.ndarray, subject: Cylinder, thr: float, min
     q_up = q[rng.choice(len(q), min(len(q), iters), replace=False)]
     n = np.vstack([n, np.broadcast_to(up, q_up.shape)])
     a = np.vstack([a, q_up])
-    dist = np.abs(np.einsum("kj,nj->kn", n, p) - np.einsum("kj,kj->k", n, a)[:, None])
-    counts = (dist <= thr).sum(1)
+    ps = _scored(p, rng)
+    counts = (np.abs(np.einsum("kj,nj->kn", n, ps) - np.einsum("kj,kj->k", n, a)[:, None]) <= thr).sum(1)
     best = int(np.argmax(counts))
-    inl = dist[best] <= thr
+    inl = np.abs((p - a[best]) @ n[best]) <= thr
     m, nn = _refit(p[inl]) if inl.sum() >= 3 else (a[best], n[best])
     nn = nn * np.sign(nn @ up) if nn @ up != 0 else up
     if nn @ up < cos_tilt:  # the inliers lie on a line: keep the sample's normal
@@ -191,7 +197,7 @@ def _fit_wall(p: np.ndarray, up: np.ndarray, subject: Cylinder, thr: float, min_
     if not inside.any():
         return None, none, "wall: every line through two points cuts the cameras' ring"
     n, off = n[inside], off[inside]
-    counts = (np.abs(xy @ n.T - off) <= thr).sum(0)
+    counts = (np.abs(_scored(xy, rng) @ n.T - off) <= thr).sum(0)
     best = int(np.argmax(counts))
     inl = np.abs(xy @ n[best] - off[best]) <= thr
     if inl.sum() < min_in:
