@@ -104,6 +104,13 @@ class NeighbourMasks:
             for key in [k for k in self.items if k[0] == str(shot_dir)]:
                 del self.items[key]
 
+    def put(self, shot_dir: Path, cam: str, mask: np.ndarray) -> None:
+        """Keep one camera's mask of what its neighbours must not copy (its background hole)."""
+        with self.lock:
+            if len(self.items) >= self.max_items:
+                self.items.pop(next(iter(self.items)))
+            self.items[(str(shot_dir), cam)] = mask
+
     def get(self, shot_dir: Path, cam: str, image: np.ndarray, segmenter, geometry) -> np.ndarray:
         key = (str(shot_dir), cam)
         with self.lock:
@@ -153,7 +160,9 @@ def texture_camera(shot_dir: str | Path, cam: str, geometry_or_None: ShotGeometr
         geometry = None
     seg = segment_image(image, segmenter, geometry, cam, feather_px=feather_px)
     t0 = time.perf_counter()
-    hole = hole_from_mask(seg.mask, hole_dilate_px)
+    if seg.hole is not None:  # the neighbours copy nothing of it either (the stored mask is the subject's)
+        masks.put(shot_dir, cam, np.clip(seg.hole * 255 + 0.5, 0, 255).astype(np.uint8))
+    hole = hole_from_mask(seg.mask if seg.hole is None else seg.hole, hole_dilate_px)
     sources, plane, camera = [], None, None
     if inpaint == "multiview" and geometry is not None:
         camera = geometry.cameras[cam]

@@ -188,6 +188,31 @@ def test_pose_model_keeps_the_pose2sim_head_the_selfie_model_cuts_off(models_dir
             assert ys_selfie.min() - ys_pose.min() > head_px
 
 
+@pytest.mark.skipif(not POSE2SIM.is_dir(), reason=f"{POSE2SIM} is absent (shared data)")
+def test_the_selfie_segmenter_s_background_hole_holds_the_cap_its_mask_cuts_off(models_dir, monkeypatch, tmp_path):
+    # Pose2Sim cam02, frame 30: the selfie mask (the subject) lacks the cyan cap; the hole the
+    # background is inpainted over is its union with the pose mask, so the background keeps no
+    # floating cap (it did: a second cap behind the person in the video), and the subject's mask
+    # is the selfie model's own.
+    import cv2
+
+    from pipeline.texture import texture_camera
+
+    monkeypatch.setenv("FREEZEFRAME_MODELS", str(models_dir))
+    img, _ = read_video_frame(POSE2SIM / "cam02.mp4", 30)
+    cap = _cyan_cap(img)
+    seg = segment_image(img, make_segmenter("selfie"))
+    plain = segment_image(img, make_segmenter("selfie", models_dir / "selfie_segmentation.onnx"))
+    assert plain.hole is None and np.array_equal(seg.mask, plain.mask)
+    assert (seg.mask[cap] >= 0.5).mean() < 0.5 and (seg.hole[cap] >= 0.5).mean() > 0.9
+    (tmp_path / "frames").mkdir()
+    cv2.imwrite(str(tmp_path / "frames" / "cam02.jpg"), img[:, :, ::-1].copy())
+    bg = texture_camera(tmp_path, "cam02", None, make_segmenter("selfie"), inpaint="telea")["textures"].background
+    hsv = cv2.cvtColor(bg, cv2.COLOR_RGB2HSV)[cap]
+    cyan = (hsv[:, 0] >= 85) & (hsv[:, 0] <= 100) & (hsv[:, 1] >= 150)
+    assert cyan.mean() < 0.05, "the cap is inpainted over"
+
+
 def test_auto_prefers_the_selfie_model_and_takes_pose_where_it_alone_is_installed(models_dir, monkeypatch):
     from viewsynth.segment import installed_person_model
 

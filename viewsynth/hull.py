@@ -34,6 +34,8 @@ MIN_MASK_FRACTION = 1e-3  # below: an empty mask
 MAX_MASK_FRACTION = 0.98  # above: a mask that covers the frame (segmentation failed)
 INCONSISTENT_FRACTION = 0.5  # "most of its mask projects outside the hull"
 BOX_GAP_VOXELS = 1  # subject_box: coarse parts farther from the largest are stray cone crossings
+BOX_GROW = 0.25  # of the box's size, added on each face the subject's main part reaches (subject_box cut it)
+BOX_GROW_ROUNDS = 2
 PHANTOM_GAP_VOXELS = 3  # a hull part farther than this from the largest is a stray crossing of cones
 PHANTOM_MIN_OWN_SHARE = 0.2  # a nearer part is kept when a camera sees this much of it on the outer silhouette
 _REMAP_ROW = 1024  # cv2.remap maps must stay under 32767 columns
@@ -456,20 +458,33 @@ def _carve_hull(cameras, masks, names, sdf, box, voxels, k, tolerance_px, issues
     use = {c: cameras[c] for c in names}
     k = auto_k(len(use)) if k is None else int(k)
     lo, hi = subject_box(use, masks, k=k) if box is None else box
-    grid = VoxelGrid.around(lo, hi, voxels)
-    clip_m = 3.0 * grid.voxel_m  # the field is only needed near the surface
-    field = carve(grid, use, masks, k, tolerance_px, clip_m, sdf_px=sdf)
-    occ = field > 0
+    for _ in range(1 if box is not None else 1 + BOX_GROW_ROUNDS):
+        grid = VoxelGrid.around(lo, hi, voxels)
+        clip_m = 3.0 * grid.voxel_m  # the field is only needed near the surface
+        field = carve(grid, use, masks, k, tolerance_px, clip_m, sdf_px=sdf)
+        occ = field > 0
+        low_face, high_face = face_hits(main_part(occ, PHANTOM_GAP_VOXELS))
+        if box is not None or not (low_face.any() or high_face.any()):
+            break
+        # the coarse box cut the subject (a limb between its voxels' centres): grow it there
+        lo, hi = lo - BOX_GROW * (hi - lo) * low_face, hi + BOX_GROW * (hi - lo) * high_face
     if drop_phantoms:
         ghost, n_ghost = phantom_parts(occ, grid, use, masks)
         if n_ghost:
             field = np.where(ghost, np.float32(-clip_m), field)
             occ = field > 0
-    if box is not None and (occ[[0, -1]].any() or occ[:, [0, -1]].any() or occ[:, :, [0, -1]].any()):
+    if box is not None and any(f.any() for f in face_hits(occ)):
         issues = issues + (CameraIssue("*", "outside_box", "the subject reaches the given box's faces: "
                                        "the hull is cut there"),)
     verts, tris = _mesh(field, grid, -clip_m)
     return Hull(grid, field, verts, tris, tuple(names), k, issues)
+
+
+def face_hits(occupancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((3,) bool, (3,) bool): whether ``occupancy`` reaches the grid's low / high face on each axis."""
+    low = np.array([np.take(occupancy, 0, axis=a).any() for a in range(3)])
+    high = np.array([np.take(occupancy, -1, axis=a).any() for a in range(3)])
+    return low, high
 
 
 def hull_depth(hull: Hull, cam: CameraModel) -> np.ndarray:

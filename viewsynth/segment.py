@@ -71,6 +71,9 @@ def default_model_path(name: str = "selfie") -> Path:
 PERSON_MODELS = ("selfie", "person", "pose")
 #: ``person``: the selfie mask with the pose mask's parts that touch it (``join_touching_parts``)
 PERSON_PARTS = {"person": ("selfie", "pose")}
+#: the selfie segmenter's background hole is its mask united with this model's (``HoleSegmenter``),
+#: when installed; None: the mask alone
+HOLE_MODEL: str | None = "pose"
 
 
 def installed_person_model() -> str | None:
@@ -125,6 +128,25 @@ class PersonSegmenter:
         return join_touching_parts(mask, other), box
 
 
+class HoleSegmenter:
+    """A segmenter's mask for the subject, and for the background's hole its union with a second
+    model's mask (``segment`` returns ``(mask, box, hole)``). On Pose2Sim the selfie mask, the
+    better one end to end, lacks the cyan cap and parts of the raised arms in 3 of 4 views; left
+    in the background they showed as a second, floating cap and arm behind the person. The pose
+    model has them in most views; its mask is worse for the hull (docs/texture.md), but as a hole
+    a part too many only costs some inpainting."""
+
+    def __init__(self, primary, secondary):
+        self.primary, self.secondary = primary, secondary
+        self.name = primary.name
+
+    def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None,
+                cam: str | None = None) -> tuple[np.ndarray, tuple, np.ndarray]:
+        mask, box = self.primary.segment(image, geometry, cam)[:2]
+        other = self.secondary.segment(image, geometry, cam)[0]
+        return mask, box, np.maximum(mask, other)
+
+
 # --- results -------------------------------------------------------------------------------
 
 @dataclass
@@ -138,6 +160,9 @@ class Segmentation:
         box: (x0, y0, x1, y1) crop the model saw (the whole frame when not cropped).
         backend: ``selfie``, ``pose``, ``onnx`` or ``geometry``.
         seconds: wall time including pre- and post-processing.
+        hole: float32 (H, W) soft mask of what the background fill must remove, when it is more
+            than ``mask`` (``HoleSegmenter``: another model's mask where it found more of the
+            person); None: ``mask``.
     """
 
     mask: np.ndarray
@@ -145,6 +170,7 @@ class Segmentation:
     box: tuple[int, int, int, int]
     backend: str
     seconds: float = 0.0
+    hole: np.ndarray | None = None
 
 
 def feather(mask: np.ndarray, radius_px: float = 3.0, threshold: float = 0.5) -> np.ndarray:
@@ -661,18 +687,19 @@ class AutoSegmenter:
         self.last_backend = person.name
 
     def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
-        mask, box = self.person.segment(image, geometry, cam)
+        mask, box, *hole = self.person.segment(image, geometry, cam)
         self.last_backend = self.person.name
         if geometry is None or cam not in geometry.cameras:
-            return mask, box
+            return (mask, box, *hole)
         h, w = image.shape[:2]
         x0, y0, x1, y1 = subject_box(geometry, cam, (w, h), margin=0.0)
         if (x0, y0, x1, y1) == (0, 0, w, h):
-            return mask, box
+            return (mask, box, *hole)
         if float((mask[y0:y1, x0:x1] >= 0.5).mean()) < self.min_box_coverage:
             mask, box = self.fallback.segment(image, geometry, cam)
             self.last_backend = self.fallback.name
-        return mask, box
+            return mask, box
+        return (mask, box, *hole)
 
 
 # --- the entry points ----------------------------------------------------------------------
@@ -697,8 +724,12 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
         return PersonSegmenter(*(make_segmenter(k, None, None, threads) for k in PERSON_PARTS["person"]))
     if kind in ("selfie", "pose"):
         default_spec = SELFIE_SPEC if kind == "selfie" else POSE_SPEC
-        return OnnxSegmenter(model_path or default_model_path(kind), default_spec if spec is None else spec,
-                             name=kind, threads=threads)
+        seg = OnnxSegmenter(model_path or default_model_path(kind), default_spec if spec is None else spec,
+                            name=kind, threads=threads)
+        if kind == "selfie" and model_path is None and HOLE_MODEL and default_model_path(HOLE_MODEL).is_file():
+            return HoleSegmenter(seg, OnnxSegmenter(default_model_path(HOLE_MODEL), POSE_SPEC, name=HOLE_MODEL,
+                                                    threads=threads))
+        return seg
     if kind == "onnx":
         if model_path is None:
             raise ModelError("the onnx segmenter needs a model file (--seg-model PATH)")
@@ -732,11 +763,11 @@ def segment_image(image: np.ndarray, segmenter, geometry: ShotGeometry | None = 
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
     t0 = time.perf_counter()
-    mask, box = segmenter.segment(image, geometry, cam)
+    mask, box, *hole = segmenter.segment(image, geometry, cam)
     h, w = image.shape[:2]
     if feather_px is None:
         feather_px = max(1.0, 0.005 * float(np.hypot(w, h)))
     alpha = feather(mask, feather_px)
     return Segmentation(mask=mask, alpha=alpha, box=tuple(int(v) for v in box),
                         backend=getattr(segmenter, "last_backend", segmenter.name),
-                        seconds=time.perf_counter() - t0)
+                        seconds=time.perf_counter() - t0, hole=hole[0] if hole else None)
