@@ -244,6 +244,33 @@ def test_four_cameras_a_far_crossing_of_cones_is_dropped_and_the_box_fits_the_su
         assert ((hull_depth(hull, cam) > 0) & on).sum() > 0.97 * on.sum()
 
 
+def rod_mask(cam: CameraModel, a: np.ndarray, b: np.ndarray, radius_m: float) -> np.ndarray:
+    """(H, W) uint8 0/255 silhouette of a thin rod (the segment a-b, radius ``radius_m``; the
+    segment sampled every 0.5 % of its length, far finer than a pixel here)."""
+    w, h = cam.image_size_wh
+    ys, xs = np.mgrid[0:h, 0:w]
+    d = pixel_rays(cam, xs.ravel(), ys.ravel())
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rel = (a[None] + np.linspace(0, 1, 200)[:, None] * (b - a)[None]) - cam.center  # (S, 3)
+    dist2 = (rel**2).sum(-1)[None] - (d @ rel.T) ** 2  # squared distance of each ray to each sample
+    return ((dist2.min(axis=1) <= radius_m**2).reshape(h, w) * 255).astype(np.uint8)
+
+
+def test_a_thin_limb_the_coarse_box_cuts_is_carved_whole():
+    """A 4 cm rod 0.6 m out of the sphere falls between the coarse voxels' centres of
+    ``subject_box`` (k = 0), which ends short of its tip; the hull's main part then reaches the
+    box's face, the box grows there and the hull holds the rod to its tip."""
+    cams = ring(8)
+    tip = CENTRE + np.array([1.1, 0.0, 0.0])
+    masks = {c: np.maximum(balls_mask(cam, [(CENTRE, RADIUS_M)]), rod_mask(cam, CENTRE, tip, 0.02))
+             for c, cam in cams.items()}
+    lo, hi = subject_box(cams, masks, k=0)
+    assert hi[0] < tip[0] - 0.1, "the coarse box cuts the rod (what this test is about)"
+    hull = visual_hull(cams, masks, voxels=96, k=0, check_consistency=False)
+    assert hull.issues == ()
+    assert tip[0] - hull.grid.voxel_m < hull.vertices[:, 0].max() < tip[0] + 0.02 + hull.grid.voxel_m
+
+
 def test_a_part_every_camera_sees_against_the_rest_is_a_phantom_and_a_needed_part_is_kept():
     """The voxels of a sphere's 4-camera hull with parts split off: its corners outside the sphere
     (which each camera sees inside the sphere's silhouette, i.e. only against the body: the
