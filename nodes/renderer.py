@@ -4,7 +4,8 @@ The node subscribes ``shot/*/ready``, ``shot/*/geometry``, ``shot/*/texture/*`` 
 ``cmd/render-request`` (a re-render, ``nodes.rerender``); it renders
 a shot once its geometry and all its textures are in (or ``--wait-s`` after the geometry with
 what is in), writes ``bullet_time.mp4`` and ``report.json``, and publishes ``shot/<s>/result``
-and status.
+and status, then ``shot/<s>/depth/<cam>`` for each camera the depth stage gave depth (the host
+stores them: docs/depth.md section 5).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pipeline.options import PathOptions
 from pipeline.render import RenderInputError, render_and_report, texture_arrays
 from pipeline.shotdir import ShotDir, read_json
 from nodes.rerender import rerender
-from protocol.messages import GeometryMsg, RenderRequest, Result, ShotReady, TextureMsg
+from protocol.messages import Depth, GeometryMsg, RenderRequest, Result, ShotReady, TextureMsg
 from viewsynth.camera import CameraModel
 from viewsynth.path import VirtualPath
 from viewsynth.scene import ShotGeometry
@@ -309,6 +310,27 @@ class RendererWorker:
                     f"encoding {st['encoding']:.2f} s")
         node.counters["renders"] += 1
         node.log.info("shot %s rendered: %s", shot, res["video"])
+        # after the result: the video is what the rig waits for, the depth files follow it
+        self.publish_depth(shot, s.shot_dir, res["cameras"])
+
+    def publish_depth(self, shot: str, shot_dir: ShotDir, cams: list[str]) -> None:
+        """``shot/<s>/depth/<cam>`` (``Depth``) for each of ``cams`` with depth files (this render's
+        depth stage wrote them, or an earlier render's), read back from the shot folder: the host
+        stores them, so its store serves them to the machines that are not this one."""
+        node = self.node
+        for cam in cams:
+            if not shot_dir.depth_json(cam).is_file():  # written last: where it is, both images are
+                continue
+            try:
+                meta = read_json(shot_dir.depth_json(cam))
+                msg = Depth(shot, cam, node.id, shot_dir.depth(cam).read_bytes(), shot_dir.depth_conf(cam).read_bytes(),
+                            float(meta["depth_unit_m"]), meta)
+                node.publish(node.keys.depth(shot, cam), msg)
+            except (OSError, ValueError, KeyError, TypeError) as exc:  # ProtocolError (too large) is a ValueError
+                node.counters["unpublished_depth"] += 1
+                node.log.warning("shot %s: depth of %s not published: %s", shot, cam, exc)
+            else:
+                node.counters["published_depth"] += 1
 
 
 def main(config: RendererConfig) -> int:

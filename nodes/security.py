@@ -27,7 +27,8 @@ camera needs. What each role may do (router side; anything not listed is denied)
     web          the same for every camera id web-* (Zenoh spells it ``web-$*``), tokens alive/web/* and
                  alive/camera/web-*; also sub shot/*/ack/* (delivered: web-* only), shot/*/result and
                  query store/*/bullet_time.mp4 (the video it shows on the phones)
-    worker       put   shot/*/geometry, shot/*/texture/*, shot/*/result, shot/*/status
+    worker       put   shot/*/geometry, shot/*/texture/*, shot/*/depth/* (to the host alone), shot/*/result,
+                       shot/*/status
                  sub   shot/*/ready, shot/*/geometry, shot/*/texture/*, shot/*/status, work/texture/*,
                        cmd/render-request
                  query store/**   tokens alive/{geometry,texture,renderer}/*
@@ -214,7 +215,8 @@ def access_control(rig: str, cameras: list[str]) -> dict:
     ]))
     add("worker", with_common("worker", [
         _rule("worker-put", ["put"], ["ingress"],
-              [f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result", f"{r}/shot/*/status"]),
+              [f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/depth/*", f"{r}/shot/*/result",
+               f"{r}/shot/*/status"]),
         _rule("worker-sub", ["declare_subscriber"], ["ingress"],
               [f"{r}/shot/*/ready", f"{r}/shot/*/geometry", f"{r}/shot/*/texture/*", f"{r}/shot/*/result",
                f"{r}/shot/*/status", f"{r}/work/texture/*", keys.render_request]),

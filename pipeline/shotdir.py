@@ -299,6 +299,17 @@ class ShotDir:
             write_atomic(paths[k], encoded[k])
         return paths
 
+    def write_depth(self, cam: str, depth_png: bytes, conf_png: bytes, meta: dict) -> list[Path]:
+        """One camera's depth files as received (``protocol.messages.Depth``); returns the paths.
+
+        The JSON goes last, as ``pipeline.depth.write_depth`` writes it: a reader that finds
+        ``depth/<cam>.json`` finds both images.
+        """
+        write_atomic(self.depth(cam), depth_png)
+        write_atomic(self.depth_conf(cam), conf_png)
+        write_json(self.depth_json(cam), meta)
+        return [self.depth(cam), self.depth_conf(cam), self.depth_json(cam)]
+
     def stage(self, frames: dict[str, tuple[bytes, dict]], shot_info: dict | None = None,
               calibration: dict[str, CameraModel] | None = None, suffix: str = ".jpg") -> None:
         """Lay out a shot folder as the host would, for the offline command, benches and tools.

@@ -35,6 +35,7 @@ MAX_MESSAGE_BYTES = 2 * 1024 * 1024          # default cap for control messages
 MAX_FRAME_BYTES = 24 * 1024 * 1024           # a JPEG of a 12 MP phone photo fits
 MAX_GEOMETRY_BYTES = 64 * 1024 * 1024
 MAX_TEXTURE_BYTES = 48 * 1024 * 1024
+MAX_DEPTH_BYTES = 48 * 1024 * 1024            # one camera's depth: a 16-bit and an 8-bit PNG of its frame
 MAX_IMAGE_SIDE_PX = 8192
 
 # Clips (--capture clip, docs/clips.md)

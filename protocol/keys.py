@@ -124,6 +124,14 @@ class Keys:
     def texture_all(self) -> str:
         return f"{self.root}/shot/*/texture/*"
 
+    def depth(self, shot: str, cam: str) -> str:
+        """Renderer -> host: one camera's subject depth and confidence (``Depth``, docs/depth.md)."""
+        return f"{self.root}/shot/{check_id(shot, 'shot id')}/depth/{check_id(cam, 'camera id')}"
+
+    @property
+    def depth_all(self) -> str:
+        return f"{self.root}/shot/*/depth/*"
+
     def result(self, shot: str) -> str:
         return f"{self.root}/shot/{check_id(shot, 'shot id')}/result"
 

@@ -26,6 +26,7 @@ from protocol.constants import (
     MAX_CLIP_CHUNKS,
     MAX_CLIP_FRAMES,
     MAX_CLIP_WINDOW_NS,
+    MAX_DEPTH_BYTES,
     MAX_FRAME_BYTES,
     MAX_GEOMETRY_BYTES,
     MAX_IMAGE_SIDE_PX,
@@ -173,6 +174,58 @@ class TextureMsg:
     mask_png: bytes                         # soft mask 0..255, PNG
     segmenter: str = ""
     seconds: dict = field(default_factory=dict)   # {"segmentation": s, "inpainting": s}
+
+
+@message("depth", MAX_DEPTH_BYTES)
+class Depth:
+    """One camera's subject depth (``pipeline.depth``), renderer -> host: the three files of
+    ``depth/<cam>`` as the stage wrote them, so the host's store serves them (docs/depth.md)."""
+
+    shot: str
+    cam: str
+    node: str                               # the renderer that computed it
+    depth_png: bytes                        # ``depth/<cam>.png``: (H, W) uint16 grey PNG, metres = value x depth_unit_m, 0 = none
+    conf_png: bytes                         # ``depth/<cam>_conf.png``: (H, W) uint8 grey PNG, confidence 0..1 x meta["conf_scale"]
+    depth_unit_m: float                     # metres (world units) per depth unit, > 0; = meta["depth_unit_m"]
+    meta: dict = field(default_factory=dict)   # ``depth/<cam>.json``: depth_unit_m, conf_scale, size_wh (px), source, k, ...
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_header(data: bytes) -> tuple[int, int, int, int]:
+    """``(width_px, height_px, bit_depth, colour_type)`` of a PNG's IHDR (colour type 0 = grey);
+    ProtocolError when ``data`` does not start as a PNG."""
+    if len(data) < 26 or data[:8] != PNG_SIGNATURE or data[12:16] != b"IHDR":
+        raise ProtocolError("not a PNG (no signature and IHDR chunk)")
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big"), data[24], data[25]
+
+
+def _check_depth(msg: Depth) -> None:
+    if not 0.0 < msg.depth_unit_m < float("inf"):
+        raise ProtocolError(f"depth.depth_unit_m {msg.depth_unit_m:g} must be a positive number of metres")
+    try:  # the host writes it as depth/<cam>.json
+        json.dumps(msg.meta)
+    except (TypeError, ValueError) as exc:
+        raise ProtocolError(f"depth.meta is not JSON: {exc}") from None
+    if msg.meta.get("depth_unit_m") != msg.depth_unit_m:
+        raise ProtocolError(f"depth.meta's depth_unit_m {msg.meta.get('depth_unit_m')!r} is not depth_unit_m "
+                            f"{msg.depth_unit_m:g}")
+    sizes = []
+    for name, data, bits in (("depth_png", msg.depth_png, 16), ("conf_png", msg.conf_png, 8)):
+        try:
+            w, h, bit_depth, colour_type = png_header(data)
+        except ProtocolError as exc:
+            raise ProtocolError(f"depth.{name}: {exc}") from None
+        if (bit_depth, colour_type) != (bits, 0):
+            raise ProtocolError(f"depth.{name} must be a {bits}-bit grey PNG, got bit depth {bit_depth}, "
+                                f"colour type {colour_type}")
+        if not (0 < w <= MAX_IMAGE_SIDE_PX and 0 < h <= MAX_IMAGE_SIDE_PX):
+            raise ProtocolError(f"depth.{name} of {w}x{h} px is outside 1..{MAX_IMAGE_SIDE_PX} px a side")
+        sizes.append([w, h])
+    if sizes[0] != sizes[1] or ("size_wh" in msg.meta and msg.meta["size_wh"] != sizes[0]):
+        raise ProtocolError(f"depth: depth {sizes[0]} px, confidence {sizes[1]} px and meta size_wh "
+                            f"{msg.meta.get('size_wh')!r} differ")
 
 
 @message("result")
@@ -844,6 +897,8 @@ def _validate_semantics(msg) -> None:
             raise ProtocolError(f"frame.capture_mode {msg.capture_mode!r} is not one of {CAPTURE_MODES}")
     if isinstance(msg, ClipChunk):
         _check_clip(msg)
+    if isinstance(msg, Depth):
+        _check_depth(msg)
     if isinstance(msg, Shoot):
         for cam in msg.expected:
             check_id(cam, "shoot.expected camera id")

@@ -27,7 +27,7 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
 
     from nodes.runtime.procs import stop_process
     from nodes.runtime import Node, NodeOptions
-    from protocol.messages import GeometryMsg, Result, Status, TextureMsg
+    from protocol.messages import Depth, GeometryMsg, Result, Status, TextureMsg
     from viewsynth.textures import encode_textures, make_textures
     from viewsynth.video import probe
 
@@ -47,8 +47,9 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
     proc = None
     try:
         with Node(args, "tool", "tool") as node:
-            results, statuses = [], []
+            results, statuses, depths = [], [], []
             node.subscribe(node.keys.result("s1"), lambda m, k: results.append(m), Result)
+            node.subscribe(node.keys.depth_all, lambda m, k: depths.append((k, m)), Depth)
             node.subscribe(node.keys.status("s1"), lambda m, k: statuses.append(m), Status)
             proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     start_new_session=True)
@@ -70,7 +71,18 @@ def test_renderer_node_renders_a_shot_from_messages_and_publishes_the_result(tmp
             assert res.ok and res.frame_count == 12 and res.node == "rend"
             assert set(res.stages_s) == {"depth", "path", "rendering", "encoding"}  # depth: the default proxies
             assert Path(res.video_path) == tmp_path / "rdata" / "shots" / "s1" / "bullet_time.mp4"
-            assert sorted(p.name for p in (tmp_path / "rdata" / "shots" / "s1" / "depth").glob("*_conf.png"))
+            depth_dir = tmp_path / "rdata" / "shots" / "s1" / "depth"
+            assert sorted(p.name for p in depth_dir.glob("*_conf.png"))
+            # each camera's depth files follow the result on shot/<s>/depth/<cam>, as written
+            end = time.monotonic() + 10
+            while len(depths) < len(data) and time.monotonic() < end:
+                time.sleep(0.1)
+            assert sorted(k for k, _ in depths) == sorted(node.keys.depth("s1", c) for c in data)
+            for _, m in depths:
+                assert m.node == "rend" and m.depth_png == (depth_dir / f"{m.cam}.png").read_bytes()
+                assert m.conf_png == (depth_dir / f"{m.cam}_conf.png").read_bytes()
+                assert m.meta == json.loads((depth_dir / f"{m.cam}.json").read_text())
+                assert m.depth_unit_m == m.meta["depth_unit_m"] > 0
             assert probe(res.video_path)["frames"] == 12
             assert any(s.stage == "render" and s.done == s.total == 12 for s in statuses)
             # the renderer alone (no demo, no process) leaves the whole DESIGN.md report

@@ -99,10 +99,13 @@ def test_acl_block_is_default_deny_and_per_camera():
     assert "ff/lab/shot/*/clip-ack/cam00" in by_id["cam-cam00-recv"]["key_exprs"]
     assert "ff/lab/shot/*/clip/web-$*" in by_id["web-put"]["key_exprs"]
     assert not any("cam01" in k for k in by_id["cam-cam00-sub"]["key_exprs"])
+    # the renderer (a worker) sends each camera's depth to the host; no camera may
+    assert "ff/lab/shot/*/depth/*" in by_id["worker-put"]["key_exprs"]
+    assert not any("/depth/" in k for k in by_id["cam-cam00-put"]["key_exprs"] + by_id["web-put"]["key_exprs"])
     # nobody may subscribe to frames or clips: they go to the host alone
     for rule in acl["rules"]:
         if "declare_subscriber" in rule["messages"] and "ingress" in rule["flows"]:
-            assert not any("/frame/" in k or "/clip/" in k for k in rule["key_exprs"]), rule["id"]
+            assert not any("/frame/" in k or "/clip/" in k or "/depth/" in k for k in rule["key_exprs"]), rule["id"]
     users = {u for s in acl["subjects"] for u in s["usernames"]}
     assert users == {"cam00", "cam01", "web", "worker", "operator"}
 
@@ -209,6 +212,31 @@ def test_camera_may_publish_only_under_its_own_key(rig):
         assert [k for k in seen_frames if not k.endswith(("/cam03", "/cam04"))] == []
     log = (rig["procs"].log_dir / "host.log").read_text()
     assert "cam04" not in log
+
+
+@pytest.mark.process
+def test_the_renderers_depth_reaches_the_host_store_and_a_cameras_does_not(rig):
+    """A worker's ``shot/<s>/depth/<cam>`` passes the router to the host process, which stores it
+    (``nodes.host.work.store_depth``) and serves it back; the same message from a camera is refused."""
+    from protocol.messages import Depth
+    from viewsynth import imageio
+
+    sec, endpoint, keys = rig["sec"], rig["endpoint"], Keys("rig")
+    ready = shoot(rig)  # no renderer runs: the shot has no depth/ until one comes over the wire
+    shot_dir = Path(ready.shot_dir)
+    png = imageio.encode_image(np.full((48, 64), 3000, np.uint16), ".png")
+    conf = imageio.encode_image(np.full((48, 64), 200, np.uint8), ".png")
+    meta = {"depth_unit_m": 0.001, "conf_scale": 255, "size_wh": [64, 48], "source": "hull", "k": 0}
+    with Node(secure_args(sec.role_configs["worker"], endpoint, rig["data"], "renderer-2"), "renderer") as w, \
+         Node(secure_args(sec.camera_configs["cam03"], endpoint, rig["data"], "cam03"), "camera") as cam:
+        time.sleep(0.5)
+        cam.publish(keys.depth(ready.shot, "cam01"), Depth(ready.shot, "cam01", "cam03", png, conf, 0.001, meta))
+        w.publish(keys.depth(ready.shot, "cam00"), Depth(ready.shot, "cam00", "renderer-2", png, conf, 0.001, meta))
+        assert wait_for(lambda: (shot_dir / "depth" / "cam00.json").exists(), 10), rig["procs"].log_tail("host")
+        assert rig["op"].fetch_store(ready.shot, "depth/cam00.png", 5) == png
+        assert rig["op"].fetch_store(ready.shot, "depth/cam00_conf.png", 5) == conf
+        time.sleep(0.5)
+        assert not (shot_dir / "depth" / "cam01.png").exists()
 
 
 @pytest.mark.process

@@ -2,11 +2,11 @@
 
 Publishes ``cmd/shoot``, ``shot/<s>/ack/<cam>``, ``shot/<s>/ready``, ``work/texture/<w>``,
 ``shot/<s>/status``; subscribes ``cmd/shoot-request``, ``shot/*/frame/*``, ``shot/*/texture/*``,
-``sync/*``, ``preview/*``, ``shot/*/clip/*`` (``clips``); answers ``clock``, ``store/**`` and ``store-list`` (``console``); watches
+``shot/*/depth/*`` (stored by ``work.store_depth``), ``sync/*``, ``preview/*``, ``shot/*/clip/*`` (``clips``); answers ``clock``, ``store/**`` and ``store-list`` (``console``); watches
 ``alive/**``.
 
 ``host.Host`` is the state machine, ``shots`` the per-shot state and its ``shot.json``,
-``work`` the texture jobs, ``recovery`` what a restart picks up again, ``console`` the store's listing.
+``work`` the texture jobs and the depth's store, ``recovery`` what a restart picks up again, ``console`` the store's listing.
 """
 
 from __future__ import annotations
@@ -20,8 +20,9 @@ from nodes.host.host import Host
 from nodes.host.previews import label_thumbnail
 from nodes.host.recovery import resume
 from nodes.host.shots import ShotState
+from nodes.host.work import store_depth
 from nodes.runtime import Node, NodeOptions, listen_endpoints
-from protocol.messages import ClockReport, Preview, ShootRequest, Status, TextureMsg
+from protocol.messages import ClockReport, Depth, Preview, ShootRequest, Status, TextureMsg
 
 __all__ = ["Host", "HostConfig", "ShotState", "label_thumbnail", "main"]
 
@@ -55,6 +56,7 @@ def main(config: HostConfig) -> int:
         node.subscribe(keys.frame_all, host.on_frame, raw=True)
         node.subscribe(keys.clip_all, ClipStore(host).on_clip, raw=True)
         node.subscribe(keys.texture_all, host.on_texture, TextureMsg)
+        node.subscribe(keys.depth_all, lambda msg, key: store_depth(host, msg, key), Depth)
         node.subscribe(keys.sync_all, host.on_sync_report, ClockReport)
         node.subscribe(keys.preview_all, host.on_preview, Preview)
         node.subscribe(keys.status_all, host.on_status, Status)

@@ -1,14 +1,15 @@
 """The host's texture work: one (shot, camera) job per texture worker in turn, reassigned when a
-worker's liveliness goes, adopted from disk when a worker's message was lost.
+worker's liveliness goes, adopted from disk when a worker's message was lost; and the depth the
+renderer sends back (``store_depth``).
 
-Publishes ``work/texture/<worker>``; takes ``shot/*/texture/*``. Every method but ``on_texture``
-runs with the host's lock held.
+Publishes ``work/texture/<worker>``; takes ``shot/*/texture/*`` and ``shot/*/depth/*``. Every
+method but ``on_texture`` runs with the host's lock held.
 """
 
 from __future__ import annotations
 
 from nodes.host.shots import ShotState
-from protocol.messages import TextureJob, TextureMsg
+from protocol.messages import Depth, TextureJob, TextureMsg
 
 
 class TextureWork:
@@ -94,3 +95,28 @@ class TextureWork:
             s.texture_seconds[msg.cam] = {k: float(v) for k, v in msg.seconds.items() if isinstance(v, (int, float))}
             s.jobs.pop(msg.cam, None)
             host.recorder.changed(s)
+
+
+def store_depth(host, msg: Depth, key: str) -> None:
+    """A camera's depth from the renderer (``shot/<s>/depth/<cam>``): written to the shot's
+    ``depth/`` when absent (a renderer on this machine wrote it already), outside the host's lock.
+
+    A message whose shot or camera is not its key's is counted in ``bad_messages`` and dropped.
+    """
+    node = host.node
+    parts = node.keys.parse(key)
+    if parts[1::2] != [msg.shot, msg.cam]:
+        node.counters["bad_messages"] += 1
+        node.log.warning("depth of shot %s camera %s on the key %s dropped: not its key", msg.shot, msg.cam, key)
+        return
+    with host.lock:
+        s = host.known_shot(msg.shot)
+    if s is None:
+        node.log.warning("depth for unknown shot %s (camera %s) dropped", msg.shot, msg.cam)
+        return
+    if s.folder.depth_json(msg.cam).is_file():  # the JSON is written last: the images are there too
+        node.counters["duplicate_depth"] += 1
+        return
+    s.folder.write_depth(msg.cam, msg.depth_png, msg.conf_png, msg.meta)
+    node.counters["stored_depth"] += 1
+    node.log.info("shot %s: depth of %s stored (from %s)", msg.shot, msg.cam, msg.node)
