@@ -244,6 +244,25 @@ def test_four_cameras_a_far_crossing_of_cones_is_dropped_and_the_box_fits_the_su
         assert ((hull_depth(hull, cam) > 0) & on).sum() > 0.97 * on.sum()
 
 
+def test_four_cameras_the_hull_slices_are_rounded_and_a_view_between_them_sees_the_subject_s_width():
+    """Four cameras 90 degrees apart carve a sphere into a rounded box; a view half-way between
+    two of them sees its diagonal (the silhouette 18 % too large, IoU 0.85 with the sphere's:
+    in a real rig each camera's texture on its own face, the person twice). With the slices
+    rounded to ellipses (``round_slices``) it sees the sphere's disc (measured: area 1.03x, IoU
+    0.975) and every camera's silhouette is still covered whole."""
+    cams = ring(4, elevations_deg=(10.0, -10.0))
+    masks = {c: balls_mask(cam, [(CENTRE, RADIUS_M)]) for c, cam in cams.items()}
+    between = ring(8, elevations_deg=(0.0,))["c1"]  # 45 degrees from c0 and c1
+    disc = balls_mask(between, [(CENTRE, RADIUS_M)]) > 0
+    hull = visual_hull(cams, masks, voxels=64, k=0, check_consistency=False)
+    for c, cam in cams.items():
+        on = masks[c] > 0
+        assert ((hull_depth(hull, cam) > 0) & on).sum() > 0.99 * on.sum(), c
+    sil = hull_depth(hull, between) > 0
+    assert sil.sum() < 1.06 * disc.sum()
+    assert (sil & disc).sum() > 0.95 * (sil | disc).sum()
+
+
 def rod_mask(cam: CameraModel, a: np.ndarray, b: np.ndarray, radius_m: float) -> np.ndarray:
     """(H, W) uint8 0/255 silhouette of a thin rod (the segment a-b, radius ``radius_m``; the
     segment sampled every 0.5 % of its length, far finer than a pixel here)."""

@@ -36,6 +36,9 @@ INCONSISTENT_FRACTION = 0.5  # "most of its mask projects outside the hull"
 BOX_GAP_VOXELS = 1  # subject_box: coarse parts farther from the largest are stray cone crossings
 BOX_GROW = 0.25  # of the box's size, added on each face the subject's main part reaches (subject_box cut it)
 BOX_GROW_ROUNDS = 2
+ROUND_MAX_CAMERAS = 4  # a hull carved by this many cameras or fewer has its slices rounded (round_slices)
+ROUND_CUT_D2 = 3.5  # round_slices: squared Mahalanobis radius kept (Pose2Sim end to end: 3 -> 116/120 frames one region but 18 too small, 4 -> 113 and 1)
+ROUND_MIN_INSIDE = 0.8  # round_slices: an ellipse-like part of a slice
 PHANTOM_GAP_VOXELS = 3  # a hull part farther than this from the largest is a stray crossing of cones
 PHANTOM_MIN_OWN_SHARE = 0.2  # a nearer part is kept when a camera sees this much of it on the outer silhouette
 _REMAP_ROW = 1024  # cv2.remap maps must stay under 32767 columns
@@ -392,6 +395,63 @@ def phantom_parts(occupancy: np.ndarray, grid: VoxelGrid, cameras: dict[str, Cam
     return np.isin(lab, phantoms), len(phantoms)
 
 
+def up_axis(cameras: dict[str, CameraModel]) -> int:
+    """The grid axis (0, 1, 2: world x, y, z) most nearly perpendicular to the cameras' optical
+    axes: a ring's up."""
+    return int(np.argmin(np.mean([np.abs(cam.R[2]) for cam in cameras.values()], axis=0)))
+
+
+def round_slices(field: np.ndarray, grid: VoxelGrid, axis: int, cut_d2: float = ROUND_CUT_D2,
+                 min_inside: float = ROUND_MIN_INSIDE, min_voxels: int = 6) -> np.ndarray:
+    """The hull's field with each slice across ``axis`` rounded to ellipses.
+
+    Two directions (four cameras 90 degrees apart) carve a limb's or the torso's cross-section
+    into the quadrilateral of its two silhouettes' widths; a view between them sees its diagonal,
+    about 1.4x the body's width, and each camera's texture painted on its own face: the person
+    twice, side by side. Each 8-connected part of a slice that is ellipse-like (at least
+    ``min_inside`` of its voxels within Mahalanobis distance 2 of its own centroid and
+    covariance: a rectangle has 0.9, an L-shaped arm-and-torso much less) keeps only the voxels
+    within ``sqrt(cut_d2)`` of it (3 is the ellipse inscribed in a rectangle, which still touches
+    its four sides, so each silhouette keeps its width; 4 cuts the corners only). The field there
+    becomes the smaller of the two (a distance in metres), so the mesh stays smooth.
+
+    Args:
+        field: (nx, ny, nz) float32 hull field, > 0 inside.
+        grid: its grid; axis: the slicing axis (``up_axis``).
+
+    Returns:
+        (nx, ny, nz) float32 field.
+    """
+    out = field.copy()
+    f = np.moveaxis(out, axis, 0)  # a view: writing it writes ``out``
+    for s in range(f.shape[0]):
+        on = (f[s] > 0).astype(np.uint8)
+        if not on.any():
+            continue
+        n, lab = cv2.connectedComponents(on, connectivity=8)
+        ys, xs = np.nonzero(on)
+        part = lab[ys, xs]
+        cnt = np.bincount(part, minlength=n).astype(np.float64)
+        mean_x, mean_y = np.bincount(part, xs, n) / np.maximum(cnt, 1), np.bincount(part, ys, n) / np.maximum(cnt, 1)
+        dx, dy = xs - mean_x[part], ys - mean_y[part]
+        cxx = np.bincount(part, dx * dx, n) / np.maximum(cnt, 1) + 1 / 12  # + a voxel's own extent
+        cyy = np.bincount(part, dy * dy, n) / np.maximum(cnt, 1) + 1 / 12
+        cxy = np.bincount(part, dx * dy, n) / np.maximum(cnt, 1)
+        det = cxx * cyy - cxy**2
+        d2 = (cyy[part] * dx * dx - 2 * cxy[part] * dx * dy + cxx[part] * dy * dy) / det[part]
+        ok = (np.bincount(part, d2 <= 4.0, n) / np.maximum(cnt, 1) >= min_inside) & (cnt >= min_voxels)
+        ok[0] = False
+        take = ok[part]
+        if not take.any():
+            continue
+        lam_min = 0.5 * (cxx + cyy) - np.sqrt(0.25 * (cxx - cyy) ** 2 + cxy**2)
+        # signed distance to the ellipse, roughly: its minor semi-axis times (1 - d / d_cut), metres
+        inner = (1.0 - np.sqrt(d2 / cut_d2)) * np.sqrt(cut_d2 * np.maximum(lam_min, 1e-6))[part] * grid.voxel_m
+        yt, xt = ys[take], xs[take]
+        f[s, yt, xt] = np.minimum(f[s, yt, xt], inner[take].astype(np.float32))
+    return out
+
+
 def _closest_point(c1: np.ndarray, d1: np.ndarray, c2: np.ndarray, d2: np.ndarray) -> np.ndarray | None:
     """The midpoint of the closest points of two rays (unit directions), None when parallel or
     when it lies behind either camera."""
@@ -473,6 +533,9 @@ def _carve_hull(cameras, masks, names, sdf, box, voxels, k, tolerance_px, issues
         if n_ghost:
             field = np.where(ghost, np.float32(-clip_m), field)
             occ = field > 0
+    if len(use) <= ROUND_MAX_CAMERAS:
+        field = round_slices(field, grid, up_axis(use))
+        occ = field > 0
     if box is not None and any(f.any() for f in face_hits(occ)):
         issues = issues + (CameraIssue("*", "outside_box", "the subject reaches the given box's faces: "
                                        "the hull is cut there"),)
