@@ -37,8 +37,8 @@ BOX_GAP_VOXELS = 1  # subject_box: coarse parts farther from the largest are str
 BOX_GROW = 0.25  # of the box's size, added on each face the subject's main part reaches (subject_box cut it)
 BOX_GROW_ROUNDS = 2
 ROUND_MAX_CAMERAS = 4  # a hull carved by this many cameras or fewer has its slices rounded (round_slices)
-ROUND_CUT_D2 = 3.5  # round_slices: squared Mahalanobis radius kept (Pose2Sim end to end: 3 -> 116/120 frames one region but 18 too small, 4 -> 113 and 1)
-ROUND_MIN_INSIDE = 0.8  # round_slices: an ellipse-like part of a slice
+ROUND_CUT_D2 = 3.5  # round_slices: squared Mahalanobis radius kept (Pose2Sim end to end, docs/depth.md section 7)
+ROUND_MIN_INSIDE = 0.9  # round_slices: an ellipse-like part of a slice (a rectangle 0.93)
 PHANTOM_GAP_VOXELS = 3  # a hull part farther than this from the largest is a stray crossing of cones
 PHANTOM_MIN_OWN_SHARE = 0.2  # a nearer part is kept when a camera sees this much of it on the outer silhouette
 _REMAP_ROW = 1024  # cv2.remap maps must stay under 32767 columns
@@ -410,7 +410,7 @@ def round_slices(field: np.ndarray, grid: VoxelGrid, axis: int, cut_d2: float = 
     about 1.4x the body's width, and each camera's texture painted on its own face: the person
     twice, side by side. Each 8-connected part of a slice that is ellipse-like (at least
     ``min_inside`` of its voxels within Mahalanobis distance 2 of its own centroid and
-    covariance: a rectangle has 0.9, an L-shaped arm-and-torso much less) keeps only the voxels
+    covariance: an ellipse has 1, a rectangle 0.93, an L-shaped arm-and-torso less) keeps only the voxels
     within ``sqrt(cut_d2)`` of it (3 is the ellipse inscribed in a rectangle, which still touches
     its four sides, so each silhouette keeps its width; 4 cuts the corners only). The field there
     becomes the smaller of the two (a distance in metres), so the mesh stays smooth.
