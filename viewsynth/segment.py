@@ -134,7 +134,7 @@ class HoleSegmenter:
     better one end to end, lacks the cyan cap and parts of the raised arms in 3 of 4 views; left
     in the background they showed as a second, floating cap and arm behind the person. The pose
     model has them in most views; its mask is worse for the hull (docs/texture.md), but as a hole
-    a part too many only costs some inpainting."""
+    a part too many only costs some inpainting. The second model runs on the whole frame."""
 
     def __init__(self, primary, secondary):
         self.primary, self.secondary = primary, secondary
@@ -143,7 +143,10 @@ class HoleSegmenter:
     def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None,
                 cam: str | None = None) -> tuple[np.ndarray, tuple, np.ndarray]:
         mask, box = self.primary.segment(image, geometry, cam)[:2]
-        other = self.secondary.segment(image, geometry, cam)[0]
+        # the second model on the whole frame (its own second pass around its first mask): with
+        # the geometry's crop the pose model missed the cap in Pose2Sim cam01 and cam04 (8 and 4 %
+        # of it; 75 and 100 % on the whole frame)
+        other = self.secondary.segment(image, None, cam)[0]
         return mask, box, np.maximum(mask, other)
 
 
