@@ -11,8 +11,17 @@ import pytest
 from sim.scene import look_at_pose
 from viewsynth.camera import CameraModel
 from viewsynth.depthrender import depth_mesh, prepare_depth_source, render_depth_view
-from viewsynth.hull import (CameraIssue, VoxelGrid, carve, hull_depth, hull_depths, phantom_parts, screen_masks,
-                            subject_box, visual_hull)
+from viewsynth.hull import (
+    CameraIssue,
+    VoxelGrid,
+    carve,
+    hull_depth,
+    hull_depths,
+    phantom_parts,
+    screen_masks,
+    subject_box,
+    visual_hull,
+)
 from viewsynth.metrics import psnr
 from viewsynth.planesweep import refine_depth_photo
 from viewsynth.raster import rasterize
@@ -283,7 +292,7 @@ def test_a_thin_limb_the_coarse_box_cuts_is_carved_whole():
     tip = CENTRE + np.array([1.1, 0.0, 0.0])
     masks = {c: np.maximum(balls_mask(cam, [(CENTRE, RADIUS_M)]), rod_mask(cam, CENTRE, tip, 0.02))
              for c, cam in cams.items()}
-    lo, hi = subject_box(cams, masks, k=0)
+    _, hi = subject_box(cams, masks, k=0)
     assert hi[0] < tip[0] - 0.1, "the coarse box cuts the rod (what this test is about)"
     hull = visual_hull(cams, masks, voxels=96, k=0, check_consistency=False)
     assert hull.issues == ()
