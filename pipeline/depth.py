@@ -25,8 +25,8 @@ from pipeline.shotdir import ShotDir, read_json, write_json
 from viewsynth import imageio
 from viewsynth.camera import CameraModel, vector_angle_deg, write_atomic
 from viewsynth.parallel import default_threads
-from viewsynth.hull import (CameraIssue, auto_k, hull_confidence, hull_consistency, hull_depth, silhouette_distance_px,
-                            visual_hull)
+from viewsynth.hull import (CameraIssue, auto_k, hull_confidence, hull_consistency, hull_depth, screen_masks,
+                            silhouette_distance_px, visual_hull)
 
 log = logging.getLogger("freezeframe.depth")
 
@@ -139,23 +139,26 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     t0 = time.perf_counter()
     named = {c: cameras[c] for c in cameras if c in masks}
     issues = [CameraIssue(c, "missing_mask", f"camera {c}: no mask") for c in cameras if c not in masks]
+    sdf: dict[str, np.ndarray] = {}  # the masks' distance transforms, once for every carve below
+    for c in screen_masks(named, masks)[0]:
+        sdf[c] = silhouette_distance_px(masks[c])
     try:
         if auto_k(len(named)) > 0:
-            screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1, check_consistency=False)
+            screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1, check_consistency=False, sdf_px=sdf)
             usable = {c: named[c] for c in screen.cameras}
             bad = hull_consistency(screen, usable, masks, check_miss=False)
             issues += list(screen.issues) + bad
             keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
-            hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False)
+            hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False, sdf_px=sdf)
             if median_mask_cover(hull, keep, masks) < MIN_MASK_COVER:
                 # masks that each miss a part of the subject (a weak segmenter): the k = 0
                 # intersection keeps only what all agree on; k = 1 lets each one be outvoted
-                tolerant = visual_hull(keep, masks, voxels=voxels, k=1, check_consistency=False)
+                tolerant = visual_hull(keep, masks, voxels=voxels, k=1, check_consistency=False, sdf_px=sdf)
                 log.info("depth: k = 0 hull covers %.0f %% of the median mask, k = 1 %.0f %%: using k = 1",
                          100 * median_mask_cover(hull, keep, masks), 100 * median_mask_cover(tolerant, keep, masks))
                 hull = tolerant
         else:
-            hull = visual_hull(named, masks, voxels=voxels, k=0)
+            hull = visual_hull(named, masks, voxels=voxels, k=0, sdf_px=sdf)
         issues += [i for i in hull.issues if i not in issues]
     except ValueError as exc:
         raise DepthError(f"no visual hull: {exc}") from exc
@@ -164,7 +167,7 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     draw = [c for c in named if c not in left_out]
     pins = {c: (draw_cameras or named).get(c, named[c]) for c in draw}
     voters = {c: named[c] for c in hull.cameras}
-    sdf = {c: silhouette_distance_px(masks[c]) for c in voters}
+    sdf = {c: sdf[c] if c in sdf else silhouette_distance_px(masks[c]) for c in voters}
     depths, confs = {}, {}
     for c in draw:
         d = hull_depth(hull, pins[c])

@@ -243,7 +243,7 @@ def carve(grid: VoxelGrid, cameras: dict[str, CameraModel], masks: dict[str, np.
     low = np.full((k + 1, *grid.shape), big, np.float32)
     seen_n = np.zeros(grid.shape, np.int32)
     for name, cam in cameras.items():
-        sdf = sdf_px[name] if sdf_px is not None else silhouette_distance_px(masks[name])
+        sdf = sdf_px[name] if sdf_px is not None and name in sdf_px else silhouette_distance_px(masks[name])
         v, seen = _votes_m(grid, cam, sdf, tolerance_px, clip_m)
         v[~seen] = big
         seen_n += seen
@@ -261,7 +261,8 @@ def auto_k(n_cameras: int) -> int:
 
 
 def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], voxels: int = 40,
-                pad: float = 0.1, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                pad: float = 0.1, k: int | None = None,
+                sdf_px: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The subject's bounding box from the masks' back-projected rays.
 
     The median of the closest points of pairs of rays through the masks' centroids is the centre;
@@ -311,9 +312,9 @@ def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], v
     half = 4.0 * sorted(halves)[-2 if len(halves) > 2 else -1]
     grid = VoxelGrid.around(centre - half, centre + half, voxels)
     use = {r[0]: cameras[r[0]] for r in rays}
-    inside = carve(grid, use, masks, auto_k(len(use)) if k is None else int(k)) > 0
+    inside = carve(grid, use, masks, auto_k(len(use)) if k is None else int(k), sdf_px=sdf_px) > 0
     if not inside.any() and k is not None and int(k) < auto_k(len(use)):  # one bad mask empties a k = 0 carve
-        inside = carve(grid, use, masks, auto_k(len(use))) > 0
+        inside = carve(grid, use, masks, auto_k(len(use)), sdf_px=sdf_px) > 0
     if not inside.any():
         raise ValueError("subject_box: the masks' cones do not intersect (calibration or masks wrong)")
     # the subject's own volume: with few cameras, stray cone crossings far from it survive
@@ -479,7 +480,8 @@ def _mesh(field: np.ndarray, grid: VoxelGrid, fallback: float) -> tuple[np.ndarr
 
 def visual_hull(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
                 box: tuple[np.ndarray, np.ndarray] | None = None, voxels: int = 128, k: int | None = None,
-                tolerance_px: float = 1.0, check_consistency: bool = True) -> Hull:
+                tolerance_px: float = 1.0, check_consistency: bool = True,
+                sdf_px: dict[str, np.ndarray] | None = None) -> Hull:
     """The visual hull of the cameras' masks, with a mesh.
 
     Args:
@@ -492,6 +494,8 @@ def visual_hull(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
         tolerance_px: the masks grow by this much (calibration error).
         check_consistency: drop the cameras the hull says are inconsistent (``hull_consistency``)
             and carve again without them.
+        sdf_px: the masks' ``silhouette_distance_px`` by camera id, when the caller carves the
+            same masks more than once (missing ones are computed here).
 
     Returns:
         ``Hull``; its ``issues`` name every camera left out.
@@ -503,7 +507,7 @@ def visual_hull(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     if len(usable) < 2:
         raise ValueError(f"visual_hull needs 2 or more usable masks, got {len(usable)}: "
                          + "; ".join(i.detail for i in issues))
-    sdf = {c: silhouette_distance_px(masks[c]) for c in usable}
+    sdf = {c: sdf_px[c] if sdf_px is not None and c in sdf_px else silhouette_distance_px(masks[c]) for c in usable}
     hull = _carve_hull(cameras, masks, usable, sdf, box, voxels, k, tolerance_px, tuple(issues))
     if not check_consistency:
         return hull
@@ -517,7 +521,7 @@ def visual_hull(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
 def _carve_hull(cameras, masks, names, sdf, box, voxels, k, tolerance_px, issues, drop_phantoms=True) -> Hull:
     use = {c: cameras[c] for c in names}
     k = auto_k(len(use)) if k is None else int(k)
-    lo, hi = subject_box(use, masks, k=k) if box is None else box
+    lo, hi = subject_box(use, masks, k=k, sdf_px=sdf) if box is None else box
     for _ in range(1 if box is not None else 1 + BOX_GROW_ROUNDS):
         grid = VoxelGrid.around(lo, hi, voxels)
         clip_m = 3.0 * grid.voxel_m  # the field is only needed near the surface
