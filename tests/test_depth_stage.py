@@ -77,16 +77,18 @@ def test_refinement_pairs_cameras_with_near_neighbours_only(scene8):
 
     cams, masks, true_depth = scene8  # 8 cameras 45 degrees apart in azimuth (elevations +-20)
     images = {c: np.zeros((*m.shape, 3), np.uint8) for c, m in masks.items()}
-    assert refine_plan(cams, true_depth, images) == {}  # every neighbour is over 30 degrees away
+    assert refine_plan(cams, true_depth, images) == {}  # every neighbour is over 50 degrees away
     close = ring(6, step_deg=12.0)  # 12 degrees apart in azimuth, 40 in elevation between neighbours
     close_depth = {c: sphere_view(cam)[1] for c, cam in close.items()}
     flat = ring(6, elevations_deg=(0.0,), step_deg=12.0)
     flat_depth = {c: sphere_view(cam)[1] for c, cam in flat.items()}
     plan = refine_plan(flat, flat_depth, {c: images["c0"] for c in flat})
-    assert plan["c0"] == ["c1", "c2"] and plan["c3"] in (["c2", "c4"], ["c4", "c2"])
-    assert all(len(v) == 2 for v in plan.values())
-    # with 40 degrees of elevation between neighbours, only the cameras of the same elevation
-    # 24 degrees away are within REFINE_MAX_DEG; the next of that elevation, 48 degrees away, is not
-    assert 24.0 < REFINE_MAX_DEG < 40.0
+    assert plan["c0"] == ["c1", "c2", "c3"] and plan["c3"][:2] in (["c2", "c4"], ["c4", "c2"])
+    assert all(len(v) == 3 for v in plan.values())
+    # at the subject, with 40 degrees of elevation between neighbours: the camera of the same
+    # elevation 24 degrees of azimuth away is 26 degrees away, the next one down or up 47, both
+    # within REFINE_MAX_DEG; the next of the same elevation (51) and the rest (60, 78) are not
+    assert 47.2 < REFINE_MAX_DEG < 50.7
     plan = refine_plan(close, close_depth, {c: images["c0"] for c in close})
-    assert plan == {"c0": ["c2"], "c1": ["c3"], "c2": ["c0", "c4"], "c3": ["c1", "c5"], "c4": ["c2"], "c5": ["c3"]}
+    assert plan == {"c0": ["c2", "c1"], "c1": ["c3", "c0", "c2"], "c2": ["c0", "c4", "c1"], "c3": ["c1", "c5", "c2"],
+                    "c4": ["c2", "c3", "c5"], "c5": ["c3", "c4"]}

@@ -364,6 +364,36 @@ def test_refine_depth_photo_pulls_a_wrong_depth_onto_the_textured_surface():
     assert np.all(refined[true_d == 0] == 0)
 
 
+def test_deep_offsets_find_a_surface_past_the_sweep_only_where_they_move_a_window():
+    """The surface 60 mm behind the start, past the near sweep (-10..+20 mm): deep offsets to
+    +110 mm move the neighbours' samples by 8.1 px past its end (1 px per ~11 mm here, over the
+    7 px window), so they are swept and find it; deep offsets to +60 mm move them by 3.7 px,
+    under a window, and are left out (the result is the near sweep's alone)."""
+    from viewsynth.planesweep import shift_px
+
+    cams = ring(3, elevations_deg=(0.0,), step_deg=25.0)
+    views = {c: sphere_view(cam, texture_scale=8.0) for c, cam in cams.items()}
+    _, true_d, img = views["c1"]
+    start = np.where(true_d > 0, true_d - 0.06, 0).astype(np.float32)
+    nbrs = [(cams[c], views[c][2]) for c in ("c0", "c2")]
+    near = np.linspace(-0.01, 0.02, 16)
+    xs, ys = interior_pixels(views["c1"][0], margin_px=12, every=1)
+    z_c = float(np.median(start[start > 0]))
+    ray = pixel_rays(cams["c1"], np.array([200.0]), np.array([150.0]))  # camera z = 1
+    uv, _ = cams["c0"].project(cams["c1"].center + np.array([[z_c], [z_c + 0.08]]) * ray, distort=False)
+    assert shift_px(cams["c1"], cams["c0"], 200.0, 150.0, z_c, z_c + 0.08) == pytest.approx(
+        float(np.hypot(*(uv[1] - uv[0]))), abs=1e-3)
+    refined, conf = refine_depth_photo(start, cams["c1"], img, nbrs, offsets_m=near,
+                                       deep_offsets_m=np.linspace(0.024, 0.11, 44))
+    kept = conf[ys, xs] > 0
+    assert kept.mean() > 0.9
+    assert np.median(np.abs(refined[ys, xs] - true_d[ys, xs])[kept]) < 0.001
+    alone = refine_depth_photo(start, cams["c1"], img, nbrs, offsets_m=near)
+    short = refine_depth_photo(start, cams["c1"], img, nbrs, offsets_m=near, deep_offsets_m=np.linspace(0.024, 0.06, 19))
+    assert np.array_equal(short[0], alone[0]) and np.array_equal(short[1], alone[1])
+    assert np.median(np.abs(alone[0][ys, xs] - true_d[ys, xs])) > 0.03  # the near sweep alone cannot reach it
+
+
 # --- rendering ------------------------------------------------------------------------------------
 
 def test_depth_mesh_splits_at_a_depth_jump():

@@ -24,6 +24,9 @@ from viewsynth.camera import CameraModel
 
 MIN_TEXTURE_STD = 2.0  # grey levels: a flatter window says nothing about depth
 DEFAULT_SWEEP = np.linspace(-0.005, 0.02, 26)  # offsets per unit of median depth (hull: behind)
+# further behind, where the rig resolves it: a concavity the hull fills hides the surface deeper
+# (dinoSR's neck and tail; docs/depth.md section 2)
+DEFAULT_DEEP_SWEEP = np.linspace(0.025, 0.05, 6)
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -91,10 +94,20 @@ def _warp_to(terms: tuple[list, list], z: np.ndarray, other: CameraModel,
     return cv2.remap(other_grey, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), inside
 
 
+def shift_px(cam: CameraModel, other: CameraModel, x: float, y: float, z0: float, z1: float) -> float:
+    """Pixels the point of the camera's pixel (x, y) moves in ``other`` between depths z0 and z1."""
+    terms = _ray_terms(cam, np.array([[x]], np.float32), np.array([[y]], np.float32), other)
+    uv = []
+    for z in (z0, z1):
+        q = [terms[0][i] * np.float32(z) + terms[1][i] for i in range(3)]
+        uv.append(np.array([(other.K[0, 0] * q[0] + other.K[0, 1] * q[1]) / q[2], other.K[1, 1] * q[1] / q[2]]).ravel())
+    return float(np.hypot(*(uv[1] - uv[0])))
+
+
 def refine_depth_photo(depth: np.ndarray, cam: CameraModel, image: np.ndarray,
                        neighbours: list[tuple[CameraModel, np.ndarray]], offsets_m: np.ndarray | None = None,
-                       window_px: int = 7, min_ncc: float = 0.6, median_px: int = 5,
-                       spread_px: float = 12.0) -> tuple[np.ndarray, np.ndarray]:
+                       window_px: int = 7, min_ncc: float = 0.4, median_px: int = 5,
+                       spread_px: float = 12.0, deep_offsets_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refine a depth map by a sweep of offsets around it, scored by NCC with neighbour images.
 
     Args:
@@ -106,12 +119,21 @@ def refine_depth_photo(depth: np.ndarray, cam: CameraModel, image: np.ndarray,
             0.008, 21)`` around a hull: the surface is behind it). Default ``DEFAULT_SWEEP`` times
             the median depth: from 0.5 % in front to 2 % behind, in 26 steps.
         window_px: NCC window side, odd (5 or 7).
-        min_ncc: the best hypothesis is kept where its score is at least this.
+        min_ncc: the best hypothesis is kept where its score is at least this (0.4: with the
+            best n-1 of n neighbours and the spread below, 0.6 left more of the hull's own depth
+            on dinoSR, docs/depth.md section 2).
         median_px: the chosen offsets are median-filtered over this window (0: not), against
             isolated wrong picks.
         spread_px: the kept offsets are spread to the pixels around them by a normalised
             Gaussian of this sigma (0: not): the surface moves as a whole instead of tearing
             (a depth jump) between kept and unkept pixels.
+        deep_offsets_m: (D,) further offsets, increasing, beyond the last of ``offsets_m``, swept
+            with them when they move the neighbours' samples (the median over the neighbours, at
+            the depth's mean pixel and median depth) by ``window_px`` or more past the end of
+            ``offsets_m``: the surface of a concavity a hull fills lies deeper, but hypotheses
+            within a window of the near ones only add chances of a wrong pick on flat or striped
+            windows (docs/depth.md section 2). Default, with the default ``offsets_m``:
+            ``DEFAULT_DEEP_SWEEP`` times the median depth (2.5 to 5 % behind in 6 steps); else none.
 
     Returns:
         ((H, W) float32 refined depth, 0 where ``depth`` is 0; (H, W) float32 confidence in
@@ -119,12 +141,15 @@ def refine_depth_photo(depth: np.ndarray, cam: CameraModel, image: np.ndarray,
     """
     depth = np.asarray(depth, np.float32)
     if offsets_m is None:
-        offsets_m = DEFAULT_SWEEP * (float(np.median(depth[depth > 0])) if (depth > 0).any() else 1.0)
-    offsets = np.asarray(offsets_m, np.float32).ravel()
+        z_med = float(np.median(depth[depth > 0])) if (depth > 0).any() else 1.0
+        offsets_m = DEFAULT_SWEEP * z_med
+        deep_offsets_m = DEFAULT_DEEP_SWEEP * z_med if deep_offsets_m is None else deep_offsets_m
+    n_near = len(np.ravel(offsets_m))
+    offsets = np.r_[np.ravel(offsets_m), np.ravel(deep_offsets_m) if deep_offsets_m is not None else []].astype(np.float32)
     if depth.ndim != 2 or (depth.shape[1], depth.shape[0]) != tuple(cam.image_size_wh):
         raise ValueError(f"depth {depth.shape} does not match camera {cam.name} {cam.image_size_wh}")
     if len(offsets) < 3 or np.any(np.diff(offsets) <= 0):
-        raise ValueError(f"offsets_m must be 3 or more increasing values, got {offsets}")
+        raise ValueError(f"offsets_m must be 3 or more increasing values (then deep_offsets_m), got {offsets}")
     if not neighbours:
         raise ValueError("refine_depth_photo needs at least one neighbour")
     if window_px % 2 == 0 or window_px < 3:
@@ -134,6 +159,13 @@ def refine_depth_photo(depth: np.ndarray, cam: CameraModel, image: np.ndarray,
     if not valid.any():
         return depth.copy(), conf
     ys, xs = np.nonzero(valid)
+    if len(offsets) > n_near:
+        # the deep offsets only where they move the neighbours' samples by a window or more past
+        # the near sweep's end: within a window the NCC cannot tell them from the near ones
+        x_c, y_c, z_c = float(xs.mean()), float(ys.mean()), float(np.median(depth[valid]))
+        moves = [shift_px(cam, c, x_c, y_c, z_c + offsets[n_near - 1], z_c + offsets[-1]) for c, _ in neighbours]
+        if float(np.median(moves)) < window_px:
+            offsets = offsets[:n_near]
     r = window_px
     y0, y1 = max(0, ys.min() - r), min(depth.shape[0], ys.max() + r + 1)
     x0, x1 = max(0, xs.min() - r), min(depth.shape[1], xs.max() + r + 1)
