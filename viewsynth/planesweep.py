@@ -23,7 +23,7 @@ import numpy as np
 from viewsynth.camera import CameraModel
 
 MIN_TEXTURE_STD = 2.0  # grey levels: a flatter window says nothing about depth
-DEFAULT_SWEEP = np.linspace(-0.005, 0.02, 26)  # offsets per unit of median depth (hull: behind)
+DEFAULT_SWEEP = np.linspace(-0.005, 0.02, 21)  # offsets per unit of median depth (hull: behind), 0.125 % steps
 # further behind, where the rig resolves it: a concavity the hull fills hides the surface deeper
 # (dinoSR's neck and tail; docs/depth.md section 2)
 DEFAULT_DEEP_SWEEP = np.linspace(0.025, 0.05, 6)
@@ -117,7 +117,7 @@ def refine_depth_photo(depth: np.ndarray, cam: CameraModel, image: np.ndarray,
         neighbours: 1 or more (camera, (H', W', 3) uint8 image) pairs.
         offsets_m: (S,) depth offsets to try, world units, increasing (e.g. ``np.linspace(-0.002,
             0.008, 21)`` around a hull: the surface is behind it). Default ``DEFAULT_SWEEP`` times
-            the median depth: from 0.5 % in front to 2 % behind, in 26 steps.
+            the median depth: from 0.5 % in front to 2 % behind, in 21 steps.
         window_px: NCC window side, odd (5 or 7).
         min_ncc: the best hypothesis is kept where its score is at least this (0.4: with the
             best n-1 of n neighbours and the spread below, 0.6 left more of the hull's own depth
