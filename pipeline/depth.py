@@ -36,8 +36,8 @@ UNIT_PARALLAX_PX = 0.05  # one depth unit moves a point by at most this much in 
 CONF_STRIDE_PX = 4  # the confidence's agreement term every 4 px (the render's mesh step)
 CONF_SCALE = 255  # depth/<cam>_conf.png = confidence x this
 MIN_MASK_COVER = 0.75  # a k = 0 hull covering less of the median mask is carved again with k = 1
-REFINE_NEIGHBOURS = 3  # the sweep scores the best 2 of 3 (one may be occluded)
-REFINE_CPU_S_PER_MPX = 8.0  # sweep CPU seconds per megapixel of a depth map's box (27 offsets, 3 neighbours: 1.56x the work of 26 and 2, 4.3 s/Mpx on the test sphere in ec8033a, so 6.7, and a margin)
+REFINE_NEIGHBOURS = 2
+REFINE_CPU_S_PER_MPX = 5.0  # sweep CPU seconds per megapixel of a depth map's box (27 offsets, 2 neighbours; 4.3 s/Mpx measured with 26 on the test sphere, ec8033a)
 REFINE_MAX_DEG = 50.0  # a neighbour farther than this (at the subject) sees another side: no NCC match (a ring's second neighbour, ~46 deg, still matches: docs/depth.md section 2)
 
 

@@ -83,12 +83,15 @@ def test_refinement_pairs_cameras_with_near_neighbours_only(scene8):
     flat = ring(6, elevations_deg=(0.0,), step_deg=12.0)
     flat_depth = {c: sphere_view(cam)[1] for c, cam in flat.items()}
     plan = refine_plan(flat, flat_depth, {c: images["c0"] for c in flat})
-    assert plan["c0"] == ["c1", "c2", "c3"] and plan["c3"][:2] in (["c2", "c4"], ["c4", "c2"])
-    assert all(len(v) == 3 for v in plan.values())
+    assert plan["c0"] == ["c1", "c2"] and plan["c3"] in (["c2", "c4"], ["c4", "c2"])
+    assert all(len(v) == 2 for v in plan.values())
     # at the subject, with 40 degrees of elevation between neighbours: the camera of the same
     # elevation 24 degrees of azimuth away is 26 degrees away, the next one down or up 47, both
     # within REFINE_MAX_DEG; the next of the same elevation (51) and the rest (60, 78) are not
     assert 47.2 < REFINE_MAX_DEG < 50.7
     plan = refine_plan(close, close_depth, {c: images["c0"] for c in close})
-    assert plan == {"c0": ["c2", "c1"], "c1": ["c3", "c0", "c2"], "c2": ["c0", "c4", "c1"], "c3": ["c1", "c5", "c2"],
-                    "c4": ["c2", "c3", "c5"], "c5": ["c3", "c4"]}
+    # c1 and c4 have two cameras at 47 degrees (one up, one down): either is the second
+    assert {c: v for c, v in plan.items() if c not in ("c1", "c4")} == {
+        "c0": ["c2", "c1"], "c2": ["c0", "c4"], "c3": ["c1", "c5"], "c5": ["c3", "c4"]}
+    assert plan["c1"][0] == "c3" and plan["c1"][1] in ("c0", "c2")
+    assert plan["c4"][0] == "c2" and plan["c4"][1] in ("c3", "c5")
