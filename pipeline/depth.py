@@ -38,6 +38,7 @@ CONF_SCALE = 255  # depth/<cam>_conf.png = confidence x this
 MIN_MASK_COVER = 0.75  # a k = 0 hull covering less of the median mask is carved again with k = 1
 REFINE_NEIGHBOURS = 2
 REFINE_CPU_S_PER_MPX = 5.0  # sweep CPU seconds per megapixel of a depth map's box (27 offsets, 2 neighbours; 4.3 s/Mpx measured with 26 on the test sphere, ec8033a)
+REFINE_MIN_SHIFT_PX = 7.0  # the NCC window: a sweep moving the neighbours' samples less than this is not run
 REFINE_MAX_DEG = 50.0  # a neighbour farther than this (at the subject) sees another side: no NCC match (a ring's second neighbour, ~46 deg, still matches: docs/depth.md section 2)
 
 
@@ -184,7 +185,8 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
         plan = refine_plan(pins, depths, images)
         cost = REFINE_CPU_S_PER_MPX * sum(box_mpx(depths[c]) for c in plan) / max(1, min(len(plan), default_threads()))
         if not plan:
-            log.info("depth refinement skipped: no camera has a neighbour within %.0f deg", REFINE_MAX_DEG)
+            log.info("depth refinement skipped: no camera has a neighbour within %.0f deg whose samples the "
+                     "sweep moves by %.0f px or more", REFINE_MAX_DEG, REFINE_MIN_SHIFT_PX)
         elif budget_s is not None and cost > budget_s:
             log.info("depth refinement skipped: about %.0f s for %d cameras, over the %.0f s budget",
                      cost, len(plan), budget_s)
@@ -215,19 +217,27 @@ def refine_plan(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
                 images: dict[str, np.ndarray]) -> dict[str, list[str]]:
     """camera id -> its ``REFINE_NEIGHBOURS`` nearest cameras by angle at its subject (the
     depth's centroid pixel at its median depth), within ``REFINE_MAX_DEG``; a camera with none
-    is left out."""
+    is left out, and so is one whose neighbours see the sweep's whole range move their samples
+    by under ``REFINE_MIN_SHIFT_PX`` (median over them): there the sweep cannot tell its
+    hypotheses apart (the sim's arc, 7 degrees apart: 2-5 px, and its refined subject was 0.2 dB
+    worse than the hull's; dinoSparseRing: 32-59 px)."""
+    from viewsynth.planesweep import DEFAULT_SWEEP, shift_px
+
     plan = {}
     for c, d in depths.items():
         ys, xs = np.nonzero(d > 0)
         if c not in images or len(xs) == 0:
             continue
         cam = cameras[c]
-        ray = np.linalg.inv(cam.K) @ np.array([xs.mean(), ys.mean(), 1.0]) * float(np.median(d[ys, xs]))
+        z = float(np.median(d[ys, xs]))
+        ray = np.linalg.inv(cam.K) @ np.array([xs.mean(), ys.mean(), 1.0]) * z
         at = cam.R.T @ (ray - cam.t)
         ang = {o: vector_angle_deg(cam.center - at, cameras[o].center - at)
                for o in cameras if o != c and o in images}
         near = [o for o in sorted(ang, key=ang.get) if ang[o] <= REFINE_MAX_DEG][:REFINE_NEIGHBOURS]
-        if near:
+        moves = [shift_px(cam, cameras[o], float(xs.mean()), float(ys.mean()), z * (1 + DEFAULT_SWEEP[0]),
+                          z * (1 + DEFAULT_SWEEP[-1])) for o in near]
+        if near and float(np.median(moves)) >= REFINE_MIN_SHIFT_PX:
             plan[c] = near
     return plan
 

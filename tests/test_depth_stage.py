@@ -72,8 +72,10 @@ def test_no_usable_camera_is_a_depth_error(scene8):
         compute_depth(cams, {c: np.zeros_like(m) for c, m in masks.items()})
 
 
-def test_refinement_pairs_cameras_with_near_neighbours_only(scene8):
-    from pipeline.depth import REFINE_MAX_DEG, refine_plan
+def test_refinement_pairs_cameras_with_near_neighbours_only(scene8, monkeypatch):
+    import pipeline.depth as stage
+    from pipeline.depth import REFINE_MAX_DEG, REFINE_MIN_SHIFT_PX, refine_plan
+    from viewsynth.planesweep import DEFAULT_SWEEP, shift_px
 
     cams, masks, true_depth = scene8  # 8 cameras 45 degrees apart in azimuth (elevations +-20)
     images = {c: np.zeros((*m.shape, 3), np.uint8) for c, m in masks.items()}
@@ -82,6 +84,15 @@ def test_refinement_pairs_cameras_with_near_neighbours_only(scene8):
     close_depth = {c: sphere_view(cam)[1] for c, cam in close.items()}
     flat = ring(6, elevations_deg=(0.0,), step_deg=12.0)
     flat_depth = {c: sphere_view(cam)[1] for c, cam in flat.items()}
+    # at 400x300 the flat ring's sweep moves a neighbour's samples by a few pixels only: not run
+    d = flat_depth["c0"]
+    ys, xs = np.nonzero(d > 0)
+    z = float(np.median(d[ys, xs]))
+    moves = [shift_px(flat["c0"], flat[o], float(xs.mean()), float(ys.mean()), z * (1 + DEFAULT_SWEEP[0]),
+                      z * (1 + DEFAULT_SWEEP[-1])) for o in ("c1", "c2")]
+    assert 1.0 < np.median(moves) < REFINE_MIN_SHIFT_PX
+    assert refine_plan(flat, flat_depth, {c: images["c0"] for c in flat}) == {}
+    monkeypatch.setattr(stage, "REFINE_MIN_SHIFT_PX", 0.0)  # the angles alone from here on
     plan = refine_plan(flat, flat_depth, {c: images["c0"] for c in flat})
     assert plan["c0"] == ["c1", "c2"] and plan["c3"] in (["c2", "c4"], ["c4", "c2"])
     assert all(len(v) == 2 for v in plan.values())
