@@ -312,7 +312,12 @@ def subject_box(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray], v
     half = 4.0 * sorted(halves)[-2 if len(halves) > 2 else -1]
     grid = VoxelGrid.around(centre - half, centre + half, voxels)
     use = {r[0]: cameras[r[0]] for r in rays}
-    inside = carve(grid, use, masks, auto_k(len(use)) if k is None else int(k), sdf_px=sdf_px) > 0
+    # in every camera's frustum first: with few cameras, the cones of two can cross outside a
+    # third's frame, where it does not vote (the sim's 3-camera arc: a 5 m box there, out of view)
+    kk = auto_k(len(use)) if k is None else int(k)
+    inside = carve(grid, use, masks, kk, min_views=len(use), sdf_px=sdf_px) > 0
+    if not inside.any():
+        inside = carve(grid, use, masks, kk, sdf_px=sdf_px) > 0
     if not inside.any() and k is not None and int(k) < auto_k(len(use)):  # one bad mask empties a k = 0 carve
         inside = carve(grid, use, masks, auto_k(len(use)), sdf_px=sdf_px) > 0
     if not inside.any():
