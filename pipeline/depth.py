@@ -21,12 +21,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.shotdir import ShotDir, read_json, write_json
+from pipeline.shotdir import ShotDir, read_json
 from viewsynth import imageio
-from viewsynth.camera import CameraModel, vector_angle_deg, write_atomic
+from viewsynth.camera import CameraModel, vector_angle_deg
+from viewsynth.hull import (
+    CameraIssue,
+    auto_k,
+    hull_confidence,
+    hull_consistency,
+    hull_depth,
+    screen_masks,
+    silhouette_distance_px,
+    visual_hull,
+)
 from viewsynth.parallel import default_threads
-from viewsynth.hull import (CameraIssue, auto_k, hull_confidence, hull_consistency, hull_depth, screen_masks,
-                            silhouette_distance_px, visual_hull)
 
 log = logging.getLogger("freezeframe.depth")
 
@@ -235,9 +243,11 @@ def refine_plan(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
         ang = {o: vector_angle_deg(cam.center - at, cameras[o].center - at)
                for o in cameras if o != c and o in images}
         near = [o for o in sorted(ang, key=ang.get) if ang[o] <= REFINE_MAX_DEG][:REFINE_NEIGHBOURS]
+        if not near:
+            continue
         moves = [shift_px(cam, cameras[o], float(xs.mean()), float(ys.mean()), z * (1 + DEFAULT_SWEEP[0]),
                           z * (1 + DEFAULT_SWEEP[-1])) for o in near]
-        if near and float(np.median(moves)) >= REFINE_MIN_SHIFT_PX:
+        if float(np.median(moves)) >= REFINE_MIN_SHIFT_PX:
             plan[c] = near
     return plan
 
@@ -284,16 +294,14 @@ def write_depth(shot: ShotDir, result: ShotDepth) -> list[Path]:
     with depth (the JSON last: a reader that finds it finds both images)."""
     written = []
     for c, d in result.depths.items():
-        q = quantised(d, result.unit_m)
-        write_atomic(shot.depth(c), imageio.encode_image(q, ".png"))
         conf = np.clip(np.round(result.confs[c] * CONF_SCALE), 0, 255).astype(np.uint8)
-        write_atomic(shot.depth_conf(c), imageio.encode_image(conf, ".png"))
         w, h = result.cameras[c].image_size_wh
-        write_json(shot.depth_json(c), {"depth_unit_m": result.unit_m, "conf_scale": CONF_SCALE,
-                                        "size_wh": [w, h], "source": "hull+photo" if c in result.refined else "hull",
-                                        "k": result.k, "hull_cameras": sorted(result.depths),
-                                        "left_out": {i.camera: i.reason for i in result.issues}})
-        written += [shot.depth(c), shot.depth_conf(c), shot.depth_json(c)]
+        written += shot.write_depth(c, imageio.encode_image(quantised(d, result.unit_m), ".png"),
+                                    imageio.encode_image(conf, ".png"),
+                                    {"depth_unit_m": result.unit_m, "conf_scale": CONF_SCALE,
+                                     "size_wh": [w, h], "source": "hull+photo" if c in result.refined else "hull",
+                                     "k": result.k, "hull_cameras": sorted(result.depths),
+                                     "left_out": {i.camera: i.reason for i in result.issues}})
     return written
 
 
