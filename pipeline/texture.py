@@ -124,10 +124,7 @@ class NeighbourMasks:
             m = proxy_mask(geometry, cam, image.shape[1::-1])
             if m is None:
                 m = segment_image(image, segmenter, geometry, cam).mask
-        with self.lock:
-            if len(self.items) >= self.max_items:
-                self.items.pop(next(iter(self.items)))
-            self.items[key] = m
+        self.put(shot_dir, cam, m)
         return m
 
 
