@@ -228,8 +228,7 @@ def composite_subject(background: np.ndarray, subject) -> np.ndarray:
     roi = background[y0:y1, x0:x1]
     # OpenCV's saturating arithmetic rounds as the float expression + 0.5 did
     under = cv2.multiply(roi, keep, dtype=cv2.CV_32F)
-    roi[...] = cv2.add(under, subject.rgb[y0:y1, x0:x1], dtype=cv2.CV_8U) if subject.rgb.dtype == np.uint8 \
-        else cv2.add(under, subject.rgb[y0:y1, x0:x1].astype(np.float32), dtype=cv2.CV_8U)
+    roi[...] = cv2.add(under, subject.rgb[y0:y1, x0:x1], dtype=cv2.CV_8U)  # uint8 or float colour alike
     return background
 
 
