@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import datetime as dt
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -115,8 +116,8 @@ class ProcessConfig:
 def main(args: ProcessConfig) -> int:
     from nodes.renderer import RerunRenderLog
     from pipeline.geometry import process_shot
-    from pipeline.render import PROXY_ALIASES, render_shot
-    from pipeline.texture import NeighbourMasks, texture_camera
+    from pipeline.render import PROXY_ALIASES, render_shot, start_depth
+    from pipeline.texture import NeighbourMasks, finish_textures, segment_camera
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
     from viewsynth.sfm import SfMError
@@ -153,18 +154,24 @@ def main(args: ProcessConfig) -> int:
         print(f"geometry: cameras not registered, left out: {', '.join(geometry.dropped)}", flush=True)
     texture_seconds = {}
     masks = NeighbourMasks()
-    for cam in tqdm(geometry.order, desc="textures", unit="camera"):
-        out = texture_camera(shot_dir, cam, geometry, segmenter, masks=masks)
-        texture_seconds[cam] = out["stages_s"]
-    # Depth on a ring of few cameras (Pose2Sim, 90 degrees apart) draws over the room built from
-    # the masks: one background plane per camera leaves most of an in-between view empty.
     proxies = args.proxies
-    print(f"rendering with {proxies} proxies ({geometry.layout} rig)", flush=True)
-    bar = tqdm(desc="rendering", unit="frame")
-    result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, proxies=proxies,
-                         observer=RerunRenderLog(rec) if rec is not None else None,
-                         progress=lambda done, total: (setattr(bar, "total", total), bar.update(done - bar.n)))
-    bar.close()
+    segmented = [segment_camera(shot_dir, cam, geometry, segmenter, masks=masks)
+                 for cam in tqdm(geometry.order, desc="segmentation", unit="camera")]
+    with ThreadPoolExecutor(1, thread_name_prefix="depth") as pool:
+        # the hull needs the masks, not the backgrounds: it is carved while they are inpainted
+        depth = (start_depth(pool, shot_dir, geometry, {s.cam: (s.image, s.alpha_u8) for s in segmented})
+                 if PROXY_ALIASES.get(proxies, proxies) in ("depth", "auto") else None)
+        for s in tqdm(segmented, desc="textures", unit="camera"):
+            out = finish_textures(shot_dir, s, segmenter, masks=masks)
+            texture_seconds[s.cam] = out["stages_s"]
+        # Depth on a ring of few cameras (Pose2Sim, 90 degrees apart) draws over the room built from
+        # the masks: one background plane per camera leaves most of an in-between view empty.
+        print(f"rendering with {proxies} proxies ({geometry.layout} rig)", flush=True)
+        bar = tqdm(desc="rendering", unit="frame")
+        result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, proxies=proxies,
+                             observer=RerunRenderLog(rec) if rec is not None else None, depth=depth,
+                             progress=lambda done, total: (setattr(bar, "total", total), bar.update(done - bar.n)))
+        bar.close()
     if result["proxies"] != PROXY_ALIASES.get(proxies, proxies) and proxies != "auto":
         print(f"rendered with {result['proxies']} proxies instead: {result['depth'].get('error')}", flush=True)
     for issue in (result.get("depth") or {}).get("issues", []):

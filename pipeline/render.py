@@ -12,7 +12,7 @@ import copy
 import logging
 import time
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Protocol
 
@@ -29,7 +29,8 @@ from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
 from viewsynth.hull import CameraIssue
 from viewsynth.parallel import thread_map
 from viewsynth.path import VirtualPath, make_path
-from viewsynth.render import FramePlan, Renderer, SourceView, enclose_masks, plan_frame, prepare_source
+from viewsynth.render import (FramePlan, Renderer, SourceView, enclose_masks, plan_frame, prepare_source,
+                              undistort_foreground)
 from viewsynth.scene import ShotGeometry
 from viewsynth.textures import Textures
 
@@ -319,6 +320,7 @@ def render_shot(
     observer: RenderObserver | None = None,
     progress=None,
     textures: dict[str, dict[str, np.ndarray]] | None = None,
+    depth: Future | None = None,
 ) -> dict:
     """Render the shot's bullet-time video.
 
@@ -359,6 +361,9 @@ def render_shot(
         progress: callable ``(done, total)`` or None.
         textures: cameras' textures already decoded (``texture_arrays``), e.g. from the texture
             messages as they came in; the others are read from ``textures/``.
+        depth: the depth stage already started on the cameras' foregrounds (``start_depth``,
+            while their backgrounds were inpainted), a future of ``pipeline.depth.ShotDepth``;
+            None: computed here. Used when it has every camera rendered.
 
     Returns:
         ``{"shot", "video", "frame_count", "fps", "size_wh", "cameras", "stages_s": {"depth", "path",
@@ -418,7 +423,7 @@ def render_shot(
     depth_sources, depth_info, t_depth = None, None, 0.0
     if proxies == "depth":
         t0 = time.perf_counter()
-        depth_sources, depth_info = depth_proxies(shot_dir, sources, depth_refine, observer)
+        depth_sources, depth_info = depth_proxies(shot_dir, sources, depth_refine, observer, early=depth)
         t_depth = time.perf_counter() - t0
         if depth_sources is None:
             proxies = "cylinder"
@@ -520,13 +525,14 @@ def subject_engine(engine: str, depth: bool) -> str:
         raise RenderInputError(str(exc)) from exc
 
 
-def depth_proxies(shot_dir: Path, sources: dict[str, SourceView],
-                  refine: bool = False, observer: RenderObserver | None = None) -> tuple[dict | None, dict]:
+def depth_proxies(shot_dir: Path, sources: dict[str, SourceView], refine: bool = False,
+                  observer: RenderObserver | None = None, early: Future | None = None) -> tuple[dict | None, dict]:
     """The depth stage (``pipeline.depth.shot_depth``) and a ``DepthSource`` per camera with depth.
 
     The hull is carved from the sources' masks (the textures' alpha remapped into their
     undistorted pinhole cameras) in those cameras, and the depth maps are drawn there: the
-    meshes carry the sources' colour-matched textures.
+    meshes carry the sources' colour-matched textures. ``early`` (``start_depth``'s future) is
+    the stage already run on the same cameras; it is used when its cameras are the sources'.
 
     Returns:
         (camera id -> ``DepthSource``, or None when no camera is usable: the caller falls back to
@@ -539,11 +545,16 @@ def depth_proxies(shot_dir: Path, sources: dict[str, SourceView],
     pins = {c: s.cam for c, s in sources.items()}
     images = {c: unpremultiply(s.fg4) for c, s in sources.items()}
     try:
-        # carved in the sources' undistorted pinhole cameras, with their remapped masks: the
-        # carve's projection is then separable (a lens model sent every voxel through
-        # cv2.projectPoints: 16 of 31 s on Pose2Sim)
-        sd = shot_depth(shot_dir, pins, {c: s.fg4[..., 3] for c, s in sources.items()}, images=images,
-                        refine=refine, budget_s=DEPTH_REFINE_BUDGET_S, draw_cameras=pins)
+        sd = early.result() if early is not None else None
+        if sd is not None and not same_cameras(sd, pins):
+            log.info("depth: the stage started early has other cameras; computing it again")
+            sd = None
+        if sd is None:
+            # carved in the sources' undistorted pinhole cameras, with their remapped masks: the
+            # carve's projection is then separable (a lens model sent every voxel through
+            # cv2.projectPoints: 16 of 31 s on Pose2Sim)
+            sd = shot_depth(shot_dir, pins, {c: s.fg4[..., 3] for c, s in sources.items()}, images=images,
+                            refine=refine, budget_s=DEPTH_REFINE_BUDGET_S, draw_cameras=pins)
     except DepthError as exc:
         log.warning("depth proxies unusable, rendering with the cylinder: %s", exc)
         return None, {"error": str(exc)}
@@ -568,6 +579,48 @@ def depth_proxies(shot_dir: Path, sources: dict[str, SourceView],
         log.warning("depth proxies unusable (no camera with depth), rendering with the cylinder")
         return None, {**info, "error": "no camera with depth"}
     return out, info
+
+
+def start_depth(pool: Executor, shot_dir: str | Path, geometry: ShotGeometry,
+                foregrounds: dict[str, tuple[np.ndarray, np.ndarray]], refine: bool = DEPTH_REFINE) -> Future:
+    """Start the depth stage on ``pool`` from the cameras' segmentation alone, for
+    ``render_shot(depth=...)``: the hull needs the masks, not the inpainted backgrounds, so it
+    can be carved while those are made.
+
+    Args:
+        foregrounds: camera id -> ((H, W, 3) uint8 photo, (H, W) uint8 alpha 0..255), the same
+            alpha the camera's foreground texture will carry (``viewsynth.textures.make_textures``).
+
+    Returns:
+        a future of ``pipeline.depth.ShotDepth`` (raising ``DepthError`` as ``shot_depth``) in
+        the cameras and masks ``render_shot`` would use: the textures' undistorted pinhole cameras.
+        Its images are not colour-matched (only the refinement's NCC sees them, and NCC is
+        insensitive to a gain).
+    """
+    from pipeline.depth import shot_depth
+
+    def run():
+        pins, alphas, images = {}, {}, {}
+        for c, (rgb, alpha) in foregrounds.items():
+            cam = camera_for_image(geometry.cameras[c], alpha.shape[::-1])
+            pins[c], fg4, _ = undistort_foreground(cam, rgb, alpha)
+            alphas[c], images[c] = fg4[..., 3], unpremultiply(fg4)
+        return shot_depth(shot_dir, pins, alphas, images=images, refine=refine, budget_s=DEPTH_REFINE_BUDGET_S,
+                          draw_cameras=pins)
+
+    return pool.submit(run)
+
+
+def same_cameras(sd, pins: dict[str, CameraModel]) -> bool:
+    """The depth stage's result covers exactly these cameras, with their intrinsics and poses."""
+    have = set(sd.depths) | {i.camera for i in sd.issues}
+    if have != set(pins):
+        return False
+    for c, cam in sd.cameras.items():
+        if c in pins and not (np.allclose(cam.K, pins[c].K) and np.allclose(cam.R, pins[c].R)
+                              and np.allclose(cam.t, pins[c].t) and tuple(cam.image_size_wh) == tuple(pins[c].image_size_wh)):
+            return False
+    return True
 
 
 def unpremultiply(fg4: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ from viewsynth.segment import (
     make_segmenter,
     segment_image,
 )
-from viewsynth.textures import encode_textures, make_textures
+from viewsynth.textures import encode_textures, make_textures, to_u8
 
 log = logging.getLogger("freezeframe.texture")
 
@@ -147,18 +147,63 @@ def texture_camera(shot_dir: str | Path, cam: str, geometry_or_None: ShotGeometr
     """
     if inpaint not in METHODS:
         raise ValueError(f"unknown inpainting method {inpaint!r}; one of {', '.join(METHODS)}")
-    shot_dir = Path(shot_dir)
-    shot = ShotDir(shot_dir)
     masks = masks if masks is not None else NeighbourMasks()
+    segmented = segment_camera(shot_dir, cam, geometry_or_None, segmenter, feather_px=feather_px, masks=masks)
+    return finish_textures(shot_dir, segmented, segmenter, inpaint=inpaint, neighbours=neighbours,
+                           hole_dilate_px=hole_dilate_px, write=write, masks=masks)
+
+
+@dataclasses.dataclass
+class SegmentedCamera:
+    """One camera's photo and segmentation, before its background is inpainted.
+
+    Attributes:
+        cam: the camera id; image: (H, W, 3) uint8 RGB, its ``frames/<cam>.jpg``.
+        seg: the segmenter's ``viewsynth.segment.Segmentation``.
+        geometry: the shot's geometry, or None when there is none or it lacks this camera.
+    """
+
+    cam: str
+    image: np.ndarray
+    seg: object
+    geometry: ShotGeometry | None
+
+    @property
+    def alpha_u8(self) -> np.ndarray:
+        """(H, W) uint8: the alpha the camera's foreground texture carries."""
+        return to_u8(self.seg.alpha)
+
+
+def segment_camera(shot_dir: str | Path, cam: str, geometry_or_None: ShotGeometry | None, segmenter,
+                   feather_px: float | None = None, masks: NeighbourMasks | None = None) -> SegmentedCamera:
+    """The first half of ``texture_camera``: read and segment one camera's frame, and keep what its
+    neighbours must not copy in ``masks`` (its background hole, when it is more than the mask).
+
+    The hull needs only this of every camera (``pipeline.render.start_depth``)."""
+    shot = ShotDir(shot_dir)
     image = read_rgb(shot.frame_jpg(cam))
     geometry = geometry_or_None
     if geometry is not None and cam not in geometry.cameras:
         log.info("camera %s is not registered in the geometry; texturing it without", cam)
         geometry = None
     seg = segment_image(image, segmenter, geometry, cam, feather_px=feather_px)
+    if seg.hole is not None and masks is not None:  # the neighbours copy nothing of it either (the stored mask is the subject's)
+        masks.put(Path(shot_dir), cam, np.clip(seg.hole * 255 + 0.5, 0, 255).astype(np.uint8))
+    return SegmentedCamera(cam, image, seg, geometry)
+
+
+def finish_textures(shot_dir: str | Path, segmented: SegmentedCamera, segmenter, inpaint: str = "multiview",
+                    neighbours: int = DEFAULT_NEIGHBOURS, hole_dilate_px: int = DEFAULT_HOLE_DILATE_PX,
+                    write: bool = True, masks: NeighbourMasks | None = None) -> dict:
+    """The second half of ``texture_camera``: inpaint the segmented camera's background, make and
+    write its textures; returns what ``texture_camera`` does."""
+    if inpaint not in METHODS:
+        raise ValueError(f"unknown inpainting method {inpaint!r}; one of {', '.join(METHODS)}")
+    shot_dir = Path(shot_dir)
+    shot = ShotDir(shot_dir)
+    masks = masks if masks is not None else NeighbourMasks()
+    cam, image, seg, geometry = segmented.cam, segmented.image, segmented.seg, segmented.geometry
     t0 = time.perf_counter()
-    if seg.hole is not None:  # the neighbours copy nothing of it either (the stored mask is the subject's)
-        masks.put(shot_dir, cam, np.clip(seg.hole * 255 + 0.5, 0, 255).astype(np.uint8))
     hole = hole_from_mask(seg.mask if seg.hole is None else seg.hole, hole_dilate_px)
     sources, plane, camera = [], None, None
     if inpaint == "multiview" and geometry is not None:

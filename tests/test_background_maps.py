@@ -3,7 +3,9 @@
 A cell interpolated bilinearly from its four nodes is off by at most ``step^2 / 8 (max |f_xx|
 + max |f_yy|)`` over the cell (the tensor-product linear interpolation bound); here the second
 derivatives come from the exact full-resolution map (1 px second differences). Cells a crease
-passes through (floor/wall, the source's frame border, the plane's horizon) must be exact.
+passes through (floor/wall, the plane's horizon) must be exact. The source's frame border is no
+crease: the maps run on past it, and the remap's constant border cuts them there, so the
+coarse and exact maps leave the frame within the bound of each other.
 """
 
 from __future__ import annotations
@@ -47,10 +49,15 @@ def _cell_max(a, s):
     return p.reshape(gh, s, gw, s).max(axis=(1, 3))
 
 
-def _check_against_exact(exact, virtual, step=BG_MAP_STEP_PX):
+def _in_frame(x, y, w, h, margin):
+    return (x > -margin) & (x < w - 1 + margin) & (y > -margin) & (y < h - 1 + margin)
+
+
+def _check_against_exact(exact, virtual, step=BG_MAP_STEP_PX, frames_wh=None):
     """Coarse vs exact maps: the validity is the same, cells with a crease are exact and the others
     are within their bilinear bound; returns (max error px, fraction of pixels computed exactly,
-    number of crease cells)."""
+    number of crease cells). With ``frames_wh`` the bound holds where the exact map lands within
+    ``step`` px of the image, and elsewhere the coarse map lands outside the image too."""
     calls = []
 
     def counted(xs, ys):
@@ -58,13 +65,19 @@ def _check_against_exact(exact, virtual, step=BG_MAP_STEP_PX):
         return exact(xs, ys)
 
     wh = virtual.image_size_wh
-    coarse = coarse_maps(counted, wh, step)
+    coarse = coarse_maps(counted, wh, step, frames_wh=frames_wh)
     mx, my, lab = exact(*_full(virtual))
     worst, creases = 0.0, 0
     for k in range(len(lab)):
         valid = lab[k] > 0
         assert np.array_equal(coarse[k][..., 0] != INVALID_COORD, valid)
         err = np.where(valid, np.maximum(np.abs(coarse[k][..., 0] - mx[k]), np.abs(coarse[k][..., 1] - my[k])), 0.0)
+        if frames_wh is not None:
+            fw, fh = frames_wh[k]
+            far = valid & ~_in_frame(mx[k], my[k], fw, fh, step)
+            assert not np.any(_in_frame(coarse[k][..., 0], coarse[k][..., 1], fw, fh, 1)[far]), \
+                "a pixel the source does not see was interpolated into its frame"
+            err[far] = 0.0
         # a crease in the cell or one pixel around it: the labels are not all one
         lab_i = lab[k].astype(np.int16)
         lo = cv2.erode(lab_i, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
@@ -104,12 +117,26 @@ def _room_views():
 def test_room_coarse_maps_are_exact_at_the_creases_and_within_the_bilinear_bound_elsewhere():
     virtual, source = _room_views()
     _, _, lab = background_ray_maps(virtual, [source], [None], ROOM, *_full(virtual))
-    assert {0, 1, 2} <= set(np.unique(lab)), "the view must hold floor, wall and a part outside the source"
+    mx, my, lab = background_ray_maps(virtual, [source], [None], ROOM, *_full(virtual))
+    assert {1, 2} <= set(np.unique(lab)), "the view must hold floor and wall"
+    w, h = source.image_size_wh
+
+    def in_frame(x, y):
+        return (x > -1) & (x < w) & (y > -1) & (y < h)
+
+    out = (lab[0] > 0) & ~in_frame(mx[0], my[0])
+    assert 0.05 < out.mean() < 0.8, "the source's frame border must cross the view"
     worst, frac, creases = _check_against_exact(
-        lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), virtual)
+        lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), virtual, frames_wh=[(w, h)])
     assert creases > 20
     assert worst <= 2 * BG_MAP_TOL_PX  # the node estimate of the bound holds the tolerance to its own accuracy
     assert frac < 0.3, f"{frac:.0%} of the pixels computed exactly: the grid saves little"
+    # what the remap takes from the source: the same pixels but within the error of the frame's edge
+    coarse = coarse_maps(lambda xs, ys: background_ray_maps(virtual, [source], [None], ROOM, xs, ys), SIZE,
+                         frames_wh=[(w, h)])[0]
+    differ = in_frame(coarse[..., 0], coarse[..., 1]) != in_frame(mx[0], my[0])
+    edge_px = np.minimum(np.minimum(np.abs(mx[0] + 1), np.abs(mx[0] - w)), np.minimum(np.abs(my[0] + 1), np.abs(my[0] - h)))
+    assert np.all(edge_px[differ] <= worst + 1e-4)
 
 
 def test_plane_ray_maps_are_the_homography():
@@ -122,7 +149,8 @@ def test_plane_ray_maps_are_the_homography():
     p = np.stack([xs, ys, np.ones_like(xs)], -1) @ H.T
     u, v = p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]
     ok = lab[0] > 0
-    assert ok.mean() > 0.3 and not ok.all()
+    seen = ok & _in_frame(mx[0], my[0], *source.image_size_wh, 1)
+    assert seen.mean() > 0.3 and not seen.all()
     assert np.abs(mx[0][ok] - u[ok]).max() < 1e-3 and np.abs(my[0][ok] - v[ok]).max() < 1e-3
 
 
@@ -159,8 +187,11 @@ def test_plan_background_maps_are_the_exact_maps_to_the_fixed_point_step(proxy):
     m = cv2.convertMaps(p.bg[0][1], p.bg[0][2], cv2.CV_32FC2)[0]
     mx, my, lab = background_ray_maps(virtual, [source], [plane], r.room, *_full(virtual))
     ok = lab[0] > 0
-    assert np.array_equal(m[..., 0] > INVALID_COORD + 1, ok)
-    err = np.maximum(np.abs(m[..., 0] - mx[0]), np.abs(m[..., 1] - my[0]))[ok]
+    assert np.array_equal((m[..., 0] != INVALID_COORD) | (m[..., 1] != INVALID_COORD), ok)
+    near = ok & _in_frame(mx[0], my[0], w, h, BG_MAP_STEP_PX)  # elsewhere the remap takes nothing
+    assert not np.any(_in_frame(m[..., 0], m[..., 1], w, h, 1)[ok & ~near])
+    err = np.maximum(np.abs(m[..., 0] - mx[0]), np.abs(m[..., 1] - my[0]))[near]
+    assert near.mean() > 0.3
     assert err.max() <= 2 * BG_MAP_TOL_PX + 1.0 / 64.0 + 1e-4  # + half a fixed-point step (1/32 px)
 
 

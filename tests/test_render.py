@@ -384,6 +384,43 @@ def test_depth_proxies_draw_the_subject_where_it_is_and_the_cylinder_takes_over_
     assert "rendering with the cylinder" in caplog.text and Path(res["video"]).exists()
 
 
+def test_depth_started_before_the_backgrounds_is_the_one_rendered(tmp_path, scene, monkeypatch):
+    """``start_depth`` on the cameras' photos and alphas (what ``freezeframe process`` has before
+    it inpaints) gives the depth the render would compute, and the render takes it instead of
+    carving again; started on other cameras than the render's, it is computed again."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import pipeline.depth as pd
+    from pipeline.render import render_shot, start_depth
+    from pipeline.shotdir import ShotDir
+    from viewsynth.textures import to_u8
+
+    cams, data = scene
+    calls = []
+    compute = pd.compute_depth
+    monkeypatch.setattr(pd, "compute_depth", lambda *a, **k: calls.append(sorted(a[1])) or compute(*a, **k))
+    later = tmp_path / "later"
+    geo = _shot_folder(later, cams, data)
+    render_shot(later, n_frames=4, colour_match=False)
+    assert calls == [sorted(cams)]
+    early = tmp_path / "early"
+    _shot_folder(early, cams, data)
+    fg = {n: (img, to_u8(mask)) for n, (img, mask, _) in data.items()}
+    with ThreadPoolExecutor(1) as pool:
+        res = render_shot(early, n_frames=4, colour_match=False, depth=start_depth(pool, early, geo, fg))
+    assert calls == [sorted(cams)] * 2, "the render carved again"
+    assert res["depth"]["cameras"] == sorted(cams)
+    a, b = pd.read_depth(ShotDir(later), cams), pd.read_depth(ShotDir(early), cams)
+    for c in cams:
+        assert np.abs(a.depths[c] - b.depths[c]).max() <= a.unit_m and np.array_equal(a.depths[c] > 0, b.depths[c] > 0)
+    other = tmp_path / "other"
+    _shot_folder(other, cams, data)
+    fewer = dict(list(fg.items())[:-1])
+    with ThreadPoolExecutor(1) as pool:
+        res = render_shot(other, n_frames=4, colour_match=False, depth=start_depth(pool, other, geo, fewer))
+    assert calls[-2:] == [sorted(fewer), sorted(cams)] and res["depth"]["cameras"] == sorted(cams)
+
+
 def test_proxies_choice_reaches_the_render_from_the_cli(tmp_path, scene, capsys):
     from nodes.cli import main
 

@@ -229,7 +229,8 @@ def test_the_fitted_room_carries_a_photo_to_a_view_45_degrees_away_as_the_true_p
 
     def psnr(room):
         mx, my, lab = background_ray_maps(virtual, [src], [None], room, *_full(virtual))
-        ok = lab[0] > 0
+        w, h = src.image_size_wh
+        ok = (lab[0] > 0) & (mx[0] > -1) & (mx[0] < w) & (my[0] > -1) & (my[0] < h)  # the source sees it
         assert ok.mean() > 0.6  # the two views share most of the room
         out = cv2.remap(photo, mx[0], my[0], cv2.INTER_LINEAR).astype(np.float64)
         return 10 * np.log10(255.0**2 / np.mean((out - truth)[ok] ** 2))

@@ -116,19 +116,36 @@ def prepare_source(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray, bg_r
         fg_rgb, bg_rgb = apply_gain(fg_rgb, gain), apply_gain(bg_rgb, gain)
     bg3 = bg_rgb
     valid = np.full(alpha.shape, 255, np.uint8)
+    pin, fg4, maps = undistort_foreground(cam, fg_rgb, alpha, premultiplied)
+    if maps is not None:
+        bg3 = cv2.remap(bg3, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        valid = cv2.remap(valid, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return SourceView(pin, np.ascontiguousarray(bg3), valid, fg4, plane)
+
+
+def undistort_foreground(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray, premultiplied: bool = False):
+    """One camera's premultiplied RGBA foreground in its undistorted pinhole camera.
+
+    Args:
+        cam: the real camera (its image size must match).
+        fg_rgb: (H, W, 3) uint8 colours; alpha: (H, W) uint8 0..255 (255 = subject).
+        premultiplied: ``fg_rgb`` is already multiplied by alpha.
+
+    Returns:
+        (the pinhole camera (``cam`` itself without distortion), (H, W, 4) uint8 premultiplied
+        RGBA, the ``cv2.remap`` maps from the pinhole to the real image or None without distortion).
+    """
+    wh = cam.image_size_wh
     if premultiplied:
         fg4 = np.dstack([fg_rgb, alpha])
     else:
         a = alpha.astype(np.uint16)
         fg4 = np.dstack([((fg_rgb.astype(np.uint16) * a[..., None] + 127) // 255).astype(np.uint8), alpha])
-    pin = cam
-    if np.any(cam.dist != 0):
-        m1, m2 = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, wh, cv2.CV_16SC2)
-        bg3 = cv2.remap(bg3, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        valid = cv2.remap(valid, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        fg4 = cv2.remap(fg4, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        pin = CameraModel(cam.name, wh, cam.K, np.zeros(5), cam.R, cam.t)
-    return SourceView(pin, np.ascontiguousarray(bg3), valid, np.ascontiguousarray(fg4), plane)
+    if not np.any(cam.dist != 0):
+        return cam, np.ascontiguousarray(fg4), None
+    maps = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, wh, cv2.CV_16SC2)
+    fg4 = cv2.remap(fg4, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return CameraModel(cam.name, wh, cam.K, np.zeros(5), cam.R, cam.t), np.ascontiguousarray(fg4), maps
 
 
 # --------------------------------------------------------------------------- geometry
@@ -465,8 +482,12 @@ def cylinder_roi(cam: CameraModel, cyl: Cylinder, margin_px: int = 2) -> tuple[i
     return (x0, y0, x1, y1)
 
 
-def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Source pixel coordinates (float32 maps) of world points X (h, w, 3); invalid -> outside."""
+def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray,
+                 in_frame: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Source pixel coordinates (float32 maps) of world points X (h, w, 3) and where they are
+    valid: in front of ``src`` and, with ``in_frame``, inside its frame (else the maps keep the
+    coordinates outside it, which ``cv2.remap``'s constant border turns into nothing); not valid
+    -> ``INVALID_COORD``."""
     R, t = src.R, src.t  # by components, as in ``pixel_dirs``
     x, y, z = (R[i, 0] * X[..., 0] + R[i, 1] * X[..., 1] + R[i, 2] * X[..., 2] + t[i] for i in range(3))
     ok = valid & (z > 1e-9)
@@ -475,7 +496,7 @@ def _project_map(src: CameraModel, X: np.ndarray, valid: np.ndarray) -> tuple[np
     u = (K[0, 0] * x + K[0, 1] * y) * zi + K[0, 2]
     v = K[1, 1] * y * zi + K[1, 2]
     w, h = src.image_size_wh
-    inside = ok & (u > -1) & (u < w) & (v > -1) & (v < h)
+    inside = ok & (u > -1) & (u < w) & (v > -1) & (v < h) if in_frame else ok
     mx = np.where(inside, u, INVALID_COORD).astype(np.float32)
     my = np.where(inside, v, INVALID_COORD).astype(np.float32)
     return mx, my, inside
@@ -496,8 +517,13 @@ def _second_difference(f: np.ndarray, label: np.ndarray) -> np.ndarray:
     return np.pad(dx, ((0, 0), (0, 0), (1, 1)), mode="edge") + np.pad(dy, ((0, 0), (1, 1), (0, 0)), mode="edge")
 
 
+def _cell_corners(a: np.ndarray, op) -> np.ndarray:
+    """(..., h - 1, w - 1): ``op`` (a binary ufunc) folded over each cell's four corner nodes of (..., h, w)."""
+    return op(op(a[..., :-1, :-1], a[..., 1:, :-1]), op(a[..., :-1, 1:], a[..., 1:, 1:]))
+
+
 def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
-                tol_px: float = BG_MAP_TOL_PX) -> np.ndarray:
+                tol_px: float = BG_MAP_TOL_PX, frames_wh: list[tuple[int, int]] | None = None) -> np.ndarray:
     """Remap maps of a mapping that is smooth between creases, from a coarse grid.
 
     The grid's nodes are the pixel corners ``(j * step_px - 0.5, i * step_px - 0.5)``, so the
@@ -507,6 +533,9 @@ def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
     neighbours has mixed labels (the tip of a region may lie between nodes), and the bilinear
     bound ``step^2 / 8 (max |f_xx| + max |f_yy|)``, with the second derivatives read off the
     nodes' second differences, is under ``tol_px``; the other cells' pixels are computed exactly.
+    With ``frames_wh`` the bound is not asked of a map in a cell whose four nodes all lie
+    ``step_px`` or more outside that map's image on one side: bilinear values stay there (a convex
+    combination), where a remap with a constant border takes nothing whatever their error.
 
     Args:
         exact: ``(xs, ys) -> (mx, my, label)``: for pixel coordinates (S) float64 of any shape
@@ -515,6 +544,7 @@ def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
         size_wh: (W, H) of the maps.
         step_px: the grid's spacing, even.
         tol_px: the largest interpolation error accepted, pixels of the maps' values.
+        frames_wh: the K images' (W, H), or None (the bound everywhere).
 
     Returns:
         (K, H, W, 2) float32 maps (x, y), for ``cv2.convertMaps`` or ``cv2.remap``.
@@ -533,9 +563,16 @@ def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
     mixed = np.any((c != lab[:, 1:, :-1]) | (c != lab[:, :-1, 1:]) | (c != lab[:, 1:, 1:]), axis=0)
     exact_cell = cv2.dilate(mixed.view(np.uint8), _CROSS_3X3).view(bool)
     # the bilinear bound, the second derivatives from the nodes' second differences
-    est = np.maximum(_second_difference(mx, lab), _second_difference(my, lab)).max(axis=0) * np.float32(1.0 / 8.0)
-    est_cell = np.maximum(np.maximum(est[:-1, :-1], est[1:, :-1]), np.maximum(est[:-1, 1:], est[1:, 1:]))
-    exact_cell |= est_cell > tol_px
+    est = np.maximum(_second_difference(mx, lab), _second_difference(my, lab)) * np.float32(1.0 / 8.0)
+    est_cell = _cell_corners(est, np.maximum)
+    if frames_wh is not None:
+        for k, (fw, fh) in enumerate(frames_wh):
+            valid = lab[k] > 0
+            away = np.zeros(est_cell.shape[1:], bool)
+            for side in (mx[k] < -s, mx[k] > fw + s, my[k] < -s, my[k] > fh + s):
+                away |= _cell_corners(side & valid, np.logical_and)
+            est_cell[k][away] = 0
+    exact_cell |= est_cell.max(axis=0) > tol_px
     # upsample: node j sits at resize's source pixel j when the output is shifted by s / 2
     out = np.empty((n_maps, h, w, 2), np.float32)
     o = s // 2
@@ -739,8 +776,10 @@ def background_ray_maps(virtual: CameraModel, cams: list[CameraModel], planes: l
 
     Returns:
         mx, my (K, *S) float32 source pixel coordinates (``INVALID_COORD`` where the ray misses
-        the proxy or lands outside the source) and (K, *S) uint8 labels: 0 there, else the
-        smooth piece (room: ``intersect_room``'s piece, each wall plane its own; plane: 1).
+        the proxy or meets it behind the source; outside the source's frame they go on, and the
+        remap's constant border leaves nothing there) and (K, *S) uint8 labels: 0 where
+        invalid, else the smooth piece (room: ``intersect_room``'s piece, each wall plane its
+        own; plane: 1).
     """
     rays = pixel_dirs(virtual, xs, ys)
     shape = (len(cams),) + xs.shape
@@ -755,8 +794,10 @@ def background_ray_maps(virtual: CameraModel, cams: list[CameraModel], planes: l
             ok = np.isfinite(lam) & (lam > 0)
             X = virtual.center + np.where(ok, lam, 0.0)[..., None] * rays
             piece = np.uint8(1)
-        mx[k], my[k], inside = _project_map(cam, X, ok)
-        label[k] = np.where(inside, piece, np.uint8(0))
+        # the source's frame edge is left to the remap's border: only the proxy's creases and
+        # the camera's horizon cut the maps' smooth pieces, so fewer cells are computed exactly
+        mx[k], my[k], front = _project_map(cam, X, ok, in_frame=False)
+        label[k] = np.where(front, piece, np.uint8(0))
     return mx, my, label
 
 
@@ -857,7 +898,8 @@ class Renderer:
         by_rays = distorted or self.room is not None
         if by_rays:
             cams, planes = [x.cam for x in srcs], [x.plane for x in srcs]
-            maps = coarse_maps(lambda xs, ys: background_ray_maps(virtual, cams, planes, self.room, xs, ys), wh)
+            maps = coarse_maps(lambda xs, ys: background_ray_maps(virtual, cams, planes, self.room, xs, ys), wh,
+                               frames_wh=[c.image_size_wh for c in cams])
             bg = [("map",) + cv2.convertMaps(m, None, cv2.CV_16SC2) for m in maps]
         else:
             bg = []

@@ -28,7 +28,8 @@ class Textures:
     mask: np.ndarray  # (H, W) uint8
 
 
-def _to_u8(m: np.ndarray) -> np.ndarray:
+def to_u8(m: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 0..255 of a mask or alpha, float 0..1 or uint8 (as the textures store it)."""
     m = np.asarray(m)
     if m.dtype == np.uint8:
         return m
@@ -52,9 +53,9 @@ def make_textures(image: np.ndarray, mask: np.ndarray, alpha: np.ndarray, backgr
             raise ValueError(f"{name} shape {np.asarray(arr).shape} does not match the image {hw}")
     if background.shape != image.shape:
         raise ValueError(f"background shape {background.shape} does not match the image {image.shape}")
-    a = _to_u8(alpha)
+    a = to_u8(alpha)
     fg = cv2.merge([cv2.copyTo(np.ascontiguousarray(image), a), a])  # RGB kept where alpha > 0, zero elsewhere
-    return Textures(foreground=fg, background=np.ascontiguousarray(background, dtype=np.uint8), mask=_to_u8(mask))
+    return Textures(foreground=fg, background=np.ascontiguousarray(background, dtype=np.uint8), mask=to_u8(mask))
 
 
 def encode_textures(t: Textures, jpeg_quality: int = BG_JPEG_QUALITY) -> dict[str, bytes]:
