@@ -24,7 +24,7 @@ from viewsynth.hull import (
 )
 from viewsynth.metrics import psnr
 from viewsynth.planesweep import refine_depth_photo
-from viewsynth.raster import rasterize
+from viewsynth.raster import facing, rasterize
 
 pytestmark = pytest.mark.unit
 
@@ -146,6 +146,26 @@ def test_convention_rasterize_interpolates_depth_and_attributes_perspective_corr
     t = 3.0 / (d[:, 2] - d[:, 0])
     assert np.abs(r.depth[ys, xs] - t).max() < 1e-4
     assert np.abs(r.attrs[ys, xs, 0] - t * d[:, 0]).max() < 1e-4
+
+
+def test_the_facing_half_of_a_closed_mesh_draws_its_nearest_surface_in_either_winding(scene8):
+    """``facing`` keeps about half the hull's triangles and they give the whole mesh's depth and
+    silhouette; reversing the winding changes nothing (the sense is read off the signed volume)."""
+    cams, _, masks = scene8
+    hull = visual_hull(cams, masks)
+    for c in ("c0", "c3"):
+        cam = cams[c]
+        uv, z = cam.project(hull.vertices)
+        for tris in (hull.triangles, np.ascontiguousarray(hull.triangles[:, ::-1])):
+            full = rasterize(uv, z, tris, cam.image_size_wh)
+            front = facing(hull.vertices, tris, cam.center)
+            assert 0.3 < len(front) / len(tris) < 0.7
+            half = rasterize(uv, z, front, cam.image_size_wh)
+            assert np.array_equal(half.hit, full.hit) and np.array_equal(half.depth, full.depth)
+        front = {tuple(t) for t in facing(hull.vertices, hull.triangles, cam.center)}
+        back = np.array([t for t in hull.triangles if tuple(t) not in front])
+        behind = rasterize(uv, z, back, cam.image_size_wh)  # the far side of the sphere
+        assert np.median(behind.depth[full.hit & behind.hit] - full.depth[full.hit & behind.hit]) > 0.5 * RADIUS_M
 
 
 # --- hull -----------------------------------------------------------------------------------------

@@ -92,6 +92,27 @@ def rasterize(px: np.ndarray, z: np.ndarray, triangles: np.ndarray, size_wh: tup
     return Raster(depth.reshape(h, w), out_attrs, triangle.reshape(h, w).astype(np.int32))
 
 
+def facing(vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    """The triangles of a closed mesh that face a viewpoint (its nearest surface from ``eye`` is
+    made of them alone: a ray enters the solid through a facing triangle).
+
+    The winding's sense is read off the mesh's signed volume, so either orientation works.
+
+    Args:
+        vertices: (V, 3) world points; triangles: (T, 3) vertex indices of a closed surface.
+        eye: (3,) the viewpoint, world coordinates.
+
+    Returns:
+        (F, 3) the rows of ``triangles`` whose outward normal points to ``eye``.
+    """
+    v = np.asarray(vertices, np.float64)
+    tri = np.asarray(triangles, np.intp).reshape(-1, 3)
+    v0, v1, v2 = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+    n = np.cross(v1 - v0, v2 - v0)
+    outward = 1.0 if float(np.einsum("ij,ij->", v0, n)) >= 0 else -1.0  # 6 x the signed volume
+    return tri[outward * np.einsum("ij,ij->i", n, np.asarray(eye, np.float64) - v0) > 0]
+
+
 @dataclass(frozen=True)
 class _Planes:
     """Per drawn triangle (n of them, index i): its id in the input, pixel box and the affine
