@@ -26,6 +26,7 @@ from pipeline.report import format_stages, write_report
 from pipeline.shotdir import ShotDir
 from protocol.ids import sanitize_id
 from viewsynth.imageio import ImageReadError, read_rgb
+from viewsynth.parallel import thread_map
 from viewsynth.video import VideoError, read_video_frame
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v"}
@@ -41,22 +42,27 @@ def collect_inputs(folder: Path, frame: int | None, time_s: float | None) -> dic
     videos = [f for f in files if f.suffix.lower() in VIDEO_SUFFIXES]
     out: dict[str, tuple[np.ndarray, dict]] = {}
     bad = []
-    if videos and not photos:
-        for v in tqdm(videos, desc="reading videos", unit="video", leave=False):
-            try:
-                img, index = read_video_frame(v, frame_index=frame, time_s=time_s)
-            except VideoError as exc:  # one bad video among several: the others go on (MIN_CAMERAS)
-                bad.append(f"{v.name} ({exc})")
-                continue
-            out[sanitize_id(v.stem, "cam")] = (img, {"source": f"video:{v.name}", "video_frame": index})
-    else:
-        for p in photos:
-            try:
-                img = read_rgb(p)  # honours the EXIF orientation
-            except ImageReadError:
-                bad.append(p.name)
-                continue
-            out[sanitize_id(p.stem, "cam")] = (img, {"source": f"file:{p.name}"})
+
+    # decoding releases the GIL: the files are read a few at a time
+    def read_video(v: Path):
+        try:
+            img, index = read_video_frame(v, frame_index=frame, time_s=time_s)
+        except VideoError as exc:  # one bad video among several: the others go on (MIN_CAMERAS)
+            return None, f"{v.name} ({exc})"
+        return (img, {"source": f"video:{v.name}", "video_frame": index}), None
+
+    def read_photo(p: Path):
+        try:
+            return (read_rgb(p), {"source": f"file:{p.name}"}), None  # honours the EXIF orientation
+        except ImageReadError:
+            return None, p.name
+
+    use, read = (videos, read_video) if videos and not photos else (photos, read_photo)
+    for f, (got, why) in zip(use, thread_map(read, use)):
+        if got is None:
+            bad.append(why)
+        else:
+            out[sanitize_id(f.stem, "cam")] = got
     if bad:
         print(f"freezeframe process: skipped unreadable inputs: {', '.join(bad)}", flush=True)
     if len(out) < MIN_CAMERAS:
@@ -124,7 +130,10 @@ def main(args: ProcessConfig) -> int:
 
     t_start = time.perf_counter()
     folder = Path(args.input)
-    inputs = collect_inputs(folder, args.frame, args.time_s)
+    with ThreadPoolExecutor(1, thread_name_prefix="segmenter") as pool:
+        segmenter_loading = pool.submit(pick_segmenter, args.segmenter, args.seg_model)  # the model loads meanwhile
+        inputs = collect_inputs(folder, args.frame, args.time_s)
+        segmenter = segmenter_loading.result()
     shot = sanitize_id(args.name or f"{folder.name}-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}", "shot")
     folder = ShotDir.of(Path(args.data).resolve(), shot)
     shot_dir = folder.root
@@ -140,7 +149,6 @@ def main(args: ProcessConfig) -> int:
         if unknown:
             raise UserError(f"the calibration {args.calib} has no camera named {', '.join(unknown)} "
                             f"(it has {', '.join(sorted(calibration))}); name the files after its cameras")
-    segmenter = pick_segmenter(args.segmenter, args.seg_model)
     rec = open_rerun_stream(*parse_rerun_option(args.rerun), f"process-{shot}")
     print("geometry: " + ("known calibration, triangulating" if calibration else "structure from motion"), flush=True)
     try:

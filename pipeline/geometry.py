@@ -19,6 +19,7 @@ import json
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,6 +131,15 @@ def _fit_cameras_to_images(cams: dict[str, CameraModel], sizes: dict[str, tuple[
 
 # --- the stage function --------------------------------------------------------------------
 
+_POOL = ThreadPoolExecutor(1, thread_name_prefix="geometry-masks")
+
+
+def _timed(fn, *args):
+    """(fn(*args), its wall seconds)."""
+    t0 = time.perf_counter()
+    return fn(*args), time.perf_counter() - t0
+
+
 def subject_masks(images: dict[str, np.ndarray], segmenter) -> dict[str, np.ndarray]:
     """camera id -> (H, W) float32 subject mask from a ``viewsynth.segment`` backend."""
     from viewsynth.segment import segment_image
@@ -174,6 +184,9 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
     reproj = 0.0
     extra_points = extra_colors = None
 
+    masking = None
+    if segmenter is not None and calibration is not None:  # known poses use the masks: segment during the features
+        masking = _POOL.submit(_timed, subject_masks, images, segmenter)
     reused = None
     if previous is not None:
         t0 = time.perf_counter()
@@ -235,10 +248,11 @@ def process_shot(shot_dir: str | os.PathLike, calibration=None, previous=None, s
     stages["features"] = stages.get("features", 0.0) + t_read
 
     masks = None
-    if segmenter is not None and source != "sfm":
-        t0 = time.perf_counter()
-        masks = subject_masks({c: images[c] for c in cams}, segmenter)
-        stages["segmentation"] = time.perf_counter() - t0
+    if masking is not None:
+        masks, stages["segmentation"] = masking.result()
+        masks = {c: masks[c] for c in cams}
+    elif segmenter is not None and source != "sfm":
+        masks, stages["segmentation"] = _timed(subject_masks, {c: images[c] for c in cams}, segmenter)
     t0 = time.perf_counter()
     if extra_points is not None and len(extra_points):
         points = np.vstack([points, extra_points])
