@@ -97,14 +97,18 @@ class CameraModel:
         # slower in wall time on a loaded machine
         R, t, K = self.R, self.t, self.K
         xc, yc, z = (R[i, 0] * X[:, 0] + R[i, 1] * X[:, 1] + R[i, 2] * X[:, 2] + t[i] for i in range(3))
-        if distort and np.any(self.dist):
-            import cv2
-
-            rvec, _ = cv2.Rodrigues(self.R)
-            uv, _ = cv2.projectPoints(X, rvec, self.t, self.K, self.dist)
-            return uv.reshape(-1, 2), z
+        dist = np.ravel(self.dist) if distort else np.zeros(0)
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = xc / z, yc / z
+            if np.any(dist):
+                # OpenCV's model (k1, k2, p1, p2, k3: all ``dist`` holds), vectorised:
+                # cv2.projectPoints took ~80 ms for a 64^3 voxel grid (tests/test_camera_model.py
+                # pins the two equal)
+                k1, k2, p1, p2, k3 = np.pad(dist, (0, 5 - len(dist)))
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                x, y = (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+                        y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
             uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 0] * x + K[1, 1] * y + K[1, 2]], axis=1)
         return uv, z
 
