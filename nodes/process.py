@@ -9,6 +9,7 @@ geometry, the textures, ``bullet_time.mp4`` and ``report.json``.
 from __future__ import annotations
 
 import datetime as dt
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -119,6 +120,13 @@ class ProcessConfig:
     rerun: tuple[str, ...] = ("off",)
 
 
+def warm_imports() -> None:
+    """Import what the depth stage needs while the inputs decode: scipy.ndimage alone takes
+    0.3-0.6 s (its array-API shims walk numpy's namespace), then on the critical path."""
+    import scipy.ndimage  # noqa: F401
+    from skimage.measure import marching_cubes  # noqa: F401
+
+
 def main(args: ProcessConfig) -> int:
     from nodes.renderer import RerunRenderLog
     from pipeline.geometry import process_shot
@@ -130,6 +138,7 @@ def main(args: ProcessConfig) -> int:
 
     t_start = time.perf_counter()
     folder = Path(args.input)
+    threading.Thread(target=warm_imports, name="imports", daemon=True).start()
     with ThreadPoolExecutor(1, thread_name_prefix="segmenter") as pool:
         segmenter_loading = pool.submit(pick_segmenter, args.segmenter, args.seg_model)  # the model loads meanwhile
         inputs = collect_inputs(folder, args.frame, args.time_s)
