@@ -120,17 +120,10 @@ class ProcessConfig:
     rerun: tuple[str, ...] = ("off",)
 
 
-def warm_imports() -> None:
-    """Import what the depth stage needs while the inputs decode: scipy.ndimage alone takes
-    0.3-0.6 s (its array-API shims walk numpy's namespace), then on the critical path."""
-    import scipy.ndimage  # noqa: F401
-    from skimage.measure import marching_cubes  # noqa: F401
-
-
 def main(args: ProcessConfig) -> int:
     from nodes.renderer import RerunRenderLog
     from pipeline.geometry import process_shot
-    from pipeline.render import PROXY_ALIASES, render_shot, start_depth
+    from pipeline.render import PROXY_ALIASES, render_shot, start_depth, warm_depth_imports
     from pipeline.texture import NeighbourMasks, finish_textures, segment_camera
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
@@ -138,7 +131,7 @@ def main(args: ProcessConfig) -> int:
 
     t_start = time.perf_counter()
     folder = Path(args.input)
-    threading.Thread(target=warm_imports, name="imports", daemon=True).start()
+    threading.Thread(target=warm_depth_imports, name="imports", daemon=True).start()  # while the inputs decode
     with ThreadPoolExecutor(1, thread_name_prefix="segmenter") as pool:
         segmenter_loading = pool.submit(pick_segmenter, args.segmenter, args.seg_model)  # the model loads meanwhile
         inputs = collect_inputs(folder, args.frame, args.time_s)

@@ -611,6 +611,14 @@ def start_depth(pool: Executor, shot_dir: str | Path, geometry: ShotGeometry,
     return pool.submit(run)
 
 
+def warm_depth_imports() -> None:
+    """Import what the depth stage needs, for a thread started early (while inputs decode or a
+    node waits for its first shot): scipy.ndimage alone takes 0.3-0.6 s (its array-API shims
+    walk numpy's namespace), which the first depth stage otherwise pays on its critical path."""
+    import scipy.ndimage  # noqa: F401
+    from skimage.measure import marching_cubes  # noqa: F401
+
+
 def same_cameras(sd, pins: dict[str, CameraModel]) -> bool:
     """The depth stage's result covers exactly these cameras, with their intrinsics and poses."""
     have = set(sd.depths) | {i.camera for i in sd.issues}
