@@ -149,6 +149,7 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     named = {c: cameras[c] for c in cameras if c in masks}
     issues = [CameraIssue(c, "missing_mask", f"camera {c}: no mask") for c in cameras if c not in masks]
     sdf: dict[str, np.ndarray] = {}  # the masks' distance transforms, once for every carve below
+    drawn: dict[str, np.ndarray] = {}  # the final hull's depth in ``named``'s cameras, where drawn already
     for c in screen_masks(named, masks)[0]:
         sdf[c] = silhouette_distance_px(masks[c])
     try:
@@ -159,13 +160,14 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
             issues += list(screen.issues) + bad
             keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
             hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False, sdf_px=sdf)
-            if median_mask_cover(hull, keep, masks) < MIN_MASK_COVER:
+            drawn = {c: hull_depth(hull, cam) for c, cam in keep.items()}  # drawn once: the pins are often these
+            if median_mask_cover(hull, keep, masks, drawn) < MIN_MASK_COVER:
                 # masks that each miss a part of the subject (a weak segmenter): the k = 0
                 # intersection keeps only what all agree on; k = 1 lets each one be outvoted
                 tolerant = visual_hull(keep, masks, voxels=voxels, k=1, check_consistency=False, sdf_px=sdf)
                 log.info("depth: k = 0 hull covers %.0f %% of the median mask, k = 1 %.0f %%: using k = 1",
                          100 * median_mask_cover(hull, keep, masks), 100 * median_mask_cover(tolerant, keep, masks))
-                hull = tolerant
+                hull, drawn = tolerant, {}
         else:
             hull = visual_hull(named, masks, voxels=voxels, k=0, sdf_px=sdf)
         issues += [i for i in hull.issues if i not in issues]
@@ -179,7 +181,7 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     sdf = {c: sdf[c] if c in sdf else silhouette_distance_px(masks[c]) for c in voters}
     depths, confs = {}, {}
     for c in draw:
-        d = hull_depth(hull, pins[c])
+        d = drawn[c] if c in drawn and pins[c].same_as(named[c]) else hull_depth(hull, pins[c])
         if not (d > 0).any():
             issues.append(CameraIssue(c, "no_depth", f"camera {c}: the hull does not project into its image"))
             continue
@@ -206,12 +208,15 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
                      {"hull": t1 - t0, "depth": t2 - t1, "refine": t3 - t2})
 
 
-def median_mask_cover(hull, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray]) -> float:
-    """The median over cameras of the share of the mask (>= half) inside the hull's projection."""
+def median_mask_cover(hull, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
+                      drawn: dict[str, np.ndarray] | None = None) -> float:
+    """The median over cameras of the share of the mask (>= half) inside the hull's projection
+    (``drawn``: the hull's ``hull_depth`` in these cameras, when already drawn)."""
     cover = []
     for c, cam in cameras.items():
         on = masks[c] >= 128 if masks[c].dtype == np.uint8 else masks[c] >= 0.5
-        cover.append(float((on & (hull_depth(hull, cam) > 0)).sum()) / max(int(on.sum()), 1))
+        d = drawn[c] if drawn is not None and c in drawn else hull_depth(hull, cam)
+        cover.append(float((on & (d > 0)).sum()) / max(int(on.sum()), 1))
     return float(np.median(cover)) if cover else 0.0
 
 

@@ -622,13 +622,7 @@ def warm_depth_imports() -> None:
 def same_cameras(sd, pins: dict[str, CameraModel]) -> bool:
     """The depth stage's result covers exactly these cameras, with their intrinsics and poses."""
     have = set(sd.depths) | {i.camera for i in sd.issues}
-    if have != set(pins):
-        return False
-    for c, cam in sd.cameras.items():
-        if c in pins and not (np.allclose(cam.K, pins[c].K) and np.allclose(cam.R, pins[c].R)
-                              and np.allclose(cam.t, pins[c].t) and tuple(cam.image_size_wh) == tuple(pins[c].image_size_wh)):
-            return False
-    return True
+    return have == set(pins) and all(cam.same_as(pins[c]) for c, cam in sd.cameras.items() if c in pins)
 
 
 def unpremultiply(fg4: np.ndarray) -> np.ndarray:

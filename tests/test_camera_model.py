@@ -38,3 +38,12 @@ def test_distorted_projection_is_opencv_s(dist):
     assert np.allclose(z, (pts @ cam.R.T + cam.t)[:, 2])
     flat, _ = cam.project(pts, distort=False)
     assert np.abs(flat[front] - uv[front]).max() > 1.0  # the distortion is not a no-op here
+
+
+def test_same_as_compares_size_intrinsics_lens_and_pose():
+    cam = _camera([-0.21, 0.08, 0.0, 0.0, 0.0])
+    copy = CameraModel("other name", cam.image_size_wh, cam.K.copy(), cam.dist.copy(), cam.R.copy(), cam.t + 1e-12)
+    assert cam.same_as(copy)
+    moved = CameraModel("c", cam.image_size_wh, cam.K, cam.dist, cam.R, cam.t + [0.0, 0.0, 0.01])
+    pinhole = CameraModel("c", cam.image_size_wh, cam.K, np.zeros(5), cam.R, cam.t)
+    assert not cam.same_as(moved) and not cam.same_as(pinhole) and not cam.same_as(cam.scaled(0.5))

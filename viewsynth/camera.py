@@ -112,6 +112,11 @@ class CameraModel:
             uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 0] * x + K[1, 1] * y + K[1, 2]], axis=1)
         return uv, z
 
+    def same_as(self, other: "CameraModel") -> bool:
+        """The same image size, intrinsics, lens and pose (to float rounding): the same pixels."""
+        return (tuple(self.image_size_wh) == tuple(other.image_size_wh) and np.allclose(self.K, other.K)
+                and np.allclose(self.dist, other.dist) and np.allclose(self.R, other.R) and np.allclose(self.t, other.t))
+
     def scaled(self, sx: float, sy: float | None = None) -> "CameraModel":
         """The same camera for an image resized by (sx, sy)."""
         sy = sx if sy is None else sy
