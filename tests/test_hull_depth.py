@@ -534,3 +534,47 @@ def test_close_tears_fills_a_split_gap_inside_the_subject_and_not_the_space_besi
     plain = prepare_depth_source(src, image, np.where(depth > 0, z0, 0).astype(np.float32), step_px=4)
     assert len(plain.split_triangles) == 0
     assert (close_tears(virtual, render(), {"c0": plain}).alpha[rows, gap_x] == 0).all()
+
+
+def test_a_mask_s_thin_part_the_hull_lost_is_drawn_and_a_stray_blob_or_a_thick_part_is_not():
+    """A hull carved with k = 0 loses what one other camera's mask misses (the sim person's
+    forearm): the depth map lacks a 10 px crescent at the sphere's left edge that the source's
+    mask has. The crescent gets the hull's nearest depth (``mask_past_depth``) and, at the
+    source's own position, is drawn and gives back the photo whatever that depth (> 40 dB, the
+    same budget as the render at a source). A blob of the mask apart from the subject, and a
+    piece past the hull thicker than ``PAST_MAX_HALF_WIDTH`` of the subject's height (the right
+    half of the sphere: half-width about a quarter of it), stay undrawn; the extension's
+    confidence is the floor (no hull there)."""
+    import cv2
+
+    from viewsynth.depthrender import PAST_MAX_HALF_WIDTH, mask_past_depth
+
+    cams = ring(3, elevations_deg=(0.0,), step_deg=20.0)
+    cam = cams["c1"]
+    mask, depth, img = sphere_view(cam)
+    w, h = cam.image_size_wh
+    ys, xs = np.nonzero(mask)
+    left = xs.min()
+    crescent = (mask > 0) & (np.arange(w)[None, :] < left + 10)
+    blob = np.zeros_like(mask)
+    cv2.circle(blob, (20, 20), 8, 255, -1)  # segmented background, not touching the sphere
+    cut = np.where(crescent, 0, depth).astype(np.float32)
+    past = mask_past_depth(cut, np.maximum(mask, blob) / 255.0)
+    assert past[crescent].all() and not past[blob > 0].any()
+    assert not past[~crescent].any()
+
+    src = prepare_depth_source(cam, img, cut, np.maximum(mask, blob))
+    out = render_depth_view(cam, {"c1": src}, n_blend=1, n_fill=0)
+    inner = crescent & (cv2.erode(mask, np.ones((5, 5), np.uint8)) > 0)  # off the silhouette's edge
+    assert inner.sum() > 50
+    assert out.coverage[inner].all()
+    assert psnr(out.rgb[inner], img[inner]) > 40
+    assert not out.coverage[blob > 0].any()
+    vx, vy = src.vertex_px[:, 0].astype(int), src.vertex_px[:, 1].astype(int)
+    deep = cv2.erode(crescent.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)  # past the rim's 3x3 dilation
+    assert deep[vy, vx].sum() > 5 and np.allclose(src.vertex_conf[deep[vy, vx]], 1e-3)
+
+    half = np.where(np.arange(w)[None, :] > xs.mean(), 0, depth).astype(np.float32)
+    thick = (mask > 0) & (half == 0)
+    assert cv2.distanceTransform(thick.view(np.uint8), cv2.DIST_L2, 5).max() > PAST_MAX_HALF_WIDTH * (np.ptp(ys) + 1)
+    assert not mask_past_depth(half, mask / 255.0).any()

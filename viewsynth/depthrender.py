@@ -99,9 +99,9 @@ class DepthRender:
     filled: tuple[str, ...]
 
 
-def fill_nearest(depth: np.ndarray, radius_px: float) -> np.ndarray:
-    """(H, W) float32 depth with the empty pixels within ``radius_px`` of a valid one set to the
-    nearest valid value (0 elsewhere)."""
+def fill_nearest(depth: np.ndarray, radius_px: float, where: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) float32 depth with the empty pixels within ``radius_px`` of a valid one (and on
+    ``where``, (H, W) bool, when given) set to the nearest valid value (0 elsewhere)."""
     valid = depth > 0
     if not valid.any():
         return depth.astype(np.float32)
@@ -110,9 +110,44 @@ def fill_nearest(depth: np.ndarray, radius_px: float) -> np.ndarray:
     ys, xs = np.nonzero(valid)
     lut = np.zeros(labels.max() + 1, np.float32)
     lut[labels[ys, xs]] = depth[ys, xs]
-    out = np.where(dist <= radius_px, lut[labels], 0).astype(np.float32)
+    take = dist <= radius_px if where is None else (dist <= radius_px) & where
+    out = np.where(take, lut[labels], 0).astype(np.float32)
     out[valid] = depth[valid]
     return out
+
+
+PAST_MAX_HALF_WIDTH = 0.04  # of the subject's height: a part of the mask past the hull this thick is not a limb
+
+
+def mask_past_depth(depth: np.ndarray, alpha: np.ndarray, max_half_width: float = PAST_MAX_HALF_WIDTH) -> np.ndarray:
+    """(H, W) bool: the source's own subject pixels (``alpha`` >= 0.5) without depth, in the
+    mask's 8-connected parts that hold some depth, and in pieces (8-connected) no thicker than
+    ``max_half_width`` of the depth's height (the largest distance to the piece's edge).
+
+    A hull carved with k = 0 keeps only what every camera's mask agrees on, so one camera's
+    segmentation missing a forearm carves it out of every depth map, though this source's mask
+    has it (the sim person: 43 % of the subject's squared error was such pixels drawn as
+    background). A part of the mask with no depth at all (a stray blob) stays out, and so does a
+    thick piece: a limb's half-width is at most ~4 % of a person's height (a thigh), a thicker
+    piece past the hull is a segmentation's spill onto the background (Pose2Sim cam01's selfie
+    mask: pieces 4.2 and 7.0 % thick; the sim person's limbs 1-3.4 %)."""
+    on = alpha >= 0.5
+    has = depth > 0
+    n, parts = cv2.connectedComponents((on | has).view(np.uint8), connectivity=8)
+    held = np.zeros(n, bool)
+    held[np.unique(parts[has])] = True
+    held[0] = False
+    past = held[parts] & on & ~has
+    if not past.any():
+        return past
+    rows = np.nonzero(has.any(axis=1))[0]
+    n, pieces = cv2.connectedComponents(past.view(np.uint8), connectivity=8)
+    half = cv2.distanceTransform(past.view(np.uint8), cv2.DIST_L2, 5)
+    thickest = np.zeros(n, np.float32)
+    np.maximum.at(thickest, pieces[past], half[past])
+    thin = thickest <= max_half_width * (rows[-1] - rows[0] + 1)
+    thin[0] = False
+    return thin[pieces]
 
 
 def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4, max_slope: float = 6.0,
@@ -183,11 +218,16 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
     if not (depth > 0).any():
         return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map has no valid pixel")
     a = (depth > 0).astype(np.float32) if alpha is None else mask_unit(alpha)
-    grown = fill_nearest(depth, 1.5 * step_px)  # the mesh reaches past the edge; alpha cuts it
+    # the mask's subject past the hull gets the hull's nearest depth (its confidence is the
+    # hull's there, 0, so a source whose hull reaches the pixel outweighs it: it paints only what
+    # no other source's hull covers), then the mesh reaches 1.5 steps past that; alpha cuts it
+    past = mask_past_depth(depth, a) if alpha is not None else np.zeros(depth.shape, bool)
+    grown = fill_nearest(fill_nearest(depth, np.inf, where=past) if past.any() else depth, 1.5 * step_px)
     verts, px, tris, split = depth_mesh(grown, cam, step_px, max_slope, with_split=True)
     if len(tris) == 0:
         return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map gives no triangle")
     cf = np.ones(depth.shape, np.float32) if conf is None else np.asarray(conf, np.float32)
+    cf = np.where(past, np.float32(0), cf)  # no hull there: the floor, whatever the caller's default
     cf = cv2.dilate(cf, np.ones((3, 3), np.uint8))  # the grown rim keeps its neighbours'
     edge = cv2.distanceTransform((depth > 0).astype(np.uint8), cv2.DIST_L2, 3)
     ramp = np.clip((edge + 1.0) / (2.0 * step_px if edge_px is None else edge_px), 0, 1)
