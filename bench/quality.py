@@ -438,9 +438,11 @@ def _selfie_silhouette(image: np.ndarray | None) -> np.ndarray | None:
     """The selfie model's silhouette of a photo, (H, W) uint8 0..255 (a region for the figures only)."""
     if image is None:
         return None
-    from viewsynth.segment import make_segmenter, segment_image
+    from viewsynth.segment import default_model_path, make_segmenter, segment_image
 
-    return (np.clip(segment_image(image, make_segmenter("selfie")).mask, 0, 1) * 255 + 0.5).astype(np.uint8)
+    # the selfie model alone (a model path: no HoleSegmenter), whatever the pipeline's subject mask joins to it
+    selfie = make_segmenter("selfie", default_model_path("selfie"))
+    return (np.clip(segment_image(image, selfie).mask, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 def _read_video_frame(path: Path, index: int) -> np.ndarray:

@@ -354,3 +354,55 @@ def test_join_touching_parts_takes_a_cut_off_head_not_a_patch_far_away():
     big[60:190, 70:100] = 1.0
     assert (join_touching_parts(body, big)[60:190, 75:100] == 0).all()
     assert (join_touching_parts(np.zeros_like(body), other) == 0).all()
+
+
+def _body_head_hand():
+    """A body (rows 60-190), a head on its top (rows 30-60) and a hand along its side (rows
+    120-160), the latter two only in the second mask."""
+    body = np.zeros((200, 100), np.float32)
+    body[60:190, 30:70] = 1.0
+    other = body.copy()
+    other[30:61, 40:60] = 0.9  # the head
+    other[120:160, 70:78] = 0.8  # a hand hanging beside the body
+    return body, other
+
+
+def test_join_touching_parts_top_share_takes_the_head_and_not_a_hand_along_the_body():
+    from viewsynth.segment import join_touching_parts
+
+    body, other = _body_head_hand()
+    everything = join_touching_parts(body, other)
+    assert (everything[120:160, 70:78] == np.float32(0.8)).all()
+    top = join_touching_parts(body, other, top_share=0.3)  # head centre 0.09 of rows 30-189, hand 0.69
+    assert (top[30:60, 40:60] == np.float32(0.9)).all()
+    assert (top[120:160, 70:78] == 0).all()
+    assert (join_touching_parts(body, other, top_share=0.05)[30:60, 40:60] == 0).all()
+
+
+class _Fixed:
+    """A segmenter backend that answers a fixed mask (and a hole, like ``HoleSegmenter``)."""
+
+    name = "fixed"
+
+    def __init__(self, *answer):
+        self.answer = answer
+
+    def segment(self, image, geometry=None, cam=None):
+        return self.answer
+
+
+def test_hole_segmenter_joins_the_top_parts_into_the_subject_and_person_takes_its_mask():
+    from viewsynth.segment import HoleSegmenter, PersonSegmenter
+
+    body, other = _body_head_hand()
+    box = (0, 0, 100, 200)
+    image = np.zeros((200, 100, 3), np.uint8)
+    plain = HoleSegmenter(_Fixed(body, box), _Fixed(other, box))
+    mask, _, hole = plain.segment(image)
+    assert (mask == body).all() and (hole == np.maximum(body, other)).all()
+    mask, _, hole = HoleSegmenter(_Fixed(body, box), _Fixed(other, box), join_top=0.3).segment(image)
+    assert (mask[30:60, 40:60] == np.float32(0.9)).all() and (mask[120:160, 70:78] == 0).all()
+    assert (hole == np.maximum(body, other)).all()
+    # the person segmenter over a primary that also answers its hole (the selfie model's HoleSegmenter)
+    mask, got_box = PersonSegmenter(plain, _Fixed(other, box)).segment(image)
+    assert got_box == box and (mask[30:60, 40:60] == np.float32(0.9)).all()

@@ -74,6 +74,13 @@ PERSON_PARTS = {"person": ("selfie", "pose")}
 #: the selfie segmenter's background hole is its mask united with this model's (``HoleSegmenter``),
 #: when installed; None: the mask alone
 HOLE_MODEL: str | None = "pose"
+#: ``HoleSegmenter``'s subject mask takes the second model's parts that touch it with their centre
+#: in this top share of that model's mask (the head and cap the selfie model misses on Pose2Sim,
+#: raised arms; not the arms along the body); None: the selfie mask alone. Off: on Pose2Sim
+#: (docs/depth.md section 7, "The head") 0.3 puts the head and cap back in every frame of the
+#: video but takes the frames of one region from 114 to 98 of 120 and cam02's subject from
+#: 15.03 to 14.79 dB, so the lead decides.
+HOLE_JOIN_TOP: float | None = None
 
 
 def installed_person_model() -> str | None:
@@ -85,20 +92,22 @@ def installed_person_model() -> str | None:
 
 
 def join_touching_parts(primary: np.ndarray, secondary: np.ndarray, max_share: float = 0.5,
-                        touch_px: int = 2, threshold: float = 0.5) -> np.ndarray:
+                        touch_px: int = 2, threshold: float = 0.5, top_share: float | None = None) -> np.ndarray:
     """``primary`` (H, W) float 0..1 with the parts of ``secondary`` it lacks that touch it.
 
     A part is a connected region of ``secondary >= threshold`` outside ``primary >= threshold``;
     it is taken (its ``secondary`` values) when it comes within ``touch_px`` of the primary mask
     and is under ``max_share`` of its area: a head or a raised arm one model cut off, not a
-    patch of background the other took far from the person.
+    patch of background the other took far from the person. ``top_share``: only the parts whose
+    centre lies in that top share of the secondary mask's rows (0 its top row, 1 its bottom: the
+    head and what is raised beside it, on an upright camera).
 
     Returns:
         (H, W) float32 mask.
     """
     on = primary >= threshold
     extra = ((secondary >= threshold) & ~on).astype(np.uint8)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(extra, connectivity=8)
+    n, lab, stats, centres = cv2.connectedComponentsWithStats(extra, connectivity=8)
     out = primary.astype(np.float32).copy()
     if n <= 1 or not on.any():
         return out
@@ -106,6 +115,10 @@ def join_touching_parts(primary: np.ndarray, secondary: np.ndarray, max_share: f
     touching = np.unique(lab[near & (extra > 0)])
     small = np.nonzero(stats[:, cv2.CC_STAT_AREA] < max_share * on.sum())[0]
     keep = np.intersect1d(touching[touching > 0], small)
+    if top_share is not None and len(keep):
+        # measured on the secondary's own rows: the primary's may hold a stray blob above the person
+        rows = np.nonzero((secondary >= threshold).any(axis=1))[0]
+        keep = keep[(centres[keep, 1] - rows[0]) / max(rows[-1] - rows[0], 1) <= top_share]
     if len(keep):
         take = np.isin(lab, keep)
         out[take] = np.maximum(out[take], secondary[take])
@@ -123,8 +136,8 @@ class PersonSegmenter:
         self.primary, self.secondary = primary, secondary
 
     def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
-        mask, box = self.primary.segment(image, geometry, cam)
-        other, _ = self.secondary.segment(image, geometry, cam)
+        mask, box = self.primary.segment(image, geometry, cam)[:2]  # a HoleSegmenter adds its hole
+        other = self.secondary.segment(image, geometry, cam)[0]
         return join_touching_parts(mask, other), box
 
 
@@ -134,11 +147,15 @@ class HoleSegmenter:
     better one end to end, lacks the cyan cap and parts of the raised arms in 3 of 4 views; left
     in the background they showed as a second, floating cap and arm behind the person. The pose
     model has them in most views; its mask is worse for the hull (docs/texture.md), but as a hole
-    a part too many only costs some inpainting. The second model runs on the whole frame."""
+    a part too many only costs some inpainting. The second model runs on the whole frame.
+    ``join_top`` (``make_segmenter`` passes ``HOLE_JOIN_TOP``): the subject mask takes the second
+    model's touching parts in that top share of its mask (``join_touching_parts``), so that the
+    textures and the hull have the head; None: the first model's mask alone."""
 
-    def __init__(self, primary, secondary):
+    def __init__(self, primary, secondary, join_top: float | None = None):
         self.primary, self.secondary = primary, secondary
         self.name = primary.name
+        self.join_top = join_top
 
     def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None,
                 cam: str | None = None) -> tuple[np.ndarray, tuple, np.ndarray]:
@@ -147,7 +164,8 @@ class HoleSegmenter:
         # the geometry's crop the pose model missed the cap in Pose2Sim cam01 and cam04 (8 and 4 %
         # of it; 75 and 100 % on the whole frame)
         other = self.secondary.segment(image, None, cam)[0]
-        return mask, box, np.maximum(mask, other)
+        subject = mask if self.join_top is None else join_touching_parts(mask, other, top_share=self.join_top)
+        return subject, box, np.maximum(mask, other)
 
 
 # --- results -------------------------------------------------------------------------------
@@ -731,7 +749,7 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
                             name=kind, threads=threads)
         if kind == "selfie" and model_path is None and HOLE_MODEL and default_model_path(HOLE_MODEL).is_file():
             return HoleSegmenter(seg, OnnxSegmenter(default_model_path(HOLE_MODEL), POSE_SPEC, name=HOLE_MODEL,
-                                                    threads=threads))
+                                                    threads=threads), join_top=HOLE_JOIN_TOP)
         return seg
     if kind == "onnx":
         if model_path is None:
