@@ -357,14 +357,32 @@ def test_join_touching_parts_takes_a_cut_off_head_not_a_patch_far_away():
 
 
 def _body_head_hand():
-    """A body (rows 60-190), a head on its top (rows 30-60) and a hand along its side (rows
-    120-160), the latter two only in the second mask."""
+    """A body (rows 60-190), a head on its top (rows 30-60), a raised arm beside it (rows 25-60)
+    and a hand along the body's side (rows 120-160), the last three only in the second mask."""
     body = np.zeros((200, 100), np.float32)
     body[60:190, 30:70] = 1.0
     other = body.copy()
     other[30:61, 40:60] = 0.9  # the head
-    other[120:160, 70:78] = 0.8  # a hand hanging beside the body
+    other[25:61, 70:76] = 0.7  # a raised arm, touching the body's shoulder
+    other[120:160, 70:76] = 0.8  # a hand hanging beside the body
     return body, other
+
+
+def test_part_roundness_of_a_disc_a_square_and_a_limb():
+    import cv2
+
+    from viewsynth.segment import part_roundness
+
+    disc = np.zeros((100, 100), np.uint8)
+    cv2.circle(disc, (50, 50), 30, 1, -1)
+    assert part_roundness(disc > 0) > 0.98
+    square = np.zeros((100, 100), bool)
+    square[20:60, 30:70] = True
+    assert part_roundness(square) > 0.99
+    limb = np.zeros((100, 100), bool)
+    limb[10:90, 40:48] = True  # 80 x 8: axes' ratio 0.1
+    assert abs(part_roundness(limb) - 0.1) < 0.01
+    assert part_roundness(np.zeros((5, 5), bool)) == 0.0
 
 
 def test_join_touching_parts_top_share_takes_the_head_and_not_a_hand_along_the_body():
@@ -372,11 +390,15 @@ def test_join_touching_parts_top_share_takes_the_head_and_not_a_hand_along_the_b
 
     body, other = _body_head_hand()
     everything = join_touching_parts(body, other)
-    assert (everything[120:160, 70:78] == np.float32(0.8)).all()
-    top = join_touching_parts(body, other, top_share=0.3)  # head centre 0.09 of rows 30-189, hand 0.69
-    assert (top[30:60, 40:60] == np.float32(0.9)).all()
-    assert (top[120:160, 70:78] == 0).all()
+    assert (everything[120:160, 70:76] == np.float32(0.8)).all()
+    # rows 25-189: head centre 0.12, raised arm 0.11, hand 0.70
+    top = join_touching_parts(body, other, top_share=0.3)
+    assert (top[30:60, 40:60] == np.float32(0.9)).all() and (top[25:60, 70:76] == np.float32(0.7)).all()
+    assert (top[120:160, 70:76] == 0).all()
     assert (join_touching_parts(body, other, top_share=0.05)[30:60, 40:60] == 0).all()
+    head = join_touching_parts(body, other, top_share=0.3, min_roundness=0.5)  # head 0.65, arm 0.17
+    assert (head[30:60, 40:60] == np.float32(0.9)).all()
+    assert (head[25:60, 70:76] == 0).all() and (head[120:160, 70:76] == 0).all()
 
 
 class _Fixed:
@@ -400,8 +422,10 @@ def test_hole_segmenter_joins_the_top_parts_into_the_subject_and_person_takes_it
     plain = HoleSegmenter(_Fixed(body, box), _Fixed(other, box))
     mask, _, hole = plain.segment(image)
     assert (mask == body).all() and (hole == np.maximum(body, other)).all()
-    mask, _, hole = HoleSegmenter(_Fixed(body, box), _Fixed(other, box), join_top=0.3).segment(image)
-    assert (mask[30:60, 40:60] == np.float32(0.9)).all() and (mask[120:160, 70:78] == 0).all()
+    mask, _, hole = HoleSegmenter(_Fixed(body, box), _Fixed(other, box), join_top=0.3,
+                                  join_min_roundness=0.5).segment(image)
+    assert (mask[30:60, 40:60] == np.float32(0.9)).all()
+    assert (mask[25:60, 70:76] == 0).all() and (mask[120:160, 70:76] == 0).all()
     assert (hole == np.maximum(body, other)).all()
     # the person segmenter over a primary that also answers its hole (the selfie model's HoleSegmenter)
     mask, got_box = PersonSegmenter(plain, _Fixed(other, box)).segment(image)

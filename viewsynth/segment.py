@@ -74,13 +74,15 @@ PERSON_PARTS = {"person": ("selfie", "pose")}
 #: the selfie segmenter's background hole is its mask united with this model's (``HoleSegmenter``),
 #: when installed; None: the mask alone
 HOLE_MODEL: str | None = "pose"
-#: ``HoleSegmenter``'s subject mask takes the second model's parts that touch it with their centre
-#: in this top share of that model's mask (the head and cap the selfie model misses on Pose2Sim,
-#: raised arms; not the arms along the body); None: the selfie mask alone. Off: on Pose2Sim
-#: (docs/depth.md section 7, "The head") 0.3 puts the head and cap back in every frame of the
-#: video but takes the frames of one region from 114 to 98 of 120 and cam02's subject from
-#: 15.03 to 14.79 dB, so the lead decides.
+#: ``HoleSegmenter``'s subject mask takes the second model's parts that touch it, with their centre
+#: in this top share of that model's mask and at least ``HOLE_JOIN_MIN_ROUNDNESS`` round: the
+#: head and cap the selfie model misses in all four Pose2Sim views (not a raised arm); None: the
+#: selfie mask alone. Off: on Pose2Sim (docs/depth.md section 7, "The head") 0.3 puts the head and
+#: cap back in every frame of the video, but the frames of one region go from 112 to 105 of 120
+#: and cam02's subject from 15.08 to 14.85 dB (the drawn head misplaced 90 degrees from every
+#: source), so the lead decides.
 HOLE_JOIN_TOP: float | None = None
+HOLE_JOIN_MIN_ROUNDNESS = 0.5
 
 
 def installed_person_model() -> str | None:
@@ -92,7 +94,8 @@ def installed_person_model() -> str | None:
 
 
 def join_touching_parts(primary: np.ndarray, secondary: np.ndarray, max_share: float = 0.5,
-                        touch_px: int = 2, threshold: float = 0.5, top_share: float | None = None) -> np.ndarray:
+                        touch_px: int = 2, threshold: float = 0.5, top_share: float | None = None,
+                        min_roundness: float = 0.0) -> np.ndarray:
     """``primary`` (H, W) float 0..1 with the parts of ``secondary`` it lacks that touch it.
 
     A part is a connected region of ``secondary >= threshold`` outside ``primary >= threshold``;
@@ -100,7 +103,9 @@ def join_touching_parts(primary: np.ndarray, secondary: np.ndarray, max_share: f
     and is under ``max_share`` of its area: a head or a raised arm one model cut off, not a
     patch of background the other took far from the person. ``top_share``: only the parts whose
     centre lies in that top share of the secondary mask's rows (0 its top row, 1 its bottom: the
-    head and what is raised beside it, on an upright camera).
+    head and what is raised beside it, on an upright camera). ``min_roundness``: only the parts
+    whose minor over major axis (the square root of its pixels' covariance eigenvalues' ratio) is
+    at least this: a head, not an arm (Pose2Sim frame 30: heads 0.70-0.89, arms 0.13-0.36).
 
     Returns:
         (H, W) float32 mask.
@@ -119,10 +124,23 @@ def join_touching_parts(primary: np.ndarray, secondary: np.ndarray, max_share: f
         # measured on the secondary's own rows: the primary's may hold a stray blob above the person
         rows = np.nonzero((secondary >= threshold).any(axis=1))[0]
         keep = keep[(centres[keep, 1] - rows[0]) / max(rows[-1] - rows[0], 1) <= top_share]
+    if min_roundness > 0 and len(keep):
+        keep = keep[[part_roundness(lab == p) >= min_roundness for p in keep]]
     if len(keep):
         take = np.isin(lab, keep)
         out[take] = np.maximum(out[take], secondary[take])
     return out
+
+
+def part_roundness(part: np.ndarray) -> float:
+    """Minor over major axis of a (H, W) bool region: 1 for a disc, about 0.1 for a limb ten
+    times as long as it is wide (the square root of the ratio of its pixels' covariance eigenvalues)."""
+    m = cv2.moments(part.astype(np.uint8), binaryImage=True)
+    if m["m00"] == 0:
+        return 0.0
+    a, b, c = m["mu20"] / m["m00"] + 1 / 12, m["mu02"] / m["m00"] + 1 / 12, m["mu11"] / m["m00"]  # + a pixel's own extent
+    root = np.sqrt(0.25 * (a - b) ** 2 + c * c)
+    return float(np.sqrt(max(0.5 * (a + b) - root, 0.0) / (0.5 * (a + b) + root)))
 
 
 class PersonSegmenter:
@@ -148,14 +166,15 @@ class HoleSegmenter:
     in the background they showed as a second, floating cap and arm behind the person. The pose
     model has them in most views; its mask is worse for the hull (docs/texture.md), but as a hole
     a part too many only costs some inpainting. The second model runs on the whole frame.
-    ``join_top`` (``make_segmenter`` passes ``HOLE_JOIN_TOP``): the subject mask takes the second
-    model's touching parts in that top share of its mask (``join_touching_parts``), so that the
-    textures and the hull have the head; None: the first model's mask alone."""
+    ``join_top``, ``join_min_roundness`` (``make_segmenter`` passes ``HOLE_JOIN_TOP`` and
+    ``HOLE_JOIN_MIN_ROUNDNESS``): the subject mask takes the second model's touching parts in that
+    top share of its mask and that round (``join_touching_parts``), so that the textures and the
+    hull have the head; ``join_top`` None: the first model's mask alone."""
 
-    def __init__(self, primary, secondary, join_top: float | None = None):
+    def __init__(self, primary, secondary, join_top: float | None = None, join_min_roundness: float = 0.0):
         self.primary, self.secondary = primary, secondary
         self.name = primary.name
-        self.join_top = join_top
+        self.join_top, self.join_min_roundness = join_top, join_min_roundness
 
     def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None,
                 cam: str | None = None) -> tuple[np.ndarray, tuple, np.ndarray]:
@@ -164,7 +183,8 @@ class HoleSegmenter:
         # the geometry's crop the pose model missed the cap in Pose2Sim cam01 and cam04 (8 and 4 %
         # of it; 75 and 100 % on the whole frame)
         other = self.secondary.segment(image, None, cam)[0]
-        subject = mask if self.join_top is None else join_touching_parts(mask, other, top_share=self.join_top)
+        subject = mask if self.join_top is None else join_touching_parts(mask, other, top_share=self.join_top,
+                                                                          min_roundness=self.join_min_roundness)
         return subject, box, np.maximum(mask, other)
 
 
@@ -749,7 +769,8 @@ def make_segmenter(kind: str = "selfie", model_path: str | os.PathLike | None = 
                             name=kind, threads=threads)
         if kind == "selfie" and model_path is None and HOLE_MODEL and default_model_path(HOLE_MODEL).is_file():
             return HoleSegmenter(seg, OnnxSegmenter(default_model_path(HOLE_MODEL), POSE_SPEC, name=HOLE_MODEL,
-                                                    threads=threads), join_top=HOLE_JOIN_TOP)
+                                                    threads=threads),
+                                 join_top=HOLE_JOIN_TOP, join_min_roundness=HOLE_JOIN_MIN_ROUNDNESS)
         return seg
     if kind == "onnx":
         if model_path is None:
