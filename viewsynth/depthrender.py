@@ -202,7 +202,9 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
         cam: the source camera.
         image: (H, W, 3) uint8 RGB.
         depth: (H, W) float32 camera z, 0 = none.
-        alpha: (H, W) subject mask; default the depth map's support.
+        alpha: (H, W) subject mask; default the depth map's support. Its subject past the
+            depth (``mask_past_depth``: a limb another camera's mask missed) gets the nearest
+            depth and the floor confidence.
         conf: (H, W) float32 0..1 confidence; default 1.
         step_px, max_slope: see ``depth_mesh``.
         edge_px: the confidence ramps from 0 at the depth map's edge to 1 this far inside
