@@ -465,6 +465,13 @@ def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi:
 def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Premultiplied colour (h, w, 3), alpha (h, w) and the weight sum (h, w) of the layers
     (z-test against the front one, unstructured-lumigraph weights)."""
+    if len(layers) == 1:  # the wide rig's one source: its own surface is the front one everywhere
+        l = layers[0]
+        p = l.penalty
+        wgt = np.maximum(1.0 - p / np.float32(p_k), 0.0) / (p + np.float32(ULR_EPS_RAD)) * l.conf
+        wgt = np.where(np.isfinite(l.depth), wgt, 0).astype(np.float32)
+        a = np.where(wgt > 0, l.alpha, 0).astype(np.float32)
+        return l.colour * a[:, :, None], a, wgt
     # The front surface is the nearest that some source sees as subject: a mesh's rim past its
     # own silhouette (alpha 0) must not hide the subject behind it.
     front = np.minimum.reduce([np.where(l.alpha >= 0.5, l.depth, np.inf) for l in layers])
@@ -547,7 +554,7 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
             col[take] = lay.colour[take] * lay.alpha[take, None]
             a[take] = lay.alpha[take]
             wsum[take] = 1.0
-    out = col + (1.0 - a)[:, :, None] * bg[y0:y1, x0:x1].astype(np.float32)
+    out = col if background is None else col + (1.0 - a)[:, :, None] * bg[y0:y1, x0:x1].astype(np.float32)
     rgb[y0:y1, x0:x1] = np.clip(out + 0.5, 0, 255).astype(np.uint8)
     alpha[y0:y1, x0:x1] = a
     coverage[y0:y1, x0:x1] = wsum > 0
