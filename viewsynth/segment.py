@@ -78,8 +78,8 @@ HOLE_MODEL: str | None = "pose"
 #: in this top share of that model's mask and at least ``HOLE_JOIN_MIN_ROUNDNESS`` round: the
 #: head and cap the selfie model misses in all four Pose2Sim views (not a raised arm); None: the
 #: selfie mask alone. Off: on Pose2Sim (docs/depth.md section 7, "The head") 0.3 puts the head and
-#: cap back in every frame of the video, but the frames of one region go from 112 to 105 of 120
-#: and cam02's subject from 15.08 to 14.85 dB (the drawn head misplaced 90 degrees from every
+#: cap back in every frame of the video, but the frames of one region go from 112 to 106 of 120
+#: and cam02's subject from 15.08 to 14.84 dB (the drawn head misplaced 90 degrees from every
 #: source), so the lead decides.
 HOLE_JOIN_TOP: float | None = None
 HOLE_JOIN_MIN_ROUNDNESS = 0.5
