@@ -430,3 +430,24 @@ def test_hole_segmenter_joins_the_top_parts_into_the_subject_and_person_takes_it
     # the person segmenter over a primary that also answers its hole (the selfie model's HoleSegmenter)
     mask, got_box = PersonSegmenter(plain, _Fixed(other, box)).segment(image)
     assert got_box == box and (mask[30:60, 40:60] == np.float32(0.9)).all()
+
+
+def test_bench_quality_s_evaluation_mask_is_the_selfie_model_alone(models_dir):
+    """``bench.quality._selfie_silhouette`` names the selfie model's file, so ``make_segmenter``
+    builds no ``HoleSegmenter`` and the evaluation region does not follow the pipeline's subject
+    mask (``HOLE_JOIN_TOP``)."""
+    import viewsynth.segment as S
+    from bench.quality import _selfie_silhouette
+
+    if not S.default_model_path(S.HOLE_MODEL).is_file():
+        pytest.skip(f"the hole model {S.HOLE_MODEL} is not installed")
+    img = read_video_frame(POSE2SIM / "cam02.mp4", 30)[0]
+    plain = S.OnnxSegmenter(S.default_model_path("selfie"), S.SELFIE_SPEC, name="selfie")
+    want = (np.clip(segment_image(img, plain).mask, 0, 1) * 255 + 0.5).astype(np.uint8)
+    before = S.HOLE_JOIN_TOP
+    try:
+        S.HOLE_JOIN_TOP = 0.3
+        assert isinstance(make_segmenter("selfie"), S.HoleSegmenter)
+        assert (_selfie_silhouette(img) == want).all()
+    finally:
+        S.HOLE_JOIN_TOP = before
