@@ -190,10 +190,11 @@ def test_pose_model_keeps_the_pose2sim_head_the_selfie_model_cuts_off(models_dir
 
 @pytest.mark.skipif(not POSE2SIM.is_dir(), reason=f"{POSE2SIM} is absent (shared data)")
 def test_the_selfie_segmenter_s_background_hole_holds_the_cap_its_mask_cuts_off(models_dir, monkeypatch, tmp_path):
-    # Pose2Sim cam02, frame 30: the selfie mask (the subject) lacks the cyan cap; the hole the
-    # background is inpainted over is its union with the pose mask, so the background keeps no
-    # floating cap (it did: a second cap behind the person in the video), and the subject's mask
-    # is the selfie model's own.
+    # Pose2Sim cam02, frame 30: the selfie mask lacks the cyan cap; the hole the background is
+    # inpainted over is its union with the pose mask, so the background keeps no floating cap (it
+    # did: a second cap behind the person in the video), and the subject's mask is the selfie
+    # model's, to which the head join (``HOLE_JOIN_TOP``) only adds (here, on the whole frame
+    # without the geometry's crop, the joined cap stays under one half).
     import cv2
 
     from pipeline.texture import texture_camera
@@ -203,8 +204,9 @@ def test_the_selfie_segmenter_s_background_hole_holds_the_cap_its_mask_cuts_off(
     cap = _cyan_cap(img)
     seg = segment_image(img, make_segmenter("selfie"))
     plain = segment_image(img, make_segmenter("selfie", models_dir / "selfie_segmentation.onnx"))
-    assert plain.hole is None and np.array_equal(seg.mask, plain.mask)
-    assert (seg.mask[cap] >= 0.5).mean() < 0.5 and (seg.hole[cap] >= 0.5).mean() > 0.9
+    assert plain.hole is None and (plain.mask[cap] >= 0.5).mean() < 0.5
+    assert (seg.hole[cap] >= 0.5).mean() > 0.9
+    assert np.all(seg.mask >= plain.mask), "the join only adds to the selfie mask"
     (tmp_path / "frames").mkdir()
     cv2.imwrite(str(tmp_path / "frames" / "cam02.jpg"), img[:, :, ::-1].copy())
     bg = texture_camera(tmp_path, "cam02", None, make_segmenter("selfie"), inpaint="telea")["textures"].background

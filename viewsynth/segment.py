@@ -77,11 +77,12 @@ HOLE_MODEL: str | None = "pose"
 #: ``HoleSegmenter``'s subject mask takes the second model's parts that touch it, with their centre
 #: in this top share of that model's mask and at least ``HOLE_JOIN_MIN_ROUNDNESS`` round: the
 #: head and cap the selfie model misses in all four Pose2Sim views (not a raised arm); None: the
-#: selfie mask alone. Off: on Pose2Sim (docs/depth.md section 7, "The head") 0.3 puts the head and
-#: cap back in every frame of the video, but the frames of one region go from 112 to 106 of 120
-#: and cam02's subject from 15.08 to 14.84 dB (the drawn head misplaced 90 degrees from every
-#: source), so the lead decides.
-HOLE_JOIN_TOP: float | None = None
+#: selfie mask alone. On (the lead's call, docs/depth.md section 7, "The head"): on Pose2Sim 0.3
+#: puts the head and cap back in every frame of the video, at a cost in two figures: the frames of
+#: one region go from 112 to 106 of 120 (the head above a thin gap at the neck in 5 frames) and
+#: cam02's subject from 15.08 to 14.84 dB (the drawn head misplaced 90 degrees from every source);
+#: the whole frame goes 13.005 -> 13.02. A person without a head is the worse picture.
+HOLE_JOIN_TOP: float | None = 0.3
 HOLE_JOIN_MIN_ROUNDNESS = 0.5
 
 
