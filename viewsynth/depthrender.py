@@ -74,6 +74,13 @@ class DepthSource:
         return self.vertices.mean(axis=0)
 
     @cached_property
+    def subject_vertices(self) -> np.ndarray:
+        """(N, 3) world points of the vertices on the subject (alpha >= 0.5 at their pixel; the
+        fill test projects them every frame, so they are picked once)."""
+        xi, yi = self.vertex_px[:, 0].astype(int), self.vertex_px[:, 1].astype(int)
+        return self.vertices[self.alpha[yi, xi] >= 0.5]
+
+    @cached_property
     def split_mesh(self) -> tuple[np.ndarray, np.ndarray]:
         """``split_triangles`` as their own small mesh: (U, 3) world points and (S, 3) indices
         into them (projected every frame by ``close_tears``, so the vertices are picked once)."""
@@ -443,11 +450,10 @@ def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi:
     ``_FILL_CELL_PX`` grid (not a sliver along a drawn edge): drawing a fill source costs as
     much as a blended one, and most frames need none."""
     x0, y0, x1, y1 = roi
-    xi, yi = src.vertex_px[:, 0].astype(int), src.vertex_px[:, 1].astype(int)
-    on = src.alpha[yi, xi] >= 0.5
-    if not on.any():
+    subject = src.subject_vertices
+    if not len(subject):
         return False
-    uv, z = virtual.project(src.vertices[on], distort=False)
+    uv, z = virtual.project(subject, distort=False)
     h, w = hole.shape
     ux, uy = np.round(uv[:, 0] - x0).astype(np.int64), np.round(uv[:, 1] - y0).astype(np.int64)
     ok = (z > 0) & (ux >= 0) & (ux < w) & (uy >= 0) & (uy < h)
@@ -456,9 +462,10 @@ def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi:
     if len(ux) < min_vertices:
         return False
     gh, gw = -(-h // _FILL_CELL_PX), -(-w // _FILL_CELL_PX)
-    pad = np.ones((gh * _FILL_CELL_PX, gw * _FILL_CELL_PX), bool)
+    pad = np.ones((gh * _FILL_CELL_PX, gw * _FILL_CELL_PX), np.uint8)
     pad[:h, :w] = hole
-    cell_hole = pad.reshape(gh, _FILL_CELL_PX, gw, _FILL_CELL_PX).mean(axis=(1, 3)) >= 0.5
+    # half or more of the cell (counted in integers: a float mean of bools cost 4 % of the GL thread)
+    cell_hole = 2 * pad.reshape(gh, _FILL_CELL_PX, gw, _FILL_CELL_PX).sum(axis=(1, 3), dtype=np.int32) >= _FILL_CELL_PX ** 2
     return int(cell_hole[uy // _FILL_CELL_PX, ux // _FILL_CELL_PX].sum()) >= min_vertices
 
 
