@@ -462,10 +462,11 @@ def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi:
     if len(ux) < min_vertices:
         return False
     gh, gw = -(-h // _FILL_CELL_PX), -(-w // _FILL_CELL_PX)
-    pad = np.ones((gh * _FILL_CELL_PX, gw * _FILL_CELL_PX), np.uint8)
+    pad = np.ones((gh * _FILL_CELL_PX, gw * _FILL_CELL_PX), np.float32)
     pad[:h, :w] = hole
-    # half or more of the cell (counted in integers: a float mean of bools cost 4 % of the GL thread)
-    cell_hole = 2 * pad.reshape(gh, _FILL_CELL_PX, gw, _FILL_CELL_PX).sum(axis=(1, 3), dtype=np.int32) >= _FILL_CELL_PX ** 2
+    # half or more of the cell: the cells' means by OpenCV's box average (exact in float32 for
+    # an integer factor; numpy's mean over the strided axes took 5x as long)
+    cell_hole = cv2.resize(pad, (gw, gh), interpolation=cv2.INTER_AREA) >= 0.5
     return int(cell_hole[uy // _FILL_CELL_PX, ux // _FILL_CELL_PX].sum()) >= min_vertices
 
 
