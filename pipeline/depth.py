@@ -161,12 +161,13 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
             keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
             hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False, sdf_px=sdf)
             drawn = {c: hull_depth(hull, cam) for c, cam in keep.items()}  # drawn once: the pins are often these
-            if median_mask_cover(hull, keep, masks, drawn) < MIN_MASK_COVER:
+            cover = median_mask_cover(hull, keep, masks, drawn)
+            if cover < MIN_MASK_COVER:
                 # masks that each miss a part of the subject (a weak segmenter): the k = 0
                 # intersection keeps only what all agree on; k = 1 lets each one be outvoted
                 tolerant = visual_hull(keep, masks, voxels=voxels, k=1, check_consistency=False, sdf_px=sdf)
                 log.info("depth: k = 0 hull covers %.0f %% of the median mask, k = 1 %.0f %%: using k = 1",
-                         100 * median_mask_cover(hull, keep, masks), 100 * median_mask_cover(tolerant, keep, masks))
+                         100 * cover, 100 * median_mask_cover(tolerant, keep, masks))
                 hull, drawn = tolerant, {}
         else:
             hull = visual_hull(named, masks, voxels=voxels, k=0, sdf_px=sdf)

@@ -29,6 +29,7 @@ from viewsynth.segment import (
     AutoSegmenter,
     OnnxSpec,
     PersonSegmenter,
+    Segmentation,
     cylinder_outline,
     installed_person_model,
     make_segmenter,
@@ -165,7 +166,7 @@ class SegmentedCamera:
 
     cam: str
     image: np.ndarray
-    seg: object
+    seg: Segmentation
     geometry: ShotGeometry | None
 
     @property
