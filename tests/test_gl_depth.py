@@ -162,6 +162,25 @@ def test_gl_fills_what_the_blended_sources_did_not_see(gl):
     assert psnr(without.rgb[ys[right], xs[right]], truth[ys[right], xs[right]]) < 15.0, "unfilled: background"
 
 
+def test_a_layer_drawn_after_a_larger_one_is_as_from_a_fresh_renderer(gl, ring8):
+    """The low-res layers are cleared only where a frame reads them: a view after one whose
+    subject covered more of the frame (a longer focal length) gives the same image as a renderer
+    that drew nothing before."""
+    from viewsynth.camera import CameraModel
+
+    virtual = ring(1, azimuth0_deg=22.0)["c0"]
+    K = np.array(virtual.K, float)
+    K[0, 0] *= 1.8
+    K[1, 1] *= 1.8
+    near = CameraModel("near", virtual.image_size_wh, K, virtual.dist, virtual.R, virtual.t)
+    used = gl(ring8)
+    big = used.render(near, n_blend=2, n_fill=2)
+    after = used.render(virtual, n_blend=2, n_fill=2)
+    fresh = gl(ring8).render(virtual, n_blend=2, n_fill=2)
+    assert big.coverage.sum() > 2 * fresh.coverage.sum()
+    assert np.array_equal(after.rgb, fresh.rgb) and np.array_equal(after.alpha, fresh.alpha)
+
+
 def test_the_gl_worker_draws_on_its_own_thread_as_the_renderer_does(gl, ring8):
     srcs = ring8
     virtual = ring(1, azimuth0_deg=-30.0)["c0"]

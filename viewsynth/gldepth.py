@@ -418,7 +418,10 @@ class GlDepthRenderer:
         fbo = self._low_fbos[slot]
         fbo.use()
         fbo.viewport = (0, 0, ws, hs)
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)  # all of it: the filter reads past the viewport's edge
+        # the layer and a texel past its far edges (the filter reads them, at weight 0): clearing
+        # the whole frame-sized target cost more than drawing the mesh
+        tw, th = self._attr[slot].size
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=(0, 0, min(ws + 1, tw), min(hs + 1, th)))
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.depth_func = "<"
         g.vao.render(self.ctx.TRIANGLES)
