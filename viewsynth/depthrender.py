@@ -446,9 +446,9 @@ _FILL_CELL_PX = 8  # the fill test's grid cell
 def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi: tuple[int, int, int, int],
                   min_vertices: int = 3) -> bool:
     """Whether at least ``min_vertices`` of the source's subject vertices land on a pixel of
-    ``hole`` (the ROI's (h, w) bool, nothing drawn) in a mostly-empty cell of a
-    ``_FILL_CELL_PX`` grid (not a sliver along a drawn edge): drawing a fill source costs as
-    much as a blended one, and most frames need none."""
+    ``hole`` (the ROI's (h, w) bool: no blended mesh drawn there, ``drawn_of``) in a mostly-empty
+    cell of a ``_FILL_CELL_PX`` grid (not a sliver along a drawn edge): drawing a fill source
+    costs as much as a blended one, and most frames need none."""
     x0, y0, x1, y1 = roi
     subject = src.subject_vertices
     if not len(subject):
@@ -468,6 +468,16 @@ def _fills_a_hole(virtual: CameraModel, src: DepthSource, hole: np.ndarray, roi:
     # an integer factor; numpy's mean over the strided axes took 5x as long)
     cell_hole = cv2.resize(pad, (gw, gh), interpolation=cv2.INTER_AREA) >= 0.5
     return int(cell_hole[uy // _FILL_CELL_PX, ux // _FILL_CELL_PX].sum()) >= min_vertices
+
+
+def drawn_of(hit_low: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
+    """Where a layer is drawn at full resolution: (h, w) bool of its (hs, ws) low-res raster's
+    hits, as ``_draw_source`` decides it (the normalised upsampling's weight >= 0.5). Both
+    engines choose the fills on it, from the low-res rasters alone, before any
+    full-resolution pass (the GL engine then draws the blend and its fills in one pass)."""
+    if hit_low.shape[::-1] == tuple(size_wh):
+        return hit_low
+    return cv2.resize(hit_low.astype(np.float32), tuple(size_wh), interpolation=cv2.INTER_LINEAR) >= 0.5
 
 
 def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -549,13 +559,19 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
         return empty
     rgb, alpha, coverage = empty.rgb, empty.alpha, empty.coverage
     x0, y0, x1, y1 = roi
-    col, a, wsum = _blend([_draw_source(virtual, sources[c], roi, raster_scale) for c in blend], p_k)
-    used_fill = []
+    layers = [_draw_source(virtual, sources[c], roi, raster_scale) for c in blend]
+    # the fill sources are chosen where no mesh is drawn (``drawn_of``: the blend's weight is 0
+    # there, and elsewhere but where every drawn source's ULR weight is 0)
+    hole = ~np.logical_or.reduce([np.isfinite(l.depth) for l in layers])
+    fills = []
     for c in fill:
+        if _fills_a_hole(virtual, sources[c], hole, roi):
+            fills.append((c, _draw_source(virtual, sources[c], roi, raster_scale)))
+            hole &= ~np.isfinite(fills[-1][1].depth)
+    col, a, wsum = _blend(layers, p_k)
+    used_fill = []
+    for c, lay in fills:
         hole = wsum <= 0
-        if not _fills_a_hole(virtual, sources[c], hole, roi):
-            continue
-        lay = _draw_source(virtual, sources[c], roi, raster_scale)
         take = hole & np.isfinite(lay.depth)
         if take.any():
             used_fill.append(c)

@@ -12,14 +12,15 @@ Per frame (``GlDepthRenderer.render``):
 1. each blended source's mesh is drawn with a depth test at ``raster_scale`` of the ROI into its
    own float targets: source pixel, ULR penalty and confidence (RGBA32F), virtual depth and a hit
    flag (RG32F), all interpolated perspective-correctly (clip w = camera z);
-2. the blend pass over the ROI at full resolution does per pixel what ``_draw_source`` and
-   ``_blend`` do: the normalised bilinear upsampling of every layer as ``cv2.resize`` (clamped
+2. the fills are chosen from the low-res rasters (``_fills_a_hole`` on where no blended layer is
+   drawn, ``drawn_of`` their hits read back) and each chosen one is drawn into a layer of its own;
+3. one pass over the ROI at full resolution does per pixel what ``_draw_source``, ``_blend`` and
+   the fill loop do: the normalised bilinear upsampling of every layer as ``cv2.resize`` (clamped
    edges, drawn where the hit weight >= 0.5), the photo and alpha sampled as ``cv2.remap``
    (coordinates on a 1/32 px grid, border 0, colour rounded to 8 bits), the front-surface test,
-   the ULR weights, the normalisation, the background; its RGB8 + coverage is read back;
-3. the fills: a candidate passing ``_fills_a_hole`` on that coverage is drawn, a one-fetch pass
-   reads back where it is drawn (whether it takes a pixel: the CPU's ``take.any()``), and one
-   fill pass over the blend's output puts the first taken fill where nothing was blended;
+   the ULR weights, the normalisation, then where the blend covered nothing the first fill layer
+   drawn there, and the background; its RGB8 + coverage code (which fill took the pixel) is read
+   back;
 4. the R32F alpha is read back.
 
 The depth buffer maps the drawn source's bounding sphere onto [-1, 1] (``z_ndc = a + b / z``):
@@ -45,7 +46,7 @@ import numpy as np
 
 from viewsynth.camera import CameraModel
 from viewsynth.depthrender import (RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE, DepthRender,
-                                   DepthSource, _fills_a_hole, start_frame)
+                                   DepthSource, _fills_a_hole, drawn_of, start_frame)
 
 log = logging.getLogger("freezeframe.gldepth")
 
@@ -219,14 +220,16 @@ void sample_layer(ivec2 pix, sampler2D zt, sampler2D at, sampler2D ph, out float
     }}
 }}
 
-// the premultiplied colour over the background, rounded to 8 bits as the CPU path
-vec4 over_background(ivec2 pix, vec3 col, float av, bool covered) {{
+// the premultiplied colour over the background, rounded to 8 bits as the CPU path; A = code / 255
+vec4 over_background(ivec2 pix, vec3 col, float av, float code) {{
     vec3 bg = has_bg != 0 ? floor(texelFetch(bg_tex, pix + roi0, 0).rgb * 255.0 + 0.5) : vec3(0.0);
-    return vec4(clamp(floor(col + (1.0 - av) * bg + 0.5), 0.0, 255.0) / 255.0, covered ? 1.0 : 0.0);
+    return vec4(clamp(floor(col + (1.0 - av) * bg + 0.5), 0.0, 255.0) / 255.0, code / 255.0);
 }}
 """
 
-# the blend (_blend): NL blended layers, front-surface test, ULR weights, normalisation
+# the blend (_blend) of the first NB layers (front-surface test, ULR weights, normalisation),
+# then the fills (render_depth_view's loop): where the blend covered nothing, the first of the
+# NL - NB fill layers drawn there. Coverage in A: 255 blended, 1 + j the j-th fill, 0 none.
 _BLEND_FS = _PASS_HEAD + """
 uniform sampler2D attr_tex[NL];
 uniform sampler2D zhit_tex[NL];
@@ -244,10 +247,10 @@ void main() {
         sample_layer(pix, zhit_tex[i], attr_tex[i], photos[i], depth[i], colour[i], alpha[i], pen[i], conf[i]);
     // the front surface: the nearest that some source sees as subject
     float front = BIG;
-    for (int i = 0; i < NL; ++i) if (alpha[i] >= 0.5) front = min(front, depth[i]);
+    for (int i = 0; i < NB; ++i) if (alpha[i] >= 0.5) front = min(front, depth[i]);
     bool none = front >= BIG;
     vec3 acc_c = vec3(0.0); float acc_a = 0.0; float acc_w = 0.0;
-    for (int i = 0; i < NL; ++i) {
+    for (int i = 0; i < NB; ++i) {
         float p = pen[i];
         float w = max(1.0 - p / p_k, 0.0) / (p + eps) * conf[i];
         bool same = depth[i] <= front * tol && depth[i] * tol >= front;
@@ -257,52 +260,19 @@ void main() {
         acc_w += w;
     }
     float inv = acc_w > 0.0 ? 1.0 / acc_w : 0.0;
-    o_rgb = over_background(pix, acc_c * inv, acc_a * inv, acc_w > 0.0);
-    o_alpha = acc_a * inv;
-}
-"""
-
-# one fill candidate's coverage (where its layer is drawn), to decide whether it takes a pixel
-_HIT_FS = _PASS_HEAD + """
-uniform sampler2D zhit_tex[1];
-layout(location = 0) out float o_hit;
-void main() {
-    ivec2 pix = ivec2(gl_FragCoord.xy);
-    o_hit = texture(zhit_tex[0], low_coord(pix, zhit_tex[0])).y >= 0.5 ? 1.0 : 0.0;
-}
-"""
-
-# the fills (render_depth_view's loop): where the blend covered nothing, the first of NL fill
-# layers drawn there
-_FILL_FS = _PASS_HEAD + """
-uniform sampler2D attr_tex[NL];
-uniform sampler2D zhit_tex[NL];
-uniform sampler2D photos[NL];
-uniform sampler2D prev_rgb;
-uniform sampler2D prev_alpha;
-layout(location = 0) out vec4 o_rgb;
-layout(location = 1) out float o_alpha;
-
-void main() {
-    ivec2 pix = ivec2(gl_FragCoord.xy);
-    o_rgb = texelFetch(prev_rgb, pix, 0);
-    o_alpha = texelFetch(prev_alpha, pix, 0).r;
-    bool taken = o_rgb.a > 0.5;
-    for (int i = 0; i < NL; ++i) {
-        float depth, alpha, pen, conf; vec3 colour;
-        sample_layer(pix, zhit_tex[i], attr_tex[i], photos[i], depth, colour, alpha, pen, conf);
-        if (!taken && depth < BIG) {
-            o_rgb = over_background(pix, colour * alpha, alpha, true);
-            o_alpha = alpha;
-            taken = true;
+    vec3 col = acc_c * inv; float av = acc_a * inv; float taken = acc_w > 0.0 ? 255.0 : 0.0;
+    for (int i = NB; i < NL; ++i) {
+        if (taken == 0.0 && depth[i] < BIG) {
+            col = colour[i] * alpha[i]; av = alpha[i]; taken = float(i - NB + 1);
         }
     }
+    o_rgb = over_background(pix, col, av, taken);
+    o_alpha = av;
 }
 """
 
 # texture units of the passes
 _UNIT_BG, _UNIT_ATTR, _UNIT_ZHIT, _UNIT_PHOTO = 0, 1, 1 + MAX_LAYERS, 1 + 2 * MAX_LAYERS
-_UNIT_PREV_RGB, _UNIT_PREV_ALPHA = 1 + 3 * MAX_LAYERS, 2 + 3 * MAX_LAYERS
 
 
 def _set(prog, name: str, value) -> None:
@@ -355,7 +325,7 @@ class GlDepthRenderer:
         self._mesh = self.ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS)
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
         self._quad_vbo = self.ctx.buffer(quad.tobytes())
-        self._progs: dict[tuple[str, int], tuple] = {}  # (pass, layers) -> (program, quad VAO)
+        self._progs: dict[tuple[int, int], tuple] = {}  # (blended, layers) -> (program, quad VAO)
         self._gpu = {c: _GpuSource(self.ctx, self._mesh, s) for c, s in sources.items()}
         self._targets_wh: tuple[int, int, int, int] | None = None
         self._objects: list = []
@@ -383,13 +353,10 @@ class GlDepthRenderer:
         self._attr = [ctx.texture(low, 4, dtype="f4") for _ in range(n_layers)]
         self._zhit = [ctx.texture(low, 2, dtype="f4") for _ in range(n_layers)]
         self._low_fbos = [ctx.framebuffer([a, z], self._depth) for a, z in zip(self._attr, self._zhit)]
-        # the blend's output, the fills' (reading the blend's), a fill candidate's coverage
-        self._out_tex = [(ctx.texture((w, h), 4, dtype="f1"), ctx.texture((w, h), 1, dtype="f4")) for _ in range(2)]
-        self._out_fbos = [ctx.framebuffer(list(pair)) for pair in self._out_tex]
-        self._hit_tex = ctx.texture((w, h), 1, dtype="f1")
-        self._hit_fbo = ctx.framebuffer([self._hit_tex])
-        self._objects = [*self._low_fbos, self._depth, *self._attr, *self._zhit, *self._out_fbos,
-                         *[t for pair in self._out_tex for t in pair], self._hit_fbo, self._hit_tex]
+        # the output: RGB8 + coverage code, alpha
+        self._out_tex = (ctx.texture((w, h), 4, dtype="f1"), ctx.texture((w, h), 1, dtype="f4"))
+        self._out_fbo = ctx.framebuffer(list(self._out_tex))
+        self._objects = [*self._low_fbos, self._depth, *self._attr, *self._zhit, self._out_fbo, *self._out_tex]
         self._targets_wh = key
 
     def _draw_layer(self, virtual: CameraModel, name: str, slot: int, roi, low_wh) -> None:
@@ -426,15 +393,13 @@ class GlDepthRenderer:
         self.ctx.depth_func = "<"
         g.vao.render(self.ctx.TRIANGLES)
 
-    def _program(self, kind: str, n_layers: int):
-        """The ``kind`` pass ("blend", "hit", "fill") over ``n_layers`` layers, compiled once."""
-        key = (kind, n_layers)
+    def _program(self, n_blend: int, n_layers: int):
+        """The pass over ``n_blend`` blended and ``n_layers - n_blend`` fill layers, compiled once."""
+        key = (n_blend, n_layers)
         if key not in self._progs:
-            fs = {"blend": _BLEND_FS, "hit": _HIT_FS, "fill": _FILL_FS}[kind]
-            c = self.ctx.program(vertex_shader=_QUAD_VS,
-                                 fragment_shader=fs.replace("#version 430\n", f"#version 430\n#define NL {n_layers}\n", 1))
-            for name, unit in (("bg_tex", _UNIT_BG), ("prev_rgb", _UNIT_PREV_RGB), ("prev_alpha", _UNIT_PREV_ALPHA)):
-                _set(c, name, unit)
+            defines = f"#version 430\n#define NB {n_blend}\n#define NL {n_layers}\n"
+            c = self.ctx.program(vertex_shader=_QUAD_VS, fragment_shader=_BLEND_FS.replace("#version 430\n", defines, 1))
+            _set(c, "bg_tex", _UNIT_BG)
             for name, first in (("attr_tex", _UNIT_ATTR), ("zhit_tex", _UNIT_ZHIT), ("photos", _UNIT_PHOTO)):
                 units = list(range(first, first + n_layers))
                 _set(c, name, units if n_layers > 1 else units[0])  # moderngl: an array of 1 is a scalar
@@ -443,13 +408,20 @@ class GlDepthRenderer:
             self._progs[key] = (c, self.ctx.vertex_array(c, [(self._quad_vbo, "2f", "in_xy")]))
         return self._progs[key]
 
-    def _pass(self, kind: str, layers: list[tuple[int, str]], fbo, roi, low_wh, p_k: float = 0.0,
-              has_bg: bool = False, components: int = 4) -> np.ndarray:
-        """One pass over the ROI on ``layers`` ((slot, source) pairs) into ``fbo``; returns its
-        first attachment read back as (h, w, components) uint8."""
+    def _hit_low(self, slot: int, low_wh) -> np.ndarray:
+        """Layer ``slot``'s low-res raster read back: (hs, ws) bool, where its mesh was drawn."""
+        ws, hs = low_wh
+        raw = self._low_fbos[slot].read(viewport=(0, 0, ws, hs), components=2, dtype="f4", attachment=1)
+        return np.frombuffer(raw, np.float32).reshape(hs, ws, 2)[:, :, 1] >= 0.5
+
+    def _pass(self, n_blend: int, layers: list[tuple[int, str]], roi, low_wh, p_k: float,
+              has_bg: bool) -> np.ndarray:
+        """The pass over the ROI on ``layers`` ((slot, source) pairs, the first ``n_blend``
+        blended, the others filling) into the output; returns its RGB8 + coverage code read back
+        as (h, w, 4) uint8."""
         x0, y0, x1, y1 = roi
         w, h = x1 - x0, y1 - y0
-        c, quad = self._program(kind, len(layers))
+        c, quad = self._program(n_blend, len(layers))
         _set(c, "low_size", tuple(float(v) for v in low_wh))
         _set(c, "scale", (low_wh[0] / w, low_wh[1] / h))
         _set(c, "roi0", (x0, y0))
@@ -463,12 +435,13 @@ class GlDepthRenderer:
                                        (self._gpu[name].photo, self._photo_sampler, _UNIT_PHOTO + j)):
                 tex.use(unit)
                 sampler.use(unit)
+        fbo = self._out_fbo
         fbo.use()
         fbo.viewport = (0, 0, w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
         quad.render(self.ctx.TRIANGLE_STRIP)
-        raw = fbo.read(viewport=(0, 0, w, h), components=components, dtype="f1", attachment=0)
-        return np.frombuffer(raw, np.uint8).reshape(h, w, components)
+        raw = fbo.read(viewport=(0, 0, w, h), components=4, dtype="f1", attachment=0)
+        return np.frombuffer(raw, np.uint8).reshape(h, w, 4)
 
     def render(self, virtual: CameraModel, background: np.ndarray | None = None, n_blend: int = 2,
                n_fill: int = 2, at: np.ndarray | None = None, raster_scale: float = 0.5) -> DepthRender:
@@ -498,30 +471,28 @@ class GlDepthRenderer:
             self._bg.write(np.ascontiguousarray(rgb).tobytes())
         for i, c in enumerate(blend):
             self._draw_layer(virtual, c, i, roi, low_wh)
-        out = self._pass("blend", list(enumerate(blend)), self._out_fbos[0], roi, low_wh, p_k, has_bg)
-        final = self._out_fbos[0]
-        hole = out[:, :, 3] == 0
-        taken: list[tuple[int, str]] = []
-        for c in fill:
-            if not _fills_a_hole(virtual, sources[c], hole, roi):
-                continue
-            slot = len(blend) + len(taken)
-            self._draw_layer(virtual, c, slot, roi, low_wh)
-            hit = self._pass("hit", [(slot, c)], self._hit_fbo, roi, low_wh, components=1)[:, :, 0] > 0
-            if (hole & hit).any():  # the CPU's take.any(); a candidate taking nothing frees its slot
-                taken.append((slot, c))
-                hole &= ~hit
-        if taken:
-            prev_rgb, prev_alpha = self._out_tex[0]
-            prev_rgb.use(_UNIT_PREV_RGB)
-            prev_alpha.use(_UNIT_PREV_ALPHA)
-            final = self._out_fbos[1]
-            out = self._pass("fill", taken, final, roi, low_wh, has_bg=has_bg)
-        a_raw = final.read(viewport=(0, 0, rw, rh), components=1, dtype="f4", attachment=1)
+        layers = list(enumerate(blend))
+        if fill:  # the fill sources, chosen from the low-res rasters (the CPU's rule, one place)
+            hole = ~np.logical_or.reduce([drawn_of(self._hit_low(i, low_wh), (rw, rh)) for i in range(len(blend))])
+            for c in fill:
+                if not _fills_a_hole(virtual, sources[c], hole, roi):
+                    continue
+                slot = len(layers)
+                self._draw_layer(virtual, c, slot, roi, low_wh)
+                layers.append((slot, c))
+                if c != fill[-1]:
+                    hole &= ~drawn_of(self._hit_low(slot, low_wh), (rw, rh))
+        out = self._pass(len(blend), layers, roi, low_wh, p_k, has_bg)
+        a_raw = self._out_fbo.read(viewport=(0, 0, rw, rh), components=1, dtype="f4", attachment=1)
         rgb[y0:y1, x0:x1] = out[:, :, :3]
         alpha[y0:y1, x0:x1] = np.frombuffer(a_raw, np.float32).reshape(rh, rw)
-        coverage[y0:y1, x0:x1] = out[:, :, 3] > 0
-        return DepthRender(rgb, alpha, coverage, tuple(blend), tuple(c for _, c in taken))
+        code = out[:, :, 3]
+        coverage[y0:y1, x0:x1] = code > 0
+        filled = ()
+        if len(layers) > len(blend):  # a fill source that takes no pixel is not one (the CPU's take.any())
+            took = np.bincount(code.ravel(), minlength=256)
+            filled = tuple(c for j, (_, c) in enumerate(layers[len(blend):]) if took[j + 1])
+        return DepthRender(rgb, alpha, coverage, tuple(blend), filled)
 
     def release(self) -> None:
         """Free the GPU objects (and the context when this renderer created it)."""
