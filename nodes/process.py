@@ -123,7 +123,7 @@ class ProcessConfig:
 def main(args: ProcessConfig) -> int:
     from nodes.renderer import RerunRenderLog
     from pipeline.geometry import process_shot
-    from pipeline.render import PROXY_ALIASES, render_shot, start_depth, warm_depth_imports
+    from pipeline.render import PROXY_ALIASES, render_shot, start_depth, warm_render_imports
     from pipeline.texture import NeighbourMasks, finish_textures, segment_camera
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
@@ -131,7 +131,7 @@ def main(args: ProcessConfig) -> int:
 
     t_start = time.perf_counter()
     folder = Path(args.input)
-    threading.Thread(target=warm_depth_imports, name="imports", daemon=True).start()  # while the inputs decode
+    threading.Thread(target=warm_render_imports, name="imports", daemon=True).start()  # while the inputs decode
     with ThreadPoolExecutor(1, thread_name_prefix="segmenter") as pool:
         segmenter_loading = pool.submit(pick_segmenter, args.segmenter, args.seg_model)  # the model loads meanwhile
         inputs = collect_inputs(folder, args.frame, args.time_s)

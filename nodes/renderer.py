@@ -23,7 +23,7 @@ from nodes.runtime import Node, open_rerun, viz
 from nodes.runtime.options import NodeOptions
 from nodes.runtime.worker import JobLoop, geometry_from_msg, worker_shot_dir
 from pipeline.options import PathOptions
-from pipeline.render import RenderInputError, render_and_report, texture_arrays, warm_depth_imports
+from pipeline.render import RenderInputError, render_and_report, texture_arrays, warm_render_imports
 from pipeline.shotdir import ShotDir, read_json
 from nodes.rerender import rerender
 from protocol.messages import Depth, GeometryMsg, RenderRequest, Result, ShotReady, TextureMsg
@@ -335,7 +335,7 @@ class RendererWorker:
 
 def main(config: RendererConfig) -> int:
     """Run the renderer node until SIGINT/SIGTERM."""
-    threading.Thread(target=warm_depth_imports, name="imports", daemon=True).start()  # before the first shot
+    threading.Thread(target=warm_render_imports, name="imports", daemon=True).start()  # before the first shot
     with Node(config, "renderer") as node:
         worker = RendererWorker(node, config)
         node.subscribe(node.keys.ready_all, worker.on_ready, ShotReady)

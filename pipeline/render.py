@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import threading
 import time
 from collections import deque
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
@@ -375,6 +376,7 @@ def render_shot(
 
     shot_dir = Path(shot_dir)
     t_start = time.perf_counter()
+    threading.Thread(target=warm_render_imports, name="imports", daemon=True).start()  # while the textures load
     if geometry is None:
         if not ShotDir(shot_dir).geometry_json.exists():
             raise RenderInputError(f"{shot_dir} has no geometry.json (run the geometry stage first)")
@@ -611,12 +613,15 @@ def start_depth(pool: Executor, shot_dir: str | Path, geometry: ShotGeometry,
     return pool.submit(run)
 
 
-def warm_depth_imports() -> None:
-    """Import what the depth stage needs, for a thread started early (while inputs decode or a
-    node waits for its first shot): scipy.ndimage alone takes 0.3-0.6 s (its array-API shims
-    walk numpy's namespace), which the first depth stage otherwise pays on its critical path."""
+def warm_render_imports() -> None:
+    """Import what the depth stage and the path need, for a thread started early (while inputs
+    decode or a node waits for its first shot): scipy.ndimage alone takes 0.3-0.6 s (its
+    array-API shims walk numpy's namespace) and the path's splines and rotations 0.4-0.8 s more,
+    which the first shot otherwise pays on its critical path."""
     import scipy.ndimage  # noqa: F401
     from skimage.measure import marching_cubes  # noqa: F401
+    from scipy.interpolate import CubicSpline  # noqa: F401
+    from scipy.spatial.transform import Rotation  # noqa: F401
 
 
 def same_cameras(sd, pins: dict[str, CameraModel]) -> bool:
