@@ -547,7 +547,8 @@ def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
         frames_wh: the K images' (W, H), or None (the bound everywhere).
 
     Returns:
-        (K, H, W, 2) float32 maps (x, y), for ``cv2.convertMaps`` or ``cv2.remap``.
+        K (H, W, 2) float32 maps (x, y), for ``cv2.convertMaps`` or ``cv2.remap`` (views into
+        the upsampled grids: a copy to one array was a tenth of the time).
     """
     w, h = size_wh
     s = int(step_px)
@@ -574,11 +575,9 @@ def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
             est_cell[k][away] = 0
     exact_cell |= est_cell.max(axis=0) > tol_px
     # upsample: node j sits at resize's source pixel j when the output is shifted by s / 2
-    out = np.empty((n_maps, h, w, 2), np.float32)
     o = s // 2
-    for k in range(n_maps):
-        up = cv2.resize(np.dstack([mx[k], my[k]]), ((gcw + 1) * s, (gch + 1) * s), interpolation=cv2.INTER_LINEAR)
-        out[k] = up[o:o + h, o:o + w]
+    out = [cv2.resize(np.dstack([mx[k], my[k]]), ((gcw + 1) * s, (gch + 1) * s),
+                      interpolation=cv2.INTER_LINEAR)[o:o + h, o:o + w] for k in range(n_maps)]
     cy, cx = np.nonzero(exact_cell)
     if len(cy):
         oy, ox = np.divmod(np.arange(s * s), s)
@@ -586,8 +585,8 @@ def coarse_maps(exact, size_wh: tuple[int, int], step_px: int = BG_MAP_STEP_PX,
         keep = (ys < h) & (xs < w)
         ys, xs = ys[keep], xs[keep]
         ex, ey, _ = exact(xs.astype(np.float64), ys.astype(np.float64))
-        out[:, ys, xs, 0] = ex
-        out[:, ys, xs, 1] = ey
+        for k in range(n_maps):
+            out[k][ys, xs] = np.stack([ex[k], ey[k]], axis=-1)
     return out
 
 
