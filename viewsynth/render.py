@@ -957,6 +957,8 @@ class Renderer:
 
     def _plan_bg_validity(self, plan: FramePlan, srcs: list[SourceView], keep_seen: bool) -> None:
         """Where a source's background does not reach: the sparse fix-up of the blend."""
+        if len(srcs) < 2 and not keep_seen:  # one source: nothing to fix up (the wide rig's every frame)
+            return
         vs = [self._warp_bg(s.valid, b, plan.size_wh) for s, b in zip(srcs, plan.bg)]
         if keep_seen:
             plan.bg_coverage = np.max(vs, axis=0) if len(vs) > 1 else vs[0]
