@@ -123,11 +123,12 @@ class ProcessConfig:
 def main(args: ProcessConfig) -> int:
     from nodes.renderer import RerunRenderLog
     from pipeline.geometry import process_shot
-    from pipeline.render import PROXY_ALIASES, render_shot, start_depth, warm_render_imports
+    from pipeline.render import PROXY_ALIASES, render_shot, start_depth, texture_arrays, warm_render_imports
     from pipeline.texture import NeighbourMasks, finish_textures, segment_camera
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
     from viewsynth.sfm import SfMError
+    from viewsynth.textures import as_stored
 
     t_start = time.perf_counter()
     folder = Path(args.input)
@@ -171,15 +172,17 @@ def main(args: ProcessConfig) -> int:
         # the hull needs the masks, not the backgrounds: it is carved while they are inpainted
         depth = (start_depth(pool, shot_dir, geometry, {s.cam: (s.image, s.alpha_u8) for s in segmented})
                  if PROXY_ALIASES.get(proxies, proxies) in ("depth", "auto") else None)
+        textures = {}  # handed to the renderer as it would read them back from their files
         for s in tqdm(segmented, desc="textures", unit="camera"):
             out = finish_textures(shot_dir, s, segmenter, masks=masks)
             texture_seconds[s.cam] = out["stages_s"]
+            textures[s.cam] = texture_arrays(as_stored(out["textures"], out["encoded"]))
         # Depth on a ring of few cameras (Pose2Sim, 90 degrees apart) draws over the room built from
         # the masks: one background plane per camera leaves most of an in-between view empty.
         print(f"rendering with {proxies} proxies ({geometry.layout} rig)", flush=True)
         bar = tqdm(desc="rendering", unit="frame")
         result = render_shot(shot_dir, geometry, fps=args.fps, duration_s=args.duration_s, proxies=proxies,
-                             observer=RerunRenderLog(rec) if rec is not None else None, depth=depth,
+                             observer=RerunRenderLog(rec) if rec is not None else None, depth=depth, textures=textures,
                              progress=lambda done, total: (setattr(bar, "total", total), bar.update(done - bar.n)))
         bar.close()
     if result["proxies"] != PROXY_ALIASES.get(proxies, proxies) and proxies != "auto":

@@ -153,7 +153,7 @@ def test_texture_camera_writes_the_three_files(sim, tmp_path):
     from pipeline.shotdir import ShotDir
     from pipeline.texture import texture_camera
     from viewsynth.segment import make_segmenter
-    from viewsynth.textures import decode_textures
+    from viewsynth.textures import as_stored, decode_textures
 
     shot, truth, images, geometry = sim
     work = tmp_path / "shot"
@@ -163,6 +163,10 @@ def test_texture_camera_writes_the_three_files(sim, tmp_path):
     assert all(p.is_file() for p in paths.values())
     t = decode_textures(paths["fg"].read_bytes(), paths["bg"].read_bytes(), paths["mask"].read_bytes())
     assert t.foreground.shape == (300, 400, 4) and t.background.shape == (300, 400, 3) and t.mask.shape == (300, 400)
+    # what process hands the renderer in memory is what the renderer reads from the files
+    kept = as_stored(res["textures"], res["encoded"])
+    assert all(np.array_equal(getattr(kept, k), getattr(t, k)) for k in ("foreground", "background", "mask"))
+    assert not np.array_equal(res["textures"].background, t.background)  # the JPEG is lossy: decoding it matters
     # T_F = I o M_F: no colour where the alpha is zero; the subject is opaque
     assert t.foreground[t.foreground[..., 3] == 0, :3].max() == 0
     subject = truth["masks"]["cam02"] >= 250

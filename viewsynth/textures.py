@@ -64,6 +64,13 @@ def encode_textures(t: Textures, jpeg_quality: int = BG_JPEG_QUALITY) -> dict[st
             "mask": encode_image(t.mask, ".png")}
 
 
+def as_stored(t: Textures, encoded: dict[str, bytes]) -> Textures:
+    """``t`` as a reader of its files (``encoded = encode_textures(t)``) gets it: the JPEG
+    background decoded, the lossless PNGs' images as they are. A render from these arrays is the
+    render from the files, without decoding the PNGs again."""
+    return Textures(t.foreground, decode_image(encoded["bg"], cv2.IMREAD_COLOR), t.mask)
+
+
 def decode_textures(fg_png: bytes, bg_jpg: bytes, mask_png: bytes) -> Textures:
     """Inverse of ``encode_textures`` (RGB/RGBA in memory)."""
     try:
