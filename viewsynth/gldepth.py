@@ -42,6 +42,7 @@ import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 
+import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel
@@ -54,6 +55,7 @@ GL_ENV = "FREEZEFRAME_GL"  # "0": no GL (the probe fails, "auto" is the CPU path
 ENGINES = ("auto", "gl", "cpu")
 MAX_LAYERS = 8  # blended + filling sources per frame (the composite shader's arrays)
 _BIG = 1e30  # "no surface" depth in the shaders (the CPU's inf)
+PASS_TILE_PX = 16  # the pass is drawn over the tiles some layer reaches (the rest of the ROI is empty)
 
 
 class GlUnavailable(RuntimeError):
@@ -282,6 +284,18 @@ def _set(prog, name: str, value) -> None:
         u.value = value
 
 
+def _tiles_of(drawn: np.ndarray, tile_px: int = PASS_TILE_PX) -> np.ndarray:
+    """(th, tw) bool: the ``tile_px`` tiles of the ROI's (h, w) ``drawn`` (where some layer is
+    drawn, ``drawn_of``) that hold a drawn pixel or touch one (a pixel's margin: the engines'
+    bilinear weights may put a pixel on the other side of 0.5)."""
+    h, w = drawn.shape
+    th, tw = -(-h // tile_px), -(-w // tile_px)
+    pad = np.zeros((th * tile_px, tw * tile_px), np.uint8)
+    pad[:h, :w] = drawn
+    pad = cv2.dilate(pad, np.ones((3, 3), np.uint8))
+    return pad.reshape(th, tile_px, tw, tile_px).max(axis=(1, 3)) > 0
+
+
 class _GpuSource:
     """A ``DepthSource`` on the GPU: its mesh, and its photo with the alpha in A (RGBA8: exact for
     the 8-bit masks the pipeline passes; a float alpha is rounded to 1/255)."""
@@ -415,10 +429,12 @@ class GlDepthRenderer:
         return np.frombuffer(raw, np.float32).reshape(hs, ws, 2)[:, :, 1] >= 0.5
 
     def _pass(self, n_blend: int, layers: list[tuple[int, str]], roi, low_wh, p_k: float,
-              has_bg: bool) -> np.ndarray:
+              has_bg: bool, tiles: np.ndarray | None = None) -> np.ndarray:
         """The pass over the ROI on ``layers`` ((slot, source) pairs, the first ``n_blend``
         blended, the others filling) into the output; returns its RGB8 + coverage code read back
-        as (h, w, 4) uint8."""
+        as (h, w, 4) uint8. With ``tiles`` ((th, tw) bool of ``PASS_TILE_PX`` tiles of the ROI) it
+        is drawn over those tiles only, the rest cleared: what the pass gives where no layer is
+        drawn, without a background."""
         x0, y0, x1, y1 = roi
         w, h = x1 - x0, y1 - y0
         c, quad = self._program(n_blend, len(layers))
@@ -439,7 +455,22 @@ class GlDepthRenderer:
         fbo.use()
         fbo.viewport = (0, 0, w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
-        quad.render(self.ctx.TRIANGLE_STRIP)
+        if tiles is None or has_bg:
+            quad.render(self.ctx.TRIANGLE_STRIP)
+        else:
+            fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=(0, 0, w, h))
+            ty, tx = np.nonzero(tiles)
+            if len(tx):
+                t = PASS_TILE_PX
+                # two triangles a tile, in the viewport's clip coordinates (the last tiles clipped by it)
+                xa, xb = tx * t * 2.0 / w - 1.0, (tx + 1) * t * 2.0 / w - 1.0
+                ya, yb = ty * t * 2.0 / h - 1.0, (ty + 1) * t * 2.0 / h - 1.0
+                xy = np.stack([xa, ya, xb, ya, xa, yb, xa, yb, xb, ya, xb, yb], axis=1).astype(np.float32)
+                buf = self.ctx.buffer(xy.tobytes())
+                vao = self.ctx.vertex_array(c, [(buf, "2f", "in_xy")])
+                vao.render(self.ctx.TRIANGLES)
+                vao.release()
+                buf.release()
         raw = fbo.read(viewport=(0, 0, w, h), components=4, dtype="f1", attachment=0)
         return np.frombuffer(raw, np.uint8).reshape(h, w, 4)
 
@@ -472,17 +503,17 @@ class GlDepthRenderer:
         for i, c in enumerate(blend):
             self._draw_layer(virtual, c, i, roi, low_wh)
         layers = list(enumerate(blend))
-        if fill:  # the fill sources, chosen from the low-res rasters (the CPU's rule, one place)
-            hole = ~np.logical_or.reduce([drawn_of(self._hit_low(i, low_wh), (rw, rh)) for i in range(len(blend))])
-            for c in fill:
-                if not _fills_a_hole(virtual, sources[c], hole, roi):
-                    continue
-                slot = len(layers)
-                self._draw_layer(virtual, c, slot, roi, low_wh)
-                layers.append((slot, c))
-                if c != fill[-1]:
-                    hole &= ~drawn_of(self._hit_low(slot, low_wh), (rw, rh))
-        out = self._pass(len(blend), layers, roi, low_wh, p_k, has_bg)
+        drawn = [drawn_of(self._hit_low(i, low_wh), (rw, rh)) for i in range(len(blend))]
+        hole = ~np.logical_or.reduce(drawn)
+        for c in fill:  # the fill sources, chosen from the low-res rasters (the CPU's rule, one place)
+            if not _fills_a_hole(virtual, sources[c], hole, roi):
+                continue
+            slot = len(layers)
+            self._draw_layer(virtual, c, slot, roi, low_wh)
+            layers.append((slot, c))
+            drawn.append(drawn_of(self._hit_low(slot, low_wh), (rw, rh)))
+            hole &= ~drawn[-1]
+        out = self._pass(len(blend), layers, roi, low_wh, p_k, has_bg, tiles=_tiles_of(~hole))
         a_raw = self._out_fbo.read(viewport=(0, 0, rw, rh), components=1, dtype="f4", attachment=1)
         rgb[y0:y1, x0:x1] = out[:, :, :3]
         alpha[y0:y1, x0:x1] = np.frombuffer(a_raw, np.float32).reshape(rh, rw)
