@@ -564,9 +564,10 @@ def depth_proxies(shot_dir: Path, sources: dict[str, SourceView], refine: bool =
     if observer is not None:
         observer.depth_maps(sd, images)
 
-    def prepare(c: str):
+    def prepare(c: str):  # the other cameras' masks bound its subject past the hull
         return prepare_depth_source(pins[c], images[c], sd.depths[c], sources[c].fg4[..., 3], sd.confs[c],
-                                    step_px=DEPTH_STEP_PX)
+                                    step_px=DEPTH_STEP_PX,
+                                    others={o: (pins[o], sources[o].fg4[..., 3]) for o in sd.depths if o != c})
 
     out = {}
     for c, src in zip(sd.depths, thread_map(prepare, list(sd.depths))):

@@ -578,3 +578,89 @@ def test_a_mask_s_thin_part_the_hull_lost_is_drawn_and_a_stray_blob_or_a_thick_p
     thick = (mask > 0) & (half == 0)
     assert cv2.distanceTransform(thick.view(np.uint8), cv2.DIST_L2, 5).max() > PAST_MAX_HALF_WIDTH * (np.ptp(ys) + 1)
     assert not mask_past_depth(half, mask / 255.0).any()
+
+
+def test_a_piece_past_the_hull_that_two_cameras_round_see_as_background_is_dropped():
+    """A bar on top of the sphere in the source's mask but not in its depth (past the hull): it
+    gets the hull's nearest depth. Cameras 90 and 180 degrees round whose masks are the sphere
+    alone see that guess off their subject (three misses): the bar is dropped, not drawn. Where
+    two of them have it and one misses it (one segmentation missing a limb), it is kept and
+    drawn; a camera 20 degrees away that misses it does not judge (``PAST_MIN_DEG``)."""
+    cams = ring(4, elevations_deg=(0.0,))
+    cams["near"] = ring(1, elevations_deg=(0.0,), azimuth0_deg=20.0)["c0"]
+    src = cams["c0"]
+    mask, depth, img = sphere_view(src)
+    w, h = src.image_size_wh
+    ys, xs = np.nonzero(mask)
+    cx, top = int(round(xs.mean())), ys.min()
+    bar = np.zeros_like(mask)
+    bar[top - 25: top + 4, cx - 4: cx + 4] = 255  # 8 px wide, touching the sphere's top
+    with_bar = np.maximum(mask, bar)
+    on_bar = (bar > 0) & (mask == 0)
+    assert on_bar.sum() > 150 and (depth[on_bar] == 0).all()
+    on_bar[top - 8:] = False  # past the mesh's rim, grown 1.5 steps from the sphere's depth
+
+    def others(lacking: tuple[str, ...]) -> dict:
+        out = {}
+        for c in ("c1", "c2", "c3", "near"):
+            m = sphere_view(cams[c])[0]
+            out[c] = (cams[c], m if c in lacking else np.full_like(m, 255))
+        return out
+
+    def drawn(oth) -> float:
+        ds = prepare_depth_source(src, img, depth, with_bar, others=oth)
+        return float(render_depth_view(src, {"c0": ds}, n_blend=1, n_fill=0).coverage[on_bar].mean())
+
+    assert drawn(None) > 0.95  # mask_past_depth alone draws it
+    assert drawn(others(("c1", "c2", "c3"))) < 0.05
+    assert drawn(others(("c2", "near"))) > 0.95
+
+
+def test_one_blended_source_covers_all_its_mesh_past_the_next_source_s_angle():
+    """The wide rig blends one source: its weight must not fall to 0 where the angle to the
+    virtual ray passes the next source's (``p_k``), or its near side is a hole a fill source may
+    not cover. A view 22 degrees from c0 and 23 from c1: c0 alone (no fill) covers the sphere's
+    interior as the view sees it but for the sliver c0 does not see."""
+    cams = ring(2, elevations_deg=(0.0,), step_deg=45.0)
+    virtual = ring(1, elevations_deg=(0.0,), azimuth0_deg=22.0)["c0"]
+    srcs = {}
+    for c, cam in cams.items():
+        mask, depth, img = sphere_view(cam)
+        srcs[c] = prepare_depth_source(cam, img, depth, mask)
+    xs, ys = interior_pixels(sphere_view(virtual)[0], margin_px=3, every=1)
+    out = render_depth_view(virtual, srcs, n_blend=1, n_fill=0)
+    assert out.blended == ("c0",)
+    assert out.coverage[ys, xs].mean() > 0.95  # measured 0.99; 0.64 with the weight cut at p_k
+
+
+def test_a_piece_cut_off_at_a_depth_jump_is_joined_where_the_other_masks_hold_the_gap():
+    """Two slabs side by side in a source, the right one 0.5 m nearer (its mesh split at the
+    seam); a view 25 degrees round sees a gap open between them, wider than ``close_tears``'
+    closing: two parts. The split triangles stretched across the seam (a sheet) lie in the gap;
+    where two other cameras' masks hold it (the subject, seen round), the sheet joins the slabs
+    into one part; where they see background there (the space between two legs), it does not."""
+    from viewsynth.depthrender import close_tears
+    from viewsynth.metrics import subject_parts
+
+    cams = ring(8, elevations_deg=(0.0,))
+    src = cams["c0"]
+    w, h = src.image_size_wh
+    z0 = float(np.linalg.norm(src.center - CENTRE))
+    depth = np.zeros((h, w), np.float32)
+    depth[h // 4: 3 * h // 4, w // 3: w // 2] = z0
+    depth[h // 4: 3 * h // 4, w // 2: 2 * w // 3] = z0 - 0.5
+    image = np.full((h, w, 3), 200, np.uint8)
+    ds = prepare_depth_source(src, image, depth, (depth > 0).astype(np.uint8) * 255)
+    virtual = ring(1, elevations_deg=(0.0,), azimuth0_deg=-25.0)["c0"]
+
+    def parts(other_mask: np.ndarray, max_misses) -> int:
+        others = {c: prepare_depth_source(cams[c], image, depth, other_mask) for c in ("c2", "c4")}
+        r = render_depth_view(virtual, {"c0": ds}, n_blend=1, n_fill=0)
+        return subject_parts(close_tears(virtual, r, {"c0": ds, **others}, max_misses=max_misses).alpha)["parts"]
+
+    everywhere = np.full((h, w), 255, np.uint8)
+    nowhere = np.zeros((h, w), np.uint8)
+    nowhere[h // 4: 3 * h // 4, w // 3: w // 2] = 255  # a mask, but not where the gap's points land
+    assert parts(everywhere, None) == 2  # the closing alone leaves the gap
+    assert parts(everywhere, 1) == 1
+    assert parts(nowhere, 1) == 2

@@ -34,12 +34,14 @@ import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel, vector_angle_deg
-from viewsynth.hull import CameraIssue, mask_unit
+from viewsynth.hull import CameraIssue, mask_unit, sample_bilinear
+from viewsynth.metrics import subject_parts
 from viewsynth.raster import rasterize
 
 ULR_EPS_RAD = np.deg2rad(0.5)  # a source within half a degree of the virtual ray is taken as it is
 RESOLUTION_PENALTY = 0.1  # radians of penalty per 100 % of extra distance from the source
 VISIBILITY_TOLERANCE = 0.01  # a source's surface within 1 % of the front depth is the front surface
+ONE_LAYER_MIN_WEIGHT = 1e-6  # a lone blended source's weight where it is drawn (viewsynth.gldepth's too)
 _OFF_IMAGE = -16.0  # a remap coordinate outside every image
 
 
@@ -124,6 +126,8 @@ def fill_nearest(depth: np.ndarray, radius_px: float, where: np.ndarray | None =
 
 
 PAST_MAX_HALF_WIDTH = 0.04  # of the subject's height: a part of the mask past the hull this thick is not a limb
+PAST_MIN_DEG = 40.0  # only cameras this far round judge a pixel past the hull (see _past_in_silhouettes)
+PAST_MAX_MISSES = 1  # other cameras whose masks may lack a pixel past the hull (the one that carved it out)
 
 
 def mask_past_depth(depth: np.ndarray, alpha: np.ndarray, max_half_width: float = PAST_MAX_HALF_WIDTH) -> np.ndarray:
@@ -155,6 +159,48 @@ def mask_past_depth(depth: np.ndarray, alpha: np.ndarray, max_half_width: float 
     thin = thickest <= max_half_width * (rows[-1] - rows[0] + 1)
     thin[0] = False
     return thin[pieces]
+
+
+def mask_misses(points: np.ndarray, views: list[tuple[CameraModel, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """How many of the ``views`` (pinhole camera, (H, W) subject mask) see each world point (N, 3)
+    off their subject, and how many see it at all (in front, inside the frame).
+
+    Returns:
+        ((N,) int32 misses, (N,) int32 views that see the point): the point is inside the visual
+        hull of those masks carved with k = misses (``viewsynth.hull.carve``'s k).
+    """
+    misses = np.zeros(len(points), np.int32)
+    seen = np.zeros(len(points), np.int32)
+    for cam, mask in views:
+        uv, z = cam.project(points, distort=False)
+        a = sample_bilinear(mask_unit(mask), uv, border=-1.0)
+        look = (z > 0) & (a >= 0)
+        seen += look
+        misses += look & (a < 0.5)
+    return misses, seen
+
+
+def _past_in_silhouettes(near: np.ndarray, past: np.ndarray, cam: CameraModel,
+                         others: dict[str, tuple[CameraModel, np.ndarray]], max_misses: int) -> np.ndarray:
+    """``near`` (H, W) with the ``past`` pixels whose point (at their nearest hull depth) more
+    than ``max_misses`` of the ``others`` (camera, (H, W) mask) see off their subject set to 0.
+
+    Only cameras ``PAST_MIN_DEG`` or more round the piece from the source judge: the depth given
+    to the piece is a guess (the hull's nearest), which a camera beside the source cannot refute
+    (its sample moves little), while its own segmentation misses what this one's does (the sim
+    person's arc, 7 degrees apart: 2-4 of the 6 other GrabCut masks lack its real forearms). On a
+    wide rig (Pose2Sim, 90 degrees) a piece that two cameras round see as background is a guess
+    gone wrong: it floated beside the person (a piece of a hand 67 px away)."""
+    ys, xs = np.nonzero(past)
+    rays = np.stack([xs, ys, np.ones(len(xs))], axis=1) @ np.linalg.inv(cam.K).T
+    pts = (rays * near[ys, xs, None].astype(np.float64) - cam.t) @ cam.R
+    at = pts.mean(axis=0)
+    misses, _ = mask_misses(pts, [(c, m) for c, m in others.values()
+                                  if vector_angle_deg(cam.center - at, c.center - at) >= PAST_MIN_DEG])
+    out = near.copy()
+    drop = misses > max_misses
+    out[ys[drop], xs[drop]] = 0
+    return out
 
 
 def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4, max_slope: float = 6.0,
@@ -202,7 +248,9 @@ def depth_mesh(depth: np.ndarray, cam: CameraModel, step_px: int = 4, max_slope:
 
 def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray, alpha: np.ndarray | None = None,
                          conf: np.ndarray | None = None, step_px: int = 4, max_slope: float = 6.0,
-                         edge_px: float | None = None) -> DepthSource | CameraIssue:
+                         edge_px: float | None = None,
+                         others: dict[str, tuple[CameraModel, np.ndarray]] | None = None,
+                         past_misses: int = PAST_MAX_MISSES) -> DepthSource | CameraIssue:
     """A source's depth mesh (once per shot).
 
     Args:
@@ -217,6 +265,11 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
         edge_px: the confidence ramps from 0 at the depth map's edge to 1 this far inside
             (default ``2 * step_px``): at its silhouette a source sees the surface at grazing
             angles through the coarsest part of its mesh, and another source sees it better.
+        others: the other cameras, id -> (pinhole camera, (H, W) subject mask at its size): a
+            pixel past the depth whose point (at that nearest depth) more than ``past_misses``
+            of those ``PAST_MIN_DEG`` or more round see off their subject is left out
+            (``_past_in_silhouettes``). None: no such test.
+        past_misses: see ``others``.
 
     Returns:
         ``DepthSource``, or a ``CameraIssue`` ``"no_depth"`` when the depth has no valid pixel.
@@ -231,7 +284,11 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
     # hull's there, 0, so a source whose hull reaches the pixel outweighs it: it paints only what
     # no other source's hull covers), then the mesh reaches 1.5 steps past that; alpha cuts it
     past = mask_past_depth(depth, a) if alpha is not None else np.zeros(depth.shape, bool)
-    grown = fill_nearest(fill_nearest(depth, np.inf, where=past) if past.any() else depth, 1.5 * step_px)
+    near = fill_nearest(depth, np.inf, where=past) if past.any() else depth
+    if others and past.any():
+        near = _past_in_silhouettes(near, past, cam, others, past_misses)
+        past &= near > 0
+    grown = fill_nearest(near, 1.5 * step_px)
     verts, px, tris, split = depth_mesh(grown, cam, step_px, max_slope, with_split=True)
     if len(tris) == 0:
         return CameraIssue(cam.name, "no_depth", f"camera {cam.name}: the depth map gives no triangle")
@@ -246,10 +303,80 @@ def prepare_depth_source(cam: CameraModel, image: np.ndarray, depth: np.ndarray,
 
 
 TEAR_MAX_SHARE = 0.03  # a tear is at most this share of the subject's height across (wider: a real gap)
+SPECK_SHARE = 0.01  # a part under this share of the subject's area is a speck (viewsynth.metrics.subject_parts)
+SHEET_REACH = 0.1  # of the subject's box height: how far from a detached part a joining sheet is looked for
+TEAR_HULL_MISSES = 1  # a tear's sheet may leave this many sources' masks (one segmentation missing a limb)
+
+
+
+
+def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
+                   origin_xy: tuple[int, int], scale: float, small: np.ndarray, half: np.ndarray,
+                   max_misses: int) -> np.ndarray:
+    """(sh, sw) uint8: the low-res pixels of ``close_tears``' box where the drawn sources' split
+    triangles, stretched across their depth jump (a rubber sheet), lie inside the sources'
+    silhouettes but ``max_misses`` (``mask_misses``; at least two see them), the subject is not
+    drawn whole there (``small`` 0: the box at the low scale, whole pixels on; ``half``: half
+    on) and the sheet's 8-connected part touches two parts of the subject (not specks).
+
+    A jump inside one body (a forearm before the torso, the head above the shoulders) leaves a
+    gap in a view beside the source that the closing of ``close_tears`` does not bridge where it
+    opens onto the silhouette's edge: a limb then floats beside the body. The sheet spans it;
+    whether the gap is the subject is what the other cameras' masks say: the space between two
+    legs or an arm and the torso is background in the masks that look through it."""
+    x0, y0 = origin_xy
+    sh, sw = small.shape
+    out = np.zeros((sh, sw), np.uint8)
+    # only a sheet that joins two parts of the subject: where the subject is one piece already,
+    # the hull beside it is a fatter figure (a view between two cameras sees the hull's corners)
+    n, parts, stats, _ = cv2.connectedComponentsWithStats(half.view(np.uint8), connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] >= SPECK_SHARE * stats[1:, cv2.CC_STAT_AREA].sum()
+    big[0] = False
+    if big.sum() < 2:
+        return out
+    # a joining sheet touches a part other than the largest: only the split triangles near those
+    # are drawn (the raster's cost is per triangle and pixel)
+    detached = big.copy()
+    detached[np.argmax(np.where(big, stats[:, cv2.CC_STAT_AREA], 0))] = False
+    bx, by, bw, bh = cv2.boundingRect(detached[parts].view(np.uint8))
+    pad = int(np.ceil(SHEET_REACH * sh))
+    lo, hi = np.array([bx - pad, by - pad]), np.array([bx + bw + pad, by + bh + pad])
+    depth = np.full((sh, sw), np.inf, np.float32)
+    for name in (*render.blended, *render.filled):
+        src = sources.get(name)
+        if src is None or len(src.split_triangles) == 0:
+            continue
+        verts, tris = src.split_mesh
+        uv, z = virtual.project(verts, distort=False)
+        # pixel centres at integers at both scales: x_low = (x + 0.5) s - 0.5
+        uvs = (uv - np.array([x0, y0]) + 0.5) * scale - 0.5
+        near = np.all((uvs[tris].max(axis=1) >= lo) & (uvs[tris].min(axis=1) <= hi), axis=1)
+        if near.any():
+            depth = np.minimum(depth, rasterize(uvs, z, tris[near], (sw, sh)).depth)
+    cand = np.isfinite(depth) & (small == 0)
+    if not cand.any():
+        return out
+    ys, xs = np.nonzero(cand)
+    px = np.stack([x0 + (xs + 0.5) / scale - 0.5, y0 + (ys + 0.5) / scale - 0.5, np.ones(len(xs))], axis=1)
+    pts = (px @ np.linalg.inv(virtual.K).T * depth[ys, xs, None].astype(np.float64) - virtual.t) @ virtual.R
+    misses, seen = mask_misses(pts, [(src.cam, src.alpha) for src in sources.values()])
+    inside = (seen >= 2) & (misses <= max_misses)
+    out[ys[inside], xs[inside]] = 1
+    if not out.any():
+        return out
+    m, sheets = cv2.connectedComponents(out, connectivity=8)
+    touch = cv2.dilate(sheets.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
+    # which parts each sheet touches: pairs (sheet, part) along the sheet's dilated rim
+    ring = (touch > 0) & big[parts]
+    pairs = np.unique(np.stack([touch[ring], parts[ring]], axis=1), axis=0)
+    joins = np.bincount(pairs[:, 0], minlength=m) >= 2
+    joins[0] = False
+    return joins[sheets].view(np.uint8)
 
 
 def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
-                scale: float = 0.5, max_share: float = TEAR_MAX_SHARE) -> DepthRender:
+                scale: float = 0.5, max_share: float = TEAR_MAX_SHARE,
+                max_misses: int | None = TEAR_HULL_MISSES) -> DepthRender:
     """Fill the tears of a rendered subject: where a drawn source's mesh was split at a depth
     jump (an arm before the body) and the virtual view looks into the gap the source never saw.
 
@@ -259,8 +386,12 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     subject's silhouette with a disc ``max_share`` of the subject's height across, at ``scale``):
     a narrow gap inside the subject, not the space beside it. There the colour is the subject's
     around it, averaged by a normalised Gaussian (its alpha-weighted blur over the blur of its
-    alpha, sigma a quarter of the widest tear), and the alpha is set to 1. A frame without tears
-    is returned as it is.
+    alpha, sigma a quarter of the widest tear), and the alpha is set to 1. Then, with
+    ``max_misses``, where the subject is still more than one part (``viewsynth.metrics.
+    subject_parts``, the frame's own check): the split triangles stretched across their jump (a
+    rubber sheet) are drawn with their depth, and a sheet that joins two parts and lies inside the
+    sources' silhouettes but ``max_misses`` (``_sheet_in_hull``) is filled the same way (sigma
+    half its reach). A frame without tears is returned as it is.
 
     Args:
         virtual: the virtual camera of ``render`` (pinhole).
@@ -269,6 +400,8 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
         sources: camera id -> ``DepthSource`` (those named in ``render.blended``/``filled`` are used).
         scale: the raster scale of the split triangles and of the closing.
         max_share: the widest tear, as a share of the subject's height in the frame.
+        max_misses: the sources' masks a joining sheet may leave (``TEAR_HULL_MISSES``: one
+            segmentation missing a limb); None: no sheets.
 
     Returns:
         the ``DepthRender`` with the tears filled (``coverage`` includes them).
@@ -289,27 +422,46 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     sw_disc = (int(np.ceil(width * s)) + 2) | 1  # + a pixel each side lost to the strict threshold
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (sw_disc, sw_disc))
     between = cv2.morphologyEx(small, cv2.MORPH_CLOSE, disc) & (1 - small)
-    if not between.any():
-        return render
-    cov = np.zeros((sh, sw), np.uint8)
-    for name in (*render.blended, *render.filled):
-        src = sources.get(name)
-        if src is None or len(src.split_triangles) == 0:
-            continue
-        verts, tris = src.split_mesh
-        uv, z = virtual.project(verts, distort=False)
-        tris = tris[np.all(z[tris] > 0, axis=1)]  # in front of the camera (no clipping)
-        if len(tris):  # coverage only: every triangle filled at 1/16 px (cv2's fixed point)
-            pts = np.round((uv[tris] - np.array([x0, y0])) * (16 * s)).astype(np.int32)
-            cv2.fillPoly(cov, list(pts), 1, lineType=cv2.LINE_8, shift=4)
-    if not cov.any():
-        return render
-    gap_small = between & cv2.dilate(cov, np.ones((3, 3), np.uint8))
-    if not gap_small.any():
-        return render
-    # the colour at the low scale, around the tears only: a normalised Gaussian of sigma a
-    # quarter of the widest tear reaches about half of it from each side
+    box = (x0, y0, x1, y1)
+    # the colour's normalised Gaussian: sigma a quarter of the widest tear reaches about half of it
+    # from each side
     sigma = max(1.0, width * s / 4.0)
+    if between.any():
+        cov = np.zeros((sh, sw), np.uint8)
+        for name in (*render.blended, *render.filled):
+            src = sources.get(name)
+            if src is None or len(src.split_triangles) == 0:
+                continue
+            verts, tris = src.split_mesh
+            uv, z = virtual.project(verts, distort=False)
+            tris = tris[np.all(z[tris] > 0, axis=1)]  # in front of the camera (no clipping)
+            if len(tris):  # coverage only: every triangle filled at 1/16 px (cv2's fixed point)
+                pts = np.round((uv[tris] - np.array([x0, y0])) * (16 * s)).astype(np.int32)
+                cv2.fillPoly(cov, list(pts), 1, lineType=cv2.LINE_8, shift=4)
+        _fill_low(render, between & cv2.dilate(cov, np.ones((3, 3), np.uint8)), box, sigma)
+    if max_misses is None or subject_parts(render.alpha[y0:y1, x0:x1], min_share=SPECK_SHARE)["parts"] < 2:
+        return render  # one region (the frame's own check, at full resolution): no sheet is needed
+    # what still stands apart after the closing: the sheets across the jumps that join it
+    on_u8 = (render.alpha[y0:y1, x0:x1] >= 0.5).view(np.uint8) * np.uint8(255)
+    on_small = cv2.resize(on_u8, (sw, sh), interpolation=cv2.INTER_AREA) if s < 1 else on_u8
+    half, small = (on_small >= 128).view(np.uint8), (on_small >= 250).view(np.uint8)
+    sheets = _sheet_in_hull(virtual, render, sources, (x0, y0), s, small, half, max_misses)
+    # a pixel more, where the subject's edge is partly on: the sheet meets it at full resolution
+    sheets = cv2.dilate(sheets, np.ones((3, 3), np.uint8)) & (1 - small)
+    if sheets.any():  # the colour reaches the sheet's far middle: sigma half its distance to the subject
+        reach = float(cv2.distanceTransform(1 - half, cv2.DIST_L2, 3)[sheets > 0].max())
+        _fill_low(render, sheets, box, max(sigma, reach / 2.0))
+    return render
+
+
+def _fill_low(render: DepthRender, gap_small: np.ndarray, box: tuple[int, int, int, int], sigma: float) -> None:
+    """Fill ``render`` in place where ``gap_small`` (the box's (sh, sw) uint8 at the low scale) is
+    set and the subject is not drawn: the colour of the subject around, by a normalised Gaussian of
+    ``sigma`` low-res pixels (its alpha-weighted blur over the blur of its alpha), alpha 1."""
+    if not gap_small.any():
+        return
+    x0, y0, x1, y1 = box
+    sh, sw = gap_small.shape
     m = int(np.ceil(3 * sigma))
     gx, gy, gw, gh = cv2.boundingRect(gap_small)
     lx0, ly0, lx1, ly1 = max(0, gx - m), max(0, gy - m), min(sw, gx + gw + m), min(sh, gy + gh + m)
@@ -329,7 +481,7 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     g = cv2.resize(low.view(np.uint8), (X1 - X0, Y1 - Y0), interpolation=cv2.INTER_NEAREST).view(bool)
     g &= render.alpha[Y0:Y1, X0:X1] < 0.5
     if not g.any():
-        return render
+        return
     ys, xs = np.nonzero(g)
     ly = np.minimum(((ys + (Y0 - y0) + 0.5) / fy).astype(int) - ly0, lh - 1)
     lx = np.minimum(((xs + (X0 - x0) + 0.5) / fx).astype(int) - lx0, lw - 1)
@@ -338,7 +490,6 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     rgb[ys, xs] = np.clip(fill, 0, 255).astype(rgb.dtype)
     render.alpha[Y0:Y1, X0:X1][ys, xs] = 1.0
     render.coverage[Y0:Y1, X0:X1][ys, xs] = True
-    return render
 
 
 def view_angles_rad(virtual: CameraModel, sources: dict[str, DepthSource], at: np.ndarray) -> dict[str, float]:
@@ -487,6 +638,9 @@ def _blend(layers: list[_Layer], p_k: float) -> tuple[np.ndarray, np.ndarray, np
         l = layers[0]
         p = l.penalty
         wgt = np.maximum(1.0 - p / np.float32(p_k), 0.0) / (p + np.float32(ULR_EPS_RAD)) * l.conf
+        # one source has no other to hand over to: its weight does not fall to 0 at p_k (its
+        # far side would be a hole where the fill has no surface), only a fill takes over
+        wgt = np.maximum(wgt, np.float32(ONE_LAYER_MIN_WEIGHT))
         wgt = np.where(np.isfinite(l.depth), wgt, 0).astype(np.float32)
         a = np.where(wgt > 0, l.alpha, 0).astype(np.float32)
         return l.colour * a[:, :, None], a, wgt
