@@ -46,8 +46,8 @@ import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel
-from viewsynth.depthrender import (ONE_LAYER_MIN_WEIGHT, RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE,
-                                   DepthRender, DepthSource, _fills_a_hole, drawn_of, start_frame)
+from viewsynth.depthrender import (RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE, DepthRender,
+                                   DepthSource, _fills_a_hole, drawn_of, start_frame)
 
 log = logging.getLogger("freezeframe.gldepth")
 
@@ -67,6 +67,41 @@ def create_context():
     import moderngl
 
     return moderngl.create_standalone_context(backend="egl", require=430)
+
+
+_finish_lock = threading.Lock()
+_finish_fn: list = []  # [glFinish through ctypes, or None where it cannot be resolved]
+
+
+def wait_for_gl(ctx) -> None:
+    """Wait for the context's queued drawing to finish without holding Python's GIL.
+
+    moderngl keeps the GIL through its calls, and a read-back waits there for llvmpipe's threads
+    to draw everything queued: the planning and render threads then wait too (py-spy: the GL
+    threads held the GIL in half of its samples on Pose2Sim). ``glFinish`` called through ctypes
+    (which releases the GIL for a foreign call) does that wait first, and the read then only
+    copies. Falls back to ``ctx.finish()`` where libEGL's ``eglGetProcAddress`` has no glFinish."""
+    with _finish_lock:
+        if not _finish_fn:
+            _finish_fn.append(_resolve_gl_finish())
+    fn = _finish_fn[0]
+    if fn is None:
+        ctx.finish()
+    else:
+        fn()
+
+
+def _resolve_gl_finish():
+    import ctypes
+
+    try:
+        egl = ctypes.CDLL("libEGL.so.1")
+        egl.eglGetProcAddress.restype = ctypes.c_void_p
+        egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+        address = egl.eglGetProcAddress(b"glFinish")
+    except (OSError, AttributeError):
+        return None
+    return ctypes.CFUNCTYPE(None)(address) if address else None
 
 
 _probe_lock = threading.Lock()
@@ -239,7 +274,6 @@ uniform sampler2D photos[NL];
 uniform float p_k;
 uniform float eps;
 uniform float tol;
-uniform float min_w;  // a lone blended layer's weight where drawn (_blend's ONE_LAYER_MIN_WEIGHT)
 layout(location = 0) out vec4 o_rgb;  // RGB8 + coverage
 layout(location = 1) out float o_alpha;
 
@@ -256,7 +290,6 @@ void main() {
     for (int i = 0; i < NB; ++i) {
         float p = pen[i];
         float w = max(1.0 - p / p_k, 0.0) / (p + eps) * conf[i];
-        if (NB == 1) w = max(w, min_w);
         bool same = depth[i] <= front * tol && depth[i] * tol >= front;
         if (!(depth[i] < BIG && (same || none))) w = 0.0;
         acc_c += w * alpha[i] * colour[i];
@@ -421,13 +454,13 @@ class GlDepthRenderer:
                 _set(c, name, units if n_layers > 1 else units[0])  # moderngl: an array of 1 is a scalar
             _set(c, "eps", float(ULR_EPS_RAD))
             _set(c, "tol", 1.0 + VISIBILITY_TOLERANCE)
-            _set(c, "min_w", float(ONE_LAYER_MIN_WEIGHT))
             self._progs[key] = (c, self.ctx.vertex_array(c, [(self._quad_vbo, "2f", "in_xy")]))
         return self._progs[key]
 
     def _hit_low(self, slot: int, low_wh) -> np.ndarray:
         """Layer ``slot``'s low-res raster read back: (hs, ws) bool, where its mesh was drawn."""
         ws, hs = low_wh
+        wait_for_gl(self.ctx)
         raw = self._low_fbos[slot].read(viewport=(0, 0, ws, hs), components=2, dtype="f4", attachment=1)
         return np.frombuffer(raw, np.float32).reshape(hs, ws, 2)[:, :, 1] >= 0.5
 
@@ -474,6 +507,7 @@ class GlDepthRenderer:
                 vao.render(self.ctx.TRIANGLES)
                 vao.release()
                 buf.release()
+        wait_for_gl(self.ctx)
         raw = fbo.read(viewport=(0, 0, w, h), components=4, dtype="f1", attachment=0)
         return np.frombuffer(raw, np.uint8).reshape(h, w, 4)
 
