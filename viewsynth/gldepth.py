@@ -46,8 +46,8 @@ import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel
-from viewsynth.depthrender import (RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE, DepthRender,
-                                   DepthSource, _fills_a_hole, drawn_of, start_frame)
+from viewsynth.depthrender import (ONE_LAYER_MIN_WEIGHT, RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE,
+                                   DepthRender, DepthSource, _fills_a_hole, drawn_of, start_frame)
 
 log = logging.getLogger("freezeframe.gldepth")
 
@@ -274,6 +274,7 @@ uniform sampler2D photos[NL];
 uniform float p_k;
 uniform float eps;
 uniform float tol;
+uniform float min_w;  // a lone blended layer's weight where drawn (_blend's ONE_LAYER_MIN_WEIGHT)
 layout(location = 0) out vec4 o_rgb;  // RGB8 + coverage
 layout(location = 1) out float o_alpha;
 
@@ -290,6 +291,7 @@ void main() {
     for (int i = 0; i < NB; ++i) {
         float p = pen[i];
         float w = max(1.0 - p / p_k, 0.0) / (p + eps) * conf[i];
+        if (NB == 1) w = max(w, min_w);
         bool same = depth[i] <= front * tol && depth[i] * tol >= front;
         if (!(depth[i] < BIG && (same || none))) w = 0.0;
         acc_c += w * alpha[i] * colour[i];
@@ -454,6 +456,7 @@ class GlDepthRenderer:
                 _set(c, name, units if n_layers > 1 else units[0])  # moderngl: an array of 1 is a scalar
             _set(c, "eps", float(ULR_EPS_RAD))
             _set(c, "tol", 1.0 + VISIBILITY_TOLERANCE)
+            _set(c, "min_w", float(ONE_LAYER_MIN_WEIGHT))
             self._progs[key] = (c, self.ctx.vertex_array(c, [(self._quad_vbo, "2f", "in_xy")]))
         return self._progs[key]
 
