@@ -620,9 +620,9 @@ def warm_render_imports() -> None:
     array-API shims walk numpy's namespace) and the path's splines and rotations 0.4-0.8 s more,
     which the first shot otherwise pays on its critical path."""
     import scipy.ndimage  # noqa: F401
-    from skimage.measure import marching_cubes  # noqa: F401
     from scipy.interpolate import CubicSpline  # noqa: F401
     from scipy.spatial.transform import Rotation  # noqa: F401
+    from skimage.measure import marching_cubes  # noqa: F401
 
 
 def same_cameras(sd, pins: dict[str, CameraModel]) -> bool:
