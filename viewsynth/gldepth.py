@@ -19,9 +19,13 @@ Per frame (``GlDepthRenderer.render``):
    edges, drawn where the hit weight >= 0.5), the photo and alpha sampled as ``cv2.remap``
    (coordinates on a 1/32 px grid, border 0, colour rounded to 8 bits), the front-surface test,
    the ULR weights, the normalisation, then where the blend covered nothing the first fill layer
-   drawn there, and the background; its RGB8 + coverage code (which fill took the pixel) is read
-   back;
+   drawn there, and the background; it is drawn over the ``PASS_TILE_PX`` tiles some layer
+   reaches (without a background the rest of the ROI is cleared: what the pass gives there), and
+   its RGB8 + coverage code (which fill took the pixel) is read back;
 4. the R32F alpha is read back.
+Each read-back first waits for llvmpipe with ``wait_for_gl`` (``glFinish`` through ctypes),
+which releases Python's GIL: moderngl's own wait inside a read keeps it, and stalled every other
+thread of the render.
 
 The depth buffer maps the drawn source's bounding sphere onto [-1, 1] (``z_ndc = a + b / z``):
 24 bits over that range are well under a micrometre at a few metres.
