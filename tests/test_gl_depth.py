@@ -195,6 +195,60 @@ def test_the_gl_worker_draws_on_its_own_thread_as_the_renderer_does(gl, ring8):
     assert_same_render(outs[0], render_depth_view(virtual, srcs))
 
 
+def test_waiting_for_gl_lets_other_python_threads_run(gl):
+    """``wait_for_gl`` waits for the queued drawing without the GIL (moderngl's own wait in a
+    read-back keeps it, and the render's planning threads stalled behind it): a Python thread
+    counts on while a slow fragment shader runs, and the drawing is done when it returns."""
+    import threading
+    import time
+
+    import moderngl
+
+    from viewsynth.gldepth import create_context, wait_for_gl
+
+    ctx = create_context()
+    try:
+        prog = ctx.program(vertex_shader="#version 430\nin vec2 p; void main() { gl_Position = vec4(p, 0, 1); }",
+                           fragment_shader="#version 430\nout vec4 o; void main() { float s = 0.0;"
+                                           " for (int i = 0; i < 3000; ++i) s += sin(float(i) * gl_FragCoord.x);"
+                                           " o = vec4(s); }")
+        quad = ctx.buffer(np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32).tobytes())
+        vao = ctx.vertex_array(prog, [(quad, "2f", "p")])
+        fbo = ctx.simple_framebuffer((256, 256))
+        fbo.use()
+        counted, stop = [0], threading.Event()
+
+        def count():
+            while not stop.is_set():
+                counted[0] += 1
+
+        counter = threading.Thread(target=count)
+        counter.start()
+        try:
+            time.sleep(0.05)  # the GIL free: the counting thread's own rate
+            c0, t0 = counted[0], time.perf_counter()
+            time.sleep(0.2)
+            free_per_s = (counted[0] - c0) / (time.perf_counter() - t0)
+            vao.render(moderngl.TRIANGLE_STRIP)
+            before, t0 = counted[0], time.perf_counter()
+            wait_for_gl(ctx)
+            waited_s, during = time.perf_counter() - t0, counted[0] - before
+            t1 = time.perf_counter()
+            fbo.read()
+            read_s = time.perf_counter() - t1
+        finally:
+            stop.set()
+            counter.join()
+        assert waited_s > 0.05, "the shader must be slow enough for the wait to be seen"
+        # held, the counting thread gets the GIL only around the call (4 % of its rate measured);
+        # released, it shares the cores with llvmpipe's threads (about 2 / 3 of its rate on 2 cores)
+        assert during / waited_s > 0.12 * free_per_s, \
+            f"the counting thread ran at {during / waited_s:.0f}/s during the wait, {free_per_s:.0f}/s free: the GIL was held"
+        assert read_s < waited_s / 2, "the drawing was not finished when wait_for_gl returned"
+    finally:
+        ctx.release()
+
+
 def test_auto_falls_back_to_the_cpu_without_gl(monkeypatch):
     """``FREEZEFRAME_GL=0`` makes the probe fail (the path a machine without EGL takes): auto is the
     CPU and says why, gl is refused with the reason, an unknown engine is refused."""
