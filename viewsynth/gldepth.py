@@ -96,16 +96,58 @@ def wait_for_gl(ctx) -> None:
 
 
 def _resolve_gl_finish():
+    return _gl_function(b"glFinish", None)
+
+
+def _gl_function(name: bytes, restype, *argtypes):
+    """A GL entry point through ctypes (libEGL's ``eglGetProcAddress``: it dispatches to the
+    calling thread's current context), or None."""
     import ctypes
 
     try:
         egl = ctypes.CDLL("libEGL.so.1")
         egl.eglGetProcAddress.restype = ctypes.c_void_p
         egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
-        address = egl.eglGetProcAddress(b"glFinish")
+        address = egl.eglGetProcAddress(name)
     except (OSError, AttributeError):
         return None
-    return ctypes.CFUNCTYPE(None)(address) if address else None
+    return ctypes.CFUNCTYPE(restype, *argtypes)(address) if address else None
+
+
+_GL_READ_FRAMEBUFFER, _GL_COLOR_ATTACHMENT0, _GL_PACK_ALIGNMENT = 0x8CA8, 0x8CE0, 0x0D05
+_GL_FORMATS = {1: 0x1903, 2: 0x8227, 4: 0x1908}  # GL_RED, GL_RG, GL_RGBA
+_GL_TYPES = {"f1": (0x1401, np.uint8), "f4": (0x1406, np.float32)}  # GL_UNSIGNED_BYTE, GL_FLOAT
+_read_fns: list = []  # [(glBindFramebuffer, glReadBuffer, glPixelStorei, glReadPixels), or None]
+
+
+def read_pixels(ctx, fbo, viewport: tuple[int, int, int, int], components: int, dtype: str,
+                attachment: int) -> np.ndarray:
+    """``fbo.read(viewport, components, attachment, alignment=1, dtype)`` as an (h, w, components)
+    array, read by ``glReadPixels`` through ctypes: without the GIL, as ``wait_for_gl`` (llvmpipe
+    detiles the framebuffer into the copy, a few ms a frame). Falls back to moderngl's read."""
+    x, y, w, h = viewport
+    gl_type, np_type = _GL_TYPES[dtype]
+    with _finish_lock:
+        if not _read_fns:
+            import ctypes
+
+            u, i, p = ctypes.c_uint, ctypes.c_int, ctypes.c_void_p
+            fns = (_gl_function(b"glBindFramebuffer", None, u, u), _gl_function(b"glReadBuffer", None, u),
+                   _gl_function(b"glPixelStorei", None, u, i),
+                   _gl_function(b"glReadPixels", None, i, i, i, i, u, u, p))
+            _read_fns.append(fns if all(fns) else None)
+    fns = _read_fns[0]
+    if fns is None:
+        raw = fbo.read(viewport=viewport, components=components, dtype=dtype, attachment=attachment)
+        return np.frombuffer(raw, np_type).reshape(h, w, components)
+    bind, read_buffer, pixel_store, read = fns
+    out = np.empty((h, w, components), np_type)
+    bind(_GL_READ_FRAMEBUFFER, fbo.glo)
+    read_buffer(_GL_COLOR_ATTACHMENT0 + attachment)
+    pixel_store(_GL_PACK_ALIGNMENT, 1)
+    read(x, y, w, h, _GL_FORMATS[components], gl_type, out.ctypes.data)
+    bind(_GL_READ_FRAMEBUFFER, ctx.fbo.glo)  # moderngl's bound framebuffer reads again
+    return out
 
 
 _probe_lock = threading.Lock()
@@ -468,8 +510,7 @@ class GlDepthRenderer:
         """Layer ``slot``'s low-res raster read back: (hs, ws) bool, where its mesh was drawn."""
         ws, hs = low_wh
         wait_for_gl(self.ctx)
-        raw = self._low_fbos[slot].read(viewport=(0, 0, ws, hs), components=2, dtype="f4", attachment=1)
-        return np.frombuffer(raw, np.float32).reshape(hs, ws, 2)[:, :, 1] >= 0.5
+        return read_pixels(self.ctx, self._low_fbos[slot], (0, 0, ws, hs), 2, "f4", 1)[:, :, 1] >= 0.5
 
     def _pass(self, n_blend: int, layers: list[tuple[int, str]], roi, low_wh, p_k: float,
               has_bg: bool, tiles: np.ndarray | None = None) -> np.ndarray:
@@ -515,8 +556,7 @@ class GlDepthRenderer:
                 vao.release()
                 buf.release()
         wait_for_gl(self.ctx)
-        raw = fbo.read(viewport=(0, 0, w, h), components=4, dtype="f1", attachment=0)
-        return np.frombuffer(raw, np.uint8).reshape(h, w, 4)
+        return read_pixels(self.ctx, fbo, (0, 0, w, h), 4, "f1", 0)
 
     def render(self, virtual: CameraModel, background: np.ndarray | None = None, n_blend: int = 2,
                n_fill: int = 2, at: np.ndarray | None = None, raster_scale: float = 0.5) -> DepthRender:
@@ -558,9 +598,8 @@ class GlDepthRenderer:
             drawn.append(drawn_of(self._hit_low(slot, low_wh), (rw, rh)))
             hole &= ~drawn[-1]
         out = self._pass(len(blend), layers, roi, low_wh, p_k, has_bg, tiles=_tiles_of(~hole))
-        a_raw = self._out_fbo.read(viewport=(0, 0, rw, rh), components=1, dtype="f4", attachment=1)
         rgb[y0:y1, x0:x1] = out[:, :, :3]
-        alpha[y0:y1, x0:x1] = np.frombuffer(a_raw, np.float32).reshape(rh, rw)
+        alpha[y0:y1, x0:x1] = read_pixels(self.ctx, self._out_fbo, (0, 0, rw, rh), 1, "f4", 1)[:, :, 0]
         code = out[:, :, 3]
         coverage[y0:y1, x0:x1] = code > 0
         filled = ()
