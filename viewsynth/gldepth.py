@@ -114,6 +114,32 @@ def _gl_function(name: bytes, restype, *argtypes):
     return ctypes.CFUNCTYPE(restype, *argtypes)(address) if address else None
 
 
+_GL_TRIANGLES, _GL_UNSIGNED_INT = 0x0004, 0x1405
+_draw_fns: list = []  # [(glUseProgram, glBindVertexArray, glDrawElements), or None]
+
+
+def draw_triangles(vao) -> None:
+    """``vao.render(TRIANGLES)`` of an indexed vertex array with 32-bit indices, by
+    ``glDrawElements`` through ctypes: llvmpipe shades and bins the vertices in the calling
+    thread, without the GIL so. Falls back to moderngl's render."""
+    with _finish_lock:
+        if not _draw_fns:
+            import ctypes
+
+            u, i, p = ctypes.c_uint, ctypes.c_int, ctypes.c_void_p
+            fns = (_gl_function(b"glUseProgram", None, u), _gl_function(b"glBindVertexArray", None, u),
+                   _gl_function(b"glDrawElements", None, u, i, u, p))
+            _draw_fns.append(fns if all(fns) else None)
+    fns = _draw_fns[0]
+    if fns is None or vao.index_element_size != 4:
+        vao.render(_GL_TRIANGLES)
+        return
+    use_program, bind_vertex_array, draw_elements = fns
+    use_program(vao.program.glo)
+    bind_vertex_array(vao.glo)
+    draw_elements(_GL_TRIANGLES, vao.vertices, _GL_UNSIGNED_INT, None)
+
+
 _GL_READ_FRAMEBUFFER, _GL_COLOR_ATTACHMENT0, _GL_PACK_ALIGNMENT = 0x8CA8, 0x8CE0, 0x0D05
 _GL_FORMATS = {1: 0x1903, 2: 0x8227, 4: 0x1908}  # GL_RED, GL_RG, GL_RGBA
 _GL_TYPES = {"f1": (0x1401, np.uint8), "f4": (0x1406, np.float32)}  # GL_UNSIGNED_BYTE, GL_FLOAT
@@ -488,7 +514,7 @@ class GlDepthRenderer:
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=(0, 0, min(ws + 1, tw), min(hs + 1, th)))
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.depth_func = "<"
-        g.vao.render(self.ctx.TRIANGLES)
+        draw_triangles(g.vao)
 
     def _program(self, n_blend: int, n_layers: int):
         """The pass over ``n_blend`` blended and ``n_layers - n_blend`` fill layers, compiled once."""
