@@ -39,7 +39,7 @@ log = logging.getLogger("freezeframe.renderer")
 
 PLAN_THREADS = 2
 PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
-GL_WORKERS = 2  # GL contexts on threads of their own: a frame waits on llvmpipe far longer than it computes
+GL_WORKERS = 1  # GL contexts on threads of their own (2 paid while a wait held the GIL; docs/depth.md section 11)
 DEPTH_LOOKAHEAD_FRAMES = 8  # with depth proxies a planned frame holds its subject image (H, W, 4 floats)
 DEPTH_STEP_PX = 4  # the depth meshes' grid (docs/depth.md: PSNR against CPU time per frame)
 DEPTH_BLEND, DEPTH_FILL = 2, 2  # sources blended per frame, then sources filling what they missed
