@@ -128,6 +128,7 @@ def main(args: ProcessConfig) -> int:
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
     from viewsynth.sfm import SfMError
+    from viewsynth.parallel import thread_map
     from viewsynth.textures import as_stored
 
     t_start = time.perf_counter()
@@ -166,8 +167,13 @@ def main(args: ProcessConfig) -> int:
     texture_seconds = {}
     masks = NeighbourMasks()
     proxies = args.proxies
-    segmented = [segment_camera(shot_dir, cam, geometry, segmenter, masks=masks)
-                 for cam in tqdm(geometry.order, desc="segmentation", unit="camera")]
+    with tqdm(total=len(geometry.order), desc="segmentation", unit="camera") as bar:
+        def segment(cam: str):  # two cameras at a time: the model's post-processing is OpenCV and numpy
+            s = segment_camera(shot_dir, cam, geometry, segmenter, masks=masks)
+            bar.update()
+            return s
+
+        segmented = thread_map(segment, geometry.order, threads=2)
     with ThreadPoolExecutor(1, thread_name_prefix="depth") as pool:
         # the hull needs the masks, not the backgrounds: it is carved while they are inpainted
         depth = (start_depth(pool, shot_dir, geometry, {s.cam: (s.image, s.alpha_u8) for s in segmented})

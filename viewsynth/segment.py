@@ -26,6 +26,7 @@ Convention:
 from __future__ import annotations
 
 import os
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -726,11 +727,16 @@ class AutoSegmenter:
         self.person = person
         self.fallback = fallback or GrabCutSegmenter()
         self.min_box_coverage = min_box_coverage
-        self.last_backend = person.name
+        self._backend = threading.local()  # cameras are segmented on several threads at once
+
+    @property
+    def last_backend(self) -> str:
+        """The backend of the calling thread's last ``segment`` (the person model's before one)."""
+        return getattr(self._backend, "name", self.person.name)
 
     def segment(self, image: np.ndarray, geometry: ShotGeometry | None = None, cam: str | None = None) -> tuple[np.ndarray, tuple]:
         mask, box, *hole = self.person.segment(image, geometry, cam)
-        self.last_backend = self.person.name
+        self._backend.name = self.person.name
         if geometry is None or cam not in geometry.cameras:
             return (mask, box, *hole)
         h, w = image.shape[:2]
@@ -739,7 +745,7 @@ class AutoSegmenter:
             return (mask, box, *hole)
         if float((mask[y0:y1, x0:x1] >= 0.5).mean()) < self.min_box_coverage:
             mask, box = self.fallback.segment(image, geometry, cam)
-            self.last_backend = self.fallback.name
+            self._backend.name = self.fallback.name
             return mask, box
         return (mask, box, *hole)
 
