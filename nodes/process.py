@@ -128,7 +128,6 @@ def main(args: ProcessConfig) -> int:
     from viewsynth.camera import CalibrationError
     from viewsynth.importers import load_calibration
     from viewsynth.sfm import SfMError
-    from viewsynth.parallel import thread_map
     from viewsynth.textures import as_stored
 
     t_start = time.perf_counter()
