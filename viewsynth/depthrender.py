@@ -310,6 +310,18 @@ TEAR_HULL_MISSES = 1  # a tear's sheet may leave this many sources' masks (one s
 
 
 
+def _drawn_split_meshes(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource]):
+    """For each source the frame drew (blended, then filling) that has split triangles: their
+    vertices projected into ``virtual`` ((U, 2) pixels, (U,) depths) and the (S, 3) triangles."""
+    for name in (*render.blended, *render.filled):
+        src = sources.get(name)
+        if src is None or len(src.split_triangles) == 0:
+            continue
+        verts, tris = src.split_mesh
+        uv, z = virtual.project(verts, distort=False)
+        yield uv, z, tris
+
+
 def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
                    origin_xy: tuple[int, int], scale: float, small: np.ndarray, half: np.ndarray,
                    max_misses: int) -> np.ndarray:
@@ -342,12 +354,7 @@ def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str,
     pad = int(np.ceil(SHEET_REACH * sh))
     lo, hi = np.array([bx - pad, by - pad]), np.array([bx + bw + pad, by + bh + pad])
     depth = np.full((sh, sw), np.inf, np.float32)
-    for name in (*render.blended, *render.filled):
-        src = sources.get(name)
-        if src is None or len(src.split_triangles) == 0:
-            continue
-        verts, tris = src.split_mesh
-        uv, z = virtual.project(verts, distort=False)
+    for uv, z, tris in _drawn_split_meshes(virtual, render, sources):
         # pixel centres at integers at both scales: x_low = (x + 0.5) s - 0.5
         uvs = (uv - np.array([x0, y0]) + 0.5) * scale - 0.5
         near = np.all((uvs[tris].max(axis=1) >= lo) & (uvs[tris].min(axis=1) <= hi), axis=1)
@@ -428,12 +435,7 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     sigma = max(1.0, width * s / 4.0)
     if between.any():
         cov = np.zeros((sh, sw), np.uint8)
-        for name in (*render.blended, *render.filled):
-            src = sources.get(name)
-            if src is None or len(src.split_triangles) == 0:
-                continue
-            verts, tris = src.split_mesh
-            uv, z = virtual.project(verts, distort=False)
+        for uv, z, tris in _drawn_split_meshes(virtual, render, sources):
             tris = tris[np.all(z[tris] > 0, axis=1)]  # in front of the camera (no clipping)
             if len(tris):  # coverage only: every triangle filled at 1/16 px (cv2's fixed point)
                 pts = np.round((uv[tris] - np.array([x0, y0])) * (16 * s)).astype(np.int32)
