@@ -34,7 +34,7 @@ from viewsynth.hull import (
     silhouette_distance_px,
     visual_hull,
 )
-from viewsynth.parallel import default_threads
+from viewsynth.parallel import default_threads, thread_map
 
 log = logging.getLogger("freezeframe.depth")
 
@@ -150,8 +150,8 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     issues = [CameraIssue(c, "missing_mask", f"camera {c}: no mask") for c in cameras if c not in masks]
     sdf: dict[str, np.ndarray] = {}  # the masks' distance transforms, once for every carve below
     drawn: dict[str, np.ndarray] = {}  # the final hull's depth in ``named``'s cameras, where drawn already
-    for c in screen_masks(named, masks)[0]:
-        sdf[c] = silhouette_distance_px(masks[c])
+    screened = screen_masks(named, masks)[0]
+    sdf.update(zip(screened, thread_map(lambda c: silhouette_distance_px(masks[c]), screened)))
     try:
         if auto_k(len(named)) > 0:
             screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1, check_consistency=False, sdf_px=sdf)
@@ -160,7 +160,7 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
             issues += list(screen.issues) + bad
             keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
             hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False, sdf_px=sdf)
-            drawn = {c: hull_depth(hull, cam) for c, cam in keep.items()}  # drawn once: the pins are often these
+            drawn = dict(zip(keep, thread_map(lambda c: hull_depth(hull, keep[c]), list(keep))))  # once: the pins are often these
             cover = median_mask_cover(hull, keep, masks, drawn)
             if cover < MIN_MASK_COVER:
                 # masks that each miss a part of the subject (a weak segmenter): the k = 0
@@ -180,14 +180,18 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     pins = {c: (draw_cameras or named).get(c, named[c]) for c in draw}
     voters = {c: named[c] for c in hull.cameras}
     sdf = {c: sdf[c] if c in sdf else silhouette_distance_px(masks[c]) for c in voters}
-    depths, confs = {}, {}
-    for c in draw:
+    def depth_and_confidence(c: str):
         d = drawn[c] if c in drawn and pins[c].same_as(named[c]) else hull_depth(hull, pins[c])
         if not (d > 0).any():
+            return None
+        return d, hull_confidence(d, pins[c], voters, masks, sdf_px=sdf, stride_px=CONF_STRIDE_PX)
+
+    depths, confs = {}, {}
+    for c, got in zip(draw, thread_map(depth_and_confidence, draw)):  # per camera: the cores are free here
+        if got is None:
             issues.append(CameraIssue(c, "no_depth", f"camera {c}: the hull does not project into its image"))
-            continue
-        depths[c], confs[c] = d, hull_confidence(d, pins[c], voters, masks, sdf_px=sdf,
-                                                                stride_px=CONF_STRIDE_PX)
+        else:
+            depths[c], confs[c] = got
     if not depths:
         raise DepthError("the hull reaches no camera's image: " + "; ".join(i.detail for i in issues))
     t2 = time.perf_counter()
@@ -259,7 +263,6 @@ def refine_plan(cameras: dict[str, CameraModel], depths: dict[str, np.ndarray],
 
 
 def _refine(cameras, depths, confs, images, plan: dict[str, list[str]]) -> list[str]:
-    from viewsynth.parallel import thread_map
     from viewsynth.planesweep import refine_depth_photo
 
     names = list(plan)
