@@ -249,6 +249,24 @@ def test_waiting_for_gl_lets_other_python_threads_run(gl):
         ctx.release()
 
 
+def test_without_the_ctypes_entry_points_moderngl_draws_the_same(gl, ring8, monkeypatch):
+    """Where libEGL gives no glFinish / glReadPixels / glDrawElements, ``wait_for_gl``,
+    ``read_pixels`` and ``draw_triangles`` fall back to moderngl's own calls: the same image."""
+    import viewsynth.gldepth as G
+
+    virtual = ring(1, azimuth0_deg=22.0)["c0"]
+    r = gl(ring8)
+    through_ctypes = r.render(virtual, n_blend=2, n_fill=2)
+    for name in ("_finish_fn", "_read_fns", "_draw_fns"):
+        monkeypatch.setattr(G, name, [None])
+    calls = []
+    monkeypatch.setattr(type(r.ctx), "finish", lambda self: calls.append("finish"), raising=True)
+    by_moderngl = r.render(virtual, n_blend=2, n_fill=2)
+    assert calls, "the fallback wait is moderngl's finish"
+    assert np.array_equal(by_moderngl.rgb, through_ctypes.rgb) and np.array_equal(by_moderngl.alpha, through_ctypes.alpha)
+    assert (by_moderngl.blended, by_moderngl.filled) == (through_ctypes.blended, through_ctypes.filled)
+
+
 def test_auto_falls_back_to_the_cpu_without_gl(monkeypatch):
     """``FREEZEFRAME_GL=0`` makes the probe fail (the path a machine without EGL takes): auto is the
     CPU and says why, gl is refused with the reason, an unknown engine is refused."""
