@@ -417,16 +417,25 @@ def render_shot(
 
     pts_fg = geometry.points[geometry.labels == FOREGROUND] if fg_depth == "points" and len(geometry.points) else None
 
-    t0 = time.perf_counter()
-    closed = (full_loop if full_loop is not None else (geo.layout == "ring" and not cameras and len(order) >= 3))
-    gains, gain_report = colour_gains(geo, tex, order, bool(closed) and geo.layout == "ring") if colour_match else ({}, {})
-    sources = build_sources(geo, tex, gains if colour_match else None)
-    t_prepare = time.perf_counter() - t0
-    depth_sources, depth_info, t_depth = None, None, 0.0
-    if proxies == "depth":
+    early_pool = None
+    if proxies == "depth" and depth is None:  # the hull needs the masks alone: carved while the sources are made
+        early_pool = ThreadPoolExecutor(1, thread_name_prefix="depth")
+        depth = start_depth(early_pool, shot_dir, geo, {c: (tex[c]["fg"], tex[c]["alpha"]) for c in order},
+                            refine=depth_refine)
+    try:
         t0 = time.perf_counter()
-        depth_sources, depth_info = depth_proxies(shot_dir, sources, depth_refine, observer, early=depth)
-        t_depth = time.perf_counter() - t0
+        closed = (full_loop if full_loop is not None else (geo.layout == "ring" and not cameras and len(order) >= 3))
+        gains, gain_report = colour_gains(geo, tex, order, bool(closed) and geo.layout == "ring") if colour_match else ({}, {})
+        sources = build_sources(geo, tex, gains if colour_match else None)
+        t_prepare = time.perf_counter() - t0
+        depth_sources, depth_info, t_depth = None, None, 0.0
+        if proxies == "depth":
+            t0 = time.perf_counter()
+            depth_sources, depth_info = depth_proxies(shot_dir, sources, depth_refine, observer, early=depth)
+            t_depth = time.perf_counter() - t0
+    finally:
+        if early_pool is not None:
+            early_pool.shutdown(wait=False, cancel_futures=True)
         if depth_sources is None:
             proxies = "cylinder"
             room = None  # the cylinder path's background, as with --proxies cylinder
