@@ -257,8 +257,7 @@ def test_without_the_ctypes_entry_points_moderngl_draws_the_same(gl, ring8, monk
     virtual = ring(1, azimuth0_deg=22.0)["c0"]
     r = gl(ring8)
     through_ctypes = r.render(virtual, n_blend=2, n_fill=2)
-    for name in ("_finish_fn", "_read_fns", "_draw_fns"):
-        monkeypatch.setattr(G, name, [None])
+    monkeypatch.setattr(G, "_gl_calls", dict.fromkeys(G._GL_SIGNATURES))  # none resolved
     calls = []
     monkeypatch.setattr(type(r.ctx), "finish", lambda self: calls.append("finish"), raising=True)
     by_moderngl = r.render(virtual, n_blend=2, n_fill=2)

@@ -40,6 +40,7 @@ framebuffer's row 0 is the image's row 0 (no flip anywhere: textures and read-ba
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import threading
@@ -73,8 +74,40 @@ def create_context():
     return moderngl.create_standalone_context(backend="egl", require=430)
 
 
-_finish_lock = threading.Lock()
-_finish_fn: list = []  # [glFinish through ctypes, or None where it cannot be resolved]
+# GL entry points called through ctypes, which releases the GIL for a foreign call (moderngl keeps
+# it through its own: docs/depth.md section 11): name -> (restype, argtypes)
+_U, _I, _P = ctypes.c_uint, ctypes.c_int, ctypes.c_void_p
+_GL_SIGNATURES = {
+    "glFinish": (None, ()),
+    "glUseProgram": (None, (_U,)), "glBindVertexArray": (None, (_U,)), "glDrawElements": (None, (_U, _I, _U, _P)),
+    "glBindFramebuffer": (None, (_U, _U)), "glReadBuffer": (None, (_U,)), "glPixelStorei": (None, (_U, _I)),
+    "glReadPixels": (None, (_I, _I, _I, _I, _U, _U, _P)),
+}
+_gl_lock = threading.Lock()
+_gl_calls: dict = {}  # name -> the ctypes function, or None where libEGL does not give it
+
+
+def _gl(*names: str) -> list | None:
+    """The named GL entry points (resolved once per process by libEGL's ``eglGetProcAddress``,
+    which dispatches to the calling thread's current context), or None if one is missing."""
+    with _gl_lock:
+        for name in names:
+            if name not in _gl_calls:
+                _gl_calls[name] = _resolve_gl(name)
+        fns = [_gl_calls[n] for n in names]
+    return fns if all(fns) else None
+
+
+def _resolve_gl(name: str):
+    restype, argtypes = _GL_SIGNATURES[name]
+    try:
+        egl = ctypes.CDLL("libEGL.so.1")
+        egl.eglGetProcAddress.restype = ctypes.c_void_p
+        egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+        address = egl.eglGetProcAddress(name.encode())
+    except (OSError, AttributeError):
+        return None
+    return ctypes.CFUNCTYPE(restype, *argtypes)(address) if address else None
 
 
 def wait_for_gl(ctx) -> None:
@@ -82,55 +115,23 @@ def wait_for_gl(ctx) -> None:
 
     moderngl keeps the GIL through its calls, and a read-back waits there for llvmpipe's threads
     to draw everything queued: the planning and render threads then wait too (py-spy: the GL
-    threads held the GIL in half of its samples on Pose2Sim). ``glFinish`` called through ctypes
-    (which releases the GIL for a foreign call) does that wait first, and the read then only
-    copies. Falls back to ``ctx.finish()`` where libEGL's ``eglGetProcAddress`` has no glFinish."""
-    with _finish_lock:
-        if not _finish_fn:
-            _finish_fn.append(_resolve_gl_finish())
-    fn = _finish_fn[0]
-    if fn is None:
+    threads held the GIL in half of its samples on Pose2Sim). ``glFinish`` through ctypes does
+    that wait first, and the read then only copies. Falls back to ``ctx.finish()``."""
+    fns = _gl("glFinish")
+    if fns is None:
         ctx.finish()
     else:
-        fn()
-
-
-def _resolve_gl_finish():
-    return _gl_function(b"glFinish", None)
-
-
-def _gl_function(name: bytes, restype, *argtypes):
-    """A GL entry point through ctypes (libEGL's ``eglGetProcAddress``: it dispatches to the
-    calling thread's current context), or None."""
-    import ctypes
-
-    try:
-        egl = ctypes.CDLL("libEGL.so.1")
-        egl.eglGetProcAddress.restype = ctypes.c_void_p
-        egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
-        address = egl.eglGetProcAddress(name)
-    except (OSError, AttributeError):
-        return None
-    return ctypes.CFUNCTYPE(restype, *argtypes)(address) if address else None
+        fns[0]()
 
 
 _GL_TRIANGLES, _GL_UNSIGNED_INT = 0x0004, 0x1405
-_draw_fns: list = []  # [(glUseProgram, glBindVertexArray, glDrawElements), or None]
 
 
 def draw_triangles(vao) -> None:
     """``vao.render(TRIANGLES)`` of an indexed vertex array with 32-bit indices, by
     ``glDrawElements`` through ctypes: llvmpipe shades and bins the vertices in the calling
     thread, without the GIL so. Falls back to moderngl's render."""
-    with _finish_lock:
-        if not _draw_fns:
-            import ctypes
-
-            u, i, p = ctypes.c_uint, ctypes.c_int, ctypes.c_void_p
-            fns = (_gl_function(b"glUseProgram", None, u), _gl_function(b"glBindVertexArray", None, u),
-                   _gl_function(b"glDrawElements", None, u, i, u, p))
-            _draw_fns.append(fns if all(fns) else None)
-    fns = _draw_fns[0]
+    fns = _gl("glUseProgram", "glBindVertexArray", "glDrawElements")
     if fns is None or vao.index_element_size != 4:
         vao.render(_GL_TRIANGLES)
         return
@@ -143,7 +144,6 @@ def draw_triangles(vao) -> None:
 _GL_READ_FRAMEBUFFER, _GL_COLOR_ATTACHMENT0, _GL_PACK_ALIGNMENT = 0x8CA8, 0x8CE0, 0x0D05
 _GL_FORMATS = {1: 0x1903, 2: 0x8227, 4: 0x1908}  # GL_RED, GL_RG, GL_RGBA
 _GL_TYPES = {"f1": (0x1401, np.uint8), "f4": (0x1406, np.float32)}  # GL_UNSIGNED_BYTE, GL_FLOAT
-_read_fns: list = []  # [(glBindFramebuffer, glReadBuffer, glPixelStorei, glReadPixels), or None]
 
 
 def read_pixels(ctx, fbo, viewport: tuple[int, int, int, int], components: int, dtype: str,
@@ -153,16 +153,7 @@ def read_pixels(ctx, fbo, viewport: tuple[int, int, int, int], components: int, 
     detiles the framebuffer into the copy, a few ms a frame). Falls back to moderngl's read."""
     x, y, w, h = viewport
     gl_type, np_type = _GL_TYPES[dtype]
-    with _finish_lock:
-        if not _read_fns:
-            import ctypes
-
-            u, i, p = ctypes.c_uint, ctypes.c_int, ctypes.c_void_p
-            fns = (_gl_function(b"glBindFramebuffer", None, u, u), _gl_function(b"glReadBuffer", None, u),
-                   _gl_function(b"glPixelStorei", None, u, i),
-                   _gl_function(b"glReadPixels", None, i, i, i, i, u, u, p))
-            _read_fns.append(fns if all(fns) else None)
-    fns = _read_fns[0]
+    fns = _gl("glBindFramebuffer", "glReadBuffer", "glPixelStorei", "glReadPixels")
     if fns is None:
         raw = fbo.read(viewport=viewport, components=components, dtype=dtype, attachment=attachment)
         return np.frombuffer(raw, np_type).reshape(h, w, components)
