@@ -436,9 +436,9 @@ def render_shot(
     finally:
         if early_pool is not None:
             early_pool.shutdown(wait=False, cancel_futures=True)
-        if depth_sources is None:
-            proxies = "cylinder"
-            room = None  # the cylinder path's background, as with --proxies cylinder
+    if proxies == "depth" and depth_sources is None:
+        proxies = "cylinder"
+        room = None  # the cylinder path's background, as with --proxies cylinder
     engine_used = subject_engine(engine, depth_sources is not None)
 
     subject_at = (np.mean([d.centroid for d in depth_sources.values()], axis=0) if depth_sources

@@ -430,6 +430,10 @@ def test_proxies_choice_reaches_the_render_from_the_cli(tmp_path, scene, capsys)
     assert json.loads(capsys.readouterr().out)["proxies"] == "cylinder"
     assert main(["render", str(tmp_path), "--frames", "6", "--json"]) == 0  # the default
     assert json.loads(capsys.readouterr().out)["proxies"] == "depth"
+    # the silhouettes' cylinder keeps its own floor-and-wall room (no depth fallback touches it)
+    assert main(["render", str(tmp_path), "--frames", "6", "--proxies", "masks", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["proxies"] == "masks" and out["room"] is not None
 
 
 def test_render_command_refuses_a_folder_without_geometry(tmp_path):
