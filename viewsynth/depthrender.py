@@ -308,8 +308,6 @@ SHEET_REACH = 0.1  # of the subject's box height: how far from a detached part a
 TEAR_HULL_MISSES = 1  # a tear's sheet may leave this many sources' masks (one segmentation missing a limb)
 
 
-
-
 def _drawn_split_meshes(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource]):
     """For each source the frame drew (blended, then filling) that has split triangles: their
     vertices projected into ``virtual`` ((U, 2) pixels, (U,) depths) and the (S, 3) triangles."""
@@ -716,8 +714,8 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
     rgb, alpha, coverage = empty.rgb, empty.alpha, empty.coverage
     x0, y0, x1, y1 = roi
     layers = [_draw_source(virtual, sources[c], roi, raster_scale) for c in blend]
-    # the fill sources are chosen where no mesh is drawn (``drawn_of``: the blend's weight is 0
-    # there, and elsewhere but where every drawn source's ULR weight is 0)
+    # the fill sources are chosen where no blended mesh is drawn (the upsampled hit under 0.5:
+    # ``drawn_of``, which the GL engine reads off its rasters), before the full-resolution blend
     hole = ~np.logical_or.reduce([np.isfinite(l.depth) for l in layers])
     fills = []
     for c in fill:

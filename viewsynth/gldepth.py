@@ -533,9 +533,9 @@ class GlDepthRenderer:
               has_bg: bool, tiles: np.ndarray | None = None) -> np.ndarray:
         """The pass over the ROI on ``layers`` ((slot, source) pairs, the first ``n_blend``
         blended, the others filling) into the output; returns its RGB8 + coverage code read back
-        as (h, w, 4) uint8. With ``tiles`` ((th, tw) bool of ``PASS_TILE_PX`` tiles of the ROI) it
-        is drawn over those tiles only, the rest cleared: what the pass gives where no layer is
-        drawn, without a background."""
+        as (h, w, 4) uint8. With ``tiles`` ((th, tw) bool of ``PASS_TILE_PX`` tiles of the ROI; only
+        without a background) it is drawn over those tiles only, the rest cleared: what the pass
+        gives where no layer is drawn."""
         x0, y0, x1, y1 = roi
         w, h = x1 - x0, y1 - y0
         c, quad = self._program(n_blend, len(layers))
@@ -556,7 +556,7 @@ class GlDepthRenderer:
         fbo.use()
         fbo.viewport = (0, 0, w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
-        if tiles is None or has_bg:
+        if tiles is None:
             quad.render(self.ctx.TRIANGLE_STRIP)
         else:
             fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=(0, 0, w, h))
@@ -604,17 +604,16 @@ class GlDepthRenderer:
         for i, c in enumerate(blend):
             self._draw_layer(virtual, c, i, roi, low_wh)
         layers = list(enumerate(blend))
-        drawn = [drawn_of(self._hit_low(i, low_wh), (rw, rh)) for i in range(len(blend))]
-        hole = ~np.logical_or.reduce(drawn)
+        hole = ~np.logical_or.reduce([drawn_of(self._hit_low(i, low_wh), (rw, rh)) for i in range(len(blend))])
         for c in fill:  # the fill sources, chosen from the low-res rasters (the CPU's rule, one place)
             if not _fills_a_hole(virtual, sources[c], hole, roi):
                 continue
             slot = len(layers)
             self._draw_layer(virtual, c, slot, roi, low_wh)
             layers.append((slot, c))
-            drawn.append(drawn_of(self._hit_low(slot, low_wh), (rw, rh)))
-            hole &= ~drawn[-1]
-        out = self._pass(len(blend), layers, roi, low_wh, p_k, has_bg, tiles=_tiles_of(~hole))
+            hole &= ~drawn_of(self._hit_low(slot, low_wh), (rw, rh))
+        tiles = None if has_bg else _tiles_of(~hole)  # a background is drawn over the whole ROI
+        out = self._pass(len(blend), layers, roi, low_wh, p_k, has_bg, tiles)
         rgb[y0:y1, x0:x1] = out[:, :, :3]
         alpha[y0:y1, x0:x1] = read_pixels(self.ctx, self._out_fbo, (0, 0, rw, rh), 1, "f4", 1)[:, :, 0]
         code = out[:, :, 3]
