@@ -35,7 +35,8 @@ def test_ci_runs_the_readmes_test_command_from_the_repository_root():
     cmd = readme_test_command()
     lines = ci_commands()
     assert lines[-1] == cmd, f".ci/run's last command is {lines[-1]!r}, the README's test command is {cmd!r}"
-    # what comes before it only moves to the repository's root
-    assert lines[:-1] == ['cd "$(dirname "$0")/.." || exit 1'], lines[:-1]
+    # what comes before it only traces the commands (the log shows what CI ran) and moves to the
+    # repository's root
+    assert lines[:-1] == ["set -x", 'cd "$(dirname "$0")/.." || exit 1'], lines[:-1]
     script = shlex.split(cmd)
     assert script[0] == "bash" and (ROOT / script[1]).is_file(), f"{cmd!r} must run a script of this repository"
