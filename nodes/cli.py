@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+        format="%(asctime)s.%(msecs)03d %(levelname).1s %(name)s: %(message)s",  # ms: a rig's stages from its logs
         datefmt="%H:%M:%S",
     )
     try:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -342,10 +343,13 @@ def read_depth(shot: ShotDir, cameras: dict[str, CameraModel]) -> ShotDepth | No
 def shot_depth(shot_dir: str | Path, cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
                images: dict[str, np.ndarray] | None = None, refine: bool = False,
                budget_s: float | None = None, reuse: bool = True,
-               draw_cameras: dict[str, CameraModel] | None = None) -> ShotDepth:
+               draw_cameras: dict[str, CameraModel] | None = None, writer: Executor | None = None) -> ShotDepth:
     """The stage on a shot folder: the depth files when every camera of ``masks`` has them or
     was left out when they were written (``reuse``), else ``compute_depth`` and ``write_depth``; each camera left out is logged
     as a warning naming it.
+
+    ``writer``: the files are written there (its future logs a failure as a warning) and the
+    result is returned at once: the render needs the arrays, a later re-render the files.
 
     Raises:
         DepthError: as ``compute_depth``.
@@ -360,7 +364,18 @@ def shot_depth(shot_dir: str | Path, cameras: dict[str, CameraModel], masks: dic
     result = compute_depth(cameras, masks, images, refine=refine, budget_s=budget_s, draw_cameras=draw_cameras)
     for issue in result.issues:
         log.warning("depth: camera %s left out (%s): %s", issue.camera, issue.reason, issue.detail)
+    if writer is not None:
+        writer.submit(_write_or_warn, shot, result)
+        return result
     t1 = time.perf_counter()
     write_depth(shot, result)
     result.timings_s["write"] = time.perf_counter() - t1
     return result
+
+
+def _write_or_warn(shot: ShotDir, result: ShotDepth) -> None:
+    try:
+        write_depth(shot, result)
+    except OSError as exc:
+        log.warning("depth: the depth files of %s were not written (%s); a re-render computes them again",
+                    shot.root, exc)

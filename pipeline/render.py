@@ -13,6 +13,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Protocol
@@ -30,8 +31,8 @@ from viewsynth.colormatch import brightness_jumps, match_colours, mean_luma
 from viewsynth.hull import CameraIssue
 from viewsynth.parallel import thread_map
 from viewsynth.path import VirtualPath, make_path
-from viewsynth.render import (FramePlan, Renderer, SourceView, enclose_masks, plan_frame, prepare_source,
-                              undistort_foreground)
+from viewsynth.render import (FramePlan, Renderer, SourceView, enclose_masks, pinhole, plan_frame, prepare_source,
+                              undistort_foreground, undistortion_maps)
 from viewsynth.scene import ShotGeometry
 from viewsynth.textures import Textures
 
@@ -435,7 +436,7 @@ def render_shot(
             t_depth = time.perf_counter() - t0
     finally:
         if early_pool is not None:
-            early_pool.shutdown(wait=False, cancel_futures=True)
+            early_pool.shutdown(wait=False)  # the depth files are still being written: joined at the end
     if proxies == "depth" and depth_sources is None:
         proxies = "cylinder"
         room = None  # the cylinder path's background, as with --proxies cylinder
@@ -514,6 +515,8 @@ def render_shot(
         "frames_dir": str(frames_dir) if frames_dir is not None else None,
         "frames_written": len(frame_paths),
     }
+    if early_pool is not None:
+        early_pool.shutdown(wait=True)  # the depth files: a re-render reads them
     return result
 
 
@@ -607,20 +610,49 @@ def start_depth(pool: Executor, shot_dir: str | Path, geometry: ShotGeometry,
         a future of ``pipeline.depth.ShotDepth`` (raising ``DepthError`` as ``shot_depth``) in
         the cameras and masks ``render_shot`` would use: the textures' undistorted pinhole cameras.
         Its images are not colour-matched (only the refinement's NCC sees them, and NCC is
-        insensitive to a gain).
+        insensitive to a gain). The depth files are written on ``pool`` after it resolves:
+        they are on disk once ``pool`` is shut down with ``wait=True``.
     """
     from pipeline.depth import shot_depth
 
     def run():
-        pins, alphas, images = {}, {}, {}
-        for c, (rgb, alpha) in foregrounds.items():
-            cam = camera_for_image(geometry.cameras[c], alpha.shape[::-1])
-            pins[c], fg4, _ = undistort_foreground(cam, rgb, alpha)
-            alphas[c], images[c] = fg4[..., 3], unpremultiply(fg4)
+        cams = {c: camera_for_image(geometry.cameras[c], alpha.shape[::-1]) for c, (_, alpha) in foregrounds.items()}
+        pins, alphas = {}, {}
+        for c, (_, alpha) in foregrounds.items():  # the alpha alone: the carve's input
+            if np.any(cams[c].dist != 0):
+                pins[c] = pinhole(cams[c])
+                alphas[c] = cv2.remap(alpha, *undistortion_maps(cams[c]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            else:
+                pins[c], alphas[c] = cams[c], alpha
+        # the colours only when the refinement runs (most rigs have no near neighbours)
+        images = LazyImages(lambda c: unpremultiply(undistort_foreground(cams[c], *foregrounds[c])[1]), foregrounds)
         return shot_depth(shot_dir, pins, alphas, images=images, refine=refine, budget_s=DEPTH_REFINE_BUDGET_S,
-                          draw_cameras=pins)
+                          draw_cameras=pins, writer=pool)  # the files after the future: off the critical path
 
     return pool.submit(run)
+
+
+class LazyImages(Mapping):
+    """camera id -> image, each made by ``make(camera id)`` on its first reading (and kept)."""
+
+    def __init__(self, make: Callable[[str], np.ndarray], cameras: Iterable[str]):
+        self._make, self._cameras, self._made = make, list(cameras), {}
+
+    def __getitem__(self, cam: str) -> np.ndarray:
+        if cam not in self._made:
+            if cam not in self._cameras:
+                raise KeyError(cam)
+            self._made[cam] = self._make(cam)
+        return self._made[cam]
+
+    def __contains__(self, cam) -> bool:  # without making it (Mapping's would)
+        return cam in self._cameras
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._cameras)
+
+    def __len__(self) -> int:
+        return len(self._cameras)
 
 
 def warm_render_imports() -> None:

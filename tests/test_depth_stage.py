@@ -106,3 +106,39 @@ def test_refinement_pairs_cameras_with_near_neighbours_only(scene8, monkeypatch)
         "c0": ["c2", "c1"], "c2": ["c0", "c4"], "c3": ["c1", "c5"], "c5": ["c3", "c4"]}
     assert plan["c1"][0] == "c3" and plan["c1"][1] in ("c0", "c2")
     assert plan["c4"][0] == "c2" and plan["c4"][1] in ("c3", "c5")
+
+
+def test_the_files_written_on_a_writer_are_on_disk_once_it_is_done_and_a_failure_is_a_warning(tmp_path, scene8,
+                                                                                                caplog, monkeypatch):
+    """``shot_depth(writer=)`` returns the arrays before the files exist (the render needs the
+    arrays, a re-render the files); the files are the inline write's; a write that fails is
+    logged, not raised (the render goes on; a re-render computes the depth again)."""
+    from concurrent.futures import ThreadPoolExecutor
+    import threading
+
+    import pipeline.depth as stage
+
+    cams, masks, _ = scene8
+    inline = shot_depth(tmp_path / "inline", cams, masks)
+    gate = threading.Event()
+    write = stage.write_depth
+    monkeypatch.setattr(stage, "write_depth", lambda *a: gate.wait(30) and write(*a))
+    shot = ShotDir(tmp_path / "later")
+    with ThreadPoolExecutor(1) as pool:
+        result = shot_depth(shot.root, cams, masks, writer=pool)
+        assert not any(shot.depth_json(c).exists() for c in cams), "written before the result was returned"
+        gate.set()
+    assert "write" not in result.timings_s
+    back, want = read_depth(shot, cams), read_depth(ShotDir(tmp_path / "inline"), cams)
+    for c in cams:
+        assert np.array_equal(back.depths[c], want.depths[c]) and np.array_equal(back.confs[c], want.confs[c])
+    assert set(result.depths) == set(inline.depths)
+
+    def full_disk(*a):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(stage, "write_depth", full_disk)
+    with caplog.at_level(logging.WARNING, logger="freezeframe.depth"), ThreadPoolExecutor(1) as pool:
+        result = shot_depth(tmp_path / "full", cams, masks, writer=pool)
+    assert set(result.depths) == set(cams)
+    assert "depth files of" in caplog.text and "No space left on device" in caplog.text

@@ -421,6 +421,52 @@ def test_depth_started_before_the_backgrounds_is_the_one_rendered(tmp_path, scen
     assert calls[-2:] == [sorted(fewer), sorted(cams)] and res["depth"]["cameras"] == sorted(cams)
 
 
+def test_early_depth_of_distorted_cameras_is_carved_from_their_undistorted_alphas_and_makes_no_colours_unused(
+        tmp_path, monkeypatch):
+    """``start_depth`` on cameras with lens distortion carves the alphas ``undistort_foreground``
+    gives (the same depth as from them), and makes the undistorted colours only for the
+    refinement: on a ring with no near neighbour, none."""
+    from concurrent.futures import ThreadPoolExecutor
+    from types import SimpleNamespace
+
+    import pipeline.render as pr
+    from pipeline.depth import compute_depth
+    from tests.test_hull_depth import ring, sphere_view
+
+    cams = {c: CameraModel(c, cam.image_size_wh, cam.K, np.array([-0.08, 0.02, 0.0, 0.0, 0.0]), cam.R, cam.t)
+            for c, cam in ring(8).items()}  # 45 degrees apart: nothing to refine
+    fg = {}
+    for c, cam in cams.items():
+        mask, _, rgb = sphere_view(cam)
+        fg[c] = (rgb, mask)
+    made = []
+    undistort = pr.undistort_foreground
+    monkeypatch.setattr(pr, "undistort_foreground", lambda *a, **k: made.append(a[0].name) or undistort(*a, **k))
+    with ThreadPoolExecutor(1) as pool:
+        early = pr.start_depth(pool, tmp_path, SimpleNamespace(cameras=cams), fg, refine=True).result()
+    assert made == [], "colours undistorted for a refinement that did not run"
+    pins, alphas = {}, {}
+    for c, (rgb, mask) in fg.items():
+        pins[c], fg4, _ = undistort(cams[c], rgb, mask)
+        alphas[c] = fg4[..., 3]
+    want = compute_depth(pins, alphas, draw_cameras=pins)
+    assert set(early.depths) == set(want.depths) == set(cams)
+    for c in cams:
+        assert not np.any(early.cameras[c].dist) and np.array_equal(early.depths[c], want.depths[c])
+
+
+def test_lazy_images_are_made_once_on_reading_not_on_membership():
+    from pipeline.render import LazyImages
+
+    made = []
+    images = LazyImages(lambda c: made.append(c) or np.full((2, 2, 3), len(made), np.uint8), ["a", "b"])
+    assert "a" in images and "z" not in images and len(images) == 2 and list(images) == ["a", "b"]
+    assert made == []
+    assert images["a"][0, 0, 0] == 1 and images["a"][0, 0, 0] == 1 and made == ["a"]
+    with pytest.raises(KeyError):
+        images["z"]
+
+
 def test_proxies_choice_reaches_the_render_from_the_cli(tmp_path, scene, capsys):
     from nodes.cli import main
 

@@ -143,9 +143,20 @@ def undistort_foreground(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray
         fg4 = np.dstack([((fg_rgb.astype(np.uint16) * a[..., None] + 127) // 255).astype(np.uint8), alpha])
     if not np.any(cam.dist != 0):
         return cam, np.ascontiguousarray(fg4), None
-    maps = cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, wh, cv2.CV_16SC2)
+    maps = undistortion_maps(cam)
     fg4 = cv2.remap(fg4, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    return CameraModel(cam.name, wh, cam.K, np.zeros(5), cam.R, cam.t), np.ascontiguousarray(fg4), maps
+    return pinhole(cam), np.ascontiguousarray(fg4), maps
+
+
+def undistortion_maps(cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.remap`` maps (CV_16SC2) from ``cam``'s undistorted pinhole image (same K, same size)
+    to its real image: ``cv2.remap(image, *maps, ...)`` undistorts an image of ``cam``."""
+    return cv2.initUndistortRectifyMap(cam.K, cam.dist, None, cam.K, cam.image_size_wh, cv2.CV_16SC2)
+
+
+def pinhole(cam: CameraModel) -> CameraModel:
+    """``cam`` without its lens distortion (the camera of an image undistorted by ``undistortion_maps``)."""
+    return CameraModel(cam.name, cam.image_size_wh, cam.K, np.zeros(5), cam.R, cam.t)
 
 
 # --------------------------------------------------------------------------- geometry
