@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import Executor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -155,12 +155,18 @@ def compute_depth(cameras: dict[str, CameraModel], masks: dict[str, np.ndarray],
     sdf.update(zip(screened, thread_map(lambda c: silhouette_distance_px(masks[c]), screened)))
     try:
         if auto_k(len(named)) > 0:
-            screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1, check_consistency=False, sdf_px=sdf)
-            usable = {c: named[c] for c in screen.cameras}
-            bad = hull_consistency(screen, usable, masks, check_miss=False)
-            issues += list(screen.issues) + bad
-            keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
-            hull = visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False, sdf_px=sdf)
+            # the final carve of every usable camera starts beside the screening, which most often
+            # leaves none out (the carves are numpy and OpenCV: the GIL is free for the other)
+            every = {c: named[c] for c in screened}
+            with ThreadPoolExecutor(1, thread_name_prefix="hull") as ahead:
+                final = ahead.submit(visual_hull, every, masks, voxels=voxels, k=0, check_consistency=False, sdf_px=sdf)
+                screen = visual_hull(named, masks, voxels=SCREEN_VOXELS, k=1, check_consistency=False, sdf_px=sdf)
+                usable = {c: named[c] for c in screen.cameras}
+                bad = hull_consistency(screen, usable, masks, check_miss=False)
+                issues += list(screen.issues) + bad
+                keep = {c: cam for c, cam in usable.items() if c not in {b.camera for b in bad}}
+                hull = (final.result() if list(keep) == list(every)
+                        else visual_hull(keep, masks, voxels=voxels, k=0, check_consistency=False, sdf_px=sdf))
             drawn = dict(zip(keep, thread_map(lambda c: hull_depth(hull, keep[c]), list(keep))))  # once: the pins are often these
             cover = median_mask_cover(hull, keep, masks, drawn)
             if cover < MIN_MASK_COVER:

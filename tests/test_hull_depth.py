@@ -664,3 +664,38 @@ def test_a_piece_cut_off_at_a_depth_jump_is_joined_where_the_other_masks_hold_th
     assert parts(everywhere, None) == 2  # the closing alone leaves the gap
     assert parts(everywhere, 1) == 1
     assert parts(nowhere, 1) == 2
+
+
+def test_fill_nearest_on_the_reachable_box_is_the_whole_frame_transform():
+    """``fill_nearest`` transforms only the box its radius (or ``where``) can reach: the same
+    result as the whole frame's transform (the reference below), at the frame's edges too."""
+    import cv2
+
+    from viewsynth.depthrender import fill_nearest
+
+    def whole_frame(depth, radius_px, where=None):
+        valid = depth > 0
+        dist, labels = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 5,
+                                                       labelType=cv2.DIST_LABEL_PIXEL)
+        ys, xs = np.nonzero(valid)
+        lut = np.zeros(labels.max() + 1, np.float32)
+        lut[labels[ys, xs]] = depth[ys, xs]
+        take = dist <= radius_px if where is None else (dist <= radius_px) & where
+        out = np.where(take, lut[labels], 0).astype(np.float32)
+        out[valid] = depth[valid]
+        return out
+
+    rng = np.random.default_rng(3)
+    for i in range(120):
+        depth = np.zeros((70, 90), np.float32)
+        for _ in range(rng.integers(1, 4)):
+            y, x = rng.integers(0, 70), rng.integers(0, 90)
+            depth[max(0, y - 6):y + 6, max(0, x - 8):x + 8] = rng.uniform(1, 5)
+        depth[rng.random(depth.shape) < 0.01] = rng.uniform(1, 5)
+        where = (rng.random(depth.shape) < 0.3) if i % 3 == 1 else None
+        if i % 3 == 2:  # a far piece past the depth, as prepare_depth_source's mask past the hull
+            where = np.zeros(depth.shape, bool)
+            where[rng.integers(0, 60):, :rng.integers(5, 30)] = True
+        radius = [np.inf, 1.5, 6.0, 13.0][i % 4]
+        assert np.array_equal(fill_nearest(depth, radius, where), whole_frame(depth, radius, where)), (i, radius)
+    assert not fill_nearest(np.zeros((5, 5), np.float32), 3.0).any()

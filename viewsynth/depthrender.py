@@ -112,15 +112,28 @@ def fill_nearest(depth: np.ndarray, radius_px: float, where: np.ndarray | None =
     """(H, W) float32 depth with the empty pixels within ``radius_px`` of a valid one (and on
     ``where``, (H, W) bool, when given) set to the nearest valid value (0 elsewhere)."""
     valid = depth > 0
-    if not valid.any():
+    rows, cols = np.nonzero(valid.any(axis=1))[0], np.nonzero(valid.any(axis=0))[0]
+    if len(rows) == 0:
         return depth.astype(np.float32)
-    dist, labels = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 5,
+    # only the box that can be reached: the valid pixels' grown by the radius (and the pixels of
+    # ``where``); a chamfer distance's shortest path stays in its ends' box, so it is the same there
+    h, w = depth.shape
+    grow = int(np.ceil(radius_px)) + 1 if np.isfinite(radius_px) else max(h, w)
+    y0, y1, x0, x1 = rows[0] - grow, rows[-1] + 1 + grow, cols[0] - grow, cols[-1] + 1 + grow
+    if where is not None and not np.isfinite(radius_px):
+        wr, wc = np.nonzero(where.any(axis=1))[0], np.nonzero(where.any(axis=0))[0]
+        y0, y1, x0, x1 = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1) if len(wr) == 0 else (
+            min(rows[0], wr[0]), max(rows[-1], wr[-1]) + 1, min(cols[0], wc[0]), max(cols[-1], wc[-1]) + 1)
+    y0, y1, x0, x1 = max(y0, 0), min(y1, h), max(x0, 0), min(x1, w)
+    box_valid, box_depth = valid[y0:y1, x0:x1], depth[y0:y1, x0:x1]
+    dist, labels = cv2.distanceTransformWithLabels((~box_valid).astype(np.uint8), cv2.DIST_L2, 5,
                                                    labelType=cv2.DIST_LABEL_PIXEL)
-    ys, xs = np.nonzero(valid)
+    ys, xs = np.nonzero(box_valid)
     lut = np.zeros(labels.max() + 1, np.float32)
-    lut[labels[ys, xs]] = depth[ys, xs]
-    take = dist <= radius_px if where is None else (dist <= radius_px) & where
-    out = np.where(take, lut[labels], 0).astype(np.float32)
+    lut[labels[ys, xs]] = box_depth[ys, xs]
+    take = dist <= radius_px if where is None else (dist <= radius_px) & where[y0:y1, x0:x1]
+    out = np.zeros((h, w), np.float32)
+    out[y0:y1, x0:x1] = np.where(take, lut[labels], 0)
     out[valid] = depth[valid]
     return out
 

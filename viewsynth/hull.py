@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from viewsynth.camera import CameraModel
+from viewsynth.parallel import thread_map
 from viewsynth.raster import facing, rasterize
 
 MIN_MASK_FRACTION = 1e-3  # below: an empty mask
@@ -577,12 +578,13 @@ def hull_consistency(hull: Hull, cameras: dict[str, CameraModel], masks: dict[st
     ``max_fraction``). A hull carved with k >= 1 is fat by construction where few cameras
     see it: its projection may exceed a good mask by more than half, so only the first test
     means something there."""
-    bad = []
-    for c, cam in cameras.items():
-        sil = hull_depth(hull, cam) > 0
+    def fractions(c: str) -> tuple[float, float]:
+        sil = hull_depth(hull, cameras[c]) > 0
         on = mask_unit(masks[c]) >= 0.5
-        out = float((on & ~sil).sum()) / max(int(on.sum()), 1)
-        miss = float((sil & ~on).sum()) / max(int(sil.sum()), 1)
+        return float((on & ~sil).sum()) / max(int(on.sum()), 1), float((sil & ~on).sum()) / max(int(sil.sum()), 1)
+
+    bad = []
+    for c, (out, miss) in zip(cameras, thread_map(fractions, list(cameras))):  # a raster each: OpenCV and numpy
         if out > max_fraction or (check_miss and miss > max_fraction):
             bad.append(CameraIssue(c, "inconsistent", f"camera {c}: {out:.0%} of its mask is outside the hull "
                                    f"of the others, {miss:.0%} of the hull's projection outside its mask"))
