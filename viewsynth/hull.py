@@ -337,7 +337,9 @@ def main_part(occupancy: np.ndarray, gap_voxels: int) -> np.ndarray:
     comes within ``gap_voxels`` of it (a limb cut off by a coarse grid stays)."""
     from scipy import ndimage
 
-    grown = ndimage.binary_dilation(occupancy, np.ones((3, 3, 3), bool), iterations=gap_voxels) if gap_voxels else occupancy
+    # a (2 gap + 1)^3 cube's dilation, separable (binary_dilation's 3^3 cube gap times over, 3-4x faster)
+    grown = (ndimage.maximum_filter(occupancy.view(np.uint8), size=2 * gap_voxels + 1, mode="constant").view(bool)
+             if gap_voxels else occupancy)
     lab, n = ndimage.label(grown, structure=np.ones((3, 3, 3), bool))
     if n <= 1:
         return occupancy
