@@ -40,7 +40,6 @@ log = logging.getLogger("freezeframe.renderer")
 
 PLAN_THREADS = 2
 PLAN_LOOKAHEAD_FRAMES = 24  # frames planned ahead of rendering, to bound the maps in memory
-GL_WORKERS = 1  # GL contexts on threads of their own (2 paid while a wait held the GIL; docs/depth.md section 11)
 DEPTH_LOOKAHEAD_FRAMES = 8  # with depth proxies a planned frame holds its subject image (H, W, 4 floats)
 DEPTH_STEP_PX = 4  # the depth meshes' grid (docs/depth.md: PSNR against CPU time per frame)
 DEPTH_BLEND, DEPTH_FILL = 2, 2  # sources blended per frame, then sources filling what they missed
@@ -244,8 +243,8 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
     ``PLAN_THREADS`` threads at most ``lookahead`` frames ahead of rendering, which bounds the
     maps held in memory. With ``depth_sources`` (camera id -> ``DepthSource``) the subject is
     drawn from the depth meshes, by the planning threads (``engine="cpu"``) or by OpenGL on
-    ``GL_WORKERS`` threads, each owning a context and taking every other frame (``"gl"``:
-    ``viewsynth.gldepth.GlDepthWorker``), and
+    the process's GL thread (``"gl"``: ``viewsynth.gldepth.GlDepthWorker``; one context: a second
+    paid only while a wait held the GIL, docs/depth.md section 11), and
     rendering is the background pass with the subject over it. ``timings["path"]`` accumulates
     planning seconds summed over those threads (the GL thread's included), ``timings["rendering"]``
     rendering seconds. ``on_subject(k, DepthRender)``, if given, sees each frame's subject layer
@@ -255,15 +254,14 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
         lookahead = min(lookahead, 8)
     if depth_sources:
         lookahead = min(lookahead, DEPTH_LOOKAHEAD_FRAMES)
-    gls = []
+    gl = None
     if depth_sources and engine == "gl":
         from viewsynth.gldepth import GlDepthWorker
 
-        gls = [GlDepthWorker(depth_sources) for _ in range(GL_WORKERS)]
+        gl = GlDepthWorker(depth_sources)
 
     def plan(k: int) -> tuple[FramePlan, float]:
         t0 = time.perf_counter()
-        gl = gls[k % len(gls)] if gls else None
         p = (plan_depth_frame(renderer, depth_sources, path, k, depth_blend, gl) if depth_sources
              else plan_frame(renderer, path, k))
         if on_subject is not None and depth_sources:  # a check of the subject layer, not rendering
@@ -286,7 +284,7 @@ def iter_frames(renderer: Renderer, path: VirtualPath, timings: dict, lookahead:
                 timings["rendering"] = timings.get("rendering", 0.0) + time.perf_counter() - t1
                 yield frame
     finally:
-        for gl in gls:
+        if gl is not None:
             gl.close()
             timings["path"] = timings.get("path", 0.0) + gl.busy_s
 
@@ -674,9 +672,16 @@ def same_cameras(sd, pins: dict[str, CameraModel]) -> bool:
 
 def unpremultiply(fg4: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 colour of a premultiplied RGBA texture (black where alpha is 0)."""
-    a = fg4[..., 3:4].astype(np.float32)
-    rgb = fg4[..., :3].astype(np.float32) * (255.0 / np.maximum(a, 1.0))
-    return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+    out = np.zeros((*fg4.shape[:2], 3), np.uint8)
+    on = fg4[..., 3] > 0
+    rows, cols = np.nonzero(on.any(axis=1))[0], np.nonzero(on.any(axis=0))[0]
+    if len(rows) == 0:
+        return out
+    box = fg4[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]  # the subject's box: a rig's frame is mostly empty
+    a = box[..., 3:4].astype(np.float32)
+    rgb = box[..., :3].astype(np.float32) * (255.0 / np.maximum(a, 1.0))
+    out[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1] = np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+    return out
 
 
 def with_texture_cameras(geometry: ShotGeometry, tex: dict) -> ShotGeometry:

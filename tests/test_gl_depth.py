@@ -195,6 +195,45 @@ def test_the_gl_worker_draws_on_its_own_thread_as_the_renderer_does(gl, ring8):
     assert_same_render(outs[0], render_depth_view(virtual, srcs))
 
 
+def test_the_next_shots_worker_keeps_the_context_and_programs_and_draws_as_a_fresh_renderer(gl, ring8):
+    """A renderer node's next shot: its ``GlDepthWorker`` draws on the same GL thread, in the
+    same context with the programs already compiled (no second context, no recompilation),
+    and draws what a fresh renderer in a context of its own draws."""
+    import viewsynth.gldepth as gldepth
+
+    virtual = ring(1, azimuth0_deg=-30.0)["c0"]
+    other = {c: s for c, s in ring8.items() if c != "c0"}  # the next shot: other sources
+    compiled = []
+    program = gldepth.GlDepthRenderer._program
+
+    def counting(self, n_blend, n_layers):
+        if (n_blend, n_layers) not in self._progs:
+            compiled.append((n_blend, n_layers))
+        return program(self, n_blend, n_layers)
+
+    first = GlDepthWorker(ring8)
+    try:
+        first.render(virtual, n_blend=2, n_fill=2).result()
+    finally:
+        first.close()
+    ctx, programs = gldepth._process_gl["ctx"], dict(gldepth._process_gl["programs"])
+    assert ctx is not None and "mesh" in programs
+    gldepth.GlDepthRenderer._program = counting
+    try:
+        nxt = GlDepthWorker(other)
+        try:
+            out = nxt.render(virtual, n_blend=2, n_fill=2).result()
+        finally:
+            nxt.close()
+    finally:
+        gldepth.GlDepthRenderer._program = program
+    assert gldepth._process_gl["ctx"] is ctx and gldepth._process_gl["programs"]["mesh"] is programs["mesh"]
+    assert any(isinstance(k, tuple) for k in programs) and compiled == [], compiled  # the same pass: not compiled again
+    fresh = gl(other).render(virtual, n_blend=2, n_fill=2)
+    assert np.array_equal(out.rgb, fresh.rgb) and np.array_equal(out.alpha, fresh.alpha)
+    assert (out.blended, out.filled) == (fresh.blended, fresh.filled)
+
+
 def test_waiting_for_gl_lets_other_python_threads_run(gl):
     """``wait_for_gl`` waits for the queued drawing without the GIL (moderngl's own wait in a
     read-back keeps it, and the render's planning threads stalled behind it): a Python thread

@@ -30,7 +30,9 @@ thread of the render.
 The depth buffer maps the drawn source's bounding sphere onto [-1, 1] (``z_ndc = a + b / z``):
 24 bits over that range are well under a micrometre at a few metres.
 
-A GL context is current on one thread: ``GlDepthWorker`` owns a renderer on its own thread.
+A GL context is current on one thread: every ``GlDepthWorker`` of a process draws on one GL
+thread that keeps its context and compiled programs from shot to shot (a renderer node's next
+shot skips the context's creation and the shaders' compilation, about 0.15 s).
 The engine is chosen by ``choose_engine`` ("auto": GL when a context can be created, probed once
 per process; ``FREEZEFRAME_GL=0`` makes the probe fail, e.g. to force the CPU path).
 
@@ -430,16 +432,19 @@ class GlDepthRenderer:
             by ``release``).
     """
 
-    def __init__(self, sources: dict[str, DepthSource], ctx=None):
+    def __init__(self, sources: dict[str, DepthSource], ctx=None, programs: dict | None = None):
         if not sources:
             raise ValueError("GlDepthRenderer needs at least one source")
         self._own_ctx = ctx is None
         self.ctx = create_context() if ctx is None else ctx
         self.sources = sources
-        self._mesh = self.ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS)
-        quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32)
-        self._quad_vbo = self.ctx.buffer(quad.tobytes())
-        self._progs: dict[tuple[int, int], tuple] = {}  # (blended, layers) -> (program, quad VAO)
+        # the compiled programs and the quad: the caller's cache (for ``ctx``), kept by it, or ours
+        self._own_progs = programs is None
+        self._progs = {} if programs is None else programs  # "mesh", "quad", (blended, layers) -> (program, VAO)
+        if "mesh" not in self._progs:
+            self._progs["mesh"] = self.ctx.program(vertex_shader=_MESH_VS, fragment_shader=_MESH_FS)
+            self._progs["quad"] = self.ctx.buffer(np.array([-1, -1, 1, -1, -1, 1, 1, 1], np.float32).tobytes())
+        self._mesh, self._quad_vbo = self._progs["mesh"], self._progs["quad"]
         self._gpu = {c: _GpuSource(self.ctx, self._mesh, s) for c, s in sources.items()}
         self._targets_wh: tuple[int, int, int, int] | None = None
         self._objects: list = []
@@ -628,8 +633,9 @@ class GlDepthRenderer:
         """Free the GPU objects (and the context when this renderer created it)."""
         for g in self._gpu.values():
             g.release()
-        progs = [o for pair in self._progs.values() for o in pair] + [self._low_sampler, self._photo_sampler]
-        for o in [*self._objects, *progs, self._quad_vbo, self._mesh] + ([self._bg] if self._bg else []):
+        progs = ([o for k, v in self._progs.items() if k not in ("mesh", "quad") for o in v] + [self._quad_vbo, self._mesh]
+                 if self._own_progs else [])
+        for o in [*self._objects, *progs, self._low_sampler, self._photo_sampler] + ([self._bg] if self._bg else []):
             o.release()
         self._objects = []
         if self._own_ctx:
@@ -637,17 +643,18 @@ class GlDepthRenderer:
 
 
 class GlDepthWorker:
-    """A ``GlDepthRenderer`` on a thread of its own (its context is current there only): the
-    renderer is built by the first task, every ``render`` runs there in submission order.
+    """A shot's ``GlDepthRenderer`` on the process's GL thread (its context is current there only,
+    and kept with its compiled programs for the next shot): the renderer is built by the first
+    task, every ``render`` runs there in submission order; ``close`` frees the shot's objects.
 
     Args:
         sources: camera id -> ``DepthSource`` (uploaded once, on the GL thread).
     """
 
     def __init__(self, sources: dict[str, DepthSource]):
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gl-depth")
+        self._pool = _gl_thread()
         self.busy_s = 0.0  # seconds the GL thread spent (context creation and upload included)
-        self._gl: Future = self._pool.submit(self._timed, GlDepthRenderer, sources)
+        self._gl: Future = self._pool.submit(self._timed, _thread_renderer, sources)
 
     def _timed(self, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -666,5 +673,23 @@ class GlDepthWorker:
             if self._gl.exception() is None:
                 self._gl.result().release()
 
-        self._pool.submit(release).result()
-        self._pool.shutdown()
+        self._pool.submit(release).result()  # the thread, its context and programs serve the next shot
+
+
+_process_gl: dict = {"pool": None, "ctx": None, "programs": {}}  # the GL thread, its context and programs
+_process_gl_lock = threading.Lock()
+
+
+def _gl_thread() -> ThreadPoolExecutor:
+    """The process's GL thread (every ``GlDepthWorker`` draws there), started on first use."""
+    with _process_gl_lock:
+        if _process_gl["pool"] is None:
+            _process_gl["pool"] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gl-depth")
+        return _process_gl["pool"]
+
+
+def _thread_renderer(sources: dict[str, DepthSource]) -> GlDepthRenderer:
+    """A renderer in the GL thread's context (created on its first call, on that thread)."""
+    if _process_gl["ctx"] is None:
+        _process_gl["ctx"] = create_context()
+    return GlDepthRenderer(sources, ctx=_process_gl["ctx"], programs=_process_gl["programs"])
