@@ -357,3 +357,16 @@ def test_render_shot_with_either_engine_gives_the_same_video_frames(tmp_path, mo
     monkeypatch.delenv(GL_ENV)
     assert main(["render", str(tmp_path), "--frames", "3", "--engine", "cpu", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["engine"] == "cpu"
+
+
+def test_gl_culls_the_back_faces_as_the_cpu_does(gl):
+    """A view 120 degrees round from the only source sees most of its half of the sphere from
+    behind: both engines draw only the front-facing sliver (``facing_triangles``; GL's face
+    culling), the same image."""
+    src = ring(1, elevations_deg=(0.0,))
+    srcs = sources_of(src)
+    virtual = ring(1, elevations_deg=(0.0,), azimuth0_deg=120.0)["c0"]
+    c = render_depth_view(virtual, srcs, n_blend=1, n_fill=0)
+    xs, ys = interior_pixels(sphere_view(virtual)[0], margin_px=3, every=1)
+    assert 0.0 < c.coverage[ys, xs].mean() < 0.2  # the sliver both see, edge on (measured 0.06)
+    assert_same_render(gl(srcs).render(virtual, n_blend=1, n_fill=0), c)

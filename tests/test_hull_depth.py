@@ -699,3 +699,76 @@ def test_fill_nearest_on_the_reachable_box_is_the_whole_frame_transform():
         radius = [np.inf, 1.5, 6.0, 13.0][i % 4]
         assert np.array_equal(fill_nearest(depth, radius, where), whole_frame(depth, radius, where)), (i, radius)
     assert not fill_nearest(np.zeros((5, 5), np.float32), 3.0).any()
+
+
+def test_a_hole_in_the_drawn_subject_is_filled_where_the_hull_is_solid_and_kept_where_the_cameras_see_through():
+    """A plate facing c0 (the virtual view) drawn with a square hole 40 px across, wider than the
+    tears' closing and with no split triangle under it (a view far from its source looks past the
+    mesh there). Where the cameras round see the plate whole (their masks: the hull is solid
+    there), the hole is filled with the subject's colour; where the plate really has that hole
+    (every camera sees through it), it stays."""
+    from viewsynth.depthrender import DepthRender, close_tears
+
+    cams = ring(8, elevations_deg=(0.0,))
+    src = cams["c0"]
+    w, h = src.image_size_wh
+    z0 = float(np.linalg.norm(src.center - CENTRE))
+    plate = np.zeros((h, w), bool)
+    plate[h // 4: 3 * h // 4, w // 4: 3 * w // 4] = True
+    hole = np.zeros((h, w), bool)
+    hole[h // 2 - 20: h // 2 + 20, w // 2 - 20: w // 2 + 20] = True
+    image = np.full((h, w, 3), 200, np.uint8)
+
+    def plate_mask(cam: CameraModel, with_hole: bool) -> np.ndarray:
+        """The plate (at depth z0 in c0) as ``cam`` sees it: each pixel's ray met with its plane."""
+        ys, xs = np.mgrid[0:h, 0:w]
+        d = pixel_rays(cam, xs.ravel(), ys.ravel())
+        n = src.R[2]  # the plane: n . X + t0_z = z0
+        s = (z0 - src.t[2] - n @ cam.center) / (d @ n)
+        uv, _ = src.project(cam.center + s[:, None] * d, distort=False)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = (s > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        on = np.zeros(len(u), bool)
+        on[ok] = plate[v[ok], u[ok]] & ~(with_hole & hole[v[ok], u[ok]])
+        return (on.reshape(h, w) * 255).astype(np.uint8)
+
+    ds = prepare_depth_source(src, image, np.where(plate, z0, 0).astype(np.float32), step_px=4)
+    assert len(ds.split_triangles) == 0
+    alpha = (plate & ~hole).astype(np.float32)
+    drawn = DepthRender((image * alpha[..., None]).astype(np.uint8), alpha, alpha > 0, ("c0",), ())
+
+    def closed(with_hole: bool) -> DepthRender:
+        # the cameras round (c2 and c6 see the plate edge on); their depth is not used, their masks are
+        others = {c: prepare_depth_source(cams[c], image, (plate_mask(cams[c], with_hole) > 0).astype(np.float32),
+                                          plate_mask(cams[c], with_hole)) for c in ("c1", "c3", "c5", "c7")}
+        r = DepthRender(drawn.rgb.copy(), drawn.alpha.copy(), drawn.coverage.copy(), ("c0",), ())
+        return close_tears(src, r, {"c0": ds, **others})
+
+    solid = closed(with_hole=False)
+    assert (solid.alpha[hole] == 1.0).mean() > 0.95
+    assert np.abs(solid.rgb[hole].astype(int) - 200).max() <= 2
+    assert (solid.alpha[~plate] == 0).all()
+    assert (closed(with_hole=True).alpha[hole] == 0).all()
+
+
+def test_a_source_s_mesh_seen_from_behind_is_not_drawn():
+    """A source's mesh is the half of the sphere it saw; a view opposite it sees that half from
+    behind (its triangles wind the other way there), the far side of a surface the view cannot
+    see: culled, nothing is drawn (the hole is the hull's or another source's to fill); drawn,
+    the far side's colour would cover the whole disc. A view 20 degrees round still sees its
+    whole interior, and its back faces (the mesh's folds at the silhouette) are kept: only a
+    source over 90 degrees round is culled."""
+    from viewsynth.depthrender import facing_triangles, far_sources
+
+    cams = ring(2, elevations_deg=(0.0,), step_deg=180.0)
+    mask, depth, img = sphere_view(cams["c0"])
+    ds = prepare_depth_source(cams["c0"], img, depth, mask)
+    behind = cams["c1"]
+    xs, ys = interior_pixels(sphere_view(behind)[0], margin_px=3, every=1)
+    assert render_depth_view(behind, {"c0": ds}, n_blend=1, n_fill=0).coverage[ys, xs].mean() < 0.05
+    uv, z = behind.project(ds.vertices, distort=False)
+    assert len(facing_triangles(uv, z, ds.triangles)) < 0.05 * len(ds.triangles)
+    near = ring(1, elevations_deg=(0.0,), azimuth0_deg=20.0)["c0"]
+    assert far_sources(behind, {"c0": ds}, ["c0"]) == {"c0"} and far_sources(near, {"c0": ds}, ["c0"]) == set()
+    xs, ys = interior_pixels(sphere_view(near)[0], margin_px=3, every=1)
+    assert render_depth_view(near, {"c0": ds}, n_blend=1, n_fill=0).coverage[ys, xs].mean() > 0.85

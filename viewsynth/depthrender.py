@@ -186,7 +186,8 @@ def mask_misses(points: np.ndarray, views: list[tuple[CameraModel, np.ndarray]])
     seen = np.zeros(len(points), np.int32)
     for cam, mask in views:
         uv, z = cam.project(points, distort=False)
-        a = sample_bilinear(mask_unit(mask), uv, border=-1.0)
+        unit = mask if mask.dtype == np.float32 and mask.ndim == 2 else mask_unit(mask)  # no copy a frame
+        a = sample_bilinear(unit, uv, border=-1.0)
         look = (z > 0) & (a >= 0)
         seen += look
         misses += look & (a < 0.5)
@@ -333,6 +334,19 @@ def _drawn_split_meshes(virtual: CameraModel, render: DepthRender, sources: dict
         yield uv, z, tris
 
 
+def _drawn_back_faces(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource]):
+    """For each source the frame drew without its back faces (``far_sources``): those triangles
+    (seen from behind), as ``_drawn_split_meshes`` gives the split ones: (V, 2) pixels, (V,)
+    depths and (B, 3) triangles."""
+    drawn = [c for c in (*render.blended, *render.filled) if c in sources]
+    for name in far_sources(virtual, sources, drawn):
+        src = sources[name]
+        uv, z = virtual.project(src.vertices, distort=False)
+        front = facing_mask(uv, z, src.triangles)
+        if not front.all():
+            yield uv, z, src.triangles[~front]
+
+
 def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
                    origin_xy: tuple[int, int], scale: float, small: np.ndarray, half: np.ndarray,
                    max_misses: int) -> np.ndarray:
@@ -365,7 +379,8 @@ def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str,
     pad = int(np.ceil(SHEET_REACH * sh))
     lo, hi = np.array([bx - pad, by - pad]), np.array([bx + bw + pad, by + bh + pad])
     depth = np.full((sh, sw), np.inf, np.float32)
-    for uv, z, tris in _drawn_split_meshes(virtual, render, sources):
+    # the split triangles and the culled back faces: both the sources' surfaces, not drawn
+    for uv, z, tris in (*_drawn_split_meshes(virtual, render, sources), *_drawn_back_faces(virtual, render, sources)):
         # pixel centres at integers at both scales: x_low = (x + 0.5) s - 0.5
         uvs = (uv - np.array([x0, y0]) + 0.5) * scale - 0.5
         near = np.all((uvs[tris].max(axis=1) >= lo) & (uvs[tris].min(axis=1) <= hi), axis=1)
@@ -392,6 +407,70 @@ def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str,
     return joins[sheets].view(np.uint8)
 
 
+HOLE_STEP_SHARE = 0.01  # the rays through a hole are sampled every 1 % of the subject's nearest depth
+HOLE_MAX_SAMPLES = 64
+
+
+def _holes_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
+                   origin_xy: tuple[int, int], scale: float, half: np.ndarray, max_misses: int) -> np.ndarray:
+    """(sh, sw) uint8: the low-res pixels of ``close_tears``' box in the subject's holes (the
+    background's 4-connected parts, ``half`` 0, that do not reach the box's edge) whose ray
+    passes inside the sources' silhouettes but ``max_misses`` (``mask_misses``; at least two
+    see the point) somewhere within the drawn meshes' depth range.
+
+    A view far from every source (Pose2Sim's held-out cam02, 46 degrees from the nearest) looks
+    through the blended mesh where its source saw the surface at a grazing angle or not at all:
+    holes inside the figure (round ones 30-40 px across in the shorts), wider than the tears'
+    closing, with no split triangle under most of them. The hull the masks carve is solid
+    there; a hole the cameras see background through (an arm on the hip) is not in it."""
+    x0, y0 = origin_xy
+    sh, sw = half.shape
+    out = np.zeros((sh, sw), np.uint8)
+    n, parts = cv2.connectedComponents((1 - half).view(np.uint8), connectivity=4)
+    enclosed = np.ones(n, bool)
+    enclosed[np.unique(np.r_[parts[0], parts[-1], parts[:, 0], parts[:, -1]])] = False
+    enclosed[0] = False  # the label of half's pixels
+    if not enclosed.any():
+        return out
+    ys, xs = np.nonzero(enclosed[parts])
+    px = np.stack([x0 + (xs + 0.5) / scale - 0.5, y0 + (ys + 0.5) / scale - 0.5], axis=1)
+    out[ys, xs] = _rays_in_hull(virtual, render, sources, px, max_misses)
+    return out
+
+
+def _rays_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
+                  px: np.ndarray, max_misses: int) -> np.ndarray:
+    """(N,) bool: whether the ray of each virtual pixel (N, 2) passes inside the sources'
+    silhouettes but ``max_misses`` (``mask_misses``; at least two see the point), sampled every
+    ``HOLE_STEP_SHARE`` of the depth over the depth range of the drawn meshes' vertices that
+    land on the pixels' box (every 4th vertex: a range, not a surface)."""
+    inside = np.zeros(len(px), bool)
+    lo, hi = px.min(axis=0), px.max(axis=0)
+    zs = []
+    for name in (*render.blended, *render.filled):  # the depths the drawn meshes have over the holes
+        src = sources.get(name)
+        if src is None:
+            continue
+        uv, z = virtual.project(src.vertices[::4], distort=False)
+        zs.append(z[(z > 0) & np.all((uv >= lo - 1) & (uv <= hi + 1), axis=1)])
+    zs = np.concatenate(zs) if zs else np.zeros(0)
+    if not len(zs):
+        return inside
+    z0, z1 = float(zs.min()), float(zs.max())
+    depths = np.linspace(z0, z1, int(np.clip(np.ceil((z1 - z0) / (HOLE_STEP_SHARE * z0)) + 1, 2, HOLE_MAX_SAMPLES)))
+    rays = np.c_[px, np.ones(len(px))] @ np.linalg.inv(virtual.K).T
+    views = [(src.cam, src.alpha) for src in sources.values()]
+    # coarse to fine (every 4th depth, then those between): a ray found inside is not sampled again
+    for first in (0, 2, 1, 3):
+        todo, d = np.nonzero(~inside)[0], depths[first::4]
+        if not len(todo) or not len(d):
+            continue
+        pts = ((rays[todo, None, :] * d[None, :, None]).reshape(-1, 3) - virtual.t) @ virtual.R
+        misses, seen = mask_misses(pts, views)
+        inside[todo] = ((seen >= 2) & (misses <= max_misses)).reshape(len(todo), len(d)).any(axis=1)
+    return inside
+
+
 def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
                 scale: float = 0.5, max_share: float = TEAR_MAX_SHARE,
                 max_misses: int | None = TEAR_HULL_MISSES) -> DepthRender:
@@ -405,11 +484,13 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
     a narrow gap inside the subject, not the space beside it. There the colour is the subject's
     around it, averaged by a normalised Gaussian (its alpha-weighted blur over the blur of its
     alpha, sigma a quarter of the widest tear), and the alpha is set to 1. Then, with
-    ``max_misses``, where the subject is still more than one part (``viewsynth.metrics.
-    subject_parts``, the frame's own check): the split triangles stretched across their jump (a
+    ``max_misses``: the subject's holes (background enclosed by it) whose rays pass inside the
+    sources' silhouettes but ``max_misses`` (``_holes_in_hull``) are filled the same way (sigma
+    half their reach); and where the subject is still more than one part (``viewsynth.metrics.
+    subject_parts``, the frame's own check), the split triangles stretched across their jump (a
     rubber sheet) are drawn with their depth, and a sheet that joins two parts and lies inside the
     sources' silhouettes but ``max_misses`` (``_sheet_in_hull``) is filled the same way (sigma
-    half its reach). A frame without tears is returned as it is.
+    half its reach). A frame without tears or holes is returned as it is.
 
     Args:
         virtual: the virtual camera of ``render`` (pinhole).
@@ -418,8 +499,8 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
         sources: camera id -> ``DepthSource`` (those named in ``render.blended``/``filled`` are used).
         scale: the raster scale of the split triangles and of the closing.
         max_share: the widest tear, as a share of the subject's height in the frame.
-        max_misses: the sources' masks a joining sheet may leave (``TEAR_HULL_MISSES``: one
-            segmentation missing a limb); None: no sheets.
+        max_misses: the sources' masks a joining sheet or a filled hole may leave
+            (``TEAR_HULL_MISSES``: one segmentation missing a limb); None: neither.
 
     Returns:
         the ``DepthRender`` with the tears filled (``coverage`` includes them).
@@ -452,12 +533,22 @@ def close_tears(virtual: CameraModel, render: DepthRender, sources: dict[str, De
                 pts = np.round((uv[tris] - np.array([x0, y0])) * (16 * s)).astype(np.int32)
                 cv2.fillPoly(cov, list(pts), 1, lineType=cv2.LINE_8, shift=4)
         _fill_low(render, between & cv2.dilate(cov, np.ones((3, 3), np.uint8)), box, sigma)
-    if max_misses is None or subject_parts(render.alpha[y0:y1, x0:x1], min_share=SPECK_SHARE)["parts"] < 2:
-        return render  # one region (the frame's own check, at full resolution): no sheet is needed
-    # what still stands apart after the closing: the sheets across the jumps that join it
+    if max_misses is None:
+        return render
     on_u8 = (render.alpha[y0:y1, x0:x1] >= 0.5).view(np.uint8) * np.uint8(255)
     on_small = cv2.resize(on_u8, (sw, sh), interpolation=cv2.INTER_AREA) if s < 1 else on_u8
     half, small = (on_small >= 128).view(np.uint8), (on_small >= 250).view(np.uint8)
+    holes = _holes_in_hull(virtual, render, sources, (x0, y0), s, half, max_misses)
+    if holes.any():  # the colour reaches a hole's middle: sigma half its widest distance to the subject
+        reach = float(cv2.distanceTransform(1 - half, cv2.DIST_L2, 3)[holes > 0].max())
+        # a pixel more, as the sheets below: the hole's rim is partly on
+        holes = cv2.dilate(holes, np.ones((3, 3), np.uint8)) & (1 - small)
+        _fill_low(render, holes, box, max(sigma, reach / 2.0))
+        # a hole is inside one part (its rim is 8-connected): the parts are as they were
+        half, small = half | holes, small | holes
+    if subject_parts(render.alpha[y0:y1, x0:x1], min_share=SPECK_SHARE)["parts"] < 2:
+        return render  # one region (the frame's own check, at full resolution): no sheet is needed
+    # what still stands apart after the closing: the sheets across the jumps that join it
     sheets = _sheet_in_hull(virtual, render, sources, (x0, y0), s, small, half, max_misses)
     # a pixel more, where the subject's edge is partly on: the sheet meets it at full resolution
     sheets = cv2.dilate(sheets, np.ones((3, 3), np.uint8)) & (1 - small)
@@ -511,6 +602,29 @@ def view_angles_rad(virtual: CameraModel, sources: dict[str, DepthSource], at: n
     return {name: float(np.radians(vector_angle_deg(v, s.cam.center - at))) for name, s in sources.items()}
 
 
+def _view_centre(sources: dict[str, DepthSource], at: np.ndarray | None) -> np.ndarray:
+    """(3,) where the sources' angles to a view are measured: ``at``, default their meshes' centroid."""
+    return np.mean([s.centroid for s in sources.values()], axis=0) if at is None else np.asarray(at, float)
+
+
+CULL_BEYOND_DEG = 90.0  # a source farther round the subject from the view sees its far side: back faces culled
+
+
+def far_sources(virtual: CameraModel, sources: dict[str, DepthSource], names, at: np.ndarray | None = None) -> set[str]:
+    """Of ``names``, the sources more than ``CULL_BEYOND_DEG`` round from the virtual view (the
+    angle at ``at``, default the sources' mesh centroid, as ``rank_sources``): their meshes are
+    drawn without the triangles seen from behind (``facing_triangles``), by either engine.
+
+    Such a source sees mostly the subject's far side (of a sphere's hemisphere it saw, the view
+    shares less than half): its back faces are that far side, and drawn they paint it through the
+    nearer surface's holes (Pose2Sim's held-out cam02, 114 degrees from its fill source cam03:
+    77 % of that mesh). Nearer than 90 degrees the back faces are the mesh's folds along its
+    grazing silhouette, which hold the figure together (culled at every angle, a foot came off
+    in a frame of the Pose2Sim video between two cameras, its fill 80 degrees away)."""
+    angles = view_angles_rad(virtual, {n: sources[n] for n in names}, _view_centre(sources, at))
+    return {n for n, a in angles.items() if a > np.deg2rad(CULL_BEYOND_DEG)}
+
+
 def rank_sources(virtual: CameraModel, sources: dict[str, DepthSource], n_blend: int = 2, n_fill: int = 2,
                  at: np.ndarray | None = None) -> tuple[list[str], list[str], float]:
     """Which sources a frame blends and which fill (every engine's one choice).
@@ -524,8 +638,7 @@ def rank_sources(virtual: CameraModel, sources: dict[str, DepthSource], n_blend:
         (the ``n_blend`` nearest by angle at ``at``, the next ``n_fill``, the ULR threshold
         ``p_k`` in radians).
     """
-    centre = np.mean([s.centroid for s in sources.values()], axis=0) if at is None else np.asarray(at, float)
-    angles = view_angles_rad(virtual, sources, centre)
+    angles = view_angles_rad(virtual, sources, _view_centre(sources, at))
     ranked = sorted(sources, key=angles.get)
     blend, fill = ranked[:n_blend], ranked[n_blend:n_blend + n_fill]
     # The ULR threshold: the next source's angle, so a source's weight reaches 0 as it leaves the set.
@@ -542,8 +655,26 @@ class _Layer:
     conf: np.ndarray  # (h, w) float32
 
 
+def facing_triangles(uv: np.ndarray, z: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """The rows of a depth mesh's ``triangles`` (T, 3) that face a virtual view, given the
+    vertices projected into it ((V, 2) pixels, (V,) depths): a grid mesh's triangles all wind
+    the same way in their source's image (``depth_mesh``: positive area, y down), so one whose
+    projection winds the other way is seen from behind. A triangle with a vertex behind the
+    camera is kept (the rasteriser clips it).
+
+    Which sources are drawn so: ``far_sources``."""
+    return triangles[facing_mask(uv, z, triangles)]
+
+
+def facing_mask(uv: np.ndarray, z: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(T,) bool: which of ``triangles`` ``facing_triangles`` keeps."""
+    p0, p1, p2 = uv[triangles[:, 0]], uv[triangles[:, 1]], uv[triangles[:, 2]]
+    area = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])
+    return (area > 0) | np.any(z[triangles] <= 0, axis=1)
+
+
 def _draw_source(virtual: CameraModel, src: DepthSource, roi: tuple[int, int, int, int],
-                 raster_scale: float) -> _Layer:
+                 raster_scale: float, cull: bool = False) -> _Layer:
     """One source's mesh drawn into the virtual camera's pixel box ``roi`` (x0, y0, x1, y1).
 
     The mesh is rasterised at ``raster_scale`` of the virtual resolution and its per-pixel
@@ -552,6 +683,7 @@ def _draw_source(virtual: CameraModel, src: DepthSource, roi: tuple[int, int, in
     sampled at full resolution, so the silhouette stays sharp."""
     x0, y0, x1, y1 = roi
     uv, z = virtual.project(src.vertices, distort=False)
+    tris = facing_triangles(uv, z, src.triangles) if cull else src.triangles
     uv = uv - np.array([x0, y0])
     to_v = virtual.center - src.vertices
     to_s = src.cam.center - src.vertices
@@ -562,14 +694,14 @@ def _draw_source(virtual: CameraModel, src: DepthSource, roi: tuple[int, int, in
     attrs = np.c_[src.vertex_px, penalty, src.vertex_conf]
     w, h = x1 - x0, y1 - y0
     if raster_scale >= 1.0:
-        r = rasterize(uv, z, src.triangles, (w, h), attrs)
+        r = rasterize(uv, z, tris, (w, h), attrs)
         hit, depth, a = r.hit, r.depth, r.attrs
     else:
         # pixel centres at integers at both scales: x_low = (x + 0.5) s - 0.5 (cv2.resize's own)
         ws, hs = max(1, round(w * raster_scale)), max(1, round(h * raster_scale))
         sx, sy = ws / w, hs / h
         uvs = np.c_[(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5]
-        r = rasterize(uvs, z, src.triangles, (ws, hs), attrs)
+        r = rasterize(uvs, z, tris, (ws, hs), attrs)
         hit_low = r.hit.astype(np.float32)
         stack = np.dstack([r.attrs, np.where(r.hit, r.depth, 0)]) * hit_low[:, :, None]
         num = cv2.resize(stack, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -706,7 +838,9 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
         sources: camera id -> ``DepthSource``.
         background: (H, W, 3) uint8 behind the subject at the virtual size; default black.
         n_blend: sources blended (the nearest by angle at ``at``).
-        n_fill: further sources that fill what the blended ones did not see.
+        n_fill: further sources that fill what the blended ones did not see. A blended or
+            filling source over ``CULL_BEYOND_DEG`` round is drawn without its back faces
+            (``far_sources``).
         at: (3,) the point the angles are measured at; default the sources' mesh centroid.
         raster_scale: the meshes are rasterised at this fraction of the virtual resolution
             (1: full; 0.5 draws a quarter of the pixels, the photos are still sampled at full
@@ -726,14 +860,15 @@ def render_depth_view(virtual: CameraModel, sources: dict[str, DepthSource], bac
         return empty
     rgb, alpha, coverage = empty.rgb, empty.alpha, empty.coverage
     x0, y0, x1, y1 = roi
-    layers = [_draw_source(virtual, sources[c], roi, raster_scale) for c in blend]
+    cull = far_sources(virtual, sources, blend + fill, at)
+    layers = [_draw_source(virtual, sources[c], roi, raster_scale, cull=c in cull) for c in blend]
     # the fill sources are chosen where no blended mesh is drawn (the upsampled hit under 0.5:
     # ``drawn_of``, which the GL engine reads off its rasters), before the full-resolution blend
     hole = ~np.logical_or.reduce([np.isfinite(l.depth) for l in layers])
     fills = []
     for c in fill:
         if _fills_a_hole(virtual, sources[c], hole, roi):
-            fills.append((c, _draw_source(virtual, sources[c], roi, raster_scale)))
+            fills.append((c, _draw_source(virtual, sources[c], roi, raster_scale, cull=c in cull)))
             hole &= ~np.isfinite(fills[-1][1].depth)
     col, a, wsum = _blend(layers, p_k)
     used_fill = []

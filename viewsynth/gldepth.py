@@ -54,7 +54,8 @@ import numpy as np
 
 from viewsynth.camera import CameraModel
 from viewsynth.depthrender import (ONE_LAYER_MIN_WEIGHT, RESOLUTION_PENALTY, ULR_EPS_RAD, VISIBILITY_TOLERANCE,
-                                   DepthRender, DepthSource, _fills_a_hole, drawn_of, start_frame)
+                                   DepthRender, DepthSource, _fills_a_hole, drawn_of, far_sources,
+                                   start_frame)
 
 log = logging.getLogger("freezeframe.gldepth")
 
@@ -478,8 +479,8 @@ class GlDepthRenderer:
         self._objects = [*self._low_fbos, self._depth, *self._attr, *self._zhit, self._out_fbo, *self._out_tex]
         self._targets_wh = key
 
-    def _draw_layer(self, virtual: CameraModel, name: str, slot: int, roi, low_wh) -> None:
-        """Source ``name``'s mesh into layer ``slot`` (step 1)."""
+    def _draw_layer(self, virtual: CameraModel, name: str, slot: int, roi, low_wh, cull: bool = False) -> None:
+        """Source ``name``'s mesh into layer ``slot`` (step 1); with ``cull`` without its back faces."""
         g = self._gpu[name]
         x0, y0, _, _ = roi
         ws, hs = low_wh
@@ -510,7 +511,13 @@ class GlDepthRenderer:
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=(0, 0, min(ws + 1, tw), min(hs + 1, th)))
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.depth_func = "<"
+        if cull:  # as viewsynth.depthrender.facing_triangles: a source's triangles wind
+            # counter-clockwise here (pixel y maps to NDC y unflipped), clockwise seen from behind
+            self.ctx.front_face = "ccw"
+            self.ctx.enable(self.ctx.CULL_FACE)
         draw_triangles(g.vao)
+        if cull:
+            self.ctx.disable(self.ctx.CULL_FACE)
 
     def _program(self, n_blend: int, n_layers: int):
         """The pass over ``n_blend`` blended and ``n_layers - n_blend`` fill layers, compiled once."""
@@ -606,15 +613,16 @@ class GlDepthRenderer:
                     self._bg.release()
                 self._bg = self.ctx.texture((w, h), 3, alignment=1)
             self._bg.write(np.ascontiguousarray(rgb).tobytes())
+        cull = far_sources(virtual, sources, blend + fill, at)
         for i, c in enumerate(blend):
-            self._draw_layer(virtual, c, i, roi, low_wh)
+            self._draw_layer(virtual, c, i, roi, low_wh, c in cull)
         layers = list(enumerate(blend))
         hole = ~np.logical_or.reduce([drawn_of(self._hit_low(i, low_wh), (rw, rh)) for i in range(len(blend))])
         for c in fill:  # the fill sources, chosen from the low-res rasters (the CPU's rule, one place)
             if not _fills_a_hole(virtual, sources[c], hole, roi):
                 continue
             slot = len(layers)
-            self._draw_layer(virtual, c, slot, roi, low_wh)
+            self._draw_layer(virtual, c, slot, roi, low_wh, c in cull)
             layers.append((slot, c))
             hole &= ~drawn_of(self._hit_low(slot, low_wh), (rw, rh))
         tiles = None if has_bg else _tiles_of(~hole)  # a background is drawn over the whole ROI
