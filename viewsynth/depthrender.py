@@ -174,9 +174,14 @@ def mask_past_depth(depth: np.ndarray, alpha: np.ndarray, max_half_width: float 
     return thin[pieces]
 
 
-def mask_misses(points: np.ndarray, views: list[tuple[CameraModel, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+def mask_misses(points: np.ndarray, views: list[tuple[CameraModel, np.ndarray]],
+                max_misses: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """How many of the ``views`` (pinhole camera, (H, W) subject mask) see each world point (N, 3)
     off their subject, and how many see it at all (in front, inside the frame).
+
+    Args:
+        max_misses: a point with more misses than this is not looked at by the views after
+            (its counts stop there): for a caller that only asks whether misses <= max_misses.
 
     Returns:
         ((N,) int32 misses, (N,) int32 views that see the point): the point is inside the visual
@@ -184,13 +189,18 @@ def mask_misses(points: np.ndarray, views: list[tuple[CameraModel, np.ndarray]])
     """
     misses = np.zeros(len(points), np.int32)
     seen = np.zeros(len(points), np.int32)
+    live = np.arange(len(points))  # the points still looked at
     for cam, mask in views:
-        uv, z = cam.project(points, distort=False)
+        if max_misses is not None:
+            live = live[misses[live] <= max_misses]
+            if not len(live):
+                break
+        uv, z = cam.project(points[live], distort=False)
         unit = mask if mask.dtype == np.float32 and mask.ndim == 2 else mask_unit(mask)  # no copy a frame
         a = sample_bilinear(unit, uv, border=-1.0)
         look = (z > 0) & (a >= 0)
-        seen += look
-        misses += look & (a < 0.5)
+        seen[live] += look
+        misses[live] += look & (a < 0.5)
     return misses, seen
 
 
@@ -210,7 +220,8 @@ def _past_in_silhouettes(near: np.ndarray, past: np.ndarray, cam: CameraModel,
     pts = (rays * near[ys, xs, None].astype(np.float64) - cam.t) @ cam.R
     at = pts.mean(axis=0)
     misses, _ = mask_misses(pts, [(c, m) for c, m in others.values()
-                                  if vector_angle_deg(cam.center - at, c.center - at) >= PAST_MIN_DEG])
+                                  if vector_angle_deg(cam.center - at, c.center - at) >= PAST_MIN_DEG],
+                            max_misses=max_misses)
     out = near.copy()
     drop = misses > max_misses
     out[ys[drop], xs[drop]] = 0
@@ -392,7 +403,7 @@ def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str,
     ys, xs = np.nonzero(cand)
     px = np.stack([x0 + (xs + 0.5) / scale - 0.5, y0 + (ys + 0.5) / scale - 0.5, np.ones(len(xs))], axis=1)
     pts = (px @ np.linalg.inv(virtual.K).T * depth[ys, xs, None].astype(np.float64) - virtual.t) @ virtual.R
-    misses, seen = mask_misses(pts, [(src.cam, src.alpha) for src in sources.values()])
+    misses, seen = mask_misses(pts, [(src.cam, src.alpha) for src in sources.values()], max_misses=max_misses)
     inside = (seen >= 2) & (misses <= max_misses)
     out[ys[inside], xs[inside]] = 1
     if not out.any():
@@ -409,6 +420,7 @@ def _sheet_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str,
 
 HOLE_STEP_SHARE = 0.01  # the rays through a hole are sampled every 1 % of the subject's nearest depth
 HOLE_MAX_SAMPLES = 64
+RAYS_AT_ONCE = 20000  # ray samples looked at in one pass (more: coarse to fine)
 
 
 def _holes_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str, DepthSource],
@@ -460,13 +472,15 @@ def _rays_in_hull(virtual: CameraModel, render: DepthRender, sources: dict[str, 
     depths = np.linspace(z0, z1, int(np.clip(np.ceil((z1 - z0) / (HOLE_STEP_SHARE * z0)) + 1, 2, HOLE_MAX_SAMPLES)))
     rays = np.c_[px, np.ones(len(px))] @ np.linalg.inv(virtual.K).T
     views = [(src.cam, src.alpha) for src in sources.values()]
-    # coarse to fine (every 4th depth, then those between): a ray found inside is not sampled again
-    for first in (0, 2, 1, 3):
-        todo, d = np.nonzero(~inside)[0], depths[first::4]
+    # coarse to fine (every 4th depth, then those between): a ray found inside is not sampled
+    # again; few samples at once (a frame's holes are often a few pixels: the views' calls cost more)
+    passes = [(0, 1)] if len(px) * len(depths) <= RAYS_AT_ONCE else [(0, 4), (2, 4), (1, 4), (3, 4)]
+    for first, step in passes:
+        todo, d = np.nonzero(~inside)[0], depths[first::step]
         if not len(todo) or not len(d):
             continue
         pts = ((rays[todo, None, :] * d[None, :, None]).reshape(-1, 3) - virtual.t) @ virtual.R
-        misses, seen = mask_misses(pts, views)
+        misses, seen = mask_misses(pts, views, max_misses=max_misses)
         inside[todo] = ((seen >= 2) & (misses <= max_misses)).reshape(len(todo), len(d)).any(axis=1)
     return inside
 
