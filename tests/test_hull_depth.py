@@ -772,3 +772,21 @@ def test_a_source_s_mesh_seen_from_behind_is_not_drawn():
     assert far_sources(behind, {"c0": ds}, ["c0"]) == {"c0"} and far_sources(near, {"c0": ds}, ["c0"]) == set()
     xs, ys = interior_pixels(sphere_view(near)[0], margin_px=3, every=1)
     assert render_depth_view(near, {"c0": ds}, n_blend=1, n_fill=0).coverage[ys, xs].mean() > 0.85
+
+
+def test_mask_misses_with_a_bound_decides_as_the_full_count(scene8):
+    """``mask_misses(max_misses=k)`` stops looking at a point once it has more than k misses:
+    whether a point has at most k misses (and which points two views see) is the full count's."""
+    from viewsynth.depthrender import mask_misses
+
+    cams, masks, _ = scene8
+    rng = np.random.default_rng(5)
+    pts = CENTRE + rng.uniform(-1.5 * RADIUS_M, 1.5 * RADIUS_M, (4000, 3))  # inside, outside and around the sphere
+    views = [(cams[c], masks[c]) for c in cams]
+    full_misses, full_seen = mask_misses(pts, views)
+    assert 0 < (full_misses <= 1).sum() < len(pts) and full_misses.max() >= 3
+    for k in (0, 1, 2):
+        misses, seen = mask_misses(pts, views, max_misses=k)
+        assert np.array_equal(misses <= k, full_misses <= k)
+        keep = full_misses <= k  # counted to the end: the same counts
+        assert np.array_equal(misses[keep], full_misses[keep]) and np.array_equal(seen[keep], full_seen[keep])
