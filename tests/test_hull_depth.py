@@ -779,10 +779,10 @@ def test_mask_misses_with_a_bound_decides_as_the_full_count(scene8):
     whether a point has at most k misses (and which points two views see) is the full count's."""
     from viewsynth.depthrender import mask_misses
 
-    cams, masks, _ = scene8
+    cams, exact, _ = scene8
     rng = np.random.default_rng(5)
     pts = CENTRE + rng.uniform(-1.5 * RADIUS_M, 1.5 * RADIUS_M, (4000, 3))  # inside, outside and around the sphere
-    views = [(cams[c], masks[c]) for c in cams]
+    views = [(cams[c], exact[c][0]) for c in cams]  # each camera's exact mask
     full_misses, full_seen = mask_misses(pts, views)
     assert 0 < (full_misses <= 1).sum() < len(pts) and full_misses.max() >= 3
     for k in (0, 1, 2):
