@@ -135,7 +135,6 @@ def undistort_foreground(cam: CameraModel, fg_rgb: np.ndarray, alpha: np.ndarray
         (the pinhole camera (``cam`` itself without distortion), (H, W, 4) uint8 premultiplied
         RGBA, the ``cv2.remap`` maps from the pinhole to the real image or None without distortion).
     """
-    wh = cam.image_size_wh
     if premultiplied:
         fg4 = np.dstack([fg_rgb, alpha])
     else:
